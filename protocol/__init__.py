@@ -1,0 +1,33 @@
+"""The wire: msgpack codec (openpi's array encoding), message schemas and validation, `Episode`, demo subsampling,
+image preparation. numpy + msgpack only, so every robot computer can import it."""
+
+from .codec import DEFAULT_MAX_FRAME_BYTES, packb, unpackb
+from .episode import Episode
+from .errors import ContextFlowError, ProtocolError, ValidationError
+from .images import resize_with_pad, rotate_180, to_channels_last
+from .messages import (
+    OP_KEY,
+    PROTOCOL,
+    Infer,
+    Limits,
+    Metadata,
+    Observation,
+    Reset,
+    SetDemo,
+    check_protocol,
+    error_text,
+    make_set_demo,
+    parse_episode,
+    parse_error_text,
+    parse_observation,
+    parse_request,
+)
+from .subsample import DemoSpec, frame_indices, sequence_indices, subsample_episode
+
+__all__ = [
+    "DEFAULT_MAX_FRAME_BYTES", "OP_KEY", "PROTOCOL", "ContextFlowError", "DemoSpec", "Episode", "Infer", "Limits",
+    "Metadata", "Observation", "ProtocolError", "Reset", "SetDemo", "ValidationError", "check_protocol",
+    "error_text", "frame_indices", "make_set_demo", "packb", "parse_episode", "parse_error_text",
+    "parse_observation", "parse_request", "resize_with_pad", "rotate_180", "sequence_indices",
+    "subsample_episode", "to_channels_last", "unpackb",
+]

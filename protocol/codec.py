@@ -1,0 +1,118 @@
+"""msgpack frames with numpy arrays in openpi's encoding, byte for byte.
+
+An array travels as a map with *bytes* keys: b"__ndarray__": True, b"data": raw C-order bytes,
+b"dtype": numpy dtype string ("<f4", "|u1"), b"shape": list of ints. A numpy scalar is
+{b"__npgeneric__": True, b"data": value, b"dtype": str}. A map whose keys are *str* "__ndarray__" is a plain map.
+
+Decoding builds read-only arrays on the received bytes (no copy) and never unpickles: object, void and complex
+dtypes, unknown msgpack extension types, and arrays whose shape disagrees with their byte length are refused.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from .errors import ProtocolError
+
+DEFAULT_MAX_FRAME_BYTES = 64 * 1024 * 1024
+_REFUSED_KINDS = ("O", "V", "c")
+_MAX_NDIM = 32
+
+
+def _check_dtype(dtype: np.dtype, where: str) -> np.dtype:
+    if dtype.kind in _REFUSED_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+        raise ProtocolError(f"dtype {dtype.str} is not allowed (object, void, structured and complex dtypes are refused)", where)
+    return dtype
+
+
+def _encode(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        _check_dtype(obj.dtype, "array")
+        data = memoryview(obj).cast("B") if obj.flags.c_contiguous and obj.size else obj.tobytes()
+        return {b"__ndarray__": True, b"data": data, b"dtype": obj.dtype.str, b"shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        _check_dtype(obj.dtype, "scalar")
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise TypeError(f"cannot encode {type(obj).__name__} (allowed: None, bool, int, float, str, bytes, list, dict, numpy arrays)")
+
+
+def _parse_dtype(raw: Any) -> np.dtype:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    if not isinstance(raw, str) or len(raw) > 16:
+        raise ProtocolError(f"array dtype must be a short numpy dtype string, got {type(raw).__name__}", "dtype")
+    try:
+        dtype = np.dtype(raw)
+    except TypeError as exc:
+        raise ProtocolError(f"unknown dtype {raw!r}", "dtype") from exc
+    return _check_dtype(dtype, "dtype")
+
+
+def _decode(obj: dict) -> Any:
+    if b"__ndarray__" in obj:
+        dtype = _parse_dtype(obj.get(b"dtype"))
+        shape, data = obj.get(b"shape"), obj.get(b"data")
+        if not isinstance(shape, list) or len(shape) > _MAX_NDIM or not all(
+            isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape
+        ):
+            raise ProtocolError(f"array shape must be a list of at most {_MAX_NDIM} non-negative ints", "shape")
+        if not isinstance(data, bytes):
+            raise ProtocolError(f"array data must be bytes, got {type(data).__name__}", "data")
+        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+        if count * dtype.itemsize != len(data):
+            raise ProtocolError(
+                f"array of shape {shape} and dtype {dtype.str} needs {count * dtype.itemsize} bytes, got {len(data)}", "data"
+            )
+        return np.frombuffer(data, dtype=dtype).reshape(shape)  # read-only view on the frame: no copy
+    if b"__npgeneric__" in obj:
+        dtype = _parse_dtype(obj.get(b"dtype"))
+        value = obj.get(b"data")
+        if not isinstance(value, (bool, int, float, str, bytes)):
+            raise ProtocolError(f"scalar data must be a number, got {type(value).__name__}", "data")
+        try:
+            return dtype.type(value)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise ProtocolError(f"scalar {value!r} does not fit dtype {dtype.str}", "data") from exc
+    return obj
+
+
+def _refuse_ext(code: int, data: bytes) -> Any:
+    raise ProtocolError(f"msgpack extension type {code} is not allowed", None)
+
+
+def packb(obj: Any) -> bytes:
+    """Encode one frame. Arrays that are not C-contiguous are copied into C order."""
+    return msgpack.packb(obj, default=_encode, use_bin_type=True)
+
+
+def unpackb(data: bytes, max_bytes: int | None = DEFAULT_MAX_FRAME_BYTES) -> Any:
+    """Decode one frame; raises ProtocolError for anything but well-formed msgpack with our array encoding."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ProtocolError(f"a frame must be binary msgpack, got {type(data).__name__}")
+    if max_bytes is not None and len(data) > max_bytes:
+        raise ProtocolError(f"frame of {len(data)} bytes exceeds the limit of {max_bytes} bytes", None, code="frame_too_large")
+    try:
+        obj = msgpack.unpackb(data, object_hook=_decode, ext_hook=_refuse_ext, raw=False, strict_map_key=False)
+    except ProtocolError:
+        raise
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
+        raise ProtocolError(f"malformed msgpack frame ({type(exc).__name__}: {str(exc) or 'invalid bytes'})") from exc
+    _refuse_timestamps(obj)
+    return obj
+
+
+def _refuse_timestamps(obj: Any) -> None:
+    # msgpack decodes extension -1 (timestamp) itself, without asking ext_hook: find and refuse it here.
+    stack = [obj]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, msgpack.Timestamp):
+            _refuse_ext(-1, b"")
+        elif isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)

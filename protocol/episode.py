@@ -1,0 +1,78 @@
+"""`Episode`: one demonstration (images per camera, proprio states, actions, the task's prompt)."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_PREFIX = "images/"
+
+
+@dataclass
+class Episode:
+    """images: {camera: uint8 [T, H, W, 3]}; state: float32 [T, Ds]; actions: float32 [T, Da]; prompt: str.
+
+    A subsampled demo keeps this shape with fewer rows; its frame count may then differ from its state count.
+    """
+
+    images: dict[str, np.ndarray]
+    state: np.ndarray
+    actions: np.ndarray
+    prompt: str = ""
+    _hash: str | None = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self.state = np.asarray(self.state, dtype=np.float32)
+        self.actions = np.asarray(self.actions, dtype=np.float32)
+        counts = {cam: len(frames) for cam, frames in self.images.items()}
+        if len(set(counts.values())) > 1:
+            raise ValueError(f"every camera needs the same number of frames, got {counts}")
+
+    @property
+    def num_frames(self) -> int:
+        return len(next(iter(self.images.values()))) if self.images else 0
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.state)
+
+    def to_wire(self) -> dict:
+        return {"images": dict(self.images), "state": self.state, "actions": self.actions, "prompt": self.prompt}
+
+    def content_hash(self) -> str:
+        """sha256 over everything the model sees: equal demos share one encoded cache on the server."""
+        if self._hash is None:
+            h = hashlib.sha256()
+            for cam in sorted(self.images):
+                arr = np.ascontiguousarray(self.images[cam])
+                h.update(f"{cam}|{arr.dtype.str}|{arr.shape}|".encode())
+                h.update(memoryview(arr).cast("B"))
+            for arr in (self.state, self.actions):
+                arr = np.ascontiguousarray(arr)
+                h.update(f"{arr.dtype.str}|{arr.shape}|".encode())
+                h.update(memoryview(arr).cast("B"))
+            h.update(self.prompt.encode("utf-8"))
+            self._hash = h.hexdigest()
+        return self._hash
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write a .npz holding only plain arrays (no pickled objects), readable with allow_pickle=False."""
+        arrays = {_PREFIX + cam: frames for cam, frames in self.images.items()}
+        np.savez(path, state=self.state, actions=self.actions, prompt=np.array(self.prompt), **arrays)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Episode":
+        try:
+            with np.load(path, allow_pickle=False) as npz:
+                data = {k: npz[k] for k in npz.files}
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{path}: not a readable episode .npz ({exc})") from exc
+        missing = [k for k in ("state", "actions") if k not in data]
+        if missing:
+            raise ValueError(f"{path}: episode file lacks {missing} (has {sorted(data)})")
+        images = {k[len(_PREFIX):]: v for k, v in data.items() if k.startswith(_PREFIX)}
+        prompt = str(data["prompt"]) if "prompt" in data else ""
+        return cls(images=images, state=data["state"], actions=data["actions"], prompt=prompt)

@@ -1,0 +1,54 @@
+"""Image preparation shared by clients, server and training: channels-last uint8, resize with padding, 180° turn."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import expected
+
+
+def to_channels_last(img: np.ndarray, field: str) -> np.ndarray:
+    """uint8 [H, W, 3] from [H, W, 3] or [3, H, W] (ALOHA clients often send channels first)."""
+    if not isinstance(img, np.ndarray) or img.dtype != np.uint8:
+        raise expected(field, "uint8 image array [H,W,3] or [3,H,W]", img)
+    if img.ndim != 3:
+        raise expected(field, "a rank-3 image [H,W,3] or [3,H,W]", img)
+    if img.shape[-1] == 3:
+        return img
+    if img.shape[0] == 3:
+        return np.moveaxis(img, 0, -1)
+    raise expected(field, "3 color channels, first or last", img)
+
+
+def rotate_180(img: np.ndarray) -> np.ndarray:
+    """LIBERO renders upside down: turn [..., H, W, C] images by 180°."""
+    return img[..., ::-1, ::-1, :]
+
+
+def _resize_bilinear(img: np.ndarray, height: int, width: int) -> np.ndarray:
+    # [..., H, W, C] uint8 -> [..., height, width, C] uint8, half-pixel centers (as PIL and OpenCV).
+    h, w = img.shape[-3], img.shape[-2]
+    ys = np.clip((np.arange(height) + 0.5) * (h / height) - 0.5, 0, h - 1)
+    xs = np.clip((np.arange(width) + 0.5) * (w / width) - 0.5, 0, w - 1)
+    y0, x0 = ys.astype(np.int64), xs.astype(np.int64)
+    y1, x1 = np.minimum(y0 + 1, h - 1), np.minimum(x0 + 1, w - 1)
+    wy = (ys - y0)[:, None, None].astype(np.float32)
+    wx = (xs - x0)[None, :, None].astype(np.float32)
+    src = img.astype(np.float32)
+    top = src[..., y0, :, :][..., :, x0, :] * (1 - wx) + src[..., y0, :, :][..., :, x1, :] * wx
+    bottom = src[..., y1, :, :][..., :, x0, :] * (1 - wx) + src[..., y1, :, :][..., :, x1, :] * wx
+    return np.clip(np.rint(top * (1 - wy) + bottom * wy), 0, 255).astype(np.uint8)
+
+
+def resize_with_pad(img: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Fit [..., H, W, 3] uint8 into [..., height, width, 3] keeping the aspect ratio; pad with black, centered."""
+    h, w = img.shape[-3], img.shape[-2]
+    if (h, w) == (height, width):
+        return img
+    scale = min(height / h, width / w)
+    new_h, new_w = max(1, round(h * scale)), max(1, round(w * scale))
+    resized = _resize_bilinear(img, new_h, new_w)
+    out = np.zeros(img.shape[:-3] + (height, width, img.shape[-1]), dtype=np.uint8)
+    top, left = (height - new_h) // 2, (width - new_w) // 2
+    out[..., top : top + new_h, left : left + new_w, :] = resized
+    return out

@@ -1,0 +1,293 @@
+"""Message schemas and their validation: metadata, set_demo, infer, reset, error (DESIGN.md's pinned names).
+
+Every refusal names the field and what was expected. Accepted observation layouts: ours
+({"images": {cam: img}, "state", "prompt"}), openpi's LIBERO layout ("observation/image" -> first camera,
+"observation/wrist_image" -> second, "observation/state", "prompt") and its ALOHA layout ("images" of named
+cameras, channels first allowed, "state"). Images of another size are resized with padding.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .episode import Episode
+from .errors import ContextFlowError, ProtocolError, ValidationError, expected
+from .images import resize_with_pad, to_channels_last
+from .subsample import DemoSpec, subsample_episode
+
+PROTOCOL = "contextflow/1"
+OP_KEY = "op"
+OPENPI_LIBERO_IMAGES = ("observation/image", "observation/wrist_image")
+OPENPI_LIBERO_STATE = "observation/state"
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds on what a client may send; published in the metadata so clients can check before sending."""
+
+    max_frame_bytes: int = 64 * 1024 * 1024
+    max_demo_steps: int = 10_000
+    max_image_side: int = 2048
+    max_prompt_chars: int = 1_000
+
+    def to_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Metadata:
+    """The first frame of every connection: what the served model expects."""
+
+    preset: str
+    cameras: tuple[str, ...]
+    image_size: tuple[int, int]
+    state_dim: int
+    action_dim: int
+    action_horizon: int
+    flow_steps: int
+    demo_spec: DemoSpec = DemoSpec()
+    limits: Limits = Limits()
+    protocol: str = PROTOCOL
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "protocol": self.protocol, "preset": self.preset, "cameras": list(self.cameras),
+            "image_size": list(self.image_size), "state_dim": self.state_dim, "action_dim": self.action_dim,
+            "action_horizon": self.action_horizon, "flow_steps": self.flow_steps,
+            "demo_spec": self.demo_spec.to_dict(), "limits": self.limits.to_dict(), **self.extra,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "Metadata":
+        if not isinstance(d, dict):
+            raise ProtocolError(f"metadata must be a map, got {type(d).__name__}", "metadata")
+        check_protocol(d.get("protocol"))
+        known = {"protocol", "preset", "cameras", "image_size", "state_dim", "action_dim", "action_horizon",
+                 "flow_steps", "demo_spec", "limits"}
+        try:
+            limits = {k: int(v) for k, v in d.get("limits", {}).items() if k in Limits.__dataclass_fields__}
+            return cls(
+                preset=str(d["preset"]), cameras=tuple(d["cameras"]), image_size=tuple(d["image_size"]),
+                state_dim=int(d["state_dim"]), action_dim=int(d["action_dim"]),
+                action_horizon=int(d["action_horizon"]), flow_steps=int(d["flow_steps"]),
+                demo_spec=DemoSpec.from_dict(d["demo_spec"]), limits=Limits(**limits), protocol=d["protocol"],
+                extra={k: v for k, v in d.items() if k not in known},
+            )
+        except KeyError as exc:
+            raise ProtocolError(f"metadata lacks {exc.args[0]!r}", f"metadata.{exc.args[0]}") from exc
+
+
+def check_protocol(version: Any) -> None:
+    """Same major version or a clear error: a contextflow/2 server may change what a message means."""
+    ours = PROTOCOL.split("/")[1].split(".")[0]
+    if not isinstance(version, str) or not version.startswith("contextflow/"):
+        raise ProtocolError(f"expected protocol {PROTOCOL!r}, got {version!r}", "protocol", code="incompatible_protocol")
+    theirs = version.split("/", 1)[1].split(".")[0]
+    if theirs != ours:
+        raise ProtocolError(
+            f"protocol {version!r} is incompatible with {PROTOCOL!r} (major version differs)", "protocol",
+            code="incompatible_protocol",
+        )
+
+
+@dataclass
+class Observation:
+    images: dict[str, np.ndarray]  # {camera: uint8 [H, W, 3]} at the model's image size
+    state: np.ndarray  # float32 [state_dim]
+    prompt: str | None = None
+    seed: int | None = None  # makes the flow noise reproducible (tests, debugging)
+    demo_id: str | None = None  # content hash of a demo the server already holds
+
+    def to_model(self, prompt: str) -> dict[str, Any]:
+        """The plain dict model.sample_actions takes (INTERFACES.md)."""
+        return {"images": self.images, "state": self.state, "prompt": self.prompt or prompt}
+
+
+@dataclass
+class SetDemo:
+    episode: Episode
+
+
+@dataclass
+class Infer:
+    observation: Observation
+
+
+@dataclass
+class Reset:
+    pass
+
+
+Request = SetDemo | Infer | Reset
+
+
+# ---------------------------------------------------------------- field checks
+
+
+def _numeric(value: Any, field: str, rank: int, what: str) -> np.ndarray:
+    if isinstance(value, list):
+        try:
+            value = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise expected(field, what, value) from None
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in "biuf":
+        raise expected(field, what, value)
+    if value.ndim != rank:
+        raise expected(field, what, value)
+    arr = value.astype(np.float32)
+    if not np.isfinite(arr).all():
+        raise ValidationError(f"expected finite numbers, got NaN or inf (shape {list(arr.shape)})", field)
+    return arr
+
+
+def _prompt(value: Any, field: str, limits: Limits) -> str | None:
+    if value is None:
+        return None
+    if isinstance(value, np.ndarray) and value.dtype.kind == "U" and value.ndim == 0:
+        value = str(value)
+    if not isinstance(value, str):
+        raise expected(field, "a string", value)
+    if len(value) > limits.max_prompt_chars:
+        raise ValidationError(f"expected at most {limits.max_prompt_chars} characters, got {len(value)}", field)
+    return value
+
+
+def _image(value: Any, field: str, meta: Metadata) -> np.ndarray:
+    img = to_channels_last(value, field)
+    if max(img.shape[:2]) > meta.limits.max_image_side or min(img.shape[:2]) < 1:
+        raise expected(field, f"image sides between 1 and {meta.limits.max_image_side}", img)
+    return resize_with_pad(img, *meta.image_size)
+
+
+def _cameras(images: Any, field: str, meta: Metadata) -> dict[str, Any]:
+    if not isinstance(images, dict):
+        raise expected(field, f"a map of camera name to image, cameras {list(meta.cameras)}", images)
+    unknown = [c for c in images if c not in meta.cameras]
+    if unknown:
+        raise ValidationError(
+            f"unknown camera {unknown[0]!r}; this model's cameras are {list(meta.cameras)}", f"{field}.{unknown[0]}",
+            code="unknown_camera",
+        )
+    missing = [c for c in meta.cameras if c not in images]
+    if missing:
+        raise ValidationError(f"missing camera {missing[0]!r}; expected cameras {list(meta.cameras)}",
+                              f"{field}.{missing[0]}", code="missing_field")
+    return images
+
+
+def _require(d: dict, key: str, field: str) -> Any:
+    if key not in d:
+        raise ValidationError(f"required key missing (has {sorted(map(str, d))[:10]})", field, code="missing_field")
+    return d[key]
+
+
+# ---------------------------------------------------------------- messages
+
+
+def parse_observation(d: Any, meta: Metadata, field: str = "") -> Observation:
+    """Validate an observation in any accepted layout; images come out at meta.image_size."""
+    prefix = f"{field}." if field else ""
+    if not isinstance(d, dict):
+        raise expected(field or "observation", "a map", d)
+    if OPENPI_LIBERO_STATE in d or OPENPI_LIBERO_IMAGES[0] in d:  # openpi LIBERO layout
+        images = {cam: d[key] for cam, key in zip(meta.cameras, OPENPI_LIBERO_IMAGES) if key in d}
+        images = {cam: _image(img, prefix + key, meta) for (cam, img), key in zip(images.items(), OPENPI_LIBERO_IMAGES)}
+        _cameras(images, prefix + "images", meta)
+        state_key = OPENPI_LIBERO_STATE
+    else:
+        raw = _cameras(_require(d, "images", prefix + "images"), prefix + "images", meta)
+        images = {cam: _image(raw[cam], f"{prefix}images.{cam}", meta) for cam in meta.cameras}
+        state_key = "state"
+    state = _numeric(_require(d, state_key, prefix + state_key), prefix + state_key, 1, f"a vector [{meta.state_dim}]")
+    if state.shape != (meta.state_dim,):
+        raise expected(prefix + state_key, f"a vector of {meta.state_dim} numbers", state)
+    seed = d.get("seed")
+    if seed is not None and (not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not 0 <= seed < 2**63):
+        raise expected(prefix + "seed", "a non-negative integer", seed)
+    demo_id = d.get("demo_id")
+    if demo_id is not None and not isinstance(demo_id, str):
+        raise expected(prefix + "demo_id", "a string (a demo's content hash)", demo_id)
+    return Observation(images=images, state=state, prompt=_prompt(d.get("prompt"), prefix + "prompt", meta.limits),
+                       seed=None if seed is None else int(seed), demo_id=demo_id)
+
+
+def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
+    """Validate a demo (full or already subsampled), subsample it per meta.demo_spec and resize its images."""
+    if not isinstance(d, dict):
+        raise expected(field, "a map with images, state, actions, prompt", d)
+    raw_images = _cameras(_require(d, "images", f"{field}.images"), f"{field}.images", meta)
+    lengths = {}
+    for cam in meta.cameras:
+        f = f"{field}.images.{cam}"
+        frames = raw_images[cam]
+        if not isinstance(frames, np.ndarray) or frames.dtype != np.uint8 or frames.ndim != 4:
+            raise expected(f, "uint8 frames [T,H,W,3] or [T,3,H,W]", frames)
+        lengths[cam] = len(frames)
+    if len(set(lengths.values())) != 1:
+        raise ValidationError(f"expected the same number of frames for every camera, got {lengths}", f"{field}.images")
+    arrays = {}
+    for key, dim in (("state", meta.state_dim), ("actions", meta.action_dim)):
+        arr = _numeric(_require(d, key, f"{field}.{key}"), f"{field}.{key}", 2, f"a matrix [T, {dim}]")
+        if arr.shape[1] != dim or arr.shape[0] < 1:
+            raise expected(f"{field}.{key}", f"a matrix [T, {dim}] with T >= 1", arr)
+        arrays[key] = arr
+    n_frames, n_steps = next(iter(lengths.values())), len(arrays["state"])
+    if len(arrays["actions"]) != n_steps:
+        raise ValidationError(f"expected as many actions as states ({n_steps}), got {len(arrays['actions'])}", f"{field}.actions")
+    for what, n in (("frames", n_frames), ("steps", n_steps)):
+        if not 1 <= n <= meta.limits.max_demo_steps:
+            raise ValidationError(f"expected 1 to {meta.limits.max_demo_steps} {what}, got {n}", f"{field}.images" if what == "frames" else f"{field}.state")
+    prompt = _prompt(d.get("prompt", ""), f"{field}.prompt", meta.limits) or ""
+    # Subsample first, so only the kept frames are converted and resized.
+    demo = subsample_episode(Episode(images=dict(raw_images), state=arrays["state"], actions=arrays["actions"], prompt=prompt), meta.demo_spec)
+    images = {}
+    for cam in meta.cameras:
+        f = f"{field}.images.{cam}"
+        frames = demo.images[cam]
+        if frames.shape[-1] != 3 and frames.shape[1] == 3:
+            frames = np.moveaxis(frames, 1, -1)
+        if frames.shape[-1] != 3:
+            raise expected(f, "3 color channels, first or last", frames)
+        if max(frames.shape[1:3]) > meta.limits.max_image_side:
+            raise expected(f, f"image sides of at most {meta.limits.max_image_side}", frames)
+        images[cam] = np.ascontiguousarray(resize_with_pad(frames, *meta.image_size))
+    return Episode(images=images, state=demo.state, actions=demo.actions, prompt=prompt)
+
+
+def parse_request(d: Any, meta: Metadata) -> Request:
+    """A frame without "op" is an infer request (openpi clients send plain observation dicts)."""
+    if not isinstance(d, dict):
+        raise expected("frame", "a map (an observation, or a control message with 'op')", d)
+    op = d.get(OP_KEY)
+    if op is None:
+        return Infer(parse_observation(d, meta))
+    if op == "infer":
+        return Infer(parse_observation(_require(d, "obs", "obs"), meta, field="obs"))
+    if op == "set_demo":
+        return SetDemo(parse_episode(_require(d, "demo", "demo"), meta))
+    if op == "reset":
+        return Reset()
+    raise ValidationError(f"unknown op {op!r}; expected one of 'set_demo', 'infer', 'reset'", OP_KEY, code="unknown_op")
+
+
+def make_set_demo(episode: Episode) -> dict[str, Any]:
+    return {OP_KEY: "set_demo", "demo": episode.to_wire()}
+
+
+def error_text(err: ContextFlowError) -> str:
+    """The error text frame: JSON, so an openpi client shows it and ours parses it."""
+    return json.dumps(err.to_dict())
+
+
+def parse_error_text(text: str) -> ContextFlowError:
+    try:
+        body = json.loads(text)["error"]
+        return ContextFlowError(str(body["message"]), field=body.get("field"), code=str(body["code"]))
+    except (ValueError, KeyError, TypeError):
+        return ContextFlowError(text, code="internal")
+
