@@ -1,1 +1,1 @@
-"""placeholder"""
+"""Training: LeRobot / LIBERO dataset readers, in-context sampler, normalization stats, trainer."""
