@@ -14,6 +14,8 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q '$(TORCH)'
 	$(PY) -m pip install -q -e '.[all]'
+	# LIBERO's declared dependencies pin an old world: install its code alone (what it needs is in [sim]).
+	$(PY) -m pip install -q --no-deps libero==0.1.1
 	touch $@
 
 demo: install
