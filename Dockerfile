@@ -1,0 +1,31 @@
+# ContextFlow GPU inference server: `docker build -t contextflow-serve .`
+#   docker run --gpus all -p 8000:8000 -v $PWD/ckpt:/ckpt contextflow-serve --ckpt /ckpt
+# torch's CUDA wheels carry their own CUDA libraries; the base image brings the driver-facing runtime.
+FROM nvidia/cuda:12.6.3-runtime-ubuntu24.04
+
+ENV DEBIAN_FRONTEND=noninteractive PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
+    VIRTUAL_ENV=/opt/venv PATH=/opt/venv/bin:$PATH
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends python3 python3-venv \
+    && rm -rf /var/lib/apt/lists/* \
+    && python3 -m venv $VIRTUAL_ENV
+
+WORKDIR /app
+# Dependencies first (cached layer), then the source.
+RUN pip install --index-url https://download.pytorch.org/whl/cu126 "torch>=2.4"
+COPY pyproject.toml README.md ./
+COPY protocol protocol
+COPY client client
+COPY model model
+COPY server server
+COPY train train
+COPY sim_clients sim_clients
+RUN pip install ".[server]"
+
+# Sessions are soft state: run as many replicas as you like behind a load balancer.
+EXPOSE 8000
+RUN useradd --create-home contextflow
+USER contextflow
+HEALTHCHECK --interval=15s --timeout=5s --start-period=120s --retries=3 \
+    CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"
+ENTRYPOINT ["contextflow-serve", "--host", "0.0.0.0", "--port", "8000", "--device", "auto"]

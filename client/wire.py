@@ -1,0 +1,104 @@
+"""What the sync and async clients share: frames out, replies in, close codes, backoff. No I/O here."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..protocol import OP_KEY, ContextFlowError, Episode, Metadata, make_set_demo, packb, parse_episode, unpackb
+from .errors import BadFrameError, FrameTooLargeError, OverloadedError, ServerError, error_for, server_error
+
+# Error codes after which the server closes the connection.
+CLOSING_CODES = ("bad_frame", "frame_too_large")
+# Close codes after which sending the same frame again cannot help (our frame was the problem).
+_FINAL_CLOSES = {1003: "bad_frame", 1007: "bad_frame", 1008: "bad_frame", 1009: "frame_too_large"}
+
+
+@dataclass
+class Backoff:
+    """Reconnect delays: first, doubling up to `max_s`, with jitter so robots do not reconnect in lockstep."""
+
+    attempts: int = 5
+    first_s: float = 0.1
+    max_s: float = 2.0
+
+    def delay(self, attempt: int) -> float:
+        return min(self.max_s, self.first_s * 2**attempt) * random.uniform(0.5, 1.0)
+
+
+def demo_frame(episode: Episode | dict, meta: Metadata) -> bytes:
+    """set_demo frame: subsampled and resized here (protocol.parse_episode), so a long demo travels as a few MB."""
+    wire = episode.to_wire() if isinstance(episode, Episode) else episode
+    return packb(make_set_demo(parse_episode(wire, meta)))
+
+
+def infer_frame(obs: dict[str, Any], seed: int | None = None) -> bytes:
+    if OP_KEY in obs:
+        raise ValueError(f"an observation may not carry the reserved key {OP_KEY!r}")
+    return packb(obs if seed is None else {**obs, "seed": seed})
+
+
+RESET_FRAME = packb({OP_KEY: "reset"})
+
+
+def check_size(frame: bytes, meta: Metadata) -> None:
+    limit = meta.limits.max_frame_bytes
+    if len(frame) > limit:
+        raise FrameTooLargeError(f"frame of {len(frame)} bytes exceeds the server's limit of {limit}", code="frame_too_large")
+
+
+def decode_reply(frame: bytes | str) -> dict[str, Any]:
+    """A reply dict, or the typed ServerError of an error text frame (raised)."""
+    if isinstance(frame, str):
+        raise server_error(frame)
+    reply = unpackb(frame, max_bytes=None)
+    if not isinstance(reply, dict):
+        raise ServerError(f"expected a map from the server, got {type(reply).__name__}", code="bad_frame")
+    return reply
+
+
+def actions_of(reply: dict[str, Any]) -> np.ndarray:
+    actions = reply.get("actions")
+    if not isinstance(actions, np.ndarray):
+        raise ServerError("the server's reply carries no actions array", "actions", code="internal")
+    return np.array(actions, dtype=np.float32)  # a writable copy, off the frame buffer
+
+
+def final_close(code: int | None, reason: str | None) -> ServerError | None:
+    """The error for a close after which retrying the same frame is pointless, else None (reconnect)."""
+    if code in _FINAL_CLOSES:
+        cls_code = _FINAL_CLOSES[code]
+        cls = FrameTooLargeError if cls_code == "frame_too_large" else BadFrameError
+        return cls(f"server closed the connection ({code}): {reason or 'no reason given'}", code=cls_code)
+    return None
+
+
+def overloaded_close(code: int | None, reason: str | None) -> OverloadedError | None:
+    """1013 (try again later): the server was full when this session arrived."""
+    return OverloadedError(reason or "server full", code="overloaded") if code == 1013 else None
+
+
+def handshake_error(status: int, body: bytes | None) -> ServerError:
+    text = (body or b"").decode(errors="replace").strip() or f"HTTP {status}"
+    if status in (401, 403):
+        return error_for("unauthorized", text)
+    if status == 503:
+        return OverloadedError(text, code="overloaded")
+    return ServerError(f"handshake refused with HTTP {status}: {text}", code="internal")
+
+
+def parse_metadata(frame: bytes | str) -> tuple[dict[str, Any], Metadata]:
+    if isinstance(frame, str):
+        raise server_error(frame)
+    raw = unpackb(frame, max_bytes=None)
+    try:
+        return raw, Metadata.from_dict(raw)
+    except ContextFlowError as err:  # e.g. incompatible_protocol: the typed client error
+        raise error_for(err.code, err.message, err.field) from None
+
+
+def auth_headers(api_key: str | None) -> dict[str, str] | None:
+    return {"Authorization": f"Api-Key {api_key}"} if api_key else None

@@ -1,0 +1,276 @@
+"""The websocket application: one connection is one session; frames in, replies or error text frames out.
+
+Refusals are values: a ValidationError becomes the pinned error text frame and the session goes on; a
+ProtocolError (the frame itself is broken) gets the error frame and then a close with the reason."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+
+from ..protocol import (
+    OP_KEY,
+    ContextFlowError,
+    DemoSpec,
+    Episode,
+    Infer,
+    Metadata,
+    ProtocolError,
+    Reset,
+    SetDemo,
+    ValidationError,
+    error_text,
+    packb,
+    parse_episode,
+    parse_request,
+    unpackb,
+)
+from .batcher import Batcher, ModelWorker
+from .config import ServerConfig
+from .demo_store import DemoStore
+from .http import make_process_request
+from .limits import protocol_limits, published_limits
+from .metrics import Metrics
+from .sessions import Demo, Session, SessionRegistry
+
+log = logging.getLogger("contextflow.server")
+
+_OPS = ("infer", "set_demo", "reset")
+_CLOSE_REASON_BYTES = 120  # a close reason must fit a 125-byte control frame
+
+
+@dataclass
+class _Stored:
+    cache: Any  # model DemoCache
+    prompt: str
+
+
+def metadata_for(policy: Any, config: ServerConfig) -> Metadata:
+    c = policy.config
+    return Metadata(
+        preset=c.preset, cameras=tuple(c.cameras), image_size=tuple(c.image_size), state_dim=c.state_dim,
+        action_dim=c.action_dim, action_horizon=c.action_horizon, flow_steps=c.flow_steps,
+        demo_spec=DemoSpec(c.demo_frames, c.demo_states, c.demo_actions), limits=protocol_limits(config),
+        extra={"attention": getattr(c, "attention", None)},
+    )
+
+
+class App:
+    def __init__(self, policy: Any, config: ServerConfig, default_demo: Episode | None = None) -> None:
+        self.policy, self.config = policy, config
+        self.meta = metadata_for(policy, config)
+        frame = self.meta.to_dict()
+        frame["limits"] = published_limits(config)
+        self.meta_frame = packb(frame)
+        self.metrics = Metrics()
+        self.store = DemoStore(config.cache_bytes)
+        self.sessions = SessionRegistry(config.max_sessions)
+        self.worker = ModelWorker()
+        self.batcher = Batcher(
+            policy, self.worker, self.metrics, window_ms=config.batch_window_ms, max_batch=config.max_batch,
+            could_join=self.sessions.with_demo,
+        )
+        self._default_episode = default_demo
+        self.default_demo: Demo | None = None
+        self._encoding: dict[str, asyncio.Event] = {}  # demos being encoded now: a second sender waits
+        self.in_flight = 0
+        self.ready = False
+        self.draining = False
+
+    # ------------------------------------------------------------ lifecycle
+
+    async def start(self) -> None:
+        self.batcher.start()
+        if self._default_episode is not None:
+            episode = parse_episode(self._default_episode.to_wire(), self.meta, field="default_demo")
+            self.default_demo, _, _ = await self._store_demo(episode, pinned=True)
+        self.ready = True
+
+    async def run(self, stop: asyncio.Event, on_listening: Callable[[str, int], None] | None = None) -> None:
+        """Serve until `stop` is set; then finish in-flight requests, close sessions with 1001, return."""
+        await self.start()
+        async with serve(
+            self.handle_connection, self.config.host, self.config.port,
+            process_request=make_process_request(self), max_size=self.config.max_frame_bytes,
+            compression=None,  # frames are mostly raw pixels: deflate costs CPU and saves little
+        ) as server:
+            host, port = server.sockets[0].getsockname()[:2]
+            if on_listening is not None:
+                on_listening(host, port)
+            await stop.wait()
+            self.draining = True
+            server.server.close()  # stop accepting; open sessions finish what they sent
+            deadline = time.monotonic() + self.config.drain_timeout_s
+            while self.in_flight and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            server.close(close_connections=True, code=1001, reason="server shutting down")
+            await server.wait_closed()
+        await self.batcher.stop()
+        self.worker.shutdown()
+
+    # ------------------------------------------------------------ connections
+
+    async def handle_connection(self, ws: ServerConnection) -> None:
+        if self.sessions.full or self.draining:  # the handshake check can race with other handshakes
+            self.metrics.errors.inc("overloaded")
+            await ws.close(1013, _close_reason(f"server full: {self.sessions.max_sessions} sessions (--max-sessions)"))
+            return
+        session = Session(ws, self.store, self.default_demo)
+        self.sessions.add(session)
+        self.metrics.sessions.set(len(self.sessions))
+        try:
+            await ws.send(self.meta_frame)
+            async for frame in ws:
+                if not await self._serve_frame(session, frame):
+                    break
+        except ConnectionClosed as exc:
+            if exc.sent is not None and exc.sent.code == 1009:  # websockets refused an oversized frame
+                self.metrics.errors.inc("frame_too_large")
+        finally:
+            self.sessions.remove(session)
+            self.metrics.sessions.set(len(self.sessions))
+
+    async def _serve_frame(self, session: Session, frame: bytes | str) -> bool:
+        """Answer one frame; False when the connection must close (a protocol violation)."""
+        started, op = time.perf_counter(), "unknown"
+        ws = session.connection
+        self.in_flight += 1
+        try:
+            if isinstance(frame, str):
+                raise ProtocolError("expected binary msgpack frames, got a text frame")
+            message = unpackb(frame, max_bytes=self.config.max_frame_bytes)
+            op = _op_name(message)
+            self.metrics.requests.inc(op)
+            if self.draining:
+                raise ValidationError("server is shutting down; reconnect to another replica", code="overloaded")
+            reply = await asyncio.wait_for(self._answer(session, message), self.config.request_timeout_s)
+            await ws.send(packb(reply))
+            return True
+        except ProtocolError as err:
+            await self._send_error(ws, err)
+            await ws.close(1008, _close_reason(f"{err.code}: {err}"))
+            return False
+        except ContextFlowError as err:
+            await self._send_error(ws, err)
+        except asyncio.TimeoutError:
+            err = ValidationError(f"no answer within {self.config.request_timeout_s:g} s", code="timeout")
+            await self._send_error(ws, err)
+        except ConnectionClosed:
+            raise
+        except Exception:  # a bug of ours: answer, log, keep the session and the server alive
+            log.exception("session %d: %s failed", session.id, op)
+            await self._send_error(ws, ContextFlowError("internal server error; see the server log", code="internal"))
+        finally:
+            self.in_flight -= 1
+            self.metrics.latency.observe(time.perf_counter() - started, op)
+        return True
+
+    async def _send_error(self, ws: ServerConnection, err: ContextFlowError) -> None:
+        self.metrics.errors.inc(err.code)
+        await ws.send(error_text(err))
+
+    # ------------------------------------------------------------ requests
+
+    async def _answer(self, session: Session, message: Any) -> dict[str, Any]:
+        if isinstance(message, dict) and message.get(OP_KEY) == "set_demo":
+            # Validation, subsampling, resizing and hashing of a multi-MB demo: off the event loop.
+            request = await asyncio.to_thread(_parse_demo_request, message, self.meta)
+        else:
+            request = parse_request(message, self.meta)
+        if isinstance(request, SetDemo):
+            demo, cached, encode_ms = await self._store_demo(request.episode)
+            session.use(demo)
+            return {"ok": True, "demo_id": demo.key, "cached": cached, "encode_ms": encode_ms}
+        if isinstance(request, Reset):
+            session.reset()
+            return {"ok": True}
+        assert isinstance(request, Infer)
+        return await self._infer(session, request)
+
+    async def _infer(self, session: Session, request: Infer) -> dict[str, Any]:
+        obs = request.observation
+        if obs.demo_id is not None and (session.demo is None or session.demo.key != obs.demo_id):
+            stored = self.store.get(obs.demo_id)
+            if stored is None:
+                raise ValidationError(
+                    f"demo {obs.demo_id[:16]}... is not held by this server (evicted or never sent); send set_demo",
+                    "demo_id", code="no_demo",
+                )
+            session.use(Demo(obs.demo_id, stored.prompt))
+        if session.demo is None:
+            if session.evicted:
+                raise ValidationError(
+                    "this session's demo was evicted from the server's cache (--cache-bytes); send set_demo again",
+                    "demo", code="demo_evicted",
+                )
+            raise ValidationError(
+                "no demo for this session: send {'op': 'set_demo', 'demo': episode} first "
+                "(or start the server with --default-demo)", "demo", code="no_demo",
+            )
+        stored = self.store.get(session.demo.key)
+        assert stored is not None, "evictions detach sessions"
+        actions, timing = await self.batcher.infer(obs.to_model(stored.prompt), stored.cache, obs.seed)
+        return {"actions": actions, "server_timing": timing}
+
+    async def _store_demo(self, episode: Episode, pinned: bool = False) -> tuple[Demo, bool, float]:
+        """Encode a demo once per content hash; (demo, whether it was already cached, encode ms)."""
+        key = episode.content_hash()
+        while key in self._encoding:  # the same demo is being encoded for another session: share it
+            await self._encoding[key].wait()
+        stored = self.store.get(key)
+        if stored is not None:
+            self.metrics.cache_hits.inc()
+            return Demo(key, stored.prompt), True, 0.0
+        done = self._encoding[key] = asyncio.Event()
+        try:
+            started = time.perf_counter()
+            cache = await self.worker.run(self.policy.encode_demo, episode.to_wire())
+            encode_s = time.perf_counter() - started
+            self.metrics.model_latency.observe(encode_s, "encode_demo")
+            nbytes = int(cache.nbytes)
+            if not self.store.fits(nbytes):
+                raise ValidationError(
+                    f"the encoded demo needs {nbytes} bytes but the cache budget is {self.store.budget_bytes} "
+                    "(--cache-bytes)", "demo", code="overloaded",
+                )
+            evicted = self.store.put(key, _Stored(cache, episode.prompt), nbytes, pinned=pinned)
+            self._detach(evicted)
+            self.metrics.cache_bytes.set(self.store.nbytes)
+            self.metrics.cache_entries.set(len(self.store))
+            return Demo(key, episode.prompt), False, encode_s * 1e3
+        finally:
+            del self._encoding[key]
+            done.set()
+
+    def _detach(self, evicted: list[str]) -> None:
+        if not evicted:
+            return
+        self.metrics.evictions.inc(by=len(evicted))
+        gone = set(evicted)
+        for s in self.sessions.sessions.values():
+            if s.demo is not None and s.demo.key in gone:
+                s.mark_evicted()
+
+
+def _parse_demo_request(message: dict, meta: Metadata) -> SetDemo:
+    request = parse_request(message, meta)
+    assert isinstance(request, SetDemo)
+    request.episode.content_hash()  # computed here, in the thread, and remembered by the Episode
+    return request
+
+
+def _close_reason(text: str) -> str:
+    return text.encode()[:_CLOSE_REASON_BYTES].decode(errors="ignore")
+
+
+def _op_name(message: Any) -> str:
+    if not isinstance(message, dict):
+        return "unknown"
+    op = message.get(OP_KEY, "infer")
+    return op if isinstance(op, str) and op in _OPS else "unknown"

@@ -1,0 +1,33 @@
+"""Every knob of `contextflow-serve`, with its default and why. The CLI fills this; nothing else hides a setting."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class ServerConfig:
+    # model
+    ckpt: Path | None = None  # checkpoint folder/file; None: the bundled one, else --preset
+    preset: str | None = None  # build this preset with random weights when there is no checkpoint
+    device: str = "auto"  # auto | cpu | cuda[:N]
+    default_demo: Path | None = None  # Episode .npz every session starts with (for unmodified openpi clients)
+
+    # network
+    host: str = "127.0.0.1"
+    port: int = 8000  # 0 picks a free port; the real one is printed
+    auth_token: str | None = None  # `Authorization: Api-Key <t>` or `Bearer <t>` at the handshake
+
+    # limits (sent to clients in metadata["limits"])
+    max_sessions: int = 64
+    max_frame_bytes: int = 64 * 2**20  # a subsampled 3-camera 224x224 demo is ~4 MB; raw episodes are refused
+    cache_bytes: int = 4 * 2**30  # demo cache budget, least recently used demos evicted beyond it
+    request_timeout_s: float = 30.0  # an infer/set_demo not answered by then gets a `timeout` error
+
+    # batching: gather requests of different sessions while the worker is busy, or for at most this window
+    batch_window_ms: float = 2.0  # only waited while another session with a demo could still join
+    max_batch: int = 16
+
+    # shutdown
+    drain_timeout_s: float = 30.0  # SIGTERM: how long in-flight requests may take before sessions are closed

@@ -1,0 +1,55 @@
+"""Plain HTTP on the websocket port, answered during the handshake: /healthz, /metrics, auth, admission."""
+
+from __future__ import annotations
+
+import hmac
+from http import HTTPStatus
+from typing import TYPE_CHECKING
+
+from websockets.asyncio.server import ServerConnection
+from websockets.http11 import Request, Response
+
+from .limits import refuse_connection
+
+if TYPE_CHECKING:
+    from .app import App
+
+PROMETHEUS_CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+_SCHEMES = ("api-key", "bearer")
+
+
+def authorized(header: str | None, token: str) -> bool:
+    """`Authorization: Api-Key <token>` (openpi's client) or `Bearer <token>`, compared in constant time."""
+    if not header:
+        return False
+    scheme, _, value = header.strip().partition(" ")
+    return scheme.lower() in _SCHEMES and hmac.compare_digest(value.strip().encode(), token.encode())
+
+
+def make_process_request(app: "App"):
+    def process_request(connection: ServerConnection, request: Request) -> Response | None:
+        path = request.path.split("?", 1)[0]
+        # Probes and scrapers carry no token: /healthz and /metrics stay open (they reveal no session data).
+        if path == "/healthz":
+            if app.ready and not app.draining:
+                return connection.respond(HTTPStatus.OK, "ok\n")
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "draining\n" if app.draining else "loading\n")
+        if path == "/metrics":
+            response = connection.respond(HTTPStatus.OK, app.metrics.render())
+            del response.headers["Content-Type"]
+            response.headers["Content-Type"] = PROMETHEUS_CONTENT_TYPE
+            return response
+        token = app.config.auth_token
+        values = request.headers.get_all("Authorization")
+        if token and not (len(values) == 1 and authorized(values[0], token)):
+            app.metrics.errors.inc("unauthorized")
+            return connection.respond(
+                HTTPStatus.UNAUTHORIZED, "unauthorized: send 'Authorization: Api-Key <token>' or 'Bearer <token>'\n"
+            )
+        refusal = refuse_connection(app.ready, app.draining, app.sessions)
+        if refusal is not None:
+            app.metrics.errors.inc("overloaded")
+            return connection.respond(*refusal)
+        return None
+
+    return process_request

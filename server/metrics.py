@@ -1,0 +1,104 @@
+"""Prometheus text exposition (format 0.0.4), written by hand: counters, gauges and histograms with labels.
+
+Only the event loop thread updates these, so no locks."""
+
+from __future__ import annotations
+
+import bisect
+from collections import defaultdict
+
+LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
+
+
+def _labels(names: tuple[str, ...], values: tuple[str, ...], extra: str = "") -> str:
+    parts = [f'{n}="{_escape(v)}"' for n, v in zip(names, values)]
+    if extra:
+        parts.append(extra)
+    return "{" + ",".join(parts) + "}" if parts else ""
+
+
+def _escape(value: str) -> str:
+    return str(value).replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
+
+
+class Counter:
+    kind = "counter"
+
+    def __init__(self, name: str, help: str, labels: tuple[str, ...] = ()) -> None:
+        self.name, self.help, self.label_names = name, help, labels
+        self.values: dict[tuple[str, ...], float] = defaultdict(float)
+
+    def inc(self, *label_values: str, by: float = 1.0) -> None:
+        self.values[tuple(label_values)] += by
+
+    def samples(self) -> list[str]:
+        return [f"{self.name}{_labels(self.label_names, k)} {v:g}" for k, v in sorted(self.values.items())]
+
+
+class Gauge(Counter):
+    kind = "gauge"
+
+    def set(self, value: float, *label_values: str) -> None:
+        self.values[tuple(label_values)] = value
+
+
+class Histogram:
+    kind = "histogram"
+
+    def __init__(self, name: str, help: str, buckets: tuple[float, ...], labels: tuple[str, ...] = ()) -> None:
+        self.name, self.help, self.label_names, self.buckets = name, help, labels, tuple(buckets)
+        self.counts: dict[tuple[str, ...], list[int]] = {}
+        self.sums: dict[tuple[str, ...], float] = defaultdict(float)
+
+    def observe(self, value: float, *label_values: str) -> None:
+        key = tuple(label_values)
+        counts = self.counts.setdefault(key, [0] * (len(self.buckets) + 1))
+        counts[bisect.bisect_left(self.buckets, value)] += 1  # le semantics: value <= bound
+        self.sums[key] += value
+
+    def samples(self) -> list[str]:
+        out = []
+        for key, counts in sorted(self.counts.items()):
+            cumulative = 0
+            for bound, c in zip(self.buckets, counts):
+                cumulative += c
+                le = 'le="%g"' % bound
+                out.append(f"{self.name}_bucket{_labels(self.label_names, key, le)} {cumulative}")
+            cumulative += counts[-1]
+            inf = 'le="+Inf"'
+            out.append(f"{self.name}_bucket{_labels(self.label_names, key, inf)} {cumulative}")
+            out.append(f"{self.name}_sum{_labels(self.label_names, key)} {self.sums[key]:g}")
+            out.append(f"{self.name}_count{_labels(self.label_names, key)} {cumulative}")
+        return out
+
+
+class Metrics:
+    """The server's metrics; `render()` is the body of GET /metrics."""
+
+    def __init__(self) -> None:
+        self.requests = Counter("contextflow_requests_total", "Requests received, by op.", ("op",))
+        self.errors = Counter("contextflow_errors_total", "Error replies and closes, by error code.", ("code",))
+        self.batch_size = Histogram("contextflow_batch_size", "Observations per model call.", BATCH_BUCKETS)
+        self.latency = Histogram(
+            "contextflow_request_latency_seconds", "Frame received to reply sent, by op.", LATENCY_BUCKETS_S, ("op",)
+        )
+        self.model_latency = Histogram(
+            "contextflow_model_latency_seconds", "Model time per call, by kind.", LATENCY_BUCKETS_S, ("kind",)
+        )
+        self.sessions = Gauge("contextflow_sessions", "Open sessions.")
+        self.cache_bytes = Gauge("contextflow_demo_cache_bytes", "Bytes held by cached demo encodings.")
+        self.cache_entries = Gauge("contextflow_demo_cache_entries", "Cached demo encodings.")
+        self.cache_hits = Counter("contextflow_demo_cache_hits_total", "set_demo answered from the cache.")
+        self.evictions = Counter("contextflow_demo_cache_evictions_total", "Demo encodings evicted by the budget.")
+        self.sessions.set(0)
+        self.cache_bytes.set(0)
+        self.cache_entries.set(0)
+
+    def render(self) -> str:
+        lines = []
+        for m in vars(self).values():
+            lines.append(f"# HELP {m.name} {m.help}")
+            lines.append(f"# TYPE {m.name} {m.kind}")
+            lines.extend(m.samples())
+        return "\n".join(lines) + "\n"

@@ -1,0 +1,70 @@
+"""One connection is one session: it names the demo it infers against (by content hash in the DemoStore)."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Any
+
+from .demo_store import DemoStore
+
+_ids = itertools.count(1)
+
+
+@dataclass
+class Demo:
+    key: str  # Episode.content_hash() of the subsampled, resized demo
+    prompt: str  # used when an observation carries no prompt
+
+
+class Session:
+    def __init__(self, connection: Any, store: DemoStore, default_demo: Demo | None) -> None:
+        self.id = next(_ids)
+        self.connection = connection
+        self._store = store
+        self._default = default_demo
+        self.demo: Demo | None = None
+        self.evicted = False  # its demo was evicted: the next infer says `demo_evicted`, not `no_demo`
+        self.use(default_demo)
+
+    def use(self, demo: Demo | None) -> None:
+        """Point this session at a stored demo (None: none); the store counts who references what."""
+        if self.demo is not None:
+            self._store.release(self.demo.key)
+        self.demo, self.evicted = demo, False
+        if demo is not None:
+            self._store.acquire(demo.key)
+
+    def mark_evicted(self) -> None:
+        self.demo, self.evicted = None, True  # the store dropped the entry (and its reference count)
+
+    def reset(self) -> None:
+        """Forget the session's demo; back to the server's default demo, if it has one."""
+        self.use(self._default)
+
+    def close(self) -> None:
+        self.use(None)
+
+
+class SessionRegistry:
+    def __init__(self, max_sessions: int) -> None:
+        self.max_sessions = max_sessions
+        self.sessions: dict[int, Session] = {}
+
+    def __len__(self) -> int:
+        return len(self.sessions)
+
+    @property
+    def full(self) -> bool:
+        return len(self.sessions) >= self.max_sessions
+
+    def add(self, session: Session) -> None:
+        self.sessions[session.id] = session
+
+    def remove(self, session: Session) -> None:
+        self.sessions.pop(session.id, None)
+        session.close()
+
+    def with_demo(self) -> int:
+        """Sessions that could send an infer now (the batcher waits for them only)."""
+        return sum(1 for s in self.sessions.values() if s.demo is not None)
