@@ -9,6 +9,7 @@ request retried once. One request at a time per client (a lock keeps replies pai
 
 from __future__ import annotations
 
+import inspect
 import threading
 import time
 from typing import Any
@@ -142,7 +143,7 @@ class ContextFlowClient:
     def _open(self) -> None:
         ws = connect(
             self.url, additional_headers=wire.auth_headers(self.api_key), compression=None, max_size=None,
-            open_timeout=self.connect_timeout,
+            open_timeout=self.connect_timeout, **_LEGACY,
         )
         try:
             raw, meta = wire.parse_metadata(ws.recv(timeout=self.connect_timeout))
@@ -163,6 +164,10 @@ class ContextFlowClient:
             except Exception:
                 pass
             self._ws = None
+
+
+# websockets >= 17 wants `legacy=True` to hand back a plain connection without a deprecation warning.
+_LEGACY = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
 
 
 def _close_info(exc: Exception) -> tuple[int | None, str | None]:
