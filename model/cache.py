@@ -1,0 +1,108 @@
+"""Key/value caches and the per-session demo cache.
+
+`KVCache` holds, per layer, the rotated keys and the values of tokens already processed ([B, kv_heads, T, hd]),
+their validity [B, T] and the count of valid tokens per row (the next RoPE position). Later blocks attend to all
+valid cached tokens, which is exactly what the block-causal mask allows them.
+
+`DemoCache` is what a session keeps after `encode_demo`:
+- attention="block_causal": the demo block D's per-layer KV (D attends only to itself, so its KV depends on the
+  demo alone);
+- attention="paper": the compressed demo tokens (D and O form one block, so their KV depends on the observation).
+Both hold the demo's prompt tokens, used when an observation comes without a prompt. Token counts are fixed per
+config, so caches of different sessions stack into one batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class KVCache:
+    keys: list[torch.Tensor]  # per layer [B, kv_heads, T, hd]
+    values: list[torch.Tensor]  # per layer [B, kv_heads, T, hd]
+    valid: torch.Tensor  # bool [B, T]
+    count: torch.Tensor  # long [B]: valid tokens so far
+
+    @property
+    def length(self) -> int:
+        return self.valid.shape[1]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in [*self.keys, *self.values, self.valid, self.count])
+
+    def extend(self, keys: list[torch.Tensor], values: list[torch.Tensor], valid: torch.Tensor) -> "KVCache":
+        """A new cache with tokens appended (this one is left untouched: it may be a session's)."""
+        return KVCache(
+            keys=[torch.cat([a, b], dim=2) for a, b in zip(self.keys, keys)],
+            values=[torch.cat([a, b], dim=2) for a, b in zip(self.values, values)],
+            valid=torch.cat([self.valid, valid], dim=1),
+            count=self.count + valid.sum(1),
+        )
+
+    @staticmethod
+    def empty(batch: int, layers: int, kv_heads: int, head_dim: int, device: torch.device,
+              dtype: torch.dtype) -> "KVCache":
+        z = torch.zeros(batch, kv_heads, 0, head_dim, device=device, dtype=dtype)
+        return KVCache([z] * layers, [z] * layers, torch.zeros(batch, 0, dtype=torch.bool, device=device),
+                       torch.zeros(batch, dtype=torch.long, device=device))
+
+    @staticmethod
+    def cat(caches: list["KVCache"]) -> "KVCache":
+        """Stack along the batch dimension (same token count per cache)."""
+        return KVCache(
+            keys=[torch.cat(ks, 0) for ks in zip(*(c.keys for c in caches))],
+            values=[torch.cat(vs, 0) for vs in zip(*(c.values for c in caches))],
+            valid=torch.cat([c.valid for c in caches], 0),
+            count=torch.cat([c.count for c in caches], 0),
+        )
+
+
+@dataclass
+class DemoCache:
+    attention: str  # "block_causal" | "paper"
+    prompt_tokens: torch.Tensor  # long [B, L]: the demo's prompt (fallback for observations without one)
+    prompt_mask: torch.Tensor  # bool [B, L]
+    kv: KVCache | None = None  # block_causal: block D's per-layer KV
+    tokens: torch.Tensor | None = None  # paper: compressed demo tokens [B, N_D, C1]
+    token_mask: torch.Tensor | None = None  # paper: bool [B, N_D]
+
+    @property
+    def batch_size(self) -> int:
+        return self.prompt_tokens.shape[0]
+
+    @property
+    def device(self) -> torch.device:
+        return self.prompt_tokens.device
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held on the device (what a server's cache budget counts)."""
+        tensors = [self.prompt_tokens, self.prompt_mask]
+        tensors += [t for t in (self.tokens, self.token_mask) if t is not None]
+        n = sum(t.numel() * t.element_size() for t in tensors)
+        return n + (self.kv.nbytes if self.kv is not None else 0)
+
+    @staticmethod
+    def stack(caches: list["DemoCache"]) -> "DemoCache":
+        """One batched cache from per-session caches (a cache may repeat)."""
+        if not caches:
+            raise ValueError("caches: need at least one DemoCache")
+        modes = {c.attention for c in caches}
+        if len(modes) != 1:
+            raise ValueError(f"caches: mixed attention modes {sorted(modes)}")
+        if len(caches) == 1:
+            return caches[0]
+        first = caches[0]
+        cat = lambda name: torch.cat([getattr(c, name) for c in caches], 0)  # noqa: E731
+        return DemoCache(
+            attention=first.attention,
+            prompt_tokens=cat("prompt_tokens"),
+            prompt_mask=cat("prompt_mask"),
+            kv=KVCache.cat([c.kv for c in caches]) if first.kv is not None else None,
+            tokens=cat("tokens") if first.tokens is not None else None,
+            token_mask=cat("token_mask") if first.token_mask is not None else None,
+        )

@@ -1,0 +1,86 @@
+"""Checkpoints: a folder with model.safetensors (weights), config.json (ModelConfig), norm_stats.json.
+
+Never pickle: weights go through safetensors, the rest is JSON. Loading builds the model on the meta device
+and assigns the stored tensors, so a paper-size checkpoint is never initialized twice.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from .config import ModelConfig
+from .normalize import NormStats
+from .policy import ContextFlowPolicy
+
+WEIGHTS, CONFIG, NORM_STATS = "model.safetensors", "config.json", "norm_stats.json"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder that cannot be loaded; the message names the file and what is wrong."""
+
+
+class MissingCheckpointFile(CheckpointError, FileNotFoundError):
+    pass
+
+
+def save_checkpoint(policy: ContextFlowPolicy, path: str | os.PathLike) -> None:
+    path = os.fspath(path)
+    os.makedirs(path, exist_ok=True)
+    tensors = {k: v.detach().to("cpu").contiguous() for k, v in policy.state_dict().items()}
+    # write to temporary names, then rename: a crash never leaves a folder that looks complete but is not
+    tmp = {name: os.path.join(path, f".{name}.tmp") for name in (WEIGHTS, CONFIG, NORM_STATS)}
+    save_file(tensors, tmp[WEIGHTS], metadata={"format": "pt", "preset": policy.config.preset})
+    with open(tmp[CONFIG], "w") as f:
+        f.write(policy.config.to_json())
+    policy.norm_stats.save(tmp[NORM_STATS])
+    for name, t in tmp.items():
+        os.replace(t, os.path.join(path, name))
+
+
+def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
+                    dtype: torch.dtype | None = None) -> ContextFlowPolicy:
+    path = os.fspath(path)
+    if not os.path.isdir(path):
+        raise MissingCheckpointFile(f"checkpoint: folder not found: {path}")
+    missing = [n for n in (WEIGHTS, CONFIG, NORM_STATS) if not os.path.isfile(os.path.join(path, n))]
+    if missing:
+        raise MissingCheckpointFile(f"checkpoint {path}: missing {', '.join(missing)} "
+                                    f"(a checkpoint folder holds {WEIGHTS}, {CONFIG} and {NORM_STATS})")
+    config = _read(path, CONFIG, lambda f: ModelConfig.from_dict(json.load(f)))
+    stats = _read(path, NORM_STATS, lambda f: NormStats.from_dict(json.load(f)))
+    weights_path = os.path.join(path, WEIGHTS)
+    try:
+        tensors = load_file(weights_path, device=str(device))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"checkpoint: cannot read {weights_path}: {e}") from e
+    try:
+        with torch.device("meta"):
+            policy = ContextFlowPolicy(config, stats)
+    except ValueError as e:
+        raise CheckpointError(f"checkpoint {os.path.join(path, NORM_STATS)}: {e}") from e
+    want = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+    have = {k: tuple(v.shape) for k, v in tensors.items()}
+    problems = [f"missing {k}" for k in sorted(set(want) - set(have))][:5]
+    problems += [f"unexpected {k}" for k in sorted(set(have) - set(want))][:5]
+    problems += [f"{k}: stored {have[k]} but config wants {want[k]}"
+                 for k in sorted(set(want) & set(have)) if want[k] != have[k]][:5]
+    if problems:
+        raise CheckpointError(f"checkpoint {path}: {WEIGHTS} does not match {CONFIG} (preset "
+                              f"{config.preset!r}): " + "; ".join(problems))
+    policy.load_state_dict(tensors, strict=True, assign=True)
+    policy = policy.to(device=device, dtype=dtype) if dtype is not None else policy.to(device)
+    return policy.eval()
+
+
+def _read(folder: str, name: str, parse):  # noqa: ANN001, ANN202 - tiny local helper
+    p = os.path.join(folder, name)
+    try:
+        with open(p) as f:
+            return parse(f)
+    except (ValueError, TypeError, KeyError) as e:
+        raise CheckpointError(f"checkpoint: invalid {p}: {e}") from e

@@ -1,0 +1,199 @@
+"""Model configuration: every hyperparameter in one dataclass, the presets as plain data.
+
+Presets
+- `paper`: the paper's sizes (Sec. 3, Supp. S1): SigLIP So400m/14-shaped ViT (224 px -> 256 tokens per camera),
+  context expert 2048/18/4096, action expert 1024/18/4096, 8 heads, 1 KV head, head dim 256, PaliGemma vocab.
+- `cpu`: trains the in-context benchmark on a 2-core CPU in tens of minutes (64x64 images as 64 patch tokens).
+- `tiny`: tests and server smoke runs in well under a second per call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+ATTENTION_MODES = ("block_causal", "paper")
+VARIANTS = ("contextflow", "plain", "text_only")
+HEADS = ("flow", "l1", "diffusion")
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    """ViT over one camera image; tokens are projected to the context expert's width."""
+
+    image_size: tuple[int, int] = (224, 224)  # (H, W)
+    patch: int = 14
+    width: int = 1152
+    depth: int = 27
+    mlp: int = 4304
+    heads: int = 16
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size[0] // self.patch) * (self.image_size[1] // self.patch)
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """One Gemma-style expert. Both experts must share heads/kv_heads/head_dim (one joint attention)."""
+
+    width: int
+    depth: int
+    mlp: int
+    heads: int = 8
+    kv_heads: int = 1
+    head_dim: int = 256
+
+
+@dataclass(frozen=True)
+class CompressorConfig:
+    """Perceiver-style compressor: `layers` alternate cross-attn (even) and self-attn + MLP (odd)."""
+
+    layers: int
+    width: int
+    queries: int = 32
+    heads: int = 8
+    mlp_ratio: int = 4
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    preset: str = "custom"
+    cameras: tuple[str, ...] = ("image", "wrist_image")
+    state_dim: int = 8  # robot dims, un-padded
+    action_dim: int = 7
+    pad_dim: int = 32  # states and actions are zero-padded to this width inside the model
+    action_horizon: int = 50  # H
+    flow_steps: int = 10  # K Euler steps (also DDIM steps for the diffusion head)
+    attention: str = "block_causal"  # "block_causal" (D -> O -> S -> A) | "paper" (D+O one block)
+    variant: str = "contextflow"  # "contextflow" | "plain" (no compressors) | "text_only" (no demo block)
+    head: str = "flow"  # "flow" | "l1" | "diffusion"
+    demo_frames: int = 8  # N1
+    demo_states: int = 128  # N2
+    demo_actions: int = 128  # N3
+    max_text_tokens: int = 48
+    tokenizer: str = "byte"  # "byte" or a path to a SentencePiece .model
+    vocab_size: int = 257_152
+    rope_base: float = 10_000.0
+    flow_beta: tuple[float, float] = (1.5, 1.0)  # Beta(a, b) of the noise level t = 1 - s (see flow.py)
+    diffusion_train_steps: int = 100  # DDPM steps of the `diffusion` head
+    plain_tokens_per_frame: int = 4  # `plain`: patch tokens of a demo frame average-pooled to this many
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    context: ExpertConfig = field(default_factory=lambda: ExpertConfig(2048, 18, 4096))
+    action: ExpertConfig = field(default_factory=lambda: ExpertConfig(1024, 18, 4096))
+    image_compressor: CompressorConfig = field(default_factory=lambda: CompressorConfig(4, 1024))
+    state_compressor: CompressorConfig = field(default_factory=lambda: CompressorConfig(2, 1024))
+    action_compressor: CompressorConfig = field(default_factory=lambda: CompressorConfig(2, 1024))
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, what: str) -> None:
+            if not ok:
+                raise ValueError(f"ModelConfig: {what}")
+
+        need(self.attention in ATTENTION_MODES, f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
+        need(self.variant in VARIANTS, f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        need(self.head in HEADS, f"head must be one of {HEADS}, got {self.head!r}")
+        need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras), "cameras must be unique, >= 1")
+        need(0 < self.state_dim <= self.pad_dim, f"state_dim must be in 1..{self.pad_dim}")
+        need(0 < self.action_dim <= self.pad_dim, f"action_dim must be in 1..{self.pad_dim}")
+        c, a = self.context, self.action
+        need((c.heads, c.kv_heads, c.head_dim) == (a.heads, a.kv_heads, a.head_dim),
+             "context and action experts must share heads, kv_heads and head_dim (joint attention)")
+        need(c.depth == a.depth, "context and action experts must have the same depth (joint attention per layer)")
+        need(c.heads % c.kv_heads == 0, "heads must be a multiple of kv_heads")
+        need(c.head_dim % 2 == 0, "head_dim must be even (RoPE)")
+        v = self.vision
+        need(v.image_size[0] % v.patch == 0 and v.image_size[1] % v.patch == 0, "image_size must be a multiple of patch")
+        need(v.width % v.heads == 0, "vision width must be a multiple of its heads")
+        for comp in (self.image_compressor, self.state_compressor, self.action_compressor):
+            need(comp.width % comp.heads == 0, "compressor width must be a multiple of its heads")
+        side = int(round(self.plain_tokens_per_frame ** 0.5))
+        need(side * side == self.plain_tokens_per_frame, "plain_tokens_per_frame must be a square")
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.vision.image_size
+
+    @property
+    def demo_tokens(self) -> int:
+        """Token count of block D (fixed, so caches of different sessions stack)."""
+        if self.variant == "text_only":
+            return 0
+        if self.variant == "plain":
+            # pooled patch tokens of every demo frame + states/actions subsampled to `queries` rows each
+            return (len(self.cameras) * self.demo_frames * self.plain_tokens_per_frame
+                    + self.state_compressor.queries + self.action_compressor.queries)
+        return (len(self.cameras) * self.image_compressor.queries + self.state_compressor.queries
+                + self.action_compressor.queries)
+
+    def replace(self, **changes: Any) -> "ModelConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown keys {unknown}")
+        d = dict(d)
+        nested = {"vision": VisionConfig, "context": ExpertConfig, "action": ExpertConfig,
+                  "image_compressor": CompressorConfig, "state_compressor": CompressorConfig,
+                  "action_compressor": CompressorConfig}
+        for key, typ in nested.items():
+            if key in d:
+                sub = dict(d[key])
+                if "image_size" in sub:
+                    sub["image_size"] = tuple(sub["image_size"])
+                d[key] = typ(**sub)
+        for key in ("cameras", "flow_beta"):
+            if key in d:
+                d[key] = tuple(d[key])
+        return cls(**d)
+
+
+def _paper() -> ModelConfig:
+    return ModelConfig(preset="paper")
+
+
+def _cpu() -> ModelConfig:
+    return ModelConfig(
+        preset="cpu",
+        vocab_size=260,
+        vision=VisionConfig(image_size=(64, 64), patch=8, width=128, depth=2, mlp=256, heads=4),
+        context=ExpertConfig(128, 4, 512, heads=4, kv_heads=1, head_dim=32),
+        action=ExpertConfig(128, 4, 512, heads=4, kv_heads=1, head_dim=32),
+        image_compressor=CompressorConfig(4, 128, heads=4),
+        state_compressor=CompressorConfig(2, 128, heads=4),
+        action_compressor=CompressorConfig(2, 128, heads=4),
+    )
+
+
+def _tiny() -> ModelConfig:
+    return ModelConfig(
+        preset="tiny",
+        vocab_size=260,
+        vision=VisionConfig(image_size=(32, 32), patch=8, width=32, depth=1, mlp=64, heads=2),
+        context=ExpertConfig(32, 2, 64, heads=2, kv_heads=1, head_dim=16),
+        action=ExpertConfig(32, 2, 64, heads=2, kv_heads=1, head_dim=16),
+        image_compressor=CompressorConfig(4, 32, queries=8, heads=2),
+        state_compressor=CompressorConfig(2, 32, queries=8, heads=2),
+        action_compressor=CompressorConfig(2, 32, queries=8, heads=2),
+    )
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+
+
+def get_config(preset: str, **overrides: Any) -> ModelConfig:
+    """A preset by name, with field overrides (e.g. `get_config("tiny", attention="paper", head="l1")`)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    return PRESETS[preset]().replace(**overrides)

@@ -1,0 +1,79 @@
+"""Action heads: how the action expert's tokens are built and read out, trained and sampled.
+
+- `flow` (ContextFlow): H noisy action tokens; pi0-style token MLP
+  Linear(P -> C2)(x) ++ time_embedding(s) -> Linear(2*C2 -> C2) -> swish -> Linear(C2 -> C2); out Linear(C2 -> P)
+  predicts the velocity; K Euler steps (flow.py).
+- `l1`: the same H tokens built from a zero chunk at s = 0, one forward, an MLP readout regresses the
+  chunk; L1 loss.
+- `diffusion`: the same tokens with the noise level as time; epsilon prediction; DDIM in K steps (diffusion.py).
+The state token S is Linear(P -> C2) of the normalized, padded state for every head.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .config import ModelConfig
+from .diffusion import ddim_sample, diffusion_inputs
+from .flow import Predict, euler_sample, flow_targets, sample_time, time_embedding
+
+
+class ActionHead(nn.Module):
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        w, p = cfg.action.width, cfg.pad_dim
+        self.state_proj = nn.Linear(p, w)
+        self.action_in = nn.Linear(p, w)
+        self.time_mlp_in = nn.Linear(2 * w, w)
+        self.time_mlp_out = nn.Linear(w, w)
+        if cfg.head == "l1":
+            self.action_out = nn.Sequential(nn.Linear(w, w), nn.GELU(approximate="tanh"), nn.Linear(w, p))
+        else:
+            self.action_out = nn.Linear(w, p)
+
+    def embed_state(self, state: torch.Tensor) -> torch.Tensor:
+        """state [B, P] -> S token [B, 1, C2]."""
+        return self.state_proj(state.to(self.state_proj.weight.dtype))[:, None]
+
+    def embed_actions(self, x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """x [B, H, P], s [B] -> A tokens [B, H, C2]."""
+        dtype = self.action_in.weight.dtype
+        a = self.action_in(x.to(dtype))
+        t = time_embedding(s, a.shape[-1]).to(dtype)[:, None].expand_as(a)
+        return self.time_mlp_out(F.silu(self.time_mlp_in(torch.cat([a, t], dim=-1))))
+
+    def readout(self, h: torch.Tensor) -> torch.Tensor:
+        """A outputs [B, H, C2] -> [B, H, P] (velocity, chunk or epsilon, by head)."""
+        return self.action_out(h).float()
+
+    def loss(self, predict: Predict, actions: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """actions [B, H, P] normalized targets; weight [B, H, P] (valid steps x real dims)."""
+        cfg = self.cfg
+        noise = torch.randn_like(actions)
+        if cfg.head == "flow":
+            s = sample_time(actions.shape[0], cfg.flow_beta, actions.device)
+            x, target = flow_targets(actions, noise, s)
+            err = (predict(x, s) - target) ** 2
+        elif cfg.head == "diffusion":
+            x, tau = diffusion_inputs(actions, noise, cfg.diffusion_train_steps)
+            err = (predict(x, tau) - noise) ** 2
+        else:
+            err = (predict(torch.zeros_like(actions), torch.zeros(actions.shape[0], device=actions.device))
+                   - actions).abs()
+        return (err * weight).sum() / weight.sum().clamp(min=1.0)
+
+    def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
+        """noise [B, H, P] -> normalized, padded actions [B, H, P]."""
+        cfg = self.cfg
+        if cfg.head == "flow":
+            return euler_sample(predict, noise, cfg.flow_steps)
+        if cfg.head == "diffusion":
+            return ddim_sample(predict, noise, cfg.flow_steps, cfg.diffusion_train_steps)
+        return predict(torch.zeros_like(noise), torch.zeros(noise.shape[0], device=noise.device))
+
+    @property
+    def forwards_per_sample(self) -> int:
+        return 1 if self.cfg.head == "l1" else self.cfg.flow_steps

@@ -1,0 +1,52 @@
+"""`contextflow-model-info --preset paper`: parameter counts per part (built on the meta device: no memory)."""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from .config import PRESETS, ModelConfig, get_config
+from .policy import ContextFlowPolicy
+
+
+def _count(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def param_counts(config: ModelConfig) -> dict[str, int]:
+    """Parameters per part of the model, plus "total"."""
+    with torch.device("meta"):
+        policy = ContextFlowPolicy(config)
+    de = policy.demo_encoder
+    parts = {
+        "vision encoder": _count(policy.vision),
+        "text embedding": _count(policy.text_embed),
+        "image compressor": _count(getattr(de, "image_compressor", torch.nn.Module())),
+        "state compressor": _count(getattr(de, "state_compressor", torch.nn.Module())),
+        "action compressor": _count(getattr(de, "action_compressor", torch.nn.Module())),
+        "plain demo projections": _count(de) if config.variant == "plain" else 0,
+        "context expert": _count(policy.transformer.experts[0]),
+        "action expert": _count(policy.transformer.experts[1]),
+        "action head (state/action/time)": _count(policy.head),
+    }
+    parts["total"] = _count(policy)
+    return parts
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--preset", default="paper", choices=sorted(PRESETS))
+    ap.add_argument("--variant", default=None, help="contextflow | plain | text_only")
+    ap.add_argument("--vocab-size", type=int, default=None, help="override (paper: PaliGemma's 257,152)")
+    args = ap.parse_args(argv)
+    overrides = {k: v for k, v in (("variant", args.variant), ("vocab_size", args.vocab_size)) if v is not None}
+    config = get_config(args.preset, **overrides)
+    counts = param_counts(config)
+    print(f"preset {config.preset} (variant {config.variant}, head {config.head}, vocab {config.vocab_size:,})")
+    for name, n in counts.items():
+        print(f"  {name:34s} {n:>15,d}  ({n / 1e6:9.2f} M)")
+
+
+if __name__ == "__main__":
+    main()

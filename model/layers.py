@@ -1,0 +1,101 @@
+"""Small building blocks shared by the vision encoder, the compressors and the experts."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class RMSNorm(nn.Module):
+    """Gemma-style RMSNorm, computed in float32 for stability under bf16."""
+
+    def __init__(self, dim: int, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x32 = x.float()
+        x32 = x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + self.eps)
+        return (x32 * self.weight.float()).to(x.dtype)
+
+
+class GatedMLP(nn.Module):
+    """Gemma's gated GELU MLP: down(gelu(gate(x)) * up(x))."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.gate = nn.Linear(dim, hidden, bias=False)
+        self.up = nn.Linear(dim, hidden, bias=False)
+        self.down = nn.Linear(hidden, dim, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.down(F.gelu(self.gate(x), approximate="tanh") * self.up(x))
+
+
+class MLP(nn.Module):
+    """Plain two-layer GELU MLP (ViT and compressor blocks)."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+
+
+def guard_rows(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Make fully masked attention rows attend everywhere (no NaN); returns (safe mask, row has any key)."""
+    any_key = mask.any(-1, keepdim=True)
+    return mask | ~any_key, any_key
+
+
+class Attention(nn.Module):
+    """Multi-head attention with biases (ViT / compressor). `mask`: bool [B, Tq, Tk], True = may attend."""
+
+    def __init__(self, dim: int, heads: int, kv_dim: int | None = None) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(kv_dim or dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
+        ctx = x if ctx is None else ctx
+        b, tq, d = x.shape
+        tk = ctx.shape[1]
+        q = self.q(x).view(b, tq, self.heads, -1).transpose(1, 2)  # [B, h, Tq, hd]
+        k, v = self.kv(ctx).view(b, tk, 2, self.heads, -1).permute(2, 0, 3, 1, 4)  # [B, h, Tk, hd] each
+        any_key = None
+        if mask is not None:
+            mask, any_key = guard_rows(mask)
+            mask = mask[:, None]
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        o = self.out(o.transpose(1, 2).reshape(b, tq, d))
+        # a query with no valid key (fully masked camera) gets no update rather than an average of padding
+        return o if any_key is None else o * any_key.to(o.dtype)
+
+
+def sincos_embedding(n: int, dim: int, device: torch.device | str | None = None) -> torch.Tensor:
+    """Fixed 1-D sin-cos position embedding [n, dim] (transformer-style, base 10000)."""
+    half = dim // 2
+    pos = torch.arange(n, device=device, dtype=torch.float32)[:, None]
+    freq = torch.exp(-math.log(10_000.0) * torch.arange(half, device=device, dtype=torch.float32) / max(half, 1))
+    emb = torch.cat([torch.sin(pos * freq), torch.cos(pos * freq)], dim=-1)
+    return F.pad(emb, (0, dim - 2 * half))
+
+
+def rope(x: torch.Tensor, positions: torch.Tensor, base: float) -> torch.Tensor:
+    """Rotary position embedding (rotate-half). x: [B, T, h, hd]; positions: long [B, T]."""
+    hd = x.shape[-1]
+    inv = base ** (-torch.arange(0, hd, 2, device=x.device, dtype=torch.float32) / hd)  # [hd/2]
+    ang = positions.to(torch.float32)[..., None] * inv  # [B, T, hd/2]
+    cos, sin = torch.cos(ang)[:, :, None], torch.sin(ang)[:, :, None]
+    x32 = x.float()
+    x1, x2 = x32[..., : hd // 2], x32[..., hd // 2:]
+    return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1).to(x.dtype)

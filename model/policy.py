@@ -1,0 +1,211 @@
+"""ContextFlowPolicy: the parts of Fig. 2 composed, and the API the server and trainer use.
+
+Token blocks in attention order (DESIGN.md): D demo (context expert) -> O current images + text (context) ->
+S state (action expert) -> A H noisy action tokens (action expert).
+- attention="block_causal": D's per-layer KV is computed once by `encode_demo`; every `sample_actions` computes
+  O against the cached D, then S once (S does not see A), then K Euler steps of A against the cached D+O+S.
+- attention="paper": D and O are one bidirectional block; the cache holds the compressed demo tokens; each call
+  computes the D+O prefix KV once and reuses it for S and all K steps.
+`sample_actions_uncached` re-encodes the demo each call (vision on every demo frame, compressors, whole prefix),
+which is what the paper's code does. `compute_loss` runs one pass over D+O+S+A with the same masks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .batch import Collator, DemoBatch, ObsBatch, TrainBatch
+from .cache import DemoCache, KVCache
+from .config import ModelConfig, get_config
+from .demo import DemoEncoder, encode_frames
+from .experts import ACTION, CONTEXT, JointTransformer
+from .heads import ActionHead
+from .normalize import NormStats
+from .text import make_tokenizer
+from .vision import VisionEncoder
+
+
+class ContextFlowPolicy(nn.Module):
+    def __init__(self, config: ModelConfig, norm_stats: NormStats | None = None) -> None:
+        super().__init__()
+        self.config = config
+        self.tokenizer = make_tokenizer(config.tokenizer, config.vocab_size)
+        self.collator = Collator(config, NormStats.identity(config.state_dim, config.action_dim), self.tokenizer)
+        self.set_norm_stats(norm_stats or self.collator.stats)
+        c1 = config.context.width
+        self.vision = VisionEncoder(config.vision, c1)
+        self.demo_encoder = DemoEncoder(config)
+        self.text_embed = nn.Embedding(config.vocab_size, c1)
+        self.transformer = JointTransformer(config.context, config.action, config.rope_base)
+        self.head = ActionHead(config)
+        # block ids of D, O, S, A
+        self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)
+
+    # ---- plumbing -------------------------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return self.text_embed.weight.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.text_embed.weight.dtype
+
+    @property
+    def norm_stats(self) -> NormStats:
+        return self.collator.stats
+
+    def set_norm_stats(self, stats: NormStats) -> None:
+        if (stats.state_dim, stats.action_dim) != (self.config.state_dim, self.config.action_dim):
+            raise ValueError(f"norm stats dims ({stats.state_dim}, {stats.action_dim}) do not match the model's "
+                             f"(state_dim={self.config.state_dim}, action_dim={self.config.action_dim})")
+        self.collator.stats = stats
+
+    def make_noise(self, seeds: list[int | None]) -> torch.Tensor:
+        """[B, H, pad_dim] standard normal; an int seed gives the same noise on every device (drawn on CPU)."""
+        shape = (self.config.action_horizon, self.config.pad_dim)
+        rows = [torch.randn(shape, generator=torch.Generator().manual_seed(s) if s is not None else None)
+                for s in seeds]
+        return torch.stack(rows).to(self.device)
+
+    # ---- the parts ------------------------------------------------------------------------------------------
+    def embed_demo(self, demo: DemoBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> D tokens [B, N_D, C1], mask [B, N_D]."""
+        return self.demo_encoder(demo, self.vision)
+
+    def embed_observation(self, obs: ObsBatch, demo_prompt: torch.Tensor,
+                          demo_prompt_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> O tokens [B, C*P + L, C1], mask; an observation without a prompt uses its demo's prompt."""
+        b, ncam = obs.image_mask.shape
+        img = encode_frames(self.vision, obs.images.flatten(0, 1), obs.image_mask.flatten(), self.config.context.width)
+        npatch = img.shape[1]
+        img = img.view(b, ncam * npatch, -1)
+        img_mask = obs.image_mask[:, :, None].expand(-1, -1, npatch).reshape(b, -1)
+        has = obs.has_prompt[:, None]
+        ids = torch.where(has, obs.prompt_tokens, demo_prompt)
+        tmask = torch.where(has, obs.prompt_mask, demo_prompt_mask)
+        return torch.cat([img, self.text_embed(ids)], 1), torch.cat([img_mask, tmask], 1)
+
+    def _encode(self, demo: DemoBatch) -> DemoCache:
+        tokens, mask = self.embed_demo(demo)
+        cache = DemoCache(self.config.attention, demo.prompt_tokens, demo.prompt_mask)
+        if self.config.attention == "paper":
+            cache.tokens, cache.token_mask = tokens, mask
+        elif tokens.shape[1] == 0:  # text_only: an empty block D
+            t = self.transformer
+            cache.kv = KVCache.empty(tokens.shape[0], t.depth, t.kv_heads, t.head_dim, self.device, self.dtype)
+        else:
+            _, cache.kv = self.transformer([(tokens, CONTEXT, self.blocks[0])], mask, want_out=[False])
+        return cache
+
+    def _prefix_from_tokens(self, d: torch.Tensor, d_mask: torch.Tensor, o: torch.Tensor,
+                            o_mask: torch.Tensor) -> KVCache:
+        """KV of D and O computed in one pass (paper mode; and the re-encoding path)."""
+        segs = [(d, CONTEXT, self.blocks[0]), (o, CONTEXT, self.blocks[1])]
+        return self.transformer(segs, torch.cat([d_mask, o_mask], 1), want_out=[False, False])[1]
+
+    def _prefix(self, obs: ObsBatch, cache: DemoCache) -> KVCache:
+        """KV of D + O + S for one call: computed once, reused by every Euler step."""
+        o, o_mask = self.embed_observation(obs, cache.prompt_tokens, cache.prompt_mask)
+        if cache.kv is not None:  # block-causal: O attends to the session's cached D
+            kv = self.transformer([(o, CONTEXT, self.blocks[1])], o_mask, past=cache.kv, want_out=[False])[1]
+        else:
+            kv = self._prefix_from_tokens(cache.tokens, cache.token_mask, o, o_mask)
+        return self._add_state(obs, kv)
+
+    def _add_state(self, obs: ObsBatch, kv: KVCache) -> KVCache:
+        s = self.head.embed_state(obs.state)
+        valid = torch.ones(s.shape[:2], dtype=torch.bool, device=s.device)
+        return self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[False])[1]
+
+    def _sample(self, kv: KVCache, noise: torch.Tensor) -> torch.Tensor:
+        valid = torch.ones(noise.shape[:2], dtype=torch.bool, device=noise.device)
+
+        def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # one Euler step's network call
+            a = self.head.embed_actions(x, s)
+            (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv, want_kv=False)
+            return self.head.readout(h)
+
+        return self.head.sample(predict, noise)  # [B, H, P] normalized
+
+    def _finish(self, x: torch.Tensor) -> np.ndarray:
+        actions = self.norm_stats.unnormalize_actions(x.float().cpu().numpy())  # [B, H, Da] robot units
+        if not np.all(np.isfinite(actions)):
+            raise FloatingPointError("model produced non-finite actions")
+        return actions
+
+    def _noise(self, noise: torch.Tensor | None, b: int) -> torch.Tensor:
+        want = (b, self.config.action_horizon, self.config.pad_dim)
+        if noise is None:
+            return self.make_noise([None] * b)
+        if tuple(noise.shape) != want:
+            raise ValueError(f"noise: expected shape {list(want)}, got {list(noise.shape)}")
+        return noise.to(self.device, torch.float32)
+
+    # ---- the API (docs/INTERFACES.md) -----------------------------------------------------------------------
+    @torch.inference_mode()
+    def encode_demo(self, demo: dict) -> DemoCache:
+        """A demo dict (robot units, subsampled) -> the session's DemoCache on self.device."""
+        return self._encode(self.collator.demos([demo]).to(self.device))
+
+    @torch.inference_mode()
+    def sample_actions(self, observations: list[dict], caches: list[DemoCache],
+                       noise: torch.Tensor | None = None) -> np.ndarray:
+        """-> float32 [B, H, action_dim] in robot units; caches[i] is observation i's session cache."""
+        if len(observations) != len(caches) or not observations:
+            raise ValueError(f"sample_actions: {len(observations)} observations but {len(caches)} caches")
+        obs = self.collator.observations(observations).to(self.device)
+        kv = self._prefix(obs, DemoCache.stack(caches))
+        return self._finish(self._sample(kv, self._noise(noise, len(observations))))
+
+    @torch.inference_mode()
+    def sample_actions_uncached(self, observations: list[dict], demos: list[dict],
+                                noise: torch.Tensor | None = None) -> np.ndarray:
+        """Same result as encode_demo + sample_actions, re-encoding every demo in this call (the paper code's way)."""
+        if len(observations) != len(demos) or not observations:
+            raise ValueError(f"sample_actions_uncached: {len(observations)} observations but {len(demos)} demos")
+        db = self.collator.demos(demos).to(self.device)
+        obs = self.collator.observations(observations).to(self.device)
+        d, d_mask = self.embed_demo(db)
+        o, o_mask = self.embed_observation(obs, db.prompt_tokens, db.prompt_mask)
+        kv = self._add_state(obs, self._prefix_from_tokens(d, d_mask, o, o_mask))
+        return self._finish(self._sample(kv, self._noise(noise, len(observations))))
+
+    # ---- training -------------------------------------------------------------------------------------------
+    def predict_full(self, d: torch.Tensor, d_mask: torch.Tensor, obs: ObsBatch, prompt: torch.Tensor,
+                     prompt_mask: torch.Tensor, x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """One pass over D+O+S+A with the block mask (no cache) -> head output [B, H, P]."""
+        o, o_mask = self.embed_observation(obs, prompt, prompt_mask)
+        st = self.head.embed_state(obs.state)
+        a = self.head.embed_actions(x, s)
+        ones = torch.ones(a.shape[0], 1 + a.shape[1], dtype=torch.bool, device=a.device)
+        segs = [(d, CONTEXT, self.blocks[0]), (o, CONTEXT, self.blocks[1]), (st, ACTION, self.blocks[2]),
+                (a, ACTION, self.blocks[3])]
+        outs, _ = self.transformer(segs, torch.cat([d_mask, o_mask, ones], 1), want_kv=False,
+                                   want_out=[False, False, False, True])
+        return self.head.readout(outs[3])
+
+    def compute_loss(self, batch: TrainBatch) -> dict[str, torch.Tensor]:
+        """Training loss of the configured head over a collated batch (see Collator.training)."""
+        d, d_mask = self.embed_demo(batch.demos)  # each demo encoded once ...
+        idx = batch.demo_index
+        d, d_mask = d[idx], d_mask[idx]  # ... shared by its samples
+        prompt, prompt_mask = batch.demos.prompt_tokens[idx], batch.demos.prompt_mask[idx]
+        dims = torch.arange(self.config.pad_dim, device=d.device) < self.config.action_dim
+        weight = (batch.action_valid[:, :, None] & dims).float()  # [B, H, P]
+        loss = self.head.loss(lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s),
+                              batch.actions, weight)
+        return {"loss": loss}
+
+
+def build_policy(config: ModelConfig | str, norm_stats: NormStats | None = None, device: str | torch.device = "cpu",
+                 dtype: torch.dtype | None = None, seed: int | None = 0) -> ContextFlowPolicy:
+    """A randomly initialized policy (deterministic for an int seed), in eval mode on `device`."""
+    cfg = get_config(config) if isinstance(config, str) else config
+    with torch.random.fork_rng(devices=[]):
+        if seed is not None:
+            torch.manual_seed(seed)
+        policy = ContextFlowPolicy(cfg, norm_stats)
+    policy = policy.to(device=device, dtype=dtype) if dtype is not None else policy.to(device)
+    return policy.eval()

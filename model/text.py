@@ -1,0 +1,56 @@
+"""Prompt tokenizers: byte-level by default (nothing to download), a SentencePiece model by path.
+
+Token ids are padded to `max_text_tokens` with a validity mask; longer prompts are truncated (pi0 does the same).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+PAD, BOS = 0, 1
+BYTE_OFFSET = 3  # ids 0..2 reserved (pad, bos, spare); byte b -> b + 3, so the byte vocabulary is 259
+
+
+class ByteTokenizer:
+    vocab_size = 256 + BYTE_OFFSET
+
+    def encode(self, text: str) -> list[int]:
+        return [BOS] + [b + BYTE_OFFSET for b in text.encode("utf-8")]
+
+
+class SentencePieceTokenizer:
+    """PaliGemma-style: BOS + pieces of the prompt; `sentencepiece` is imported only when one is used."""
+
+    def __init__(self, path: str) -> None:
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"tokenizer: SentencePiece model not found: {path}")
+        try:
+            import sentencepiece  # noqa: PLC0415 - optional dependency
+        except ImportError as e:  # pragma: no cover - depends on the environment
+            raise ImportError("tokenizer: a SentencePiece model needs `pip install sentencepiece`") from e
+        self._sp = sentencepiece.SentencePieceProcessor(model_file=path)
+        self.vocab_size = int(self._sp.get_piece_size())
+
+    def encode(self, text: str) -> list[int]:
+        return [int(self._sp.bos_id())] + list(self._sp.encode(text))
+
+
+def make_tokenizer(spec: str, vocab_size: int) -> ByteTokenizer | SentencePieceTokenizer:
+    tok = ByteTokenizer() if spec == "byte" else SentencePieceTokenizer(spec)
+    if tok.vocab_size > vocab_size:
+        raise ValueError(f"tokenizer {spec!r} has {tok.vocab_size} ids but the model's vocab_size is {vocab_size}")
+    return tok
+
+
+def tokenize(tokenizer: ByteTokenizer | SentencePieceTokenizer, prompts: list[str],
+             max_tokens: int) -> tuple[np.ndarray, np.ndarray]:
+    """-> ids int64 [B, max_tokens], mask bool [B, max_tokens]."""
+    ids = np.full((len(prompts), max_tokens), PAD, dtype=np.int64)
+    mask = np.zeros((len(prompts), max_tokens), dtype=bool)
+    for i, p in enumerate(prompts):
+        t = tokenizer.encode(p)[:max_tokens]
+        ids[i, : len(t)] = t
+        mask[i, : len(t)] = True
+    return ids, mask

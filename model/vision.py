@@ -1,0 +1,51 @@
+"""Vision encoder: a ViT with SigLIP So400m/14 shapes for `paper`, a small patch encoder for the CPU presets.
+
+Pixels come in as uint8 [N, H, W, 3]; they are scaled to [-1, 1] (SigLIP's convention) here, so serving and
+training share one conversion. Output tokens are projected to the context expert's width (PaliGemma's
+multimodal projector), and the same tokens feed block O (current images) and the image compressor (demo frames).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import VisionConfig
+from .layers import MLP, Attention
+
+
+class ViTBlock(nn.Module):
+    def __init__(self, cfg: VisionConfig) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(cfg.width, eps=1e-6)
+        self.attn = Attention(cfg.width, cfg.heads)
+        self.norm2 = nn.LayerNorm(cfg.width, eps=1e-6)
+        self.mlp = MLP(cfg.width, cfg.mlp)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
+class VisionEncoder(nn.Module):
+    def __init__(self, cfg: VisionConfig, out_dim: int) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.patch_embed = nn.Conv2d(3, cfg.width, kernel_size=cfg.patch, stride=cfg.patch)
+        self.pos_embed = nn.Parameter(torch.randn(1, cfg.num_patches, cfg.width) * 0.02)  # learned, as SigLIP
+        self.blocks = nn.ModuleList(ViTBlock(cfg) for _ in range(cfg.depth))
+        self.norm = nn.LayerNorm(cfg.width, eps=1e-6)
+        self.projector = nn.Linear(cfg.width, out_dim)
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.cfg.image_size[0] // self.cfg.patch, self.cfg.image_size[1] // self.cfg.patch
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images: uint8 [N, H, W, 3] -> tokens [N, P, out_dim] (P patches, row-major)."""
+        dtype = self.patch_embed.weight.dtype
+        x = images.permute(0, 3, 1, 2).to(dtype) * (2.0 / 255.0) - 1.0  # [N, 3, H, W] in [-1, 1]
+        x = self.patch_embed(x).flatten(2).transpose(1, 2) + self.pos_embed  # [N, P, width]
+        for block in self.blocks:
+            x = block(x)
+        return self.projector(self.norm(x))
