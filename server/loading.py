@@ -31,12 +31,15 @@ def bundled_checkpoint() -> Path | None:
 
 
 def load_policy(ckpt: Path | None, preset: str | None, device: str) -> Any:
-    from ..model import build_policy, load_checkpoint
+    from ..model import CheckpointError, build_policy, load_checkpoint
 
     device = resolve_device(device)
     path = ckpt or bundled_checkpoint()
     if path is not None:
-        policy = load_checkpoint(path, device=device)
+        try:
+            policy = load_checkpoint(path, device=device)
+        except CheckpointError as exc:
+            raise NoModelError(str(exc)) from exc
         if preset is not None and preset != policy.config.preset:
             log.warning("--preset %s ignored: checkpoint %s holds preset %s", preset, path, policy.config.preset)
         log.info("serving %s (preset %s) on %s", path, policy.config.preset, device)
@@ -52,7 +55,4 @@ def load_policy(ckpt: Path | None, preset: str | None, device: str) -> Any:
         "!! use this for smoke tests and benchmarks only. Pass --ckpt PATH to serve a trained model.\n%s",
         banner, preset, banner,
     )
-    policy = build_policy(preset)
-    if hasattr(policy, "to"):
-        policy = policy.to(device)
-    return policy
+    return build_policy(preset, device=device)

@@ -1,0 +1,149 @@
+"""Server fixtures: a real `contextflow-serve` process on 127.0.0.1 (port 0) serving a saved tiny checkpoint, the
+same weights loaded in-process to compare answers with, and small synthetic demos and observations."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from contextflow.protocol import Episode
+
+START_TIMEOUT_S = 120.0
+
+
+class ServerProcess:
+    """`python -m contextflow.server.cli ARGS --port 0`; `.url` once it printed 'listening on ws://HOST:PORT'."""
+
+    def __init__(self, args: list[str], port: int = 0) -> None:
+        self.args = [*args, "--port", str(port)]
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "contextflow.server.cli", *self.args],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        self.output: list[str] = []
+        self._listening = threading.Event()
+        self.url = ""
+        self.port = 0
+        threading.Thread(target=self._read, daemon=True).start()
+        if not self._listening.wait(START_TIMEOUT_S) or not self.url:
+            self.proc.kill()
+            raise RuntimeError("server did not start:\n" + "".join(self.output))
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:  # drain continuously so the server never blocks on a full pipe
+            self.output.append(line)
+            found = re.search(r"listening on (ws://[\d.]+:(\d+))", line)
+            if found:
+                self.url, self.port = found.group(1), int(found.group(2))
+                self._listening.set()
+        self._listening.set()
+
+    @property
+    def http(self) -> str:
+        return self.url.replace("ws://", "http://")
+
+    def get(self, path: str) -> tuple[int, str]:
+        try:
+            with urllib.request.urlopen(self.http + path, timeout=10) as r:
+                return r.status, r.read().decode()
+        except urllib.error.HTTPError as e:
+            return e.code, e.read().decode()
+
+    def metric(self, name: str) -> float:
+        """Sum of every sample whose name and labels start with `name` (e.g. 'contextflow_errors_total{code="no_demo"}')."""
+        _, text = self.get("/metrics")
+        return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines() if line.startswith(name))
+
+    def stop(self, timeout: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        return self.proc.wait(timeout)
+
+    def log(self) -> str:
+        return "".join(self.output)
+
+
+@pytest.fixture(scope="session")
+def tiny_policy():
+    from contextflow.model import build_policy
+
+    return build_policy("tiny", seed=1234)  # not the server's default seed: answers must come from the checkpoint
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tiny_policy, tmp_path_factory) -> Path:
+    from contextflow.model import save_checkpoint
+
+    path = tmp_path_factory.mktemp("ckpt") / "tiny"
+    save_checkpoint(tiny_policy, path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def meta(tiny_policy):
+    from contextflow.server.app import metadata_for
+    from contextflow.server.config import ServerConfig
+
+    return metadata_for(tiny_policy, ServerConfig())
+
+
+def make_episode(meta, seed: int, steps: int = 40, image_side: int | None = None) -> Episode:
+    """A synthetic demo in robot units; images at `image_side` (default: the model's size)."""
+    rng = np.random.default_rng(seed)
+    h, w = (image_side, image_side) if image_side else meta.image_size
+    return Episode(
+        images={cam: rng.integers(0, 256, (steps, h, w, 3), dtype=np.uint8) for cam in meta.cameras},
+        state=rng.normal(size=(steps, meta.state_dim)).astype(np.float32),
+        actions=rng.normal(size=(steps, meta.action_dim)).astype(np.float32),
+        prompt=f"task number {seed}",
+    )
+
+
+def make_obs(meta, seed: int, prompt: str | None = None) -> dict:
+    rng = np.random.default_rng(1000 + seed)
+    h, w = meta.image_size
+    obs = {
+        "images": {cam: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for cam in meta.cameras},
+        "state": rng.normal(size=meta.state_dim).astype(np.float32),
+    }
+    if prompt is not None:
+        obs["prompt"] = prompt
+    return obs
+
+
+def expected_actions(policy, meta, episode: Episode, obs: dict, seed: int) -> np.ndarray:
+    """What the in-process model answers for this demo, observation and noise seed (the server's preprocessing)."""
+    from contextflow.protocol import parse_episode, parse_observation
+
+    demo = parse_episode(episode.to_wire(), meta)
+    cache = policy.encode_demo(demo.to_wire())
+    o = parse_observation(obs, meta).to_model(demo.prompt)
+    return policy.sample_actions([o], [cache], noise=policy.make_noise([seed]))[0]
+
+
+@pytest.fixture(scope="session")
+def episode_file(meta, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("demo") / "default_demo.npz"
+    make_episode(meta, seed=99).save(path)
+    return path
+
+
+def wait_until(predicate, timeout: float = 10.0, interval: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return predicate()
