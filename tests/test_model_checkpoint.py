@@ -1,0 +1,90 @@
+"""Checkpoint folders: round trip, and clear refusals that name the file."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+from test_model_common import make_demo, make_obs
+
+from contextflow.model import CheckpointError, NormStats, build_policy, get_config, load_checkpoint, save_checkpoint
+
+
+@pytest.fixture()
+def saved(tmp_path):
+    c = get_config("tiny")
+    stats = NormStats(np.ones(c.state_dim), np.full(c.state_dim, 2.0), np.full(c.action_dim, -1.0),
+                      np.full(c.action_dim, 3.0))
+    p = build_policy(c, norm_stats=stats, seed=11)
+    path = tmp_path / "ckpt"
+    save_checkpoint(p, path)
+    return p, path
+
+
+def test_round_trip_gives_the_same_actions(saved):
+    p, path = saved
+    assert sorted(os.listdir(path)) == ["config.json", "model.safetensors", "norm_stats.json"]
+    q = load_checkpoint(path)
+    assert q.config == p.config and not q.training
+    np.testing.assert_array_equal(q.norm_stats.action_std, p.norm_stats.action_std)
+    for (k, a), (k2, b) in zip(p.state_dict().items(), q.state_dict().items()):
+        assert k == k2 and torch.equal(a, b)
+    rng = np.random.default_rng(0)
+    demo, obs = make_demo(p.config, rng), make_obs(p.config, rng)
+    noise = p.make_noise([4])
+    np.testing.assert_array_equal(p.sample_actions([obs], [p.encode_demo(demo)], noise=noise),
+                                  q.sample_actions([obs], [q.encode_demo(demo)], noise=noise))
+
+
+def test_missing_folder(tmp_path):
+    with pytest.raises(FileNotFoundError, match="folder not found"):
+        load_checkpoint(tmp_path / "nope")
+
+
+@pytest.mark.parametrize("name", ["model.safetensors", "config.json", "norm_stats.json"])
+def test_partial_folder_names_the_missing_file(saved, name):
+    _, path = saved
+    os.remove(path / name)
+    with pytest.raises(CheckpointError, match=name):
+        load_checkpoint(path)
+
+
+def test_weights_that_do_not_match_the_config(saved, tmp_path):
+    _, path = saved
+    other = build_policy(get_config("tiny", variant="plain"))
+    save_checkpoint(other, tmp_path / "plain")
+    os.replace(tmp_path / "plain" / "model.safetensors", path / "model.safetensors")
+    with pytest.raises(CheckpointError, match="model.safetensors does not match config.json"):
+        load_checkpoint(path)
+
+
+def test_config_with_other_sizes(saved):
+    _, path = saved
+    cfg = json.loads((path / "config.json").read_text())
+    cfg["context"]["width"] = 48
+    (path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="stored .* but config wants"):
+        load_checkpoint(path)
+
+
+@pytest.mark.parametrize("name, text, match", [
+    ("config.json", "{not json", "config.json"),
+    ("config.json", json.dumps({"nonsense": 1}), "unknown keys"),
+    ("norm_stats.json", json.dumps({"state_mean": [0.0]}), "norm_stats.json"),
+    ("model.safetensors", "garbage", "model.safetensors"),
+])
+def test_corrupt_files_are_refused(saved, name, text, match):
+    _, path = saved
+    (path / name).write_text(text)
+    with pytest.raises(CheckpointError, match=match):
+        load_checkpoint(path)
+
+
+def test_norm_stats_of_wrong_dims_are_refused(saved):
+    _, path = saved
+    (path / "norm_stats.json").write_text(json.dumps(NormStats.identity(3, 3).to_dict()))
+    with pytest.raises(CheckpointError, match="norm_stats.json"):
+        load_checkpoint(path)
