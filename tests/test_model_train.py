@@ -1,0 +1,83 @@
+"""Training-facing API: compute_loss learns a task that only the demo reveals; shared demos are encoded once."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from test_model_common import make_demo, make_obs
+
+from contextflow.model import build_policy, get_config
+
+
+def _task_batch(cfg, rng, n_tasks, per_task):
+    """Each task's target chunk is a constant vector seen only in its demo's actions; observations carry no hint."""
+    goals = rng.uniform(-1.5, 1.5, size=(n_tasks, cfg.action_dim)).astype(np.float32)
+    demos = []
+    for g in goals:
+        d = make_demo(cfg, rng, cameras=(), prompt="")
+        d["actions"] = np.repeat(g[None], cfg.demo_actions, 0)
+        demos.append(d)
+    obs = [make_obs(cfg, rng, cameras=(), prompt="do the task") for _ in range(n_tasks * per_task)]
+    index = [i // per_task for i in range(n_tasks * per_task)]
+    actions = [np.repeat(goals[k][None], cfg.action_horizon, 0) for k in index]
+    return obs, actions, demos, index
+
+
+def _eval_loss(policy, batch, seed):
+    torch.manual_seed(seed)  # same s and noise for every evaluation
+    with torch.no_grad():
+        return float(policy.compute_loss(batch)["loss"])
+
+
+def test_loss_falls_on_an_in_context_task():
+    torch.manual_seed(0)
+    cfg = get_config("tiny", action_horizon=8)
+    p = build_policy(cfg, seed=0).train()
+    opt = torch.optim.AdamW(p.parameters(), lr=3e-3)
+    rng = np.random.default_rng(0)
+    eval_obs, eval_actions, eval_demos, eval_index = _task_batch(cfg, rng, 8, 2)
+    eval_batch = p.collator.training(eval_obs, eval_actions, eval_demos, eval_index)
+    shuffled = p.collator.training(eval_obs, eval_actions, eval_demos, [(i + 1) % 8 for i in eval_index])
+    before = _eval_loss(p, eval_batch, 123)
+    for _ in range(100):
+        batch = p.collator.training(*_task_batch(cfg, rng, 8, 2))
+        loss = p.compute_loss(batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after, wrong_demo = _eval_loss(p, eval_batch, 123), _eval_loss(p, shuffled, 123)
+    assert after < 0.6 * before, (before, after)
+    assert after < 0.7 * wrong_demo, (after, wrong_demo)  # the demo, not a prior, explains the gain
+
+
+def test_shared_demo_is_encoded_once_with_the_same_loss():
+    cfg = get_config("tiny")
+    p = build_policy(cfg)
+    rng = np.random.default_rng(1)
+    demos = [make_demo(cfg, rng), make_demo(cfg, rng)]
+    obs = [make_obs(cfg, rng) for _ in range(4)]
+    actions = [rng.normal(size=(cfg.action_horizon, cfg.action_dim)) for _ in range(4)]
+    index = [0, 1, 1, 0]
+    shared = p.collator.training(obs, actions, demos, index)
+    copied = p.collator.training(obs, actions, [demos[i] for i in index])
+    assert shared.demos.images.shape[0] == 2 and copied.demos.images.shape[0] == 4
+    torch.manual_seed(5)
+    a = p.compute_loss(shared)["loss"]
+    torch.manual_seed(5)
+    b = p.compute_loss(copied)["loss"]
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_short_target_chunk_is_masked():
+    cfg = get_config("tiny", head="l1")  # l1: the inputs do not see the targets, so only the loss mask matters
+    p = build_policy(cfg)
+    rng = np.random.default_rng(2)
+    demo, obs = make_demo(cfg, rng), make_obs(cfg, rng)
+    target = rng.normal(size=(10, cfg.action_dim))
+    batch = p.collator.training([obs], [target], [demo])
+    assert batch.action_valid[0].sum() == 10
+    torch.manual_seed(0)
+    a = p.compute_loss(batch)["loss"]
+    batch.actions[0, 10:] = 1e3  # padded steps do not count
+    torch.manual_seed(0)
+    torch.testing.assert_close(p.compute_loss(batch)["loss"], a)
