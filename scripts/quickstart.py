@@ -57,9 +57,12 @@ def main() -> None:
             h, w = meta["image_size"]
             obs = {"images": {cam: np.zeros((h, w, 3), np.uint8) for cam in meta["cameras"]},
                    "state": np.zeros(meta["state_dim"], np.float32)}
-            start = time.perf_counter()
-            actions = client.infer(obs)
-            ms = (time.perf_counter() - start) * 1e3
+            times = []
+            for _ in range(3):  # the first call warms up the server's kernels
+                start = time.perf_counter()
+                actions = client.infer(obs)
+                times.append((time.perf_counter() - start) * 1e3)
+            ms = times[-1]
             assert actions.shape == (meta["action_horizon"], meta["action_dim"]) and np.isfinite(actions).all()
             print(f"round trip OK: actions {actions.dtype} {list(actions.shape)} in {ms:.1f} ms")
     finally:
