@@ -1,0 +1,130 @@
+"""contextflow-train: a LeRobot / LIBERO dataset -> a checkpoint folder `contextflow-serve --ckpt` loads.
+
+    contextflow-train --data PATH --preset cpu --out CKPT [--split paper|none|FILE] [--steps N] [--resume] ...
+    torchrun --nproc-per-node 2 -m contextflow.train --data PATH --preset cpu --out CKPT
+
+--preset names a recipe (train/recipes.py: paper, cpu, tiny), which names its model preset. Any flag given
+overrides the recipe. --resume continues the run in --out from its latest checkpoint (same recipe, split and
+model unless flags say otherwise; extend a run with a larger --steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from .recipes import RECIPES, TrainConfig, get_recipe
+
+# flag -> TrainConfig field, for the flags that override the recipe
+_OVERRIDES = {
+    "steps": "steps", "batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "min_lr": "min_lr",
+    "warmup_steps": "warmup_steps", "weight_decay": "weight_decay", "grad_clip": "grad_clip",
+    "lora_rank": "lora_rank", "lora_alpha": "lora_alpha", "ema": "ema_decay", "samples_per_demo": "samples_per_demo",
+    "precision": "precision", "save_every": "save_every", "keep": "keep_checkpoints", "log_every": "log_every",
+    "seed": "seed", "workers": "workers", "cache_gb": "cache_gb",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="contextflow-train", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, help="LeRobot dataset folder (v2.x / v3.0) or LIBERO .hdf5 file/folder")
+    p.add_argument("--out", required=True, help="checkpoint folder to write (servable: model.safetensors, ...)")
+    p.add_argument("--preset", choices=sorted(RECIPES), default=None, help="training recipe (default cpu)")
+    p.add_argument("--split", default=None, help="paper (held-out LIBERO tasks), none, or a JSON/text task file "
+                                                  "(default paper)")
+    p.add_argument("--features", default=None, help="auto, libero, lerobot, libero_hdf5, libero_hdf5_joints or a "
+                                                     "JSON feature map (default auto)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    p.add_argument("--init", default=None, help="start from this checkpoint's weights (not its optimizer)")
+    p.add_argument("--stop-at", type=int, default=None, help="stop after this step (the schedule still spans --steps)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("recipe overrides")
+    g.add_argument("--steps", type=int)
+    g.add_argument("--batch-size", type=int, help="samples per process per micro-step")
+    g.add_argument("--grad-accum", type=int, help="micro-steps per optimizer step")
+    g.add_argument("--lr", type=float, help="peak learning rate")
+    g.add_argument("--min-lr", type=float, help="cosine floor")
+    g.add_argument("--warmup-steps", type=int)
+    g.add_argument("--weight-decay", type=float)
+    g.add_argument("--grad-clip", type=float, help="max gradient norm (0: off)")
+    g.add_argument("--lora-rank", type=int, help="LoRA rank on the action expert (0: train it in full)")
+    g.add_argument("--lora-alpha", type=float)
+    g.add_argument("--ema", type=float, help="EMA decay (0: off)")
+    g.add_argument("--samples-per-demo", type=int)
+    g.add_argument("--precision", choices=("auto", "fp32", "bf16"))
+    g.add_argument("--save-every", type=int)
+    g.add_argument("--keep", type=int, help="step checkpoints to keep (0: all)")
+    g.add_argument("--log-every", type=int)
+    g.add_argument("--seed", type=int)
+    g.add_argument("--workers", type=int, help="data loader processes")
+    g.add_argument("--cache-gb", type=float, help="decoded episodes kept in memory per process")
+    m = p.add_argument_group("model overrides (new runs)")
+    m.add_argument("--attention", choices=("block_causal", "paper"))
+    m.add_argument("--head", choices=("flow", "l1", "diffusion"))
+    m.add_argument("--variant", choices=("contextflow", "plain", "text_only"))
+    m.add_argument("--action-horizon", type=int)
+    return p
+
+
+def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
+    """-> (train config, split, features, model overrides), from the saved run when resuming."""
+    overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
+    model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon")
+                       if getattr(args, k) is not None}
+    out = Path(args.out)
+    if args.resume:
+        saved_path = out / "train_config.json"
+        if not saved_path.is_file():
+            raise SystemExit(f"contextflow-train: --resume: {saved_path} missing (no run to resume in {out})")
+        saved = json.loads(saved_path.read_text())
+        cfg = TrainConfig.from_dict(saved["train"])
+        if args.preset is not None and args.preset != cfg.recipe:
+            raise SystemExit(f"contextflow-train: --resume: the run in {out} uses recipe {cfg.recipe!r}, "
+                             f"not {args.preset!r}")
+        if model_overrides and model_overrides != saved.get("model_overrides", {}):
+            raise SystemExit("contextflow-train: --resume: model overrides cannot change on resume")
+        split = args.split or str(out / "split.json")
+        features = args.features or saved.get("features", "auto")
+        return cfg.replace(**overrides), split, features, saved.get("model_overrides", {})
+    cfg = get_recipe(args.preset or "cpu", **overrides)
+    return cfg, args.split or "paper", args.features or "auto", model_overrides
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    from .errors import DatasetError
+    from .trainer import Trainer
+
+    cfg, split, features, model_overrides = resolve_run(args)
+    try:
+        trainer = Trainer(args.data, args.out, cfg, split=split, features=features, device=args.device,
+                          init=args.init, model_overrides=model_overrides, progress=not args.no_progress)
+    except (DatasetError, ValueError, FileNotFoundError) as exc:
+        print(f"contextflow-train: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if args.resume:
+            step = trainer.resume()
+            logging.getLogger("contextflow.train").info("resuming %s at step %d of %d", args.out, step, cfg.steps)
+        result = trainer.train(stop_at=args.stop_at)
+        if trainer.dist.main:
+            last = result.history[-1]["loss"] if result.history else float("nan")
+            print(f"contextflow-train: step {result.step}/{cfg.steps}, loss {last:.4f}, checkpoint {args.out}")
+    finally:
+        trainer.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

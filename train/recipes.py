@@ -1,0 +1,89 @@
+"""Training recipes: every training hyperparameter in one dataclass, the presets as plain data.
+
+- `paper`: the paper's recipe (Sec. 4 / Supp. S1): AdamW, cosine with warmup (peak 2.5e-5, floor 2.5e-6,
+  1,000 warmup steps), batch 32, 20k steps, LoRA rank 32 / alpha 32 on the action expert (the paper starts it
+  from pi0's weights; here it starts from whatever --init gives), bf16 autocast on GPU.
+- `cpu`: the `cpu` model on a 2-core CPU in about an hour: higher rates for a small model trained from scratch,
+  no LoRA (a randomly initialized action expert must train in full), 4 samples share each demo (the demo's
+  images dominate the step time).
+- `tiny`: the `tiny` model, for tests and smoke runs in seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    recipe: str = "custom"
+    model: str = "cpu"  # model preset (model/config.py)
+    steps: int = 2000  # optimizer steps
+    batch_size: int = 16  # samples per process per micro-step
+    grad_accum: int = 1  # micro-steps per optimizer step
+    lr: float = 3e-4  # peak
+    min_lr: float = 3e-5  # cosine floor
+    warmup_steps: int = 100
+    weight_decay: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.95)
+    eps: float = 1e-8
+    grad_clip: float = 1.0  # max global grad norm; 0 disables
+    lora_rank: int = 0  # LoRA on the action expert; 0: train it in full
+    lora_alpha: float = 32.0
+    ema_decay: float = 0.0  # 0: no EMA; else checkpoints hold the EMA weights
+    samples_per_demo: int = 1  # consecutive samples sharing one demo (encoded once per batch)
+    precision: str = "auto"  # "auto" (bf16 autocast on CUDA, fp32 on CPU) | "fp32" | "bf16"
+    save_every: int = 500  # steps between checkpoints (and at the end)
+    keep_checkpoints: int = 3  # step folders kept under checkpoints/ (0: all)
+    log_every: int = 10  # steps between loss rows
+    seed: int = 0
+    workers: int = 0  # data loader processes (0: load in the training process)
+    cache_gb: float = 4.0  # decoded episodes and demos kept in memory per process
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, what: str) -> None:
+            if not ok:
+                raise ValueError(f"train config: {what}")
+
+        need(self.steps >= 1 and self.batch_size >= 1 and self.grad_accum >= 1, "steps, batch_size, grad_accum >= 1")
+        need(0 < self.min_lr <= self.lr, "need 0 < min_lr <= lr")
+        need(self.warmup_steps >= 0 and self.save_every >= 1 and self.log_every >= 1, "bad warmup/save/log steps")
+        need(self.lora_rank >= 0 and (0.0 <= self.ema_decay < 1.0), "lora_rank >= 0 and 0 <= ema_decay < 1")
+        need(self.precision in ("auto", "fp32", "bf16"), f"precision must be auto, fp32 or bf16, got {self.precision}")
+        need(self.samples_per_demo >= 1 and self.workers >= 0, "samples_per_demo >= 1 and workers >= 0")
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        d = dict(d)
+        if "betas" in d:
+            d["betas"] = tuple(d["betas"])
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+RECIPES: dict[str, TrainConfig] = {
+    "paper": TrainConfig(recipe="paper", model="paper", steps=20_000, batch_size=32, lr=2.5e-5, min_lr=2.5e-6,
+                         warmup_steps=1000, weight_decay=1e-10, lora_rank=32, lora_alpha=32.0, save_every=2000),
+    "cpu": TrainConfig(recipe="cpu", model="cpu", steps=2000, batch_size=16, lr=3e-4, min_lr=3e-5,
+                       warmup_steps=100, samples_per_demo=4, save_every=500),
+    "tiny": TrainConfig(recipe="tiny", model="tiny", steps=200, batch_size=8, lr=1e-3, min_lr=1e-4,
+                        warmup_steps=10, samples_per_demo=2, save_every=100, log_every=5, cache_gb=1.0),
+}
+
+
+def get_recipe(name: str, **overrides: Any) -> TrainConfig:
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; known: {sorted(RECIPES)}")
+    return RECIPES[name].replace(**overrides)

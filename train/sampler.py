@@ -1,0 +1,106 @@
+"""In-context sampler: (observation at t, action chunk t..t+H-1, a demo of the same task from another episode).
+
+Sample number k is a pure function of (seed, k): resuming at step s re-creates exactly the samples an
+uninterrupted run would have drawn, with any number of processes or loader workers.
+
+Samples come in groups of `samples_per_demo` that share one demo (the model encodes each distinct demo of a batch
+once). A group draws an anchor frame uniformly over the training frames; its task picks the demo, a uniformly
+drawn other episode of that task (the same episode when the task has only one: `demo_is_self` records it). The
+group's further samples are frames of the task's episodes other than the demo's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..protocol import DemoSpec, Episode
+from .datasets import EpisodeStore
+
+
+@dataclass
+class Sample:
+    observation: dict  # {"images": {cam: uint8 [H, W, 3]}, "state": f32 [Ds], "prompt": str}
+    actions: np.ndarray  # f32 [H, Da]: actions t..t+H-1 in robot units, the last one repeated past the end
+    action_mask: np.ndarray  # bool [H]: False past the episode's end
+    demo: Episode  # subsampled by the protocol's DemoSpec
+    episode: int  # reader position of the observation's episode
+    frame: int  # t
+    demo_episode: int
+    demo_is_self: bool  # the task has a single training episode: the demo is the observation's own episode
+
+    @property
+    def chunk(self) -> np.ndarray:
+        """The valid part of the chunk (what the model's collator pads and masks)."""
+        return self.actions[self.action_mask]
+
+
+class InContextSampler:
+    def __init__(self, store: EpisodeStore, episodes: list[int], horizon: int, spec: DemoSpec, seed: int = 0,
+                 samples_per_demo: int = 1) -> None:
+        if not episodes:
+            raise ValueError("sampler: no training episodes")
+        if samples_per_demo < 1:
+            raise ValueError("sampler: samples_per_demo must be >= 1")
+        self.store, self.horizon, self.spec, self.seed = store, horizon, spec, seed
+        self.samples_per_demo = samples_per_demo
+        self.episodes = list(episodes)
+        infos = store.episodes
+        self.lengths = np.array([infos[i].length for i in self.episodes], dtype=np.int64)
+        self.cum = np.concatenate([[0], np.cumsum(self.lengths)])
+        self.by_task: dict[str, list[int]] = {}
+        for i in self.episodes:
+            self.by_task.setdefault(infos[i].task, []).append(i)
+        self.single_episode_tasks = sorted(t for t, eps in self.by_task.items() if len(eps) == 1)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.cum[-1])
+
+    def _frame(self, rng: np.random.Generator, among: list[int] | None = None) -> tuple[int, int]:
+        """A uniform frame over all training episodes, or over `among`: -> (episode, t)."""
+        if among is None:
+            g = int(rng.integers(self.num_frames))
+            pos = int(np.searchsorted(self.cum, g, side="right") - 1)
+            return self.episodes[pos], g - int(self.cum[pos])
+        lengths = np.array([self.store.episodes[i].length for i in among])
+        g = int(rng.integers(lengths.sum()))
+        pos = int(np.searchsorted(np.cumsum(lengths), g, side="right"))
+        return among[pos], g - int(lengths[:pos].sum())
+
+    def plan(self, k: int) -> tuple[int, int, int]:
+        """Sample k as (episode, t, demo episode), without reading any images."""
+        group, member = divmod(k, self.samples_per_demo)
+        rng = np.random.default_rng([self.seed, group])
+        ep, t = self._frame(rng)
+        same = self.by_task[self.store.episodes[ep].task]
+        others = [i for i in same if i != ep]
+        demo = others[int(rng.integers(len(others)))] if others else ep
+        for _ in range(member):  # the group's later members: frames of the task's non-demo episodes
+            pool = [i for i in same if i != demo] or [demo]
+            ep, t = self._frame(rng, pool)
+        return ep, t, demo
+
+    def sample(self, k: int) -> Sample:
+        ep, t, demo_ep = self.plan(k)
+        full = self.store.episode(ep)
+        n = full.num_steps
+        idx = np.arange(t, t + self.horizon)
+        mask = idx < n
+        obs = {"images": {cam: frames[t] for cam, frames in full.images.items()}, "state": full.state[t],
+               "prompt": full.prompt}
+        return Sample(obs, full.actions[np.minimum(idx, n - 1)], mask, self.store.demo(demo_ep, self.spec), ep, t,
+                      demo_ep, demo_ep == ep)
+
+
+def collate(samples: list[Sample], collator) -> "object":
+    """Samples -> the model's TrainBatch via its Collator (normalization, padding, masks live there); samples
+    that share a demo episode share one demo entry."""
+    demos, index, slot = [], [], {}
+    for s in samples:
+        if s.demo_episode not in slot:
+            slot[s.demo_episode] = len(demos)
+            demos.append(s.demo.to_wire())
+        index.append(slot[s.demo_episode])
+    return collator.training([s.observation for s in samples], [s.chunk for s in samples], demos, index)

@@ -1,0 +1,315 @@
+"""The trainer: dataset -> split -> stats -> in-context samples -> AdamW steps -> checkpoints the server loads.
+
+Output folder `out/`:
+  model.safetensors, config.json, norm_stats.json   the latest servable model (`contextflow-serve --ckpt out`)
+  split.json, train_config.json                     the task split and the recipe it was trained with
+  loss.csv, loss.png                                the loss curve
+  checkpoints/step_NNNNNN/                          every `save_every` steps: the same files + train_state/
+  latest.json                                       which step folder `--resume` continues from
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..model import ContextFlowPolicy, build_policy, get_config, load_checkpoint, save_checkpoint
+from ..model.experts import ACTION
+from ..protocol import DemoSpec
+from . import curve, distributed
+from .datasets import EpisodeReader, EpisodeStore, open_dataset
+from .ema import EMA
+from .lora import apply_lora, merged_state_dict
+from .recipes import TrainConfig
+from .sampler import InContextSampler, collate
+from .schedule import cosine_lr
+from .split import SPLIT_FILE, TaskSplit, load_split
+from .state import (latest_step_folder, load_train_state, read_state_info, rng_state, save_train_state,
+                    write_latest)
+from .stats import compute_norm_stats
+
+log = logging.getLogger("contextflow.train")
+SERVABLE = ("model.safetensors", "config.json", "norm_stats.json", SPLIT_FILE, "train_config.json")
+
+
+def action_expert(policy: ContextFlowPolicy) -> nn.Module:
+    """The action expert's transformer layers (where the paper puts LoRA)."""
+    return policy.transformer.experts[ACTION]
+
+
+class LossModule(nn.Module):
+    """forward(batch) -> scalar loss, so DDP sees a forward call."""
+
+    def __init__(self, policy: ContextFlowPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch) -> torch.Tensor:  # noqa: ANN001 - model.batch.TrainBatch
+        return self.policy.compute_loss(batch)["loss"]
+
+
+class MicroBatches(torch.utils.data.Dataset):
+    """Item n = this process's n-th micro-batch: samples ((n * world + rank) * B + b) for b < B, collated."""
+
+    def __init__(self, sampler: InContextSampler, collator, batch_size: int, rank: int, world: int) -> None:
+        self.sampler, self.collator, self.b, self.rank, self.world = sampler, collator, batch_size, rank, world
+
+    def __len__(self) -> int:
+        return 1 << 62
+
+    def sample_ids(self, n: int) -> range:
+        start = (n * self.world + self.rank) * self.b
+        return range(start, start + self.b)
+
+    def __getitem__(self, n: int):
+        return collate([self.sampler.sample(k) for k in self.sample_ids(n)], self.collator)
+
+
+@dataclass
+class RunResult:
+    out: Path
+    step: int
+    history: list[dict] = field(default_factory=list)  # loss rows
+    step_losses: list[float] = field(default_factory=list)  # every optimizer step run in this call
+
+
+def select_episodes(reader: EpisodeReader, split: TaskSplit) -> list[int]:
+    return [e.index for e in reader.episodes if split.is_seen(e.task)]
+
+
+def _decay_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -> list[dict]:
+    decay = [p for n, p in params if p.ndim >= 2 and "embed" not in n]
+    rest = [p for n, p in params if not (p.ndim >= 2 and "embed" not in n)]
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+
+
+class Trainer:
+    def __init__(self, data: str | os.PathLike, out: str | os.PathLike, config: TrainConfig,
+                 split: str = "paper", features: str = "auto", device: str = "auto", init: str | None = None,
+                 model_overrides: dict | None = None, progress: bool = True) -> None:
+        self.cfg, self.out, self.progress = config, Path(out), progress
+        self.model_overrides = dict(model_overrides or {})
+        self.dist = distributed.setup(device)
+        self.reader = open_dataset(data, features)
+        self.split = load_split(split)
+        self.train_episodes = select_episodes(self.reader, self.split)
+        if not self.train_episodes:
+            raise ValueError(f"split {split!r} holds out every task of {data}: nothing to train on "
+                             f"(tasks: {self.reader.tasks[:5]}...)")
+        state, actions = self.reader.low_dim(self.train_episodes[0])
+        overrides = dict(model_overrides or {})
+        if init:
+            base = load_checkpoint(init, device="cpu")
+            mcfg = base.config
+            if tuple(mcfg.cameras) != self.reader.cameras or (mcfg.state_dim, mcfg.action_dim) != (
+                    state.shape[1], actions.shape[1]):
+                raise ValueError(f"--init {init}: cameras {mcfg.cameras}, dims ({mcfg.state_dim}, {mcfg.action_dim})"
+                                 f" do not match the dataset's {self.reader.cameras}, "
+                                 f"({state.shape[1]}, {actions.shape[1]})")
+        else:
+            mcfg = get_config(config.model, cameras=self.reader.cameras, state_dim=int(state.shape[1]),
+                              action_dim=int(actions.shape[1]), **overrides)
+        self.model_config = mcfg
+        self.store = EpisodeStore(self.reader, mcfg.image_size, int(config.cache_gb * (1 << 30)))
+        self.stats = compute_norm_stats(self.store, self.train_episodes)
+        dev = self.dist.device
+        if init:
+            policy = base
+            policy.set_norm_stats(self.stats)
+        else:
+            policy = build_policy(mcfg, self.stats, device="cpu", seed=config.seed)
+        self.lora_layers = apply_lora(action_expert(policy), config.lora_rank, config.lora_alpha) \
+            if config.lora_rank else []
+        self.policy = policy.to(dev).train()
+        named = [(n, p) for n, p in self.policy.named_parameters() if p.requires_grad]
+        self.params = [p for _, p in named]
+        fused = dev.type == "cuda"
+        self.opt = torch.optim.AdamW(_decay_groups(named, config.weight_decay), lr=config.lr, betas=config.betas,
+                                     eps=config.eps, fused=fused or None)
+        self.ema = EMA(self.policy, config.ema_decay) if config.ema_decay else None
+        self.module: nn.Module = LossModule(self.policy)
+        if self.dist.enabled:
+            self.module = nn.parallel.DistributedDataParallel(
+                self.module, device_ids=[dev.index] if dev.type == "cuda" else None,
+                find_unused_parameters=True)  # the last layer's context-expert outputs feed nothing
+        spec = DemoSpec(mcfg.demo_frames, mcfg.demo_states, mcfg.demo_actions)
+        self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
+                                        seed=config.seed, samples_per_demo=config.samples_per_demo)
+        self.step = 0
+        self.history: list[dict] = []
+        self._window = [0.0, 0]  # loss sum and count since the last loss row
+        self._elapsed = 0.0
+
+    # ---- records ---------------------------------------------------------------------------------------------
+    def split_record(self) -> dict:
+        rec = self.split.describe(self.reader.tasks)
+        seen = set(self.train_episodes)
+        rec.update(dataset=os.path.abspath(self.reader.path), features=self.reader.features.to_dict(),
+                   train_episodes=len(seen), held_out_episodes=len(self.reader.episodes) - len(seen),
+                   single_episode_tasks=self.sampler.single_episode_tasks)
+        return rec
+
+    def _servable_policy(self) -> ContextFlowPolicy:
+        """A plain policy (LoRA merged, EMA weights when on) on the meta device with the real tensors assigned."""
+        values = self.ema.values(self.policy) if self.ema is not None else None
+        state = {k: v.detach().to("cpu") for k, v in merged_state_dict(self.policy, values).items()}
+        with torch.device("meta"):
+            plain = ContextFlowPolicy(self.model_config, self.stats)
+        plain.load_state_dict(state, strict=True, assign=True)
+        return plain
+
+    def save(self) -> Path:
+        """Write checkpoints/step_N (all ranks take part: each writes its RNG) and refresh out/'s servable files."""
+        d, step = self.dist, self.step
+        final = self.out / "checkpoints" / f"step_{step:06d}"
+        tmp = self.out / "checkpoints" / f".step_{step:06d}.tmp"
+        with torch.random.fork_rng(devices=[]):
+            if d.main:
+                shutil.rmtree(tmp, ignore_errors=True)
+                (tmp / "train_state").mkdir(parents=True)
+            distributed.barrier(d)
+            from .state import _save_tensors
+
+            _save_tensors(rng_state(), tmp / "train_state" / f"rng_rank{d.rank}.safetensors")
+            distributed.barrier(d)
+            if d.main:
+                save_checkpoint(self._servable_policy(), tmp)
+                (tmp / SPLIT_FILE).write_text(json.dumps(self.split_record(), indent=1))
+                (tmp / "train_config.json").write_text(json.dumps(
+                    {"train": self.cfg.to_dict(), "model_preset": self.model_config.preset,
+                     "model_overrides": self.model_overrides, "features": self.reader.features.to_dict(),
+                     "world_size": d.world, "lora_layers": self.lora_layers}, indent=1))
+                info = {"step": step, "history": self.history, "window": self._window, "elapsed_s": self._elapsed}
+                save_train_state(tmp, self.policy, self.opt, self.ema, info, d.rank, d.world, [])
+                shutil.rmtree(final, ignore_errors=True)
+                os.replace(tmp, final)
+                for name in SERVABLE:
+                    shutil.copyfile(final / name, self.out / f".{name}.tmp")
+                    os.replace(self.out / f".{name}.tmp", self.out / name)
+                write_latest(self.out, final, step)
+                self._write_curve()
+                self._prune()
+            distributed.barrier(d)
+        return final
+
+    def _prune(self) -> None:
+        keep = self.cfg.keep_checkpoints
+        if keep <= 0:
+            return
+        folders = sorted(p for p in (self.out / "checkpoints").glob("step_*") if p.is_dir())
+        for p in folders[:-keep]:
+            shutil.rmtree(p, ignore_errors=True)
+
+    def _write_curve(self) -> None:
+        curve.write_csv(self.history, self.out / "loss.csv")
+        try:
+            curve.write_png(self.history, self.out / "loss.png",
+                            f"{self.model_config.preset} on {Path(self.reader.path).name}")
+        except Exception as exc:  # a plot must never cost a training run
+            log.warning("loss.png not written: %s", exc)
+
+    def resume(self, folder: Path | None = None) -> int:
+        """Continue from `folder` (default: out/latest.json). -> the step it resumes at."""
+        folder = folder or latest_step_folder(self.out)
+        if folder is None:
+            raise FileNotFoundError(f"{self.out / 'latest.json'}: missing (no checkpoint to resume in {self.out})")
+        read_state_info(folder)
+        info, rng_ok = load_train_state(folder, self.policy, self.opt, self.ema, self.dist.rank, self.dist.world)
+        if not rng_ok:
+            log.warning("resuming with %d processes from a run with %d: RNG streams start fresh (not bit-exact)",
+                        self.dist.world, info.get("world_size"))
+        self.step = int(info["step"])
+        self.history = list(info.get("history", []))
+        self._window = list(info.get("window", [0.0, 0]))
+        self._elapsed = float(info.get("elapsed_s", 0.0))
+        return self.step
+
+    # ---- the loop -------------------------------------------------------------------------------------------
+    def _autocast(self):
+        dev, prec = self.dist.device, self.cfg.precision
+        if prec == "bf16" or (prec == "auto" and dev.type == "cuda"):
+            return torch.autocast(dev.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _loader(self, start: int, stop: int):
+        cfg = self.cfg
+        data = MicroBatches(self.sampler, self.policy.collator, cfg.batch_size, self.dist.rank, self.dist.world)
+        ids = range(start * cfg.grad_accum, stop * cfg.grad_accum)
+        if cfg.workers == 0:
+            return (data[n] for n in ids)
+        return iter(torch.utils.data.DataLoader(data, batch_size=None, sampler=ids, num_workers=cfg.workers,
+                                                prefetch_factor=2, persistent_workers=False))
+
+    def train(self, stop_at: int | None = None) -> RunResult:
+        """Optimizer steps from self.step up to cfg.steps (or `stop_at`), saving every cfg.save_every."""
+        cfg, d = self.cfg, self.dist
+        stop = min(cfg.steps, stop_at if stop_at is not None else cfg.steps)
+        self.out.mkdir(parents=True, exist_ok=True)
+        if d.main:
+            (self.out / SPLIT_FILE).write_text(json.dumps(self.split_record(), indent=1))
+        result = RunResult(self.out, self.step)
+        if self.step >= stop:
+            return result
+        batches = self._loader(self.step, stop)
+        per_step = cfg.batch_size * cfg.grad_accum * d.world
+        bar = None
+        if self.progress and d.main:
+            from tqdm import tqdm
+
+            bar = tqdm(total=stop, initial=self.step, unit="step", dynamic_ncols=True, desc="train")
+        ddp = isinstance(self.module, nn.parallel.DistributedDataParallel)
+        while self.step < stop:
+            t0 = time.perf_counter()
+            lr = cosine_lr(self.step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
+            for g in self.opt.param_groups:
+                g["lr"] = lr
+            total = torch.zeros((), device=d.device)
+            for micro in range(cfg.grad_accum):
+                batch = next(batches).to(d.device)
+                sync = contextlib.nullcontext() if (not ddp or micro == cfg.grad_accum - 1) else self.module.no_sync()
+                with sync:
+                    with self._autocast():
+                        loss = self.module(batch) / cfg.grad_accum
+                    loss.backward()
+                total += loss.detach().float()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+            self.opt.step()
+            self.opt.zero_grad(set_to_none=True)
+            if self.ema is not None:
+                self.ema.update(self.policy)
+            value = distributed.mean(d, total)
+            if not math.isfinite(value):
+                raise FloatingPointError(f"step {self.step}: loss is {value}")
+            self.step += 1
+            dt = time.perf_counter() - t0
+            self._elapsed += dt
+            result.step_losses.append(value)
+            self._window[0] += value
+            self._window[1] += 1
+            if self.step % cfg.log_every == 0 or self.step == stop:
+                self.history.append({"step": self.step, "loss": self._window[0] / self._window[1], "lr": lr,
+                                     "samples_per_s": per_step / dt, "elapsed_s": self._elapsed})
+                self._window = [0.0, 0]
+            if bar is not None:
+                bar.set_postfix(loss=f"{value:.4f}", lr=f"{lr:.2e}", sps=f"{per_step / dt:.1f}")
+                bar.update(1)
+            if self.step % cfg.save_every == 0 or self.step == stop:
+                self.save()
+        if bar is not None:
+            bar.close()
+        result.step, result.history = self.step, list(self.history)
+        return result
+
+    def close(self) -> None:
+        distributed.teardown(self.dist)
