@@ -1,0 +1,284 @@
+"""LIBERO driver: one task of a LIBERO suite as a `SimEnv` speaking protocol observations.
+
+Tasks come from PyPI `libero` (bddl files, init states, success predicates); the robot is robosuite's Panda with the
+OSC_POSE controller at 20 Hz. Conventions follow the LIBERO evaluation of openpi and of the paper:
+
+- `reset(i)` restores the suite's i-th init state (LIBERO ships 50 per task), then runs `settle_steps` of the
+  do-nothing action [0,0,0,0,0,0,-1] (not counted in `max_steps`). Indices past the last init state start from a
+  fresh layout that LIBERO samples from the task's bddl regions, seeded by the index (deterministic).
+- Observation: cameras "image" (agentview) and "wrist_image" (eye-in-hand), rendered at `render_size`, turned by
+  180° (LIBERO renders upside down) and resized with padding to `image_size`; state (8) = eef position (3) +
+  axis-angle of the eef quaternion (3) + gripper finger positions (2).
+- Action (7): OSC delta position (3) and delta axis-angle (3), each in [-1, 1], and gripper (-1 open, +1 close).
+- Success: LIBERO's own predicate over the task's bddl goal. Max steps per suite below.
+
+Rendering dominates CPU time, so nothing is rendered unless `observation(render=True)` asks for it; an env built
+with `render=False` has no renderer at all (experts measuring success).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..protocol import resize_with_pad, rotate_180
+from .base import SimEnv
+
+MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
+SUITES = tuple(MAX_STEPS)
+CAMERAS = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}  # protocol name -> LIBERO camera
+SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
+
+
+def _import_libero():
+    """Import LIBERO without a prompt or a download (assets linked, config written: setup_libero)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from . import setup_libero
+
+    setup_libero.ensure()
+    logging.getLogger("robosuite").setLevel(logging.ERROR)
+    import libero.libero  # noqa: F401  (reads LIBERO_CONFIG_PATH)
+    from libero.libero import benchmark, get_libero_path
+
+    return benchmark, get_libero_path
+
+
+@dataclass(frozen=True)
+class LiberoTask:
+    suite: str
+    index: int
+    name: str
+    language: str
+    bddl_path: Path
+    init_states_path: Path
+
+    @property
+    def max_steps(self) -> int:
+        return MAX_STEPS[self.suite]
+
+
+def list_tasks(suite: str) -> list[LiberoTask]:
+    """The tasks of a suite in LIBERO's benchmark order."""
+    if suite not in MAX_STEPS:
+        raise ValueError(f"unknown LIBERO suite {suite!r}; expected one of {', '.join(SUITES)}")
+    benchmark, get_libero_path = _import_libero()
+    bench = benchmark.get_benchmark_dict()[suite]()
+    bddl_root, init_root = Path(get_libero_path("bddl_files")), Path(get_libero_path("init_states"))
+    return [
+        LiberoTask(suite, i, t.name, t.language, bddl_root / t.problem_folder / t.bddl_file,
+                   init_root / t.problem_folder / t.init_states_file)
+        for i, t in enumerate(bench.tasks)
+    ]
+
+
+def find_task(suite: str, task: int | str) -> LiberoTask:
+    """A task by index ("3" too) or by language (case-insensitive; exact, else a unique substring)."""
+    tasks = list_tasks(suite)
+    if isinstance(task, int) or (isinstance(task, str) and task.strip().isdigit()):
+        i = int(task)
+        if not 0 <= i < len(tasks):
+            raise ValueError(f"{suite} has tasks 0..{len(tasks) - 1}, got index {i}")
+        return tasks[i]
+    want = " ".join(str(task).lower().replace("_", " ").split())
+    exact = [t for t in tasks if t.language.lower() == want]
+    if exact:
+        return exact[0]
+    partial = [t for t in tasks if want in t.language.lower()]
+    if len(partial) == 1:
+        return partial[0]
+    hint = "; ".join(f"{t.index}: {t.language}" for t in (partial or tasks))
+    raise ValueError(f"{'ambiguous' if partial else 'no'} {suite} task matches {task!r} ({hint})")
+
+
+def load_init_states(path: str | os.PathLike) -> np.ndarray:
+    """A `.init` / `.pruned_init` file (a torch zip holding one pickled float64 array [N, state]) without running
+    arbitrary pickles: torch's weights_only unpickler with only numpy's array reconstruction allowed."""
+    import torch
+
+    allowed = [np.core.multiarray._reconstruct, np.ndarray, np.dtype]
+    allowed += [type(np.dtype(t)) for t in ("f8", "f4", "i8", "i4", "u1", "b1")]
+    with torch.serialization.safe_globals(allowed):
+        states = torch.load(path, weights_only=True, map_location="cpu")
+    states = np.asarray(states.numpy() if hasattr(states, "numpy") else states, dtype=np.float64)
+    if states.ndim != 2:
+        raise ValueError(f"{path}: expected init states [N, state_size], got shape {states.shape}")
+    return states
+
+
+def quat2axisangle(quat: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) quaternion -> axis-angle (3), as robosuite's and openpi's LIBERO code compute it."""
+    quat = np.asarray(quat, dtype=np.float64)
+    w = float(np.clip(quat[3], -1.0, 1.0))
+    den = np.sqrt(1.0 - w * w)
+    if den < 1e-8:
+        return np.zeros(3)
+    return quat[:3] * 2.0 * np.arccos(w) / den
+
+
+class LiberoEnv(SimEnv):
+    """One LIBERO task (suite + index or language) as a SimEnv."""
+
+    cameras = tuple(CAMERAS)
+    state_dim = 8
+    action_dim = 7
+
+    def __init__(self, suite: str, task: int | str, image_size: tuple[int, int] | int = 224,
+                 render_size: int = 256, render: bool = True, settle_steps: int = 10,
+                 max_steps: int | None = None):
+        self.task = task if isinstance(task, LiberoTask) else find_task(suite, task)
+        self.suite = self.task.suite
+        self.prompt = self.task.language
+        self.image_size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        self.render_size = int(render_size)
+        self.settle_steps = int(settle_steps)
+        self.max_steps = int(max_steps or self.task.max_steps)
+        self.init_states = load_init_states(self.task.init_states_path)
+        self._can_render = bool(render)
+        _import_libero()
+        from libero.libero.envs import OffScreenRenderEnv
+
+        # Cameras are rendered on demand (observation), never by robosuite's per-step observables.
+        self._env = OffScreenRenderEnv(
+            bddl_file_name=str(self.task.bddl_path), has_offscreen_renderer=self._can_render,
+            use_camera_obs=False, camera_heights=self.render_size, camera_widths=self.render_size,
+            hard_reset=False, ignore_done=True,
+        )
+        self._raw_obs: dict[str, Any] = {}
+        self._steps = 0
+        self._success = False
+
+    # --- SimEnv -----------------------------------------------------------------------------------------------
+    @property
+    def num_init_states(self) -> int:
+        return len(self.init_states)
+
+    def reset(self, episode_index: int) -> None:
+        if episode_index < len(self.init_states):
+            self._env.reset()
+            self._raw_obs = self._env.set_init_state(self.init_states[episode_index])
+        else:  # a fresh layout sampled by LIBERO from the bddl regions, deterministic in the index
+            state = np.random.get_state()
+            np.random.seed(episode_index)
+            try:
+                self._raw_obs = self._env.reset()
+            finally:
+                np.random.set_state(state)
+        for _ in range(self.settle_steps):
+            self._raw_obs, _, _, _ = self._env.step(SETTLE_ACTION)
+        self._steps = 0
+        self._success = bool(self._env.check_success())
+
+    def observation(self, render: bool = True) -> dict[str, Any]:
+        obs: dict[str, Any] = {"state": self.state(), "prompt": self.prompt}
+        if render:
+            obs["images"] = self.render()
+        return obs
+
+    def step(self, action: np.ndarray) -> None:
+        action = np.asarray(action, dtype=np.float64).reshape(-1)
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"LIBERO actions are [{self.action_dim}], got shape {action.shape}")
+        self._raw_obs, _, _, _ = self._env.step(np.clip(action, -1.0, 1.0))
+        self._steps += 1
+        self._success = self._success or bool(self._env.check_success())
+
+    def success(self) -> bool:
+        return self._success
+
+    def done(self) -> bool:
+        return self._success or self._steps >= self.max_steps
+
+    def close(self) -> None:
+        env, self._env = getattr(self, "_env", None), None
+        if env is not None:
+            env.close()
+
+    # --- observation pieces -------------------------------------------------------------------------------------
+    @property
+    def steps(self) -> int:
+        return self._steps
+
+    def state(self) -> np.ndarray:
+        """float32 [8]: eef_pos, axis-angle(eef_quat), gripper_qpos."""
+        o = self._raw_obs
+        return np.concatenate([o["robot0_eef_pos"], quat2axisangle(o["robot0_eef_quat"]),
+                               o["robot0_gripper_qpos"]]).astype(np.float32)
+
+    def render_raw(self, camera: str, size: int | None = None) -> np.ndarray:
+        """uint8 [size, size, 3] as LIBERO renders it (upside down) for a protocol camera name."""
+        if not self._can_render:
+            raise RuntimeError("this LiberoEnv was built with render=False")
+        size = size or self.render_size
+        return self._env.sim.render(camera_name=CAMERAS[camera], width=size, height=size)[..., :3]
+
+    def render(self) -> dict[str, np.ndarray]:
+        """{camera: uint8 [H, W, 3]} upright, at image_size."""
+        h, w = self.image_size
+        return {cam: np.ascontiguousarray(resize_with_pad(rotate_180(self.render_raw(cam)), h, w))
+                for cam in self.cameras}
+
+    # --- privileged state for experts ---------------------------------------------------------------------------
+    @property
+    def raw(self):
+        """The robosuite environment (LIBERO's problem class)."""
+        return self._env.env
+
+    def goal(self) -> list[tuple[str, ...]]:
+        """The bddl goal as predicates, e.g. [("on", "akita_black_bowl_1", "plate_1")]."""
+        return [tuple(str(x) for x in g) for g in self.raw.parsed_problem["goal_state"]]
+
+    def eef_pos(self) -> np.ndarray:
+        return np.array(self._raw_obs["robot0_eef_pos"], dtype=np.float64)
+
+    def eef_mat(self) -> np.ndarray:
+        """[3, 3] world orientation of the hand (fingers close along its y axis, point along its z axis)."""
+        sim = self.raw.sim
+        return np.array(sim.data.body_xmat[sim.model.body_name2id("robot0_right_hand")]).reshape(3, 3)
+
+    def robot_base(self) -> np.ndarray:
+        sim = self.raw.sim
+        return np.array(sim.data.body_xpos[sim.model.body_name2id("robot0_base")])
+
+    def gripper_qpos(self) -> np.ndarray:
+        return np.array(self._raw_obs["robot0_gripper_qpos"], dtype=np.float64)
+
+    def is_site(self, name: str) -> bool:
+        return name in self.raw.object_sites_dict
+
+    def body_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(position [3], rotation [3, 3]) of an object or fixture's root body, or of a region site."""
+        sim, raw = self.raw.sim, self.raw
+        if self.is_site(name):
+            sid = sim.model.site_name2id(name)
+            return np.array(sim.data.site_xpos[sid]), np.array(sim.data.site_xmat[sid]).reshape(3, 3)
+        bid = raw.obj_body_id[name]
+        return np.array(sim.data.body_xpos[bid]), np.array(sim.data.body_xmat[bid]).reshape(3, 3)
+
+    def site_half_size(self, name: str) -> np.ndarray:
+        sim = self.raw.sim
+        return np.array(sim.model.site_size[sim.model.site_name2id(name)])
+
+    def collision_points(self, name: str) -> np.ndarray:
+        """[N, 3] world corners of the collision geoms' boxes of an object/fixture (its body subtree)."""
+        sim = self.raw.sim
+        m, d = sim.model, sim.data
+        root = self.raw.obj_body_id[name]
+        bodies = np.zeros(m.nbody, dtype=bool)
+        for b in range(m.nbody):  # bodies are ordered parents first
+            bodies[b] = b == root or (b > root and bodies[m.body_parentid[b]])
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+        points = []
+        for g in np.flatnonzero(bodies[m.geom_bodyid]):
+            if m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0:
+                continue
+            center, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+            rot = d.geom_xmat[g].reshape(3, 3)
+            points.append(d.geom_xpos[g] + (center + signs * half) @ rot.T)
+        if not points:
+            raise ValueError(f"{name} has no collision geoms")
+        return np.concatenate(points)

@@ -1,0 +1,236 @@
+"""Scripted LIBERO pick-and-place expert: reads object poses from the sim and drives the OSC_POSE controller.
+
+The task comes from the bddl goal, not from hand-written tables: each goal predicate `(On obj target)` or
+`(In obj region)` is one pick-and-place. The expert computes, from the collision geometry in the sim state:
+
+- a grasp: top-down, fingers closing across the object's narrower horizontal side at its footprint center; bowls
+  (too wide for the Panda's 8 cm) are grasped by the rim nearest the robot, fingers closing radially;
+- a place: the held object's center over the target (an object's center, or a region site's center), lowered until
+  its bottom is just above the target's top (an object) or the region's floor/rim, then released.
+
+It moves through waypoints (hover, descend, close, lift, carry, lower, open, retreat) with a proportional
+controller on position and orientation, re-reading the object's pose while carrying (so slip in the grasp is
+corrected). Per-episode variation: the rng jitters hover/lift heights, grasp offsets and speed, and adds small
+Gaussian noise to the executed actions. Everything here is a policy knob with its default in `ExpertConfig`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .base import Expert
+from .libero import LiberoEnv
+
+DOWN = np.diag([1.0, -1.0, -1.0])  # hand orientation pointing down, fingers closing along world y
+POS_SCALE, ROT_SCALE = 0.05, 0.5  # OSC_POSE: an action of 1 asks for 5 cm / 0.5 rad
+
+
+@dataclass
+class ExpertConfig:
+    hover: float = 0.10  # m above the grasp point before descending
+    grasp_depth: float = 0.03  # m below an object's top where the fingers close (less for flat objects)
+    lift: float = 0.06  # m of clearance over everything between pick and place while carrying
+    release_gap: float = 0.015  # m between the held object's bottom and the surface it is released over
+    rim_inset: float = 0.012  # m inward from a bowl's outer radius where the rim is grasped
+    gain: float = 1.0  # proportional gain (action units per 5 cm of error)
+    max_speed: float = 1.0  # action clip for translation while moving freely
+    slow_speed: float = 0.5  # action clip near the object
+    tol: float = 0.008  # m: a waypoint counts as reached
+    close_steps: int = 12  # steps with the gripper closing before lifting
+    open_steps: int = 10
+    action_noise: float = 0.03  # std of Gaussian noise on the executed translation/rotation actions
+    jitter: float = 0.2  # relative jitter of heights and speeds per episode
+    grasp_jitter: float = 0.004  # m std of the grasp point in the horizontal plane
+    waypoint_timeout: int = 80  # steps before giving up on a waypoint (the episode then just runs out)
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _axis_angle(rot: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> axis-angle vector (3)."""
+    cos = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-6:
+        return np.zeros(3)
+    axis = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    if np.sin(angle) < 1e-4:  # near 180°: take the axis from the symmetric part
+        sym = (rot + np.eye(3)) / 2.0
+        axis = np.sqrt(np.clip(np.diag(sym), 0.0, None))
+        i = int(np.argmax(axis))
+        axis = sym[i] / np.sqrt(max(sym[i, i], 1e-12))
+        return axis * angle
+    return axis / (2.0 * np.sin(angle)) * angle
+
+
+def _yaw_for_closing(direction: np.ndarray) -> float:
+    """Hand yaw about world z so the fingers close along a horizontal direction (symmetric: within ±90°)."""
+    # At yaw 0 the closing axis is world y; yaw ψ turns it to (−sin ψ, cos ψ).
+    yaw = float(np.arctan2(-direction[0], direction[1]))
+    return (yaw + np.pi / 2) % np.pi - np.pi / 2
+
+
+@dataclass
+class Footprint:
+    center: np.ndarray  # [3] center of the horizontal footprint at mid height
+    top: float
+    bottom: float
+    axes: np.ndarray  # [2, 2] horizontal unit axes, narrower first
+    half: np.ndarray  # [2] half extents along axes
+
+
+def footprint(env: LiberoEnv, name: str) -> Footprint:
+    """Oriented horizontal extent of an object's collision geometry (from its own frame's horizontal axes)."""
+    points = env.collision_points(name)
+    _, rot = env.body_pose(name)
+    # the two body axes most horizontal span the footprint
+    tilt = np.abs(rot[2, :])
+    ax_idx = np.argsort(tilt)[:2]
+    axes = []
+    for i in ax_idx:
+        a = rot[:2, i].copy()
+        axes.append(a / max(np.linalg.norm(a), 1e-9))
+    axes = np.array(axes)
+    proj = points[:, :2] @ axes.T  # [N, 2]
+    lo, hi = proj.min(0), proj.max(0)
+    mid = (lo + hi) / 2
+    half = (hi - lo) / 2
+    order = np.argsort(half)
+    center_xy = mid @ axes
+    z_lo, z_hi = points[:, 2].min(), points[:, 2].max()
+    return Footprint(np.array([*center_xy, (z_lo + z_hi) / 2]), float(z_hi), float(z_lo), axes[order], half[order])
+
+
+class LiberoPickPlaceExpert(Expert):
+    """Solves LIBERO tasks whose bddl goal is a list of (On|In obj target) predicates."""
+
+    PREDICATES = ("on", "in")
+
+    def __init__(self, config: ExpertConfig | None = None):
+        self.cfg = config or ExpertConfig()
+
+    @classmethod
+    def supports(cls, env: LiberoEnv) -> bool:
+        return all(len(g) == 3 and g[0] in cls.PREDICATES for g in env.goal())
+
+    # --- planning ---------------------------------------------------------------------------------------------
+    def reset(self, env: LiberoEnv, rng: np.random.Generator) -> None:
+        if not self.supports(env):
+            raise ValueError(f"no scripted expert for goal {env.goal()} (only On/In pick-and-place)")
+        self.rng = rng
+        j = lambda x: x * (1.0 + self.cfg.jitter * rng.uniform(-1, 1))  # noqa: E731
+        self.hover, self.lift = j(self.cfg.hover), j(self.cfg.lift)
+        self.speed = j(self.cfg.max_speed)
+        self.goals = list(env.goal())
+        self.plan: list[tuple[str, dict]] = []
+        for _, obj, target in self.goals:
+            self.plan += [("pick", {"obj": obj}), ("place", {"obj": obj, "target": target})]
+        self.stage = 0
+        self.waypoints: list[dict] = []
+        self.wp_steps = 0
+        self.gripper = -1.0
+
+    def _grasp(self, env: LiberoEnv, obj: str) -> tuple[np.ndarray, float]:
+        """Grasp point [3] of the grip site and hand yaw."""
+        fp = footprint(env, obj)
+        height = fp.top - fp.bottom
+        jitter = self.rng.normal(0, self.cfg.grasp_jitter, 2)
+        if "bowl" in obj:
+            radius = float(fp.half.max())
+            toward = env.robot_base()[:2] - fp.center[:2]
+            toward /= max(np.linalg.norm(toward), 1e-9)
+            xy = fp.center[:2] + toward * (radius - self.cfg.rim_inset) + jitter * 0.5
+            z = fp.top - min(0.02, height * 0.4)
+            return np.array([*xy, z]), _yaw_for_closing(toward)
+        xy = fp.center[:2] + jitter
+        z = fp.top - min(self.cfg.grasp_depth, height * 0.5)
+        return np.array([*xy, z]), _yaw_for_closing(fp.axes[0])
+
+    def _support_top(self, env: LiberoEnv, obj: str, xy: np.ndarray) -> float:
+        """Highest point of anything (other than obj and the robot) under the path, from bodies near xy."""
+        return max(footprint(env, n).top for n in env.raw.objects_dict if n != obj)
+
+    def _expand(self, env: LiberoEnv, kind: str, args: dict) -> list[dict]:
+        cfg = self.cfg
+        eef = env.eef_pos()
+        if kind == "pick":
+            grasp, yaw = self._grasp(env, args["obj"])
+            rot = _rot_z(yaw) @ DOWN
+            above = grasp + [0, 0, self.hover]
+            clear = max(eef[2], above[2])
+            return [
+                {"pos": np.array([*eef[:2], clear]), "rot": rot, "grip": -1.0, "tol": 0.02},
+                {"pos": np.array([*grasp[:2], clear]), "rot": rot, "grip": -1.0, "tol": 0.012},
+                {"pos": grasp, "rot": rot, "grip": -1.0, "speed": cfg.slow_speed},
+                {"hold": cfg.close_steps, "grip": 1.0},
+            ]
+        obj, target = args["obj"], args["target"]
+        fp_obj = footprint(env, obj)
+        hang = eef[2] - fp_obj.bottom  # grip site height over the held object's bottom
+        if env.is_site(target):  # a region: release over its center, above its container's rim
+            site_pos, _ = env.body_pose(target)
+            half = env.site_half_size(target)
+            parent = next((n for n in env.raw.objects_dict if target.startswith(n + "_")), None)
+            surface = footprint(env, parent).top if parent else site_pos[2] + half[2]
+            goal_xy = site_pos[:2]
+        else:
+            fp_t = footprint(env, target)
+            surface, goal_xy = fp_t.top, fp_t.center[:2]
+        carry_z = max(eef[2], surface + hang + self.lift,
+                      max(footprint(env, n).top for n in env.raw.objects_dict if n != obj) + hang + 0.02)
+        rot = env.eef_mat()
+        rot = _rot_z(np.arctan2(rot[1, 0], rot[0, 0])) @ DOWN  # keep the yaw of the grasp
+        release_z = surface + hang + cfg.release_gap
+        return [
+            {"pos": np.array([*eef[:2], carry_z]), "rot": rot, "grip": 1.0, "tol": 0.02},
+            {"pos": np.array([*goal_xy, carry_z]), "rot": rot, "grip": 1.0, "track": obj, "tol": 0.012},
+            {"pos": np.array([*goal_xy, release_z]), "rot": rot, "grip": 1.0, "track": obj,
+             "speed": cfg.slow_speed},
+            {"hold": cfg.open_steps, "grip": -1.0},
+            {"pos": np.array([*goal_xy, release_z + self.hover]), "rot": rot, "grip": -1.0, "tol": 0.02,
+             },
+        ]
+
+    # --- acting -----------------------------------------------------------------------------------------------
+    def act(self, env: LiberoEnv) -> np.ndarray:
+        while not self.waypoints:
+            if self.stage >= len(self.plan):
+                return np.array([0, 0, 0, 0, 0, 0, self.gripper], dtype=np.float32)
+            kind, args = self.plan[self.stage]
+            self.stage += 1
+            self.waypoints = self._expand(env, kind, args)
+            self.wp_steps = 0
+        wp = self.waypoints[0]
+        self.wp_steps += 1
+        self.gripper = wp["grip"]
+        action = np.zeros(7)
+        action[6] = self.gripper
+        if "hold" in wp:
+            if self.wp_steps >= wp["hold"]:
+                self._next()
+            return action.astype(np.float32)
+        eef = env.eef_pos()
+        target = np.array(wp["pos"], dtype=np.float64)
+        if "track" in wp:  # steer the held object's center (not the hand) onto the goal's xy
+            fp = footprint(env, wp["track"])
+            target[:2] += eef[:2] - fp.center[:2]
+        err = target - eef
+        speed = min(self.speed, wp.get("speed", self.speed))
+        action[:3] = np.clip(self.cfg.gain * err / POS_SCALE, -speed, speed)
+        rot_err = _axis_angle(wp["rot"] @ env.eef_mat().T)
+        action[3:6] = np.clip(rot_err / ROT_SCALE, -1.0, 1.0)
+        noise = self.rng.normal(0.0, self.cfg.action_noise, 6)
+        action[:6] = np.clip(action[:6] + noise, -1.0, 1.0)
+        if np.linalg.norm(err) < wp.get("tol", self.cfg.tol) and np.linalg.norm(rot_err) < 0.15:
+            self._next()
+        elif self.wp_steps >= self.cfg.waypoint_timeout:
+            self._next()
+        return action.astype(np.float32)
+
+    def _next(self) -> None:
+        self.waypoints.pop(0)
+        self.wp_steps = 0
