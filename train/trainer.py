@@ -128,6 +128,8 @@ class Trainer:
             policy.set_norm_stats(self.stats)
         else:
             policy = build_policy(mcfg, self.stats, device="cpu", seed=config.seed)
+        # the process's torch RNG drives LoRA init and the flow-matching noise/time draws: seed it per rank
+        torch.manual_seed(config.seed * 1_000_003 + self.dist.rank)
         self.lora_layers = apply_lora(action_expert(policy), config.lora_rank, config.lora_alpha) \
             if config.lora_rank else []
         self.policy = policy.to(dev).train()

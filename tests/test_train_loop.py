@@ -1,0 +1,170 @@
+"""The trainer end to end on the tiny model: loss goes down, resume is exact, LoRA merges into a plain checkpoint
+the model loads, EMA, the checkpoint folder, the CLI, and a 2-process gloo DDP run under torchrun."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from contextflow.model import load_checkpoint
+from contextflow.train import cli
+from contextflow.train.lora import LoRALinear
+from contextflow.train.recipes import get_recipe
+from contextflow.train.trainer import Trainer, action_expert
+from train_fixtures import make_episodes, write_lerobot, write_libero_hdf5
+
+pytest.importorskip("pyarrow")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """2 shared cores: one torch thread per process is several times faster than two fighting ones."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "ds"
+    return write_lerobot(root, make_episodes(tasks=3, per_task=3, length=16), version="v3.0")
+
+
+def tiny(**kw):
+    base = dict(steps=8, batch_size=4, warmup_steps=2, log_every=1, save_every=4, samples_per_demo=2)
+    base.update(kw)
+    return get_recipe("tiny", **base)
+
+
+def test_short_run_lowers_the_loss(data, tmp_path):
+    trainer = Trainer(data, tmp_path / "out", tiny(steps=60, batch_size=8, save_every=60, lr=2e-3, warmup_steps=5),
+                      split="none", progress=False)
+    losses = trainer.train().step_losses
+    assert len(losses) == 60
+    first, last = np.mean(losses[:10]), np.mean(losses[-10:])
+    assert last < 0.8 * first, (first, last)
+
+
+def test_resume_reproduces_the_uninterrupted_run(data, tmp_path):
+    cfg = tiny(grad_accum=2, ema_decay=0.9, lora_rank=4)
+    whole = Trainer(data, tmp_path / "a", cfg, split="none", progress=False).train()
+    first = Trainer(data, tmp_path / "b", cfg, split="none", progress=False)
+    part = first.train(stop_at=3)  # stops between checkpoints: saves at step 3
+    assert part.step == 3
+    again = Trainer(data, tmp_path / "b", cfg, split="none", progress=False)
+    assert again.resume() == 3
+    rest = again.train()
+    assert part.step_losses + rest.step_losses == whole.step_losses  # bit for bit
+    def key(rows):
+        return [(r["step"], r["loss"], r["lr"]) for r in rows]
+
+    assert key(rest.history) == key(whole.history)  # the loss curve too (timings aside)
+    wa, wb = load_file(str(tmp_path / "a" / "model.safetensors")), load_file(str(tmp_path / "b" / "model.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_lora_trains_adapters_and_merges_into_a_plain_checkpoint(data, tmp_path):
+    trainer = Trainer(data, tmp_path / "out", tiny(steps=3, lora_rank=4, lora_alpha=8.0), split="none",
+                      progress=False)
+    expert = action_expert(trainer.policy)
+    wrapped = [m for m in expert.modules() if isinstance(m, LoRALinear)]
+    assert wrapped and len(trainer.lora_layers) == len(wrapped)
+    base_before = {id(m): m.weight.detach().clone() for m in wrapped}
+    assert not any(p.requires_grad for n, p in expert.named_parameters() if "lora_" not in n)
+    trainer.train()
+    assert all(torch.equal(m.weight, base_before[id(m)]) for m in wrapped)  # base frozen
+    assert any(m.lora_b.abs().sum() > 0 for m in wrapped)  # adapters moved
+    served = load_checkpoint(tmp_path / "out")  # strict load: plain keys only
+    assert not any("lora" in k for k in served.state_dict())
+    policy = trainer.policy.eval()
+    sample = trainer.sampler.sample(0)
+    obs, demo = [sample.observation], [sample.demo.to_wire()]
+    noise = policy.make_noise([7])
+    np.testing.assert_allclose(served.sample_actions_uncached(obs, demo, noise=noise),
+                               policy.sample_actions_uncached(obs, demo, noise=noise), atol=1e-4)
+    np.testing.assert_allclose(served.norm_stats.action_mean, trainer.stats.action_mean)
+
+
+def test_ema_weights_are_what_the_checkpoint_holds(data, tmp_path):
+    trainer = Trainer(data, tmp_path / "out", tiny(steps=2, ema_decay=0.5, save_every=2), split="none",
+                      progress=False)
+    trainer.train()
+    stored = load_file(str(tmp_path / "out" / "model.safetensors"))
+    live = dict(trainer.policy.named_parameters())
+    name = "text_embed.weight"
+    assert torch.allclose(stored[name], trainer.ema.shadow[name])
+    assert not torch.equal(stored[name], live[name].detach())
+
+
+def test_checkpoint_folder_and_records(data, tmp_path):
+    out = tmp_path / "out"
+    Trainer(data, out, tiny(steps=6, save_every=2, keep_checkpoints=2, log_every=2), split="paper",
+            progress=False).train()
+    for name in ("model.safetensors", "config.json", "norm_stats.json", "split.json", "train_config.json",
+                 "loss.csv", "loss.png", "latest.json"):
+        assert (out / name).is_file(), name
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step_000004", "step_000006"]
+    assert json.loads((out / "latest.json").read_text())["step"] == 6
+    split = json.loads((out / "split.json").read_text())
+    assert split["split"] == "paper" and split["unseen_tasks"] == [] and len(split["seen_tasks"]) == 3
+    assert split["features"]["cameras"] == {"image": "image", "wrist_image": "wrist_image"}
+    rows = (out / "loss.csv").read_text().splitlines()
+    assert rows[0].startswith("step,loss,lr") and [r.split(",")[0] for r in rows[1:]] == ["2", "4", "6"]
+    state = out / "checkpoints" / "step_000006" / "train_state"
+    assert {p.name for p in state.iterdir()} >= {"weights.safetensors", "optimizer.safetensors", "optimizer.json",
+                                                "rng_rank0.safetensors", "state.json"}
+    assert load_checkpoint(out / "checkpoints" / "step_000004").config.preset == "tiny"
+
+
+def test_split_that_holds_out_everything_is_refused(tmp_path, data):
+    (tmp_path / "split.json").write_text(json.dumps({"seen": ["no such task"]}))
+    with pytest.raises(ValueError, match="nothing to train on"):
+        Trainer(data, tmp_path / "out", tiny(), split=str(tmp_path / "split.json"), progress=False)
+
+
+def test_cli_trains_resumes_and_extends(data, tmp_path, capsys):
+    out = tmp_path / "ckpt"
+    args = ["--data", str(data), "--out", str(out), "--preset", "tiny", "--split", "none", "--batch-size", "2",
+            "--save-every", "2", "--log-every", "1", "--threads", "1"]
+    assert cli.main([*args, "--steps", "4", "--stop-at", "2"]) == 0
+    assert cli.main(["--data", str(data), "--out", str(out), "--resume", "--no-progress"]) == 0
+    assert json.loads((out / "latest.json").read_text())["step"] == 4
+    assert cli.main(["--data", str(data), "--out", str(out), "--resume", "--steps", "5", "--no-progress"]) == 0
+    assert "step 5/5" in capsys.readouterr().out
+    steps = [r.split(",")[0] for r in (out / "loss.csv").read_text().splitlines()[1:]]
+    assert steps == ["1", "2", "3", "4", "5"]
+    assert cli.main(["--data", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+    assert "nothing" in capsys.readouterr().err
+
+
+def test_cli_on_libero_hdf5(tmp_path):
+    eps = make_episodes(tasks=2, per_task=2, length=10, size=(32, 32))
+    for t in range(2):
+        write_libero_hdf5(tmp_path / "suite" / f"task_{t}_demo.hdf5", [e for e in eps if e.task == f"task number {t}"])
+    out = tmp_path / "ckpt"
+    assert cli.main(["--data", str(tmp_path / "suite"), "--out", str(out), "--preset", "tiny", "--steps", "2",
+                     "--batch-size", "2", "--no-progress", "--threads", "1"]) == 0
+    assert load_checkpoint(out).config.cameras == ("image", "wrist_image")
+
+
+def test_torchrun_two_process_gloo_ddp(data, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join(sys.path)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "contextflow.train", "--data", str(data), "--out", str(out), "--preset", "tiny", "--split", "none",
+           "--steps", "3", "--batch-size", "2", "--save-every", "3", "--device", "cpu", "--no-progress"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert json.loads((out / "train_config.json").read_text())["world_size"] == 2
+    state = out / "checkpoints" / "step_000003" / "train_state"
+    assert (state / "rng_rank0.safetensors").is_file() and (state / "rng_rank1.safetensors").is_file()
+    assert load_checkpoint(out).config.preset == "tiny"
+    assert proc.stdout.count("contextflow-train: step 3/3") == 1  # only rank 0 reports
