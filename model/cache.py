@@ -43,6 +43,13 @@ class KVCache:
             count=self.count + valid.sum(1),
         )
 
+    def with_room(self, n: int) -> "KVCache":
+        """A copy with n valid free slots at the end, for JointTransformer(write_at=self.length)."""
+        pad = lambda t: torch.cat([t, t.new_zeros(*t.shape[:2], n, t.shape[3])], dim=2)  # noqa: E731
+        ones = torch.ones(self.valid.shape[0], n, dtype=torch.bool, device=self.valid.device)
+        return KVCache([pad(k) for k in self.keys], [pad(v) for v in self.values],
+                       torch.cat([self.valid, ones], 1), self.count)
+
     @staticmethod
     def empty(batch: int, layers: int, kv_heads: int, head_dim: int, device: torch.device,
               dtype: torch.dtype) -> "KVCache":

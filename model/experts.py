@@ -24,6 +24,10 @@ from .layers import GatedMLP, RMSNorm, guard_rows, rope
 CONTEXT, ACTION = 0, 1  # expert index of a segment
 
 
+def _cat(xs: list[torch.Tensor]) -> torch.Tensor:
+    return xs[0] if len(xs) == 1 else torch.cat(xs, 1)  # one segment (an Euler step): no copy
+
+
 class ExpertLayer(nn.Module):
     def __init__(self, cfg: ExpertConfig) -> None:
         super().__init__()
@@ -67,11 +71,16 @@ class JointTransformer(nn.Module):
         past: KVCache | None = None,
         want_kv: bool = True,
         want_out: list[bool] | None = None,
+        write_at: int | None = None,
+        mask: torch.Tensor | None = None,
     ) -> tuple[list[torch.Tensor | None], KVCache | None]:
         """Run all layers over new tokens, attending to `past` too.
 
         Returns each segment's final-normed output (None where not wanted) and, with want_kv, the cache
         `past + these tokens` (past itself is not modified).
+        Fast path for repeated calls (Euler steps): `past` has free slots from `write_at` on (KVCache.with_room)
+        and the new keys/values are written there in place instead of concatenated; `mask` [B, 1, T, Tk] may be
+        precomputed (bool, or additive in the model dtype).
         """
         want_out = want_out or [True] * len(segments)
         lens = [s[0].shape[1] for s in segments]
@@ -80,10 +89,14 @@ class JointTransformer(nn.Module):
                             for n, (_, _, blk) in zip(lens, segments)])
         start = past.count if past is not None else torch.zeros(valid.shape[0], dtype=torch.long, device=device)
         positions = (start[:, None] + valid.long().cumsum(1) - 1).clamp(min=0)  # [B, T]
-        mask = block_mask(blocks, valid, past.valid if past is not None else None)[:, None]  # [B, 1, T, Tk]
+        if write_at is not None and (want_kv or past is None):
+            raise ValueError("write_at needs a past with room and want_kv=False")
+        if mask is None:
+            past_valid = None if past is None else past.valid[:, :write_at] if write_at is not None else past.valid
+            mask = block_mask(blocks, valid, past_valid)[:, None]  # [B, 1, T, Tk]
         # in the last layer only rows whose outputs are wanted need attention/MLP
         rows = torch.cat([torch.full((n,), w, dtype=torch.bool, device=device) for n, w in zip(lens, want_out)])
-        last_mask = mask[:, :, rows]
+        last_mask = mask if all(want_out) else mask[:, :, rows]
 
         hidden = [s[0] for s in segments]
         new_k, new_v = [], []
@@ -92,8 +105,8 @@ class JointTransformer(nn.Module):
             layers = [self.experts[e].layers[li] for _, e, _ in segments]
             normed = [layer.input_norm(h) for layer, h in zip(layers, hidden)]
             b = valid.shape[0]
-            k = torch.cat([layer.k(x) for layer, x in zip(layers, normed)], 1)
-            v = torch.cat([layer.v(x) for layer, x in zip(layers, normed)], 1)
+            k = _cat([layer.k(x) for layer, x in zip(layers, normed)])
+            v = _cat([layer.v(x) for layer, x in zip(layers, normed)])
             k = rope(k.view(b, -1, self.kv_heads, self.head_dim), positions, self.rope_base).transpose(1, 2)
             v = v.view(b, -1, self.kv_heads, self.head_dim).transpose(1, 2)  # [B, kvh, T, hd]
             new_k.append(k)
@@ -101,10 +114,14 @@ class JointTransformer(nn.Module):
             if last and not any(want_out):  # only the cache is wanted (e.g. block D at encode_demo)
                 hidden = [None] * len(hidden)
                 break
-            q = torch.cat([layer.q(x) for layer, x, w in zip(layers, normed, want_out) if w or not last], 1)
+            q = _cat([layer.q(x) for layer, x, w in zip(layers, normed, want_out) if w or not last])
             q_pos = positions[:, rows] if last else positions
             q = rope(q.view(b, -1, self.heads, self.head_dim), q_pos, self.rope_base).transpose(1, 2)
-            if past is not None and past.length:
+            if write_at is not None:
+                past.keys[li][:, :, write_at:write_at + k.shape[2]] = k
+                past.values[li][:, :, write_at:write_at + k.shape[2]] = v
+                k, v = past.keys[li], past.values[li]
+            elif past is not None and past.length:
                 k = torch.cat([past.keys[li], k], dim=2)
                 v = torch.cat([past.values[li], v], dim=2)
             o = F.scaled_dot_product_attention(q, k, v, attn_mask=last_mask if last else mask,

@@ -121,10 +121,17 @@ class ContextFlowPolicy(nn.Module):
 
     def _sample(self, kv: KVCache, noise: torch.Tensor) -> torch.Tensor:
         valid = torch.ones(noise.shape[:2], dtype=torch.bool, device=noise.device)
+        # once per call, not per step: room for A's keys after the prefix, and A's additive mask (A sees every
+        # valid prefix token and all of A)
+        start = kv.length
+        buf = kv.with_room(noise.shape[1])
+        mask = torch.zeros(buf.valid.shape, dtype=self.dtype, device=noise.device)
+        mask = mask.masked_fill(~buf.valid, float("-inf"))[:, None, None]  # [B, 1, 1, Tk]
 
         def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # one Euler step's network call
             a = self.head.embed_actions(x, s)
-            (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv, want_kv=False)
+            (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=buf, want_kv=False,
+                                       write_at=start, mask=mask)
             return self.head.readout(h)
 
         return self.head.sample(predict, noise)  # [B, H, P] normalized
@@ -206,6 +213,7 @@ def build_policy(config: ModelConfig | str, norm_stats: NormStats | None = None,
     with torch.random.fork_rng(devices=[]):
         if seed is not None:
             torch.manual_seed(seed)
-        policy = ContextFlowPolicy(cfg, norm_stats)
-    policy = policy.to(device=device, dtype=dtype) if dtype is not None else policy.to(device)
+        with torch.device(device):  # initialize in place: a paper-size model is never built on the CPU first
+            policy = ContextFlowPolicy(cfg, norm_stats)
+    policy = policy.to(dtype=dtype) if dtype is not None else policy
     return policy.eval()

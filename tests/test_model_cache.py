@@ -133,3 +133,19 @@ def test_cache_holds_kv_or_tokens_and_reports_bytes():
     assert stacked.batch_size == 3 and stacked.nbytes > 2 * c_bc.nbytes
     with pytest.raises(ValueError, match="mixed attention"):
         DemoCache.stack([c_bc, c_pm])
+
+
+@pytest.mark.parametrize("head", ["flow", "diffusion"])
+def test_sampler_equals_integration_over_the_training_forward(policy, head):
+    """The served path (cache, prefix once, in-place A slots) = the K-step sampler over one-pass forwards."""
+    p = build_policy(policy.config.replace(head=head))
+    rng = np.random.default_rng(7)
+    demos = [make_demo(p.config, rng), make_demo(p.config, rng, cameras=p.config.cameras[1:])]
+    obs = [make_obs(p.config, rng), make_obs(p.config, rng, prompt=None)]
+    noise = p.make_noise([5, 6])
+    served = p.sample_actions(obs, [p.encode_demo(d) for d in demos], noise=noise)
+    with torch.inference_mode():
+        db, ob = p.collator.demos(demos), p.collator.observations(obs)
+        d, dm = p.embed_demo(db)
+        x = p.head.sample(lambda x, s: p.predict_full(d, dm, ob, db.prompt_tokens, db.prompt_mask, x, s), noise)
+    np.testing.assert_allclose(served, p.norm_stats.unnormalize_actions(x.numpy()), atol=1e-5, rtol=0)
