@@ -168,3 +168,20 @@ def test_torchrun_two_process_gloo_ddp(data, tmp_path):
     assert (state / "rng_rank0.safetensors").is_file() and (state / "rng_rank1.safetensors").is_file()
     assert load_checkpoint(out).config.preset == "tiny"
     assert proc.stdout.count("contextflow-train: step 3/3") == 1  # only rank 0 reports
+
+
+@pytest.mark.xfail(raises=RuntimeError, strict=False,
+                   reason="model/demo.py encode_frames writes autocast bf16 vision tokens into an fp32 buffer "
+                          "(index_put dtype mismatch); passes once model/ casts them")
+def test_bf16_autocast_step_runs(data, tmp_path):
+    """The GPU path's autocast, exercised on CPU: one step gives a finite loss."""
+    trainer = Trainer(data, tmp_path / "out", tiny(steps=1, precision="bf16", save_every=1), split="none",
+                      progress=False)
+    assert np.isfinite(trainer.train().step_losses).all()
+
+
+def test_loader_workers_give_the_same_run(data, tmp_path):
+    cfg = tiny(steps=2, save_every=2)
+    inline = Trainer(data, tmp_path / "a", cfg, split="none", progress=False).train().step_losses
+    workers = Trainer(data, tmp_path / "b", cfg.replace(workers=1), split="none", progress=False).train().step_losses
+    assert inline == workers

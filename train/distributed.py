@@ -63,3 +63,13 @@ def mean(d: Dist, value: torch.Tensor) -> float:
 def teardown(d: Dist) -> None:
     if d.enabled and dist.is_initialized():
         dist.destroy_process_group()
+
+
+def same_on_all(d: Dist, value: float, rtol: float = 1e-6) -> bool:
+    """Whether every process holds the same scalar (e.g. a weight checksum: DDP replicas must agree)."""
+    if not d.enabled:
+        return True
+    t = torch.tensor([value, -value], dtype=torch.float64, device=d.device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    hi, lo = float(t[0]), -float(t[1])
+    return abs(hi - lo) <= rtol * max(1.0, abs(hi))

@@ -173,6 +173,9 @@ class Trainer:
     def save(self) -> Path:
         """Write checkpoints/step_N (all ranks take part: each writes its RNG) and refresh out/'s servable files."""
         d, step = self.dist, self.step
+        checksum = float(sum(p.detach().double().sum() for p in self.params))
+        if not distributed.same_on_all(d, checksum):
+            raise RuntimeError(f"step {step}: the {d.world} processes hold different weights (DDP out of sync)")
         final = self.out / "checkpoints" / f"step_{step:06d}"
         tmp = self.out / "checkpoints" / f".step_{step:06d}.tmp"
         with torch.random.fork_rng(devices=[]):
@@ -249,8 +252,9 @@ class Trainer:
         ids = range(start * cfg.grad_accum, stop * cfg.grad_accum)
         if cfg.workers == 0:
             return (data[n] for n in ids)
+        # its own generator: a DataLoader otherwise draws worker seeds from the global RNG (the loss's noise)
         return iter(torch.utils.data.DataLoader(data, batch_size=None, sampler=ids, num_workers=cfg.workers,
-                                                prefetch_factor=2, persistent_workers=False))
+                                                prefetch_factor=2, generator=torch.Generator().manual_seed(0)))
 
     def train(self, stop_at: int | None = None) -> RunResult:
         """Optimizer steps from self.step up to cfg.steps (or `stop_at`), saving every cfg.save_every."""
