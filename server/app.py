@@ -11,6 +11,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
@@ -87,10 +88,23 @@ class App:
 
     async def start(self) -> None:
         self.batcher.start()
+        if self.config.warmup:
+            await self.worker.run(self._warmup)
         if self._default_episode is not None:
             episode = parse_episode(self._default_episode.to_wire(), self.meta, field="default_demo")
             self.default_demo, _, _ = await self._store_demo(episode, pinned=True)
         self.ready = True
+
+    def _warmup(self) -> None:
+        m, spec = self.meta, self.meta.demo_spec
+        h, w = m.image_size
+        demo = {"images": {c: np.zeros((spec.frames, h, w, 3), np.uint8) for c in m.cameras},
+                "state": np.zeros((spec.states, m.state_dim), np.float32),
+                "actions": np.zeros((spec.actions, m.action_dim), np.float32), "prompt": ""}
+        obs = {"images": {c: np.zeros((h, w, 3), np.uint8) for c in m.cameras},
+               "state": np.zeros(m.state_dim, np.float32), "prompt": ""}
+        cache = self.policy.encode_demo(demo)
+        self.policy.sample_actions([obs], [cache], noise=self.policy.make_noise([0]))
 
     async def run(self, stop: asyncio.Event, on_listening: Callable[[str, int], None] | None = None) -> None:
         """Serve until `stop` is set; then finish in-flight requests, close sessions with 1001, return."""
@@ -150,6 +164,8 @@ class App:
             if self.draining:
                 raise ValidationError("server is shutting down; reconnect to another replica", code="overloaded")
             reply = await asyncio.wait_for(self._answer(session, message), self.config.request_timeout_s)
+            if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it
+                reply["server_timing"]["total_ms"] = (time.perf_counter() - started) * 1e3
             await ws.send(packb(reply))
             return True
         except ProtocolError as err:

@@ -25,6 +25,7 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
     p.add_argument("--port", type=int, default=d.port, help="0 picks a free port (printed when listening)")
     p.add_argument("--device", default=d.device, help="auto | cpu | cuda[:N]")
     p.add_argument("--default-demo", type=Path, help="Episode .npz every session starts with (openpi clients)")
+    p.add_argument("--torch-threads", type=int, help="torch intra-op threads for CPU serving (default: torch's)")
     p.add_argument("--max-sessions", type=int, default=d.max_sessions)
     p.add_argument("--max-frame-bytes", type=int, default=d.max_frame_bytes)
     p.add_argument("--cache-bytes", type=int, default=d.cache_bytes, help="demo cache budget (LRU eviction)")
@@ -33,6 +34,7 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
     p.add_argument("--batch-window-ms", type=float, default=d.batch_window_ms)
     p.add_argument("--max-batch", type=int, default=d.max_batch)
     p.add_argument("--drain-timeout", type=float, default=d.drain_timeout_s, dest="drain_timeout_s")
+    p.add_argument("--no-warmup", action="store_false", dest="warmup", help="skip the start-up warm-up call")
     p.add_argument("--log-level", default="INFO")
     args = vars(p.parse_args(argv))
     logging.basicConfig(level=args.pop("log_level").upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -50,7 +52,7 @@ async def _serve(config: ServerConfig, default_demo: "Episode | None") -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    policy = await asyncio.to_thread(load_policy, config.ckpt, config.preset, config.device)
+    policy = await asyncio.to_thread(load_policy, config.ckpt, config.preset, config.device, config.torch_threads)
     app = App(policy, config, default_demo=default_demo)
 
     def announce(host: str, port: int) -> None:

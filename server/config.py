@@ -13,6 +13,7 @@ class ServerConfig:
     preset: str | None = None  # build this preset with random weights when there is no checkpoint
     device: str = "auto"  # auto | cpu | cuda[:N]
     default_demo: Path | None = None  # Episode .npz every session starts with (for unmodified openpi clients)
+    torch_threads: int | None = None  # CPU serving: intra-op threads; 1 avoids spin-wait collapse on a shared box
 
     # network
     host: str = "127.0.0.1"
@@ -28,6 +29,9 @@ class ServerConfig:
     # batching: gather requests of different sessions while the worker is busy, or for at most this window
     batch_window_ms: float = 2.0  # only waited while another session with a demo could still join
     max_batch: int = 16
+
+    # start-up: one throwaway encode + infer before "listening", so the first robot does not pay for lazy init
+    warmup: bool = True
 
     # shutdown
     drain_timeout_s: float = 30.0  # SIGTERM: how long in-flight requests may take before sessions are closed

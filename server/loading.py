@@ -30,8 +30,13 @@ def bundled_checkpoint() -> Path | None:
     return next((p for p in BUNDLED_CHECKPOINTS if p.exists()), None)
 
 
-def load_policy(ckpt: Path | None, preset: str | None, device: str) -> Any:
+def load_policy(ckpt: Path | None, preset: str | None, device: str, torch_threads: int | None = None) -> Any:
+    import torch
+
     from ..model import CheckpointError, build_policy, load_checkpoint
+
+    if torch_threads is not None:
+        torch.set_num_threads(torch_threads)  # process-wide: the model worker thread uses it too
 
     device = resolve_device(device)
     path = ckpt or bundled_checkpoint()

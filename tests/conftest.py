@@ -26,7 +26,8 @@ class ServerProcess:
     """`python -m contextflow.server.cli ARGS --port 0`; `.url` once it printed 'listening on ws://HOST:PORT'."""
 
     def __init__(self, args: list[str], port: int = 0) -> None:
-        self.args = [*args, "--port", str(port)]
+        # One intra-op thread: the test process shares the 2 cores, and 2 spinning torch threads collapse there.
+        self.args = [*args, "--port", str(port), "--torch-threads", "1"]
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "contextflow.server.cli", *self.args],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,

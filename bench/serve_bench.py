@@ -1,0 +1,191 @@
+"""Serving benchmark: what the network path costs, and what cross-session batching buys.
+
+(a) overhead: loopback round trip of a LIBERO-size request (2 x 224x224x3 uint8 + 8-d state + prompt) minus the
+    in-process time of the same call (observation preparation + sample_actions on the same weights); goal <= 1 ms.
+(b) throughput: aggregate requests/s with 1, 4, 8, 16 concurrent sessions (each its own demo), ratio to 1;
+    goal >= 1.5x at 8 sessions on CPU (>= 3x on a GPU).
+(c) latency: p50 / p99 per concurrency level.
+
+    python bench/serve_bench.py [--preset tiny] [--duration 5] [--device cpu]
+The server is a real `contextflow-serve` process on 127.0.0.1 (random weights of --preset; the in-process
+reference builds the same weights). Other load on the machine shows up in every figure: read them side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import re
+import signal
+import statistics
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
+from contextflow.client import AsyncContextFlowClient, ContextFlowClient
+from contextflow.protocol import Episode, Metadata, parse_episode, parse_observation
+
+
+def start_server(args: list[str]) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([sys.executable, "-m", "contextflow.server.cli", "--port", "0", "--log-level", "WARNING",
+                             *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        found = re.search(r"listening on (ws://\S+)", line)
+        if found:
+            threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()  # keep the pipe drained
+            return proc, found.group(1)
+    raise SystemExit("server did not start:\n" + "".join(lines))
+
+
+def libero_obs(rng: np.random.Generator) -> dict:
+    return {
+        "observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+        "observation/wrist_image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+        "observation/state": rng.normal(size=8).astype(np.float32),
+        "prompt": "pick up the black bowl next to the plate and place it on the plate",
+    }
+
+
+def episode(meta: Metadata, seed: int, steps: int = 200) -> Episode:
+    rng = np.random.default_rng(seed)
+    return Episode(
+        images={c: rng.integers(0, 256, (steps, 224, 224, 3), dtype=np.uint8) for c in meta.cameras},
+        state=rng.normal(size=(steps, meta.state_dim)).astype(np.float32),
+        actions=rng.normal(size=(steps, meta.action_dim)).astype(np.float32),
+        prompt=f"task {seed}",
+    )
+
+
+def pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q))
+
+
+def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]:
+    """Interleaved: each iteration times one in-process call and one round trip, so background load hits both."""
+    rng = np.random.default_rng(0)
+    ep = episode(meta, seed=0)
+    demo = parse_episode(ep.to_wire(), meta)
+    cache = policy.encode_demo(demo.to_wire())
+    obs = libero_obs(rng)
+    local, remote, model_only, server_model = [], [], [], []
+    with ContextFlowClient(url) as client:
+        client.set_demo(ep)
+        for i in range(n + 10):
+            t0 = time.perf_counter()
+            o = parse_observation(obs, meta).to_model(demo.prompt)
+            t1 = time.perf_counter()
+            policy.sample_actions([o], [cache], noise=policy.make_noise([i]))
+            t2 = time.perf_counter()
+            client.infer(obs, seed=i)
+            t3 = time.perf_counter()
+            if i >= 10:  # warm-up
+                local.append((t2 - t0) * 1e3)
+                model_only.append((t2 - t1) * 1e3)
+                remote.append((t3 - t2) * 1e3)
+                server_model.append(client.server_timing["infer_ms"])
+    return {
+        "round_trip_ms": statistics.median(remote), "in_process_ms": statistics.median(local),
+        "model_only_ms": statistics.median(model_only), "server_model_ms": statistics.median(server_model),
+        "overhead_ms": statistics.median(remote) - statistics.median(local),
+        "overhead_vs_server_model_ms": statistics.median([r - s for r, s in zip(remote, server_model)]),
+    }
+
+
+async def bench_sessions(url: str, meta: Metadata, sessions: int, duration: float) -> dict[str, float]:
+    clients = [AsyncContextFlowClient(url, timeout=60) for _ in range(sessions)]
+    for i, c in enumerate(clients):
+        await c.open()
+        await c.set_demo(episode(meta, seed=100 + i, steps=40))
+    obs = [libero_obs(np.random.default_rng(i)) for i in range(sessions)]
+    latencies: list[float] = []
+    batch_sizes: list[int] = []
+    stop_at = 0.0
+
+    async def robot(i: int) -> int:
+        done = 0
+        while time.perf_counter() < stop_at:
+            t = time.perf_counter()
+            await clients[i].infer(obs[i])
+            latencies.append((time.perf_counter() - t) * 1e3)
+            batch_sizes.append(clients[i].server_timing["batch_size"])
+            done += 1
+        return done
+
+    stop_at = time.perf_counter() + 1.0  # warm-up round
+    await asyncio.gather(*(robot(i) for i in range(sessions)))
+    latencies.clear()
+    batch_sizes.clear()
+    started = time.perf_counter()
+    stop_at = started + duration
+    counts = await asyncio.gather(*(robot(i) for i in range(sessions)))
+    elapsed = time.perf_counter() - started
+    for c in clients:
+        await c.close()
+    return {"rps": sum(counts) / elapsed, "p50": pct(latencies, 50), "p99": pct(latencies, 99),
+            "mean_batch": float(np.mean(batch_sizes))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--duration", type=float, default=5.0, help="seconds per concurrency level")
+    ap.add_argument("--requests", type=int, default=200, help="round trips for the overhead figure")
+    ap.add_argument("--sessions", default="1,4,8,16")
+    ap.add_argument("--torch-threads", type=int, default=1,
+                    help="intra-op threads of server and in-process reference alike (1: the client shares the CPUs)")
+    ap.add_argument("--server-args", default="", help="extra contextflow-serve flags, e.g. '--batch-window-ms 5'")
+    args = ap.parse_args()
+
+    import torch
+
+    from contextflow.model import build_policy
+    from contextflow.server.app import metadata_for
+    from contextflow.server.config import ServerConfig
+
+    torch.set_num_threads(args.torch_threads)
+
+    policy = build_policy(args.preset, device=args.device)  # the same seed-0 weights the server builds
+    meta = metadata_for(policy, ServerConfig())
+    levels = [int(s) for s in args.sessions.split(",")]
+    proc, url = start_server(["--preset", args.preset, "--device", args.device,
+                              "--max-sessions", str(max(levels) + 4), "--torch-threads", str(args.torch_threads),
+                              *args.server_args.split()])
+    try:
+        print(f"preset {args.preset} on {args.device}; {os.cpu_count()} CPUs; torch threads per process: "
+              f"{torch.get_num_threads()}; load average {os.getloadavg()[0]:.2f}")
+        o = bench_overhead(url, policy, meta, args.requests)
+        print("\n(a) LIBERO-size request (2 x 224x224x3 uint8 + 8-d state + prompt), median of "
+              f"{args.requests}")
+        print(f"    loopback round trip                {o['round_trip_ms']:8.3f} ms")
+        print(f"    in-process (prepare + model)       {o['in_process_ms']:8.3f} ms   (model alone {o['model_only_ms']:.3f} ms)")
+        print(f"    server-reported model time         {o['server_model_ms']:8.3f} ms")
+        print(f"    round trip - in-process            {o['overhead_ms']:8.3f} ms   (goal <= 1 ms)")
+        print(f"    round trip - server model time     {o['overhead_vs_server_model_ms']:8.3f} ms   (per request, paired)")
+
+        print("\n(b, c) concurrent sessions, each with its own demo, "
+              f"{args.duration:g} s each\n    sessions   req/s   ratio   mean batch   p50 ms   p99 ms")
+        results = {}
+        for n in levels:
+            r = asyncio.run(bench_sessions(url, meta, n, args.duration))
+            results[n] = r
+            base = results[levels[0]]["rps"]
+            print(f"    {n:8d} {r['rps']:7.1f} {r['rps'] / base:6.2f}x {r['mean_batch']:11.2f} "
+                  f"{r['p50']:8.1f} {r['p99']:8.1f}")
+        if 8 in results and 1 in results:
+            print(f"\nthroughput at 8 sessions / 1 session: {results[8]['rps'] / results[1]['rps']:.2f}x "
+                  "(goal >= 1.5x on CPU, >= 3x on a GPU)")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""Client behaviour against a real server: typed errors, receive timeout, async twin, local subsampling."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+from conftest import ServerProcess, make_episode, make_obs
+from websockets.sync.client import connect
+
+from contextflow.client import (
+    AsyncContextFlowClient,
+    Backoff,
+    ContextFlowClient,
+    DemoEvictedError,
+    InvalidRequestError,
+    NoDemoError,
+    ReceiveTimeoutError,
+    ServerError,
+)
+from contextflow.client.errors import error_for, server_error
+from contextflow.protocol import ValidationError, error_text
+
+WINDOW_S = 1.5
+
+
+@pytest.fixture(scope="module")
+def server(tiny_ckpt, episode_file):
+    # A long batch window: a request waits for the other sessions that hold a demo (all do: the default demo).
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--default-demo", str(episode_file),
+                         "--batch-window-ms", str(WINDOW_S * 1000)])
+    yield srv
+    srv.stop()
+
+
+@pytest.mark.parametrize("code,cls", [("no_demo", NoDemoError), ("demo_evicted", DemoEvictedError),
+                                      ("unknown_camera", InvalidRequestError), ("whatever_new", ServerError)])
+def test_error_frames_become_typed_exceptions(code, cls):
+    err = server_error(error_text(ValidationError("m", field="f", code=code)))
+    assert type(err) is cls and (err.code, err.message, err.field) == (code, "m", "f")
+    assert isinstance(error_for(code, "m"), ServerError)
+
+
+def test_invalid_request_raises_and_the_client_goes_on(server, meta):
+    with ContextFlowClient(server.url) as client:
+        obs = make_obs(meta, 0)
+        obs["images"] = {**obs["images"], "periscope": obs["images"][meta.cameras[0]]}
+        with pytest.raises(InvalidRequestError) as info:
+            client.infer(obs)
+        assert info.value.code == "unknown_camera" and info.value.field == "images.periscope"
+        assert client.infer(make_obs(meta, 0)).shape == (50, 7)
+
+
+def test_receive_timeout_drops_the_connection_and_recovers(server, meta):
+    with connect(server.url, legacy=True) as idle:  # a second session with a demo: the batcher waits for it
+        idle.recv()
+        client = ContextFlowClient(server.url, timeout=0.3)
+        with pytest.raises(ReceiveTimeoutError):
+            client.infer(make_obs(meta, 0))
+    client.timeout = 30
+    assert client.infer(make_obs(meta, 0)).shape == (50, 7)  # a fresh connection: no stale reply mixes in
+    client.close()
+
+
+def test_set_demo_subsamples_locally(server, meta):
+    long_demo = make_episode(meta, seed=1, steps=800, image_side=96)
+    with ContextFlowClient(server.url) as client:
+        reply = client.set_demo(long_demo)
+        spec = meta.demo_spec
+        frame_bytes = len(client._demo)
+    raw_bytes = sum(v.nbytes for v in long_demo.images.values())
+    assert frame_bytes < 0.05 * raw_bytes  # 8 frames per camera at the model's size travel, not 800 at 96x96
+    assert frame_bytes < len(meta.cameras) * spec.frames * 32 * 32 * 3 + 64 * 1024
+    assert reply["ok"]
+
+
+def test_reset_returns_to_the_default_demo(server, meta):
+    with ContextFlowClient(server.url) as client:
+        client.set_demo(make_episode(meta, seed=2))
+        own = client.infer(make_obs(meta, 0), seed=1)
+        client.reset()
+        default = client.infer(make_obs(meta, 0), seed=1)
+    assert np.abs(own - default).max() > 1e-4
+
+
+def test_async_client_errors_and_reconnect(server, meta):
+    async def go() -> None:
+        async with AsyncContextFlowClient(server.url, backoff=Backoff(attempts=3, first_s=0.01)) as client:
+            assert client.metadata["protocol"] == "contextflow/1"
+            await client.set_demo(make_episode(meta, seed=3))
+            first = await client.infer(make_obs(meta, 0), seed=2)
+            with pytest.raises(InvalidRequestError):
+                await client.infer({**make_obs(meta, 0), "state": np.zeros(2, np.float32)})
+            await client._ws.close()  # the link drops: the next call reconnects and re-sends the demo
+            again = await client.infer(make_obs(meta, 0), seed=2)
+            np.testing.assert_allclose(again, first, atol=1e-5)
+            await client.reset()
+
+    asyncio.run(go())
+
+
+def test_observation_may_not_carry_the_op_key(server, meta):
+    with ContextFlowClient(server.url) as client:
+        with pytest.raises(ValueError):
+            client.infer({**make_obs(meta, 0), "op": "reset"})

@@ -1,0 +1,144 @@
+"""Start-up choices, /healthz and /metrics, reconnects across a server restart, SIGTERM."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import ServerProcess, expected_actions, make_episode, make_obs
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from contextflow.client import Backoff, ConnectionLostError, ContextFlowClient
+from contextflow.protocol import packb, unpackb
+
+
+def test_healthz_and_metrics(tiny_ckpt, meta):
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt)])
+    try:
+        assert srv.get("/healthz") == (200, "ok\n")
+        with ContextFlowClient(srv.url) as c:
+            c.set_demo(make_episode(meta, seed=1))
+            c.infer(make_obs(meta, 0))
+            try:
+                c.infer({"state": [1.0]})
+            except Exception:
+                pass
+            assert srv.metric("contextflow_sessions") == 1
+        status, text = srv.get("/metrics")
+        assert status == 200
+        for line in ('contextflow_requests_total{op="infer"} 2', 'contextflow_requests_total{op="set_demo"} 1',
+                     'contextflow_errors_total{code="missing_field"} 1', "# TYPE contextflow_batch_size histogram",
+                     'contextflow_batch_size_bucket{le="+Inf"} 1', "contextflow_batch_size_count 1",
+                     "# TYPE contextflow_request_latency_seconds histogram", "contextflow_demo_cache_entries 1",
+                     "# TYPE contextflow_sessions gauge"):
+            assert line in text, line
+        assert srv.metric("contextflow_demo_cache_bytes") > 0
+        assert srv.metric('contextflow_request_latency_seconds_count{op="infer"}') == 2
+        assert srv.get("/nowhere")[0] in (400, 426)  # not a websocket upgrade: refused by the handshake
+    finally:
+        assert srv.stop() == 0
+
+
+def test_reconnect_restores_the_demo(tiny_ckpt, meta, tiny_policy):
+    ep, obs = make_episode(meta, seed=2), make_obs(meta, 3)
+    first = ServerProcess(["--ckpt", str(tiny_ckpt)])
+    port = first.port
+    client = ContextFlowClient(first.url, backoff=Backoff(attempts=6, first_s=0.05, max_s=0.5))
+    try:
+        client.set_demo(ep)
+        before = client.infer(obs, seed=1)
+        assert first.stop() == 0  # the session is gone with the server
+        second = ServerProcess(["--ckpt", str(tiny_ckpt)], port=port)
+        try:
+            after = client.infer(obs, seed=1)  # reconnects, re-sends the demo, then infers
+            assert second.metric('contextflow_requests_total{op="set_demo"}') == 1
+            assert second.metric('contextflow_errors_total{code="no_demo"}') == 0
+        finally:
+            second.stop()
+    finally:
+        client.close()
+    np.testing.assert_allclose(after, before, atol=1e-5)
+    np.testing.assert_allclose(after, expected_actions(tiny_policy, meta, ep, obs, 1), atol=1e-5)
+
+
+def test_gone_server_raises_connection_lost(tiny_ckpt, meta):
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt)])
+    client = ContextFlowClient(srv.url, backoff=Backoff(attempts=2, first_s=0.01, max_s=0.02))
+    srv.stop()
+    started = time.monotonic()
+    with pytest.raises(ConnectionLostError):
+        client.infer(make_obs(meta, 0))
+    assert time.monotonic() - started < 5
+    client.close()
+
+
+def test_sigterm_finishes_in_flight_then_closes_1001_and_exits_0(tiny_ckpt, episode_file, meta):
+    # A long batch window holds the first request in flight (waiting for the second session) when SIGTERM lands.
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--default-demo", str(episode_file), "--batch-window-ms", "1500"])
+    busy = connect(srv.url, compression=None, max_size=None, legacy=True)
+    idle = connect(srv.url, compression=None, max_size=None, legacy=True)
+    busy.recv(), idle.recv()
+    busy.send(packb(make_obs(meta, 0)))
+    time.sleep(0.3)
+    srv.proc.send_signal(15)
+    reply = busy.recv(timeout=20)
+    assert not isinstance(reply, str), reply
+    assert unpackb(reply)["actions"].shape == (50, 7)  # the in-flight request was answered
+    for ws in (busy, idle):
+        with pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=20)
+        assert info.value.rcvd.code == 1001
+    assert srv.proc.wait(30) == 0
+    assert "server stopped" in srv.log()
+
+
+def test_sigterm_with_a_sync_client_attached(tiny_ckpt, meta):
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt)])
+    with ContextFlowClient(srv.url) as c:
+        c.set_demo(make_episode(meta, seed=3))
+        done = threading.Event()
+
+        def hammer() -> None:
+            try:
+                while not done.is_set():
+                    c.infer(make_obs(meta, 0))
+            except Exception:
+                pass
+
+        t = threading.Thread(target=hammer)
+        t.start()
+        time.sleep(0.2)
+        assert srv.stop() == 0
+        done.set()
+        t.join(10)
+
+
+def _serve(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "contextflow.server.cli", "--port", "0", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_no_checkpoint_and_no_preset_tells_what_to_pass():
+    result = _serve()
+    assert result.returncode == 2
+    assert "--ckpt" in result.stderr and "--preset" in result.stderr
+
+
+def test_bad_checkpoint_path_is_a_clear_error(tmp_path):
+    result = _serve("--ckpt", str(tmp_path / "missing"))
+    assert result.returncode == 2 and "missing" in result.stderr
+
+
+def test_preset_without_checkpoint_warns_loudly():
+    srv = ServerProcess(["--preset", "tiny"])
+    try:
+        assert "RANDOM WEIGHTS" in srv.log()
+        with ContextFlowClient(srv.url) as c:
+            assert c.metadata["preset"] == "tiny"
+    finally:
+        assert srv.stop() == 0
