@@ -147,6 +147,19 @@ class Trainer:
         spec = DemoSpec(mcfg.demo_frames, mcfg.demo_states, mcfg.demo_actions)
         self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
                                         seed=config.seed, samples_per_demo=config.samples_per_demo)
+        if self.dist.main:
+            rec = self.split.describe(self.reader.tasks)
+            log.info("%s: %d episodes, %d tasks (cameras %s, state %d, actions %d); split %s: %d seen tasks / %d "
+                     "episodes train, %d unseen tasks held out", self.reader.path, len(self.reader.episodes),
+                     len(self.reader.tasks), ",".join(self.reader.cameras), mcfg.state_dim, mcfg.action_dim,
+                     self.split.name, len(rec["seen_tasks"]), len(self.train_episodes), len(rec["unseen_tasks"]))
+            if self.sampler.single_episode_tasks:
+                log.warning("%d task(s) have a single training episode: their demo is the episode itself (%s)",
+                            len(self.sampler.single_episode_tasks), "; ".join(self.sampler.single_episode_tasks[:3]))
+            log.info("model %s: %.2fM trainable parameters%s, %d x %d samples per step on %s", mcfg.preset,
+                     sum(p.numel() for p in self.params) / 1e6,
+                     f" (LoRA rank {config.lora_rank} on {len(self.lora_layers)} action-expert layers)"
+                     if self.lora_layers else "", config.batch_size * config.grad_accum, self.dist.world, dev)
         self.step = 0
         self.history: list[dict] = []
         self._window = [0.0, 0]  # loss sum and count since the last loss row
