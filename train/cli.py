@@ -91,6 +91,7 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
             raise SystemExit("contextflow-train: --resume: model overrides cannot change on resume")
         split = args.split or str(out / "split.json")
         features = args.features or saved.get("features", "auto")
+        args.init = args.init or saved.get("init")  # the model config came from it
         return cfg.replace(**overrides), split, features, saved.get("model_overrides", {})
     cfg = get_recipe(args.preset or "cpu", **overrides)
     return cfg, args.split or "paper", args.features or "auto", model_overrides

@@ -99,6 +99,7 @@ class Trainer:
                  model_overrides: dict | None = None, progress: bool = True) -> None:
         self.cfg, self.out, self.progress = config, Path(out), progress
         self.model_overrides = dict(model_overrides or {})
+        self.init = os.path.abspath(init) if init else None
         self.dist = distributed.setup(device)
         self.reader = open_dataset(data, features)
         self.split = load_split(split)
@@ -205,7 +206,8 @@ class Trainer:
                 (tmp / SPLIT_FILE).write_text(json.dumps(self.split_record(), indent=1))
                 (tmp / "train_config.json").write_text(json.dumps(
                     {"train": self.cfg.to_dict(), "model_preset": self.model_config.preset,
-                     "model_overrides": self.model_overrides, "features": self.reader.features.to_dict(),
+                     "model_overrides": self.model_overrides, "init": self.init,
+                     "features": self.reader.features.to_dict(),
                      "world_size": d.world, "lora_layers": self.lora_layers}, indent=1))
                 info = {"step": step, "history": self.history, "window": self._window, "elapsed_s": self._elapsed}
                 save_train_state(tmp, self.policy, self.opt, self.ema, info, d.rank, d.world, [])
