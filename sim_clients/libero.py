@@ -13,7 +13,9 @@ OSC_POSE controller at 20 Hz. Conventions follow the LIBERO evaluation of openpi
 - Success: LIBERO's own predicate over the task's bddl goal. Max steps per suite below.
 
 Rendering dominates CPU time, so nothing is rendered unless `observation(render=True)` asks for it; an env built
-with `render=False` has no renderer at all (experts measuring success).
+with `render=False` has no renderer at all (experts measuring success). `fast_render=True` turns off the table's
+reflection, which about halves the render time on a CPU renderer (the images lose the faint mirror image; train and
+evaluate with the same setting).
 """
 
 from __future__ import annotations
@@ -129,7 +131,7 @@ class LiberoEnv(SimEnv):
 
     def __init__(self, suite: str, task: int | str, image_size: tuple[int, int] | int = 224,
                  render_size: int = 256, render: bool = True, settle_steps: int = 10,
-                 max_steps: int | None = None):
+                 max_steps: int | None = None, fast_render: bool = False):
         self.task = task if isinstance(task, LiberoTask) else find_task(suite, task)
         self.suite = self.task.suite
         self.prompt = self.task.language
@@ -148,6 +150,7 @@ class LiberoEnv(SimEnv):
             use_camera_obs=False, camera_heights=self.render_size, camera_widths=self.render_size,
             hard_reset=False, ignore_done=True,
         )
+        self.fast_render = bool(fast_render)
         self._raw_obs: dict[str, Any] = {}
         self._steps = 0
         self._success = False
@@ -214,6 +217,10 @@ class LiberoEnv(SimEnv):
         if not self._can_render:
             raise RuntimeError("this LiberoEnv was built with render=False")
         size = size or self.render_size
+        if self.fast_render:  # the table's reflection re-renders the scene: about half of the CPU time
+            import mujoco
+
+            self._env.sim._render_context_offscreen.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         return self._env.sim.render(camera_name=CAMERAS[camera], width=size, height=size)[..., :3]
 
     def render(self) -> dict[str, np.ndarray]:

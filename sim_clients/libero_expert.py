@@ -234,3 +234,69 @@ class LiberoPickPlaceExpert(Expert):
     def _next(self) -> None:
         self.waypoints.pop(0)
         self.wp_steps = 0
+
+
+def measure(suite: str, tasks: list[str] | None = None, episodes: int = 10, seed: int = 0,
+            progress: bool = True) -> list[dict]:
+    """Per-task expert success by LIBERO's own predicate, without rendering: [{task, index, successes, ...}]."""
+    import time
+
+    from tqdm import tqdm
+
+    from .collect import episode_rng
+    from .libero import list_tasks
+    from .rollout import ExpertAgent, run_episode
+    from .sims import SIMS, select_tasks
+
+    ids = select_tasks(SIMS["libero"], suite, tasks)
+    by_id = {str(t.index): t for t in list_tasks(suite)}
+    rows = []
+    bar = tqdm(total=len(ids) * episodes, desc=f"expert {suite}", unit="ep", disable=not progress)
+    for number, tid in enumerate(ids):
+        env = LiberoEnv(suite, by_id[tid], render=False)
+        expert = LiberoPickPlaceExpert()
+        wins, lengths, steps, t0 = [], [], 0, time.perf_counter()
+        for k in range(episodes):
+            rec = run_episode(env, k, ExpertAgent(expert, episode_rng(seed, number, k)), render_every=0)
+            wins.append(rec.success)
+            steps += rec.steps
+            if rec.success:
+                lengths.append(rec.steps)
+            bar.update(1)
+        rows.append({"suite": suite, "index": int(tid), "task": env.prompt, "episodes": episodes,
+                     "successes": int(sum(wins)), "success_rate": float(np.mean(wins)),
+                     "mean_length": float(np.mean(lengths)) if lengths else None,
+                     "failed_episodes": [k for k, w in enumerate(wins) if not w],
+                     "steps_per_second": steps / (time.perf_counter() - t0)})
+        env.close()
+    bar.close()
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m contextflow.sim_clients.libero_expert --suite libero_object [--tasks ...] [--episodes 10]"""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(description="Measure the scripted expert's per-task success (no rendering).")
+    p.add_argument("--suite", nargs="+", default=["libero_object", "libero_spatial"])
+    p.add_argument("--tasks", nargs="*")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", help="also write the rows here")
+    args = p.parse_args(argv)
+    rows = [r for s in args.suite for r in measure(s, args.tasks, args.episodes, args.seed)]
+    print("| suite | # | task | success | mean steps |\n|---|---|---|---|---|")
+    for r in rows:
+        length = f"{r['mean_length']:.0f}" if r["mean_length"] else "-"
+        print(f"| {r['suite']} | {r['index']} | {r['task']} | {r['successes']}/{r['episodes']} | {length} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())

@@ -1,0 +1,307 @@
+"""A LeRobotDataset v3.0 writer (images as PNG in parquet), the layout LeRobot 0.4-0.6 writes by default.
+
+    root/meta/info.json                           codebase_version "v3.0", fps, features, path templates
+    root/meta/tasks.parquet                       task_index per task string (the task is the pandas index)
+    root/meta/episodes/chunk-000/file-000.parquet episode_index, tasks, length, data/{chunk,file}_index,
+                                                  dataset_{from,to}_index, meta/episodes/*, stats/<feature>/<stat>
+    root/meta/stats.json                          per feature: min, max, mean, std, count
+    root/data/chunk-000/file-000.parquet          one row per frame, many episodes per file (rolled at ~100 MB)
+
+Frame columns: every camera as `struct<bytes: binary, path: string>` holding PNG bytes, vectors as
+`fixed_size_list<float32>[n]`, and `timestamp` (float32), `frame_index`, `episode_index`, `index`, `task_index`
+(int64). Image stats are per channel over pixels scaled to [0, 1] (shape [3, 1, 1]), as LeRobot computes them.
+
+`sim_clients` may not import `train/`; the format is the contract, and `read_episodes` below reads back what this
+writer writes (for eval demos and tests).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from ..protocol import Episode
+
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000  # files per chunk folder
+DATA_FILE_MB = 100
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+INDEX_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
+                  "task_index": "int64"}
+
+
+def encode_png(img: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(img)).save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+class _Stats:
+    """Running min/max/mean/std of one feature: vectors per dimension, images per channel over pixels in [0, 1]
+    (every 4th pixel each way). `count` reports frames, as LeRobot does."""
+
+    def __init__(self, image: bool):
+        self.image = image
+        self.n = 0
+        self.sum = self.sumsq = self.min = self.max = None
+
+    def add(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=np.float64)
+        x = x[:, ::4, ::4, :].reshape(-1, x.shape[-1]) / 255.0 if self.image else x.reshape(len(x), -1)
+        s, ss, lo, hi = x.sum(0), (x * x).sum(0), x.min(0), x.max(0)
+        if self.sum is None:
+            self.sum, self.sumsq, self.min, self.max = s, ss, lo, hi
+        else:
+            self.sum, self.sumsq = self.sum + s, self.sumsq + ss
+            self.min, self.max = np.minimum(self.min, lo), np.maximum(self.max, hi)
+        self.n += len(x)
+
+    def to_dict(self, frames: int) -> dict[str, list]:
+        mean = self.sum / self.n
+        std = np.sqrt(np.maximum(self.sumsq / self.n - mean * mean, 0.0))
+        out = {"min": self.min, "max": self.max, "mean": mean, "std": std}
+        if self.image:
+            out = {k: v.reshape(-1, 1, 1) for k, v in out.items()}
+        return {**{k: v.tolist() for k, v in out.items()}, "count": [int(frames)]}
+
+
+class LeRobotWriter:
+    """Append episodes (protocol `Episode`s: images per camera, state, actions, prompt), then `close()`.
+
+    features names the columns: {camera: column} for images, and the state / actions columns; defaults are the
+    public LIBERO LeRobot set's names (`image`, `wrist_image`, `state`, `actions`).
+    """
+
+    def __init__(self, root: str | Path, fps: int, cameras: tuple[str, ...] = ("image", "wrist_image"),
+                 state_key: str = "state", actions_key: str = "actions", robot_type: str | None = None,
+                 overwrite: bool = False, data_file_mb: int = DATA_FILE_MB):
+        import pyarrow as pa
+
+        self.pa = pa
+        self.root = Path(root)
+        if self.root.exists() and any(self.root.iterdir()):
+            if not overwrite:
+                raise FileExistsError(f"{self.root} exists and is not empty (pass overwrite=True / --overwrite)")
+            shutil.rmtree(self.root)
+        (self.root / "meta").mkdir(parents=True, exist_ok=True)
+        self.fps, self.cameras, self.robot_type = int(fps), tuple(cameras), robot_type
+        self.state_key, self.actions_key = state_key, actions_key
+        self.data_file_bytes = data_file_mb * 1024 * 1024
+        self.tasks: dict[str, int] = {}
+        self.episodes: list[dict] = []
+        self.shapes: dict[str, list[int]] = {}
+        self.stats: dict[str, _Stats] = {}
+        self.total_frames = 0
+        self._writer = None
+        self._file_index = -1
+        self._file_bytes = 0
+        self._closed = False
+
+    # --- writing ----------------------------------------------------------------------------------------------
+    def add_episode(self, episode: Episode, task: str | None = None) -> int:
+        """Write one episode; returns its episode_index."""
+        pa = self.pa
+        task = task if task is not None else episode.prompt
+        n = episode.num_steps
+        if n == 0:
+            raise ValueError("cannot write an empty episode")
+        missing = [c for c in self.cameras if c not in episode.images]
+        if missing:
+            raise ValueError(f"episode lacks cameras {missing} (has {sorted(episode.images)})")
+        for cam in self.cameras:
+            if len(episode.images[cam]) != n:
+                raise ValueError(f"camera {cam}: {len(episode.images[cam])} frames for {n} steps")
+        shapes = {**{c: list(episode.images[c].shape[1:]) for c in self.cameras},
+                  self.state_key: [episode.state.shape[1]], self.actions_key: [episode.actions.shape[1]]}
+        if not self.shapes:
+            self.shapes = shapes
+            self.stats = {k: _Stats(image=k in self.cameras) for k in (*shapes, *INDEX_FEATURES)}
+        elif shapes != self.shapes:
+            raise ValueError(f"episode shapes {shapes} differ from the dataset's {self.shapes}")
+        ep_index = len(self.episodes)
+        task_index = self.tasks.setdefault(task, len(self.tasks))
+        start = self.total_frames
+
+        columns: dict[str, object] = {}
+        struct = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+        nbytes = 0
+        for cam in self.cameras:
+            pngs = [encode_png(img) for img in episode.images[cam]]
+            nbytes += sum(map(len, pngs))
+            columns[cam] = pa.array([{"bytes": b, "path": f"{cam}/episode_{ep_index:06d}/frame_{k:06d}.png"}
+                                     for k, b in enumerate(pngs)], type=struct)
+        for key, arr in ((self.state_key, episode.state), (self.actions_key, episode.actions)):
+            arr = np.ascontiguousarray(arr, dtype=np.float32)
+            columns[key] = pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), arr.shape[1])
+            nbytes += arr.nbytes
+        index_cols = {
+            "timestamp": (np.arange(n) / self.fps).astype(np.float32),
+            "frame_index": np.arange(n, dtype=np.int64),
+            "episode_index": np.full(n, ep_index, dtype=np.int64),
+            "index": np.arange(start, start + n, dtype=np.int64),
+            "task_index": np.full(n, task_index, dtype=np.int64),
+        }
+        columns.update({k: pa.array(v) for k, v in index_cols.items()})
+        table = pa.table(columns)
+
+        if self._writer is None or self._file_bytes >= self.data_file_bytes:
+            self._open_data_file(table.schema)
+        self._writer.write_table(table)
+        self._file_bytes += nbytes
+
+        ep_stats = {}
+        for key, values in ((self.state_key, episode.state), (self.actions_key, episode.actions), *index_cols.items()):
+            s = _Stats(image=False)
+            s.add(values)
+            self.stats[key].add(values)
+            ep_stats[key] = s.to_dict(n)
+        for cam in self.cameras:
+            s = _Stats(image=True)
+            s.add(episode.images[cam])
+            self.stats[cam].add(episode.images[cam])
+            ep_stats[cam] = s.to_dict(n)
+        chunk, file = divmod(self._file_index, CHUNKS_SIZE)
+        self.episodes.append({"episode_index": ep_index, "tasks": [task], "length": n, "data/chunk_index": chunk,
+                              "data/file_index": file, "dataset_from_index": start, "dataset_to_index": start + n,
+                              "stats": ep_stats})
+        self.total_frames += n
+        return ep_index
+
+    def _open_data_file(self, schema) -> None:
+        import pyarrow.parquet as pq
+
+        if self._writer is not None:
+            self._writer.close()
+        self._file_index += 1
+        self._file_bytes = 0
+        chunk, file = divmod(self._file_index, CHUNKS_SIZE)
+        path = self.root / DATA_PATH.format(chunk_index=chunk, file_index=file)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        schema = schema.with_metadata({"huggingface": json.dumps({"info": {"features": self._hf_features()}})})
+        self._writer = pq.ParquetWriter(path, schema)
+
+    # --- metadata ---------------------------------------------------------------------------------------------
+    def features(self) -> dict[str, dict]:
+        feats: dict[str, dict] = {}
+        for cam in self.cameras:
+            feats[cam] = {"dtype": "image", "shape": self.shapes[cam], "names": ["height", "width", "channel"]}
+        for key in (self.state_key, self.actions_key):
+            feats[key] = {"dtype": "float32", "shape": self.shapes[key], "names": [key]}
+        for key, dtype in INDEX_FEATURES.items():
+            feats[key] = {"dtype": dtype, "shape": [1], "names": None}
+        return feats
+
+    def _hf_features(self) -> dict:
+        out: dict[str, dict] = {cam: {"_type": "Image"} for cam in self.cameras}
+        for key in (self.state_key, self.actions_key):
+            out[key] = {"feature": {"dtype": "float32", "_type": "Value"}, "length": self.shapes[key][0],
+                        "_type": "Sequence"}
+        out.update({k: {"dtype": v, "_type": "Value"} for k, v in INDEX_FEATURES.items()})
+        return out
+
+    def close(self) -> dict:
+        """Write the metadata files; returns info.json's content. Idempotent."""
+        import pyarrow.parquet as pq
+
+        pa = self.pa
+        if self._closed:
+            return json.loads((self.root / "meta" / "info.json").read_text())
+        if not self.episodes:
+            raise ValueError(f"{self.root}: no episode was written")
+        if self._writer is not None:
+            self._writer.close()
+        self._closed = True
+        n_eps = len(self.episodes)
+        info = {
+            "codebase_version": CODEBASE_VERSION, "robot_type": self.robot_type, "total_episodes": n_eps,
+            "total_frames": self.total_frames, "total_tasks": len(self.tasks), "chunks_size": CHUNKS_SIZE,
+            "data_files_size_in_mb": self.data_file_bytes // (1024 * 1024), "video_files_size_in_mb": 500,
+            "fps": self.fps, "splits": {"train": f"0:{n_eps}"}, "data_path": DATA_PATH, "video_path": None,
+            "features": self.features(),
+        }
+        (self.root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+
+        # tasks.parquet as pandas writes DataFrame({"task_index": ...}, index=tasks): the index is a column
+        tasks = list(self.tasks)
+        pandas_meta = {"index_columns": ["__index_level_0__"], "column_indexes": [], "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+             "metadata": None},
+            {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object",
+             "metadata": None}], "creator": {"library": "pyarrow", "version": pa.__version__},
+            "pandas_version": "2.2.3"}
+        table = pa.table({"task_index": pa.array([self.tasks[t] for t in tasks], pa.int64()),
+                          "__index_level_0__": pa.array(tasks, pa.string())})
+        pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)}),
+                       self.root / "meta" / "tasks.parquet")
+
+        rows: dict[str, list] = {}
+        for ep in self.episodes:
+            flat = {k: v for k, v in ep.items() if k != "stats"}
+            flat.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+            for key, st in ep["stats"].items():
+                for name, value in st.items():
+                    flat[f"stats/{key}/{name}"] = value
+            for k, v in flat.items():
+                rows.setdefault(k, []).append(v)
+        path = self.root / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table(rows), path)
+
+        stats = {key: s.to_dict(self.total_frames) for key, s in self.stats.items()}
+        (self.root / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
+        return info
+
+    def __enter__(self) -> "LeRobotWriter":
+        return self
+
+    def __exit__(self, exc_type, *_) -> None:
+        if exc_type is None and self.episodes:
+            self.close()
+        elif self._writer is not None:
+            self._writer.close()
+
+
+def read_episodes(root: str | Path, task: str | None = None) -> Iterator[Episode]:
+    """Episodes of a dataset this writer wrote (v3.0, PNG images), optionally only those of one task."""
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    cameras = [k for k, f in info["features"].items() if f["dtype"] == "image"]
+    vectors = [k for k, f in info["features"].items() if f["dtype"] == "float32" and k not in INDEX_FEATURES]
+    state_key = "state" if "state" in vectors else vectors[0]
+    actions_key = "actions" if "actions" in vectors else vectors[-1]
+    eps = pq.read_table(root / EPISODES_PATH.format(chunk_index=0, file_index=0),
+                        columns=["episode_index", "tasks", "data/chunk_index", "data/file_index",
+                                 "dataset_from_index", "dataset_to_index"]).to_pylist()
+    want = task.lower().strip() if task else None
+    tables: dict[tuple[int, int], object] = {}
+    for ep in eps:
+        prompt = ep["tasks"][0] if ep["tasks"] else ""
+        if want is not None and prompt.lower().strip() != want:
+            continue
+        key = (ep["data/chunk_index"], ep["data/file_index"])
+        if key not in tables:
+            tables[key] = pq.read_table(root / info["data_path"].format(chunk_index=key[0], file_index=key[1]))
+        table = tables[key]
+        first = table.column("index")[0].as_py()
+        rows = table.slice(ep["dataset_from_index"] - first, ep["dataset_to_index"] - ep["dataset_from_index"])
+        images = {cam: np.stack([decode_png(x["bytes"]) for x in rows.column(cam).to_pylist()]) for cam in cameras}
+        state = np.asarray(rows.column(state_key).to_pylist(), dtype=np.float32)
+        actions = np.asarray(rows.column(actions_key).to_pylist(), dtype=np.float32)
+        yield Episode(images=images, state=state, actions=actions, prompt=prompt)

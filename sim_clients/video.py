@@ -1,0 +1,58 @@
+"""mp4 rollouts: the demo and the rollout side by side (cameras stacked), written with imageio-ffmpeg (H.264)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..protocol import Episode, resize_with_pad
+
+
+def _pad16(frame: np.ndarray) -> np.ndarray:
+    h, w = frame.shape[:2]
+    H, W = -(-h // 16) * 16, -(-w // 16) * 16
+    if (H, W) == (h, w):
+        return frame
+    out = np.zeros((H, W, 3), dtype=np.uint8)
+    out[:h, :w] = frame
+    return out
+
+
+def _panel(images: dict[str, np.ndarray], cameras: tuple[str, ...], size: tuple[int, int]) -> np.ndarray:
+    """Cameras stacked top to bottom, each resized to size; a camera missing from images shows black."""
+    h, w = size
+    tiles = [resize_with_pad(images[c], h, w) if c in images else np.zeros((h, w, 3), np.uint8) for c in cameras]
+    return np.concatenate(tiles, axis=0)
+
+
+def side_by_side(demo: Episode | None, rollout_frames: dict[str, list[np.ndarray]], rollout_steps: list[int],
+                 cameras: tuple[str, ...], size: tuple[int, int], success: bool | None = None) -> np.ndarray:
+    """uint8 [N, H', W', 3]: per rendered rollout step, the demo frame of the same step (its last frame once the
+    demo is over) left, the rollout right, separated by a bar (green: success, red: failure, grey: unknown)."""
+    bar_color = {True: (40, 180, 60), False: (200, 40, 40), None: (128, 128, 128)}[success]
+    frames = []
+    demo_len = demo.num_frames if demo is not None else 0
+    for k, step in enumerate(rollout_steps):
+        right = _panel({c: rollout_frames[c][k] for c in rollout_frames}, cameras, size)
+        if demo is not None:
+            t = min(step, demo_len - 1)
+            left = _panel({c: demo.images[c][t] for c in demo.images}, cameras, size)
+        else:
+            left = np.zeros_like(right)
+        bar = np.empty((right.shape[0], 4, 3), np.uint8)
+        bar[:] = bar_color
+        frames.append(_pad16(np.concatenate([left, bar, right], axis=1)))
+    return np.stack(frames)
+
+
+def write_mp4(path: str | Path, frames: np.ndarray, fps: float) -> Path:
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=16, quality=7,
+                            ffmpeg_log_level="error") as writer:
+        for frame in frames:
+            writer.append_data(frame)
+    return path
