@@ -165,10 +165,12 @@ def main() -> None:
         print("\n(a) LIBERO-size request (2 x 224x224x3 uint8 + 8-d state + prompt), median of "
               f"{args.requests}")
         print(f"    loopback round trip                {o['round_trip_ms']:8.3f} ms")
-        print(f"    in-process (prepare + model)       {o['in_process_ms']:8.3f} ms   (model alone {o['model_only_ms']:.3f} ms)")
+        print(f"    in-process (prepare + model)       {o['in_process_ms']:8.3f} ms   "
+              f"(model alone {o['model_only_ms']:.3f} ms)")
         print(f"    server-reported model time         {o['server_model_ms']:8.3f} ms")
         print(f"    round trip - in-process            {o['overhead_ms']:8.3f} ms   (goal <= 1 ms)")
-        print(f"    round trip - server model time     {o['overhead_vs_server_model_ms']:8.3f} ms   (per request, paired)")
+        print(f"    round trip - server model time     {o['overhead_vs_server_model_ms']:8.3f} ms   "
+              "(per request, paired)")
 
         print("\n(b, c) concurrent sessions, each with its own demo, "
               f"{args.duration:g} s each\n    sessions   req/s   ratio   mean batch   p50 ms   p99 ms")

@@ -47,7 +47,8 @@ RESET_FRAME = packb({OP_KEY: "reset"})
 def check_size(frame: bytes, meta: Metadata) -> None:
     limit = meta.limits.max_frame_bytes
     if len(frame) > limit:
-        raise FrameTooLargeError(f"frame of {len(frame)} bytes exceeds the server's limit of {limit}", code="frame_too_large")
+        raise FrameTooLargeError(f"frame of {len(frame)} bytes exceeds the server's limit of {limit}",
+                                 code="frame_too_large")
 
 
 def decode_reply(frame: bytes | str) -> dict[str, Any]:

@@ -112,6 +112,7 @@ class App:
         async with serve(
             self.handle_connection, self.config.host, self.config.port,
             process_request=make_process_request(self), max_size=self.config.max_frame_bytes,
+            max_queue=self.config.max_queued_frames,  # bounds a session's memory: frames x max_frame_bytes
             compression=None,  # frames are mostly raw pixels: deflate costs CPU and saves little
         ) as server:
             host, port = server.sockets[0].getsockname()[:2]
@@ -199,6 +200,13 @@ class App:
             request = await asyncio.to_thread(_parse_demo_request, message, self.meta)
         else:
             request = parse_request(message, self.meta)
+        if isinstance(request, Infer) and OP_KEY not in message and "demo" in message:
+            # An openpi client cannot send set_demo: it may carry the demo in every observation instead.
+            # Identical demos hash to the cached entry, so only the first one is encoded.
+            carried = {OP_KEY: "set_demo", "demo": message["demo"]}
+            carried_request = await asyncio.to_thread(_parse_demo_request, carried, self.meta)
+            demo, _, _ = await self._store_demo(carried_request.episode)
+            session.use(demo)
         if isinstance(request, SetDemo):
             demo, cached, encode_ms = await self._store_demo(request.episode)
             session.use(demo)

@@ -54,7 +54,6 @@ class Batcher:
         self._could_join = could_join  # sessions that hold a demo: more than the batch holds -> worth waiting
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._task: asyncio.Task | None = None
-        self.in_flight = 0  # requests enqueued and not yet answered
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run(), name="contextflow-batcher")
@@ -67,12 +66,8 @@ class Batcher:
     async def infer(self, observation: dict, cache: Any, seed: int | None) -> tuple[np.ndarray, dict[str, float]]:
         """actions float32 [H, Da] and timing; the caller bounds the wait (a timed-out request is skipped)."""
         item = _Pending(observation, cache, seed, asyncio.get_running_loop().create_future())
-        self.in_flight += 1
-        try:
-            self._queue.put_nowait(item)
-            return await item.future
-        finally:
-            self.in_flight -= 1
+        self._queue.put_nowait(item)
+        return await item.future
 
     async def _gather(self) -> list[_Pending]:
         batch = [await self._queue.get()]

@@ -23,6 +23,7 @@ class ServerConfig:
     # limits (sent to clients in metadata["limits"])
     max_sessions: int = 64
     max_frame_bytes: int = 64 * 2**20  # a subsampled 3-camera 224x224 demo is ~4 MB; raw episodes are refused
+    max_queued_frames: int = 4  # per session, received but not yet handled; beyond it TCP pushes back
     cache_bytes: int = 4 * 2**30  # demo cache budget, least recently used demos evicted beyond it
     request_timeout_s: float = 30.0  # an infer/set_demo not answered by then gets a `timeout` error
 

@@ -33,5 +33,6 @@ def refuse_connection(ready: bool, draining: bool, sessions: SessionRegistry) ->
     if not ready:
         return HTTPStatus.SERVICE_UNAVAILABLE, "server is loading the model; retry shortly\n"
     if sessions.full:
-        return HTTPStatus.SERVICE_UNAVAILABLE, f"server full: {len(sessions)} of {sessions.max_sessions} sessions open (--max-sessions)\n"
+        full = f"server full: {len(sessions)} of {sessions.max_sessions} sessions open (--max-sessions)\n"
+        return HTTPStatus.SERVICE_UNAVAILABLE, full
     return None

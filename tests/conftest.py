@@ -63,7 +63,7 @@ class ServerProcess:
             return e.code, e.read().decode()
 
     def metric(self, name: str) -> float:
-        """Sum of every sample whose name and labels start with `name` (e.g. 'contextflow_errors_total{code="no_demo"}')."""
+        """Sum of the samples whose name+labels start with `name`, e.g. 'contextflow_errors_total{code="no_demo"}'."""
         _, text = self.get("/metrics")
         return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines() if line.startswith(name))
 

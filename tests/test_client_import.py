@@ -10,7 +10,8 @@ def test_client_imports_without_torch():
     code = (
         "import sys; sys.modules['torch'] = None\n"  # any `import torch` now fails
         "import contextflow.client as c\n"
-        "assert not any(m.startswith(('contextflow.server', 'contextflow.model')) for m in sys.modules), sorted(sys.modules)\n"
+        "boxes = ('contextflow.server', 'contextflow.model')\n"
+        "assert not any(m.startswith(boxes) for m in sys.modules), sorted(sys.modules)\n"
         "c.ContextFlowClient, c.AsyncContextFlowClient, c.ChunkExecutor\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

@@ -68,6 +68,15 @@ def obs_with(meta, **changes) -> dict:
     return obs
 
 
+def demo_with(meta, **changes) -> dict:
+    return {"op": "set_demo", "demo": {**make_episode(meta, 3).to_wire(), **changes}}
+
+
+def array_map(data: bytes, dtype: str, shape: list[int]) -> dict:
+    """An array in openpi's encoding, built by hand so it can lie."""
+    return {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": shape}
+
+
 def cam(meta, i: int) -> str:
     return meta.cameras[i]
 
@@ -104,19 +113,16 @@ REFUSED = {  # name: (frame builder(meta), code, field)
     "infer_without_obs": (lambda m: {"op": "infer"}, "missing_field", "obs"),
     "set_demo_without_demo": (lambda m: {"op": "set_demo"}, "missing_field", "demo"),
     "demo_nan_actions": (
-        lambda m: {"op": "set_demo", "demo": {**make_episode(m, 3).to_wire(), "actions": np.full((40, 7), np.nan, np.float32)}},
-        "invalid_field", "demo.actions",
+        lambda m: demo_with(m, actions=np.full((40, 7), np.nan, np.float32)), "invalid_field", "demo.actions",
     ),
     "demo_length_mismatch": (
-        lambda m: {"op": "set_demo", "demo": {**make_episode(m, 3).to_wire(), "actions": np.zeros((39, 7), np.float32)}},
-        "invalid_field", "demo.actions",
+        lambda m: demo_with(m, actions=np.zeros((39, 7), np.float32)), "invalid_field", "demo.actions",
     ),
     "demo_wrong_action_dim": (
-        lambda m: {"op": "set_demo", "demo": {**make_episode(m, 3).to_wire(), "actions": np.zeros((40, 5), np.float32)}},
-        "invalid_field", "demo.actions",
+        lambda m: demo_with(m, actions=np.zeros((40, 5), np.float32)), "invalid_field", "demo.actions",
     ),
     "demo_unknown_camera": (
-        lambda m: {"op": "set_demo", "demo": {**make_episode(m, 3).to_wire(), "images": {"periscope": np.zeros((2, 32, 32, 3), np.uint8)}}},
+        lambda m: demo_with(m, images={"periscope": np.zeros((2, 32, 32, 3), np.uint8)}),
         "unknown_camera", "demo.images.periscope",
     ),
 }
@@ -138,8 +144,9 @@ def test_refused_request_keeps_the_session(case, server, session, meta, witness)
 BROKEN = {  # frames that are not well-formed: error frame, then a close with a reason
     "malformed_msgpack": b"\xc1\xff\x00",
     "truncated_msgpack": packb({"state": np.zeros(8, np.float32)})[:-3],
-    "object_dtype": msgpack.packb({"state": {b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}}),
-    "shape_data_mismatch": msgpack.packb({"state": {b"__ndarray__": True, b"data": b"\0" * 4, b"dtype": "<f4", b"shape": [8]}}),
+    "object_dtype": msgpack.packb({"state": array_map(b"\0" * 8, "|O", [1])}),
+    "shape_data_mismatch": msgpack.packb({"state": array_map(b"\0" * 4, "<f4", [8])}),
+    "complex_dtype": msgpack.packb({"state": array_map(b"\0" * 64, "<c8", [8])}),
     "extension_type": msgpack.packb({"state": msgpack.ExtType(5, b"boom")}),
 }
 

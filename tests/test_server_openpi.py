@@ -120,3 +120,19 @@ def test_default_demo_survives_reset(server, openpi_policy):
 def test_our_layout_from_the_openpi_client(server, openpi_policy, meta):
     policy = openpi_policy()
     assert policy.infer(make_obs(meta, 0))["actions"].shape == (50, 7)
+
+
+def test_demo_carried_in_every_observation(server, openpi_policy, meta, tiny_policy):
+    from conftest import make_episode
+
+    from contextflow.protocol import parse_episode
+
+    ep = make_episode(meta, seed=42)
+    demo = parse_episode(ep.to_wire(), meta).to_wire()  # an openpi user subsamples once, then sends it along
+    policy = openpi_policy()
+    encoded_before = server.metric('contextflow_model_latency_seconds_count{kind="encode_demo"}')
+    for i in range(3):
+        obs = libero_obs(i)
+        got = policy.infer({**obs, "demo": demo, "seed": i})["actions"]
+        np.testing.assert_allclose(got, expected_actions(tiny_policy, meta, ep, as_ours(obs, meta), i), atol=TOL)
+    assert server.metric('contextflow_model_latency_seconds_count{kind="encode_demo"}') == encoded_before + 1
