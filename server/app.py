@@ -164,7 +164,8 @@ class App:
             self.metrics.requests.inc(op)
             if self.draining:
                 raise ValidationError("server is shutting down; reconnect to another replica", code="overloaded")
-            reply = await asyncio.wait_for(self._answer(session, message), self.config.request_timeout_s)
+            async with asyncio.timeout(self.config.request_timeout_s):  # no extra task, unlike wait_for
+                reply = await self._answer(session, message)
             if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it
                 reply["server_timing"]["total_ms"] = (time.perf_counter() - started) * 1e3
             await ws.send(packb(reply))
@@ -175,7 +176,7 @@ class App:
             return False
         except ContextFlowError as err:
             await self._send_error(ws, err)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             err = ValidationError(f"no answer within {self.config.request_timeout_s:g} s", code="timeout")
             await self._send_error(ws, err)
         except ConnectionClosed:
