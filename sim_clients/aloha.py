@@ -1,0 +1,221 @@
+"""ALOHA driver: gym-aloha's bimanual ViperX MuJoCo scenes (transfer cube, insertion) as a `SimEnv`.
+
+gym-aloha's own env renders three 640x480 views (shadow map 4096, 4x multisampling) on every step (~5 steps/s on
+CPU). This driver keeps gym-aloha's scenes, tasks, layouts and reward, but drives the dm_control physics and task
+directly (as dm_control's `control.Environment.step` does: `task.before_step`, `physics.step(n_sub_steps)`,
+`task.get_reward`) and renders only the configured cameras, at the configured size, shadows off, and only when
+`observation(render=True)` asks.
+
+Units (gym-aloha's convention), 14 values for both state and action:
+    [left waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate (rad), left gripper (0 closed .. 1 open),
+     right ... (same 7)]
+The state is gym-aloha's `agent_pos` (joint positions, normalized finger position); the action is absolute joint
+position targets and a normalized gripper target. 50 Hz. Success: gym-aloha's reward reaches 4 (its episodes end
+there too).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from contextflow.sim_clients.base import SimEnv
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+TASKS = ("transfer_cube", "insertion")
+# gym-aloha's gymnasium ids name the same scenes; accepted as aliases.
+TASK_ALIASES = {
+    "AlohaTransferCube-v0": "transfer_cube",
+    "gym_aloha/AlohaTransferCube-v0": "transfer_cube",
+    "AlohaInsertion-v0": "insertion",
+    "gym_aloha/AlohaInsertion-v0": "insertion",
+}
+PROMPTS = {
+    "transfer_cube": "transfer the cube from the right arm to the left arm",
+    "insertion": "insert the peg into the socket",
+}
+SCENE_XML = {"transfer_cube": "bimanual_viperx_transfer_cube.xml", "insertion": "bimanual_viperx_insertion.xml"}
+# The free joints of each task's objects, in the order of gym-aloha's env_state (qpos[16:]).
+OBJECT_JOINTS = {"transfer_cube": ("red_box_joint",), "insertion": ("red_peg_joint", "blue_socket_joint")}
+
+MAX_STEPS = 400  # gym-aloha registers 300; LeRobot and ACT evaluate 400
+SUCCESS_REWARD = 4
+STATE_DIM = ACTION_DIM = 14
+
+
+def resolve_task(task: str) -> str:
+    """The driver's task name for `task` (a name of TASKS or a gym-aloha id); ValueError names the choices."""
+    name = TASK_ALIASES.get(task, task)
+    if name not in TASKS:
+        raise ValueError(
+            f"unknown ALOHA task {task!r}: expected one of {', '.join(TASKS)} "
+            f"(or a gym-aloha id: {', '.join(k for k in TASK_ALIASES if '/' in k)})"
+        )
+    return name
+
+
+def layout_seed(seed: int, episode_index: int) -> int:
+    """The seed gym-aloha's pose sampler gets for episode `episode_index` of a driver made with `seed`."""
+    return int(np.random.SeedSequence([int(seed), int(episode_index)]).generate_state(1)[0])
+
+
+def sample_object_poses(task: str, seed: int) -> np.ndarray:
+    """gym-aloha's seeded layout: [7] cube pose, or [14] peg pose then socket pose (xyz + wxyz quaternion)."""
+    from gym_aloha.utils import sample_box_pose, sample_insertion_pose
+
+    if task == "transfer_cube":
+        return sample_box_pose(seed)
+    return np.concatenate(sample_insertion_pose(seed))
+
+
+class AlohaEnv(SimEnv):
+    """One gym-aloha scene (joint-position controlled), rendering only `cameras` at `image_size` on request.
+
+    multisample: MSAA samples of the offscreen buffer (gym-aloha's scene asks for 4; 0 renders about 2x faster on
+    CPU and is the default — the policy sees 224x224 images either way).
+    end_on_success: `done()` once the reward first reaches 4, as gym-aloha's episodes terminate (default). False
+    runs every episode to max_steps (full-length demonstrations: the hand-over completes and the arms retreat);
+    `success()` stays latched either way.
+    """
+
+    state_dim = STATE_DIM
+    action_dim = ACTION_DIM
+
+    def __init__(
+        self,
+        task: str,
+        image_size: tuple[int, int] = (224, 224),
+        cameras: tuple[str, ...] = ("top",),
+        seed: int = 0,
+        max_steps: int = MAX_STEPS,
+        multisample: int = 0,
+        end_on_success: bool = True,
+    ):
+        from dm_control import mujoco as dm_mujoco
+        from dm_control.rl import control
+        from gym_aloha.constants import ASSETS_DIR, DT
+        from gym_aloha.tasks import sim
+
+        self.task = resolve_task(task)
+        self.prompt = PROMPTS[self.task]
+        self.seed = int(seed)
+        self.max_steps = int(max_steps)
+        self.end_on_success = bool(end_on_success)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.cameras = tuple(cameras)
+        if not self.cameras:
+            raise ValueError("cameras: expected at least one camera name, got none")
+        if min(self.image_size) < 1:
+            raise ValueError(f"image_size: expected (H, W) >= 1, got {image_size!r}")
+
+        self._physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / SCENE_XML[self.task]))
+        self._sim_task = sim.TransferCubeTask() if self.task == "transfer_cube" else sim.InsertionTask()
+        self._box_pose = sim.BOX_POSE  # gym-aloha's module-level slot its tasks read at reset
+        self._n_sub_steps = control.compute_n_steps(DT, self._physics.timestep())
+
+        model = self._physics.model
+        known = [model.id2name(i, "camera") for i in range(model.ncam)]
+        unknown = [c for c in self.cameras if c not in known]
+        if unknown:
+            raise ValueError(f"cameras: {unknown} not in the {self.task} scene; expected some of {known}")
+        # Rendering settings live in the model; they change only how images look, not the physics.
+        model.light_castshadow[:] = 0
+        model.vis.quality.offsamples = int(multisample)
+        model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.image_size[0])
+        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.image_size[1])
+        self._renderer = None  # created on the first render, so state-only rollouts never open a GL context
+
+        self.episode_index: int | None = None
+        self.steps = 0
+        self.reward = 0.0
+        self._success = False
+
+    # ---- SimEnv ----
+    def reset(self, episode_index: int) -> None:
+        self.episode_index = int(episode_index)
+        self._box_pose[0] = sample_object_poses(self.task, layout_seed(self.seed, self.episode_index))
+        with self._physics.reset_context():
+            self._sim_task.initialize_episode(self._physics)
+        self.steps = 0
+        self.reward = 0.0
+        self._success = False
+
+    def observation(self, render: bool = True) -> dict[str, Any]:
+        self._require_reset()
+        obs: dict[str, Any] = {"state": self.state(), "prompt": self.prompt}
+        if render:
+            obs["images"] = {cam: self.render(cam) for cam in self.cameras}
+        return obs
+
+    def step(self, action: np.ndarray) -> None:
+        self._require_reset()
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action: expected shape ({ACTION_DIM},), got {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError("action: expected finite values, got NaN or inf")
+        self._sim_task.before_step(action, self._physics)
+        self._physics.step(self._n_sub_steps)
+        self._sim_task.after_step(self._physics)
+        self.reward = float(self._sim_task.get_reward(self._physics))
+        self.steps += 1
+        self._success = self._success or self.reward == SUCCESS_REWARD
+
+    def success(self) -> bool:
+        return self._success
+
+    def done(self) -> bool:
+        return (self.end_on_success and self._success) or self.steps >= self.max_steps
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ---- beyond the interface: what experts and videos read ----
+    def state(self) -> np.ndarray:
+        """gym-aloha's agent_pos: float32 [14]."""
+        return self._sim_task.get_qpos(self._physics).astype(np.float32)
+
+    def render(self, camera: str) -> np.ndarray:
+        """uint8 [H, W, 3] from the named camera at image_size (any camera of the scene, not only `cameras`)."""
+        import mujoco
+
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self._physics.model.ptr, *self.image_size)
+        self._renderer.update_scene(self._physics.data.ptr, camera=camera)
+        return self._renderer.render().copy()
+
+    def object_poses(self) -> dict[str, np.ndarray]:
+        """Privileged object state: {free joint name: [7] xyz + wxyz quaternion} (cube, or peg and socket)."""
+        qpos = self._physics.named.data.qpos
+        return {name: np.array(qpos[name], dtype=np.float64) for name in OBJECT_JOINTS[self.task]}
+
+    @property
+    def physics(self):
+        """The dm_control Physics of the scene (read it; stepping it outside `step` desynchronizes the counters)."""
+        return self._physics
+
+    def _require_reset(self) -> None:
+        if self.episode_index is None:
+            raise RuntimeError("AlohaEnv: call reset(episode_index) before observation() or step()")
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def make_aloha_env(
+    task: str,
+    image_size: tuple[int, int] = (224, 224),
+    cameras: tuple[str, ...] = ("top",),
+    seed: int = 0,
+    end_on_success: bool = True,
+) -> AlohaEnv:
+    """An ALOHA scene for task "transfer_cube" or "insertion"; episode i's layout is fixed by (seed, i)."""
+    return AlohaEnv(task, image_size=image_size, cameras=cameras, seed=seed, end_on_success=end_on_success)
