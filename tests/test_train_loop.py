@@ -155,19 +155,34 @@ def test_cli_on_libero_hdf5(tmp_path):
     assert load_checkpoint(out).config.cameras == ("image", "wrist_image")
 
 
-def test_torchrun_two_process_gloo_ddp(data, tmp_path):
-    out = tmp_path / "ddp"
+def _torchrun(data, out, *extra):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join(sys.path)}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "contextflow.train", "--data", str(data), "--out", str(out), "--preset", "tiny", "--split", "none",
-           "--steps", "3", "--batch-size", "2", "--save-every", "3", "--device", "cpu", "--no-progress"]
+           "-m", "contextflow.train", "--data", str(data), "--out", str(out), "--device", "cpu", "--no-progress",
+           *extra]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+def _losses(out):
+    return [r.split(",")[:2] for r in (out / "loss.csv").read_text().splitlines()[1:]]
+
+
+def test_torchrun_two_process_gloo_ddp_and_exact_resume(data, tmp_path):
+    args = ["--preset", "tiny", "--split", "none", "--steps", "3", "--batch-size", "2", "--save-every", "3",
+            "--log-every", "1"]
+    proc = _torchrun(data, tmp_path / "ddp", *args)
+    out = tmp_path / "ddp"
     assert json.loads((out / "train_config.json").read_text())["world_size"] == 2
     state = out / "checkpoints" / "step_000003" / "train_state"
     assert (state / "rng_rank0.safetensors").is_file() and (state / "rng_rank1.safetensors").is_file()
     assert load_checkpoint(out).config.preset == "tiny"
     assert proc.stdout.count("contextflow-train: step 3/3") == 1  # only rank 0 reports
+    # interrupted after step 1, resumed by a fresh pair of processes: the same losses, bit for bit
+    _torchrun(data, tmp_path / "cut", *args, "--stop-at", "1")
+    _torchrun(data, tmp_path / "cut", "--resume")
+    assert _losses(tmp_path / "cut") == _losses(out) and len(_losses(out)) == 3
 
 
 @pytest.mark.xfail(raises=RuntimeError, strict=False,

@@ -35,6 +35,7 @@ class EpisodeReader:
     features: FeatureMap
     episodes: list[EpisodeInfo]
     fps: float | None = None
+    sequential: bool = False  # images decode from the start (video): reading some frames costs the whole episode
 
     # -- what a subclass implements
     def low_dim(self, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -162,7 +163,7 @@ class EpisodeStore:
         demo = self._demos.get(key)
         if demo is None:
             state, actions = self.low_dim(i)
-            full = self._episodes.get(i)
+            full = self._episodes.get(i) or (self.episode(i) if self.reader.sequential else None)
             if full is None:  # decode only the demo's frames: the same ones subsample_episode keeps
                 idx = frame_indices(self.reader.episodes[i].length, spec.frames)
                 full = Episode(self.reader.images(i, self.image_size, idx), state, actions,

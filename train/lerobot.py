@@ -172,6 +172,7 @@ class LeRobotReader(EpisodeReader):
         self.features = resolve(features, available, str(self.info_path))
         self.chunks_size = int(info.get("chunks_size", 1000))
         self._video_keys = {cam: key for cam, key in self.features.cameras if available[key] == "video"}
+        self.sequential = bool(self._video_keys)
         if self._video_keys and not info.get("video_path"):
             raise DatasetError(self.info_path, f"features {sorted(self._video_keys.values())} are videos, "
                                                "but video_path is missing")
@@ -179,7 +180,6 @@ class LeRobotReader(EpisodeReader):
         self.episodes = self._read_v2() if self.layout == 2 else self._read_v3()
         if not self.episodes:
             raise DatasetError(self.root / "meta", "the dataset lists no episodes")
-        self._file_cache: tuple[Path, object] | None = None
 
     # -- metadata
     def _read_v2(self) -> list[EpisodeInfo]:
