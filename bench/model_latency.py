@@ -49,25 +49,31 @@ def inputs(cfg: ModelConfig, rng: np.random.Generator) -> tuple[dict, dict]:
     return demo, obs
 
 
-def median_ms(fn, device: str, repeats: int, warmup: int) -> float:
-    times = []
+def median_ms(calls: dict[str, callable], device: str, repeats: int, warmup: int) -> dict[str, float]:
+    """Median wall time per call; the calls take turns so that load from other processes hits all alike."""
+    times: dict[str, list[float]] = {k: [] for k in calls}
     for i in range(warmup + repeats):
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        if i >= warmup:
-            times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times)
+        for name, fn in calls.items():
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            t = time.perf_counter()
+            fn()
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            if i >= warmup:
+                times[name].append((time.perf_counter() - t) * 1e3)
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
-def make(cfg: ModelConfig, device: str, dtype: torch.dtype, compile_: bool) -> ContextFlowPolicy:
+def make(cfg: ModelConfig, device: str, dtype: torch.dtype, compile_mode: str | None) -> ContextFlowPolicy:
     p = build_policy(cfg, device=device, dtype=dtype)
-    if compile_:  # fixed shapes per call kind, so a few static graphs
-        p.transformer = torch.compile(p.transformer, dynamic=False)
-        p.vision = torch.compile(p.vision, dynamic=False)
+    if compile_mode:  # fixed shapes per call kind, so a few static graphs ("reduce-overhead" adds CUDA graphs)
+        # one graph per call kind (demo, O, S, A step, D+O) and policy: more than dynamo's default of 8
+        for knob in ("recompile_limit", "cache_size_limit"):
+            if hasattr(torch._dynamo.config, knob):
+                setattr(torch._dynamo.config, knob, 64)
+        p.transformer = torch.compile(p.transformer, dynamic=False, mode=compile_mode)
+        p.vision = torch.compile(p.vision, dynamic=False, mode=compile_mode)
     return p
 
 
@@ -77,37 +83,42 @@ def main() -> None:
     ap.add_argument("--preset", default="bench", help="bench (reduced width, CPU) | paper | cpu | tiny")
     ap.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
     ap.add_argument("--compile", action="store_true", help="torch.compile the experts and the vision encoder")
+    ap.add_argument("--compile-mode", default="default", help="torch.compile mode: default | reduce-overhead "
+                    "(CUDA graphs) | max-autotune")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (1 is steadier on a busy box)")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     dtype = torch.bfloat16 if args.dtype == "bf16" else torch.float32
     warmup = max(args.warmup, 3) if args.compile else args.warmup
+    mode = args.compile_mode if args.compile else None
     cfg = bench_config(args.preset)
     demo, obs = inputs(cfg, np.random.default_rng(0))
     print(f"device {args.device}, preset {cfg.preset}, dtype {args.dtype}, compile {args.compile}, "
           f"threads {torch.get_num_threads()}; H={cfg.action_horizon}, K={cfg.flow_steps}, "
           f"{len(cfg.cameras)} cameras x {cfg.demo_frames} frames x {cfg.vision.num_patches} tokens")
 
-    def run(label: str, policy: ContextFlowPolicy, call) -> float:
-        ms = median_ms(call, args.device, args.repeats, warmup)
-        print(f"{label:58s} {ms:9.1f} ms  ({cfg.action_horizon / ms * 1e3:8.1f} actions/s)", flush=True)
-        return ms
-
-    p = make(cfg, args.device, dtype, args.compile)
-    cache = p.encode_demo(demo)
+    p = make(cfg, args.device, dtype, mode)
+    plain = make(cfg.replace(variant="plain"), args.device, dtype, mode)
+    paper = make(cfg.replace(attention="paper"), args.device, dtype, mode)
+    cache, plain_cache, paper_cache = p.encode_demo(demo), plain.encode_demo(demo), paper.encode_demo(demo)
     noise = p.make_noise([0])
-    cached = run("(a) ContextFlow, session cache (block-causal)", p, lambda: p.sample_actions([obs], [cache], noise))
-    reencode = run("(b) ContextFlow, re-encode demo each call (paper code)", p,
-                   lambda: p.sample_actions_uncached([obs], [demo], noise))
-    run("    encode_demo alone (once per set_demo)", p, lambda: p.encode_demo(demo))
-    del p, cache
-    plain = make(cfg.replace(variant="plain"), args.device, dtype, args.compile)
-    pc = plain.encode_demo(demo)
-    run("(c) ContextFlow-Plain, session cache", plain, lambda: plain.sample_actions([obs], [pc], noise))
-    del plain, pc
-    paper = make(cfg.replace(attention="paper"), args.device, dtype, args.compile)
-    tc = paper.encode_demo(demo)
-    run("(d) attention=paper, cached compressed demo tokens", paper, lambda: paper.sample_actions([obs], [tc], noise))
+    calls = {
+        "(a) ContextFlow, session cache (block-causal)": lambda: p.sample_actions([obs], [cache], noise),
+        "(b) ContextFlow, re-encode demo each call (paper code)": lambda: p.sample_actions_uncached([obs], [demo],
+                                                                                                    noise),
+        "(c) ContextFlow-Plain, session cache": lambda: plain.sample_actions([obs], [plain_cache], noise),
+        "(d) attention=paper, cached compressed demo tokens": lambda: paper.sample_actions([obs], [paper_cache],
+                                                                                         noise),
+        "    encode_demo alone (once per set_demo)": lambda: p.encode_demo(demo),
+    }
+    ms = median_ms(calls, args.device, args.repeats, warmup)
+    for label, t in ms.items():
+        print(f"{label:58s} {t:9.1f} ms  ({cfg.action_horizon / t * 1e3:8.1f} actions/s)", flush=True)
+    cached, reencode = ms["(a) ContextFlow, session cache (block-causal)"], \
+        ms["(b) ContextFlow, re-encode demo each call (paper code)"]
     print(f"ratio reencode/cached: {reencode / cached:.2f}")
 
 
