@@ -17,6 +17,7 @@ from .base import Expert, SimEnv
 class SimSpec:
     name: str
     fps: int  # the dataset's fps label
+    control_hz: int  # actions per second of the sim (videos play at control_hz / replan)
     robot_type: str
     suites: tuple[str, ...]
     default_suite: str
@@ -97,11 +98,11 @@ def _aloha_expert(env: SimEnv) -> Expert:
 
 
 SIMS: dict[str, SimSpec] = {
-    "libero": SimSpec("libero", fps=10, robot_type="panda",
+    "libero": SimSpec("libero", fps=10, control_hz=20, robot_type="panda",
                       suites=("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90"),
                       default_suite="libero_object", list_tasks=_libero_tasks, resolve_task=_libero_resolve,
                       make_env=_libero_env, make_expert=_libero_expert),
-    "aloha": SimSpec("aloha", fps=50, robot_type="aloha", suites=("aloha",), default_suite="aloha",
+    "aloha": SimSpec("aloha", fps=50, control_hz=50, robot_type="aloha", suites=("aloha",), default_suite="aloha",
                      list_tasks=_aloha_tasks, resolve_task=_aloha_resolve, make_env=_aloha_env,
                      make_expert=_aloha_expert),
 }

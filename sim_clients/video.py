@@ -26,10 +26,16 @@ def _panel(images: dict[str, np.ndarray], cameras: tuple[str, ...], size: tuple[
     return np.concatenate(tiles, axis=0)
 
 
+MIN_TILE = 128  # small model images are scaled up so the video stays watchable
+
+
 def side_by_side(demo: Episode | None, rollout_frames: dict[str, list[np.ndarray]], rollout_steps: list[int],
                  cameras: tuple[str, ...], size: tuple[int, int], success: bool | None = None) -> np.ndarray:
     """uint8 [N, H', W', 3]: per rendered rollout step, the demo frame of the same step (its last frame once the
-    demo is over) left, the rollout right, separated by a bar (green: success, red: failure, grey: unknown)."""
+    demo is over) left, the rollout right, separated by a bar (green: success, red: failure, grey: unknown).
+    Each camera tile is `size` scaled up to at least MIN_TILE pixels on its short side."""
+    scale = max(1, -(-MIN_TILE // min(size)))
+    size = (size[0] * scale, size[1] * scale)
     bar_color = {True: (40, 180, 60), False: (200, 40, 40), None: (128, 128, 128)}[success]
     frames = []
     demo_len = demo.num_frames if demo is not None else 0

@@ -1,0 +1,208 @@
+"""`contextflow-eval`: evaluate a served policy in a sim, one demo per task, N trials per task.
+
+    contextflow-eval --server ws://gpu-box:8000 --sim libero --suite libero_object --tasks milk "tomato sauce" \\
+        --trials 50 --seed 7 --replan 5 --video videos/ --out results/
+
+Per task: one demonstration of that task goes to the server with `set_demo` — from --demo-from (a folder of
+protocol Episode .npz files or a LeRobotDataset this project wrote, matched by prompt), else collected by the
+scripted expert from an initial configuration none of the trials uses (LIBERO: init states past the trials', then
+fresh seeded layouts). Trial i starts from the task's i-th initial configuration (LIBERO's protocol: the suite's
+init states, 10 settle steps, max steps per suite) and runs through the client, replanning every --replan actions;
+images are rendered only at replans, at the server's image size and for its cameras. A success table is printed and
+written as results.md + results.json under --out; with --video, one mp4 per trial shows the demo (left) and the
+rollout (right) at the replan frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..protocol import Episode
+from .collect import episode_rng, slug
+from .rollout import ExpertAgent, PolicyAgent, run_episode
+from .sims import SIMS, SimSpec, get_sim, select_tasks
+
+DEMO_LAYOUT_OFFSET = 100_000  # first episode index of the fresh layouts demos come from when none is left
+DEMO_ATTEMPTS = 8
+
+
+def _norm(text: str) -> str:
+    return " ".join(str(text).lower().replace("_", " ").split())
+
+
+def load_demos(source: str | Path) -> dict[str, list[Episode]]:
+    """prompt (normalized) -> episodes, from a folder of .npz Episodes or a LeRobotDataset (meta/info.json)."""
+    source = Path(source)
+    out: dict[str, list[Episode]] = {}
+    if (source / "meta" / "info.json").exists():
+        from .lerobot_writer import read_episodes
+
+        episodes = list(read_episodes(source))
+    elif source.is_dir():
+        episodes = [Episode.load(p) for p in sorted(source.glob("*.npz"))]
+    elif source.suffix == ".npz":
+        episodes = [Episode.load(source)]
+    else:
+        raise ValueError(f"--demo-from: {source} is neither a folder of .npz episodes nor a LeRobotDataset")
+    for ep in episodes:
+        out.setdefault(_norm(ep.prompt), []).append(ep)
+    return out
+
+
+def expert_demo(spec: SimSpec, env, trials: int, seed: int, task_number: int) -> tuple[Episode, int]:
+    """A successful expert episode from an initial configuration that no trial (0..trials-1) uses."""
+    expert = spec.make_expert(env)
+    n_init = getattr(env, "num_init_states", 0) or 0
+    candidates = list(range(trials, n_init)) + [DEMO_LAYOUT_OFFSET + k for k in range(DEMO_ATTEMPTS)]
+    for index in candidates[:DEMO_ATTEMPTS]:
+        rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task_number, index)), render_every=1)
+        if rec.success:
+            return rec.to_episode(), index
+    raise RuntimeError(f"the expert failed {DEMO_ATTEMPTS} demo attempts for {env.prompt!r}")
+
+
+def markdown_table(results: dict) -> str:
+    lines = [f"# {results['sim']} {results['suite']}: {results['server']} ({results['metadata'].get('preset')})", "",
+             f"seed {results['seed']}, replan every {results['replan']}, {results['trials']} trials per task", "",
+             "| # | task | success | rate | mean steps | demo |", "|---|---|---|---|---|---|"]
+    for r in results["tasks"]:
+        lines.append(f"| {r['id']} | {r['task']} | {r['successes']}/{r['trials']} | {r['success_rate']:.0%} | "
+                     f"{r['mean_steps']:.0f} | {r['demo']} |")
+    lines.append(f"| | **mean** | {results['successes']}/{results['total_trials']} | "
+                 f"**{results['success_rate']:.1%}** | | |")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, trials: int, seed: int = 7,
+             replan: int = 5, demo_from: str | Path | None = None, video_dir: str | Path | None = None,
+             out: str | Path | None = "eval_results", render_size: int = 256, fast_render: bool = False,
+             api_key: str | None = None, max_steps: int | None = None, progress: bool = True, log=print) -> dict:
+    from tqdm import tqdm
+
+    from ..client import ContextFlowClient
+
+    spec = get_sim(sim)
+    suite = spec.check_suite(suite)
+    task_ids = select_tasks(spec, suite, tasks)
+    demos = load_demos(demo_from) if demo_from else {}
+    client = ContextFlowClient(server, api_key=api_key)
+    meta = client.meta
+    image_size, cameras = tuple(meta.image_size), tuple(meta.cameras)
+    results = {"server": server, "sim": sim, "suite": suite, "seed": seed, "replan": replan, "trials": trials,
+               "metadata": {k: v for k, v in client.metadata.items() if k in ("preset", "cameras", "image_size",
+                                                                            "state_dim", "action_dim",
+                                                                            "action_horizon")},
+               "tasks": []}
+    bar = tqdm(total=trials * len(task_ids), desc=f"eval {suite}", unit="trial", disable=not progress,
+               dynamic_ncols=True)
+    t0 = time.perf_counter()
+    try:
+        for number, task in enumerate(task_ids):
+            env = spec.make_env(suite, task, image_size, render=True, cameras=cameras, seed=seed,
+                                render_size=render_size, fast_render=fast_render)
+            if max_steps:
+                env.max_steps = int(max_steps)
+            if (env.state_dim, env.action_dim) != (meta.state_dim, meta.action_dim):
+                raise ValueError(f"the served model has state/action dims {meta.state_dim}/{meta.action_dim}; "
+                                 f"{sim} has {env.state_dim}/{env.action_dim}")
+            matches = demos.get(_norm(env.prompt), [])
+            if matches:
+                demo, demo_source = matches[0], f"from {Path(demo_from).name}"
+            else:
+                if demo_from:
+                    log(f"no demo for {env.prompt!r} in {demo_from}: collecting one with the expert")
+                demo, index = expert_demo(spec, env, trials, seed, number)
+                demo_source = f"expert, episode {index}"
+            client.set_demo(demo)
+            current = {"trial": 0}
+
+            def infer(obs, _task=number):  # reproducible flow noise per (seed, task, trial, step)
+                key = np.random.SeedSequence([seed, _task, current["trial"], agent.executor.t])
+                return client.infer(obs, seed=int(key.generate_state(1)[0] % 2**31))
+
+            agent = PolicyAgent(infer, replan_every=replan)
+            trial_rows = []
+            for trial in range(trials):
+                current["trial"] = trial
+                rec = run_episode(env, trial, agent, render_every=replan, keep_images=video_dir is not None)
+                trial_rows.append({"episode": trial, "success": rec.success, "steps": rec.steps,
+                                   "seconds": round(rec.seconds, 2)})
+                if video_dir is not None:
+                    from .video import side_by_side, write_mp4
+
+                    frames = side_by_side(demo, rec.images, rec.image_steps, tuple(env.cameras), image_size,
+                                          rec.success)
+                    write_mp4(Path(video_dir) / f"{suite}_{number:02d}_{slug(env.prompt, 60)}_trial{trial:03d}.mp4",
+                              frames, fps=spec.control_hz / replan)
+                bar.update(1)
+                wins = sum(r["success"] for r in trial_rows)
+                bar.set_postfix(task=number, success=f"{wins}/{len(trial_rows)}")
+            wins = sum(r["success"] for r in trial_rows)
+            results["tasks"].append({"id": task, "task": env.prompt, "trials": trials, "successes": wins,
+                                     "success_rate": wins / trials,
+                                     "mean_steps": float(np.mean([r["steps"] for r in trial_rows])),
+                                     "demo": demo_source, "episodes": trial_rows})
+            env.close()
+    finally:
+        bar.close()
+        client.close()
+    total = sum(r["trials"] for r in results["tasks"])
+    wins = sum(r["successes"] for r in results["tasks"])
+    results.update(total_trials=total, successes=wins, success_rate=wins / max(total, 1),
+                   seconds=round(time.perf_counter() - t0, 1))
+    table = markdown_table(results)
+    log(table)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.md").write_text(table)
+        (out / "results.json").write_text(json.dumps(results, indent=2))
+        log(f"wrote {out / 'results.md'} and {out / 'results.json'}")
+    return results
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="contextflow-eval", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("--server", required=True, help="ws://host:port of a contextflow-serve")
+    p.add_argument("--api-key", help="token for a server started with --auth-token")
+    p.add_argument("--sim", choices=sorted(SIMS), default="libero")
+    p.add_argument("--suite", help="LIBERO suite (libero_spatial/object/goal/10/90); default libero_object")
+    p.add_argument("--tasks", nargs="*", help="task indices, ids or language (default: every task of the suite)")
+    p.add_argument("--trials", type=int, default=50, help="trials per task")
+    p.add_argument("--demo-from", help="folder of Episode .npz files (or a LeRobotDataset) to take demos from")
+    p.add_argument("--video", help="write one side-by-side mp4 per trial here")
+    p.add_argument("--out", default="eval_results", help="folder for results.md and results.json")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--replan", type=int, default=5, help="actions executed per inference")
+    p.add_argument("--max-steps", type=int, help="override the suite's max steps per trial")
+    p.add_argument("--render-size", type=int, default=256)
+    p.add_argument("--fast-render", action="store_true", help="LIBERO: no table reflection (about 2x faster)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.trials < 1 or args.replan < 1:
+        print("contextflow-eval: --trials and --replan must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        evaluate(args.server, args.sim, args.suite, args.tasks, args.trials, seed=args.seed, replan=args.replan,
+                 demo_from=args.demo_from, video_dir=args.video, out=args.out, render_size=args.render_size,
+                 fast_render=args.fast_render, api_key=args.api_key, max_steps=args.max_steps,
+                 progress=not args.no_progress)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"contextflow-eval: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""contextflow-collect and the LeRobotDataset v3.0 writer: the files, their layout, and that train/ reads them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from contextflow.protocol import Episode
+from contextflow.sim_clients import collect as collect_mod
+from contextflow.sim_clients.lerobot_writer import LeRobotWriter, decode_png, read_episodes
+from contextflow.sim_clients.sims import SIMS, SimSpec
+from sim_fixtures import FakeEnv, FakeExpert, needs_libero
+
+V3_FILES = ("meta/info.json", "meta/tasks.parquet", "meta/stats.json", "meta/episodes/chunk-000/file-000.parquet",
+            "data/chunk-000/file-000.parquet")
+
+
+def make_episode(t: int, prompt: str, seed: int, size=(24, 32)) -> Episode:
+    rng = np.random.default_rng(seed)
+    return Episode(images={c: rng.integers(0, 255, (t, *size, 3), dtype=np.uint8) for c in ("image", "wrist_image")},
+                   state=rng.normal(size=(t, 8)), actions=rng.uniform(-1, 1, (t, 7)), prompt=prompt)
+
+
+def check_v3_layout(root, episodes: int, frames: int, tasks: list[str], size) -> None:
+    for rel in V3_FILES:
+        assert (root / rel).is_file(), rel
+        if rel.endswith(".parquet"):
+            pq.read_metadata(root / rel)  # a real parquet file
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 10
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (episodes, frames, len(tasks))
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    feats = info["features"]
+    assert feats["image"]["dtype"] == feats["wrist_image"]["dtype"] == "image"
+    assert feats["image"]["shape"] == [*size, 3] and feats["state"]["shape"] == [8] and feats["actions"]["shape"] == [7]
+    for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert key in feats
+    schema = pq.read_schema(root / "data/chunk-000/file-000.parquet")
+    assert str(schema.field("image").type) == "struct<bytes: binary, path: string>"
+    assert str(schema.field("state").type).startswith("fixed_size_list<element: float>[8]")
+    data = pq.read_table(root / "data/chunk-000/file-000.parquet")
+    assert data.num_rows == frames and data.column("index").to_pylist() == list(range(frames))
+    png = data.column("image")[0].as_py()["bytes"]
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and decode_png(png).shape == (*size, 3)
+    eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [e["episode_index"] for e in eps] == list(range(episodes))
+    assert eps[-1]["dataset_to_index"] == frames and all(e["length"] > 0 for e in eps)
+    task_rows = pq.read_table(root / "meta/tasks.parquet").to_pylist()
+    assert [r["__index_level_0__"] for r in task_rows] == tasks
+    stats = json.loads((root / "meta/stats.json").read_text())
+    assert np.array(stats["image"]["mean"]).shape == (3, 1, 1) and len(stats["state"]["std"]) == 8
+
+
+def test_writer_writes_lerobot_v3_that_reads_back(tmp_path):
+    eps = [make_episode(5, "task a", 0), make_episode(7, "task b", 1), make_episode(4, "task a", 2)]
+    with LeRobotWriter(tmp_path / "ds", fps=10) as w:
+        for ep in eps:
+            w.add_episode(ep)
+    check_v3_layout(tmp_path / "ds", 3, 16, ["task a", "task b"], (24, 32))
+    back = list(read_episodes(tmp_path / "ds"))
+    for a, b in zip(eps, back):
+        np.testing.assert_array_equal(a.images["wrist_image"], b.images["wrist_image"])
+        np.testing.assert_array_equal(a.state, b.state)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        assert a.prompt == b.prompt
+    assert len(list(read_episodes(tmp_path / "ds", task="TASK A"))) == 2
+    with pytest.raises(FileExistsError):
+        LeRobotWriter(tmp_path / "ds", fps=10)
+
+
+def test_writer_refuses_mismatched_episodes(tmp_path):
+    w = LeRobotWriter(tmp_path / "ds", fps=10)
+    w.add_episode(make_episode(3, "a", 0))
+    with pytest.raises(ValueError, match="shapes"):
+        w.add_episode(make_episode(3, "a", 1, size=(16, 16)))
+    bad = make_episode(3, "a", 2)
+    del bad.images["wrist_image"]
+    with pytest.raises(ValueError, match="lacks cameras"):
+        w.add_episode(bad)
+
+
+def test_failed_episodes_are_dropped_and_counted(tmp_path, monkeypatch):
+    fake = SimSpec("fake", fps=10, control_hz=20, robot_type="fake", suites=("s",), default_suite="s",
+                   list_tasks=lambda s: ["0"], resolve_task=lambda s, t: "0",
+                   make_env=lambda *a, **k: FakeEnv(), make_expert=lambda env: FakeExpert(fail_on={1}))
+    monkeypatch.setitem(SIMS, "fake", fake)
+    summary = collect_mod.collect("fake", None, None, 3, tmp_path / "ds", npz_dir=tmp_path / "npz", progress=False,
+                                  log=lambda *_: None)
+    assert (summary["kept"], summary["failed"]) == (2, 1)
+    assert len(list((tmp_path / "npz").glob("*.npz"))) == 2
+    filled = collect_mod.collect("fake", None, None, 3, tmp_path / "ds2", fill=True, progress=False,
+                                 log=lambda *_: None)
+    assert (filled["kept"], filled["failed"]) == (3, 1)
+    assert json.loads((tmp_path / "ds2/meta/info.json").read_text())["total_episodes"] == 3
+
+
+@needs_libero
+@pytest.mark.slow
+def test_collect_cli_writes_a_libero_dataset_train_reads(tmp_path):
+    out, npz = tmp_path / "libero_object", tmp_path / "demos"
+    rc = collect_mod.main(["--sim", "libero", "--suite", "libero_object", "--tasks", "alphabet soup",
+                           "--episodes", "1", "--out", str(out), "--npz", str(npz), "--image-size", "32",
+                           "--render-size", "64", "--fast-render", "--no-progress"])
+    assert rc == 0
+    info = json.loads((out / "meta/info.json").read_text())
+    check_v3_layout(out, 1, info["total_frames"], ["pick up the alphabet soup and place it in the basket"], (32, 32))
+    summary = json.loads((out / "meta/collect.json").read_text())
+    assert summary["kept"] == 1 and summary["steps_per_second"] > 0
+    demo = Episode.load(next(npz.glob("*.npz")))
+    assert demo.images["image"].shape[1:] == (32, 32, 3) and demo.num_steps == info["total_frames"]
+
+    from contextflow.train.datasets import open_dataset  # the training side's reader, written independently
+
+    reader = open_dataset(out)
+    assert reader.cameras == ("image", "wrist_image")
+    ep = reader.episode(0)
+    np.testing.assert_array_equal(ep.images["image"], demo.images["image"])
+    np.testing.assert_allclose(ep.state, demo.state)
+    np.testing.assert_allclose(ep.actions, demo.actions)
+    assert ep.prompt == demo.prompt

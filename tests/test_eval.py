@@ -1,0 +1,82 @@
+"""contextflow-eval: demo choice, the rollout loop with replanning, and one short trial against a real server."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from contextflow.protocol import Episode
+from contextflow.sim_clients import evaluate as eval_mod
+from contextflow.sim_clients.rollout import PolicyAgent, run_episode
+from contextflow.sim_clients.sims import SIMS, SimSpec
+from sim_fixtures import FakeEnv, FakeExpert, ServeProcess, needs_libero
+
+
+def test_images_are_rendered_only_at_replans():
+    env = FakeEnv(max_steps=12)
+    calls = []
+
+    def infer(obs):
+        calls.append(sorted(obs.get("images", {})))
+        return np.zeros((6, 7), np.float32)
+
+    rec = run_episode(env, 0, PolicyAgent(infer, replan_every=4), render_every=4)
+    assert rec.steps == 12 and not rec.success
+    assert env.renders == 3 and rec.image_steps == [0, 4, 8]
+    assert calls == [["image", "wrist_image"]] * 3
+
+
+def test_expert_demo_comes_from_an_init_state_no_trial_uses():
+    fake = SimSpec("fake", fps=10, control_hz=20, robot_type="fake", suites=("s",), default_suite="s",
+                   list_tasks=lambda s: ["0"], resolve_task=lambda s, t: "0",
+                   make_env=lambda *a, **k: FakeEnv(), make_expert=lambda env: FakeExpert(fail_on={3}))
+    env = FakeEnv(num_init_states=5)
+    demo, index = eval_mod.expert_demo(fake, env, trials=3, seed=0, task_number=0)
+    assert index == 4 and demo.num_steps == 4  # 3 failed, 4 is the first free init state that succeeds
+    env = FakeEnv(num_init_states=5)
+    _, index = eval_mod.expert_demo(fake, env, trials=5, seed=0, task_number=0)
+    assert index >= eval_mod.DEMO_LAYOUT_OFFSET  # every init state is a trial's: a fresh layout
+
+
+def test_demos_match_by_prompt(tmp_path):
+    ep = Episode(images={"image": np.zeros((2, 8, 8, 3), np.uint8)}, state=np.zeros((2, 8)),
+                 actions=np.zeros((2, 7)), prompt="Pick Up the milk")
+    ep.save(tmp_path / "a.npz")
+    demos = eval_mod.load_demos(tmp_path)
+    assert list(demos) == ["pick up the milk"]
+
+
+@pytest.fixture(scope="module")
+def tiny_server():
+    server = ServeProcess(["--preset", "tiny"])
+    yield server
+    server.close()
+
+
+@needs_libero
+@pytest.mark.slow
+def test_eval_runs_a_trial_against_a_real_server(tiny_server, tmp_path):
+    prompt = "pick up the alphabet soup and place it in the basket"
+    rng = np.random.default_rng(0)
+    demo = Episode(images={c: rng.integers(0, 255, (20, 32, 32, 3), dtype=np.uint8) for c in ("image", "wrist_image")},
+                   state=rng.normal(size=(20, 8)), actions=rng.uniform(-1, 1, (20, 7)), prompt=prompt)
+    demo.save(tmp_path / "demo.npz")
+    rc = eval_mod.main(["--server", tiny_server.url, "--sim", "libero", "--suite", "libero_object",
+                        "--tasks", "alphabet soup", "--trials", "1", "--max-steps", "10", "--replan", "5",
+                        "--demo-from", str(tmp_path), "--video", str(tmp_path / "videos"), "--out",
+                        str(tmp_path / "results"), "--render-size", "64", "--fast-render", "--seed", "3",
+                        "--no-progress"])
+    assert rc == 0
+    results = json.loads((tmp_path / "results/results.json").read_text())
+    (task,) = results["tasks"]
+    assert task["task"] == prompt and task["trials"] == 1 and task["demo"].startswith("from")
+    assert task["episodes"][0]["steps"] == 10 and results["metadata"]["preset"] == "tiny"
+    assert "| **mean** |" in (tmp_path / "results/results.md").read_text()
+    (video,) = (tmp_path / "videos").glob("*.mp4")
+    import imageio.v2 as imageio
+
+    frames = [f for f in imageio.get_reader(str(video), format="FFMPEG")]  # (its len() is inf)
+    assert len(frames) == 2  # rendered at steps 0 and 5 only
+    assert frames[0].shape[1] > frames[0].shape[0]  # demo and rollout side by side
