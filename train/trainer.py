@@ -157,10 +157,13 @@ class Trainer:
             if self.sampler.single_episode_tasks:
                 log.warning("%d task(s) have a single training episode: their demo is the episode itself (%s)",
                             len(self.sampler.single_episode_tasks), "; ".join(self.sampler.single_episode_tasks[:3]))
-            log.info("model %s: %.2fM trainable parameters%s, %d x %d samples per step on %s", mcfg.preset,
+            log.info("model %s: %.2fM trainable parameters%s; %d samples per step per process, %d process(es), %s",
+                     mcfg.preset,
                      sum(p.numel() for p in self.params) / 1e6,
                      f" (LoRA rank {config.lora_rank} on {len(self.lora_layers)} action-expert layers)"
                      if self.lora_layers else "", config.batch_size * config.grad_accum, self.dist.world, dev)
+            if self.lora_layers and not init:
+                log.warning("LoRA on a randomly initialized action expert (no --init): its base weights stay random")
         self.step = 0
         self.history: list[dict] = []
         self._window = [0.0, 0]  # loss sum and count since the last loss row
