@@ -29,7 +29,7 @@ def encode_frames(vision: VisionEncoder, images: torch.Tensor, mask: torch.Tenso
                       dtype=vision.projector.weight.dtype)
     idx = mask.nonzero().squeeze(1)
     if idx.numel():
-        out[idx] = vision(images[idx])
+        out[idx] = vision(images[idx]).to(out.dtype)  # autocast may hand back bf16 tokens
     return out
 
 

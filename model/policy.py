@@ -53,6 +53,11 @@ class ContextFlowPolicy(nn.Module):
         return self.text_embed.weight.dtype
 
     @property
+    def action_expert(self) -> nn.Module:
+        """The action expert's layers (where the paper puts LoRA)."""
+        return self.transformer.experts[ACTION]
+
+    @property
     def norm_stats(self) -> NormStats:
         return self.collator.stats
 

@@ -185,9 +185,6 @@ def test_torchrun_two_process_gloo_ddp_and_exact_resume(data, tmp_path):
     assert _losses(tmp_path / "cut") == _losses(out) and len(_losses(out)) == 3
 
 
-@pytest.mark.xfail(raises=RuntimeError, strict=False,
-                   reason="model/demo.py encode_frames writes autocast bf16 vision tokens into an fp32 buffer "
-                          "(index_put dtype mismatch); passes once model/ casts them")
 def test_bf16_autocast_step_runs(data, tmp_path):
     """The GPU path's autocast, exercised on CPU: one step gives a finite loss."""
     trainer = Trainer(data, tmp_path / "out", tiny(steps=1, precision="bf16", save_every=1), split="none",

@@ -24,7 +24,6 @@ import torch
 from torch import nn
 
 from ..model import ContextFlowPolicy, build_policy, get_config, load_checkpoint, save_checkpoint
-from ..model.experts import ACTION
 from ..protocol import DemoSpec
 from . import curve, distributed
 from .datasets import EpisodeReader, EpisodeStore, open_dataset
@@ -44,7 +43,7 @@ SERVABLE = ("model.safetensors", "config.json", "norm_stats.json", SPLIT_FILE, "
 
 def action_expert(policy: ContextFlowPolicy) -> nn.Module:
     """The action expert's transformer layers (where the paper puts LoRA)."""
-    return policy.transformer.experts[ACTION]
+    return policy.action_expert
 
 
 class LossModule(nn.Module):
