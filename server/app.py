@@ -228,7 +228,10 @@ class App:
                     "demo_id", code="no_demo",
                 )
             session.use(Demo(obs.demo_id, stored.prompt))
-        if session.demo is None:
+        stored = self.store.get(session.demo.key) if session.demo is not None else None
+        if stored is None and session.demo is not None:  # evictions detach sessions; belt and braces
+            session.mark_evicted()
+        if stored is None:
             if session.evicted:
                 raise ValidationError(
                     "this session's demo was evicted from the server's cache (--cache-bytes); send set_demo again",
@@ -238,8 +241,6 @@ class App:
                 "no demo for this session: send {'op': 'set_demo', 'demo': episode} first "
                 "(or start the server with --default-demo)", "demo", code="no_demo",
             )
-        stored = self.store.get(session.demo.key)
-        assert stored is not None, "evictions detach sessions"
         actions, timing = await self.batcher.infer(obs.to_model(stored.prompt), stored.cache, obs.seed)
         return {"actions": actions, "server_timing": timing}
 
