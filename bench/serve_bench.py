@@ -44,6 +44,42 @@ def start_server(args: list[str]) -> tuple[subprocess.Popen, str]:
     raise SystemExit("server did not start:\n" + "".join(lines))
 
 
+ECHO_SERVER = """
+import asyncio, sys
+from websockets.asyncio.server import serve
+async def echo(ws):
+    async for _ in ws:
+        await ws.send(bytes(1500))  # about the size of an actions reply
+async def main():
+    async with serve(echo, "127.0.0.1", 0, compression=None, max_size=None) as s:
+        print(s.sockets[0].getsockname()[1], flush=True)
+        await asyncio.Future()
+asyncio.run(main())
+"""
+
+
+def transport_floor_ms(frame_bytes: int, n: int) -> float:
+    """The same-size frame through websockets to a server that does nothing: what no server code can beat."""
+    from websockets.sync.client import connect
+
+    proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER], stdout=subprocess.PIPE, text=True)
+    try:
+        port = int(proc.stdout.readline())
+        payload = os.urandom(frame_bytes)
+        times = []
+        with connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None, legacy=True) as ws:
+            for i in range(n + 10):
+                t = time.perf_counter()
+                ws.send(payload)
+                ws.recv()
+                if i >= 10:
+                    times.append((time.perf_counter() - t) * 1e3)
+        return statistics.median(times)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
 def libero_obs(rng: np.random.Generator) -> dict:
     return {
         "observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
@@ -171,6 +207,10 @@ def main() -> None:
         print(f"    round trip - in-process            {o['overhead_ms']:8.3f} ms   (goal <= 1 ms)")
         print(f"    round trip - server model time     {o['overhead_vs_server_model_ms']:8.3f} ms   "
               "(per request, paired)")
+        from contextflow.protocol import packb
+
+        floor = transport_floor_ms(len(packb(libero_obs(np.random.default_rng(0)))), args.requests)
+        print(f"    transport floor (websockets echo)  {floor:8.3f} ms   (same frame size, a server doing nothing)")
 
         print("\n(b, c) concurrent sessions, each with its own demo, "
               f"{args.duration:g} s each\n    sessions   req/s   ratio   mean batch   p50 ms   p99 ms")
