@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 from contextflow.client import AsyncContextFlowClient, ContextFlowClient
-from contextflow.protocol import Episode, Metadata, parse_episode, parse_observation
+from contextflow.protocol import Episode, Metadata, packb, parse_episode, parse_observation
 
 
 def start_server(args: list[str]) -> tuple[subprocess.Popen, str]:
@@ -104,15 +104,24 @@ def pct(values: list[float], q: float) -> float:
 
 
 def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]:
-    """Interleaved: each iteration times one in-process call and one round trip, so background load hits both."""
+    """Interleaved: each iteration times one in-process call, one ContextFlowClient round trip (it resizes to the
+    model's image size before sending) and one raw openpi-style frame (224x224 images, the server resizes), so
+    background load hits all three alike."""
+    from websockets.sync.client import connect
+
+    from contextflow.protocol import unpackb
+
     rng = np.random.default_rng(0)
     ep = episode(meta, seed=0)
     demo = parse_episode(ep.to_wire(), meta)
     cache = policy.encode_demo(demo.to_wire())
     obs = libero_obs(rng)
-    local, remote, model_only, server_model = [], [], [], []
-    with ContextFlowClient(url) as client:
+    t: dict[str, list[float]] = {k: [] for k in ("local", "model", "client", "raw", "server_model")}
+    with ContextFlowClient(url) as client, connect(url, compression=None, max_size=None, legacy=True) as raw:
         client.set_demo(ep)
+        raw.recv()  # metadata
+        raw.send(packb({"op": "set_demo", "demo": demo.to_wire()}))
+        raw.recv()
         for i in range(n + 10):
             t0 = time.perf_counter()
             o = parse_observation(obs, meta).to_model(demo.prompt)
@@ -121,17 +130,18 @@ def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]
             t2 = time.perf_counter()
             client.infer(obs, seed=i)
             t3 = time.perf_counter()
+            raw.send(packb({**obs, "seed": i}))
+            unpackb(raw.recv())
+            t4 = time.perf_counter()
             if i >= 10:  # warm-up
-                local.append((t2 - t0) * 1e3)
-                model_only.append((t2 - t1) * 1e3)
-                remote.append((t3 - t2) * 1e3)
-                server_model.append(client.server_timing["infer_ms"])
-    return {
-        "round_trip_ms": statistics.median(remote), "in_process_ms": statistics.median(local),
-        "model_only_ms": statistics.median(model_only), "server_model_ms": statistics.median(server_model),
-        "overhead_ms": statistics.median(remote) - statistics.median(local),
-        "overhead_vs_server_model_ms": statistics.median([r - s for r, s in zip(remote, server_model)]),
-    }
+                for key, value in (("local", t2 - t0), ("model", t2 - t1), ("client", t3 - t2), ("raw", t4 - t3)):
+                    t[key].append(value * 1e3)
+                t["server_model"].append(client.server_timing["infer_ms"])
+    m = {k: statistics.median(v) for k, v in t.items()}
+    m["client_overhead"] = m["client"] - m["local"]
+    m["raw_overhead"] = m["raw"] - m["local"]
+    m["client_minus_server_model"] = statistics.median([r - s for r, s in zip(t["client"], t["server_model"])])
+    return m
 
 
 async def bench_sessions(url: str, meta: Metadata, sessions: int, duration: float) -> dict[str, float]:
@@ -199,18 +209,17 @@ def main() -> None:
               f"{torch.get_num_threads()}; load average {os.getloadavg()[0]:.2f}")
         o = bench_overhead(url, policy, meta, args.requests)
         print("\n(a) LIBERO-size request (2 x 224x224x3 uint8 + 8-d state + prompt), median of "
-              f"{args.requests}")
-        print(f"    loopback round trip                {o['round_trip_ms']:8.3f} ms")
-        print(f"    in-process (prepare + model)       {o['in_process_ms']:8.3f} ms   "
-              f"(model alone {o['model_only_ms']:.3f} ms)")
-        print(f"    server-reported model time         {o['server_model_ms']:8.3f} ms")
-        print(f"    round trip - in-process            {o['overhead_ms']:8.3f} ms   (goal <= 1 ms)")
-        print(f"    round trip - server model time     {o['overhead_vs_server_model_ms']:8.3f} ms   "
-              "(per request, paired)")
-        from contextflow.protocol import packb
-
+              f"{args.requests}, model image size {meta.image_size[0]}x{meta.image_size[1]}")
+        print(f"    in-process (prepare + model)               {o['local']:8.3f} ms   "
+              f"(model alone {o['model']:.3f} ms)")
+        print(f"    server-reported model time                 {o['server_model']:8.3f} ms")
+        print(f"    ContextFlowClient round trip               {o['client']:8.3f} ms   (resizes before sending)")
+        print(f"    raw openpi-style frame round trip          {o['raw']:8.3f} ms   (224x224 on the wire)")
+        print(f"    raw frame - in-process                     {o['raw_overhead']:8.3f} ms")
+        print(f"    client - server model time (paired)        {o['client_minus_server_model']:8.3f} ms")
         floor = transport_floor_ms(len(packb(libero_obs(np.random.default_rng(0)))), args.requests)
-        print(f"    transport floor (websockets echo)  {floor:8.3f} ms   (same frame size, a server doing nothing)")
+        print(f"    transport floor, raw frame size            {floor:8.3f} ms   (websockets echo, no server work)")
+        print(f"    ContextFlowClient round trip - in-process  {o['client_overhead']:8.3f} ms   (goal <= 1 ms)")
 
         print("\n(b, c) concurrent sessions, each with its own demo, "
               f"{args.duration:g} s each\n    sessions   req/s   ratio   mean batch   p50 ms   p99 ms")

@@ -59,9 +59,9 @@ class AsyncContextFlowClient:
             return reply
 
     async def infer(self, obs: dict[str, Any], seed: int | None = None) -> np.ndarray:
-        frame = wire.infer_frame(obs, seed)
         async with self._lock:
             await self._ensure_connected()
+            frame = wire.infer_frame(obs, self.meta, seed)
             wire.check_size(frame, self.meta)
             try:
                 reply = await self._request(frame)

@@ -55,9 +55,9 @@ class ContextFlowClient:
 
     def infer(self, obs: dict[str, Any], seed: int | None = None) -> np.ndarray:
         """float32 [action_horizon, action_dim] in robot units. `seed` makes the flow noise reproducible."""
-        frame = wire.infer_frame(obs, seed)
         with self._lock:
             self._ensure_connected()
+            frame = wire.infer_frame(obs, self.meta, seed)
             wire.check_size(frame, self.meta)
             try:
                 reply = self._request(frame)

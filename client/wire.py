@@ -8,7 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from ..protocol import OP_KEY, ContextFlowError, Episode, Metadata, make_set_demo, packb, parse_episode, unpackb
+from ..protocol import (
+    OP_KEY, ContextFlowError, Episode, Metadata, make_set_demo, packb, parse_episode, parse_observation, unpackb,
+)
 from .errors import BadFrameError, FrameTooLargeError, OverloadedError, ServerError, error_for, server_error
 
 # Error codes after which the server closes the connection.
@@ -32,13 +34,28 @@ class Backoff:
 def demo_frame(episode: Episode | dict, meta: Metadata) -> bytes:
     """set_demo frame: subsampled and resized here (protocol.parse_episode), so a long demo travels as a few MB."""
     wire = episode.to_wire() if isinstance(episode, Episode) else episode
-    return packb(make_set_demo(parse_episode(wire, meta)))
+    return packb(make_set_demo(_checked(parse_episode, wire, meta)))
 
 
-def infer_frame(obs: dict[str, Any], seed: int | None = None) -> bytes:
+def infer_frame(obs: dict[str, Any], meta: Metadata, seed: int | None = None) -> bytes:
+    """Observation frame, validated and resized to the model's image size here (protocol.parse_observation): any
+    accepted layout goes out in ours, and a 224x224 camera frame for a 32x32 model travels as 3 KB, not 150 KB."""
     if OP_KEY in obs:
         raise ValueError(f"an observation may not carry the reserved key {OP_KEY!r}")
-    return packb(obs if seed is None else {**obs, "seed": seed})
+    parsed = _checked(parse_observation, obs if seed is None else {**obs, "seed": seed}, meta)
+    out: dict[str, Any] = {"images": parsed.images, "state": parsed.state}
+    for key in ("prompt", "seed", "demo_id"):
+        if getattr(parsed, key) is not None:
+            out[key] = getattr(parsed, key)
+    return packb(out)
+
+
+def _checked(parse: Any, value: Any, meta: Metadata) -> Any:
+    # Refused here as the server would refuse it, with the same typed error.
+    try:
+        return parse(value, meta)
+    except ContextFlowError as err:
+        raise error_for(err.code, err.message, err.field) from None
 
 
 RESET_FRAME = packb({OP_KEY: "reset"})

@@ -104,3 +104,20 @@ def test_observation_may_not_carry_the_op_key(server, meta):
     with ContextFlowClient(server.url) as client:
         with pytest.raises(ValueError):
             client.infer({**make_obs(meta, 0), "op": "reset"})
+
+
+def test_client_sends_openpi_layouts_in_ours_and_refuses_bad_ones_locally(server, meta):
+    rng = np.random.default_rng(0)
+    first, second = meta.cameras
+    libero = {"observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+              "observation/wrist_image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+              "observation/state": rng.normal(size=8).astype(np.float32)}
+    ours = {"images": {first: libero["observation/image"], second: libero["observation/wrist_image"]},
+            "state": libero["observation/state"]}
+    errors_before = server.metric("contextflow_errors_total")
+    with ContextFlowClient(server.url) as client:
+        np.testing.assert_allclose(client.infer(libero, seed=3), client.infer(ours, seed=3), atol=1e-6)
+        with pytest.raises(InvalidRequestError) as info:
+            client.infer({**ours, "state": np.full(8, np.nan, np.float32)})
+        assert info.value.field == "state"
+    assert server.metric("contextflow_errors_total") == errors_before  # refused here, never sent

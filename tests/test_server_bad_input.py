@@ -180,16 +180,22 @@ def test_oversized_frame_closes_1009(server, session, meta, witness):
     assert server.metric('contextflow_errors_total{code="frame_too_large"}') == before + 1
 
 
-def test_client_refuses_an_oversized_frame_before_sending(server, meta):
-    from contextflow.client import FrameTooLargeError
-
+def test_client_shrinks_large_images_before_sending(server, meta):
     with ContextFlowClient(server.url) as client:
         assert client.meta.limits.max_frame_bytes == MAX_FRAME
         client.set_demo(make_episode(meta, seed=4))
-        big = obs_with(meta, images={c: np.zeros((1024, 1024, 3), np.uint8) for c in meta.cameras})
+        big = obs_with(meta, images={c: np.zeros((1024, 1024, 3), np.uint8) for c in meta.cameras})  # 6 MB raw
+        assert client.infer(big).shape == (50, 7)  # resized to the model's size here: well under the limit
+
+
+def test_client_refuses_an_oversized_frame_before_sending(server, meta):
+    from contextflow.client import FrameTooLargeError
+    from contextflow.client.wire import check_size
+
+    with ContextFlowClient(server.url) as client:
         with pytest.raises(FrameTooLargeError):
-            client.infer(big)
-        assert client.infer(make_obs(meta, 0)).shape == (50, 7)
+            check_size(bytes(MAX_FRAME + 1), client.meta)
+        check_size(bytes(MAX_FRAME), client.meta)
 
 
 def test_large_images_are_resized(server, session, meta):

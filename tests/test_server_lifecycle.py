@@ -24,11 +24,11 @@ def test_healthz_and_metrics(tiny_ckpt, meta):
         with ContextFlowClient(srv.url) as c:
             c.set_demo(make_episode(meta, seed=1))
             c.infer(make_obs(meta, 0))
-            try:
-                c.infer({"state": [1.0]})
-            except Exception:
-                pass
-            assert srv.metric("contextflow_sessions") == 1
+            with connect(srv.url, legacy=True) as raw:  # our client refuses this itself; send it raw
+                raw.recv()
+                raw.send(packb({"state": [1.0]}))
+                assert isinstance(raw.recv(), str)
+                assert srv.metric("contextflow_sessions") == 2
         status, text = srv.get("/metrics")
         assert status == 200
         for line in ('contextflow_requests_total{op="infer"} 2', 'contextflow_requests_total{op="set_demo"} 1',
