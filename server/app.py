@@ -162,8 +162,9 @@ class App:
             message = unpackb(frame, max_bytes=self.config.max_frame_bytes)
             op = _op_name(message)
             self.metrics.requests.inc(op)
-            if self.draining:
-                raise ValidationError("server is shutting down; reconnect to another replica", code="overloaded")
+            if self.draining:  # not answered: the client reconnects (another replica) and sends it again
+                await ws.close(1001, "server shutting down")
+                return False
             async with asyncio.timeout(self.config.request_timeout_s):  # no extra task, unlike wait_for
                 reply = await self._answer(session, message)
             if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it

@@ -86,6 +86,8 @@ def test_sigterm_finishes_in_flight_then_closes_1001_and_exits_0(tiny_ckpt, epis
     busy.send(packb(make_obs(meta, 0)))
     time.sleep(0.3)
     srv.proc.send_signal(15)
+    time.sleep(0.3)
+    idle.send(packb(make_obs(meta, 1)))  # arrives while draining: not answered, the session closes 1001
     reply = busy.recv(timeout=20)
     assert not isinstance(reply, str), reply
     assert unpackb(reply)["actions"].shape == (50, 7)  # the in-flight request was answered
