@@ -17,6 +17,7 @@ import json
 import re
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -30,8 +31,9 @@ def slug(text: str, limit: int = 80) -> str:
     return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")[:limit] or "task"
 
 
-def episode_rng(seed: int, task_number: int, episode_index: int) -> np.random.Generator:
-    return np.random.default_rng([int(seed), int(task_number), int(episode_index)])
+def episode_rng(seed: int, task: str, episode_index: int) -> np.random.Generator:
+    """The expert's noise for one episode: fixed by (seed, task id, episode), whatever else is collected."""
+    return np.random.default_rng([int(seed), zlib.crc32(str(task).encode()), int(episode_index)])
 
 
 def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int, out: str | Path | None,
@@ -65,7 +67,7 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
             index = start_index
             limit = start_index + (2 * episodes if fill else episodes)
             while index < limit and kept < episodes:
-                rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, number, index)), render_every=1)
+                rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)), render_every=1)
                 total_steps += rec.steps
                 if rec.success:
                     ep = rec.to_episode()

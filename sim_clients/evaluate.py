@@ -19,6 +19,7 @@ import argparse
 import json
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -55,13 +56,13 @@ def load_demos(source: str | Path) -> dict[str, list[Episode]]:
     return out
 
 
-def expert_demo(spec: SimSpec, env, trials: int, seed: int, task_number: int) -> tuple[Episode, int]:
+def expert_demo(spec: SimSpec, env, trials: int, seed: int, task: str) -> tuple[Episode, int]:
     """A successful expert episode from an initial configuration that no trial (0..trials-1) uses."""
     expert = spec.make_expert(env)
     n_init = getattr(env, "num_init_states", 0) or 0
     candidates = list(range(trials, n_init)) + [DEMO_LAYOUT_OFFSET + k for k in range(DEMO_ATTEMPTS)]
     for index in candidates[:DEMO_ATTEMPTS]:
-        rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task_number, index)), render_every=1)
+        rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)), render_every=1)
         if rec.success:
             return rec.to_episode(), index
     raise RuntimeError(f"the expert failed {DEMO_ATTEMPTS} demo attempts for {env.prompt!r}")
@@ -117,12 +118,12 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
             else:
                 if demo_from:
                     log(f"no demo for {env.prompt!r} in {demo_from}: collecting one with the expert")
-                demo, index = expert_demo(spec, env, trials, seed, number)
+                demo, index = expert_demo(spec, env, trials, seed, task)
                 demo_source = f"expert, episode {index}"
             client.set_demo(demo)
             current = {"trial": 0}
 
-            def infer(obs, _task=number):  # reproducible flow noise per (seed, task, trial, step)
+            def infer(obs, _task=zlib.crc32(task.encode())):  # reproducible flow noise per (seed, task, trial, step)
                 key = np.random.SeedSequence([seed, _task, current["trial"], agent.executor.t])
                 return client.infer(obs, seed=int(key.generate_state(1)[0] % 2**31))
 
@@ -138,7 +139,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
 
                     frames = side_by_side(demo, rec.images, rec.image_steps, tuple(env.cameras), image_size,
                                           rec.success)
-                    write_mp4(Path(video_dir) / f"{suite}_{number:02d}_{slug(env.prompt, 60)}_trial{trial:03d}.mp4",
+                    write_mp4(Path(video_dir) / f"{suite}_{slug(task, 20)}_{slug(env.prompt, 60)}_trial{trial:03d}.mp4",
                               frames, fps=spec.control_hz / replan)
                 bar.update(1)
                 wins = sum(r["success"] for r in trial_rows)

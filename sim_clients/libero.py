@@ -45,7 +45,15 @@ def _import_libero():
     setup_libero.ensure()
     logging.getLogger("robosuite").setLevel(logging.ERROR)
     import libero.libero  # noqa: F401  (reads LIBERO_CONFIG_PATH)
-    from libero.libero import benchmark, get_libero_path
+    from libero.libero import get_libero_path
+
+    try:
+        from libero.libero import benchmark
+    except ModuleNotFoundError as exc:
+        if exc.name != "torch":
+            raise
+        raise ModuleNotFoundError("LIBERO's task list imports torch (it stores init states as torch files): "
+                                  "install torch (the CPU build is enough)", name="torch") from exc
 
     return benchmark, get_libero_path
 
@@ -161,16 +169,25 @@ class LiberoEnv(SimEnv):
         return len(self.init_states)
 
     def reset(self, episode_index: int) -> None:
+        # A soft reset (hard_reset=False: seconds faster) keeps the Panda gripper's integrated command; a hard
+        # reset would rebuild it at zero. Zero it so that reset(i) is the same episode whatever ran before.
+        for robot in self.raw.robots:
+            gripper = getattr(robot, "gripper", None)
+            if hasattr(gripper, "current_action"):
+                gripper.current_action = np.zeros_like(gripper.current_action)
+        # LIBERO's reset samples the fixtures' placement (e.g. the cabinet within its region) from np.random even
+        # when an init state follows (init states hold joint positions, not the fixtures' poses): seed it per
+        # episode so that reset(i) is the same episode every time (then restore the caller's random state).
+        saved = np.random.get_state()
+        np.random.seed(episode_index % 2**32)
+        try:
+            self._raw_obs = self._env.reset()
+        finally:
+            np.random.set_state(saved)
         if episode_index < len(self.init_states):
-            self._env.reset()
+            # Also forget the solver's warm start and everything else of the last episode.
+            self.raw.sim.reset()
             self._raw_obs = self._env.set_init_state(self.init_states[episode_index])
-        else:  # a fresh layout sampled by LIBERO from the bddl regions, deterministic in the index
-            state = np.random.get_state()
-            np.random.seed(episode_index)
-            try:
-                self._raw_obs = self._env.reset()
-            finally:
-                np.random.set_state(state)
         for _ in range(self.settle_steps):
             self._raw_obs, _, _, _ = self._env.step(SETTLE_ACTION)
         self._steps = 0

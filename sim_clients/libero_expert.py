@@ -44,6 +44,10 @@ class ExpertConfig:
     jitter: float = 0.2  # relative jitter of heights and speeds per episode
     grasp_jitter: float = 0.004  # m std of the grasp point in the horizontal plane
     waypoint_timeout: int = 80  # steps before giving up on a waypoint (the episode then just runs out)
+    fingertip_clearance: float = 0.016  # m: the grip site sits this far above the fingertips' lowest point (+ margin)
+    stall_steps: int = 10  # a waypoint counts as reached when its error stopped shrinking for this many steps
+    max_retries: int = 2  # re-grasps after a miss or a drop
+    slip_tolerance: float = 0.035  # m the object may move in the hand before it counts as dropped/missed
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -130,8 +134,11 @@ class LiberoPickPlaceExpert(Expert):
         for _, obj, target in self.goals:
             self.plan += [("pick", {"obj": obj}), ("place", {"obj": obj, "target": target})]
         self.stage = 0
+        self.retries = 0
+        self.grasp_offset = np.zeros(3)
         self.waypoints: list[dict] = []
         self.wp_steps = 0
+        self.best, self.best_step = np.inf, 0
         self.gripper = -1.0
 
     def _grasp(self, env: LiberoEnv, obj: str) -> tuple[np.ndarray, float]:
@@ -147,7 +154,8 @@ class LiberoPickPlaceExpert(Expert):
             z = fp.top - min(0.02, height * 0.4)
             return np.array([*xy, z]), _yaw_for_closing(toward)
         xy = fp.center[:2] + jitter
-        z = fp.top - min(self.cfg.grasp_depth, height * 0.5)
+        # never lower than the fingertips allow over what the object stands on
+        z = max(fp.top - min(self.cfg.grasp_depth, height * 0.5), fp.bottom + self.cfg.fingertip_clearance)
         return np.array([*xy, z]), _yaw_for_closing(fp.axes[0])
 
     def _support_top(self, env: LiberoEnv, obj: str, xy: np.ndarray) -> float:
@@ -166,7 +174,7 @@ class LiberoPickPlaceExpert(Expert):
                 {"pos": np.array([*eef[:2], clear]), "rot": rot, "grip": -1.0, "tol": 0.02},
                 {"pos": np.array([*grasp[:2], clear]), "rot": rot, "grip": -1.0, "tol": 0.012},
                 {"pos": grasp, "rot": rot, "grip": -1.0, "speed": cfg.slow_speed},
-                {"hold": cfg.close_steps, "grip": 1.0},
+                {"hold": cfg.close_steps, "grip": 1.0, "grasped": args["obj"]},
             ]
         obj, target = args["obj"], args["target"]
         fp_obj = footprint(env, obj)
@@ -203,7 +211,7 @@ class LiberoPickPlaceExpert(Expert):
             kind, args = self.plan[self.stage]
             self.stage += 1
             self.waypoints = self._expand(env, kind, args)
-            self.wp_steps = 0
+            self.wp_steps, self.best, self.best_step = 0, np.inf, 0
         wp = self.waypoints[0]
         self.wp_steps += 1
         self.gripper = wp["grip"]
@@ -211,12 +219,22 @@ class LiberoPickPlaceExpert(Expert):
         action[6] = self.gripper
         if "hold" in wp:
             if self.wp_steps >= wp["hold"]:
+                if "grasped" in wp:  # where the object sits in the hand: it should stay there while carried
+                    self.grasp_offset = env.eef_pos() - footprint(env, wp["grasped"]).center
                 self._next()
             return action.astype(np.float32)
         eef = env.eef_pos()
         target = np.array(wp["pos"], dtype=np.float64)
         if "track" in wp:  # steer the held object's center (not the hand) onto the goal's xy
             fp = footprint(env, wp["track"])
+            if not self._holding(env, fp) and self.retries < self.cfg.max_retries:
+                self.retries += 1  # dropped or missed: open, and pick it up again
+                self.stage = max(0, self.stage - 2)
+                self.waypoints = [{"hold": self.cfg.open_steps, "grip": -1.0},
+                                  {"pos": eef + [0, 0, self.hover * 0.5], "rot": wp["rot"], "grip": -1.0,
+                                   "tol": 0.02}]
+                self.wp_steps, self.best, self.best_step = 0, np.inf, 0
+                return self.act(env)
             target[:2] += eef[:2] - fp.center[:2]
         err = target - eef
         speed = min(self.speed, wp.get("speed", self.speed))
@@ -225,15 +243,25 @@ class LiberoPickPlaceExpert(Expert):
         action[3:6] = np.clip(rot_err / ROT_SCALE, -1.0, 1.0)
         noise = self.rng.normal(0.0, self.cfg.action_noise, 6)
         action[:6] = np.clip(action[:6] + noise, -1.0, 1.0)
-        if np.linalg.norm(err) < wp.get("tol", self.cfg.tol) and np.linalg.norm(rot_err) < 0.15:
+        dist = float(np.linalg.norm(err))
+        if dist < self.best - 0.001:
+            self.best, self.best_step = dist, self.wp_steps
+        stalled = self.wp_steps - self.best_step >= self.cfg.stall_steps and "track" not in wp
+        if (dist < wp.get("tol", self.cfg.tol) or stalled) and np.linalg.norm(rot_err) < 0.15:
             self._next()
         elif self.wp_steps >= self.cfg.waypoint_timeout:
             self._next()
         return action.astype(np.float32)
 
+    def _holding(self, env: LiberoEnv, fp: Footprint) -> bool:
+        """The object moves with the hand: it stays where it sat in the hand when the fingers closed."""
+        offset = env.eef_pos() - fp.center
+        return bool(np.linalg.norm(offset - self.grasp_offset) < self.cfg.slip_tolerance)
+
     def _next(self) -> None:
         self.waypoints.pop(0)
         self.wp_steps = 0
+        self.best, self.best_step = np.inf, 0
 
 
 def measure(suite: str, tasks: list[str] | None = None, episodes: int = 10, seed: int = 0,
@@ -252,12 +280,12 @@ def measure(suite: str, tasks: list[str] | None = None, episodes: int = 10, seed
     by_id = {str(t.index): t for t in list_tasks(suite)}
     rows = []
     bar = tqdm(total=len(ids) * episodes, desc=f"expert {suite}", unit="ep", disable=not progress)
-    for number, tid in enumerate(ids):
+    for tid in ids:
         env = LiberoEnv(suite, by_id[tid], render=False)
         expert = LiberoPickPlaceExpert()
         wins, lengths, steps, t0 = [], [], 0, time.perf_counter()
         for k in range(episodes):
-            rec = run_episode(env, k, ExpertAgent(expert, episode_rng(seed, number, k)), render_every=0)
+            rec = run_episode(env, k, ExpertAgent(expert, episode_rng(seed, tid, k)), render_every=0)
             wins.append(rec.success)
             steps += rec.steps
             if rec.success:
