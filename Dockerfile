@@ -1,5 +1,6 @@
 # ContextFlow GPU inference server: `docker build -t contextflow-serve .`
-#   docker run --gpus all -p 8000:8000 -v $PWD/ckpt:/ckpt contextflow-serve --ckpt /ckpt
+#   docker run --gpus all -p 8000:8000 -v $PWD/ckpt:/ckpt:ro -e CONTEXTFLOW_AUTH_TOKEN=... \
+#       contextflow-serve --ckpt /ckpt [--default-demo /ckpt/demo.npz] [--max-sessions N] [--cache-bytes N]
 # torch's CUDA wheels carry their own CUDA libraries; the base image brings the driver-facing runtime.
 FROM nvidia/cuda:12.6.3-runtime-ubuntu24.04
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -28,8 +29,12 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
     p.add_argument("--torch-threads", type=int, help="torch intra-op threads for CPU serving (default: torch's)")
     p.add_argument("--max-sessions", type=int, default=d.max_sessions)
     p.add_argument("--max-frame-bytes", type=int, default=d.max_frame_bytes)
+    p.add_argument("--max-queued-frames", type=int, default=d.max_queued_frames,
+                   help="per session, received but not yet handled (memory bound: this x --max-frame-bytes)")
     p.add_argument("--cache-bytes", type=int, default=d.cache_bytes, help="demo cache budget (LRU eviction)")
-    p.add_argument("--auth-token", default=d.auth_token, help="require 'Authorization: Api-Key|Bearer <token>'")
+    p.add_argument("--auth-token", default=os.environ.get("CONTEXTFLOW_AUTH_TOKEN", d.auth_token),
+                   help="require 'Authorization: Api-Key|Bearer <token>' (default: $CONTEXTFLOW_AUTH_TOKEN, "
+                        "which keeps the token out of the process list)")
     p.add_argument("--request-timeout", type=float, default=d.request_timeout_s, dest="request_timeout_s")
     p.add_argument("--batch-window-ms", type=float, default=d.batch_window_ms)
     p.add_argument("--max-batch", type=int, default=d.max_batch)
@@ -38,7 +43,7 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
     p.add_argument("--log-level", default="INFO")
     args = vars(p.parse_args(argv))
     logging.basicConfig(level=args.pop("log_level").upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    for name in ("max_sessions", "max_frame_bytes", "cache_bytes", "max_batch"):
+    for name in ("max_sessions", "max_frame_bytes", "max_queued_frames", "cache_bytes", "max_batch"):
         if args[name] < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     return ServerConfig(**args)
