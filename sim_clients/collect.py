@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .lerobot_writer import LeRobotWriter
+from .lerobot_writer import LAYOUTS, LeRobotWriter
 from .rollout import ExpertAgent, run_episode
 from .sims import SIMS, get_sim, select_tasks
 
@@ -74,7 +74,8 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
                     if out is not None:
                         if writer is None:
                             writer = LeRobotWriter(out, fps=spec.fps, cameras=tuple(env.cameras),
-                                                   robot_type=spec.robot_type, overwrite=overwrite)
+                                                   robot_type=spec.robot_type, overwrite=overwrite,
+                                                   **LAYOUTS[spec.layout])
                         writer.add_episode(ep, task=env.prompt)
                     if npz_path:
                         ep.save(npz_path / f"{slug(env.prompt)}_{index:04d}.npz")

@@ -32,6 +32,11 @@ CHUNKS_SIZE = 1000  # files per chunk folder
 DATA_FILE_MB = 100
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+LEROBOT_IMAGE_PREFIX = "observation.images."
+# Column names: the public LIBERO LeRobot set's, or LeRobot's own (its ALOHA sets: observation.images.top, ...).
+LAYOUTS = {"libero": {"image_prefix": "", "state_key": "state", "actions_key": "actions"},
+           "lerobot": {"image_prefix": LEROBOT_IMAGE_PREFIX, "state_key": "observation.state",
+                       "actions_key": "action"}}
 INDEX_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
                   "task_index": "int64"}
 
@@ -83,12 +88,14 @@ class _Stats:
 class LeRobotWriter:
     """Append episodes (protocol `Episode`s: images per camera, state, actions, prompt), then `close()`.
 
-    features names the columns: {camera: column} for images, and the state / actions columns; defaults are the
-    public LIBERO LeRobot set's names (`image`, `wrist_image`, `state`, `actions`).
+    Column names: camera `c` is `image_prefix + c`, then `state_key` and `actions_key`; the defaults are the public
+    LIBERO LeRobot set's names (`image`, `wrist_image`, `state`, `actions`); `**LAYOUTS["lerobot"]` gives LeRobot's
+    own (`observation.images.<cam>`, `observation.state`, `action`).
     """
 
     def __init__(self, root: str | Path, fps: int, cameras: tuple[str, ...] = ("image", "wrist_image"),
-                 state_key: str = "state", actions_key: str = "actions", robot_type: str | None = None,
+                 state_key: str = "state", actions_key: str = "actions", image_prefix: str = "",
+                 robot_type: str | None = None,
                  overwrite: bool = False, data_file_mb: int = DATA_FILE_MB):
         import pyarrow as pa
 
@@ -101,6 +108,7 @@ class LeRobotWriter:
         (self.root / "meta").mkdir(parents=True, exist_ok=True)
         self.fps, self.cameras, self.robot_type = int(fps), tuple(cameras), robot_type
         self.state_key, self.actions_key = state_key, actions_key
+        self.columns = {cam: image_prefix + cam for cam in self.cameras}  # camera -> its column
         self.data_file_bytes = data_file_mb * 1024 * 1024
         self.tasks: dict[str, int] = {}
         self.episodes: list[dict] = []
@@ -126,11 +134,12 @@ class LeRobotWriter:
         for cam in self.cameras:
             if len(episode.images[cam]) != n:
                 raise ValueError(f"camera {cam}: {len(episode.images[cam])} frames for {n} steps")
-        shapes = {**{c: list(episode.images[c].shape[1:]) for c in self.cameras},
+        shapes = {**{self.columns[c]: list(episode.images[c].shape[1:]) for c in self.cameras},
                   self.state_key: [episode.state.shape[1]], self.actions_key: [episode.actions.shape[1]]}
         if not self.shapes:
             self.shapes = shapes
-            self.stats = {k: _Stats(image=k in self.cameras) for k in (*shapes, *INDEX_FEATURES)}
+            images = set(self.columns.values())
+            self.stats = {k: _Stats(image=k in images) for k in (*shapes, *INDEX_FEATURES)}
         elif shapes != self.shapes:
             raise ValueError(f"episode shapes {shapes} differ from the dataset's {self.shapes}")
         ep_index = len(self.episodes)
@@ -143,8 +152,8 @@ class LeRobotWriter:
         for cam in self.cameras:
             pngs = [encode_png(img) for img in episode.images[cam]]
             nbytes += sum(map(len, pngs))
-            columns[cam] = pa.array([{"bytes": b, "path": f"{cam}/episode_{ep_index:06d}/frame_{k:06d}.png"}
-                                     for k, b in enumerate(pngs)], type=struct)
+            paths = [f"{cam}/episode_{ep_index:06d}/frame_{k:06d}.png" for k in range(n)]
+            columns[self.columns[cam]] = pa.array([{"bytes": b, "path": p} for b, p in zip(pngs, paths)], type=struct)
         for key, arr in ((self.state_key, episode.state), (self.actions_key, episode.actions)):
             arr = np.ascontiguousarray(arr, dtype=np.float32)
             columns[key] = pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), arr.shape[1])
@@ -173,8 +182,8 @@ class LeRobotWriter:
         for cam in self.cameras:
             s = _Stats(image=True)
             s.add(episode.images[cam])
-            self.stats[cam].add(episode.images[cam])
-            ep_stats[cam] = s.to_dict(n)
+            self.stats[self.columns[cam]].add(episode.images[cam])
+            ep_stats[self.columns[cam]] = s.to_dict(n)
         chunk, file = divmod(self._file_index, CHUNKS_SIZE)
         self.episodes.append({"episode_index": ep_index, "tasks": [task], "length": n, "data/chunk_index": chunk,
                               "data/file_index": file, "dataset_from_index": start, "dataset_to_index": start + n,
@@ -198,8 +207,8 @@ class LeRobotWriter:
     # --- metadata ---------------------------------------------------------------------------------------------
     def features(self) -> dict[str, dict]:
         feats: dict[str, dict] = {}
-        for cam in self.cameras:
-            feats[cam] = {"dtype": "image", "shape": self.shapes[cam], "names": ["height", "width", "channel"]}
+        for col in self.columns.values():
+            feats[col] = {"dtype": "image", "shape": self.shapes[col], "names": ["height", "width", "channel"]}
         for key in (self.state_key, self.actions_key):
             feats[key] = {"dtype": "float32", "shape": self.shapes[key], "names": [key]}
         for key, dtype in INDEX_FEATURES.items():
@@ -207,7 +216,7 @@ class LeRobotWriter:
         return feats
 
     def _hf_features(self) -> dict:
-        out: dict[str, dict] = {cam: {"_type": "Image"} for cam in self.cameras}
+        out: dict[str, dict] = {col: {"_type": "Image"} for col in self.columns.values()}
         for key in (self.state_key, self.actions_key):
             out[key] = {"feature": {"dtype": "float32", "_type": "Value"}, "length": self.shapes[key][0],
                         "_type": "Sequence"}
@@ -282,10 +291,11 @@ def read_episodes(root: str | Path, task: str | None = None) -> Iterator[Episode
 
     root = Path(root)
     info = json.loads((root / "meta" / "info.json").read_text())
-    cameras = [k for k, f in info["features"].items() if f["dtype"] == "image"]
+    columns = [k for k, f in info["features"].items() if f["dtype"] == "image"]
+    cameras = {k.removeprefix(LEROBOT_IMAGE_PREFIX): k for k in columns}
     vectors = [k for k, f in info["features"].items() if f["dtype"] == "float32" and k not in INDEX_FEATURES]
-    state_key = "state" if "state" in vectors else vectors[0]
-    actions_key = "actions" if "actions" in vectors else vectors[-1]
+    state_key = next((k for k in ("state", "observation.state") if k in vectors), vectors[0])
+    actions_key = next((k for k in ("actions", "action") if k in vectors), vectors[-1])
     eps = pq.read_table(root / EPISODES_PATH.format(chunk_index=0, file_index=0),
                         columns=["episode_index", "tasks", "data/chunk_index", "data/file_index",
                                  "dataset_from_index", "dataset_to_index"]).to_pylist()
@@ -301,7 +311,8 @@ def read_episodes(root: str | Path, task: str | None = None) -> Iterator[Episode
         table = tables[key]
         first = table.column("index")[0].as_py()
         rows = table.slice(ep["dataset_from_index"] - first, ep["dataset_to_index"] - ep["dataset_from_index"])
-        images = {cam: np.stack([decode_png(x["bytes"]) for x in rows.column(cam).to_pylist()]) for cam in cameras}
+        images = {cam: np.stack([decode_png(x["bytes"]) for x in rows.column(col).to_pylist()])
+                  for cam, col in cameras.items()}
         state = np.asarray(rows.column(state_key).to_pylist(), dtype=np.float32)
         actions = np.asarray(rows.column(actions_key).to_pylist(), dtype=np.float32)
         yield Episode(images=images, state=state, actions=actions, prompt=prompt)

@@ -19,6 +19,7 @@ class SimSpec:
     fps: int  # the dataset's fps label
     control_hz: int  # actions per second of the sim (videos play at control_hz / replan)
     robot_type: str
+    layout: str  # dataset column names: lerobot_writer.LAYOUTS key
     suites: tuple[str, ...]
     default_suite: str
     # suite -> the task ids of the suite, in order (what --tasks selects from)
@@ -98,11 +99,12 @@ def _aloha_expert(env: SimEnv) -> Expert:
 
 
 SIMS: dict[str, SimSpec] = {
-    "libero": SimSpec("libero", fps=10, control_hz=20, robot_type="panda",
+    "libero": SimSpec("libero", fps=10, control_hz=20, robot_type="panda", layout="libero",
                       suites=("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90"),
                       default_suite="libero_object", list_tasks=_libero_tasks, resolve_task=_libero_resolve,
                       make_env=_libero_env, make_expert=_libero_expert),
-    "aloha": SimSpec("aloha", fps=50, control_hz=50, robot_type="aloha", suites=("aloha",), default_suite="aloha",
+    "aloha": SimSpec("aloha", fps=50, control_hz=50, robot_type="aloha", layout="lerobot", suites=("aloha",),
+                     default_suite="aloha",
                      list_tasks=_aloha_tasks, resolve_task=_aloha_resolve, make_env=_aloha_env,
                      make_expert=_aloha_expert),
 }

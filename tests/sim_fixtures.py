@@ -67,7 +67,8 @@ class FakeEnv(SimEnv):
     state_dim, action_dim = 8, 7
 
     def __init__(self, image_size=(16, 16), max_steps=12, num_init_states=5, prompt="reach the goal"):
-        self.image_size, self.max_steps, self.num_init_states, self.prompt = image_size, max_steps, num_init_states, prompt
+        self.image_size, self.max_steps, self.prompt = image_size, max_steps, prompt
+        self.num_init_states = num_init_states
         self.resets: list[int] = []
         self.renders = 0
 

@@ -10,7 +10,7 @@ import pytest
 
 from contextflow.protocol import Episode
 from contextflow.sim_clients import collect as collect_mod
-from contextflow.sim_clients.lerobot_writer import LeRobotWriter, decode_png, read_episodes
+from contextflow.sim_clients.lerobot_writer import LAYOUTS, LeRobotWriter, decode_png, read_episodes
 from contextflow.sim_clients.sims import SIMS, SimSpec
 from sim_fixtures import FakeEnv, FakeExpert, needs_libero
 
@@ -71,6 +71,21 @@ def test_writer_writes_lerobot_v3_that_reads_back(tmp_path):
         LeRobotWriter(tmp_path / "ds", fps=10)
 
 
+def test_lerobot_layout_uses_lerobot_s_own_names_and_train_reads_it(tmp_path):
+    from contextflow.train.datasets import open_dataset
+
+    ep = Episode(images={"top": np.full((6, 16, 16, 3), 90, np.uint8)}, state=np.ones((6, 14)),
+                 actions=np.zeros((6, 14)), prompt="transfer the cube")
+    with LeRobotWriter(tmp_path / "ds", fps=50, cameras=("top",), **LAYOUTS["lerobot"]) as w:
+        w.add_episode(ep)
+    feats = json.loads((tmp_path / "ds/meta/info.json").read_text())["features"]
+    assert {"observation.images.top", "observation.state", "action"} <= set(feats)
+    back = open_dataset(tmp_path / "ds").episode(0)
+    assert back.images["top"].shape == (6, 16, 16, 3) and back.state.shape == (6, 14)
+    (mine,) = read_episodes(tmp_path / "ds")
+    np.testing.assert_array_equal(mine.images["top"], ep.images["top"])
+
+
 def test_writer_refuses_mismatched_episodes(tmp_path):
     w = LeRobotWriter(tmp_path / "ds", fps=10)
     w.add_episode(make_episode(3, "a", 0))
@@ -83,7 +98,8 @@ def test_writer_refuses_mismatched_episodes(tmp_path):
 
 
 def test_failed_episodes_are_dropped_and_counted(tmp_path, monkeypatch):
-    fake = SimSpec("fake", fps=10, control_hz=20, robot_type="fake", suites=("s",), default_suite="s",
+    fake = SimSpec("fake", fps=10, control_hz=20, robot_type="fake", layout="libero", suites=("s",),
+                   default_suite="s",
                    list_tasks=lambda s: ["0"], resolve_task=lambda s, t: "0",
                    make_env=lambda *a, **k: FakeEnv(), make_expert=lambda env: FakeExpert(fail_on={1}))
     monkeypatch.setitem(SIMS, "fake", fake)

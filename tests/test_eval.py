@@ -29,7 +29,8 @@ def test_images_are_rendered_only_at_replans():
 
 
 def test_expert_demo_comes_from_an_init_state_no_trial_uses():
-    fake = SimSpec("fake", fps=10, control_hz=20, robot_type="fake", suites=("s",), default_suite="s",
+    fake = SimSpec("fake", fps=10, control_hz=20, robot_type="fake", layout="libero", suites=("s",),
+                   default_suite="s",
                    list_tasks=lambda s: ["0"], resolve_task=lambda s, t: "0",
                    make_env=lambda *a, **k: FakeEnv(), make_expert=lambda env: FakeExpert(fail_on={3}))
     env = FakeEnv(num_init_states=5)
