@@ -144,3 +144,30 @@ def test_preset_without_checkpoint_warns_loudly():
             assert c.metadata["preset"] == "tiny"
     finally:
         assert srv.stop() == 0
+
+
+def test_event_loop_stays_responsive_during_a_long_model_call(episode_file, meta):
+    # The `cpu` preset takes ~0.5 s for a batch of 16 here: long enough to see a blocked loop.
+    srv = ServerProcess(["--preset", "cpu", "--default-demo", str(episode_file), "--max-batch", "16"])
+    sessions = [connect(srv.url, compression=None, max_size=None, legacy=True) for _ in range(16)]
+    try:
+        for ws in sessions:
+            ws.recv()
+        obs = make_obs(meta, 0)  # 32x32 images: resized to the preset's 64x64 by the server
+        for ws in sessions:
+            ws.send(packb(obs))
+        time.sleep(0.05)
+        started = time.perf_counter()
+        assert srv.get("/healthz")[0] == 200
+        with connect(srv.url, legacy=True) as fresh:
+            assert unpackb(fresh.recv())["preset"] == "cpu"
+        responsive_s = time.perf_counter() - started
+        replies = [unpackb(ws.recv(timeout=60)) for ws in sessions]
+        busy_s = time.perf_counter() - started
+        assert all(r["actions"].shape == (50, 7) for r in replies)
+        assert max(r["server_timing"]["infer_ms"] for r in replies) > 200
+        assert responsive_s < 0.25 < busy_s, (responsive_s, busy_s)
+    finally:
+        for ws in sessions:
+            ws.close()
+        srv.stop()
