@@ -2,14 +2,17 @@
 
 The event loop never runs model code: `ModelWorker` owns the single thread that does (INTERFACES.md: one caller
 at a time), so pings, handshakes and other sessions stay responsive during a long call. Requests that arrive
-while the worker is busy queue up and go into the next call together; an idle worker waits at most
-`batch_window_ms` for more, and only while another session with a demo could still join."""
+while the worker is busy queue up and go into the next call together. An idle worker waits at most
+`batch_window_ms` for more, and only when there is evidence they are coming: it waits for as many requests as the
+largest of the last few batches held (sessions answered together tend to ask again together), and never for more
+than the sessions that hold a demo. A lone robot, or robots whose requests do not coincide, never wait."""
 
 from __future__ import annotations
 
 import asyncio
 import logging
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -51,7 +54,8 @@ class Batcher:
     ) -> None:
         self.policy, self.worker, self.metrics = policy, worker, metrics
         self.window_s, self.max_batch = window_ms / 1000.0, max_batch
-        self._could_join = could_join  # sessions that hold a demo: more than the batch holds -> worth waiting
+        self._could_join = could_join  # sessions that hold a demo: an upper bound on who could join
+        self._recent_sizes: deque[int] = deque([1], maxlen=8)  # batch sizes of the last calls
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._task: asyncio.Task | None = None
 
@@ -73,17 +77,19 @@ class Batcher:
         batch = [await self._queue.get()]
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.window_s
+        expected = min(max(self._recent_sizes), self._could_join())
         while len(batch) < self.max_batch:
             if not self._queue.empty():
                 batch.append(self._queue.get_nowait())
                 continue
             remaining = deadline - loop.time()
-            if remaining <= 0 or len(batch) >= self._could_join():
+            if remaining <= 0 or len(batch) >= expected:
                 break
             try:
                 batch.append(await asyncio.wait_for(self._queue.get(), remaining))
             except asyncio.TimeoutError:
                 break
+        self._recent_sizes.append(len(batch))
         return [p for p in batch if not p.future.done()]  # timed out while queued: skip
 
     async def _run(self) -> None:

@@ -28,7 +28,7 @@ class ServerConfig:
     request_timeout_s: float = 30.0  # an infer/set_demo not answered by then gets a `timeout` error
 
     # batching: gather requests of different sessions while the worker is busy, or for at most this window
-    batch_window_ms: float = 2.0  # only waited while another session with a demo could still join
+    batch_window_ms: float = 2.0  # only waited when recent batches show requests arriving together
     max_batch: int = 16
 
     # start-up: one throwaway encode + infer before "listening", so the first robot does not pay for lazy init

@@ -7,7 +7,6 @@ import asyncio
 import numpy as np
 import pytest
 from conftest import ServerProcess, make_episode, make_obs
-from websockets.sync.client import connect
 
 from contextflow.client import (
     AsyncContextFlowClient,
@@ -22,14 +21,9 @@ from contextflow.client import (
 from contextflow.client.errors import error_for, server_error
 from contextflow.protocol import ValidationError, error_text
 
-WINDOW_S = 1.5
-
-
 @pytest.fixture(scope="module")
 def server(tiny_ckpt, episode_file):
-    # A long batch window: a request waits for the other sessions that hold a demo (all do: the default demo).
-    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--default-demo", str(episode_file),
-                         "--batch-window-ms", str(WINDOW_S * 1000)])
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--default-demo", str(episode_file)])
     yield srv
     srv.stop()
 
@@ -53,11 +47,9 @@ def test_invalid_request_raises_and_the_client_goes_on(server, meta):
 
 
 def test_receive_timeout_drops_the_connection_and_recovers(server, meta):
-    with connect(server.url, legacy=True) as idle:  # a second session with a demo: the batcher waits for it
-        idle.recv()
-        client = ContextFlowClient(server.url, timeout=0.3)
-        with pytest.raises(ReceiveTimeoutError):
-            client.infer(make_obs(meta, 0))
+    client = ContextFlowClient(server.url, timeout=0.001)  # no model call answers within 1 ms
+    with pytest.raises(ReceiveTimeoutError):
+        client.infer(make_obs(meta, 0))
     client.timeout = 30
     assert client.infer(make_obs(meta, 0)).shape == (50, 7)  # a fresh connection: no stale reply mixes in
     client.close()

@@ -77,21 +77,24 @@ def test_gone_server_raises_connection_lost(tiny_ckpt, meta):
     client.close()
 
 
-def test_sigterm_finishes_in_flight_then_closes_1001_and_exits_0(tiny_ckpt, episode_file, meta):
-    # A long batch window holds the first request in flight (waiting for the second session) when SIGTERM lands.
-    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--default-demo", str(episode_file), "--batch-window-ms", "1500"])
-    busy = connect(srv.url, compression=None, max_size=None, legacy=True)
+def test_sigterm_finishes_in_flight_then_closes_1001_and_exits_0(episode_file, meta):
+    # The `cpu` preset takes ~0.4 s for a batch of 16 here: SIGTERM lands while it runs.
+    srv = ServerProcess(["--preset", "cpu", "--default-demo", str(episode_file), "--max-batch", "16"])
+    busy = [connect(srv.url, compression=None, max_size=None, legacy=True) for _ in range(16)]
     idle = connect(srv.url, compression=None, max_size=None, legacy=True)
-    busy.recv(), idle.recv()
-    busy.send(packb(make_obs(meta, 0)))
-    time.sleep(0.3)
+    for ws in (*busy, idle):
+        ws.recv()
+    for ws in busy:
+        ws.send(packb(make_obs(meta, 0)))
+    time.sleep(0.1)
     srv.proc.send_signal(15)
-    time.sleep(0.3)
+    time.sleep(0.05)
     idle.send(packb(make_obs(meta, 1)))  # arrives while draining: not answered, the session closes 1001
-    reply = busy.recv(timeout=20)
-    assert not isinstance(reply, str), reply
-    assert unpackb(reply)["actions"].shape == (50, 7)  # the in-flight request was answered
-    for ws in (busy, idle):
+    for ws in busy:
+        reply = ws.recv(timeout=30)
+        assert not isinstance(reply, str), reply
+        assert unpackb(reply)["actions"].shape == (50, 7)  # every in-flight request was answered
+    for ws in (*busy, idle):
         with pytest.raises(ConnectionClosed) as info:
             ws.recv(timeout=20)
         assert info.value.rcvd.code == 1001
