@@ -3,9 +3,9 @@
 The event loop never runs model code: `ModelWorker` owns the single thread that does (INTERFACES.md: one caller
 at a time), so pings, handshakes and other sessions stay responsive during a long call. Requests that arrive
 while the worker is busy queue up and go into the next call together. An idle worker waits at most
-`batch_window_ms` for more, and only when there is evidence they are coming: it waits for as many requests as the
-largest of the last few batches held (sessions answered together tend to ask again together), and never for more
-than the sessions that hold a demo. A lone robot, or robots whose requests do not coincide, never wait."""
+`batch_window_ms` for more, and only when requests have been seen to coincide (one of the last few calls held
+more than one); it stops waiting once every session that holds a demo has a request in. A lone robot, or robots
+whose requests never overlap, never wait."""
 
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ class Batcher:
         self.policy, self.worker, self.metrics = policy, worker, metrics
         self.window_s, self.max_batch = window_ms / 1000.0, max_batch
         self._could_join = could_join  # sessions that hold a demo: an upper bound on who could join
-        self._recent_sizes: deque[int] = deque([1], maxlen=8)  # batch sizes of the last calls
+        self._recent_sizes: deque[int] = deque([1], maxlen=8)  # batch sizes of the last calls: do requests coincide?
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._task: asyncio.Task | None = None
 
@@ -77,7 +77,7 @@ class Batcher:
         batch = [await self._queue.get()]
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.window_s
-        expected = min(max(self._recent_sizes), self._could_join())
+        expected = self._could_join() if max(self._recent_sizes) > 1 else 1
         while len(batch) < self.max_batch:
             if not self._queue.empty():
                 batch.append(self._queue.get_nowait())
