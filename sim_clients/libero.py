@@ -287,22 +287,30 @@ class LiberoEnv(SimEnv):
         sim = self.raw.sim
         return np.array(sim.model.site_size[sim.model.site_name2id(name)])
 
-    def collision_points(self, name: str) -> np.ndarray:
-        """[N, 3] world corners of the collision geoms' boxes of an object/fixture (its body subtree)."""
+    def collision_boxes(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The collision geoms of an object/fixture (its body subtree) as world boxes: centers [G, 3],
+        rotations [G, 3, 3] (box axes as columns), half sizes [G, 3]."""
         sim = self.raw.sim
         m, d = sim.model, sim.data
         root = self.raw.obj_body_id[name]
         bodies = np.zeros(m.nbody, dtype=bool)
         for b in range(m.nbody):  # bodies are ordered parents first
             bodies[b] = b == root or (b > root and bodies[m.body_parentid[b]])
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
-        points = []
-        for g in np.flatnonzero(bodies[m.geom_bodyid]):
-            if m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0:
-                continue
-            center, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
-            rot = d.geom_xmat[g].reshape(3, 3)
-            points.append(d.geom_xpos[g] + (center + signs * half) @ rot.T)
-        if not points:
+        geoms = [g for g in np.flatnonzero(bodies[m.geom_bodyid])
+                 if m.geom_contype[g] != 0 or m.geom_conaffinity[g] != 0]
+        if not geoms:
             raise ValueError(f"{name} has no collision geoms")
-        return np.concatenate(points)
+        rots = np.array([d.geom_xmat[g].reshape(3, 3) for g in geoms])
+        centers = np.array([d.geom_xpos[g] for g in geoms]) + np.einsum("gij,gj->gi", rots, m.geom_aabb[geoms, :3])
+        return centers, rots, np.array(m.geom_aabb[geoms, 3:])
+
+    def collision_points(self, name: str) -> np.ndarray:
+        """[N, 3] world corners of the collision geoms' boxes of an object/fixture."""
+        centers, rots, halves = self.collision_boxes(name)
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+        corners = centers[:, None, :] + np.einsum("gij,kgj->gki", rots, signs[:, None, :] * halves[None])
+        return corners.reshape(-1, 3)
+
+    def things(self) -> list[str]:
+        """Every object and fixture by name (what region sites and goals refer to)."""
+        return [*self.raw.objects_dict, *self.raw.fixtures_dict]

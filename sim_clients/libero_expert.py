@@ -33,7 +33,10 @@ class ExpertConfig:
     grasp_depth: float = 0.03  # m below an object's top where the fingers close (less for flat objects)
     lift: float = 0.06  # m of clearance over everything between pick and place while carrying
     release_gap: float = 0.015  # m between the held object's bottom and the surface it is released over
-    rim_inset: float = 0.012  # m inward from a bowl's outer radius where the rim is grasped
+    rim_inset: float = 0.006  # m inward from a bowl's outer radius where the rim is grasped
+    max_grasp_width: float = 0.065  # m: widest side the open fingers (8 cm apart) close across
+    finger_width: float = 0.012  # m half width of a finger (across the closing direction)
+    finger_clearance: float = 0.008  # m of room the open gripper wants around it at the grasp
     gain: float = 1.0  # proportional gain (action units per 5 cm of error)
     max_speed: float = 1.0  # action clip for translation while moving freely
     slow_speed: float = 0.5  # action clip near the object
@@ -46,8 +49,23 @@ class ExpertConfig:
     waypoint_timeout: int = 80  # steps before giving up on a waypoint (the episode then just runs out)
     fingertip_clearance: float = 0.016  # m: the grip site sits this far above the fingertips' lowest point (+ margin)
     stall_steps: int = 10  # a waypoint counts as reached when its error stopped shrinking for this many steps
+    stall_progress: float = 0.002  # m: ... by this much
     max_retries: int = 2  # re-grasps after a miss or a drop
     slip_tolerance: float = 0.035  # m the object may move in the hand before it counts as dropped/missed
+
+
+def _box_points(center, half, n=(3, 3, 3)) -> np.ndarray:
+    axes = [np.linspace(c - h, c + h, k) for c, h, k in zip(center, half, n)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+# The open Panda gripper's collision boxes around the grip site, in a frame of (across the fingers, along the
+# closing direction, world up), measured from robosuite's model: two fingers and the hand above them.
+GRIPPER_POINTS = np.concatenate([
+    _box_points((0.0, -0.05, 0.018), (0.012, 0.018, 0.031)),
+    _box_points((0.0, 0.05, 0.018), (0.012, 0.018, 0.031)),
+    _box_points((0.004, 0.0, 0.075), (0.034, 0.104, 0.051), (3, 7, 3)),
+])
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -142,25 +160,61 @@ class LiberoPickPlaceExpert(Expert):
         self.gripper = -1.0
 
     def _grasp(self, env: LiberoEnv, obj: str) -> tuple[np.ndarray, float]:
-        """Grasp point [3] of the grip site and hand yaw."""
+        """Grasp point [3] of the grip site and hand yaw: the first candidate (in order of preference) whose open
+        fingers clear every other thing by `finger_clearance`, else the candidate with the most room."""
         fp = footprint(env, obj)
         height = fp.top - fp.bottom
         jitter = self.rng.normal(0, self.cfg.grasp_jitter, 2)
-        if "bowl" in obj:
+        candidates = []  # (xy, closing direction), in order of preference
+        if "bowl" in obj:  # the rim nearest the robot first, then around it; fingers close radially
             radius = float(fp.half.max())
             toward = env.robot_base()[:2] - fp.center[:2]
-            toward /= max(np.linalg.norm(toward), 1e-9)
-            xy = fp.center[:2] + toward * (radius - self.cfg.rim_inset) + jitter * 0.5
+            base = np.arctan2(toward[1], toward[0])
+            for turn in np.radians([0, 30, -30, 60, -60, 90, -90]):
+                u = np.array([np.cos(base + turn), np.sin(base + turn)])
+                candidates.append((fp.center[:2] + u * (radius - self.cfg.rim_inset), u))
             z = fp.top - min(0.02, height * 0.4)
-            return np.array([*xy, z]), _yaw_for_closing(toward)
-        xy = fp.center[:2] + jitter
-        # never lower than the fingertips allow over what the object stands on
-        z = max(fp.top - min(self.cfg.grasp_depth, height * 0.5), fp.bottom + self.cfg.fingertip_clearance)
-        return np.array([*xy, z]), _yaw_for_closing(fp.axes[0])
+            jitter *= 0.5
+        else:  # fingers across the narrow side (turned a little, or across the wide side, if that fits)
+            room = max(fp.half[1] - self.cfg.finger_width, 0.0)
+            for turn in np.radians([0, 20, -20, 35, -35, 90]):
+                close = np.cos(turn) * fp.axes[0] + np.sin(turn) * fp.axes[1]
+                width = 2 * (fp.half[0] * abs(np.cos(turn)) + fp.half[1] * abs(np.sin(turn)))
+                if width > self.cfg.max_grasp_width:
+                    continue
+                for shift in (0.0, 0.5, -0.5, 1.0, -1.0):
+                    candidates.append((fp.center[:2] + fp.axes[1] * shift * room * abs(np.cos(turn)), close))
+            # never lower than the fingertips allow over what the object stands on
+            z = max(fp.top - min(self.cfg.grasp_depth, height * 0.5), fp.bottom + self.cfg.fingertip_clearance)
+        obstacles = self._obstacles(env, obj)
+        scores = [self._clearance(obstacles, np.array([*xy, z]), close) for xy, close in candidates]
+        ok = [i for i, c in enumerate(scores) if c >= self.cfg.finger_clearance]
+        best = ok[0] if ok else int(np.argmax(scores))
+        xy, close = candidates[best]
+        # per-episode variation, unless it would bring the gripper closer to something than allowed
+        if self._clearance(obstacles, np.array([*(xy + jitter), z]), close) >= min(scores[best],
+                                                                                   self.cfg.finger_clearance):
+            xy = xy + jitter
+        return np.array([*xy, z]), _yaw_for_closing(close)
 
-    def _support_top(self, env: LiberoEnv, obj: str, xy: np.ndarray) -> float:
-        """Highest point of anything (other than obj and the robot) under the path, from bodies near xy."""
-        return max(footprint(env, n).top for n in env.raw.objects_dict if n != obj)
+    @staticmethod
+    def _obstacles(env: LiberoEnv, obj: str):
+        boxes = [env.collision_boxes(n) for n in env.things() if n != obj and "table" not in n and "floor" not in n]
+        if not boxes:
+            return None
+        return tuple(np.concatenate(parts) for parts in zip(*boxes))
+
+    def _clearance(self, obstacles, grasp: np.ndarray, close: np.ndarray) -> float:
+        """Smallest distance from the open gripper at the grasp (fingers and hand, sampled as points) to any
+        obstacle box."""
+        if obstacles is None:
+            return np.inf
+        centers, rots, halves = obstacles
+        frame = np.array([[-close[1], close[0], 0.0], [close[0], close[1], 0.0], [0.0, 0.0, 1.0]]).T
+        points = grasp + GRIPPER_POINTS @ frame.T  # [P, 3]
+        local = np.einsum("gji,pgj->pgi", rots, points[:, None, :] - centers[None])  # [P, G, 3]
+        gaps = np.linalg.norm(np.maximum(np.abs(local) - halves[None], 0.0), axis=-1)
+        return float(gaps.min())
 
     def _expand(self, env: LiberoEnv, kind: str, args: dict) -> list[dict]:
         cfg = self.cfg
@@ -244,7 +298,7 @@ class LiberoPickPlaceExpert(Expert):
         noise = self.rng.normal(0.0, self.cfg.action_noise, 6)
         action[:6] = np.clip(action[:6] + noise, -1.0, 1.0)
         dist = float(np.linalg.norm(err))
-        if dist < self.best - 0.001:
+        if dist < self.best - self.cfg.stall_progress:
             self.best, self.best_step = dist, self.wp_steps
         stalled = self.wp_steps - self.best_step >= self.cfg.stall_steps and "track" not in wp
         if (dist < wp.get("tol", self.cfg.tol) or stalled) and np.linalg.norm(rot_err) < 0.15:
