@@ -33,7 +33,7 @@ class ExpertConfig:
     grasp_depth: float = 0.03  # m below an object's top where the fingers close (less for flat objects)
     lift: float = 0.06  # m of clearance over everything between pick and place while carrying
     release_gap: float = 0.015  # m between the held object's bottom and the surface it is released over
-    rim_inset: float = 0.006  # m inward from a bowl's outer radius where the rim is grasped
+    rim_inset: float = 0.012  # m inward from a bowl's outer radius where the rim is grasped
     max_grasp_width: float = 0.065  # m: widest side the open fingers (8 cm apart) close across
     finger_width: float = 0.012  # m half width of a finger (across the closing direction)
     finger_clearance: float = 0.008  # m of room the open gripper wants around it at the grasp
@@ -51,7 +51,8 @@ class ExpertConfig:
     stall_steps: int = 10  # a waypoint counts as reached when its error stopped shrinking for this many steps
     stall_progress: float = 0.002  # m: ... by this much
     max_retries: int = 2  # re-grasps after a miss or a drop
-    slip_tolerance: float = 0.035  # m the object may move in the hand before it counts as dropped/missed
+    min_lift: float = 0.02  # m the object's bottom must have risen with the lift, else the grasp missed
+    slip_tolerance: float = 0.035  # m the object may move in the hand while carried before it counts as dropped
 
 
 def _box_points(center, half, n=(3, 3, 3)) -> np.ndarray:
@@ -153,7 +154,7 @@ class LiberoPickPlaceExpert(Expert):
             self.plan += [("pick", {"obj": obj}), ("place", {"obj": obj, "target": target})]
         self.stage = 0
         self.retries = 0
-        self.grasp_offset = np.zeros(3)
+        self.grasp_offset, self.grasp_bottom = None, -np.inf
         self.waypoints: list[dict] = []
         self.wp_steps = 0
         self.best, self.best_step = np.inf, 0
@@ -161,7 +162,7 @@ class LiberoPickPlaceExpert(Expert):
 
     def _grasp(self, env: LiberoEnv, obj: str) -> tuple[np.ndarray, float]:
         """Grasp point [3] of the grip site and hand yaw: the first candidate (in order of preference) whose open
-        fingers clear every other thing by `finger_clearance`, else the candidate with the most room."""
+        gripper clears every other thing by `finger_clearance`, else the preferred one; re-grasps take the next."""
         fp = footprint(env, obj)
         height = fp.top - fp.bottom
         jitter = self.rng.normal(0, self.cfg.grasp_jitter, 2)
@@ -189,7 +190,12 @@ class LiberoPickPlaceExpert(Expert):
         obstacles = self._obstacles(env, obj)
         scores = [self._clearance(obstacles, np.array([*xy, z]), close) for xy, close in candidates]
         ok = [i for i, c in enumerate(scores) if c >= self.cfg.finger_clearance]
-        best = ok[0] if ok else int(np.argmax(scores))
+        # none clear: the roomiest if it has some room, else the preferred one (the gripper model is a coarse set
+        # of boxes, and a container's walls leave no candidate clear); re-grasps go on by room
+        by_room = [int(i) for i in np.argsort(scores)[::-1]]
+        first = by_room[0] if scores[by_room[0]] >= self.cfg.finger_clearance / 2 else 0
+        ranked = ok + [first] + [i for i in by_room if i not in ok and i != first]
+        best = ranked[min(self.retries, len(ranked) - 1)]  # a re-grasp tries the next candidate
         xy, close = candidates[best]
         # per-episode variation, unless it would bring the gripper closer to something than allowed
         if self._clearance(obstacles, np.array([*(xy + jitter), z]), close) >= min(scores[best],
@@ -199,10 +205,15 @@ class LiberoPickPlaceExpert(Expert):
 
     @staticmethod
     def _obstacles(env: LiberoEnv, obj: str):
+        """Collision boxes of everything but obj and what it stands in: a box holding obj's center is a concave
+        container's bounding box (a drawer, a basket) whose inside is free, not an obstacle."""
         boxes = [env.collision_boxes(n) for n in env.things() if n != obj and "table" not in n and "floor" not in n]
         if not boxes:
             return None
-        return tuple(np.concatenate(parts) for parts in zip(*boxes))
+        centers, rots, halves = (np.concatenate(parts) for parts in zip(*boxes))
+        inside = np.abs(np.einsum("gji,gj->gi", rots, footprint(env, obj).center - centers)) <= halves
+        keep = ~inside.all(axis=1)
+        return centers[keep], rots[keep], halves[keep]
 
     def _clearance(self, obstacles, grasp: np.ndarray, close: np.ndarray) -> float:
         """Smallest distance from the open gripper at the grasp (fingers and hand, sampled as points) to any
@@ -242,7 +253,7 @@ class LiberoPickPlaceExpert(Expert):
         else:
             fp_t = footprint(env, target)
             surface, goal_xy = fp_t.top, fp_t.center[:2]
-        carry_z = max(eef[2], surface + hang + self.lift,
+        carry_z = max(eef[2] + self.lift, surface + hang + self.lift,
                       max(footprint(env, n).top for n in env.raw.objects_dict if n != obj) + hang + 0.02)
         rot = env.eef_mat()
         rot = _rot_z(np.arctan2(rot[1, 0], rot[0, 0])) @ DOWN  # keep the yaw of the grasp
@@ -273,8 +284,9 @@ class LiberoPickPlaceExpert(Expert):
         action[6] = self.gripper
         if "hold" in wp:
             if self.wp_steps >= wp["hold"]:
-                if "grasped" in wp:  # where the object sits in the hand: it should stay there while carried
-                    self.grasp_offset = env.eef_pos() - footprint(env, wp["grasped"]).center
+                if "grasped" in wp:  # remember where the object stood, to see whether the lift took it along
+                    self.grasp_bottom = footprint(env, wp["grasped"]).bottom
+                    self.grasp_offset = None
                 self._next()
             return action.astype(np.float32)
         eef = env.eef_pos()
@@ -308,8 +320,12 @@ class LiberoPickPlaceExpert(Expert):
         return action.astype(np.float32)
 
     def _holding(self, env: LiberoEnv, fp: Footprint) -> bool:
-        """The object moves with the hand: it stays where it sat in the hand when the fingers closed."""
+        """The lift took the object along, and since then it stays where it hung in the hand."""
         offset = env.eef_pos() - fp.center
+        if self.grasp_offset is None:  # first check, right after the lift
+            if fp.bottom < self.grasp_bottom + self.cfg.min_lift:
+                return False
+            self.grasp_offset = offset
         return bool(np.linalg.norm(offset - self.grasp_offset) < self.cfg.slip_tolerance)
 
     def _next(self) -> None:
