@@ -51,7 +51,7 @@ class ExpertConfig:
     stall_steps: int = 10  # a waypoint counts as reached when its error stopped shrinking for this many steps
     stall_progress: float = 0.002  # m: ... by this much
     max_retries: int = 2  # re-grasps after a miss or a drop
-    min_lift: float = 0.02  # m the object's bottom must have risen with the lift, else the grasp missed
+    min_lift: float = 0.25  # the object's bottom must rise by this fraction of the hand's lift, else it missed
     slip_tolerance: float = 0.035  # m the object may move in the hand while carried before it counts as dropped
 
 
@@ -154,7 +154,7 @@ class LiberoPickPlaceExpert(Expert):
             self.plan += [("pick", {"obj": obj}), ("place", {"obj": obj, "target": target})]
         self.stage = 0
         self.retries = 0
-        self.grasp_offset, self.grasp_bottom = None, -np.inf
+        self.grasp_offset, self.grasp_bottom, self.grasp_height = None, -np.inf, 0.0
         self.waypoints: list[dict] = []
         self.wp_steps = 0
         self.best, self.best_step = np.inf, 0
@@ -286,6 +286,7 @@ class LiberoPickPlaceExpert(Expert):
             if self.wp_steps >= wp["hold"]:
                 if "grasped" in wp:  # remember where the object stood, to see whether the lift took it along
                     self.grasp_bottom = footprint(env, wp["grasped"]).bottom
+                    self.grasp_height = env.eef_pos()[2]
                     self.grasp_offset = None
                 self._next()
             return action.astype(np.float32)
@@ -323,7 +324,8 @@ class LiberoPickPlaceExpert(Expert):
         """The lift took the object along, and since then it stays where it hung in the hand."""
         offset = env.eef_pos() - fp.center
         if self.grasp_offset is None:  # first check, right after the lift
-            if fp.bottom < self.grasp_bottom + self.cfg.min_lift:
+            rise, hand_rise = fp.bottom - self.grasp_bottom, env.eef_pos()[2] - self.grasp_height
+            if rise < self.cfg.min_lift * hand_rise:  # (a bowl held by its rim tilts, and rises less)
                 return False
             self.grasp_offset = offset
         return bool(np.linalg.norm(offset - self.grasp_offset) < self.cfg.slip_tolerance)
