@@ -4,13 +4,16 @@ The task comes from the bddl goal, not from hand-written tables: each goal predi
 `(In obj region)` is one pick-and-place. The expert computes, from the collision geometry in the sim state:
 
 - a grasp: top-down, fingers closing across the object's narrower horizontal side at its footprint center; bowls
-  (too wide for the Panda's 8 cm) are grasped by the rim nearest the robot, fingers closing radially;
+  (too wide for the Panda's 8 cm) are grasped by the rim nearest the robot, fingers closing radially. Alternative
+  grasps (the rim at other angles; a box grasped off-center or turned) are scored by how far the open gripper
+  (its fingers and hand as boxes) stays from the other objects' collision boxes, and the first with room wins;
 - a place: the held object's center over the target (an object's center, or a region site's center), lowered until
   its bottom is just above the target's top (an object) or the region's floor/rim, then released.
 
 It moves through waypoints (hover, descend, close, lift, carry, lower, open, retreat) with a proportional
 controller on position and orientation, re-reading the object's pose while carrying (so slip in the grasp is
-corrected). Per-episode variation: the rng jitters hover/lift heights, grasp offsets and speed, and adds small
+corrected); a waypoint whose error stops shrinking counts as reached (something is in the way). A grasp that
+missed or dropped the object (it did not rise with the hand, or moved in it) is retried with the next candidate. Per-episode variation: the rng jitters hover/lift heights, grasp offsets and speed, and adds small
 Gaussian noise to the executed actions. Everything here is a policy knob with its default in `ExpertConfig`.
 """
 
@@ -153,7 +156,7 @@ class LiberoPickPlaceExpert(Expert):
         for _, obj, target in self.goals:
             self.plan += [("pick", {"obj": obj}), ("place", {"obj": obj, "target": target})]
         self.stage = 0
-        self.retries = 0
+        self.retries: dict[str, int] = {}  # object -> re-grasps so far
         self.grasp_offset, self.grasp_bottom, self.grasp_height = None, -np.inf, 0.0
         self.waypoints: list[dict] = []
         self.wp_steps = 0
@@ -195,7 +198,7 @@ class LiberoPickPlaceExpert(Expert):
         by_room = [int(i) for i in np.argsort(scores)[::-1]]
         first = by_room[0] if scores[by_room[0]] >= self.cfg.finger_clearance / 2 else 0
         ranked = ok + [first] + [i for i in by_room if i not in ok and i != first]
-        best = ranked[min(self.retries, len(ranked) - 1)]  # a re-grasp tries the next candidate
+        best = ranked[min(self.retries.get(obj, 0), len(ranked) - 1)]  # a re-grasp tries the next candidate
         xy, close = candidates[best]
         # per-episode variation, unless it would bring the gripper closer to something than allowed
         if self._clearance(obstacles, np.array([*(xy + jitter), z]), close) >= min(scores[best],
@@ -264,8 +267,7 @@ class LiberoPickPlaceExpert(Expert):
             {"pos": np.array([*goal_xy, release_z]), "rot": rot, "grip": 1.0, "track": obj,
              "speed": cfg.slow_speed},
             {"hold": cfg.open_steps, "grip": -1.0},
-            {"pos": np.array([*goal_xy, release_z + self.hover]), "rot": rot, "grip": -1.0, "tol": 0.02,
-             },
+            {"pos": np.array([*goal_xy, release_z + self.hover]), "rot": rot, "grip": -1.0, "tol": 0.02},
         ]
 
     # --- acting -----------------------------------------------------------------------------------------------
@@ -294,8 +296,8 @@ class LiberoPickPlaceExpert(Expert):
         target = np.array(wp["pos"], dtype=np.float64)
         if "track" in wp:  # steer the held object's center (not the hand) onto the goal's xy
             fp = footprint(env, wp["track"])
-            if not self._holding(env, fp) and self.retries < self.cfg.max_retries:
-                self.retries += 1  # dropped or missed: open, and pick it up again
+            if not self._holding(env, fp) and self.retries.get(wp["track"], 0) < self.cfg.max_retries:
+                self.retries[wp["track"]] = self.retries.get(wp["track"], 0) + 1  # dropped or missed: open, retry
                 self.stage = max(0, self.stage - 2)
                 self.waypoints = [{"hold": self.cfg.open_steps, "grip": -1.0},
                                   {"pos": eef + [0, 0, self.hover * 0.5], "rot": wp["rot"], "grip": -1.0,
