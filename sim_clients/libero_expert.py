@@ -188,6 +188,8 @@ class LiberoPickPlaceExpert(Expert):
                     continue
                 for shift in (0.0, 0.5, -0.5, 1.0, -1.0):
                     candidates.append((fp.center[:2] + fp.axes[1] * shift * room * abs(np.cos(turn)), close))
+            if not candidates:  # wider than the open fingers every way: try across the narrow side anyway
+                candidates.append((fp.center[:2].copy(), fp.axes[0]))
             # never lower than the fingertips allow over what the object stands on
             z = max(fp.top - min(self.cfg.grasp_depth, height * 0.5), fp.bottom + self.cfg.fingertip_clearance)
         obstacles = self._obstacles(env, obj)
@@ -357,6 +359,13 @@ def measure(suite: str, tasks: list[str] | None = None, episodes: int = 10, seed
     for tid in ids:
         env = LiberoEnv(suite, by_id[tid], render=False)
         expert = LiberoPickPlaceExpert()
+        if not expert.supports(env):  # not a pick-and-place goal (drawers, knobs, ...)
+            rows.append({"suite": suite, "index": int(tid), "task": env.prompt, "episodes": 0, "successes": 0,
+                         "success_rate": None, "mean_length": None, "failed_episodes": [],
+                         "steps_per_second": None, "goal": env.goal()})
+            env.close()
+            bar.update(episodes)
+            continue
         wins, lengths, steps, t0 = [], [], 0, time.perf_counter()
         for k in range(episodes):
             rec = run_episode(env, k, ExpertAgent(expert, episode_rng(seed, tid, k)), render_every=0)
@@ -391,7 +400,8 @@ def main(argv: list[str] | None = None) -> int:
     print("| suite | # | task | success | mean steps |\n|---|---|---|---|---|")
     for r in rows:
         length = f"{r['mean_length']:.0f}" if r["mean_length"] else "-"
-        print(f"| {r['suite']} | {r['index']} | {r['task']} | {r['successes']}/{r['episodes']} | {length} |")
+        score = f"{r['successes']}/{r['episodes']}" if r["episodes"] else "no expert (goal: " + str(r["goal"]) + ")"
+        print(f"| {r['suite']} | {r['index']} | {r['task']} | {score} | {length} |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=2)
