@@ -33,9 +33,11 @@ POS_SCALE, ROT_SCALE = 0.05, 0.5  # OSC_POSE: an action of 1 asks for 5 cm / 0.5
 @dataclass
 class ExpertConfig:
     hover: float = 0.10  # m above the grasp point before descending
+    approach: float = 0.03  # m above the grasp point where the descent slows down
     grasp_depth: float = 0.03  # m below an object's top where the fingers close (less for flat objects)
     lift: float = 0.06  # m of clearance over everything between pick and place while carrying
-    release_gap: float = 0.015  # m between the held object's bottom and the surface it is released over
+    release_gap: float = -0.005  # m between the held object's bottom and the surface it is released over (< 0:
+    # lowered onto it until it stops, so a tilted, rim-held bowl lands before it is let go)
     rim_inset: float = 0.012  # m inward from a bowl's outer radius where the rim is grasped
     max_grasp_width: float = 0.065  # m: widest side the open fingers (8 cm apart) close across
     finger_width: float = 0.012  # m half width of a finger (across the closing direction)
@@ -243,7 +245,8 @@ class LiberoPickPlaceExpert(Expert):
             return [
                 {"pos": np.array([*eef[:2], clear]), "rot": rot, "grip": -1.0, "tol": 0.02},
                 {"pos": np.array([*grasp[:2], clear]), "rot": rot, "grip": -1.0, "tol": 0.012},
-                {"pos": grasp, "rot": rot, "grip": -1.0, "speed": cfg.slow_speed},
+                {"pos": grasp + [0, 0, cfg.approach], "rot": rot, "grip": -1.0, "tol": 0.01},  # fast down
+                {"pos": grasp, "rot": rot, "grip": -1.0, "speed": cfg.slow_speed},  # the last cm slowly
                 {"hold": cfg.close_steps, "grip": 1.0, "grasped": args["obj"]},
             ]
         obj, target = args["obj"], args["target"]
@@ -265,7 +268,7 @@ class LiberoPickPlaceExpert(Expert):
         release_z = surface + hang + cfg.release_gap
         return [
             {"pos": np.array([*eef[:2], carry_z]), "rot": rot, "grip": 1.0, "tol": 0.02},
-            {"pos": np.array([*goal_xy, carry_z]), "rot": rot, "grip": 1.0, "track": obj, "tol": 0.012},
+            {"pos": np.array([*goal_xy, carry_z]), "rot": rot, "grip": 1.0, "track": obj, "tol": 0.02},
             {"pos": np.array([*goal_xy, release_z]), "rot": rot, "grip": 1.0, "track": obj,
              "speed": cfg.slow_speed},
             {"hold": cfg.open_steps, "grip": -1.0},
@@ -317,7 +320,7 @@ class LiberoPickPlaceExpert(Expert):
         dist = float(np.linalg.norm(err))
         if dist < self.best - self.cfg.stall_progress:
             self.best, self.best_step = dist, self.wp_steps
-        stalled = self.wp_steps - self.best_step >= self.cfg.stall_steps and "track" not in wp
+        stalled = self.wp_steps - self.best_step >= self.cfg.stall_steps
         if (dist < wp.get("tol", self.cfg.tol) or stalled) and np.linalg.norm(rot_err) < 0.15:
             self._next()
         elif self.wp_steps >= self.cfg.waypoint_timeout:
