@@ -1,24 +1,26 @@
-"""README command (a): start contextflow-serve on the bundled default and make one client round trip.
+"""README command (a): serve the bundled default checkpoint and run one held-out LIBERO episode through the client.
 
-Until a trained checkpoint is bundled, the server runs a freshly initialized `tiny` model (it warns loudly),
-so the actions are noise-shaped — the point is the whole path: server, metadata, set_demo, infer.
+    python scripts/quickstart.py [--suite libero_object] [--task milk] [--episode 0] [--out quickstart]
+
+`contextflow-serve` starts with no --ckpt (so it serves the bundled `checkpoints/default`), the scripted expert
+records one demonstration of a task the checkpoint never trained on, `set_demo` sends it, and one trial of that
+task runs in LIBERO's own scene with LIBERO's own success check. Prints the outcome; writes the video (demo left,
+rollout right) and results.json under --out.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import re
 import subprocess
 import sys
 import time
-
-import numpy as np
-
-from contextflow.client import ContextFlowClient
-from contextflow.protocol import Episode
+from pathlib import Path
 
 
-def start_server(args: list[str], timeout: float = 120.0) -> tuple[subprocess.Popen, str]:
+def start_server(args: list[str], timeout: float = 180.0) -> tuple[subprocess.Popen, str]:
+    """A contextflow-serve child on a free port; returns it and its ws:// address once it listens."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "contextflow.server.cli", *args, "--port", "0"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
@@ -35,40 +37,38 @@ def start_server(args: list[str], timeout: float = 120.0) -> tuple[subprocess.Po
     raise SystemExit("the server did not start; see its output above")
 
 
-def synthetic_episode(meta: dict, steps: int = 120, seed: int = 0) -> Episode:
-    rng = np.random.default_rng(seed)
-    h, w = meta["image_size"]
-    return Episode(
-        images={cam: rng.integers(0, 255, (steps, h, w, 3), dtype=np.uint8) for cam in meta["cameras"]},
-        state=rng.normal(size=(steps, meta["state_dim"])).astype(np.float32),
-        actions=rng.normal(size=(steps, meta["action_dim"])).astype(np.float32),
-        prompt="pick up the milk and place it in the basket",
-    )
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--suite", default="libero_object")
+    p.add_argument("--task", default="milk", help="index, id or words of the task (default: a held-out one)")
+    p.add_argument("--episode", type=int, default=0, help="which of the suite's initial states the trial starts from")
+    p.add_argument("--out", type=Path, default=Path("quickstart"))
+    args = p.parse_args()
 
+    from contextflow.server.loading import bundled_checkpoint
+    from contextflow.sim_clients.evaluate import evaluate
 
-def main() -> None:
-    proc, url = start_server(["--preset", "tiny"])
+    if bundled_checkpoint() is None:
+        print("no bundled checkpoint (checkpoints/default): train one with bench/incontext/run.sh", file=sys.stderr)
+        return 1
+    proc, url = start_server(["--torch-threads", "1"])
     try:
-        with ContextFlowClient(url) as client:
-            meta = client.metadata
-            print(f"connected: preset={meta['preset']} cameras={meta['cameras']} H={meta['action_horizon']}")
-            episode = synthetic_episode(meta)
-            client.set_demo(episode)
-            h, w = meta["image_size"]
-            obs = {"images": {cam: np.zeros((h, w, 3), np.uint8) for cam in meta["cameras"]},
-                   "state": np.zeros(meta["state_dim"], np.float32)}
-            times = []
-            for _ in range(3):  # the first call warms up the server's kernels
-                start = time.perf_counter()
-                actions = client.infer(obs)
-                times.append((time.perf_counter() - start) * 1e3)
-            ms = times[-1]
-            assert actions.shape == (meta["action_horizon"], meta["action_dim"]) and np.isfinite(actions).all()
-            print(f"round trip OK: actions {actions.dtype} {list(actions.shape)} in {ms:.1f} ms")
+        # The checkpoint saw 64x64 images rendered at 128 without the table's reflection: render the same way.
+        res = evaluate(url, "libero", args.suite, [args.task], trials=1, seed=7, out=args.out,
+                       video_dir=args.out / "videos", render_size=128, fast_render=True, first_trial=args.episode,
+                       progress=False)
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+    task = res["tasks"][0]
+    trial = task["episodes"][0]
+    videos = sorted((args.out / "videos").glob("*.mp4"))
+    print(f"\ntask: {task['task']!r} (held out from training; demo: {task['demo']})")
+    print(f"outcome: {'SUCCESS' if trial['success'] else 'failure'} after {trial['steps']} steps "
+          f"({trial['seconds']:.0f} s)")
+    print(f"video: {videos[-1] if videos else '(none)'}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

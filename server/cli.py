@@ -21,7 +21,8 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
     d = ServerConfig()
     p = argparse.ArgumentParser(prog="contextflow-serve", description="Serve a ContextFlow policy over websockets.")
     p.add_argument("--ckpt", type=Path, help="checkpoint to serve (default: the bundled one)")
-    p.add_argument("--preset", help="model preset; without a checkpoint it is served with RANDOM weights")
+    p.add_argument("--preset", help="serve this model preset with RANDOM weights (smoke tests, benchmarks); "
+                                    "ignored with --ckpt")
     p.add_argument("--host", default=d.host)
     p.add_argument("--port", type=int, default=d.port, help="0 picks a free port (printed when listening)")
     p.add_argument("--device", default=d.device, help="auto | cpu | cuda[:N]")

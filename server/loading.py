@@ -1,4 +1,5 @@
-"""Which model to serve: --ckpt, else the bundled checkpoint, else a randomly initialized --preset (loudly)."""
+"""Which model to serve: --ckpt; else a randomly initialized --preset (asked for by name, warned about loudly); else
+the bundled checkpoint (`checkpoints/default`, the README's default); else a clear error."""
 
 from __future__ import annotations
 
@@ -39,14 +40,14 @@ def load_policy(ckpt: Path | None, preset: str | None, device: str, torch_thread
         torch.set_num_threads(torch_threads)  # process-wide: the model worker thread uses it too
 
     device = resolve_device(device)
-    path = ckpt or bundled_checkpoint()
+    path = ckpt or (None if preset is not None else bundled_checkpoint())
     if path is not None:
         try:
             policy = load_checkpoint(path, device=device)
         except CheckpointError as exc:
             raise NoModelError(str(exc)) from exc
         if preset is not None and preset != policy.config.preset:
-            log.warning("--preset %s ignored: checkpoint %s holds preset %s", preset, path, policy.config.preset)
+            log.warning("--preset %s ignored: --ckpt %s holds preset %s", preset, path, policy.config.preset)
         log.info("serving %s (preset %s) on %s", path, policy.config.preset, device)
         return policy
     if preset is None:

@@ -56,11 +56,11 @@ def load_demos(source: str | Path) -> dict[str, list[Episode]]:
     return out
 
 
-def expert_demo(spec: SimSpec, env, trials: int, seed: int, task: str) -> tuple[Episode, int]:
-    """A successful expert episode from an initial configuration that no trial (0..trials-1) uses."""
+def expert_demo(spec: SimSpec, env, after: int, seed: int, task: str) -> tuple[Episode, int]:
+    """A successful expert episode from an initial configuration no trial uses (trials use 0..after-1)."""
     expert = spec.make_expert(env)
     n_init = getattr(env, "num_init_states", 0) or 0
-    candidates = list(range(trials, n_init)) + [DEMO_LAYOUT_OFFSET + k for k in range(DEMO_ATTEMPTS)]
+    candidates = list(range(after, n_init)) + [DEMO_LAYOUT_OFFSET + k for k in range(DEMO_ATTEMPTS)]
     for index in candidates[:DEMO_ATTEMPTS]:
         rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)), render_every=1)
         if rec.success:
@@ -83,7 +83,8 @@ def markdown_table(results: dict) -> str:
 def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, trials: int, seed: int = 7,
              replan: int = 5, demo_from: str | Path | None = None, video_dir: str | Path | None = None,
              out: str | Path | None = "eval_results", render_size: int = 256, fast_render: bool = False,
-             api_key: str | None = None, max_steps: int | None = None, progress: bool = True, log=print) -> dict:
+             api_key: str | None = None, max_steps: int | None = None, first_trial: int = 0, progress: bool = True,
+             log=print) -> dict:
     from tqdm import tqdm
 
     from ..client import ContextFlowClient
@@ -118,7 +119,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
             else:
                 if demo_from:
                     log(f"no demo for {env.prompt!r} in {demo_from}: collecting one with the expert")
-                demo, index = expert_demo(spec, env, trials, seed, task)
+                demo, index = expert_demo(spec, env, first_trial + trials, seed, task)
                 demo_source = f"expert, episode {index}"
             client.set_demo(demo)
             current = {"trial": 0}
@@ -129,7 +130,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
 
             agent = PolicyAgent(infer, replan_every=replan)
             trial_rows = []
-            for trial in range(trials):
+            for trial in range(first_trial, first_trial + trials):
                 current["trial"] = trial
                 rec = run_episode(env, trial, agent, render_every=replan, keep_images=video_dir is not None)
                 trial_rows.append({"episode": trial, "success": rec.success, "steps": rec.steps,
@@ -177,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", help="LIBERO suite (libero_spatial/object/goal/10/90); default libero_object")
     p.add_argument("--tasks", nargs="*", help="task indices, ids or language (default: every task of the suite)")
     p.add_argument("--trials", type=int, default=50, help="trials per task")
+    p.add_argument("--first-trial", type=int, default=0, help="initial configuration of the first trial")
     p.add_argument("--demo-from", help="folder of Episode .npz files (or a LeRobotDataset) to take demos from")
     p.add_argument("--video", help="write one side-by-side mp4 per trial here")
     p.add_argument("--out", default="eval_results", help="folder for results.md and results.json")
@@ -191,13 +193,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.trials < 1 or args.replan < 1:
-        print("contextflow-eval: --trials and --replan must be >= 1", file=sys.stderr)
+    if args.trials < 1 or args.replan < 1 or args.first_trial < 0:
+        print("contextflow-eval: --trials and --replan must be >= 1, --first-trial >= 0", file=sys.stderr)
         return 2
     try:
         evaluate(args.server, args.sim, args.suite, args.tasks, args.trials, seed=args.seed, replan=args.replan,
                  demo_from=args.demo_from, video_dir=args.video, out=args.out, render_size=args.render_size,
                  fast_render=args.fast_render, api_key=args.api_key, max_steps=args.max_steps,
+                 first_trial=args.first_trial,
                  progress=not args.no_progress)
     except (ValueError, FileNotFoundError) as exc:
         print(f"contextflow-eval: {exc}", file=sys.stderr)

@@ -34,10 +34,10 @@ def test_expert_demo_comes_from_an_init_state_no_trial_uses():
                    list_tasks=lambda s: ["0"], resolve_task=lambda s, t: "0",
                    make_env=lambda *a, **k: FakeEnv(), make_expert=lambda env: FakeExpert(fail_on={3}))
     env = FakeEnv(num_init_states=5)
-    demo, index = eval_mod.expert_demo(fake, env, trials=3, seed=0, task="0")
+    demo, index = eval_mod.expert_demo(fake, env, after=3, seed=0, task="0")
     assert index == 4 and demo.num_steps == 4  # 3 failed, 4 is the first free init state that succeeds
     env = FakeEnv(num_init_states=5)
-    _, index = eval_mod.expert_demo(fake, env, trials=5, seed=0, task="0")
+    _, index = eval_mod.expert_demo(fake, env, after=5, seed=0, task="0")
     assert index >= eval_mod.DEMO_LAYOUT_OFFSET  # every init state is a trial's: a fresh layout
 
 

@@ -128,10 +128,26 @@ def _serve(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=timeout)
 
 
-def test_no_checkpoint_and_no_preset_tells_what_to_pass():
-    result = _serve()
-    assert result.returncode == 2
-    assert "--ckpt" in result.stderr and "--preset" in result.stderr
+def test_no_flags_serve_the_bundled_checkpoint():
+    from contextflow.server.loading import bundled_checkpoint
+
+    bundled = bundled_checkpoint()
+    assert bundled is not None, "checkpoints/default (the README's default model) is missing"
+    srv = ServerProcess([])
+    try:
+        assert "RANDOM WEIGHTS" not in srv.log() and str(bundled) in srv.log()
+        with ContextFlowClient(srv.url) as c:
+            assert c.metadata["preset"] == "cpu" and c.metadata["cameras"] == ["image", "wrist_image"]
+    finally:
+        assert srv.stop() == 0
+
+
+def test_no_checkpoint_and_no_preset_tells_what_to_pass(monkeypatch, tmp_path):
+    from contextflow.server import loading
+
+    monkeypatch.setattr(loading, "BUNDLED_CHECKPOINTS", (tmp_path / "none",))  # as on an install without one
+    with pytest.raises(loading.NoModelError, match=r"--ckpt.*--preset"):
+        loading.load_policy(None, None, "cpu")
 
 
 def test_bad_checkpoint_path_is_a_clear_error(tmp_path):

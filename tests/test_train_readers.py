@@ -187,3 +187,18 @@ def test_bad_hdf5_files(tmp_path):
 def test_not_a_dataset_folder(tmp_path):
     (tmp_path / "x").mkdir()
     _raises_naming("x", lambda: open_dataset(tmp_path / "x"))
+
+
+def test_several_datasets_read_as_one(tmp_path, episodes):
+    """`--data A B`: one reader over both, episodes in order; parts that disagree are refused by name."""
+    a = write_lerobot(tmp_path / "a", episodes[:4])
+    b = write_lerobot(tmp_path / "b", episodes[4:], version="v2.1", fixed_lists=False)
+    reader = open_dataset([a, b])
+    assert reader.paths == [str(a), str(b)]
+    _check_same(reader, episodes, video=False)
+    assert [e.index for e in reader.episodes] == list(range(len(episodes)))
+    assert reader.tasks == list(dict.fromkeys(e.task for e in episodes))
+    wide = [make_episode(9, 0, 10, state_dim=9)]
+    c = write_lerobot(tmp_path / "c", wide)
+    with pytest.raises(DatasetError, match=r"state/action widths 9/7 differ"):
+        open_dataset([a, c])

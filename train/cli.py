@@ -31,7 +31,8 @@ _OVERRIDES = {
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="contextflow-train", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", required=True, help="LeRobot dataset folder (v2.x / v3.0) or LIBERO .hdf5 file/folder")
+    p.add_argument("--data", required=True, nargs="+",
+                   help="LeRobot dataset folder (v2.x / v3.0) or LIBERO .hdf5 file/folder; several are read as one")
     p.add_argument("--out", required=True, help="checkpoint folder to write (servable: model.safetensors, ...)")
     p.add_argument("--preset", choices=sorted(RECIPES), default=None, help="training recipe (default cpu)")
     p.add_argument("--split", default=None, help="paper (held-out LIBERO tasks), none, or a JSON/text task file "

@@ -48,6 +48,10 @@ class EpisodeReader:
 
     # -- shared
     @property
+    def paths(self) -> list[str]:
+        return [str(self.path)]
+
+    @property
     def cameras(self) -> tuple[str, ...]:
         return self.features.camera_names
 
@@ -81,8 +85,55 @@ class EpisodeReader:
                                        f"found {len(state)} states and {len(actions)} actions")
 
 
-def open_dataset(path: str | os.PathLike, features: "str | FeatureMap | dict" = "auto") -> EpisodeReader:
-    """A LeRobot dataset folder (meta/info.json; v2.x or v3.0) or LIBERO hdf5 (a file or a folder of them)."""
+class ConcatReader(EpisodeReader):
+    """Several datasets read as one (e.g. one LeRobot folder per LIBERO suite); they must agree on cameras and on
+    the state and action widths. Episodes are numbered across the parts in order."""
+
+    def __init__(self, parts: list[EpisodeReader]) -> None:
+        first = parts[0]
+        dims = first.low_dim(0)
+        for part in parts[1:]:
+            if part.cameras != first.cameras:
+                raise DatasetError(part.path, f"cameras {part.cameras} differ from {first.path}'s {first.cameras}")
+            s, a = part.low_dim(0)
+            if (s.shape[1], a.shape[1]) != (dims[0].shape[1], dims[1].shape[1]):
+                raise DatasetError(part.path, f"state/action widths {s.shape[1]}/{a.shape[1]} differ from "
+                                              f"{first.path}'s {dims[0].shape[1]}/{dims[1].shape[1]}")
+        self.parts, self.features, self.fps = parts, first.features, first.fps
+        self.path = "+".join(str(p.path) for p in parts)
+        self.sequential = any(p.sequential for p in parts)
+        self._where = [(k, e.index) for k, p in enumerate(parts) for e in p.episodes]
+        self.episodes = [EpisodeInfo(i, e.episode_index, e.task, e.length)
+                         for i, e in enumerate(e for p in parts for e in p.episodes)]
+
+    @property
+    def paths(self) -> list[str]:
+        return [path for part in self.parts for path in part.paths]
+
+    def low_dim(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        k, j = self._where[i]
+        return self.parts[k].low_dim(j)
+
+    def raw_images(self, i: int, frames: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        k, j = self._where[i]
+        return self.parts[k].raw_images(j, frames)
+
+    def images(self, i: int, image_size: tuple[int, int] | None,
+               frames: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        k, j = self._where[i]  # each part turns and resizes by its own feature map
+        return self.parts[k].images(j, image_size, frames)
+
+
+def open_dataset(path: "str | os.PathLike | list[str | os.PathLike]",
+                 features: "str | FeatureMap | dict" = "auto") -> EpisodeReader:
+    """A LeRobot dataset folder (meta/info.json; v2.x or v3.0) or LIBERO hdf5 (a file or a folder of them); a list
+    of them is read as one (`ConcatReader`)."""
+    if isinstance(path, (list, tuple)):
+        if not path:
+            raise DatasetError("--data", "no dataset given")
+        if len(path) > 1:
+            return ConcatReader([open_dataset(p, features) for p in path])
+        path = path[0]
     p = Path(path)
     if not p.exists():
         raise DatasetError(p, "dataset path does not exist")

@@ -93,7 +93,7 @@ def _decay_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -
 
 
 class Trainer:
-    def __init__(self, data: str | os.PathLike, out: str | os.PathLike, config: TrainConfig,
+    def __init__(self, data: "str | os.PathLike | list", out: str | os.PathLike, config: TrainConfig,
                  split: str = "paper", features: str = "auto", device: str = "auto", init: str | None = None,
                  model_overrides: dict | None = None, progress: bool = True) -> None:
         self.cfg, self.out, self.progress = config, Path(out), progress
@@ -172,7 +172,7 @@ class Trainer:
     def split_record(self) -> dict:
         rec = self.split.describe(self.reader.tasks)
         seen = set(self.train_episodes)
-        rec.update(dataset=os.path.abspath(self.reader.path), features=self.reader.features.to_dict(),
+        rec.update(dataset=" + ".join(os.path.abspath(p) for p in self.reader.paths), features=self.reader.features.to_dict(),
                    train_episodes=len(seen), held_out_episodes=len(self.reader.episodes) - len(seen),
                    single_episode_tasks=self.sampler.single_episode_tasks)
         return rec
@@ -236,7 +236,7 @@ class Trainer:
         curve.write_csv(self.history, self.out / "loss.csv")
         try:
             curve.write_png(self.history, self.out / "loss.png",
-                            f"{self.model_config.preset} on {Path(self.reader.path).name}")
+                            f"{self.model_config.preset} on {' + '.join(Path(p).name for p in self.reader.paths)}")
         except Exception as exc:  # a plot must never cost a training run
             log.warning("loss.png not written: %s", exc)
 

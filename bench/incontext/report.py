@@ -1,0 +1,132 @@
+"""Tables and a plot from a bench/incontext/run.sh output folder: success per task and variant on the held-out
+(unseen) tasks, ContextFlow on seen tasks, the wall time of each stage, and the final training loss.
+
+    python bench/incontext/report.py runs/incontext [--md runs/incontext/report.md] [--png docs/results.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import textwrap
+from pathlib import Path
+
+VARIANTS = {"contextflow": "ContextFlow", "paper_attention": "ContextFlow, paper attention",
+            "plain": "ContextFlow-Plain", "mlp_l1": "MLP-L1 head", "text_only": "text-only (no demo)"}
+SUITES = ("libero_object", "libero_spatial")
+
+
+def _results(out: Path, variant: str, split: str) -> list[dict]:
+    """Per-task rows ({task, successes, trials, suite}) of one variant and split, over both suites."""
+    rows = []
+    for suite in SUITES:
+        path = out / "eval" / variant / f"{split}_{suite}" / "results.json"
+        if path.exists():
+            for r in json.loads(path.read_text())["tasks"]:
+                rows.append({"suite": suite, "task": r["task"], "successes": r["successes"], "trials": r["trials"]})
+    return rows
+
+
+def _rate(rows: list[dict]) -> float:
+    """Mean of per-task success rates (each task weighs the same)."""
+    return sum(r["successes"] / r["trials"] for r in rows) / len(rows) if rows else float("nan")
+
+
+def _short(task: str) -> str:
+    return task.replace("pick up the ", "").replace(" and place it", "").replace("black bowl ", "bowl ")
+
+
+def _final_loss(out: Path, variant: str) -> str:
+    path = out / "ckpt" / variant / "loss.csv"
+    if not path.exists():
+        return "-"
+    rows = list(csv.DictReader(open(path)))
+    tail = [float(r["loss"]) for r in rows[-10:]]
+    return f"{sum(tail) / len(tail):.3f}" if tail else "-"
+
+
+def unseen_table(out: Path) -> tuple[str, dict]:
+    table = {v: _results(out, v, "unseen") for v in VARIANTS}
+    table = {v: rows for v, rows in table.items() if rows}
+    if not table:
+        return "no held-out results yet\n", table
+    tasks = [(r["suite"], r["task"]) for r in next(iter(table.values()))]
+    head = "| variant | " + " | ".join(_short(t) for _, t in tasks) + " | **average** | final loss |"
+    lines = [head, "|" + "---|" * (len(tasks) + 3)]
+    for v, rows in table.items():
+        by_task = {(r["suite"], r["task"]): r for r in rows}
+        cells = [f"{by_task[k]['successes']}/{by_task[k]['trials']}" if k in by_task else "-" for k in tasks]
+        lines.append(f"| {VARIANTS[v]} | " + " | ".join(cells) + f" | **{_rate(rows):.1%}** | {_final_loss(out, v)} |")
+    return "\n".join(lines) + "\n", table
+
+
+def seen_table(out: Path) -> str:
+    rows = _results(out, "contextflow", "seen")
+    if not rows:
+        return "no seen-task results\n"
+    lines = ["| suite | task | success |", "|---|---|---|"]
+    lines += [f"| {r['suite']} | {r['task']} | {r['successes']}/{r['trials']} |" for r in rows]
+    lines.append(f"| | **average** | **{_rate(rows):.1%}** |")
+    return "\n".join(lines) + "\n"
+
+
+def times_table(out: Path) -> str:
+    path = out / "times.tsv"
+    if not path.exists():
+        return "no times.tsv\n"
+    lines = ["| stage | wall time |", "|---|---|"]
+    for name, seconds in (line.split("\t") for line in path.read_text().splitlines() if line.strip()):
+        s = int(seconds)
+        lines.append(f"| {name} | {s // 60} min {s % 60:02d} s |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(table: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = [(r["suite"], r["task"]) for r in next(iter(table.values()))]
+    labels = [textwrap.fill(_short(t), 18) for _, t in tasks] + ["average"]
+    x = np.arange(len(labels))
+    width = 0.8 / len(table)
+    fig, ax = plt.subplots(figsize=(10, 4.2))
+    for k, (v, rows) in enumerate(table.items()):
+        by_task = {(r["suite"], r["task"]): r["successes"] / r["trials"] for r in rows}
+        ys = [by_task.get(t, 0.0) for t in tasks] + [_rate(rows)]
+        ax.bar(x + (k - (len(table) - 1) / 2) * width, [100 * y for y in ys], width, label=VARIANTS[v])
+    ax.set_xticks(x, labels, fontsize=8)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title("held-out LIBERO tasks, one in-context demo each (cpu preset)")
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("out", type=Path, help="the run folder (bench/incontext/run.sh's OUT)")
+    p.add_argument("--md", type=Path, help="markdown report (default OUT/report.md)")
+    p.add_argument("--png", type=Path, help="plot (default OUT/results.png)")
+    args = p.parse_args()
+    unseen, table = unseen_table(args.out)
+    text = ("## Held-out tasks (one demo each)\n\n" + unseen + "\n## ContextFlow on seen tasks\n\n" +
+            seen_table(args.out) + "\n## Wall time per stage\n\n" + times_table(args.out))
+    md = args.md or args.out / "report.md"
+    md.write_text(text)
+    print(text)
+    if table:
+        png = args.png or args.out / "results.png"
+        plot(table, png)
+        print(f"wrote {md} and {png}")
+
+
+if __name__ == "__main__":
+    main()

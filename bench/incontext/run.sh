@@ -1,0 +1,102 @@
+#!/usr/bin/env bash
+# The in-context benchmark on real LIBERO scenes (docs/RESULTS.md): collect scripted demos of the seen tasks of
+# LIBERO-Object and LIBERO-Spatial, train every variant on them with the `cpu` recipe and one budget, then evaluate
+# the paper's four held-out tasks of these suites through contextflow-serve and the client, one demo each.
+#
+#   bench/incontext/run.sh                     # everything, into runs/incontext
+#   STAGES="eval report" bench/incontext/run.sh   # some stages again (collect demos train eval variants report)
+#
+# Knobs (environment): OUT, EPISODES (per seen task), STEPS (optimizer steps per variant), TRIALS (per held-out
+# task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
+# thread each: 3 on 2 cores keeps both busy while one job's sim waits on its server), VARIANTS, SEED.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+BIN=${BIN:-.venv/bin}
+OUT=${OUT:-runs/incontext}
+EPISODES=${EPISODES:-6}
+STEPS=${STEPS:-1000}
+TRIALS=${TRIALS:-20}
+SEEN_TRIALS=${SEEN_TRIALS:-8}
+JOBS=${JOBS:-3}
+SEED=${SEED:-7}
+VARIANTS=${VARIANTS:-"contextflow paper_attention plain mlp_l1 text_only"}
+STAGES=${STAGES:-"collect demos variants report"}
+IMG=(--image-size 64 --render-size 128 --fast-render)  # the cpu preset sees 64x64; collect and eval render alike
+mkdir -p "$OUT/logs"
+
+# LIBERO task indices: the paper holds out spatial 3, 8 and object 5, 7 (REFERENCE.md; train/split.py `paper`)
+declare -A SEEN=([libero_object]="0 1 2 3 4 6 8 9" [libero_spatial]="0 1 2 4 5 6 7 9")
+declare -A UNSEEN=([libero_object]="5 7" [libero_spatial]="3 8")
+declare -A SEEN_EVAL=([libero_object]="0 4" [libero_spatial]="0 5")  # a sample of the seen tasks
+declare -A FLAGS=([contextflow]="" [paper_attention]="--attention paper" [plain]="--variant plain"
+                  [mlp_l1]="--head l1" [text_only]="--variant text_only")
+
+stamp() { echo "$(date -u +%FT%TZ) $*" | tee -a "$OUT/stages.log"; }
+timed() {  # timed NAME CMD...: runs CMD, appends "NAME seconds" to times.tsv
+  local name=$1 t0=$SECONDS; shift
+  stamp "start $name"
+  "$@"
+  printf '%s\t%d\n' "$name" $((SECONDS - t0)) >> "$OUT/times.tsv"
+  stamp "done $name ($((SECONDS - t0)) s)"
+}
+parallel() {  # parallel FUNC ARG...: FUNC ARG for each ARG, JOBS at a time; fails if any did (after all ended)
+  local f=$1; shift
+  local running=0 failed=0
+  for arg in "$@"; do
+    "$f" "$arg" & running=$((running + 1))
+    if ((running >= JOBS)); then wait -n || failed=1; running=$((running - 1)); fi
+  done
+  while ((running > 0)); do wait -n || failed=1; running=$((running - 1)); done
+  return $failed
+}
+
+collect_suite() {
+  timed "collect_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${SEEN[$1]} --episodes "$EPISODES" --fill \
+    --start-index 20 --out "$OUT/data/$1" --overwrite "${IMG[@]}" --seed 0 > "$OUT/logs/collect_$1.log" 2>&1
+}
+demos_suite() {  # one demo per evaluated task from an init state past the trials' (20..): shared by all variants
+  timed "demos_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${UNSEEN[$1]} ${SEEN_EVAL[$1]} --episodes 1 \
+    --fill --start-index 45 --npz "$OUT/demos/$1" "${IMG[@]}" --seed 1 > "$OUT/logs/demos_$1.log" 2>&1
+}
+train_variant() {
+  timed "train_$1" "$BIN/contextflow-train" --data "$OUT/data/libero_object" "$OUT/data/libero_spatial" \
+    --preset cpu --steps "$STEPS" --split paper --threads 1 --out "$OUT/ckpt/$1" ${FLAGS[$1]} \
+    > "$OUT/logs/train_$1.log" 2>&1
+}
+eval_variant() {  # a server per variant (port 0: it prints its address), then the eval client against it
+  local v=$1
+  local log="$OUT/logs/serve_$v.log"
+  "$BIN/contextflow-serve" --ckpt "$OUT/ckpt/$v" --port 0 --torch-threads 1 > "$log" 2>&1 &
+  local pid=$!
+  local url=""
+  for _ in $(seq 300); do
+    url=$(grep -o 'listening on ws://[^ ]*' "$log" | head -1 | cut -d' ' -f3 || true); [[ -n $url ]] && break; sleep 1
+  done
+  [[ -n $url ]] || { echo "server for $v did not start: $log" >&2; kill $pid; return 1; }
+  for suite in libero_object libero_spatial; do
+    timed "eval_${v}_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" --tasks ${UNSEEN[$suite]} \
+      --trials "$TRIALS" --seed "$SEED" --demo-from "$OUT/demos/$suite" --out "$OUT/eval/$v/unseen_$suite" \
+      --render-size 128 --fast-render --no-progress > "$OUT/logs/eval_${v}_$suite.log" 2>&1
+    if [[ $v == contextflow && $SEEN_TRIALS -gt 0 ]]; then
+      timed "eval_${v}_seen_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" \
+        --tasks ${SEEN_EVAL[$suite]} --trials "$SEEN_TRIALS" --seed "$SEED" --demo-from "$OUT/demos/$suite" \
+        --out "$OUT/eval/$v/seen_$suite" --render-size 128 --fast-render --no-progress \
+        > "$OUT/logs/eval_${v}_seen_$suite.log" 2>&1
+    fi
+  done
+  kill $pid; wait $pid 2>/dev/null || true
+}
+
+variant() { train_variant "$1" && eval_variant "$1"; }
+
+for stage in $STAGES; do
+  case $stage in
+    collect) parallel collect_suite libero_object libero_spatial ;;
+    demos) parallel demos_suite libero_object libero_spatial ;;
+    train) parallel train_variant $VARIANTS ;;
+    eval) parallel eval_variant $VARIANTS ;;
+    variants) parallel variant $VARIANTS ;;  # train then evaluate each: the first results come early
+    report) "$BIN/python" bench/incontext/report.py "$OUT" ;;
+    *) echo "unknown stage $stage (collect demos train eval variants report)" >&2; exit 2 ;;
+  esac
+done
