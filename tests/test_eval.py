@@ -65,7 +65,7 @@ def test_eval_runs_a_trial_against_a_real_server(tiny_server, tmp_path):
                    state=rng.normal(size=(20, 8)), actions=rng.uniform(-1, 1, (20, 7)), prompt=prompt)
     demo.save(tmp_path / "demo.npz")
     rc = eval_mod.main(["--server", tiny_server.url, "--sim", "libero", "--suite", "libero_object",
-                        "--tasks", "alphabet soup", "--trials", "1", "--max-steps", "10", "--replan", "5",
+                        "--tasks", "alphabet soup", "--trials", "1", "--first-trial", "3", "--max-steps", "10", "--replan", "5",
                         "--demo-from", str(tmp_path), "--video", str(tmp_path / "videos"), "--out",
                         str(tmp_path / "results"), "--render-size", "64", "--fast-render", "--seed", "3",
                         "--no-progress"])
@@ -74,8 +74,9 @@ def test_eval_runs_a_trial_against_a_real_server(tiny_server, tmp_path):
     (task,) = results["tasks"]
     assert task["task"] == prompt and task["trials"] == 1 and task["demo"].startswith("from")
     assert task["episodes"][0]["steps"] == 10 and results["metadata"]["preset"] == "tiny"
+    assert task["episodes"][0]["episode"] == 3  # --first-trial: the trial starts from init state 3
     assert "| **mean** |" in (tmp_path / "results/results.md").read_text()
-    (video,) = (tmp_path / "videos").glob("*.mp4")
+    (video,) = (tmp_path / "videos").glob("*_trial003.mp4")
     import imageio.v2 as imageio
 
     frames = [f for f in imageio.get_reader(str(video), format="FFMPEG")]  # (its len() is inf)
