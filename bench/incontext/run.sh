@@ -5,6 +5,7 @@
 #
 #   bench/incontext/run.sh                     # everything, into runs/incontext
 #   STAGES="eval report" bench/incontext/run.sh   # some stages again (collect demos train eval variants report)
+#   STAGES=bundle bench/incontext/run.sh          # make OUT's ContextFlow checkpoint the bundled default
 #
 # Knobs (environment): OUT, EPISODES (per seen task), STEPS (optimizer steps per variant), TRIALS (per held-out
 # task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
@@ -88,6 +89,11 @@ eval_variant() {  # a server per variant (port 0: it prints its address), then t
 }
 
 variant() { train_variant "$1" && eval_variant "$1"; }
+bundle() {  # the servable files of ContextFlow's checkpoint become the default (no optimizer state: ~14 MB)
+  mkdir -p checkpoints/default
+  cp "$OUT/ckpt/contextflow"/{model.safetensors,config.json,norm_stats.json,split.json,train_config.json,loss.csv} \
+    checkpoints/default/
+}
 
 for stage in $STAGES; do
   case $stage in
@@ -97,6 +103,7 @@ for stage in $STAGES; do
     eval) parallel eval_variant $VARIANTS ;;
     variants) parallel variant $VARIANTS ;;  # train then evaluate each: the first results come early
     report) "$BIN/python" bench/incontext/report.py "$OUT" ;;
-    *) echo "unknown stage $stage (collect demos train eval variants report)" >&2; exit 2 ;;
+    bundle) bundle ;;
+    *) echo "unknown stage $stage (collect demos train eval variants report bundle)" >&2; exit 2 ;;
   esac
 done
