@@ -11,30 +11,8 @@ rollout right) and results.json under --out.
 from __future__ import annotations
 
 import argparse
-import os
-import re
-import subprocess
 import sys
-import time
 from pathlib import Path
-
-
-def start_server(args: list[str], timeout: float = 180.0) -> tuple[subprocess.Popen, str]:
-    """A contextflow-serve child on a free port; returns it and its ws:// address once it listens."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "contextflow.server.cli", *args, "--port", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    deadline = time.monotonic() + timeout
-    for line in proc.stdout:  # type: ignore[union-attr]
-        print("[server]", line.rstrip())
-        found = re.search(r"listening on (ws://\S+)", line)
-        if found:
-            return proc, found.group(1)
-        if time.monotonic() > deadline:
-            break
-    proc.kill()
-    raise SystemExit("the server did not start; see its output above")
 
 
 def main() -> int:
@@ -45,6 +23,7 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=Path("quickstart"))
     args = p.parse_args()
 
+    from contextflow.server.launch import start_server, stop_server
     from contextflow.server.loading import bundled_checkpoint
     from contextflow.sim_clients.evaluate import evaluate
 
@@ -58,8 +37,7 @@ def main() -> int:
                        video_dir=args.out / "videos", render_size=128, fast_render=True, first_trial=args.episode,
                        progress=False)
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+        stop_server(proc)
     task = res["tasks"][0]
     trial = task["episodes"][0]
     videos = sorted((args.out / "videos").glob("*.mp4"))

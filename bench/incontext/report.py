@@ -1,5 +1,5 @@
 """Tables and a plot from a bench/incontext/run.sh output folder: success per task and variant on the held-out
-(unseen) tasks, ContextFlow on seen tasks, the wall time of each stage, and the final training loss.
+(unseen) and seen tasks, the offline action error (offline.py), the wall time of each stage, the final loss.
 
     python bench/incontext/report.py runs/incontext [--md runs/incontext/report.md] [--png docs/results.png]
 """
@@ -13,7 +13,8 @@ import textwrap
 from pathlib import Path
 
 VARIANTS = {"contextflow": "ContextFlow", "paper_attention": "ContextFlow, paper attention",
-            "plain": "ContextFlow-Plain", "mlp_l1": "MLP-L1 head", "text_only": "text-only (no demo)"}
+            "plain": "ContextFlow-Plain", "mlp_l1": "MLP-L1 head", "text_only": "text-only (no demo)",
+            "contextflow_long": "ContextFlow, 2x steps (outside the equal budget)"}
 SUITES = ("libero_object", "libero_spatial")
 
 
@@ -46,14 +47,14 @@ def _final_loss(out: Path, variant: str) -> str:
     return f"{sum(tail) / len(tail):.3f}" if tail else "-"
 
 
-def unseen_table(out: Path) -> tuple[str, dict]:
-    table = {v: _results(out, v, "unseen") for v in VARIANTS}
-    table = {v: rows for v, rows in table.items() if rows}
+def split_table(out: Path, split: str) -> tuple[str, dict]:
+    """Variants (rows) x tasks (columns) for one split ("unseen" or "seen"), with the mean of per-task rates."""
+    table = {v: rows for v in VARIANTS if (rows := _results(out, v, split))}
     if not table:
-        return "no held-out results yet\n", table
-    tasks = [(r["suite"], r["task"]) for r in next(iter(table.values()))]
-    head = "| variant | " + " | ".join(_short(t) for _, t in tasks) + " | **average** | final loss |"
-    lines = [head, "|" + "---|" * (len(tasks) + 3)]
+        return f"no {split} results yet\n", table
+    tasks = list(dict.fromkeys((r["suite"], r["task"]) for rows in table.values() for r in rows))
+    lines = ["| variant | " + " | ".join(_short(t) for _, t in tasks) + " | **average** | final loss |",
+             "|" + "---|" * (len(tasks) + 3)]
     for v, rows in table.items():
         by_task = {(r["suite"], r["task"]): r for r in rows}
         cells = [f"{by_task[k]['successes']}/{by_task[k]['trials']}" if k in by_task else "-" for k in tasks]
@@ -61,13 +62,18 @@ def unseen_table(out: Path) -> tuple[str, dict]:
     return "\n".join(lines) + "\n", table
 
 
-def seen_table(out: Path) -> str:
-    rows = _results(out, "contextflow", "seen")
-    if not rows:
-        return "no seen-task results\n"
-    lines = ["| suite | task | success |", "|---|---|---|"]
-    lines += [f"| {r['suite']} | {r['task']} | {r['successes']}/{r['trials']} |" for r in rows]
-    lines.append(f"| | **average** | **{_rate(rows):.1%}** |")
+def offline_table(out: Path) -> str:
+    path = out / "offline.json"
+    if not path.exists():
+        return "no offline.json (bench/incontext/offline.py)\n"
+    res = json.loads(path.read_text())
+    lines = [f"mean |predicted - expert| over the first {res['horizon']} actions of each chunk, every {res['every']} "
+             "steps of other expert episodes of the held-out tasks", "",
+             "| variant | with the task's demo | with the other held-out task's demo | wrong - right |",
+             "|---|---|---|---|"]
+    for v, r in res["variants"].items():
+        lines.append(f"| {VARIANTS.get(v, v)} | {r['right_demo']:.4f} | {r['wrong_demo']:.4f} | "
+                     f"{r['wrong_demo'] - r['right_demo']:+.4f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -89,7 +95,7 @@ def plot(table: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    tasks = [(r["suite"], r["task"]) for r in next(iter(table.values()))]
+    tasks = list(dict.fromkeys((r["suite"], r["task"]) for rows in table.values() for r in rows))
     labels = [textwrap.fill(_short(t), 18) for _, t in tasks] + ["average"]
     x = np.arange(len(labels))
     width = 0.8 / len(table)
@@ -116,9 +122,11 @@ def main() -> None:
     p.add_argument("--md", type=Path, help="markdown report (default OUT/report.md)")
     p.add_argument("--png", type=Path, help="plot (default OUT/results.png)")
     args = p.parse_args()
-    unseen, table = unseen_table(args.out)
-    text = ("## Held-out tasks (one demo each)\n\n" + unseen + "\n## ContextFlow on seen tasks\n\n" +
-            seen_table(args.out) + "\n## Wall time per stage\n\n" + times_table(args.out))
+    unseen, table = split_table(args.out, "unseen")
+    seen, _ = split_table(args.out, "seen")
+    text = ("## Held-out tasks (one demo each)\n\n" + unseen + "\n## Seen tasks (trained on; new initial states)\n\n" +
+            seen + "\n## Offline action error on held-out episodes\n\n" + offline_table(args.out) +
+            "\n## Wall time per stage\n\n" + times_table(args.out))
     md = args.md or args.out / "report.md"
     md.write_text(text)
     print(text)

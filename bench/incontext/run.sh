@@ -4,7 +4,7 @@
 # the paper's four held-out tasks of these suites through contextflow-serve and the client, one demo each.
 #
 #   bench/incontext/run.sh                     # everything, into runs/incontext
-#   STAGES="eval report" bench/incontext/run.sh   # some stages again (collect demos train eval variants report)
+#   STAGES="eval report" bench/incontext/run.sh   # some stages again (collect demos train eval variants offline report)
 #   STAGES=bundle bench/incontext/run.sh          # make OUT's ContextFlow checkpoint the bundled default
 #
 # Knobs (environment): OUT, EPISODES (per seen task), STEPS (optimizer steps per variant), TRIALS (per held-out
@@ -21,7 +21,7 @@ SEEN_TRIALS=${SEEN_TRIALS:-8}
 JOBS=${JOBS:-3}
 SEED=${SEED:-7}
 VARIANTS=${VARIANTS:-"contextflow paper_attention plain mlp_l1 text_only"}
-STAGES=${STAGES:-"collect demos variants report"}
+STAGES=${STAGES:-"collect demos variants offline report"}
 IMG=(--image-size 64 --render-size 128 --fast-render)  # the cpu preset sees 64x64; collect and eval render alike
 mkdir -p "$OUT/logs"
 
@@ -55,9 +55,12 @@ collect_suite() {
   timed "collect_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${SEEN[$1]} --episodes "$EPISODES" --fill \
     --start-index 20 --out "$OUT/data/$1" --overwrite "${IMG[@]}" --seed 0 > "$OUT/logs/collect_$1.log" 2>&1
 }
-demos_suite() {  # one demo per evaluated task from an init state past the trials' (20..): shared by all variants
+demos_suite() {  # one demo per evaluated task from an init state past the trials' (20..): shared by all variants;
+  # and two more episodes of each held-out task for offline.py's action error
   timed "demos_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${UNSEEN[$1]} ${SEEN_EVAL[$1]} --episodes 1 \
     --fill --start-index 45 --npz "$OUT/demos/$1" "${IMG[@]}" --seed 1 > "$OUT/logs/demos_$1.log" 2>&1
+  timed "heldout_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${UNSEEN[$1]} --episodes 2 --fill \
+    --start-index 30 --npz "$OUT/heldout/$1" "${IMG[@]}" --seed 2 > "$OUT/logs/heldout_$1.log" 2>&1
 }
 train_variant() {
   timed "train_$1" "$BIN/contextflow-train" --data "$OUT/data/libero_object" "$OUT/data/libero_spatial" \
@@ -102,8 +105,9 @@ for stage in $STAGES; do
     train) parallel train_variant $VARIANTS ;;
     eval) parallel eval_variant $VARIANTS ;;
     variants) parallel variant $VARIANTS ;;  # train then evaluate each: the first results come early
+    offline) timed offline "$BIN/python" bench/incontext/offline.py "$OUT" > "$OUT/logs/offline.log" 2>&1 ;;
     report) "$BIN/python" bench/incontext/report.py "$OUT" ;;
     bundle) bundle ;;
-    *) echo "unknown stage $stage (collect demos train eval variants report bundle)" >&2; exit 2 ;;
+    *) echo "unknown stage $stage (collect demos train eval variants offline report bundle)" >&2; exit 2 ;;
   esac
 done
