@@ -45,6 +45,17 @@ def chunk_error(client: ContextFlowClient, demo: Episode, target: Episode, every
     return errors
 
 
+def mean_action_error(out: Path, mean: np.ndarray, every: int, horizon: int) -> float:
+    """The same error for a constant chunk of the training data's mean action: the floor a policy must beat."""
+    errors = []
+    for suite in SUITES:
+        for eps in _episodes(out / "heldout" / suite).values():
+            for ep in eps:
+                errors += [float(np.abs(mean - ep.actions[t:t + horizon]).mean())
+                           for t in range(0, ep.num_steps - horizon, every)]
+    return float(np.mean(errors))
+
+
 def evaluate_variant(ckpt: Path, out: Path, every: int, horizon: int, seed: int) -> dict:
     proc, url = start_server(["--ckpt", str(ckpt), "--torch-threads", "1"], echo=False)
     rows = []
@@ -86,6 +97,11 @@ def main() -> None:
         results["variants"][ckpt.name] = res
         print(f"{ckpt.name:18s} action error with its demo {res['right_demo']:.4f}, "
               f"with the other task's demo {res['wrong_demo']:.4f}")
+    if ckpts:
+        stats = json.loads((ckpts[0] / "norm_stats.json").read_text())
+        results["mean_action"] = mean_action_error(args.out, np.asarray(stats["action_mean"], np.float32),
+                                                   args.every, args.horizon)
+        print(f"{'mean action':18s} action error {results['mean_action']:.4f}")
     (args.out / "offline.json").write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out / 'offline.json'}")
 

@@ -74,6 +74,8 @@ def offline_table(out: Path) -> str:
     for v, r in res["variants"].items():
         lines.append(f"| {VARIANTS.get(v, v)} | {r['right_demo']:.4f} | {r['wrong_demo']:.4f} | "
                      f"{r['wrong_demo'] - r['right_demo']:+.4f} |")
+    if "mean_action" in res:
+        lines.append(f"| constant mean action (no policy) | {res['mean_action']:.4f} | | |")
     return "\n".join(lines) + "\n"
 
 
