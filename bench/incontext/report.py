@@ -53,7 +53,7 @@ def split_table(out: Path, split: str) -> tuple[str, dict]:
     if not table:
         return f"no {split} results yet\n", table
     tasks = list(dict.fromkeys((r["suite"], r["task"]) for rows in table.values() for r in rows))
-    lines = ["| variant | " + " | ".join(_short(t) for _, t in tasks) + " | **average** | final loss |",
+    lines = ["| variant | " + " | ".join(_short(t) for _, t in tasks) + " | **average** | final train loss* |",
              "|" + "---|" * (len(tasks) + 3)]
     for v, rows in table.items():
         by_task = {(r["suite"], r["task"]): r for r in rows}
@@ -90,7 +90,8 @@ def times_table(out: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(table: dict, path: Path) -> None:
+def plot(table: dict, offline: dict | None, path: Path) -> None:
+    """Left: success per held-out task and variant. Right (with offline.json): action error, right vs wrong demo."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -101,7 +102,9 @@ def plot(table: dict, path: Path) -> None:
     labels = [textwrap.fill(_short(t), 18) for _, t in tasks] + ["average"]
     x = np.arange(len(labels))
     width = 0.8 / len(table)
-    fig, ax = plt.subplots(figsize=(10, 4.2))
+    fig, axes = plt.subplots(1, 2 if offline else 1, figsize=(15 if offline else 10, 4.4),
+                             gridspec_kw={"width_ratios": [2, 1]} if offline else None, squeeze=False)
+    ax = axes[0, 0]
     for k, (v, rows) in enumerate(table.items()):
         by_task = {(r["suite"], r["task"]): r["successes"] / r["trials"] for r in rows}
         ys = [by_task.get(t, 0.0) for t in tasks] + [_rate(rows)]
@@ -112,6 +115,21 @@ def plot(table: dict, path: Path) -> None:
     ax.set_title("held-out LIBERO tasks, one in-context demo each (cpu preset)")
     ax.legend(fontsize=8)
     ax.grid(axis="y", alpha=0.3)
+    if offline:
+        ax = axes[0, 1]
+        names = list(offline["variants"])
+        xs = np.arange(len(names))
+        right = [offline["variants"][v]["right_demo"] for v in names]
+        wrong = [offline["variants"][v]["wrong_demo"] for v in names]
+        ax.bar(xs - 0.2, right, 0.4, label="the task's demo")
+        ax.bar(xs + 0.2, wrong, 0.4, label="the other task's demo")
+        if "mean_action" in offline:
+            ax.axhline(offline["mean_action"], color="gray", ls="--", lw=1, label="constant mean action")
+        ax.set_xticks(xs, [textwrap.fill(VARIANTS.get(v, v), 14) for v in names], fontsize=7)
+        ax.set_ylabel("mean |action - expert's|")
+        ax.set_title("offline action error, held-out episodes")
+        ax.legend(fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -134,7 +152,8 @@ def main() -> None:
     print(text)
     if table:
         png = args.png or args.out / "results.png"
-        plot(table, png)
+        offline = args.out / "offline.json"
+        plot(table, json.loads(offline.read_text()) if offline.exists() else None, png)
         print(f"wrote {md} and {png}")
 
 
