@@ -91,6 +91,11 @@ def main() -> None:
     p.add_argument("--variants", nargs="*", help="checkpoint folder names under OUT/ckpt (default: all)")
     args = p.parse_args()
     results = {"every": args.every, "horizon": args.horizon, "variants": {}}
+    path = args.out / "offline.json"
+    if args.variants and path.exists():  # add to (or redo some of) an earlier run with the same settings
+        earlier = json.loads(path.read_text())
+        if (earlier["every"], earlier["horizon"]) == (args.every, args.horizon):
+            results = earlier
     ckpts = sorted(c for c in (args.out / "ckpt").iterdir() if (c / "model.safetensors").exists())
     for ckpt in [c for c in ckpts if not args.variants or c.name in args.variants]:
         res = evaluate_variant(ckpt, args.out, args.every, args.horizon, args.seed)
@@ -102,8 +107,8 @@ def main() -> None:
         results["mean_action"] = mean_action_error(args.out, np.asarray(stats["action_mean"], np.float32),
                                                    args.every, args.horizon)
         print(f"{'mean action':18s} action error {results['mean_action']:.4f}")
-    (args.out / "offline.json").write_text(json.dumps(results, indent=2))
-    print(f"wrote {args.out / 'offline.json'}")
+    path.write_text(json.dumps(results, indent=2))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
