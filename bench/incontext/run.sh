@@ -7,7 +7,7 @@
 #   STAGES="eval report" bench/incontext/run.sh   # some stages again (collect demos train eval variants offline report)
 #   STAGES=bundle bench/incontext/run.sh          # make OUT's ContextFlow checkpoint the bundled default
 #
-# Knobs (environment): OUT, EPISODES (per seen task), STEPS (optimizer steps per variant), TRIALS (per held-out
+# Knobs (environment): OUT, PRESET, IMAGE, RENDER, EPISODES (per seen task), STEPS (per variant), TRIALS (per held-out
 # task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
 # thread each: 3 on 2 cores keeps both busy while one job's sim waits on its server), VARIANTS, SEED.
 set -euo pipefail
@@ -22,7 +22,10 @@ JOBS=${JOBS:-3}
 SEED=${SEED:-7}
 VARIANTS=${VARIANTS:-"contextflow paper_attention plain mlp_l1 text_only"}
 STAGES=${STAGES:-"collect demos variants offline report"}
-IMG=(--image-size 64 --render-size 128 --fast-render)  # the cpu preset sees 64x64; collect and eval render alike
+PRESET=${PRESET:-cpu}     # training recipe (and model preset): paper on a GPU box
+IMAGE=${IMAGE:-64}        # the model's image side (cpu preset 64, paper 224)
+RENDER=${RENDER:-128}     # LIBERO render side before resizing (the paper: 256)
+IMG=(--image-size "$IMAGE" --render-size "$RENDER" --fast-render)  # collect and eval render alike
 mkdir -p "$OUT/logs"
 
 # LIBERO task indices: the paper holds out spatial 3, 8 and object 5, 7 (REFERENCE.md; train/split.py `paper`)
@@ -64,7 +67,7 @@ demos_suite() {  # one demo per evaluated task from an init state past the trial
 }
 train_variant() {
   timed "train_$1" "$BIN/contextflow-train" --data "$OUT/data/libero_object" "$OUT/data/libero_spatial" \
-    --preset cpu --steps "$STEPS" --split paper --threads 1 --out "$OUT/ckpt/$1" ${FLAGS[$1]} \
+    --preset "$PRESET" --steps "$STEPS" --split paper --threads 1 --out "$OUT/ckpt/$1" ${FLAGS[$1]} \
     > "$OUT/logs/train_$1.log" 2>&1
 }
 eval_variant() {  # a server per variant (port 0: it prints its address), then the eval client against it
@@ -80,11 +83,11 @@ eval_variant() {  # a server per variant (port 0: it prints its address), then t
   for suite in libero_object libero_spatial; do
     timed "eval_${v}_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" --tasks ${UNSEEN[$suite]} \
       --trials "$TRIALS" --seed "$SEED" --demo-from "$OUT/demos/$suite" --out "$OUT/eval/$v/unseen_$suite" \
-      --render-size 128 --fast-render --no-progress > "$OUT/logs/eval_${v}_$suite.log" 2>&1
+      --render-size "$RENDER" --fast-render --no-progress > "$OUT/logs/eval_${v}_$suite.log" 2>&1
     if [[ $v == contextflow && $SEEN_TRIALS -gt 0 ]]; then
       timed "eval_${v}_seen_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" \
         --tasks ${SEEN_EVAL[$suite]} --trials "$SEEN_TRIALS" --seed "$SEED" --demo-from "$OUT/demos/$suite" \
-        --out "$OUT/eval/$v/seen_$suite" --render-size 128 --fast-render --no-progress \
+        --out "$OUT/eval/$v/seen_$suite" --render-size "$RENDER" --fast-render --no-progress \
         > "$OUT/logs/eval_${v}_seen_$suite.log" 2>&1
     fi
   done
