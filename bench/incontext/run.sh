@@ -5,7 +5,7 @@
 #
 #   bench/incontext/run.sh                     # everything, into runs/incontext
 #   STAGES="eval report" bench/incontext/run.sh   # some stages again (collect demos train eval variants offline report)
-#   STAGES=bundle bench/incontext/run.sh          # make OUT's ContextFlow checkpoint the bundled default
+#   STAGES=bundle [BUNDLE=contextflow_long] bench/incontext/run.sh   # OUT's checkpoint -> the bundled default
 #
 # Knobs (environment): OUT, PRESET, IMAGE, RENDER, EPISODES (per seen task), STEPS (per variant), TRIALS (per held-out
 # task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
@@ -95,9 +95,9 @@ eval_variant() {  # a server per variant (port 0: it prints its address), then t
 }
 
 variant() { train_variant "$1" && eval_variant "$1"; }
-bundle() {  # the servable files of ContextFlow's checkpoint become the default (no optimizer state: ~14 MB)
+bundle() {  # the servable files of a checkpoint (BUNDLE, default contextflow) become the default (~14 MB)
   mkdir -p checkpoints/default
-  cp "$OUT/ckpt/contextflow"/{model.safetensors,config.json,norm_stats.json,split.json,train_config.json,loss.csv} \
+  cp "$OUT/ckpt/${BUNDLE:-contextflow}"/{model.safetensors,config.json,norm_stats.json,split.json,train_config.json,loss.csv} \
     checkpoints/default/
 }
 
