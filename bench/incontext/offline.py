@@ -21,16 +21,9 @@ import numpy as np
 from contextflow.client import ContextFlowClient
 from contextflow.protocol import Episode
 from contextflow.server.launch import start_server, stop_server
+from contextflow.sim_clients.evaluate import load_demos  # prompt -> episodes, as the sim evaluation matches demos
 
 SUITES = ("libero_object", "libero_spatial")
-
-
-def _episodes(folder: Path) -> dict[str, list[Episode]]:
-    out: dict[str, list[Episode]] = {}
-    for path in sorted(folder.glob("*.npz")):
-        ep = Episode.load(path)
-        out.setdefault(ep.prompt, []).append(ep)
-    return out
 
 
 def chunk_error(client: ContextFlowClient, demo: Episode, target: Episode, every: int, horizon: int,
@@ -49,7 +42,7 @@ def mean_action_error(out: Path, mean: np.ndarray, every: int, horizon: int) -> 
     """The same error for a constant chunk of the training data's mean action: the floor a policy must beat."""
     errors = []
     for suite in SUITES:
-        for eps in _episodes(out / "heldout" / suite).values():
+        for eps in load_demos(out / "heldout" / suite).values():
             for ep in eps:
                 errors += [float(np.abs(mean - ep.actions[t:t + horizon]).mean())
                            for t in range(0, ep.num_steps - horizon, every)]
@@ -62,7 +55,7 @@ def evaluate_variant(ckpt: Path, out: Path, every: int, horizon: int, seed: int)
     try:
         with ContextFlowClient(url) as client:
             for suite in SUITES:
-                demos, targets = _episodes(out / "demos" / suite), _episodes(out / "heldout" / suite)
+                demos, targets = load_demos(out / "demos" / suite), load_demos(out / "heldout" / suite)
                 tasks = [t for t in targets if t in demos]
                 for task in tasks:
                     others = [t for t in tasks if t != task]
