@@ -42,7 +42,8 @@ def _final_loss(out: Path, variant: str) -> str:
     path = out / "ckpt" / variant / "loss.csv"
     if not path.exists():
         return "-"
-    rows = list(csv.DictReader(open(path)))
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
     tail = [float(r["loss"]) for r in rows[-10:]]
     return f"{sum(tail) / len(tail):.3f}" if tail else "-"
 
