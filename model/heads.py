@@ -7,6 +7,10 @@
   chunk; L1 loss.
 - `diffusion`: the same tokens with the noise level as time; epsilon prediction; DDIM in K steps (diffusion.py).
 The state token S is Linear(P -> C2) of the normalized, padded state for every head.
+
+Padded action dims (action_dim..P) are exactly zero everywhere: no noise is drawn on them (`real_dims` masks the
+noise in training and in `ContextFlowPolicy.make_noise`) and the readout is zero there, so sampling keeps them at
+zero as training saw them (an untrained velocity on them would otherwise drift the action expert's inputs).
 """
 
 from __future__ import annotations
@@ -34,6 +38,10 @@ class ActionHead(nn.Module):
         else:
             self.action_out = nn.Linear(w, p)
 
+    def real_dims(self, device: torch.device | str) -> torch.Tensor:
+        """[P]: 1 on the robot's action dims, 0 on padding."""
+        return (torch.arange(self.cfg.pad_dim, device=device) < self.cfg.action_dim).float()
+
     def embed_state(self, state: torch.Tensor) -> torch.Tensor:
         """state [B, P] -> S token [B, 1, C2]."""
         return self.state_proj(state.to(self.state_proj.weight.dtype))[:, None]
@@ -47,12 +55,13 @@ class ActionHead(nn.Module):
 
     def readout(self, h: torch.Tensor) -> torch.Tensor:
         """A outputs [B, H, C2] -> [B, H, P] (velocity, chunk or epsilon, by head)."""
-        return self.action_out(h).float()
+        return self.action_out(h).float() * self.real_dims(h.device)
 
-    def loss(self, predict: Predict, actions: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        """actions [B, H, P] normalized targets; weight [B, H, P] (valid steps x real dims)."""
+    def loss(self, predict: Predict, actions: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
+        """actions [B, H, P] normalized targets; weight [B, H, P] (valid steps x real dims) ->
+        {"loss": the weighted mean, "loss_dims": [P] the same mean per action dim (detached, for the curve)}."""
         cfg = self.cfg
-        noise = torch.randn_like(actions)
+        noise = torch.randn_like(actions) * self.real_dims(actions.device)
         if cfg.head == "flow":
             s = sample_time(actions.shape[0], cfg.flow_beta, actions.device)
             x, target = flow_targets(actions, noise, s)
@@ -63,7 +72,9 @@ class ActionHead(nn.Module):
         else:
             err = (predict(torch.zeros_like(actions), torch.zeros(actions.shape[0], device=actions.device))
                    - actions).abs()
-        return (err * weight).sum() / weight.sum().clamp(min=1.0)
+        werr = err * weight
+        per_dim = werr.detach().sum((0, 1)) / weight.sum((0, 1)).clamp(min=1.0)
+        return {"loss": werr.sum() / weight.sum().clamp(min=1.0), "loss_dims": per_dim}
 
     def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
         """noise [B, H, P] -> normalized, padded actions [B, H, P]."""

@@ -68,11 +68,12 @@ class ContextFlowPolicy(nn.Module):
         self.collator.stats = stats
 
     def make_noise(self, seeds: list[int | None]) -> torch.Tensor:
-        """[B, H, pad_dim] standard normal; an int seed gives the same noise on every device (drawn on CPU)."""
+        """[B, H, pad_dim] standard normal on the action dims, zero on padding (see heads.py); an int seed gives
+        the same noise on every device (drawn on CPU)."""
         shape = (self.config.action_horizon, self.config.pad_dim)
         rows = [torch.randn(shape, generator=torch.Generator().manual_seed(s) if s is not None else None)
                 for s in seeds]
-        return torch.stack(rows).to(self.device)
+        return torch.stack(rows).to(self.device) * self.head.real_dims(self.device)
 
     # ---- the parts ------------------------------------------------------------------------------------------
     def embed_demo(self, demo: DemoBatch) -> tuple[torch.Tensor, torch.Tensor]:
@@ -153,7 +154,7 @@ class ContextFlowPolicy(nn.Module):
             return self.make_noise([None] * b)
         if tuple(noise.shape) != want:
             raise ValueError(f"noise: expected shape {list(want)}, got {list(noise.shape)}")
-        return noise.to(self.device, torch.float32)
+        return noise.to(self.device, torch.float32) * self.head.real_dims(self.device)
 
     # ---- the API (docs/INTERFACES.md) -----------------------------------------------------------------------
     @torch.inference_mode()
@@ -199,16 +200,16 @@ class ContextFlowPolicy(nn.Module):
         return self.head.readout(outs[3])
 
     def compute_loss(self, batch: TrainBatch) -> dict[str, torch.Tensor]:
-        """Training loss of the configured head over a collated batch (see Collator.training)."""
+        """Training loss of the configured head over a collated batch (see Collator.training):
+        {"loss": scalar, "loss_dims": [pad_dim] per action dim, detached}."""
         d, d_mask = self.embed_demo(batch.demos)  # each demo encoded once ...
         idx = batch.demo_index
         d, d_mask = d[idx], d_mask[idx]  # ... shared by its samples
         prompt, prompt_mask = batch.demos.prompt_tokens[idx], batch.demos.prompt_mask[idx]
         dims = torch.arange(self.config.pad_dim, device=d.device) < self.config.action_dim
         weight = (batch.action_valid[:, :, None] & dims).float()  # [B, H, P]
-        loss = self.head.loss(lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s),
+        return self.head.loss(lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s),
                               batch.actions, weight)
-        return {"loss": loss}
 
 
 def build_policy(config: ModelConfig | str, norm_stats: NormStats | None = None, device: str | torch.device = "cpu",

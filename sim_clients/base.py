@@ -54,7 +54,14 @@ class SimEnv(ABC):
 
 
 class Expert(ABC):
-    """A scripted policy that solves a task from privileged sim state."""
+    """A scripted policy that solves a task from privileged sim state.
+
+    An expert may execute a perturbed action to widen the states its episodes visit (DART). It then sets
+    `label` to the noise-free action it meant, which collection records as the training target; None means
+    the executed action is the label.
+    """
+
+    label: np.ndarray | None = None
 
     @abstractmethod
     def reset(self, env: SimEnv, rng: np.random.Generator) -> None:

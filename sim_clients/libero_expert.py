@@ -14,7 +14,8 @@ It moves through waypoints (hover, descend, close, lift, carry, lower, open, ret
 controller on position and orientation, re-reading the object's pose while carrying (so slip in the grasp is
 corrected); a waypoint whose error stops shrinking counts as reached (something is in the way). A grasp that
 missed or dropped the object (it did not rise with the hand, or moved in it) is retried with the next candidate. Per-episode variation: the rng jitters hover/lift heights, grasp offsets and speed, and adds small
-Gaussian noise to the executed actions. Everything here is a policy knob with its default in `ExpertConfig`.
+Gaussian noise to the executed actions; `label` keeps the clean command, which collection records (DART-style:
+the noise widens the visited states, the labels stay clean). Everything here is a policy knob with its default in `ExpertConfig`.
 """
 
 from __future__ import annotations
@@ -277,6 +278,7 @@ class LiberoPickPlaceExpert(Expert):
 
     # --- acting -----------------------------------------------------------------------------------------------
     def act(self, env: LiberoEnv) -> np.ndarray:
+        self.label = None  # set below where noise is added; otherwise the executed action is the label
         while not self.waypoints:
             if self.stage >= len(self.plan):
                 return np.array([0, 0, 0, 0, 0, 0, self.gripper], dtype=np.float32)
@@ -315,7 +317,9 @@ class LiberoPickPlaceExpert(Expert):
         action[:3] = np.clip(self.cfg.gain * err / POS_SCALE, -speed, speed)
         rot_err = _axis_angle(wp["rot"] @ env.eef_mat().T)
         action[3:6] = np.clip(rot_err / ROT_SCALE, -1.0, 1.0)
+        self.label = action.astype(np.float32)  # the clean command is the label; the noisy one is executed
         noise = self.rng.normal(0.0, self.cfg.action_noise, 6)
+        action = action.copy()
         action[:6] = np.clip(action[:6] + noise, -1.0, 1.0)
         dist = float(np.linalg.norm(err))
         if dist < self.best - self.cfg.stall_progress:

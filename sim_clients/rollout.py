@@ -3,7 +3,8 @@
     record = run_episode(env, episode_index, agent, render_every=1)
 
 renders only at steps where `step % render_every == 0` (0: never), asks the agent for one action per step, and
-records what was seen and done. An agent is anything with `reset(env)` and `act(obs) -> action`:
+records what was seen and done (an agent with `label(executed)` chooses the recorded action: ExpertAgent records
+the expert's noise-free command). An agent is anything with `reset(env)` and `act(obs) -> action`:
 `ExpertAgent` (a scripted expert reading privileged sim state) or `PolicyAgent` (a callable obs -> action chunk,
 e.g. a ContextFlowClient's infer, executed `replan_every` actions at a time).
 """
@@ -38,6 +39,11 @@ class ExpertAgent:
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         return self.expert.act(self.env)
+
+    def label(self, executed: np.ndarray) -> np.ndarray:
+        """What to record for the action just executed: the expert's clean command when it perturbed it."""
+        clean = self.expert.label
+        return executed if clean is None else np.asarray(clean, dtype=np.float32)
 
 
 class PolicyAgent:
@@ -93,7 +99,7 @@ def run_episode(env: SimEnv, episode_index: int, agent: Agent, render_every: int
             for cam, img in obs["images"].items():
                 rec.images.setdefault(cam, []).append(img)
         rec.states.append(np.asarray(obs["state"], dtype=np.float32))
-        rec.actions.append(action)
+        rec.actions.append(agent.label(action) if hasattr(agent, "label") else action)
         env.step(action)
         rec.steps += 1
     rec.success = bool(env.success())

@@ -81,3 +81,54 @@ def test_short_target_chunk_is_masked():
     batch.actions[0, 10:] = 1e3  # padded steps do not count
     torch.manual_seed(0)
     torch.testing.assert_close(p.compute_loss(batch)["loss"], a)
+
+
+def test_padded_action_dims_stay_zero_in_training_and_sampling():
+    """Dims past action_dim carry no noise and no velocity: training inputs and every sampling step keep them at 0
+    (with noise on them and an untrained velocity, served inputs drift away from what training showed)."""
+    cfg = get_config("tiny")
+    assert cfg.pad_dim > cfg.action_dim
+    p = build_policy(cfg, seed=3)  # random weights: an unmasked readout is nonzero on every dim
+    rng = np.random.default_rng(4)
+    demo, obs = make_demo(cfg, rng), make_obs(cfg, rng)
+    pad = slice(cfg.action_dim, None)
+    seen = []
+
+    def recording(predict):
+        def wrapped(x, s):
+            seen.append(x.detach().clone())
+            return predict(x, s)
+        return wrapped
+
+    batch = p.collator.training([obs], [rng.normal(size=(cfg.action_horizon, cfg.action_dim))], [demo])
+    d, d_mask = p.embed_demo(batch.demos)
+    full = lambda x, s: p.predict_full(d, d_mask, batch.obs, batch.demos.prompt_tokens,  # noqa: E731
+                                       batch.demos.prompt_mask, x, s)
+    dims = (torch.arange(cfg.pad_dim) < cfg.action_dim).float()
+    p.head.loss(recording(full), batch.actions, batch.action_valid[:, :, None] * dims)
+    assert seen and torch.count_nonzero(seen[0][..., pad]) == 0  # the noisy chunk the expert is trained on
+    seen.clear()
+    with torch.no_grad():
+        out = p.head.sample(recording(full), p.make_noise([5]))
+    assert len(seen) == cfg.flow_steps
+    for x in seen + [out]:
+        assert torch.count_nonzero(x[..., pad]) == 0
+    assert torch.count_nonzero(out[..., : cfg.action_dim]) > 0
+    # noise handed in from outside (the server's seeded noise) is masked the same way
+    cache = p.encode_demo(demo)
+    a = p.sample_actions([obs], [cache], noise=torch.randn(1, cfg.action_horizon, cfg.pad_dim))
+    b = p.sample_actions([obs], [cache], noise=p.make_noise([5]))
+    assert a.shape == b.shape == (1, cfg.action_horizon, cfg.action_dim)
+
+
+def test_per_dim_loss_averages_to_the_loss():
+    cfg = get_config("tiny")
+    p = build_policy(cfg)
+    rng = np.random.default_rng(6)
+    obs = [make_obs(cfg, rng) for _ in range(3)]
+    targets = [rng.normal(size=(n, cfg.action_dim)) for n in (cfg.action_horizon, 5, 9)]
+    batch = p.collator.training(obs, targets, [make_demo(cfg, rng)], [0, 0, 0])
+    out = p.compute_loss(batch)
+    assert out["loss_dims"].shape == (cfg.pad_dim,) and not out["loss_dims"].requires_grad
+    assert torch.count_nonzero(out["loss_dims"][cfg.action_dim:]) == 0
+    torch.testing.assert_close(out["loss_dims"][: cfg.action_dim].mean(), out["loss"].detach())

@@ -101,3 +101,28 @@ def test_expert_solves_a_libero_object_task_by_libero_s_predicate(object_env):
     assert len(rec.actions) == rec.steps and not rec.images
     acts = np.stack(rec.actions)
     assert acts.shape[1] == 7 and np.all(np.abs(acts) <= 1.0) and {-1.0, 1.0} <= set(acts[:, 6].tolist())
+
+
+@pytest.mark.slow
+def test_collection_records_the_expert_s_clean_command_not_the_executed_noisy_action(object_env):
+    """DART-style labels: the noise perturbs what runs in the sim, the recorded label is what the expert meant."""
+    from contextflow.sim_clients.libero_expert import LiberoPickPlaceExpert
+    from contextflow.sim_clients.rollout import ExpertAgent, run_episode
+
+    class Executed(ExpertAgent):  # the real expert; also remembers what it handed to env.step
+        def act(self, obs):
+            self.executed.append(super().act(obs))
+            return self.executed[-1]
+
+    agent = Executed(LiberoPickPlaceExpert(), np.random.default_rng(5))
+    agent.executed = []
+    rec = run_episode(object_env, 4, agent, render_every=0)
+    assert rec.success
+    executed, labels = np.stack(agent.executed), np.stack(rec.actions)
+    diff = executed[:, :6] - labels[:, :6]
+    moving = np.abs(diff).sum(1) > 0  # the steps where the expert added noise (not the gripper holds)
+    assert moving.mean() > 0.5
+    assert 0.02 < diff[moving].std() < 0.04  # N(0, 0.03), clipped at +-1
+    np.testing.assert_array_equal(executed[:, 6], labels[:, 6])  # the gripper is never perturbed
+    # the clean commands are a smooth controller output: far smaller step-to-step changes than the noisy ones
+    assert np.abs(np.diff(labels[moving, :3], axis=0)).mean() < 0.8 * np.abs(np.diff(executed[moving, :3], axis=0)).mean()

@@ -118,6 +118,13 @@ def test_checkpoint_folder_and_records(data, tmp_path):
     assert split["features"]["cameras"] == {"image": "image", "wrist_image": "wrist_image"}
     rows = (out / "loss.csv").read_text().splitlines()
     assert rows[0].startswith("step,loss,lr") and [r.split(",")[0] for r in rows[1:]] == ["2", "4", "6"]
+    # the loss per action dim beside the total (what the total hides: a noisy dim at its floor, an underfit one)
+    from contextflow.train.curve import read_csv
+
+    curve = read_csv(out / "loss.csv")
+    dims = [f"loss_d{i}" for i in range(7)]
+    assert rows[0].split(",")[5:] == dims and all(r[k] >= 0 for r in curve for k in dims)
+    assert all(abs(np.mean([r[k] for k in dims]) - r["loss"]) < 0.05 * r["loss"] for r in curve)
     state = out / "checkpoints" / "step_000006" / "train_state"
     assert {p.name for p in state.iterdir()} >= {"weights.safetensors", "optimizer.safetensors", "optimizer.json",
                                                 "rng_rank0.safetensors", "state.json"}

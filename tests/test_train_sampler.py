@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from contextflow.model import NormStats, get_config
 from contextflow.model.policy import ContextFlowPolicy
@@ -155,3 +156,50 @@ def test_stats_cover_the_training_split_only(store):
     assert not np.allclose(everything.action_mean, stats.action_mean)
     with pytest.raises(ValueError, match="no training episodes"):
         compute_norm_stats(store, [])
+
+
+def test_prompt_dropout_empties_whole_groups_and_leaves_plans_alone(store):
+    plain = InContextSampler(store, list(range(6)), H, SPEC, seed=2, samples_per_demo=2)
+    drop = InContextSampler(store, list(range(6)), H, SPEC, seed=2, samples_per_demo=2, prompt_dropout=0.4)
+    dropped = []
+    for k in range(400):
+        assert drop.plan(k) == plain.plan(k)  # the dropout draws come from their own stream
+        dropped.append(drop.drops_prompt(k))
+        assert drop.drops_prompt(k) == drop.drops_prompt(k - k % 2)  # a group shares its demo and its prompt
+    assert 0.3 < np.mean(dropped) < 0.5
+    k = dropped.index(True)
+    s, ref = drop.sample(k), plain.sample(k)
+    assert s.prompt_dropped and s.observation["prompt"] == "" and s.demo.prompt == ""
+    assert ref.observation["prompt"] and ref.demo.prompt == ref.observation["prompt"]
+    np.testing.assert_array_equal(s.demo.actions, ref.demo.actions)
+    assert s.demo.content_hash() != ref.demo.content_hash()  # the demo cache key sees the prompt
+    kept = drop.sample(dropped.index(False))
+    assert not kept.prompt_dropped and kept.observation["prompt"] and kept.demo.prompt
+    with pytest.raises(ValueError, match="prompt_dropout"):
+        InContextSampler(store, list(range(6)), H, SPEC, prompt_dropout=1.5)
+
+
+def test_collate_keeps_a_demo_with_and_without_its_prompt_apart(store):
+    cfg = get_config("tiny")
+    cfg = cfg.replace(action_horizon=H, demo_frames=SPEC.frames, demo_states=SPEC.states, demo_actions=SPEC.actions,
+                      vision=cfg.vision.__class__(image_size=(16, 16), patch=8, width=32, depth=1, mlp=64, heads=2))
+    policy = ContextFlowPolicy(cfg, compute_norm_stats(store, list(range(6))))
+    sampler = InContextSampler(store, list(range(6)), H, SPEC, seed=0, prompt_dropout=0.5)
+    with_prompt = next(sampler.sample(k) for k in range(100) if not sampler.drops_prompt(k))
+    without = next(sampler.sample(k) for k in range(100) if sampler.drops_prompt(k)
+                   and sampler.plan(k)[2] == with_prompt.demo_episode)
+    batch = collate([with_prompt, without], policy.collator)
+    assert batch.demos.state.shape[0] == 2 and batch.demo_index.tolist() == [0, 1]
+    empty = policy.collator.demos([{**without.demo.to_wire(), "prompt": ""}])
+    torch.testing.assert_close(batch.demos.prompt_tokens[1], empty.prompt_tokens[0])  # only the empty prompt's BOS
+    assert batch.demos.prompt_mask[0].sum() > batch.demos.prompt_mask[1].sum()
+    assert not batch.obs.has_prompt[1]  # so the model reads the demo's (empty) prompt
+
+
+def test_hold_last_supervises_the_rows_past_the_end(store):
+    sampler = InContextSampler(store, list(range(6)), H, SPEC, seed=0, hold_last=True)
+    s = next(sampler.sample(k) for k in range(200)
+             if sampler.plan(k)[1] > store.episodes[sampler.plan(k)[0]].length - H)
+    full = store.episode(s.episode)
+    assert s.action_mask.all() and len(s.chunk) == H
+    np.testing.assert_array_equal(s.chunk[-1], full.actions[-1])

@@ -23,6 +23,7 @@ _OVERRIDES = {
     "steps": "steps", "batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "min_lr": "min_lr",
     "warmup_steps": "warmup_steps", "weight_decay": "weight_decay", "grad_clip": "grad_clip",
     "lora_rank": "lora_rank", "lora_alpha": "lora_alpha", "ema": "ema_decay", "samples_per_demo": "samples_per_demo",
+    "prompt_dropout": "prompt_dropout", "hold_last": "hold_last",
     "precision": "precision", "save_every": "save_every", "keep": "keep_checkpoints", "log_every": "log_every",
     "seed": "seed", "workers": "workers", "cache_gb": "cache_gb",
 }
@@ -58,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--lora-alpha", type=float)
     g.add_argument("--ema", type=float, help="EMA decay (0: off)")
     g.add_argument("--samples-per-demo", type=int)
+    g.add_argument("--prompt-dropout", type=float, help="fraction of demo groups trained without the prompt")
+    g.add_argument("--hold-last", action="store_true", default=None,
+                   help="supervise chunk rows past an episode's end with the held last action (default: masked)")
     g.add_argument("--precision", choices=("auto", "fp32", "bf16"))
     g.add_argument("--save-every", type=int)
     g.add_argument("--keep", type=int, help="step checkpoints to keep (0: all)")

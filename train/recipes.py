@@ -35,6 +35,8 @@ class TrainConfig:
     lora_alpha: float = 32.0
     ema_decay: float = 0.0  # 0: no EMA; else checkpoints hold the EMA weights
     samples_per_demo: int = 1  # consecutive samples sharing one demo (encoded once per batch)
+    prompt_dropout: float = 0.0  # fraction of demo groups trained with an empty prompt (the demo must tell the task)
+    hold_last: bool = False  # supervise chunk rows past an episode's end with its held last action (else masked)
     precision: str = "auto"  # "auto" (bf16 autocast on CUDA, fp32 on CPU) | "fp32" | "bf16"
     save_every: int = 500  # steps between checkpoints (and at the end)
     keep_checkpoints: int = 3  # step folders kept under checkpoints/ (0: all)
@@ -54,6 +56,7 @@ class TrainConfig:
         need(self.lora_rank >= 0 and (0.0 <= self.ema_decay < 1.0), "lora_rank >= 0 and 0 <= ema_decay < 1")
         need(self.precision in ("auto", "fp32", "bf16"), f"precision must be auto, fp32 or bf16, got {self.precision}")
         need(self.samples_per_demo >= 1 and self.workers >= 0, "samples_per_demo >= 1 and workers >= 0")
+        need(0.0 <= self.prompt_dropout <= 1.0, f"prompt_dropout must be in [0, 1], got {self.prompt_dropout}")
 
     def replace(self, **changes: Any) -> "TrainConfig":
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})

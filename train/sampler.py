@@ -7,11 +7,15 @@ Samples come in groups of `samples_per_demo` that share one demo (the model enco
 once). A group draws an anchor frame uniformly over the training frames; its task picks the demo, a uniformly
 drawn other episode of that task (the same episode when the task has only one: `demo_is_self` records it). The
 group's further samples are frames of the task's episodes other than the demo's.
+
+`prompt_dropout` is the fraction of groups whose prompt (the observation's and the demo's) is emptied: the task
+is then told only by the demo, so training cannot ignore it (a seen task's prompt alone names it). `hold_last`
+supervises the chunk rows past an episode's end with the held last action instead of masking them.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -29,6 +33,7 @@ class Sample:
     frame: int  # t
     demo_episode: int
     demo_is_self: bool  # the task has a single training episode: the demo is the observation's own episode
+    prompt_dropped: bool = False  # the prompt was emptied (observation and demo): the demo alone tells the task
 
     @property
     def chunk(self) -> np.ndarray:
@@ -38,13 +43,15 @@ class Sample:
 
 class InContextSampler:
     def __init__(self, store: EpisodeStore, episodes: list[int], horizon: int, spec: DemoSpec, seed: int = 0,
-                 samples_per_demo: int = 1) -> None:
+                 samples_per_demo: int = 1, prompt_dropout: float = 0.0, hold_last: bool = False) -> None:
         if not episodes:
             raise ValueError("sampler: no training episodes")
         if samples_per_demo < 1:
             raise ValueError("sampler: samples_per_demo must be >= 1")
+        if not 0.0 <= prompt_dropout <= 1.0:
+            raise ValueError(f"sampler: prompt_dropout must be in [0, 1], got {prompt_dropout}")
         self.store, self.horizon, self.spec, self.seed = store, horizon, spec, seed
-        self.samples_per_demo = samples_per_demo
+        self.samples_per_demo, self.prompt_dropout, self.hold_last = samples_per_demo, prompt_dropout, hold_last
         self.episodes = list(episodes)
         infos = store.episodes
         self.lengths = np.array([infos[i].length for i in self.episodes], dtype=np.int64)
@@ -82,25 +89,36 @@ class InContextSampler:
             ep, t = self._frame(rng, pool)
         return ep, t, demo
 
+    def drops_prompt(self, k: int) -> bool:
+        """Whether sample k's group trains without its prompt (its own stream: plans do not change with it)."""
+        if self.prompt_dropout <= 0.0:
+            return False
+        group = k // self.samples_per_demo
+        return bool(np.random.default_rng([self.seed, group, 1]).random() < self.prompt_dropout)
+
     def sample(self, k: int) -> Sample:
         ep, t, demo_ep = self.plan(k)
         full = self.store.episode(ep)
         n = full.num_steps
         idx = np.arange(t, t + self.horizon)
-        mask = idx < n
+        mask = np.ones(self.horizon, dtype=bool) if self.hold_last else idx < n
+        drop = self.drops_prompt(k)
+        demo = self.store.demo(demo_ep, self.spec)
+        if drop:
+            demo = replace(demo, prompt="", _hash=None)
         obs = {"images": {cam: frames[t] for cam, frames in full.images.items()}, "state": full.state[t],
-               "prompt": full.prompt}
-        return Sample(obs, full.actions[np.minimum(idx, n - 1)], mask, self.store.demo(demo_ep, self.spec), ep, t,
-                      demo_ep, demo_ep == ep)
+               "prompt": "" if drop else full.prompt}
+        return Sample(obs, full.actions[np.minimum(idx, n - 1)], mask, demo, ep, t, demo_ep, demo_ep == ep, drop)
 
 
 def collate(samples: list[Sample], collator) -> "object":
     """Samples -> the model's TrainBatch via its Collator (normalization, padding, masks live there); samples
-    that share a demo episode share one demo entry."""
+    that share a demo episode (and whether its prompt was dropped) share one demo entry."""
     demos, index, slot = [], [], {}
     for s in samples:
-        if s.demo_episode not in slot:
-            slot[s.demo_episode] = len(demos)
+        key = (s.demo_episode, s.prompt_dropped)
+        if key not in slot:
+            slot[key] = len(demos)
             demos.append(s.demo.to_wire())
-        index.append(slot[s.demo_episode])
+        index.append(slot[key])
     return collator.training([s.observation for s in samples], [s.chunk for s in samples], demos, index)

@@ -47,14 +47,17 @@ def action_expert(policy: ContextFlowPolicy) -> nn.Module:
 
 
 class LossModule(nn.Module):
-    """forward(batch) -> scalar loss, so DDP sees a forward call."""
+    """forward(batch) -> scalar loss, so DDP sees a forward call; `last_dims` keeps the per-dim loss."""
 
     def __init__(self, policy: ContextFlowPolicy) -> None:
         super().__init__()
         self.policy = policy
+        self.last_dims: torch.Tensor | None = None
 
     def forward(self, batch) -> torch.Tensor:  # noqa: ANN001 - model.batch.TrainBatch
-        return self.policy.compute_loss(batch)["loss"]
+        out = self.policy.compute_loss(batch)
+        self.last_dims = out["loss_dims"]
+        return out["loss"]
 
 
 class MicroBatches(torch.utils.data.Dataset):
@@ -139,14 +142,16 @@ class Trainer:
         self.opt = torch.optim.AdamW(_decay_groups(named, config.weight_decay), lr=config.lr, betas=config.betas,
                                      eps=config.eps, fused=fused or None)
         self.ema = EMA(self.policy, config.ema_decay) if config.ema_decay else None
-        self.module: nn.Module = LossModule(self.policy)
+        self._loss_module = LossModule(self.policy)
+        self.module: nn.Module = self._loss_module
         if self.dist.enabled:
             self.module = nn.parallel.DistributedDataParallel(
-                self.module, device_ids=[dev.index] if dev.type == "cuda" else None,
+                self._loss_module, device_ids=[dev.index] if dev.type == "cuda" else None,
                 find_unused_parameters=True)  # the last layer's context-expert outputs feed nothing
         spec = DemoSpec(mcfg.demo_frames, mcfg.demo_states, mcfg.demo_actions)
         self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
-                                        seed=config.seed, samples_per_demo=config.samples_per_demo)
+                                        seed=config.seed, samples_per_demo=config.samples_per_demo,
+                                        prompt_dropout=config.prompt_dropout, hold_last=config.hold_last)
         if self.dist.main:
             rec = self.split.describe(self.reader.tasks)
             log.info("%s: %d episodes, %d tasks (cameras %s, state %d, actions %d); split %s: %d seen tasks / %d "
@@ -166,6 +171,7 @@ class Trainer:
         self.step = 0
         self.history: list[dict] = []
         self._window = [0.0, 0]  # loss sum and count since the last loss row
+        self._window_dims = [0.0] * mcfg.action_dim  # per-action-dim loss sums since the last row
         self._elapsed = 0.0
 
     # ---- records ---------------------------------------------------------------------------------------------
@@ -211,7 +217,8 @@ class Trainer:
                      "model_overrides": self.model_overrides, "init": self.init,
                      "features": self.reader.features.to_dict(),
                      "world_size": d.world, "lora_layers": self.lora_layers}, indent=1))
-                info = {"step": step, "history": self.history, "window": self._window, "elapsed_s": self._elapsed}
+                info = {"step": step, "history": self.history, "window": self._window,
+                        "window_dims": self._window_dims, "elapsed_s": self._elapsed}
                 save_train_state(tmp, self.policy, self.opt, self.ema, info, d.rank, d.world, [])
                 shutil.rmtree(final, ignore_errors=True)
                 os.replace(tmp, final)
@@ -253,6 +260,7 @@ class Trainer:
         self.step = int(info["step"])
         self.history = list(info.get("history", []))
         self._window = list(info.get("window", [0.0, 0]))
+        self._window_dims = list(info.get("window_dims", [0.0] * self.model_config.action_dim))
         self._elapsed = float(info.get("elapsed_s", 0.0))
         return self.step
 
@@ -297,6 +305,7 @@ class Trainer:
             for g in self.opt.param_groups:
                 g["lr"] = lr
             total = torch.zeros((), device=d.device)
+            dims = torch.zeros(self.model_config.pad_dim, device=d.device)
             for micro in range(cfg.grad_accum):
                 batch = next(batches).to(d.device)
                 sync = contextlib.nullcontext() if (not ddp or micro == cfg.grad_accum - 1) else self.module.no_sync()
@@ -305,6 +314,7 @@ class Trainer:
                         loss = self.module(batch) / cfg.grad_accum
                     loss.backward()
                 total += loss.detach().float()
+                dims += self._loss_module.last_dims.float() / cfg.grad_accum
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
             self.opt.step()
@@ -320,10 +330,15 @@ class Trainer:
             result.step_losses.append(value)
             self._window[0] += value
             self._window[1] += 1
+            for i, v in enumerate(dims[: len(self._window_dims)].tolist()):  # this rank's; the mean is for loss
+                self._window_dims[i] += v
             if self.step % cfg.log_every == 0 or self.step == stop:
-                self.history.append({"step": self.step, "loss": self._window[0] / self._window[1], "lr": lr,
-                                     "samples_per_s": per_step / dt, "elapsed_s": self._elapsed})
+                n = self._window[1]
+                self.history.append({"step": self.step, "loss": self._window[0] / n, "lr": lr,
+                                     "samples_per_s": per_step / dt, "elapsed_s": self._elapsed,
+                                     **{f"loss_d{i}": v / n for i, v in enumerate(self._window_dims)}})
                 self._window = [0.0, 0]
+                self._window_dims = [0.0] * len(self._window_dims)
             if bar is not None:
                 bar.set_postfix(loss=f"{value:.4f}", lr=f"{lr:.2e}", sps=f"{per_step / dt:.1f}")
                 bar.update(1)
