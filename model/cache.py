@@ -50,6 +50,11 @@ class KVCache:
         return KVCache([pad(k) for k in self.keys], [pad(v) for v in self.values],
                        torch.cat([self.valid, ones], 1), self.count)
 
+    def rows(self, index: torch.Tensor) -> "KVCache":
+        """The cache of rows `index` [B'] (rows may repeat; differentiable: training shares a demo's KV)."""
+        return KVCache([k[index] for k in self.keys], [v[index] for v in self.values], self.valid[index],
+                       self.count[index])
+
     @staticmethod
     def empty(batch: int, layers: int, kv_heads: int, head_dim: int, device: torch.device,
               dtype: torch.dtype) -> "KVCache":

@@ -14,12 +14,11 @@ exactly what one call over the whole sequence computes.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .cache import KVCache
 from .config import ExpertConfig
-from .layers import GatedMLP, RMSNorm, guard_rows, rope
+from .layers import GatedMLP, RMSNorm, attention, guard_rows, rope
 
 CONTEXT, ACTION = 0, 1  # expert index of a segment
 
@@ -124,8 +123,7 @@ class JointTransformer(nn.Module):
             elif past is not None and past.length:
                 k = torch.cat([past.keys[li], k], dim=2)
                 v = torch.cat([past.values[li], v], dim=2)
-            o = F.scaled_dot_product_attention(q, k, v, attn_mask=last_mask if last else mask,
-                                               enable_gqa=self.kv_heads != self.heads)
+            o = attention(q, k, v, last_mask if last else mask, enable_gqa=self.kv_heads != self.heads)
             o = o.transpose(1, 2).reshape(b, o.shape[2], -1)  # [B, Tq, heads*hd]
             pieces = iter(o.split([n for n, w in zip(lens, want_out) if w or not last], dim=1))
             for i, layer in enumerate(layers):

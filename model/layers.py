@@ -54,6 +54,18 @@ def guard_rows(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return mask | ~any_key, any_key
 
 
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None,
+              enable_gqa: bool = False) -> torch.Tensor:
+    """scaled_dot_product_attention; under CPU autocast it runs in float32: the CPU's bf16 attention backward is
+    several times slower than fp32's (measured: 460 vs 134 ms a step), while the matmuls around it gain from bf16."""
+    if q.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        with torch.autocast("cpu", enabled=False):
+            mask = mask if mask is None or mask.dtype == torch.bool else mask.float()
+            return F.scaled_dot_product_attention(q.float(), k.float(), v.float(), attn_mask=mask,
+                                                  enable_gqa=enable_gqa).to(q.dtype)
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=enable_gqa)
+
+
 class Attention(nn.Module):
     """Multi-head attention with biases (ViT / compressor). `mask`: bool [B, Tq, Tk], True = may attend."""
 
@@ -75,7 +87,7 @@ class Attention(nn.Module):
         if mask is not None:
             mask, any_key = guard_rows(mask)
             mask = mask[:, None]
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        o = attention(q, k, v, mask)
         o = self.out(o.transpose(1, 2).reshape(b, tq, d))
         # a query with no valid key (fully masked camera) gets no update rather than an average of padding
         return o if any_key is None else o * any_key.to(o.dtype)

@@ -98,12 +98,16 @@ class ContextFlowPolicy(nn.Module):
         cache = DemoCache(self.config.attention, demo.prompt_tokens, demo.prompt_mask)
         if self.config.attention == "paper":
             cache.tokens, cache.token_mask = tokens, mask
-        elif tokens.shape[1] == 0:  # text_only: an empty block D
-            t = self.transformer
-            cache.kv = KVCache.empty(tokens.shape[0], t.depth, t.kv_heads, t.head_dim, self.device, self.dtype)
         else:
-            _, cache.kv = self.transformer([(tokens, CONTEXT, self.blocks[0])], mask, want_out=[False])
+            cache.kv = self._demo_kv(tokens, mask)
         return cache
+
+    def _demo_kv(self, tokens: torch.Tensor, mask: torch.Tensor) -> KVCache:
+        """Block-causal: block D's per-layer KV, a function of the demo alone (D attends only to itself)."""
+        if tokens.shape[1] == 0:  # text_only: an empty block D
+            t = self.transformer
+            return KVCache.empty(tokens.shape[0], t.depth, t.kv_heads, t.head_dim, tokens.device, tokens.dtype)
+        return self.transformer([(tokens, CONTEXT, self.blocks[0])], mask, want_out=[False])[1]
 
     def _prefix_from_tokens(self, d: torch.Tensor, d_mask: torch.Tensor, o: torch.Tensor,
                             o_mask: torch.Tensor) -> KVCache:
@@ -199,17 +203,36 @@ class ContextFlowPolicy(nn.Module):
                                    want_out=[False, False, False, True])
         return self.head.readout(outs[3])
 
+    def predict_after_demo(self, demo_kv: KVCache, obs: ObsBatch, prompt: torch.Tensor, prompt_mask: torch.Tensor,
+                           x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        """Block-causal: one pass over O+S+A attending to block D's KV (the same result as predict_full)."""
+        o, o_mask = self.embed_observation(obs, prompt, prompt_mask)
+        st = self.head.embed_state(obs.state)
+        a = self.head.embed_actions(x, s)
+        ones = torch.ones(a.shape[0], 1 + a.shape[1], dtype=torch.bool, device=a.device)
+        segs = [(o, CONTEXT, self.blocks[1]), (st, ACTION, self.blocks[2]), (a, ACTION, self.blocks[3])]
+        outs, _ = self.transformer(segs, torch.cat([o_mask, ones], 1), past=demo_kv, want_kv=False,
+                                   want_out=[False, False, True])
+        return self.head.readout(outs[2])
+
     def compute_loss(self, batch: TrainBatch) -> dict[str, torch.Tensor]:
         """Training loss of the configured head over a collated batch (see Collator.training):
-        {"loss": scalar, "loss_dims": [pad_dim] per action dim, detached}."""
-        d, d_mask = self.embed_demo(batch.demos)  # each demo encoded once ...
+        {"loss": scalar, "loss_dims": [pad_dim] per action dim, detached}.
+
+        Each demo is encoded once and shared by its samples. Block-causal: its block-D KV too (as a serving
+        session's cache), so the transformer runs over D once per demo rather than once per sample."""
+        d, d_mask = self.embed_demo(batch.demos)
         idx = batch.demo_index
-        d, d_mask = d[idx], d_mask[idx]  # ... shared by its samples
         prompt, prompt_mask = batch.demos.prompt_tokens[idx], batch.demos.prompt_mask[idx]
         dims = torch.arange(self.config.pad_dim, device=d.device) < self.config.action_dim
         weight = (batch.action_valid[:, :, None] & dims).float()  # [B, H, P]
-        return self.head.loss(lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s),
-                              batch.actions, weight)
+        if self.config.attention == "block_causal":
+            kv = self._demo_kv(d, d_mask).rows(idx)
+            predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask, x, s)  # noqa: E731
+        else:  # paper: D and O are one bidirectional block, so D's KV depends on the observation
+            d, d_mask = d[idx], d_mask[idx]
+            predict = lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s)  # noqa: E731
+        return self.head.loss(predict, batch.actions, weight)
 
 
 def build_policy(config: ModelConfig | str, norm_stats: NormStats | None = None, device: str | torch.device = "cpu",
