@@ -1,5 +1,6 @@
 """Tables and a plot from a bench/incontext/run.sh output folder: success per task and variant on the held-out
-(unseen) and seen tasks, the offline action error (offline.py), the wall time of each stage, the final loss.
+(unseen) and seen tasks, success against training samples (the `curve` stage), the offline action error
+(offline.py), the wall time of each stage, the final loss.
 
     python bench/incontext/report.py runs/incontext [--md runs/incontext/report.md] [--png docs/results.png]
 """
@@ -80,6 +81,65 @@ def offline_table(out: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def curve_rows(out: Path) -> list[dict]:
+    """Success of each saved step of each curve variant (run.sh's `curve` stage): held-out and seen rates."""
+    rows = []
+    for vdir in sorted((out / "curve").glob("*")):
+        cfg_path = out / "ckpt" / vdir.name / "train_config.json"
+        per_step = 0
+        if cfg_path.exists():
+            train = json.loads(cfg_path.read_text())["train"]
+            per_step = train["batch_size"] * train.get("grad_accum", 1)
+        for sdir in sorted(vdir.glob("step_*")):
+            step = int(sdir.name.split("_")[1])
+            row = {"variant": vdir.name, "step": step, "samples": step * per_step}
+            for split in ("unseen", "seen"):
+                tasks = []
+                for suite in SUITES:
+                    path = sdir / f"{split}_{suite}" / "results.json"
+                    if path.exists():
+                        tasks += json.loads(path.read_text())["tasks"]
+                row[split] = (sum(t["successes"] / t["trials"] for t in tasks) / len(tasks)) if tasks else None
+                row[f"{split}_trials"] = sum(t["trials"] for t in tasks)
+            rows.append(row)
+    return rows
+
+
+def curve_table(rows: list[dict]) -> str:
+    if not rows:
+        return "no curve results (run.sh's `curve` stage)\n"
+    fmt = lambda r, k: "-" if r[k] is None else f"{r[k]:.1%} ({r[k + '_trials']} trials)"  # noqa: E731
+    lines = ["| variant | step | training samples | held-out success | seen success |", "|---|---|---|---|---|"]
+    lines += [f"| {VARIANTS.get(r['variant'], r['variant'])} | {r['step']} | {r['samples']:,} | {fmt(r, 'unseen')} | "
+              f"{fmt(r, 'seen')} |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def plot_curve(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        mine = [r for r in rows if r["variant"] == v]
+        for split, style in (("unseen", "-o"), ("seen", "--s")):
+            pts = [(r["samples"], 100 * r[split]) for r in mine if r[split] is not None]
+            if pts:
+                ax.plot(*zip(*pts), style, label=f"{VARIANTS.get(v, v)}, {'held-out' if split == 'unseen' else 'seen'}")
+    ax.set_xlabel("training samples (this run)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("success against training samples")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def times_table(out: Path) -> str:
     path = out / "times.tsv"
     if not path.exists():
@@ -142,11 +202,14 @@ def main() -> None:
     p.add_argument("out", type=Path, help="the run folder (bench/incontext/run.sh's OUT)")
     p.add_argument("--md", type=Path, help="markdown report (default OUT/report.md)")
     p.add_argument("--png", type=Path, help="plot (default OUT/results.png)")
+    p.add_argument("--curve-png", type=Path, help="success against samples (default OUT/curve.png)")
     args = p.parse_args()
     unseen, table = split_table(args.out, "unseen")
     seen, _ = split_table(args.out, "seen")
+    curve = curve_rows(args.out)
     text = ("## Held-out tasks (one demo each)\n\n" + unseen + "\n## Seen tasks (trained on; new initial states)\n\n" +
             seen + "\n## Offline action error on held-out episodes\n\n" + offline_table(args.out) +
+            "\n## Success against training samples\n\n" + curve_table(curve) +
             "\n## Wall time per stage\n\n" + times_table(args.out))
     md = args.md or args.out / "report.md"
     md.write_text(text)
@@ -156,6 +219,10 @@ def main() -> None:
         offline = args.out / "offline.json"
         plot(table, json.loads(offline.read_text()) if offline.exists() else None, png)
         print(f"wrote {md} and {png}")
+    if curve:
+        png = args.curve_png or args.out / "curve.png"
+        plot_curve(curve, png)
+        print(f"wrote {png}")
 
 
 if __name__ == "__main__":

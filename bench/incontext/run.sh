@@ -6,10 +6,12 @@
 #   bench/incontext/run.sh                     # everything, into runs/incontext
 #   STAGES="eval report" bench/incontext/run.sh   # some stages again (collect demos train eval variants offline report)
 #   STAGES=bundle [BUNDLE=contextflow_long] bench/incontext/run.sh   # OUT's checkpoint -> the bundled default
+#   STAGES=curve [CURVE_STEPS="step_001000 step_002000"] bench/incontext/run.sh   # success vs training samples
 #
 # Knobs (environment): OUT, PRESET, IMAGE, RENDER, EPISODES (per seen task), STEPS (per variant), TRIALS (per held-out
 # task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
-# thread each: 3 on 2 cores keeps both busy while one job's sim waits on its server), VARIANTS, SEED.
+# thread each: 3 on 2 cores keeps both busy while one job's sim waits on its server), VARIANTS, SEED, TRAIN_FLAGS,
+# CURVE_VARIANT, CURVE_STEPS, CURVE_TRIALS (see below).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 BIN=${BIN:-.venv/bin}
@@ -22,6 +24,10 @@ JOBS=${JOBS:-3}
 SEED=${SEED:-7}
 VARIANTS=${VARIANTS:-"contextflow paper_attention plain mlp_l1 text_only"}
 STAGES=${STAGES:-"collect demos variants offline report"}
+TRAIN_FLAGS=${TRAIN_FLAGS:-}  # more contextflow-train flags for every variant (e.g. --init checkpoints/default)
+CURVE_VARIANT=${CURVE_VARIANT:-contextflow}  # `curve`: every saved step of this variant's run ...
+CURVE_STEPS=${CURVE_STEPS:-}                 # ... or these step folders (step_001000 ...)
+CURVE_TRIALS=${CURVE_TRIALS:-$TRIALS}        # ... with this many trials per held-out and seen task
 PRESET=${PRESET:-cpu}     # training recipe (and model preset): paper on a GPU box
 IMAGE=${IMAGE:-64}        # the model's image side (cpu preset 64, paper 224)
 RENDER=${RENDER:-128}     # LIBERO render side before resizing (the paper: 256)
@@ -67,31 +73,41 @@ demos_suite() {  # one demo per evaluated task from an init state past the trial
 }
 train_variant() {
   timed "train_$1" "$BIN/contextflow-train" --data "$OUT/data/libero_object" "$OUT/data/libero_spatial" \
-    --preset "$PRESET" --steps "$STEPS" --split paper --threads 1 --out "$OUT/ckpt/$1" ${FLAGS[$1]} \
+    --preset "$PRESET" --steps "$STEPS" --split paper --threads 1 --out "$OUT/ckpt/$1" ${FLAGS[$1]} $TRAIN_FLAGS \
     > "$OUT/logs/train_$1.log" 2>&1
 }
-eval_variant() {  # a server per variant (port 0: it prints its address), then the eval client against it
-  local v=$1
-  local log="$OUT/logs/serve_$v.log"
-  "$BIN/contextflow-serve" --ckpt "$OUT/ckpt/$v" --port 0 --torch-threads 1 > "$log" 2>&1 &
+eval_ckpt() {  # eval_ckpt CKPT EVAL_OUT TRIALS SEEN_TRIALS: a server on CKPT (port 0: it prints its address),
+  # then the eval client on the held-out tasks (and SEEN_TRIALS per sampled seen task) against it
+  local ckpt=$1 dest=$2 trials=$3 seen_trials=$4
+  local name=${dest#"$OUT/"}; name=${name//\//_}
+  local log="$OUT/logs/serve_$name.log"
+  "$BIN/contextflow-serve" --ckpt "$ckpt" --port 0 --torch-threads 1 > "$log" 2>&1 &
   local pid=$!
   local url=""
   for _ in $(seq 300); do
     url=$(grep -o 'listening on ws://[^ ]*' "$log" | head -1 | cut -d' ' -f3 || true); [[ -n $url ]] && break; sleep 1
   done
-  [[ -n $url ]] || { echo "server for $v did not start: $log" >&2; kill $pid; return 1; }
+  [[ -n $url ]] || { echo "server for $ckpt did not start: $log" >&2; kill $pid; return 1; }
   for suite in libero_object libero_spatial; do
-    timed "eval_${v}_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" --tasks ${UNSEEN[$suite]} \
-      --trials "$TRIALS" --seed "$SEED" --demo-from "$OUT/demos/$suite" --out "$OUT/eval/$v/unseen_$suite" \
-      --render-size "$RENDER" --fast-render --no-progress > "$OUT/logs/eval_${v}_$suite.log" 2>&1
-    if [[ $v == contextflow && $SEEN_TRIALS -gt 0 ]]; then
-      timed "eval_${v}_seen_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" \
-        --tasks ${SEEN_EVAL[$suite]} --trials "$SEEN_TRIALS" --seed "$SEED" --demo-from "$OUT/demos/$suite" \
-        --out "$OUT/eval/$v/seen_$suite" --render-size "$RENDER" --fast-render --no-progress \
-        > "$OUT/logs/eval_${v}_seen_$suite.log" 2>&1
+    timed "${name}_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" --tasks ${UNSEEN[$suite]} \
+      --trials "$trials" --seed "$SEED" --demo-from "$OUT/demos/$suite" --out "$dest/unseen_$suite" \
+      --render-size "$RENDER" --fast-render --no-progress > "$OUT/logs/${name}_$suite.log" 2>&1
+    if [[ $seen_trials -gt 0 ]]; then
+      timed "${name}_seen_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" \
+        --tasks ${SEEN_EVAL[$suite]} --trials "$seen_trials" --seed "$SEED" --demo-from "$OUT/demos/$suite" \
+        --out "$dest/seen_$suite" --render-size "$RENDER" --fast-render --no-progress \
+        > "$OUT/logs/${name}_seen_$suite.log" 2>&1
     fi
   done
   kill $pid; wait $pid 2>/dev/null || true
+}
+eval_variant() {
+  local seen=0
+  [[ $1 == contextflow ]] && seen=$SEEN_TRIALS
+  eval_ckpt "$OUT/ckpt/$1" "$OUT/eval/$1" "$TRIALS" "$seen"
+}
+curve_step() {  # success against training samples: one saved step of CURVE_VARIANT, held-out and seen tasks
+  eval_ckpt "$OUT/ckpt/$CURVE_VARIANT/checkpoints/$1" "$OUT/curve/$CURVE_VARIANT/$1" "$CURVE_TRIALS" "$CURVE_TRIALS"
 }
 
 variant() { train_variant "$1" && eval_variant "$1"; }
@@ -108,9 +124,10 @@ for stage in $STAGES; do
     train) parallel train_variant $VARIANTS ;;
     eval) parallel eval_variant $VARIANTS ;;
     variants) parallel variant $VARIANTS ;;  # train then evaluate each: the first results come early
+    curve) parallel curve_step ${CURVE_STEPS:-$(cd "$OUT/ckpt/$CURVE_VARIANT/checkpoints" && ls -d step_*)} ;;
     offline) timed offline "$BIN/python" bench/incontext/offline.py "$OUT" > "$OUT/logs/offline.log" 2>&1 ;;
     report) "$BIN/python" bench/incontext/report.py "$OUT" ;;
     bundle) bundle ;;
-    *) echo "unknown stage $stage (collect demos train eval variants offline report bundle)" >&2; exit 2 ;;
+    *) echo "unknown stage $stage (collect demos train eval variants curve offline report bundle)" >&2; exit 2 ;;
   esac
 done
