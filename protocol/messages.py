@@ -1,4 +1,4 @@
-"""Message schemas and their validation: metadata, set_demo, infer, reset, error (DESIGN.md's pinned names).
+"""Message schemas and their validation: metadata, set_demo, infer, reset, error (names as in docs/PROTOCOL.md).
 
 Every refusal names the field and what was expected. Accepted observation layouts: ours
 ({"images": {cam: img}, "state", "prompt"}), openpi's LIBERO layout ("observation/image" -> first camera,
