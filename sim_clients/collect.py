@@ -7,7 +7,8 @@
 Episode k of a task starts from the task's k-th initial configuration (LIBERO: the suite's init states, fresh
 seeded layouts past the last one) with expert noise seeded by (--seed, task, k). Failed episodes are dropped and
 counted (`--fill` keeps trying new episodes until each task has --episodes successes, at most twice as many tries).
-Images are rendered every step at --render-size and resized to --image-size (the model's size).
+Images are rendered every step at --render-size and resized to --image-size (the model's size); --video stores
+them as H.264 video instead of PNG.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ def episode_rng(seed: int, task: str, episode_index: int) -> np.random.Generator
 def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int, out: str | Path | None,
             image_size: tuple[int, int] = (224, 224), render_size: int = 256, seed: int = 0,
             npz_dir: str | Path | None = None, start_index: int = 0, fill: bool = False, overwrite: bool = False,
-            fast_render: bool = False, progress: bool = True, log=print) -> dict:
+            fast_render: bool = False, video: bool = False, progress: bool = True, log=print) -> dict:
     """Collect; returns a summary dict (also written as `meta/collect.json` beside the dataset)."""
     from tqdm import tqdm
 
@@ -75,7 +76,7 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
                         if writer is None:
                             writer = LeRobotWriter(out, fps=spec.fps, cameras=tuple(env.cameras),
                                                    robot_type=spec.robot_type, overwrite=overwrite,
-                                                   **LAYOUTS[spec.layout])
+                                                   video=video, **LAYOUTS[spec.layout])
                         writer.add_episode(ep, task=env.prompt)
                     if npz_path:
                         ep.save(npz_path / f"{slug(env.prompt)}_{index:04d}.npz")
@@ -132,6 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-index", type=int, default=0, help="first episode (init state) index per task")
     p.add_argument("--fill", action="store_true", help="retry new episodes until --episodes successes per task")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--video", action="store_true", help="cameras as H.264 video (~20x smaller than PNG in parquet)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -145,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = collect(args.sim, args.suite, args.tasks, args.episodes, args.out, image_size=args.image_size,
                           render_size=args.render_size, seed=args.seed, npz_dir=args.npz,
                           start_index=args.start_index, fill=args.fill, overwrite=args.overwrite,
-                          fast_render=args.fast_render, progress=not args.no_progress)
+                          fast_render=args.fast_render, video=args.video, progress=not args.no_progress)
     except (ValueError, FileExistsError) as exc:
         print(f"contextflow-collect: {exc}", file=sys.stderr)
         return 2

@@ -1,4 +1,4 @@
-"""A LeRobotDataset v3.0 writer (images as PNG in parquet), the layout LeRobot 0.4-0.6 writes by default.
+"""A LeRobotDataset v3.0 writer (images as PNG in parquet, or as mp4 video), the layout LeRobot 0.4-0.6 writes.
 
     root/meta/info.json                           codebase_version "v3.0", fps, features, path templates
     root/meta/tasks.parquet                       task_index per task string (the task is the pandas index)
@@ -6,10 +6,14 @@
                                                   dataset_{from,to}_index, meta/episodes/*, stats/<feature>/<stat>
     root/meta/stats.json                          per feature: min, max, mean, std, count
     root/data/chunk-000/file-000.parquet          one row per frame, many episodes per file (rolled at ~100 MB)
+    root/videos/<camera>/chunk-000/file-000.mp4   with `video=True`: each camera's episodes back to back
 
 Frame columns: every camera as `struct<bytes: binary, path: string>` holding PNG bytes, vectors as
 `fixed_size_list<float32>[n]`, and `timestamp` (float32), `frame_index`, `episode_index`, `index`, `task_index`
 (int64). Image stats are per channel over pixels scaled to [0, 1] (shape [3, 1, 1]), as LeRobot computes them.
+Video is H.264 in 4:4:4 at CRF 10 (`VIDEO`): at 64x64 a frame takes ~330 bytes instead of PNG's ~7.8 kB, off by
+0.8/255 on average (4:2:0, LeRobot's default, halves the colour resolution of images this small); any LeRobot
+reader decodes it. Episodes start at `from_timestamp` = frames before / fps, as LeRobot writes them.
 
 `sim_clients` may not import `train/`; the format is the contract, and `read_episodes` below reads back what this
 writer writes (for eval demos and tests).
@@ -37,6 +41,8 @@ LEROBOT_IMAGE_PREFIX = "observation.images."
 LAYOUTS = {"libero": {"image_prefix": "", "state_key": "state", "actions_key": "actions"},
            "lerobot": {"image_prefix": LEROBOT_IMAGE_PREFIX, "state_key": "observation.state",
                        "actions_key": "action"}}
+VIDEO = {"codec": "libx264", "pix_fmt": "yuv444p", "options": {"crf": "10", "g": "40"}}  # g: keyframes for seeks
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 INDEX_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
                   "task_index": "int64"}
 
@@ -96,7 +102,7 @@ class LeRobotWriter:
     def __init__(self, root: str | Path, fps: int, cameras: tuple[str, ...] = ("image", "wrist_image"),
                  state_key: str = "state", actions_key: str = "actions", image_prefix: str = "",
                  robot_type: str | None = None,
-                 overwrite: bool = False, data_file_mb: int = DATA_FILE_MB):
+                 overwrite: bool = False, data_file_mb: int = DATA_FILE_MB, video: bool = False):
         import pyarrow as pa
 
         self.pa = pa
@@ -119,6 +125,9 @@ class LeRobotWriter:
         self._file_index = -1
         self._file_bytes = 0
         self._closed = False
+        self.video = video
+        self._videos: dict[str, tuple] = {}  # camera -> (av container, stream), opened at the first episode
+        self._video_frames = 0  # frames already in each camera's video
 
     # --- writing ----------------------------------------------------------------------------------------------
     def add_episode(self, episode: Episode, task: str | None = None) -> int:
@@ -149,11 +158,16 @@ class LeRobotWriter:
         columns: dict[str, object] = {}
         struct = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
         nbytes = 0
+        video_rows: dict[str, object] = {}
         for cam in self.cameras:
+            if self.video:
+                video_rows.update(self._append_video(cam, episode.images[cam]))
+                continue
             pngs = [encode_png(img) for img in episode.images[cam]]
             nbytes += sum(map(len, pngs))
             paths = [f"{cam}/episode_{ep_index:06d}/frame_{k:06d}.png" for k in range(n)]
             columns[self.columns[cam]] = pa.array([{"bytes": b, "path": p} for b, p in zip(pngs, paths)], type=struct)
+        self._video_frames += n if self.video else 0
         for key, arr in ((self.state_key, episode.state), (self.actions_key, episode.actions)):
             arr = np.ascontiguousarray(arr, dtype=np.float32)
             columns[key] = pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), arr.shape[1])
@@ -187,9 +201,37 @@ class LeRobotWriter:
         chunk, file = divmod(self._file_index, CHUNKS_SIZE)
         self.episodes.append({"episode_index": ep_index, "tasks": [task], "length": n, "data/chunk_index": chunk,
                               "data/file_index": file, "dataset_from_index": start, "dataset_to_index": start + n,
-                              "stats": ep_stats})
+                              **video_rows, "stats": ep_stats})
         self.total_frames += n
         return ep_index
+
+    def _append_video(self, cam: str, frames: np.ndarray) -> dict[str, object]:
+        """Encode one episode's frames onto the camera's video; -> its episode-metadata columns."""
+        import av
+
+        key = self.columns[cam]
+        if cam not in self._videos:
+            path = self.root / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            container = av.open(str(path), "w")
+            stream = container.add_stream(VIDEO["codec"], rate=self.fps)
+            stream.height, stream.width = frames.shape[1:3]
+            stream.pix_fmt, stream.options = VIDEO["pix_fmt"], dict(VIDEO["options"])
+            self._videos[cam] = (container, stream)
+        container, stream = self._videos[cam]
+        for img in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")):
+                container.mux(packet)
+        start = self._video_frames / self.fps
+        return {f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": 0,
+                f"videos/{key}/from_timestamp": start, f"videos/{key}/to_timestamp": start + len(frames) / self.fps}
+
+    def _close_videos(self) -> None:
+        for container, stream in self._videos.values():
+            for packet in stream.encode():
+                container.mux(packet)
+            container.close()
+        self._videos = {}
 
     def _open_data_file(self, schema) -> None:
         import pyarrow.parquet as pq
@@ -208,7 +250,13 @@ class LeRobotWriter:
     def features(self) -> dict[str, dict]:
         feats: dict[str, dict] = {}
         for col in self.columns.values():
-            feats[col] = {"dtype": "image", "shape": self.shapes[col], "names": ["height", "width", "channel"]}
+            feats[col] = {"dtype": "video" if self.video else "image", "shape": self.shapes[col],
+                          "names": ["height", "width", "channel"]}
+            if self.video:
+                h, w = self.shapes[col][:2]
+                feats[col]["info"] = {"video.height": h, "video.width": w, "video.codec": "h264",
+                                      "video.pix_fmt": VIDEO["pix_fmt"], "video.is_depth_map": False,
+                                      "video.fps": self.fps, "video.channels": 3, "has_audio": False}
         for key in (self.state_key, self.actions_key):
             feats[key] = {"dtype": "float32", "shape": self.shapes[key], "names": [key]}
         for key, dtype in INDEX_FEATURES.items():
@@ -216,7 +264,7 @@ class LeRobotWriter:
         return feats
 
     def _hf_features(self) -> dict:
-        out: dict[str, dict] = {col: {"_type": "Image"} for col in self.columns.values()}
+        out: dict[str, dict] = {} if self.video else {col: {"_type": "Image"} for col in self.columns.values()}
         for key in (self.state_key, self.actions_key):
             out[key] = {"feature": {"dtype": "float32", "_type": "Value"}, "length": self.shapes[key][0],
                         "_type": "Sequence"}
@@ -234,13 +282,15 @@ class LeRobotWriter:
             raise ValueError(f"{self.root}: no episode was written")
         if self._writer is not None:
             self._writer.close()
+        self._close_videos()
         self._closed = True
         n_eps = len(self.episodes)
         info = {
             "codebase_version": CODEBASE_VERSION, "robot_type": self.robot_type, "total_episodes": n_eps,
             "total_frames": self.total_frames, "total_tasks": len(self.tasks), "chunks_size": CHUNKS_SIZE,
             "data_files_size_in_mb": self.data_file_bytes // (1024 * 1024), "video_files_size_in_mb": 500,
-            "fps": self.fps, "splits": {"train": f"0:{n_eps}"}, "data_path": DATA_PATH, "video_path": None,
+            "fps": self.fps, "splits": {"train": f"0:{n_eps}"}, "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH if self.video else None,
             "features": self.features(),
         }
         (self.root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
@@ -281,8 +331,19 @@ class LeRobotWriter:
     def __exit__(self, exc_type, *_) -> None:
         if exc_type is None and self.episodes:
             self.close()
-        elif self._writer is not None:
-            self._writer.close()
+        else:
+            if self._writer is not None:
+                self._writer.close()
+            self._close_videos()
+
+
+def _columns(info: dict) -> tuple[dict[str, str], str, str]:
+    """-> ({camera: image column}, state column, actions column) of a PNG dataset's info.json."""
+    columns = [k for k, f in info["features"].items() if f["dtype"] == "image"]
+    vectors = [k for k, f in info["features"].items() if f["dtype"] == "float32" and k not in INDEX_FEATURES]
+    state_key = next((k for k in ("state", "observation.state") if k in vectors), vectors[0])
+    actions_key = next((k for k in ("actions", "action") if k in vectors), vectors[-1])
+    return {k.removeprefix(LEROBOT_IMAGE_PREFIX): k for k in columns}, state_key, actions_key
 
 
 def read_episodes(root: str | Path, task: str | None = None) -> Iterator[Episode]:
@@ -291,11 +352,10 @@ def read_episodes(root: str | Path, task: str | None = None) -> Iterator[Episode
 
     root = Path(root)
     info = json.loads((root / "meta" / "info.json").read_text())
-    columns = [k for k, f in info["features"].items() if f["dtype"] == "image"]
-    cameras = {k.removeprefix(LEROBOT_IMAGE_PREFIX): k for k in columns}
-    vectors = [k for k, f in info["features"].items() if f["dtype"] == "float32" and k not in INDEX_FEATURES]
-    state_key = next((k for k in ("state", "observation.state") if k in vectors), vectors[0])
-    actions_key = next((k for k in ("actions", "action") if k in vectors), vectors[-1])
+    if any(f["dtype"] == "video" for f in info["features"].values()):
+        raise ValueError(f"{root}: a video dataset; demos for evaluation are read from PNG datasets or .npz files "
+                         "(contextflow-collect --npz)")
+    cameras, state_key, actions_key = _columns(info)
     eps = pq.read_table(root / EPISODES_PATH.format(chunk_index=0, file_index=0),
                         columns=["episode_index", "tasks", "data/chunk_index", "data/file_index",
                                  "dataset_from_index", "dataset_to_index"]).to_pylist()
@@ -316,3 +376,24 @@ def read_episodes(root: str | Path, task: str | None = None) -> Iterator[Episode
         state = np.asarray(rows.column(state_key).to_pylist(), dtype=np.float32)
         actions = np.asarray(rows.column(actions_key).to_pylist(), dtype=np.float32)
         yield Episode(images=images, state=state, actions=actions, prompt=prompt)
+
+
+def reencode_as_video(src: str | Path, dst: str | Path, overwrite: bool = False, progress: bool = True) -> dict:
+    """A PNG dataset this writer wrote -> the same episodes with every camera as video (column names, fps and
+    robot type kept; meta/collect.json copied, so how it was collected stays with it). Returns the new info."""
+    from tqdm import tqdm
+
+    src, dst = Path(src), Path(dst)
+    info = json.loads((src / "meta" / "info.json").read_text())
+    cameras, state_key, actions_key = _columns(info)
+    prefix = LEROBOT_IMAGE_PREFIX if all(c.startswith(LEROBOT_IMAGE_PREFIX) for c in cameras.values()) else ""
+    writer = LeRobotWriter(dst, fps=info["fps"], cameras=tuple(cameras),
+                           state_key=state_key, actions_key=actions_key, image_prefix=prefix,
+                           robot_type=info.get("robot_type"), overwrite=overwrite, video=True)
+    with writer:
+        for ep in tqdm(read_episodes(src), total=info["total_episodes"], desc=f"encode {src.name}", unit="ep",
+                       disable=not progress):
+            writer.add_episode(ep)
+    if (src / "meta" / "collect.json").exists():
+        shutil.copyfile(src / "meta" / "collect.json", dst / "meta" / "collect.json")
+    return writer.close()

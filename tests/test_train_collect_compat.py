@@ -40,3 +40,42 @@ def test_reads_the_collect_writer_dataset_and_trains(tmp_path):
     finally:
         torch.set_num_threads(threads)
     assert result.step == 2 and (tmp_path / "out" / "model.safetensors").is_file()
+
+
+def _smooth_episode(k: int, n: int, task: str) -> Episode:
+    """Frames like a render (a static textured scene, a moving object), which is what lossy video is for."""
+    yy, xx = np.mgrid[0:48, 0:48]
+    texture = np.random.default_rng(100 + k).normal(0, 12, (48, 48, 3))  # fixed across frames, as a table's grain
+    frames = []
+    for t in range(n):
+        img = np.stack([xx * 4, yy * 4, np.full_like(xx, 90 + 10 * k)], -1).astype(np.float64) + texture
+        box = (np.abs(xx - 10 - 2 * t) < 6) & (np.abs(yy - 24) < 6)
+        img[box] = (220, 30, 40)
+        frames.append(np.clip(img, 0, 255).astype(np.uint8))
+    images = {"image": np.stack(frames), "wrist_image": np.stack(frames)[:, ::-1].copy()}
+    rng = np.random.default_rng(k)
+    return Episode(images=images, state=rng.normal(size=(n, 8)), actions=rng.normal(size=(n, 7)), prompt=task)
+
+
+def test_video_dataset_reads_back_close_to_the_frames_and_is_far_smaller(tmp_path):
+    src = [_smooth_episode(k, 12 + 3 * k, f"task {k % 2}") for k in range(4)]
+    with writer_mod.LeRobotWriter(tmp_path / "png", fps=10) as w:
+        for e in src:
+            w.add_episode(e)
+    info = writer_mod.reencode_as_video(tmp_path / "png", tmp_path / "video", progress=False)
+    assert info["video_path"] and info["features"]["image"]["dtype"] == "video"
+    reader = open_dataset(tmp_path / "video")  # the training reader, as for any LeRobot video dataset
+    assert reader.version == "v3.0" and [e.task for e in reader.episodes] == [e.prompt for e in src]
+    for i, e in enumerate(src):
+        ep = reader.episode(i)
+        np.testing.assert_array_equal(ep.state, e.state)
+        np.testing.assert_array_equal(ep.actions, e.actions)
+        for cam in ("image", "wrist_image"):
+            assert ep.images[cam].shape == e.images[cam].shape
+            err = np.abs(ep.images[cam].astype(int) - e.images[cam].astype(int))
+            assert err.mean() < 2.0, (i, cam, err.mean())  # every frame in place: the episode starts line up
+    size = lambda root: sum(p.stat().st_size for p in root.rglob("*") if p.is_file())  # noqa: E731
+    png_bytes = size(tmp_path / "png" / "data") - size(tmp_path / "video" / "data")  # the images' share
+    assert size(tmp_path / "video" / "videos") < 0.5 * png_bytes
+    with pytest.raises(ValueError, match="video dataset"):
+        next(writer_mod.read_episodes(tmp_path / "video"))
