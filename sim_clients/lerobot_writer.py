@@ -11,9 +11,10 @@
 Frame columns: every camera as `struct<bytes: binary, path: string>` holding PNG bytes, vectors as
 `fixed_size_list<float32>[n]`, and `timestamp` (float32), `frame_index`, `episode_index`, `index`, `task_index`
 (int64). Image stats are per channel over pixels scaled to [0, 1] (shape [3, 1, 1]), as LeRobot computes them.
-Video is H.264 in 4:4:4 at CRF 10 (`VIDEO`): at 64x64 a frame takes ~330 bytes instead of PNG's ~7.8 kB, off by
-0.8/255 on average (4:2:0, LeRobot's default, halves the colour resolution of images this small); any LeRobot
-reader decodes it. Episodes start at `from_timestamp` = frames before / fps, as LeRobot writes them.
+Video is H.264 in 4:4:4 at CRF 15 (`VIDEO`): on the 64x64 LIBERO set a frame takes ~200 bytes (agent view) to
+~700 (wrist) instead of PNG's ~7.8 kB, off by 1-1.7/255 on average (4:2:0, LeRobot's default, halves the colour
+resolution of images this small); any LeRobot reader decodes it. Episodes start at `from_timestamp` = frames
+before / fps, as LeRobot writes them.
 
 `sim_clients` may not import `train/`; the format is the contract, and `read_episodes` below reads back what this
 writer writes (for eval demos and tests).
@@ -41,7 +42,7 @@ LEROBOT_IMAGE_PREFIX = "observation.images."
 LAYOUTS = {"libero": {"image_prefix": "", "state_key": "state", "actions_key": "actions"},
            "lerobot": {"image_prefix": LEROBOT_IMAGE_PREFIX, "state_key": "observation.state",
                        "actions_key": "action"}}
-VIDEO = {"codec": "libx264", "pix_fmt": "yuv444p", "options": {"crf": "10", "g": "40"}}  # g: keyframes for seeks
+VIDEO = {"codec": "libx264", "pix_fmt": "yuv444p", "options": {"crf": "15", "g": "40"}}  # g: keyframes for seeks
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 INDEX_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_index": "int64", "index": "int64",
                   "task_index": "int64"}

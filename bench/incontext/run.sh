@@ -11,12 +11,12 @@
 # Knobs (environment): OUT, PRESET, IMAGE, RENDER, EPISODES (per seen task), STEPS (per variant), TRIALS (per held-out
 # task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
 # thread each: 3 on 2 cores keeps both busy while one job's sim waits on its server), VARIANTS, SEED, TRAIN_FLAGS,
-# CURVE_VARIANT, CURVE_STEPS, CURVE_TRIALS (see below).
+# DATA, CURVE_VARIANT, CURVE_STEPS, CURVE_TRIALS (see below).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 BIN=${BIN:-.venv/bin}
 OUT=${OUT:-runs/incontext}
-EPISODES=${EPISODES:-6}
+EPISODES=${EPISODES:-12}
 STEPS=${STEPS:-1000}
 TRIALS=${TRIALS:-20}
 SEEN_TRIALS=${SEEN_TRIALS:-8}
@@ -24,6 +24,7 @@ JOBS=${JOBS:-3}
 SEED=${SEED:-7}
 VARIANTS=${VARIANTS:-"contextflow paper_attention plain mlp_l1 text_only"}
 STAGES=${STAGES:-"collect demos variants offline report"}
+DATA=${DATA:-$OUT/data}    # the training datasets (collect writes here); data/incontext holds a committed copy
 TRAIN_FLAGS=${TRAIN_FLAGS:-}  # more contextflow-train flags for every variant (e.g. --init checkpoints/default)
 CURVE_VARIANT=${CURVE_VARIANT:-contextflow}  # `curve`: every saved step of this variant's run ...
 CURVE_STEPS=${CURVE_STEPS:-}                 # ... or these step folders (step_001000 ...)
@@ -62,7 +63,7 @@ parallel() {  # parallel FUNC ARG...: FUNC ARG for each ARG, JOBS at a time; fai
 
 collect_suite() {
   timed "collect_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${SEEN[$1]} --episodes "$EPISODES" --fill \
-    --start-index 20 --out "$OUT/data/$1" --overwrite "${IMG[@]}" --seed 0 > "$OUT/logs/collect_$1.log" 2>&1
+    --start-index 20 --out "$DATA/$1" --overwrite "${IMG[@]}" --seed 0 > "$OUT/logs/collect_$1.log" 2>&1
 }
 demos_suite() {  # one demo per evaluated task from an init state past the trials' (20..): shared by all variants;
   # and two more episodes of each held-out task for offline.py's action error
@@ -72,7 +73,7 @@ demos_suite() {  # one demo per evaluated task from an init state past the trial
     --start-index 30 --npz "$OUT/heldout/$1" "${IMG[@]}" --seed 2 > "$OUT/logs/heldout_$1.log" 2>&1
 }
 train_variant() {
-  timed "train_$1" "$BIN/contextflow-train" --data "$OUT/data/libero_object" "$OUT/data/libero_spatial" \
+  timed "train_$1" "$BIN/contextflow-train" --data "$DATA/libero_object" "$DATA/libero_spatial" \
     --preset "$PRESET" --steps "$STEPS" --split paper --threads 1 --out "$OUT/ckpt/$1" ${FLAGS[$1]} $TRAIN_FLAGS \
     > "$OUT/logs/train_$1.log" 2>&1
 }
