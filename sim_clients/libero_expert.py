@@ -317,7 +317,9 @@ class LiberoPickPlaceExpert(Expert):
         action[:3] = np.clip(self.cfg.gain * err / POS_SCALE, -speed, speed)
         rot_err = _axis_angle(wp["rot"] @ env.eef_mat().T)
         action[3:6] = np.clip(rot_err / ROT_SCALE, -1.0, 1.0)
-        self.label = action.astype(np.float32)  # the clean command is the label; the noisy one is executed
+        # the clean command is the label, the noisy one is executed (and clipped: OSC clips at 1 anyway, so a
+        # label above 1 from a jittered speed > 1 means the same motion)
+        self.label = action.astype(np.float32)
         noise = self.rng.normal(0.0, self.cfg.action_noise, 6)
         action = action.copy()
         action[:6] = np.clip(action[:6] + noise, -1.0, 1.0)

@@ -100,7 +100,11 @@ def test_expert_solves_a_libero_object_task_by_libero_s_predicate(object_env):
     assert object_env.raw._check_success()  # LIBERO's own predicate, asked directly
     assert len(rec.actions) == rec.steps and not rec.images
     acts = np.stack(rec.actions)
-    assert acts.shape[1] == 7 and np.all(np.abs(acts) <= 1.0) and {-1.0, 1.0} <= set(acts[:, 6].tolist())
+    # labels are the clean commands: translation up to the episode's jittered speed (max_speed x 1.2; OSC clips
+    # at 1), rotation clipped at 1, the gripper -1/+1
+    cfg = expert.cfg
+    assert acts.shape[1] == 7 and np.all(np.abs(acts[:, :3]) <= cfg.max_speed * (1 + cfg.jitter) + 1e-6)
+    assert np.all(np.abs(acts[:, 3:]) <= 1.0) and {-1.0, 1.0} <= set(acts[:, 6].tolist())
 
 
 @pytest.mark.slow

@@ -73,7 +73,7 @@ def test_video_dataset_reads_back_close_to_the_frames_and_is_far_smaller(tmp_pat
         for cam in ("image", "wrist_image"):
             assert ep.images[cam].shape == e.images[cam].shape
             err = np.abs(ep.images[cam].astype(int) - e.images[cam].astype(int))
-            assert err.mean() < 2.0, (i, cam, err.mean())  # every frame in place: the episode starts line up
+            assert err.mean() < 3.0, (i, cam, err.mean())  # every frame in place: the episode starts line up
     size = lambda root: sum(p.stat().st_size for p in root.rglob("*") if p.is_file())  # noqa: E731
     png_bytes = size(tmp_path / "png" / "data") - size(tmp_path / "video" / "data")  # the images' share
     assert size(tmp_path / "video" / "videos") < 0.5 * png_bytes

@@ -15,7 +15,8 @@ from pathlib import Path
 
 VARIANTS = {"contextflow": "ContextFlow", "paper_attention": "ContextFlow, paper attention",
             "plain": "ContextFlow-Plain", "mlp_l1": "MLP-L1 head", "text_only": "text-only (no demo)",
-            "contextflow_long": "ContextFlow, 2x steps (outside the equal budget)"}
+            "contextflow_long": "ContextFlow, 2x steps (outside the equal budget)",
+            "bundled_1215": "previous default (2026-12-15)"}
 SUITES = ("libero_object", "libero_spatial")
 
 
