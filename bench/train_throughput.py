@@ -58,8 +58,7 @@ class PerSampleDemoLoss(nn.Module):
         idx = batch.demo_index
         d, d_mask = d[idx], d_mask[idx]
         prompt, prompt_mask = batch.demos.prompt_tokens[idx], batch.demos.prompt_mask[idx]
-        dims = torch.arange(p.config.pad_dim) < p.config.action_dim
-        weight = (batch.action_valid[:, :, None] & dims).float()
+        weight = batch.action_valid[:, :, None].float() * p.head.real_dims(d.device)
         out = p.head.loss(lambda x, s: p.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s),
                           batch.actions, weight)
         self.last_dims = out["loss_dims"]

@@ -224,8 +224,7 @@ class ContextFlowPolicy(nn.Module):
         d, d_mask = self.embed_demo(batch.demos)
         idx = batch.demo_index
         prompt, prompt_mask = batch.demos.prompt_tokens[idx], batch.demos.prompt_mask[idx]
-        dims = torch.arange(self.config.pad_dim, device=d.device) < self.config.action_dim
-        weight = (batch.action_valid[:, :, None] & dims).float()  # [B, H, P]
+        weight = batch.action_valid[:, :, None].float() * self.head.real_dims(d.device)  # [B, H, P]
         if self.config.attention == "block_causal":
             kv = self._demo_kv(d, d_mask).rows(idx)
             predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask, x, s)  # noqa: E731

@@ -321,7 +321,6 @@ class LiberoPickPlaceExpert(Expert):
         # label above 1 from a jittered speed > 1 means the same motion)
         self.label = action.astype(np.float32)
         noise = self.rng.normal(0.0, self.cfg.action_noise, 6)
-        action = action.copy()
         action[:6] = np.clip(action[:6] + noise, -1.0, 1.0)
         dist = float(np.linalg.norm(err))
         if dist < self.best - self.cfg.stall_progress:

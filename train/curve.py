@@ -9,9 +9,14 @@ from pathlib import Path
 FIELDS = ("step", "loss", "lr", "samples_per_s", "elapsed_s")
 
 
+def _dim_keys(rows: list[dict]) -> list[str]:
+    """The per-dim loss columns present (loss_d0, loss_d1, ...), in dim order."""
+    return sorted({k for r in rows for k in r if k.startswith("loss_d")}, key=lambda k: int(k[6:]))
+
+
 def write_csv(rows: list[dict], path: Path) -> None:
     tmp = Path(str(path) + ".tmp")
-    extra = sorted({k for r in rows for k in r if k.startswith("loss_d")}, key=lambda k: int(k[6:]))
+    extra = _dim_keys(rows)
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=[*FIELDS, *extra])
         w.writeheader()
@@ -37,7 +42,7 @@ def write_png(rows: list[dict], path: Path, title: str = "training loss") -> Non
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     steps = [r["step"] for r in rows]
     ax.plot(steps, [r["loss"] for r in rows], lw=1.6, color="k", label="loss")
-    dims = sorted({k for r in rows for k in r if k.startswith("loss_d")}, key=lambda k: int(k[6:]))
+    dims = _dim_keys(rows)
     for k in dims:
         ax.plot(steps, [r.get(k, float("nan")) for r in rows], lw=0.7, alpha=0.8, label=f"dim {k[6:]}")
     if dims:
