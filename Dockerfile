@@ -19,6 +19,7 @@ COPY protocol protocol
 COPY client client
 COPY model model
 COPY server server
+COPY datasets datasets
 COPY train train
 COPY sim_clients sim_clients
 RUN pip install ".[server]"

@@ -194,12 +194,13 @@ def main() -> None:
 
     from contextflow.model import build_policy
     from contextflow.server.app import metadata_for
+    from contextflow.server.loading import LoadedPolicy
     from contextflow.server.config import ServerConfig
 
     torch.set_num_threads(args.torch_threads)
 
     policy = build_policy(args.preset, device=args.device)  # the same seed-0 weights the server builds
-    meta = metadata_for(policy, ServerConfig())
+    meta = metadata_for(LoadedPolicy(policy, "random", "preset (benchmark)", "fp32"), ServerConfig())
     levels = [int(s) for s in args.sessions.split(",")]
     proc, url = start_server(["--preset", args.preset, "--device", args.device,
                               "--max-sessions", str(max(levels) + 4), "--torch-threads", str(args.torch_threads),

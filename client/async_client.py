@@ -13,12 +13,11 @@ from typing import Any
 import numpy as np
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
-from websockets.protocol import State
 
 from ..protocol import Episode, Metadata
 from . import wire
 from .errors import ConnectionLostError, DemoEvictedError, ReceiveTimeoutError, ServerError
-from .sync_client import _close_info
+from .sync_client import _close_info, _is_open
 
 
 class AsyncContextFlowClient:
@@ -52,7 +51,8 @@ class AsyncContextFlowClient:
     async def set_demo(self, episode: Episode | dict) -> dict[str, Any]:
         async with self._lock:
             await self._ensure_connected()
-            frame = await asyncio.to_thread(wire.demo_frame, episode, self.meta)  # resizing: off the loop
+            # resizing: off the loop (run_in_executor, as asyncio.to_thread needs Python 3.9)
+            frame = await asyncio.get_running_loop().run_in_executor(None, wire.demo_frame, episode, self.meta)
             wire.check_size(frame, self.meta)
             reply = await self._request(frame)
             self._episode, self._demo = episode, frame
@@ -122,7 +122,7 @@ class AsyncContextFlowClient:
         raise ConnectionLostError(f"lost the connection to {self.url} and could not restore it")
 
     async def _ensure_connected(self) -> None:
-        if self._ws is not None and self._ws.state is State.OPEN:
+        if self._ws is not None and _is_open(self._ws):
             return
         await self._drop()
         last: Exception | None = None

@@ -120,7 +120,7 @@ class ContextFlowClient:
         raise ConnectionLostError(f"lost the connection to {self.url} and could not restore it")
 
     def _ensure_connected(self) -> None:
-        if self._ws is not None and self._ws.state is State.OPEN:
+        if self._ws is not None and _is_open(self._ws):
             return
         self._drop()
         last: Exception | None = None
@@ -168,6 +168,12 @@ class ContextFlowClient:
 
 # websockets >= 17 wants `legacy=True` to hand back a plain connection without a deprecation warning.
 _LEGACY = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
+
+
+def _is_open(ws: Any) -> bool:
+    # `connection.protocol.state`, not `connection.state`: websockets 13 (the last release for Python 3.8) has
+    # only the former, on its sync and asyncio connections alike.
+    return ws.protocol.state is State.OPEN
 
 
 def _close_info(exc: Exception) -> tuple[int | None, str | None]:

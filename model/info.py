@@ -34,11 +34,18 @@ def param_counts(config: ModelConfig) -> dict[str, int]:
     return parts
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--preset", default="paper", choices=sorted(PRESETS))
-    ap.add_argument("--variant", default=None, help="contextflow | plain | text_only")
+def build_parser() -> argparse.ArgumentParser:
+    # model/ imports torch only, so not the shared protocol.cli_help formatter; its defaults are all meaningful
+    ap = argparse.ArgumentParser(prog="contextflow-model-info", description=__doc__,
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="model preset")
+    ap.add_argument("--variant", default=None, help="contextflow | plain | text_only (unset: the preset's)")
     ap.add_argument("--vocab-size", type=int, default=None, help="override (paper: PaliGemma's 257,152)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = build_parser()
     args = ap.parse_args(argv)
     overrides = {k: v for k, v in (("variant", args.variant), ("vocab_size", args.vocab_size)) if v is not None}
     config = get_config(args.preset, **overrides)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Union
 
 import numpy as np
 
@@ -31,6 +31,7 @@ class Limits:
 
     max_frame_bytes: int = 64 * 1024 * 1024
     max_demo_steps: int = 10_000
+    min_demo_steps: int = 4  # a demo shorter than this shows no motion to imitate
     max_image_side: int = 2048
     max_prompt_chars: int = 1_000
 
@@ -123,7 +124,7 @@ class Reset:
     pass
 
 
-Request = SetDemo | Infer | Reset
+Request = Union[SetDemo, Infer, Reset]  # typing.Union: `X | Y` at run time needs Python 3.10
 
 
 # ---------------------------------------------------------------- field checks
@@ -236,12 +237,25 @@ def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
         if arr.shape[1] != dim or arr.shape[0] < 1:
             raise expected(f"{field}.{key}", f"a matrix [T, {dim}] with T >= 1", arr)
         arrays[key] = arr
-    n_frames, n_steps = next(iter(lengths.values())), len(arrays["state"])
-    if len(arrays["actions"]) != n_steps:
-        raise ValidationError(f"expected as many actions as states ({n_steps}), got {len(arrays['actions'])}", f"{field}.actions")
-    for what, n in (("frames", n_frames), ("steps", n_steps)):
-        if not 1 <= n <= meta.limits.max_demo_steps:
-            raise ValidationError(f"expected 1 to {meta.limits.max_demo_steps} {what}, got {n}", f"{field}.images" if what == "frames" else f"{field}.state")
+    n_frames, n_steps, n_actions = next(iter(lengths.values())), len(arrays["state"]), len(arrays["actions"])
+    spec, lim = meta.demo_spec, meta.limits
+    for what, n, f in (("steps", n_steps, "state"), ("frames", n_frames, "images")):
+        if n > lim.max_demo_steps:
+            raise ValidationError(f"expected {lim.min_demo_steps} to {lim.max_demo_steps} {what}, got {n}",
+                                  f"{field}.{f}")
+    subsampled = (n_frames, n_steps, n_actions) == (spec.frames, spec.states, spec.actions)
+    if not subsampled:  # a full demo: one frame, one state and one action per step
+        if n_actions != n_steps:
+            raise ValidationError(f"expected as many actions as states ({n_steps}), got {n_actions}",
+                                  f"{field}.actions")
+        if n_frames != n_steps:
+            raise ValidationError(
+                f"expected one frame per step ({n_steps} states) or a demo subsampled to the demo_spec "
+                f"({spec.frames} frames, {spec.states} states, {spec.actions} actions), got {n_frames} frames",
+                f"{field}.images")
+        if n_steps < lim.min_demo_steps:
+            raise ValidationError(f"expected {lim.min_demo_steps} to {lim.max_demo_steps} steps, got {n_steps}",
+                                  f"{field}.state")
     prompt = _prompt(d.get("prompt", ""), f"{field}.prompt", meta.limits) or ""
     # Subsample first, so only the kept frames are converted and resized.
     demo = subsample_episode(Episode(images=dict(raw_images), state=arrays["state"], actions=arrays["actions"], prompt=prompt), meta.demo_spec)

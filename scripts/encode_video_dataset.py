@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from contextflow.sim_clients.lerobot_writer import reencode_as_video
+from contextflow.datasets import reencode_as_video
 
 
 def main() -> int:

@@ -37,6 +37,7 @@ from .config import ServerConfig
 from .demo_store import DemoStore
 from .http import make_process_request
 from .limits import protocol_limits, published_limits
+from .loading import LoadedPolicy
 from .metrics import Metrics
 from .sessions import Demo, Session, SessionRegistry
 
@@ -52,29 +53,32 @@ class _Stored:
     prompt: str
 
 
-def metadata_for(policy: Any, config: ServerConfig) -> Metadata:
-    c = policy.config
+def metadata_for(loaded: LoadedPolicy, config: ServerConfig) -> Metadata:
+    """The metadata frame: the pinned keys, plus what was loaded ("weights": trained | random, "precision") and what
+    the checkpoint's state and actions mean ("semantics", from its training record; {} when unknown)."""
+    c = loaded.policy.config
     return Metadata(
         preset=c.preset, cameras=tuple(c.cameras), image_size=tuple(c.image_size), state_dim=c.state_dim,
         action_dim=c.action_dim, action_horizon=c.action_horizon, flow_steps=c.flow_steps,
         demo_spec=DemoSpec(c.demo_frames, c.demo_states, c.demo_actions), limits=protocol_limits(config),
-        extra={"attention": getattr(c, "attention", None)},
+        extra={"attention": getattr(c, "attention", None), "weights": loaded.weights,
+               "precision": loaded.precision, "semantics": loaded.semantics},
     )
 
 
 class App:
-    def __init__(self, policy: Any, config: ServerConfig, default_demo: Episode | None = None) -> None:
-        self.policy, self.config = policy, config
-        self.meta = metadata_for(policy, config)
+    def __init__(self, loaded: LoadedPolicy, config: ServerConfig, default_demo: Episode | None = None) -> None:
+        self.loaded, self.policy, self.config = loaded, loaded.policy, config
+        self.meta = metadata_for(loaded, config)
         frame = self.meta.to_dict()
         frame["limits"] = published_limits(config)
         self.meta_frame = packb(frame)
         self.metrics = Metrics()
         self.store = DemoStore(config.cache_bytes)
         self.sessions = SessionRegistry(config.max_sessions)
-        self.worker = ModelWorker()
+        self.worker = ModelWorker(loaded.compute)
         self.batcher = Batcher(
-            policy, self.worker, self.metrics, window_ms=config.batch_window_ms, max_batch=config.max_batch,
+            self.policy, self.worker, self.metrics, window_ms=config.batch_window_ms, max_batch=config.max_batch,
             could_join=self.sessions.with_demo,
         )
         self._default_episode = default_demo

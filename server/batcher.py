@@ -10,12 +10,13 @@ whose requests never overlap, never wait."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, ContextManager
 
 import numpy as np
 
@@ -26,13 +27,19 @@ log = logging.getLogger("contextflow.server")
 
 
 class ModelWorker:
-    """The one thread that touches the model (encode_demo, sample_actions)."""
+    """The one thread that touches the model (encode_demo, sample_actions); every call runs inside `context()`
+    (the served precision: bf16 autocast or nothing)."""
 
-    def __init__(self) -> None:
+    def __init__(self, context: Callable[[], ContextManager] = contextlib.nullcontext) -> None:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="contextflow-model")
+        self._context = context
+
+    def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        with self._context():
+            return fn(*args)
 
     async def run(self, fn: Callable[..., Any], *args: Any) -> Any:
-        return await asyncio.get_running_loop().run_in_executor(self._executor, fn, *args)
+        return await asyncio.get_running_loop().run_in_executor(self._executor, self._call, fn, *args)
 
     def shutdown(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)

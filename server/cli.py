@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import ipaddress
 import logging
 import os
 import signal
@@ -11,43 +12,75 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .config import ServerConfig
+from ..protocol.cli_help import HelpFormatter
+from .config import DTYPES, ServerConfig
+
+log = logging.getLogger("contextflow.server")
 
 if TYPE_CHECKING:
     from ..protocol import Episode
 
 
-def parse_args(argv: list[str] | None = None) -> ServerConfig:
+def build_parser() -> argparse.ArgumentParser:
     d = ServerConfig()
-    p = argparse.ArgumentParser(prog="contextflow-serve", description="Serve a ContextFlow policy over websockets.")
-    p.add_argument("--ckpt", type=Path, help="checkpoint to serve (default: the bundled one)")
+    p = argparse.ArgumentParser(prog="contextflow-serve", description="Serve a ContextFlow policy over websockets.",
+                                formatter_class=HelpFormatter)
+    p.add_argument("--ckpt", type=Path, help="checkpoint folder to serve (unset: the bundled checkpoints/default)")
     p.add_argument("--preset", help="serve this model preset with RANDOM weights (smoke tests, benchmarks); "
                                     "ignored with --ckpt")
-    p.add_argument("--host", default=d.host)
+    p.add_argument("--host", default=d.host, help="address to listen on: 0.0.0.0 (or the LAN address) to serve "
+                                                  "robots on other machines, with --auth-token")
     p.add_argument("--port", type=int, default=d.port, help="0 picks a free port (printed when listening)")
     p.add_argument("--device", default=d.device, help="auto | cpu | cuda[:N]")
+    p.add_argument("--dtype", default=d.dtype, choices=DTYPES,
+                   help="compute precision: auto = bf16 autocast on a bf16-capable GPU, fp32 elsewhere")
     p.add_argument("--default-demo", type=Path, help="Episode .npz every session starts with (openpi clients)")
-    p.add_argument("--torch-threads", type=int, help="torch intra-op threads for CPU serving (default: torch's)")
-    p.add_argument("--max-sessions", type=int, default=d.max_sessions)
-    p.add_argument("--max-frame-bytes", type=int, default=d.max_frame_bytes)
+    p.add_argument("--torch-threads", type=int, help="torch intra-op threads for CPU serving (unset: torch's)")
+    p.add_argument("--max-sessions", type=int, default=d.max_sessions, help="connections served at once")
+    p.add_argument("--max-frame-bytes", type=int, default=d.max_frame_bytes,
+                   help="largest websocket frame accepted (a subsampled demo must fit)")
     p.add_argument("--max-queued-frames", type=int, default=d.max_queued_frames,
                    help="per session, received but not yet handled (memory bound: this x --max-frame-bytes)")
     p.add_argument("--cache-bytes", type=int, default=d.cache_bytes, help="demo cache budget (LRU eviction)")
-    p.add_argument("--auth-token", default=os.environ.get("CONTEXTFLOW_AUTH_TOKEN", d.auth_token),
-                   help="require 'Authorization: Api-Key|Bearer <token>' (default: $CONTEXTFLOW_AUTH_TOKEN, "
-                        "which keeps the token out of the process list)")
-    p.add_argument("--request-timeout", type=float, default=d.request_timeout_s, dest="request_timeout_s")
-    p.add_argument("--batch-window-ms", type=float, default=d.batch_window_ms)
-    p.add_argument("--max-batch", type=int, default=d.max_batch)
-    p.add_argument("--drain-timeout", type=float, default=d.drain_timeout_s, dest="drain_timeout_s")
+    p.add_argument("--auth-token", help="require 'Authorization: Api-Key|Bearer <token>' (unset: "
+                                        "$CONTEXTFLOW_AUTH_TOKEN, which keeps the token out of the process list; "
+                                        "neither: no auth)")
+    p.add_argument("--request-timeout", type=float, default=d.request_timeout_s, dest="request_timeout_s",
+                   help="seconds an infer or set_demo may take before it is answered with a timeout error")
+    p.add_argument("--batch-window-ms", type=float, default=d.batch_window_ms,
+                   help="longest wait for other sessions' requests to batch with (only when requests coincide)")
+    p.add_argument("--max-batch", type=int, default=d.max_batch, help="most requests in one model call")
+    p.add_argument("--drain-timeout", type=float, default=d.drain_timeout_s, dest="drain_timeout_s",
+                   help="on SIGTERM, seconds in-flight requests may take before sessions are closed")
     p.add_argument("--no-warmup", action="store_false", dest="warmup", help="skip the start-up warm-up call")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", default="INFO", help="DEBUG | INFO | WARNING | ERROR")
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> ServerConfig:
+    p = build_parser()
     args = vars(p.parse_args(argv))
     logging.basicConfig(level=args.pop("log_level").upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     for name in ("max_sessions", "max_frame_bytes", "max_queued_frames", "cache_bytes", "max_batch"):
         if args[name] < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
-    return ServerConfig(**args)
+    if args["auth_token"] is None:  # resolved here, not as the flag's default: --help must not print the token
+        args["auth_token"] = os.environ.get("CONTEXTFLOW_AUTH_TOKEN") or None
+    config = ServerConfig(**args)
+    if not is_loopback(config.host) and not config.auth_token:
+        log.warning("listening on %s (beyond this machine) without --auth-token: anyone who can reach port %d can "
+                    "drive this policy; set --auth-token or $CONTEXTFLOW_AUTH_TOKEN", config.host, config.port)
+    return config
+
+
+def is_loopback(host: str) -> bool:
+    """Whether `host` (an address or a name) only listens on this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name other than localhost: assume it is reachable
+        return False
 
 
 async def _serve(config: ServerConfig, default_demo: "Episode | None") -> None:
@@ -58,8 +91,9 @@ async def _serve(config: ServerConfig, default_demo: "Episode | None") -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    policy = await asyncio.to_thread(load_policy, config.ckpt, config.preset, config.device, config.torch_threads)
-    app = App(policy, config, default_demo=default_demo)
+    loaded = await asyncio.to_thread(load_policy, config.ckpt, config.preset, config.device, config.torch_threads,
+                                   config.dtype)
+    app = App(loaded, config, default_demo=default_demo)
 
     def announce(host: str, port: int) -> None:
         print(f"listening on ws://{host}:{port}", flush=True)

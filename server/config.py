@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+DTYPES = ("auto", "fp32", "bf16")
+
 
 @dataclass
 class ServerConfig:
@@ -14,9 +16,10 @@ class ServerConfig:
     device: str = "auto"  # auto | cpu | cuda[:N]
     default_demo: Path | None = None  # Episode .npz every session starts with (for unmodified openpi clients)
     torch_threads: int | None = None  # CPU serving: intra-op threads; 1 avoids spin-wait collapse on a shared box
+    dtype: str = "auto"  # compute precision: auto (bf16 autocast on a bf16-capable GPU, else fp32) | fp32 | bf16
 
     # network
-    host: str = "127.0.0.1"
+    host: str = "127.0.0.1"  # loopback only; 0.0.0.0 serves other machines (robots): then set auth_token
     port: int = 8000  # 0 picks a free port; the real one is printed
     auth_token: str | None = None  # `Authorization: Api-Key <t>` or `Bearer <t>` at the handshake
 

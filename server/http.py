@@ -32,6 +32,9 @@ def make_process_request(app: "App"):
         # Probes and scrapers carry no token: /healthz and /metrics stay open (they reveal no session data).
         if path == "/healthz":
             if app.ready and not app.draining:
+                if app.loaded.weights == "random":  # up, but not a policy: probes pass, people reading it are told
+                    return connection.respond(HTTPStatus.OK, f"ok: RANDOM WEIGHTS ({app.loaded.source}), "
+                                                             "not a trained policy\n")
                 return connection.respond(HTTPStatus.OK, "ok\n")
             return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "draining\n" if app.draining else "loading\n")
         if path == "/metrics":

@@ -44,6 +44,9 @@ OBJECT_JOINTS = {"transfer_cube": ("red_box_joint",), "insertion": ("red_peg_joi
 MAX_STEPS = 400  # gym-aloha registers 300; LeRobot and ACT evaluate 400
 SUCCESS_REWARD = 4
 STATE_DIM = ACTION_DIM = 14
+# per arm: 6 joints and the gripper (LeRobot's ALOHA motor names)
+JOINT_NAMES = tuple(f"{side}_{j}" for side in ("left", "right") for j in (
+    "waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper"))
 
 
 def resolve_task(task: str) -> str:
@@ -83,6 +86,7 @@ class AlohaEnv(SimEnv):
 
     state_dim = STATE_DIM
     action_dim = ACTION_DIM
+    state_names = action_names = JOINT_NAMES  # joint positions (rad); the grippers normalized, 0 closed .. 1 open
 
     def __init__(
         self,

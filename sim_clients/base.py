@@ -26,6 +26,8 @@ class SimEnv(ABC):
     image_size: tuple[int, int]  # (H, W) the images come out at
     state_dim: int
     action_dim: int
+    state_names: tuple[str, ...] | None = None  # per-dim meaning, written into datasets (info.json "names")
+    action_names: tuple[str, ...] | None = None
     prompt: str  # the task's language instruction
     max_steps: int
 

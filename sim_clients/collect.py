@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .lerobot_writer import LAYOUTS, LeRobotWriter
+from ..datasets import LAYOUTS, LeRobotWriter
+from ..protocol.cli_help import HelpFormatter
 from .rollout import ExpertAgent, run_episode
 from .sims import SIMS, get_sim, select_tasks
 
@@ -74,9 +75,12 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
                     ep = rec.to_episode()
                     if out is not None:
                         if writer is None:
+                            layout = LAYOUTS[spec.layout]
                             writer = LeRobotWriter(out, fps=spec.fps, cameras=tuple(env.cameras),
                                                    robot_type=spec.robot_type, overwrite=overwrite,
-                                                   video=video, **LAYOUTS[spec.layout])
+                                                   video=video, **layout,
+                                                   names={layout["state_key"]: env.state_names,
+                                                          layout["actions_key"]: env.action_names})
                         writer.add_episode(ep, task=env.prompt)
                     if npz_path:
                         ep.save(npz_path / f"{slug(env.prompt)}_{index:04d}.npz")
@@ -119,9 +123,9 @@ def _size(text: str) -> tuple[int, int]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="contextflow-collect", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    p.add_argument("--sim", choices=sorted(SIMS), default="libero")
-    p.add_argument("--suite", help="LIBERO suite (libero_spatial/object/goal/10/90); default libero_object")
+                                formatter_class=HelpFormatter, epilog=__doc__)
+    p.add_argument("--sim", choices=sorted(SIMS), default="libero", help="simulator")
+    p.add_argument("--suite", help="LIBERO suite (libero_spatial/object/goal/10/90); unset: libero_object")
     p.add_argument("--tasks", nargs="*", help="task indices, ids or language (default: every task of the suite)")
     p.add_argument("--episodes", type=int, required=True, help="episodes per task")
     p.add_argument("--out", help="the LeRobotDataset folder to write (must be empty unless --overwrite)")
@@ -129,12 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=_size, default=(224, 224), help="N or HxW: the model's image size")
     p.add_argument("--render-size", type=int, default=256, help="square render size before resizing")
     p.add_argument("--fast-render", action="store_true", help="LIBERO: no table reflection (about 2x faster)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seeds the expert's noise per (task, episode)")
     p.add_argument("--start-index", type=int, default=0, help="first episode (init state) index per task")
     p.add_argument("--fill", action="store_true", help="retry new episodes until --episodes successes per task")
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.add_argument("--video", action="store_true", help="cameras as H.264 video (~20x smaller than PNG in parquet)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 

@@ -4,13 +4,15 @@
         --trials 50 --seed 7 --replan 5 --video videos/ --out results/
 
 Per task: one demonstration of that task goes to the server with `set_demo` — from --demo-from (a folder of
-protocol Episode .npz files or a LeRobotDataset this project wrote, matched by prompt), else collected by the
-scripted expert from an initial configuration none of the trials uses (LIBERO: init states past the trials', then
-fresh seeded layouts). Trial i starts from the task's i-th initial configuration (LIBERO's protocol: the suite's
-init states, 10 settle steps, max steps per suite) and runs through the client, replanning every --replan actions;
-images are rendered only at replans, at the server's image size and for its cameras. A success table is printed and
-written as results.md + results.json under --out; with --video, one mp4 per trial shows the demo (left) and the
-rollout (right) at the replan frames.
+protocol Episode .npz files, or any dataset contextflow-train reads: LeRobot v2.x / v3.0, image or video, LIBERO
+hdf5; matched by prompt), else collected by the scripted expert from an initial configuration none of the trials
+uses (LIBERO: init states past the trials', then fresh seeded layouts). Trial i starts from the task's i-th initial
+configuration (LIBERO's protocol: the suite's init states, 10 settle steps, max steps per suite) and runs through the
+client, replanning every --replan actions; images are rendered only at replans, at the server's image size and for
+its cameras. A success table is printed and written as results.md + results.json under --out; with --video, one mp4
+per trial shows the demo (left) and the rollout (right) at the replan frames. --prompt replaces the task string sent
+with the demo and every observation (`--prompt ""`: none, so the task can come from the demo alone, as in training
+with --prompt-dropout); demos are still matched by the task's own string.
 """
 
 from __future__ import annotations
@@ -20,11 +22,15 @@ import json
 import sys
 import time
 import zlib
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from ..datasets import read_episodes
 from ..protocol import Episode
+from ..protocol.cli_help import HelpFormatter
 from .collect import episode_rng, slug
 from .rollout import ExpertAgent, PolicyAgent, run_episode
 from .sims import SIMS, SimSpec, get_sim, select_tasks
@@ -37,23 +43,16 @@ def _norm(text: str) -> str:
     return " ".join(str(text).lower().replace("_", " ").split())
 
 
-def load_demos(source: str | Path) -> dict[str, list[Episode]]:
-    """prompt (normalized) -> episodes, from a folder of .npz Episodes or a LeRobotDataset (meta/info.json)."""
-    source = Path(source)
-    out: dict[str, list[Episode]] = {}
-    if (source / "meta" / "info.json").exists():
-        from .lerobot_writer import read_episodes
-
-        episodes = list(read_episodes(source))
-    elif source.is_dir():
-        episodes = [Episode.load(p) for p in sorted(source.glob("*.npz"))]
-    elif source.suffix == ".npz":
-        episodes = [Episode.load(source)]
-    else:
-        raise ValueError(f"--demo-from: {source} is neither a folder of .npz episodes nor a LeRobotDataset")
-    for ep in episodes:
-        out.setdefault(_norm(ep.prompt), []).append(ep)
-    return out
+def load_demos(source: str | Path) -> dict[str, Sequence[Episode]]:
+    """prompt (normalized) -> that task's episodes, from whatever `contextflow.datasets.read_episodes` reads: a folder
+    of .npz Episodes (or one file), a LeRobot dataset (v2.x or v3.0, PNG or video cameras) or LIBERO hdf5 — the
+    layouts contextflow-train reads, through the same reader. Episodes decode when indexed (one per task is used).
+    Raises DatasetError (a ValueError naming the path and what was expected) for a source it cannot read."""
+    episodes = read_episodes(source)
+    groups: dict[str, list[int]] = {}
+    for k, prompt in enumerate(episodes.prompts):
+        groups.setdefault(_norm(prompt), []).append(k)
+    return {task: episodes.select(positions) for task, positions in groups.items()}
 
 
 def expert_demo(spec: SimSpec, env, after: int, seed: int, task: str) -> tuple[Episode, int]:
@@ -70,7 +69,8 @@ def expert_demo(spec: SimSpec, env, after: int, seed: int, task: str) -> tuple[E
 
 def markdown_table(results: dict) -> str:
     lines = [f"# {results['sim']} {results['suite']}: {results['server']} ({results['metadata'].get('preset')})", "",
-             f"seed {results['seed']}, replan every {results['replan']}, {results['trials']} trials per task", "",
+             f"seed {results['seed']}, replan every {results['replan']}, {results['trials']} trials per task"
+             + ("" if results.get("prompt_override") is None else f", prompt sent: {results['prompt_override']!r}"), "",
              "| # | task | success | rate | mean steps | demo |", "|---|---|---|---|---|---|"]
     for r in results["tasks"]:
         lines.append(f"| {r['id']} | {r['task']} | {r['successes']}/{r['trials']} | {r['success_rate']:.0%} | "
@@ -84,7 +84,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
              replan: int = 5, demo_from: str | Path | None = None, video_dir: str | Path | None = None,
              out: str | Path | None = "eval_results", render_size: int = 256, fast_render: bool = False,
              api_key: str | None = None, max_steps: int | None = None, first_trial: int = 0, progress: bool = True,
-             log=print) -> dict:
+             prompt: str | None = None, log=print) -> dict:
     from tqdm import tqdm
 
     from ..client import ContextFlowClient
@@ -97,6 +97,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
     meta = client.meta
     image_size, cameras = tuple(meta.image_size), tuple(meta.cameras)
     results = {"server": server, "sim": sim, "suite": suite, "seed": seed, "replan": replan, "trials": trials,
+               "prompt_override": prompt,
                "metadata": {k: v for k, v in client.metadata.items() if k in ("preset", "cameras", "image_size",
                                                                             "state_dim", "action_dim",
                                                                             "action_horizon")},
@@ -108,8 +109,6 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
         for number, task in enumerate(task_ids):
             env = spec.make_env(suite, task, image_size, render=True, cameras=cameras, seed=seed,
                                 render_size=render_size, fast_render=fast_render)
-            if max_steps:
-                env.max_steps = int(max_steps)
             if (env.state_dim, env.action_dim) != (meta.state_dim, meta.action_dim):
                 raise ValueError(f"the served model has state/action dims {meta.state_dim}/{meta.action_dim}; "
                                  f"{sim} has {env.state_dim}/{env.action_dim}")
@@ -121,10 +120,16 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
                     log(f"no demo for {env.prompt!r} in {demo_from}: collecting one with the expert")
                 demo, index = expert_demo(spec, env, first_trial + trials, seed, task)
                 demo_source = f"expert, episode {index}"
+            if prompt is not None:
+                demo = replace(demo, prompt=prompt, _hash=None)
             client.set_demo(demo)
+            if max_steps:  # caps the trials only: a demo the expert collects above ran to the suite's limit
+                env.max_steps = int(max_steps)
             current = {"trial": 0}
 
             def infer(obs, _task=zlib.crc32(task.encode())):  # reproducible flow noise per (seed, task, trial, step)
+                if prompt is not None:
+                    obs = {**obs, "prompt": prompt}
                 key = np.random.SeedSequence([seed, _task, current["trial"], agent.executor.t])
                 return client.infer(obs, seed=int(key.generate_state(1)[0] % 2**31))
 
@@ -171,23 +176,27 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="contextflow-eval", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+                                formatter_class=HelpFormatter, epilog=__doc__)
     p.add_argument("--server", required=True, help="ws://host:port of a contextflow-serve")
     p.add_argument("--api-key", help="token for a server started with --auth-token")
-    p.add_argument("--sim", choices=sorted(SIMS), default="libero")
-    p.add_argument("--suite", help="LIBERO suite (libero_spatial/object/goal/10/90); default libero_object")
+    p.add_argument("--sim", choices=sorted(SIMS), default="libero", help="simulator")
+    p.add_argument("--suite", help="LIBERO suite (libero_spatial/object/goal/10/90); unset: libero_object")
     p.add_argument("--tasks", nargs="*", help="task indices, ids or language (default: every task of the suite)")
     p.add_argument("--trials", type=int, default=50, help="trials per task")
     p.add_argument("--first-trial", type=int, default=0, help="initial configuration of the first trial")
-    p.add_argument("--demo-from", help="folder of Episode .npz files (or a LeRobotDataset) to take demos from")
+    p.add_argument("--demo-from", help="demos to take, matched by task string: a folder of Episode .npz files or a "
+                   "dataset contextflow-train reads (LeRobot v2.x/v3.0, LIBERO hdf5); unset: the expert records one")
     p.add_argument("--video", help="write one side-by-side mp4 per trial here")
     p.add_argument("--out", default="eval_results", help="folder for results.md and results.json")
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", type=int, default=7, help="seeds the sim layouts and the flow noise per trial step")
     p.add_argument("--replan", type=int, default=5, help="actions executed per inference")
-    p.add_argument("--max-steps", type=int, help="override the suite's max steps per trial")
-    p.add_argument("--render-size", type=int, default=256)
+    p.add_argument("--max-steps", type=int, help="cap each trial at this many steps (unset: the suite's limit; "
+                   "demos the expert collects keep the suite's limit)")
+    p.add_argument("--render-size", type=int, default=256, help="square render size before resizing to the model's")
     p.add_argument("--fast-render", action="store_true", help="LIBERO: no table reflection (about 2x faster)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--prompt", help="task string sent with the demo and every observation instead of the task's own "
+                   "('' = none: the demo alone tells the task); default: the task's")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
@@ -200,8 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         evaluate(args.server, args.sim, args.suite, args.tasks, args.trials, seed=args.seed, replan=args.replan,
                  demo_from=args.demo_from, video_dir=args.video, out=args.out, render_size=args.render_size,
                  fast_render=args.fast_render, api_key=args.api_key, max_steps=args.max_steps,
-                 first_trial=args.first_trial,
-                 progress=not args.no_progress)
+                 first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress)
     except (ValueError, FileNotFoundError) as exc:
         print(f"contextflow-eval: {exc}", file=sys.stderr)
         return 2

@@ -136,6 +136,9 @@ class LiberoEnv(SimEnv):
     cameras = tuple(CAMERAS)
     state_dim = 8
     action_dim = 7
+    state_names = ("eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y", "eef_axis_angle_z",
+                   "gripper_finger_left", "gripper_finger_right")
+    action_names = ("osc_dx", "osc_dy", "osc_dz", "osc_droll", "osc_dpitch", "osc_dyaw", "gripper_close")
 
     def __init__(self, suite: str, task: int | str, image_size: tuple[int, int] | int = 224,
                  render_size: int = 256, render: bool = True, settle_steps: int = 10,

@@ -19,7 +19,7 @@ class SimSpec:
     fps: int  # the dataset's fps label
     control_hz: int  # actions per second of the sim (videos play at control_hz / replan)
     robot_type: str
-    layout: str  # dataset column names: lerobot_writer.LAYOUTS key
+    layout: str  # dataset column names: a contextflow.datasets.LAYOUTS key
     suites: tuple[str, ...]
     default_suite: str
     # suite -> the task ids of the suite, in order (what --tasks selects from)

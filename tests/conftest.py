@@ -96,8 +96,9 @@ def tiny_ckpt(tiny_policy, tmp_path_factory) -> Path:
 def meta(tiny_policy):
     from contextflow.server.app import metadata_for
     from contextflow.server.config import ServerConfig
+    from contextflow.server.loading import LoadedPolicy
 
-    return metadata_for(tiny_policy, ServerConfig())
+    return metadata_for(LoadedPolicy(tiny_policy, "trained", "tiny test checkpoint", "fp32"), ServerConfig())
 
 
 def make_episode(meta, seed: int, steps: int = 40, image_side: int | None = None) -> Episode:

@@ -1,4 +1,5 @@
-"""contextflow-collect and the LeRobotDataset v3.0 writer: the files, their layout, and that train/ reads them."""
+"""contextflow-collect and the LeRobotDataset v3.0 writer: the files, their layout, and that the one reader
+(contextflow.datasets, which contextflow-train uses) reads them."""
 
 from __future__ import annotations
 
@@ -8,9 +9,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from contextflow.datasets import LAYOUTS, LeRobotWriter, open_dataset, read_episodes
+from contextflow.datasets.lerobot_writer import decode_png
 from contextflow.protocol import Episode
 from contextflow.sim_clients import collect as collect_mod
-from contextflow.sim_clients.lerobot_writer import LAYOUTS, LeRobotWriter, decode_png, read_episodes
 from contextflow.sim_clients.sims import SIMS, SimSpec
 from sim_fixtures import FakeEnv, FakeExpert, needs_libero
 
@@ -72,8 +74,6 @@ def test_writer_writes_lerobot_v3_that_reads_back(tmp_path):
 
 
 def test_lerobot_layout_uses_lerobot_s_own_names_and_train_reads_it(tmp_path):
-    from contextflow.train.datasets import open_dataset
-
     ep = Episode(images={"top": np.full((6, 16, 16, 3), 90, np.uint8)}, state=np.ones((6, 14)),
                  actions=np.zeros((6, 14)), prompt="transfer the cube")
     with LeRobotWriter(tmp_path / "ds", fps=50, cameras=("top",), **LAYOUTS["lerobot"]) as w:
@@ -127,8 +127,6 @@ def test_collect_cli_writes_a_libero_dataset_train_reads(tmp_path):
     assert summary["kept"] == 1 and summary["steps_per_second"] > 0
     demo = Episode.load(next(npz.glob("*.npz")))
     assert demo.images["image"].shape[1:] == (32, 32, 3) and demo.num_steps == info["total_frames"]
-
-    from contextflow.train.datasets import open_dataset  # the training side's reader, written independently
 
     reader = open_dataset(out)
     assert reader.cameras == ("image", "wrist_image")

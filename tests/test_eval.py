@@ -82,3 +82,16 @@ def test_eval_runs_a_trial_against_a_real_server(tiny_server, tmp_path):
     frames = [f for f in imageio.get_reader(str(video), format="FFMPEG")]  # (its len() is inf)
     assert len(frames) == 2  # rendered at steps 0 and 5 only
     assert frames[0].shape[1] > frames[0].shape[0]  # demo and rollout side by side
+
+
+@needs_libero
+@pytest.mark.slow
+def test_max_steps_caps_trials_not_the_experts_demo_and_prompt_override(tiny_server, tmp_path):
+    rc = eval_mod.main(["--server", tiny_server.url, "--sim", "libero", "--suite", "libero_object",
+                        "--tasks", "0", "--trials", "1", "--max-steps", "10", "--out", str(tmp_path / "results"),
+                        "--render-size", "64", "--fast-render", "--prompt=", "--no-progress"])
+    assert rc == 0  # before: the expert's demo was capped at 10 steps too ("the expert failed 8 demo attempts")
+    results = json.loads((tmp_path / "results/results.json").read_text())
+    (task,) = results["tasks"]
+    assert task["demo"].startswith("expert") and task["episodes"][0]["steps"] == 10
+    assert results["prompt_override"] == "" and "prompt sent: ''" in (tmp_path / "results/results.md").read_text()

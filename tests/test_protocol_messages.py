@@ -138,7 +138,22 @@ def test_demo_frame_counts_must_agree():
 def test_too_many_demo_steps_refused():
     T = META.limits.max_demo_steps + 1
     refused({"op": "set_demo", "demo": demo(T=1, state=np.zeros((T, 8)), actions=np.zeros((T, 7)))},
-            "invalid_field", "demo.state", "expected 1 to 10000 steps")
+            "invalid_field", "demo.state", "expected 4 to 10000 steps")
+
+
+def test_demo_with_a_frame_per_step_or_subsampled_only():
+    # 30 frames but 60 states: neither a full demo nor one subsampled to the demo_spec
+    images = {c: np.zeros((30, 32, 32, 3), np.uint8) for c in META.cameras}
+    refused({"op": "set_demo", "demo": demo(T=60, images=images)}, "invalid_field", "demo.images",
+            "one frame per step (60 states) or a demo subsampled to the demo_spec (8 frames, 128 states")
+    spec = META.demo_spec  # what a client sends after subsampling: accepted as is
+    sub = demo(T=spec.states, images={c: np.zeros((spec.frames, 32, 32, 3), np.uint8) for c in META.cameras})
+    assert parse_request(unpackb(packb({"op": "set_demo", "demo": sub})), META).episode.num_frames == spec.frames
+
+
+def test_demo_too_short_to_show_anything_refused():
+    refused({"op": "set_demo", "demo": demo(T=1)}, "invalid_field", "demo.state", "expected 4 to 10000 steps, got 1")
+    assert parse_request(unpackb(packb({"op": "set_demo", "demo": demo(T=4)})), META).episode.num_steps == 128
 
 
 def test_demo_missing_actions_named():

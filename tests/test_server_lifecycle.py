@@ -161,8 +161,72 @@ def test_preset_without_checkpoint_warns_loudly():
         assert "RANDOM WEIGHTS" in srv.log()
         with ContextFlowClient(srv.url) as c:
             assert c.metadata["preset"] == "tiny"
+            assert c.metadata["weights"] == "random" and c.metadata["semantics"] == {}
+        status, text = srv.get("/healthz")  # probes still pass; whoever reads it is told
+        assert status == 200 and "RANDOM WEIGHTS" in text
     finally:
         assert srv.stop() == 0
+
+
+def test_metadata_says_trained_weights_and_what_the_actions_mean(tiny_ckpt, tmp_path):
+    import json
+    import shutil
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(tiny_ckpt, ckpt)
+    (ckpt / "train_config.json").write_text(json.dumps({
+        "features": {"name": "libero", "cameras": {"image": "image"}, "state": ["state"], "actions": ["actions"]},
+        "dataset": {"fps": 10.0, "robot_type": "panda", "state_names": [f"s{i}" for i in range(8)],
+                    "action_names": ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]}}))
+    srv = ServerProcess(["--ckpt", str(ckpt)])
+    try:
+        with ContextFlowClient(srv.url) as c:
+            m = c.metadata
+        assert m["weights"] == "trained" and m["precision"] == "fp32"  # auto on a CPU: fp32
+        sem = m["semantics"]
+        assert sem["actions"] == {"keys": ["actions"], "names": ["dx", "dy", "dz", "droll", "dpitch", "dyaw",
+                                                                 "gripper"]}
+        assert sem["state"]["keys"] == ["state"] and sem["fps"] == 10.0 and sem["robot_type"] == "panda"
+        assert "norm_stats.json" in sem["normalization"]
+        assert srv.get("/healthz") == (200, "ok\n")
+    finally:
+        assert srv.stop() == 0
+
+
+def test_bf16_serving_answers_close_to_fp32(tiny_ckpt, meta):
+    demo, obs = make_episode(meta, seed=3), make_obs(meta, 3)
+    answers = {}
+    for dtype in ("fp32", "bf16"):
+        srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--dtype", dtype])
+        try:
+            with ContextFlowClient(srv.url) as c:
+                assert c.metadata["precision"] == dtype
+                c.set_demo(demo)
+                answers[dtype] = c.infer(obs, seed=5)
+        finally:
+            assert srv.stop() == 0
+    a, b = answers["fp32"], answers["bf16"]
+    assert a.dtype == b.dtype == np.float32 and not np.array_equal(a, b)  # bf16 really ran
+    assert np.abs(a - b).max() < 0.1 * max(1.0, np.abs(a).max())
+
+
+def test_listening_beyond_loopback_without_a_token_warns(tiny_ckpt):
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--host", "0.0.0.0"])
+    try:
+        assert "without --auth-token" in srv.log()
+        assert srv.get("/healthz")[0] == 200  # reachable through the loopback interface too
+    finally:
+        assert srv.stop() == 0
+    quiet = ServerProcess(["--ckpt", str(tiny_ckpt), "--host", "0.0.0.0", "--auth-token", "secret"])
+    try:
+        assert "without --auth-token" not in quiet.log()
+    finally:
+        assert quiet.stop() == 0
+    local = ServerProcess(["--ckpt", str(tiny_ckpt)])
+    try:
+        assert "without --auth-token" not in local.log()
+    finally:
+        assert local.stop() == 0
 
 
 def test_event_loop_stays_responsive_during_a_long_model_call(episode_file, meta):

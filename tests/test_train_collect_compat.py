@@ -7,17 +7,19 @@ import numpy as np
 import pytest
 import torch
 
+from contextflow.datasets import LeRobotWriter, open_dataset, read_episodes, reencode_as_video
 from contextflow.protocol import Episode
-from contextflow.train.datasets import open_dataset
 from train_fixtures import make_episodes
 
-writer_mod = pytest.importorskip("contextflow.sim_clients.lerobot_writer")
 pytest.importorskip("pyarrow")
 
 
 def test_reads_the_collect_writer_dataset_and_trains(tmp_path):
     src = make_episodes(tasks=2, per_task=2, length=9, size=(40, 40))
-    with writer_mod.LeRobotWriter(tmp_path / "ds", fps=10) as w:
+    from contextflow.sim_clients.libero import LiberoEnv  # the names contextflow-collect writes for LIBERO
+
+    names = {"state": LiberoEnv.state_names, "actions": LiberoEnv.action_names}
+    with LeRobotWriter(tmp_path / "ds", fps=10, robot_type="panda", names=names) as w:
         for e in src:
             w.add_episode(Episode(images=e.images, state=e.state, actions=e.actions, prompt=e.task))
     reader = open_dataset(tmp_path / "ds")
@@ -40,6 +42,15 @@ def test_reads_the_collect_writer_dataset_and_trains(tmp_path):
     finally:
         torch.set_num_threads(threads)
     assert result.step == 2 and (tmp_path / "out" / "model.safetensors").is_file()
+    # what the vectors mean travels from the dataset into the checkpoint's record (contextflow-serve publishes it)
+    import json
+
+    record = json.loads((tmp_path / "out" / "train_config.json").read_text())["dataset"]
+    assert record == {"fps": 10.0, "robot_type": "panda", "state_names": list(LiberoEnv.state_names),
+                      "action_names": list(LiberoEnv.action_names)}
+    with pytest.raises(ValueError, match="names"):  # a name list that does not fit the vector is refused
+        LeRobotWriter(tmp_path / "bad", fps=10, names={"state": ["x"]}).add_episode(
+            Episode(images=src[0].images, state=src[0].state, actions=src[0].actions, prompt="t"))
 
 
 def _smooth_episode(k: int, n: int, task: str) -> Episode:
@@ -59,10 +70,10 @@ def _smooth_episode(k: int, n: int, task: str) -> Episode:
 
 def test_video_dataset_reads_back_close_to_the_frames_and_is_far_smaller(tmp_path):
     src = [_smooth_episode(k, 12 + 3 * k, f"task {k % 2}") for k in range(4)]
-    with writer_mod.LeRobotWriter(tmp_path / "png", fps=10) as w:
+    with LeRobotWriter(tmp_path / "png", fps=10) as w:
         for e in src:
             w.add_episode(e)
-    info = writer_mod.reencode_as_video(tmp_path / "png", tmp_path / "video", progress=False)
+    info = reencode_as_video(tmp_path / "png", tmp_path / "video", progress=False)
     assert info["video_path"] and info["features"]["image"]["dtype"] == "video"
     reader = open_dataset(tmp_path / "video")  # the training reader, as for any LeRobot video dataset
     assert reader.version == "v3.0" and [e.task for e in reader.episodes] == [e.prompt for e in src]
@@ -77,5 +88,6 @@ def test_video_dataset_reads_back_close_to_the_frames_and_is_far_smaller(tmp_pat
     size = lambda root: sum(p.stat().st_size for p in root.rglob("*") if p.is_file())  # noqa: E731
     png_bytes = size(tmp_path / "png" / "data") - size(tmp_path / "video" / "data")  # the images' share
     assert size(tmp_path / "video" / "videos") < 0.5 * png_bytes
-    with pytest.raises(ValueError, match="video dataset"):
-        next(writer_mod.read_episodes(tmp_path / "video"))
+    demos = read_episodes(tmp_path / "video")  # what contextflow-eval --demo-from reads: the same reader
+    assert demos.prompts == [e.prompt for e in src]
+    np.testing.assert_array_equal(demos[1].state, src[1].state)

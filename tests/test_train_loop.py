@@ -204,3 +204,48 @@ def test_loader_workers_give_the_same_run(data, tmp_path):
     inline = Trainer(data, tmp_path / "a", cfg, split="none", progress=False).train().step_losses
     workers = Trainer(data, tmp_path / "b", cfg.replace(workers=1), split="none", progress=False).train().step_losses
     assert inline == workers
+
+
+def test_validation_loss_on_held_out_episodes_in_loss_csv_and_tensorboard(data, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from contextflow.train.curve import read_csv
+
+    out = tmp_path / "out"
+    trainer = Trainer(data, out, tiny(steps=6, save_every=3, log_every=2, val_episodes=1, val_samples=8),
+                      split="none", progress=False, tensorboard=True)
+    try:
+        # each task's last episode validates; its frames are never trained on, its demos are training episodes
+        tasks = {trainer.reader.episodes[i].task for i in trainer.val_episodes}
+        assert len(trainer.val_episodes) == 3 and len(tasks) == 3
+        assert not set(trainer.val_episodes) & set(trainer.train_episodes)
+        assert {trainer.sampler.plan(k)[0] for k in range(200)} <= set(trainer.train_episodes)
+        plans = [trainer.val_sampler.plan(k) for k in range(50)]
+        assert all(ep in trainer.val_episodes and demo in trainer.train_episodes for ep, _, demo in plans)
+        # the same samples and noise every time, and the training RNG is left alone
+        rng = torch.get_rng_state()
+        first, again = trainer.validate(), trainer.validate()
+        assert torch.equal(rng, torch.get_rng_state()) and first == again and first["val_loss"] > 0
+        trainer.train()
+    finally:
+        trainer.close()
+    rows = read_csv(out / "loss.csv")
+    val = {r["step"]: r["val_loss"] for r in rows if "val_loss" in r}
+    assert sorted(val) == [3, 6] and all(v > 0 for v in val.values())
+    assert all(f"val_loss_d{i}" in r for r in rows if "val_loss" in r for i in range(7))
+    assert [r["step"] for r in rows] == [2, 3, 4, 6]  # a validation step gets its row
+    assert json.loads((out / "split.json").read_text())["validation_episodes"] == trainer.val_episodes
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    assert {"train/loss", "val/loss", "lr", "train/loss_d0", "val/loss_d6"} <= set(events.Tags()["scalars"])
+    logged = {e.step: e.value for e in events.Scalars("val/loss")}
+    assert logged.keys() == val.keys() and all(abs(logged[s] - val[s]) < 1e-5 for s in val)
+
+
+def test_validation_needs_episodes_to_spare(data, tmp_path, caplog):
+    trainer = Trainer(data, tmp_path / "out", tiny(val_episodes=2), split="none", progress=False)
+    try:  # 3 episodes per task: giving 2 would leave 1 to train on, so none validate
+        assert trainer.val_episodes == [] and trainer.val_sampler is None and trainer.validate() == {}
+    finally:
+        trainer.close()
+    assert "no validation loss" in caplog.text

@@ -9,9 +9,8 @@ import shutil
 import numpy as np
 import pytest
 
+from contextflow.datasets import DatasetError, EpisodeStore, open_dataset
 from contextflow.protocol import Episode, resize_with_pad
-from contextflow.train.datasets import EpisodeStore, open_dataset
-from contextflow.train.errors import DatasetError
 from train_fixtures import LEROBOT_NAMES, make_episode, make_episodes, write_lerobot, write_libero_hdf5
 
 pytest.importorskip("pyarrow")

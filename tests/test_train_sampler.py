@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from contextflow.datasets import DatasetError, EpisodeStore, open_dataset
 from contextflow.model import NormStats, get_config
 from contextflow.model.policy import ContextFlowPolicy
 from contextflow.protocol import DemoSpec, subsample_episode
-from contextflow.train.datasets import EpisodeStore, open_dataset
-from contextflow.train.errors import DatasetError
 from contextflow.train.sampler import InContextSampler, collate
 from contextflow.train.split import PAPER_UNSEEN, load_split
 from contextflow.train.stats import compute_norm_stats

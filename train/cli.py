@@ -1,6 +1,6 @@
 """contextflow-train: a LeRobot / LIBERO dataset -> a checkpoint folder `contextflow-serve --ckpt` loads.
 
-    contextflow-train --data PATH --preset cpu --out CKPT [--split paper|none|FILE] [--steps N] [--resume] ...
+    contextflow-train --data PATH --preset cpu --out CKPT [--split none|paper|FILE] [--steps N] [--resume] ...
     torchrun --nproc-per-node 2 -m contextflow.train --data PATH --preset cpu --out CKPT
 
 --preset names a recipe (train/recipes.py: paper, cpu, tiny), which names its model preset. Any flag given
@@ -16,6 +16,7 @@ import logging
 import sys
 from pathlib import Path
 
+from ..protocol.cli_help import HelpFormatter
 from .recipes import RECIPES, TrainConfig, get_recipe
 
 # flag -> TrainConfig field, for the flags that override the recipe
@@ -23,7 +24,8 @@ _OVERRIDES = {
     "steps": "steps", "batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "min_lr": "min_lr",
     "warmup_steps": "warmup_steps", "weight_decay": "weight_decay", "grad_clip": "grad_clip",
     "lora_rank": "lora_rank", "lora_alpha": "lora_alpha", "ema": "ema_decay", "samples_per_demo": "samples_per_demo",
-    "prompt_dropout": "prompt_dropout", "hold_last": "hold_last",
+    "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "val_episodes": "val_episodes",
+    "val_every": "val_every", "val_samples": "val_samples",
     "precision": "precision", "save_every": "save_every", "keep": "keep_checkpoints", "log_every": "log_every",
     "seed": "seed", "workers": "workers", "cache_gb": "cache_gb",
 }
@@ -31,49 +33,63 @@ _OVERRIDES = {
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="contextflow-train", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                                formatter_class=HelpFormatter)
     p.add_argument("--data", required=True, nargs="+",
                    help="LeRobot dataset folder (v2.x / v3.0) or LIBERO .hdf5 file/folder; several are read as one")
     p.add_argument("--out", required=True, help="checkpoint folder to write (servable: model.safetensors, ...)")
-    p.add_argument("--preset", choices=sorted(RECIPES), default=None, help="training recipe (default cpu)")
-    p.add_argument("--split", default=None, help="paper (held-out LIBERO tasks), none, or a JSON/text task file "
-                                                  "(default paper)")
+    p.add_argument("--preset", choices=sorted(RECIPES), default=None, help="training recipe (unset: cpu)")
+    p.add_argument("--split", default=None, help="tasks held out of training: none (unset: train on every task), "
+                                                  "paper (the paper's eight held-out LIBERO tasks), or a JSON/text "
+                                                  "task file")
     p.add_argument("--features", default=None, help="auto, libero, lerobot, libero_hdf5, libero_hdf5_joints or a "
-                                                     "JSON feature map (default auto)")
+                                                     "JSON feature map (unset: auto)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     p.add_argument("--init", default=None, help="start from this checkpoint's weights (not its optimizer)")
     p.add_argument("--stop-at", type=int, default=None, help="stop after this step (the schedule still spans --steps)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (unset: torch's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    g = p.add_argument_group("recipe overrides")
-    g.add_argument("--steps", type=int)
+    p.add_argument("--tensorboard", action="store_true", help="also write the loss rows as TensorBoard event files "
+                                                              "in OUT/tensorboard")
+    g = p.add_argument_group("recipe overrides (unset: the recipe's value, shown as cpu / paper / tiny)")
+    g.add_argument("--steps", type=int, help="optimizer steps (the schedule's length)")
     g.add_argument("--batch-size", type=int, help="samples per process per micro-step")
     g.add_argument("--grad-accum", type=int, help="micro-steps per optimizer step")
     g.add_argument("--lr", type=float, help="peak learning rate")
     g.add_argument("--min-lr", type=float, help="cosine floor")
-    g.add_argument("--warmup-steps", type=int)
-    g.add_argument("--weight-decay", type=float)
+    g.add_argument("--warmup-steps", type=int, help="linear warm-up steps")
+    g.add_argument("--weight-decay", type=float, help="AdamW weight decay")
     g.add_argument("--grad-clip", type=float, help="max gradient norm (0: off)")
     g.add_argument("--lora-rank", type=int, help="LoRA rank on the action expert (0: train it in full)")
-    g.add_argument("--lora-alpha", type=float)
+    g.add_argument("--lora-alpha", type=float, help="LoRA scale alpha")
     g.add_argument("--ema", type=float, help="EMA decay (0: off)")
-    g.add_argument("--samples-per-demo", type=int)
+    g.add_argument("--samples-per-demo", type=int, help="samples drawn per demo (the demo is encoded once for them)")
     g.add_argument("--prompt-dropout", type=float, help="fraction of demo groups trained without the prompt")
     g.add_argument("--hold-last", action="store_true", default=None,
-                   help="supervise chunk rows past an episode's end with the held last action (default: masked)")
-    g.add_argument("--precision", choices=("auto", "fp32", "bf16"))
-    g.add_argument("--save-every", type=int)
+                   help="supervise chunk rows past an episode's end with the held last action (unset: masked)")
+    g.add_argument("--precision", choices=("auto", "fp32", "bf16"),
+                   help="auto: bf16 autocast on CUDA, fp32 on CPU")
+    g.add_argument("--save-every", type=int, help="steps between step checkpoints")
+    g.add_argument("--val-episodes", type=int, help="per seen task, its last N episodes are held out of training "
+                                                    "for a validation loss in loss.csv (0: none)")
+    g.add_argument("--val-every", type=int, help="steps between validation losses (0: at every checkpoint)")
+    g.add_argument("--val-samples", type=int, help="fixed validation samples per measurement")
     g.add_argument("--keep", type=int, help="step checkpoints to keep (0: all)")
-    g.add_argument("--log-every", type=int)
-    g.add_argument("--seed", type=int)
+    g.add_argument("--log-every", type=int, help="steps per loss.csv row")
+    g.add_argument("--seed", type=int, help="sampling and initialization seed")
     g.add_argument("--workers", type=int, help="data loader processes")
     g.add_argument("--cache-gb", type=float, help="decoded episodes kept in memory per process")
-    m = p.add_argument_group("model overrides (new runs)")
-    m.add_argument("--attention", choices=("block_causal", "paper"))
-    m.add_argument("--head", choices=("flow", "l1", "diffusion"))
-    m.add_argument("--variant", choices=("contextflow", "plain", "text_only"))
-    m.add_argument("--action-horizon", type=int)
+    for action in g._group_actions:  # each override's help ends with the recipes' values
+        name = _OVERRIDES[action.dest]
+        values = " / ".join(str(getattr(RECIPES[r], name)) for r in ("cpu", "paper", "tiny"))
+        action.help = f"{action.help + ' ' if action.help else ''}[{values}]"
+    m = p.add_argument_group("model overrides (new runs; unset: the model preset's)")
+    m.add_argument("--attention", choices=("block_causal", "paper"), help="block_causal (demo KV cached) or paper "
+                                                                           "(demo and observation one block)")
+    m.add_argument("--head", choices=("flow", "l1", "diffusion"), help="action head")
+    m.add_argument("--variant", choices=("contextflow", "plain", "text_only"),
+                   help="plain: no compressors; text_only: no demo")
+    m.add_argument("--action-horizon", type=int, help="actions per chunk")
     return p
 
 
@@ -99,7 +115,7 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
         args.init = args.init or saved.get("init")  # the model config came from it
         return cfg.replace(**overrides), split, features, saved.get("model_overrides", {})
     cfg = get_recipe(args.preset or "cpu", **overrides)
-    return cfg, args.split or "paper", args.features or "auto", model_overrides
+    return cfg, args.split or "none", args.features or "auto", model_overrides
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,13 +125,14 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    from .errors import DatasetError
+    from ..datasets import DatasetError
     from .trainer import Trainer
 
     cfg, split, features, model_overrides = resolve_run(args)
     try:
         trainer = Trainer(args.data, args.out, cfg, split=split, features=features, device=args.device,
-                          init=args.init, model_overrides=model_overrides, progress=not args.no_progress)
+                          init=args.init, model_overrides=model_overrides, progress=not args.no_progress,
+                          tensorboard=args.tensorboard)
     except (DatasetError, ValueError, FileNotFoundError) as exc:
         print(f"contextflow-train: {exc}", file=sys.stderr)
         return 2

@@ -39,6 +39,9 @@ class TrainConfig:
     hold_last: bool = False  # supervise chunk rows past an episode's end with its held last action (else masked)
     precision: str = "auto"  # "auto" (bf16 autocast on CUDA, fp32 on CPU) | "fp32" | "bf16"
     save_every: int = 500  # steps between checkpoints (and at the end)
+    val_episodes: int = 0  # per seen task, its last N episodes are held out of training for the validation loss
+    val_every: int = 0  # steps between validation losses (0: at every checkpoint)
+    val_samples: int = 64  # fixed validation samples (same frames, demos and flow noise every time)
     keep_checkpoints: int = 3  # step folders kept under checkpoints/ (0: all)
     log_every: int = 10  # steps between loss rows
     seed: int = 0
@@ -57,6 +60,8 @@ class TrainConfig:
         need(self.precision in ("auto", "fp32", "bf16"), f"precision must be auto, fp32 or bf16, got {self.precision}")
         need(self.samples_per_demo >= 1 and self.workers >= 0, "samples_per_demo >= 1 and workers >= 0")
         need(0.0 <= self.prompt_dropout <= 1.0, f"prompt_dropout must be in [0, 1], got {self.prompt_dropout}")
+        need(self.val_episodes >= 0 and self.val_every >= 0 and self.val_samples >= 1,
+             "val_episodes >= 0, val_every >= 0, val_samples >= 1")
 
     def replace(self, **changes: Any) -> "TrainConfig":
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})

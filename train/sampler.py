@@ -11,6 +11,9 @@ group's further samples are frames of the task's episodes other than the demo's.
 `prompt_dropout` is the fraction of groups whose prompt (the observation's and the demo's) is emptied: the task
 is then told only by the demo, so training cannot ignore it (a seen task's prompt alone names it). `hold_last`
 supervises the chunk rows past an episode's end with the held last action instead of masking them.
+
+`demo_episodes` draws the demos from other episodes than the frames (validation: frames of held-out episodes,
+demos from the training episodes of the same task, as a deployed robot meets a new configuration).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..protocol import DemoSpec, Episode
-from .datasets import EpisodeStore
+from ..datasets import EpisodeStore
 
 
 @dataclass
@@ -43,7 +46,8 @@ class Sample:
 
 class InContextSampler:
     def __init__(self, store: EpisodeStore, episodes: list[int], horizon: int, spec: DemoSpec, seed: int = 0,
-                 samples_per_demo: int = 1, prompt_dropout: float = 0.0, hold_last: bool = False) -> None:
+                 samples_per_demo: int = 1, prompt_dropout: float = 0.0, hold_last: bool = False,
+                 demo_episodes: list[int] | None = None) -> None:
         if not episodes:
             raise ValueError("sampler: no training episodes")
         if samples_per_demo < 1:
@@ -59,6 +63,14 @@ class InContextSampler:
         self.by_task: dict[str, list[int]] = {}
         for i in self.episodes:
             self.by_task.setdefault(infos[i].task, []).append(i)
+        self.demos_by_task = self.by_task  # where a task's demos come from
+        if demo_episodes is not None:
+            self.demos_by_task = {}
+            for i in demo_episodes:
+                self.demos_by_task.setdefault(infos[i].task, []).append(i)
+            lacking = sorted(set(self.by_task) - set(self.demos_by_task))
+            if lacking:
+                raise ValueError(f"sampler: no demo episode for task(s) {lacking[:3]}")
         self.single_episode_tasks = sorted(t for t, eps in self.by_task.items() if len(eps) == 1)
 
     @property
@@ -81,8 +93,9 @@ class InContextSampler:
         group, member = divmod(k, self.samples_per_demo)
         rng = np.random.default_rng([self.seed, group])
         ep, t = self._frame(rng)
-        same = self.by_task[self.store.episodes[ep].task]
-        others = [i for i in same if i != ep]
+        task = self.store.episodes[ep].task
+        same, demos = self.by_task[task], self.demos_by_task[task]
+        others = [i for i in demos if i != ep]
         demo = others[int(rng.integers(len(others)))] if others else ep
         for _ in range(member):  # the group's later members: frames of the task's non-demo episodes
             pool = [i for i in same if i != demo] or [demo]

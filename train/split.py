@@ -13,7 +13,7 @@ import os
 import re
 from dataclasses import dataclass
 
-from .errors import DatasetError
+from ..datasets import DatasetError
 
 PAPER_UNSEEN = (
     # libero_spatial

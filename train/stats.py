@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..datasets import EpisodeStore
 from ..model import NormStats
-from .datasets import EpisodeStore
 
 
 def compute_norm_stats(store: EpisodeStore, episodes: list[int]) -> NormStats:

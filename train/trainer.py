@@ -23,10 +23,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ..datasets import EpisodeReader, EpisodeStore, open_dataset
 from ..model import ContextFlowPolicy, build_policy, get_config, load_checkpoint, save_checkpoint
 from ..protocol import DemoSpec
 from . import curve, distributed
-from .datasets import EpisodeReader, EpisodeStore, open_dataset
 from .ema import EMA
 from .lora import apply_lora, merged_state_dict
 from .recipes import TrainConfig
@@ -89,6 +89,25 @@ def select_episodes(reader: EpisodeReader, split: TaskSplit) -> list[int]:
     return [e.index for e in reader.episodes if split.is_seen(e.task)]
 
 
+def dataset_record(reader: EpisodeReader) -> dict:
+    """What the training data's vectors mean, as the checkpoint records it (train_config.json "dataset") and
+    contextflow-serve publishes it (metadata "semantics"): per-dim names where the dataset gives them, its fps label
+    and robot type."""
+    f = reader.features
+    return {"fps": reader.fps, "robot_type": reader.robot_type, "state_names": reader.vector_names(f.state),
+            "action_names": reader.vector_names(f.actions)}
+
+
+def hold_out_validation(reader: EpisodeReader, episodes: list[int], per_task: int) -> tuple[list[int], list[int]]:
+    """-> (train, validation): each task's last `per_task` episodes validate, when it keeps two to train on (a
+    training frame's demo comes from another episode of its task)."""
+    by_task: dict[str, list[int]] = {}
+    for i in episodes:
+        by_task.setdefault(reader.episodes[i].task, []).append(i)
+    val = {i for eps in by_task.values() if per_task and len(eps) - per_task >= 2 for i in eps[-per_task:]}
+    return [i for i in episodes if i not in val], [i for i in episodes if i in val]
+
+
 def _decay_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -> list[dict]:
     decay = [p for n, p in params if p.ndim >= 2 and "embed" not in n]
     rest = [p for n, p in params if not (p.ndim >= 2 and "embed" not in n)]
@@ -97,15 +116,16 @@ def _decay_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -
 
 class Trainer:
     def __init__(self, data: "str | os.PathLike | list", out: str | os.PathLike, config: TrainConfig,
-                 split: str = "paper", features: str = "auto", device: str = "auto", init: str | None = None,
-                 model_overrides: dict | None = None, progress: bool = True) -> None:
+                 split: str = "none", features: str = "auto", device: str = "auto", init: str | None = None,
+                 model_overrides: dict | None = None, progress: bool = True, tensorboard: bool = False) -> None:
         self.cfg, self.out, self.progress = config, Path(out), progress
         self.model_overrides = dict(model_overrides or {})
         self.init = os.path.abspath(init) if init else None
         self.dist = distributed.setup(device)
         self.reader = open_dataset(data, features)
         self.split = load_split(split)
-        self.train_episodes = select_episodes(self.reader, self.split)
+        self.train_episodes, self.val_episodes = hold_out_validation(
+            self.reader, select_episodes(self.reader, self.split), config.val_episodes)
         if not self.train_episodes:
             raise ValueError(f"split {split!r} holds out every task of {data}: nothing to train on "
                              f"(tasks: {self.reader.tasks[:5]}...)")
@@ -152,12 +172,22 @@ class Trainer:
         self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
                                         seed=config.seed, samples_per_demo=config.samples_per_demo,
                                         prompt_dropout=config.prompt_dropout, hold_last=config.hold_last)
+        self.val_sampler = InContextSampler(self.store, self.val_episodes, mcfg.action_horizon, spec,
+                                            seed=config.seed + 1, samples_per_demo=config.samples_per_demo,
+                                            demo_episodes=self.train_episodes) if self.val_episodes else None
         if self.dist.main:
             rec = self.split.describe(self.reader.tasks)
             log.info("%s: %d episodes, %d tasks (cameras %s, state %d, actions %d); split %s: %d seen tasks / %d "
                      "episodes train, %d unseen tasks held out", self.reader.path, len(self.reader.episodes),
                      len(self.reader.tasks), ",".join(self.reader.cameras), mcfg.state_dim, mcfg.action_dim,
                      self.split.name, len(rec["seen_tasks"]), len(self.train_episodes), len(rec["unseen_tasks"]))
+            if config.val_episodes:
+                log.info("validation: %d episodes of %d tasks (last %d per task), %d samples every %d steps",
+                         len(self.val_episodes), len({self.reader.episodes[i].task for i in self.val_episodes}),
+                         config.val_episodes, config.val_samples, config.val_every or config.save_every)
+                if not self.val_episodes:
+                    log.warning("--val-episodes %d: no task has %d episodes to spare: no validation loss",
+                                config.val_episodes, config.val_episodes + 2)
             if self.sampler.single_episode_tasks:
                 log.warning("%d task(s) have a single training episode: their demo is the episode itself (%s)",
                             len(self.sampler.single_episode_tasks), "; ".join(self.sampler.single_episode_tasks[:3]))
@@ -168,6 +198,7 @@ class Trainer:
                      if self.lora_layers else "", config.batch_size * config.grad_accum, self.dist.world, dev)
             if self.lora_layers and not init:
                 log.warning("LoRA on a randomly initialized action expert (no --init): its base weights stay random")
+        self.tensorboard = curve.TensorBoard(self.out / "tensorboard") if tensorboard and self.dist.main else None
         self.step = 0
         self.history: list[dict] = []
         self._window = [0.0, 0]  # loss sum and count since the last loss row
@@ -180,6 +211,7 @@ class Trainer:
         seen = set(self.train_episodes)
         rec.update(dataset=" + ".join(os.path.abspath(p) for p in self.reader.paths), features=self.reader.features.to_dict(),
                    train_episodes=len(seen), held_out_episodes=len(self.reader.episodes) - len(seen),
+                   validation_episodes=list(self.val_episodes),
                    single_episode_tasks=self.sampler.single_episode_tasks)
         return rec
 
@@ -215,7 +247,7 @@ class Trainer:
                 (tmp / "train_config.json").write_text(json.dumps(
                     {"train": self.cfg.to_dict(), "model_preset": self.model_config.preset,
                      "model_overrides": self.model_overrides, "init": self.init,
-                     "features": self.reader.features.to_dict(),
+                     "features": self.reader.features.to_dict(), "dataset": dataset_record(self.reader),
                      "world_size": d.world, "lora_layers": self.lora_layers}, indent=1))
                 info = {"step": step, "history": self.history, "window": self._window,
                         "window_dims": self._window_dims, "elapsed_s": self._elapsed}
@@ -281,6 +313,29 @@ class Trainer:
         return iter(torch.utils.data.DataLoader(data, batch_size=None, sampler=ids, num_workers=cfg.workers,
                                                 prefetch_factor=2, generator=torch.Generator().manual_seed(0)))
 
+    def validate(self) -> dict[str, float]:
+        """Loss on the fixed validation samples (the same frames, demos, flow noise and times every call; the
+        training RNG is left as it was). -> {"val_loss", "val_loss_d0", ...}; {} without validation episodes."""
+        if self.val_sampler is None:
+            return {}
+        cfg, dev = self.cfg, self.dist.device
+        data = MicroBatches(self.val_sampler, self.policy.collator, cfg.batch_size, 0, 1)
+        n_batches = max(1, math.ceil(cfg.val_samples / cfg.batch_size))
+        total, dims = 0.0, torch.zeros(self.model_config.pad_dim)
+        with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []), torch.no_grad():
+            torch.manual_seed(cfg.seed + 7919)
+            for n in range(n_batches):
+                with self._autocast():
+                    out = self.policy.compute_loss(data[n].to(dev))
+                total += float(out["loss"]) / n_batches
+                dims += out["loss_dims"].float().cpu() / n_batches
+        return {"val_loss": total, **{f"val_loss_d{i}": float(v) for i, v in
+                                      enumerate(dims[: self.model_config.action_dim])}}
+
+    def _validation_due(self, stop: int) -> bool:
+        every = self.cfg.val_every or self.cfg.save_every
+        return self.val_sampler is not None and (self.step % every == 0 or self.step == stop)
+
     def train(self, stop_at: int | None = None) -> RunResult:
         """Optimizer steps from self.step up to cfg.steps (or `stop_at`), saving every cfg.save_every."""
         cfg, d = self.cfg, self.dist
@@ -332,13 +387,16 @@ class Trainer:
             self._window[1] += 1
             for i, v in enumerate(dims[: len(self._window_dims)].tolist()):  # this rank's; the mean is for loss
                 self._window_dims[i] += v
-            if self.step % cfg.log_every == 0 or self.step == stop:
+            val = self.validate() if d.main and self._validation_due(stop) else {}
+            if self.step % cfg.log_every == 0 or self.step == stop or val:
                 n = self._window[1]
                 self.history.append({"step": self.step, "loss": self._window[0] / n, "lr": lr,
                                      "samples_per_s": per_step / dt, "elapsed_s": self._elapsed,
-                                     **{f"loss_d{i}": v / n for i, v in enumerate(self._window_dims)}})
+                                     **{f"loss_d{i}": v / n for i, v in enumerate(self._window_dims)}, **val})
                 self._window = [0.0, 0]
                 self._window_dims = [0.0] * len(self._window_dims)
+                if self.tensorboard is not None:
+                    self.tensorboard.write(self.history[-1])
             if bar is not None:
                 bar.set_postfix(loss=f"{value:.4f}", lr=f"{lr:.2e}", sps=f"{per_step / dt:.1f}")
                 bar.update(1)
@@ -350,4 +408,6 @@ class Trainer:
         return result
 
     def close(self) -> None:
+        if self.tensorboard is not None:
+            self.tensorboard.close()
         distributed.teardown(self.dist)

@@ -11,7 +11,7 @@
 # Knobs (environment): OUT, PRESET, IMAGE, RENDER, EPISODES (per seen task), STEPS (per variant), TRIALS (per held-out
 # task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
 # thread each: 3 on 2 cores keeps both busy while one job's sim waits on its server), VARIANTS, SEED, TRAIN_FLAGS,
-# DATA, CURVE_VARIANT, CURVE_STEPS, CURVE_TRIALS (see below).
+# DATA, EVAL_FLAGS, CURVE_VARIANT, CURVE_STEPS, CURVE_TRIALS (see below).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 BIN=${BIN:-.venv/bin}
@@ -26,6 +26,7 @@ VARIANTS=${VARIANTS:-"contextflow paper_attention plain mlp_l1 text_only"}
 STAGES=${STAGES:-"collect demos variants offline report"}
 DATA=${DATA:-$OUT/data}    # the training datasets (collect writes here); data/incontext holds a committed copy
 TRAIN_FLAGS=${TRAIN_FLAGS:-}  # more contextflow-train flags for every variant (e.g. --init checkpoints/default)
+EVAL_FLAGS=${EVAL_FLAGS:-}    # more contextflow-eval flags for every evaluation (e.g. --prompt=  : no task string, the demo alone)
 CURVE_VARIANT=${CURVE_VARIANT:-contextflow}  # `curve`: every saved step of this variant's run ...
 CURVE_STEPS=${CURVE_STEPS:-}                 # ... or these step folders (step_001000 ...)
 CURVE_TRIALS=${CURVE_TRIALS:-$TRIALS}        # ... with this many trials per held-out and seen task
@@ -92,11 +93,11 @@ eval_ckpt() {  # eval_ckpt CKPT EVAL_OUT TRIALS SEEN_TRIALS: a server on CKPT (p
   for suite in libero_object libero_spatial; do
     timed "${name}_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" --tasks ${UNSEEN[$suite]} \
       --trials "$trials" --seed "$SEED" --demo-from "$OUT/demos/$suite" --out "$dest/unseen_$suite" \
-      --render-size "$RENDER" --fast-render --no-progress > "$OUT/logs/${name}_$suite.log" 2>&1
+      --render-size "$RENDER" --fast-render --no-progress $EVAL_FLAGS > "$OUT/logs/${name}_$suite.log" 2>&1
     if [[ $seen_trials -gt 0 ]]; then
       timed "${name}_seen_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" \
         --tasks ${SEEN_EVAL[$suite]} --trials "$seen_trials" --seed "$SEED" --demo-from "$OUT/demos/$suite" \
-        --out "$dest/seen_$suite" --render-size "$RENDER" --fast-render --no-progress \
+        --out "$dest/seen_$suite" --render-size "$RENDER" --fast-render --no-progress $EVAL_FLAGS \
         > "$OUT/logs/${name}_seen_$suite.log" 2>&1
     fi
   done

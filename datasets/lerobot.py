@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .datasets import EpisodeInfo, EpisodeReader
 from .errors import DatasetError, need_file
 from .features import FeatureMap, resolve
+from .reader import EpisodeInfo, EpisodeReader
 from .video import decode_episode
 
 _NUMERIC = {"float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32",
@@ -135,6 +135,17 @@ def decode_png_column(table, key: str, path: Path, root: Path, frames: np.ndarra
     return np.stack(out) if out else np.zeros((0, 1, 1, 3), np.uint8)
 
 
+def dim_names(feature: dict) -> list[str] | None:
+    """A vector feature's per-dim names from info.json: `names` as a list with one name per dim, or a map with one
+    such list (LeRobot's ALOHA sets: {"motors": [...]}); None when the dataset does not name its dims."""
+    names, shape = feature.get("names"), feature.get("shape") or [0]
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    if isinstance(names, list) and len(names) == shape[0] and all(isinstance(n, str) for n in names):
+        return list(names)
+    return None
+
+
 class LeRobotReader(EpisodeReader):
     def __init__(self, root: str | Path, features: "str | FeatureMap | dict" = "auto") -> None:
         self.root = Path(root)
@@ -156,6 +167,7 @@ class LeRobotReader(EpisodeReader):
             if key not in info:
                 raise DatasetError(self.info_path, f"missing field {key!r}")
         self.fps = float(info["fps"])
+        self.robot_type = info.get("robot_type")
         feats = info["features"]
         if not isinstance(feats, dict):
             raise DatasetError(self.info_path, "features: expected an object {name: {dtype, shape, ...}}")
@@ -280,6 +292,10 @@ class LeRobotReader(EpisodeReader):
                                      f"{self.episodes[i].length} frames, the file holds {table.num_rows}")
         order = pc.sort_indices(table.column("frame_index"))
         return table.take(order), path
+
+    def vector_names(self, keys: tuple[str, ...]) -> list[str] | None:
+        parts = [dim_names(self.feature_info.get(k) or {}) for k in keys]
+        return None if any(p is None for p in parts) else [n for p in parts for n in p]
 
     def low_dim(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         fm = self.features

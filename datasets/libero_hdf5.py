@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .datasets import EpisodeInfo, EpisodeReader
 from .errors import DatasetError
 from .features import FeatureMap, resolve
+from .reader import EpisodeInfo, EpisodeReader
 
 
 def _task_from_name(path: Path) -> str:

@@ -35,6 +35,7 @@ class EpisodeReader:
     features: FeatureMap
     episodes: list[EpisodeInfo]
     fps: float | None = None
+    robot_type: str | None = None
     sequential: bool = False  # images decode from the start (video): reading some frames costs the whole episode
 
     # -- what a subclass implements
@@ -78,6 +79,11 @@ class EpisodeReader:
         return Episode(images=self.images(i, image_size, frames), state=state, actions=actions,
                        prompt=self.episodes[i].task)
 
+    def vector_names(self, keys: tuple[str, ...]) -> list[str] | None:
+        """Per-dim names of the vector these dataset keys concatenate into (the model's state or actions), when the
+        dataset names every dim; else None."""
+        return None
+
     def check_lengths(self, i: int, state: np.ndarray, actions: np.ndarray, source: str) -> None:
         n = self.episodes[i].length
         if len(state) != n or len(actions) != n:
@@ -99,7 +105,7 @@ class ConcatReader(EpisodeReader):
             if (s.shape[1], a.shape[1]) != (dims[0].shape[1], dims[1].shape[1]):
                 raise DatasetError(part.path, f"state/action widths {s.shape[1]}/{a.shape[1]} differ from "
                                               f"{first.path}'s {dims[0].shape[1]}/{dims[1].shape[1]}")
-        self.parts, self.features, self.fps = parts, first.features, first.fps
+        self.parts, self.features, self.fps, self.robot_type = parts, first.features, first.fps, first.robot_type
         self.path = "+".join(str(p.path) for p in parts)
         self.sequential = any(p.sequential for p in parts)
         self._where = [(k, e.index) for k, p in enumerate(parts) for e in p.episodes]
@@ -109,6 +115,10 @@ class ConcatReader(EpisodeReader):
     @property
     def paths(self) -> list[str]:
         return [path for part in self.parts for path in part.paths]
+
+    def vector_names(self, keys: tuple[str, ...]) -> list[str] | None:
+        names = [part.vector_names(keys) for part in self.parts]
+        return names[0] if all(n == names[0] for n in names) else None  # parts that disagree name nothing
 
     def low_dim(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         k, j = self._where[i]

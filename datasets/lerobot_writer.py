@@ -16,8 +16,8 @@ Video is H.264 in 4:4:4 at CRF 15 (`VIDEO`): on the 64x64 LIBERO set a frame tak
 resolution of images this small); any LeRobot reader decodes it. Episodes start at `from_timestamp` = frames
 before / fps, as LeRobot writes them.
 
-`sim_clients` may not import `train/`; the format is the contract, and `read_episodes` below reads back what this
-writer writes (for eval demos and tests).
+What this writes is read back by the one reader of the box (`open_dataset`, `read_episodes`), as any LeRobot
+dataset is.
 """
 
 from __future__ import annotations
@@ -26,18 +26,17 @@ import io
 import json
 import shutil
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from ..protocol import Episode
+from .features import LEROBOT_IMAGE_PREFIX
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # files per chunk folder
 DATA_FILE_MB = 100
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-LEROBOT_IMAGE_PREFIX = "observation.images."
 # Column names: the public LIBERO LeRobot set's, or LeRobot's own (its ALOHA sets: observation.images.top, ...).
 LAYOUTS = {"libero": {"image_prefix": "", "state_key": "state", "actions_key": "actions"},
            "lerobot": {"image_prefix": LEROBOT_IMAGE_PREFIX, "state_key": "observation.state",
@@ -103,7 +102,8 @@ class LeRobotWriter:
     def __init__(self, root: str | Path, fps: int, cameras: tuple[str, ...] = ("image", "wrist_image"),
                  state_key: str = "state", actions_key: str = "actions", image_prefix: str = "",
                  robot_type: str | None = None,
-                 overwrite: bool = False, data_file_mb: int = DATA_FILE_MB, video: bool = False):
+                 overwrite: bool = False, data_file_mb: int = DATA_FILE_MB, video: bool = False,
+                 names: dict[str, list[str]] | None = None):
         import pyarrow as pa
 
         self.pa = pa
@@ -115,6 +115,8 @@ class LeRobotWriter:
         (self.root / "meta").mkdir(parents=True, exist_ok=True)
         self.fps, self.cameras, self.robot_type = int(fps), tuple(cameras), robot_type
         self.state_key, self.actions_key = state_key, actions_key
+        # per-dim names of the state and action columns (info.json "names"); a column not named gets [its key]
+        self.names = {k: list(v) for k, v in (names or {}).items() if v}
         self.columns = {cam: image_prefix + cam for cam in self.cameras}  # camera -> its column
         self.data_file_bytes = data_file_mb * 1024 * 1024
         self.tasks: dict[str, int] = {}
@@ -147,6 +149,9 @@ class LeRobotWriter:
         shapes = {**{self.columns[c]: list(episode.images[c].shape[1:]) for c in self.cameras},
                   self.state_key: [episode.state.shape[1]], self.actions_key: [episode.actions.shape[1]]}
         if not self.shapes:
+            for key, names in self.names.items():
+                if key in shapes and len(names) != shapes[key][0]:
+                    raise ValueError(f"names[{key!r}]: {len(names)} names for {shapes[key][0]} dims")
             self.shapes = shapes
             images = set(self.columns.values())
             self.stats = {k: _Stats(image=k in images) for k in (*shapes, *INDEX_FEATURES)}
@@ -259,7 +264,7 @@ class LeRobotWriter:
                                       "video.pix_fmt": VIDEO["pix_fmt"], "video.is_depth_map": False,
                                       "video.fps": self.fps, "video.channels": 3, "has_audio": False}
         for key in (self.state_key, self.actions_key):
-            feats[key] = {"dtype": "float32", "shape": self.shapes[key], "names": [key]}
+            feats[key] = {"dtype": "float32", "shape": self.shapes[key], "names": self.names.get(key) or [key]}
         for key, dtype in INDEX_FEATURES.items():
             feats[key] = {"dtype": dtype, "shape": [1], "names": None}
         return feats
@@ -347,54 +352,35 @@ def _columns(info: dict) -> tuple[dict[str, str], str, str]:
     return {k.removeprefix(LEROBOT_IMAGE_PREFIX): k for k in columns}, state_key, actions_key
 
 
-def read_episodes(root: str | Path, task: str | None = None) -> Iterator[Episode]:
-    """Episodes of a dataset this writer wrote (v3.0, PNG images), optionally only those of one task."""
-    import pyarrow.parquet as pq
-
-    root = Path(root)
-    info = json.loads((root / "meta" / "info.json").read_text())
-    if any(f["dtype"] == "video" for f in info["features"].values()):
-        raise ValueError(f"{root}: a video dataset; demos for evaluation are read from PNG datasets or .npz files "
-                         "(contextflow-collect --npz)")
-    cameras, state_key, actions_key = _columns(info)
-    eps = pq.read_table(root / EPISODES_PATH.format(chunk_index=0, file_index=0),
-                        columns=["episode_index", "tasks", "data/chunk_index", "data/file_index",
-                                 "dataset_from_index", "dataset_to_index"]).to_pylist()
-    want = task.lower().strip() if task else None
-    tables: dict[tuple[int, int], object] = {}
-    for ep in eps:
-        prompt = ep["tasks"][0] if ep["tasks"] else ""
-        if want is not None and prompt.lower().strip() != want:
-            continue
-        key = (ep["data/chunk_index"], ep["data/file_index"])
-        if key not in tables:
-            tables[key] = pq.read_table(root / info["data_path"].format(chunk_index=key[0], file_index=key[1]))
-        table = tables[key]
-        first = table.column("index")[0].as_py()
-        rows = table.slice(ep["dataset_from_index"] - first, ep["dataset_to_index"] - ep["dataset_from_index"])
-        images = {cam: np.stack([decode_png(x["bytes"]) for x in rows.column(col).to_pylist()])
-                  for cam, col in cameras.items()}
-        state = np.asarray(rows.column(state_key).to_pylist(), dtype=np.float32)
-        actions = np.asarray(rows.column(actions_key).to_pylist(), dtype=np.float32)
-        yield Episode(images=images, state=state, actions=actions, prompt=prompt)
+def _progress(items, enabled: bool, desc: str):
+    """`items` with a tqdm bar when asked for and tqdm is installed (it is optional here)."""
+    if enabled:
+        try:
+            from tqdm import tqdm
+        except ImportError:
+            return items
+        return tqdm(items, desc=desc, unit="ep")
+    return items
 
 
 def reencode_as_video(src: str | Path, dst: str | Path, overwrite: bool = False, progress: bool = True) -> dict:
     """A PNG dataset this writer wrote -> the same episodes with every camera as video (column names, fps and
     robot type kept; meta/collect.json copied, so how it was collected stays with it). Returns the new info."""
-    from tqdm import tqdm
+    from .features import FeatureMap
+    from .lerobot import LeRobotReader, dim_names
 
     src, dst = Path(src), Path(dst)
     info = json.loads((src / "meta" / "info.json").read_text())
     cameras, state_key, actions_key = _columns(info)
+    reader = LeRobotReader(src, FeatureMap(tuple(cameras.items()), (state_key,), (actions_key,), name="source"))
     prefix = LEROBOT_IMAGE_PREFIX if all(c.startswith(LEROBOT_IMAGE_PREFIX) for c in cameras.values()) else ""
     writer = LeRobotWriter(dst, fps=info["fps"], cameras=tuple(cameras),
                            state_key=state_key, actions_key=actions_key, image_prefix=prefix,
-                           robot_type=info.get("robot_type"), overwrite=overwrite, video=True)
+                           robot_type=info.get("robot_type"), overwrite=overwrite, video=True,
+                           names={k: dim_names(info["features"][k]) for k in (state_key, actions_key)})
     with writer:
-        for ep in tqdm(read_episodes(src), total=info["total_episodes"], desc=f"encode {src.name}", unit="ep",
-                       disable=not progress):
-            writer.add_episode(ep)
+        for i in _progress(range(len(reader.episodes)), progress, f"encode {src.name}"):
+            writer.add_episode(reader.episode(i))
     if (src / "meta" / "collect.json").exists():
         shutil.copyfile(src / "meta" / "collect.json", dst / "meta" / "collect.json")
     return writer.close()
