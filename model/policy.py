@@ -1,6 +1,6 @@
 """ContextFlowPolicy: the parts of Fig. 2 composed, and the API the server and trainer use.
 
-Token blocks in attention order (DESIGN.md): D demo (context expert) -> O current images + text (context) ->
+Token blocks in attention order (the paper, Sec. 3): D demo (context expert) -> O current images + text (context) ->
 S state (action expert) -> A H noisy action tokens (action expert).
 - attention="block_causal": D's per-layer KV is computed once by `encode_demo`; every `sample_actions` computes
   O against the cached D, then S once (S does not see A), then K Euler steps of A against the cached D+O+S.

@@ -20,7 +20,7 @@ import numpy as np
 
 
 class SimEnv(ABC):
-    """One scene of a simulator, speaking protocol observations (DESIGN.md) and robot-unit actions."""
+    """One scene of a simulator, speaking protocol observations (docs/PROTOCOL.md §5.1) and robot-unit actions."""
 
     cameras: tuple[str, ...]  # protocol camera names, in the model's order
     image_size: tuple[int, int]  # (H, W) the images come out at

@@ -36,7 +36,7 @@ RENDER=${RENDER:-128}     # LIBERO render side before resizing (the paper: 256)
 IMG=(--image-size "$IMAGE" --render-size "$RENDER" --fast-render)  # collect and eval render alike
 mkdir -p "$OUT/logs"
 
-# LIBERO task indices: the paper holds out spatial 3, 8 and object 5, 7 (REFERENCE.md; train/split.py `paper`)
+# LIBERO task indices: the paper holds out spatial 3, 8 and object 5, 7 (train/split.py `paper`, PAPER_UNSEEN)
 declare -A SEEN=([libero_object]="0 1 2 3 4 6 8 9" [libero_spatial]="0 1 2 4 5 6 7 9")
 declare -A UNSEEN=([libero_object]="5 7" [libero_spatial]="3 8")
 declare -A SEEN_EVAL=([libero_object]="0 4" [libero_spatial]="0 5")  # a sample of the seen tasks
