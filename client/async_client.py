@@ -58,10 +58,11 @@ class AsyncContextFlowClient:
             self._episode, self._demo = episode, frame
             return reply
 
-    async def infer(self, obs: dict[str, Any], seed: int | None = None) -> np.ndarray:
+    async def infer(self, obs: dict[str, Any], seed: int | None = None,
+                    rtc: dict[str, Any] | None = None) -> np.ndarray:
         async with self._lock:
             await self._ensure_connected()
-            frame = wire.infer_frame(obs, self.meta, seed)
+            frame = wire.infer_frame(obs, self.meta, seed, rtc)
             wire.check_size(frame, self.meta)
             try:
                 reply = await self._request(frame)

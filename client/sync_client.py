@@ -53,11 +53,13 @@ class ContextFlowClient:
             self._episode, self._demo = episode, frame
             return reply
 
-    def infer(self, obs: dict[str, Any], seed: int | None = None) -> np.ndarray:
-        """float32 [action_horizon, action_dim] in robot units. `seed` makes the flow noise reproducible."""
+    def infer(self, obs: dict[str, Any], seed: int | None = None, rtc: dict[str, Any] | None = None) -> np.ndarray:
+        """float32 [action_horizon, action_dim] in robot units. `seed` makes the flow noise reproducible. `rtc`:
+        real-time chunking, {"prev_actions": [n, action_dim], "delay": d, "horizon": s} (docs/PROTOCOL.md §5.1.1;
+        needs "rtc" in the metadata's "features"); ChunkExecutor(mode="rtc") fills it in."""
         with self._lock:
             self._ensure_connected()
-            frame = wire.infer_frame(obs, self.meta, seed)
+            frame = wire.infer_frame(obs, self.meta, seed, rtc)
             wire.check_size(frame, self.meta)
             try:
                 reply = self._request(frame)

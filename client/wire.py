@@ -37,16 +37,21 @@ def demo_frame(episode: Episode | dict, meta: Metadata) -> bytes:
     return packb(make_set_demo(_checked(parse_episode, wire, meta)))
 
 
-def infer_frame(obs: dict[str, Any], meta: Metadata, seed: int | None = None) -> bytes:
+def infer_frame(obs: dict[str, Any], meta: Metadata, seed: int | None = None,
+                rtc: dict[str, Any] | None = None) -> bytes:
     """Observation frame, validated and resized to the model's image size here (protocol.parse_observation): any
-    accepted layout goes out in ours, and a 224x224 camera frame for a 32x32 model travels as 3 KB, not 150 KB."""
+    accepted layout goes out in ours, and a 224x224 camera frame for a 32x32 model travels as 3 KB, not 150 KB.
+    `rtc`: the request's real-time chunking map (prev_actions, delay, horizon[, beta, jacobian]), checked here too."""
     if OP_KEY in obs:
         raise ValueError(f"an observation may not carry the reserved key {OP_KEY!r}")
-    parsed = _checked(parse_observation, obs if seed is None else {**obs, "seed": seed}, meta)
+    extra = {k: v for k, v in (("seed", seed), ("rtc", rtc)) if v is not None}
+    parsed = _checked(parse_observation, {**obs, **extra} if extra else obs, meta)
     out: dict[str, Any] = {"images": parsed.images, "state": parsed.state}
     for key in ("prompt", "seed", "demo_id"):
         if getattr(parsed, key) is not None:
             out[key] = getattr(parsed, key)
+    if parsed.rtc is not None:
+        out["rtc"] = parsed.rtc.to_wire()
     return packb(out)
 
 

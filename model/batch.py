@@ -146,6 +146,20 @@ class Collator:
         t = torch.from_numpy
         return ObsBatch(t(images), t(image_mask), t(state), t(ids), t(mask), t(has))
 
+    def prev_chunks(self, requests: list[dict | None]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Real-time chunking targets: each request's "prev_actions" (robot units, [n <= H, Da]; None: no request)
+        -> (normalized, zero-padded Y f32 [B, H, pad_dim], rows long [B] = n, 0 without a request)."""
+        c = self.config
+        target = np.zeros((len(requests), c.action_horizon, c.pad_dim), np.float32)
+        rows = np.zeros(len(requests), np.int64)
+        for i, r in enumerate(requests):
+            if r is None:
+                continue
+            a = _check_rows(r["prev_actions"], c.action_dim, c.action_horizon, "rtc.prev_actions")
+            target[i, : len(a)] = pad_to(self.stats.normalize_actions(a), c.pad_dim)
+            rows[i] = len(a)
+        return torch.from_numpy(target), torch.from_numpy(rows)
+
     def training(self, observations: list[dict], actions: list[np.ndarray], demos: list[dict],
                  demo_index: list[int] | None = None) -> TrainBatch:
         """Samples (observation, target chunk [<=H, Da] robot units) with their demos; demo_index[i] names the demo

@@ -1,4 +1,5 @@
-"""Checkpoints: a folder with model.safetensors (weights), config.json (ModelConfig), norm_stats.json.
+"""Checkpoints: a folder with model.safetensors (weights), config.json (ModelConfig), norm_stats.json, and
+tokenizer.model when the model uses a SentencePiece tokenizer (config.json then names it relative to the folder).
 
 Never pickle: weights go through safetensors, the rest is JSON. Loading builds the model on the meta device
 and assigns the stored tensors, so a paper-size checkpoint is never initialized twice.
@@ -8,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 
 import torch
 from safetensors import SafetensorError
@@ -17,7 +19,7 @@ from .config import ModelConfig
 from .normalize import NormStats
 from .policy import ContextFlowPolicy
 
-WEIGHTS, CONFIG, NORM_STATS = "model.safetensors", "config.json", "norm_stats.json"
+WEIGHTS, CONFIG, NORM_STATS, TOKENIZER = "model.safetensors", "config.json", "norm_stats.json", "tokenizer.model"
 
 
 class CheckpointError(ValueError):
@@ -33,10 +35,15 @@ def save_checkpoint(policy: ContextFlowPolicy, path: str | os.PathLike) -> None:
     os.makedirs(path, exist_ok=True)
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in policy.state_dict().items()}
     # write to temporary names, then rename: a crash never leaves a folder that looks complete but is not
-    tmp = {name: os.path.join(path, f".{name}.tmp") for name in (WEIGHTS, CONFIG, NORM_STATS)}
-    save_file(tensors, tmp[WEIGHTS], metadata={"format": "pt", "preset": policy.config.preset})
+    config = policy.config
+    names = (WEIGHTS, CONFIG, NORM_STATS) + ((TOKENIZER,) if config.tokenizer != "byte" else ())
+    tmp = {name: os.path.join(path, f".{name}.tmp") for name in names}
+    if config.tokenizer != "byte":  # the SentencePiece model travels with the weights its ids index
+        shutil.copyfile(config.tokenizer, tmp[TOKENIZER])
+        config = config.replace(tokenizer=TOKENIZER)
+    save_file(tensors, tmp[WEIGHTS], metadata={"format": "pt", "preset": config.preset})
     with open(tmp[CONFIG], "w") as f:
-        f.write(policy.config.to_json())
+        f.write(config.to_json())
     policy.norm_stats.save(tmp[NORM_STATS])
     for name, t in tmp.items():
         os.replace(t, os.path.join(path, name))
@@ -52,6 +59,11 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
         raise MissingCheckpointFile(f"checkpoint {path}: missing {', '.join(missing)} "
                                     f"(a checkpoint folder holds {WEIGHTS}, {CONFIG} and {NORM_STATS})")
     config = _read(path, CONFIG, lambda f: ModelConfig.from_dict(json.load(f)))
+    if config.tokenizer != "byte":
+        tok = os.path.join(path, config.tokenizer)  # relative to the folder (an absolute path stays as it is)
+        if not os.path.isfile(tok):
+            raise MissingCheckpointFile(f"checkpoint {path}: missing the tokenizer {tok} that {CONFIG} names")
+        config = config.replace(tokenizer=os.path.abspath(tok))
     stats = _read(path, NORM_STATS, lambda f: NormStats.from_dict(json.load(f)))
     weights_path = os.path.join(path, WEIGHTS)
     try:
@@ -62,7 +74,8 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
         with torch.device("meta"):
             policy = ContextFlowPolicy(config, stats)
     except ValueError as e:
-        raise CheckpointError(f"checkpoint {os.path.join(path, NORM_STATS)}: {e}") from e
+        name = TOKENIZER if str(e).startswith("tokenizer") else NORM_STATS
+        raise CheckpointError(f"checkpoint {os.path.join(path, name)}: {e}") from e
     want = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
     have = {k: tuple(v.shape) for k, v in tensors.items()}
     problems = [f"missing {k}" for k in sorted(set(want) - set(have))][:5]

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 ATTENTION_MODES = ("block_causal", "paper")
+NUMERICS = ("pi0", "legacy")
 VARIANTS = ("contextflow", "plain", "text_only")
 HEADS = ("flow", "l1", "diffusion")
 
@@ -74,9 +75,15 @@ class ModelConfig:
     demo_states: int = 128  # N2
     demo_actions: int = 128  # N3
     max_text_tokens: int = 48
-    tokenizer: str = "byte"  # "byte" or a path to a SentencePiece .model
+    tokenizer: str = "byte"  # "byte" or a path to a SentencePiece .model (pi0's prompt format, model/text.py)
     vocab_size: int = 257_152
     rope_base: float = 10_000.0
+    # "pi0": the numerics of pi0's PyTorch model, so weights imported from pi0 (model/pi0.py) mean what they meant
+    #   there: RMSNorm x * (1 + w) in fp32 with w initialized to 0, text embeddings scaled by sqrt(context width)
+    #   (image tokens are not), RoPE frequencies 1 / base^(2i/d), time embedding of the noise level t = 1 - s
+    #   in float64. "legacy": what the model computed before (RMSNorm x * w with w initialized to 1, unscaled text
+    #   embeddings, base^(-2i/d), time embedding of s in float32): a config.json without this key is legacy.
+    numerics: str = "pi0"
     flow_beta: tuple[float, float] = (1.5, 1.0)  # Beta(a, b) of the noise level t = 1 - s (see flow.py)
     diffusion_train_steps: int = 100  # DDPM steps of the `diffusion` head
     plain_tokens_per_frame: int = 4  # `plain`: patch tokens of a demo frame average-pooled to this many
@@ -95,6 +102,7 @@ class ModelConfig:
         need(self.attention in ATTENTION_MODES, f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
         need(self.variant in VARIANTS, f"variant must be one of {VARIANTS}, got {self.variant!r}")
         need(self.head in HEADS, f"head must be one of {HEADS}, got {self.head!r}")
+        need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras), "cameras must be unique, >= 1")
         need(0 < self.state_dim <= self.pad_dim, f"state_dim must be in 1..{self.pad_dim}")
         need(0 < self.action_dim <= self.pad_dim, f"action_dim must be in 1..{self.pad_dim}")
@@ -144,6 +152,11 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"ModelConfig: unknown keys {unknown}")
         d = dict(d)
+        if "numerics" not in d:  # written before the field existed: the model then computed what "legacy" does
+            if d.get("tokenizer", "byte") != "byte":
+                raise ValueError(f"tokenizer {d['tokenizer']!r} with the pre-pi0 prompt format (BOS + pieces, no "
+                                 "cleaning, no trailing newline) is no longer supported: retrain with --tokenizer")
+            d["numerics"] = "legacy"
         nested = {"vision": VisionConfig, "context": ExpertConfig, "action": ExpertConfig,
                   "image_compressor": CompressorConfig, "state_compressor": CompressorConfig,
                   "action_compressor": CompressorConfig}

@@ -3,7 +3,9 @@
 The context expert (width C1) processes demo + observation + text tokens, the action expert (width C2) the state
 and noisy action tokens. Each expert has its own norms, projections and MLPs; per layer, the queries, keys and
 values of all tokens are concatenated and one attention runs over the whole sequence (multi-query: 1 KV head).
-RoPE positions are the cumulative count of valid tokens.
+RoPE positions are the cumulative count of valid tokens. With `pi0=True` (ModelConfig.numerics "pi0") the norms are
+Gemma's x * (1 + w) and the RoPE frequencies are rounded as pi0's: one expert's layers then compute what pi0's
+Gemma expert computes with the same weights (tests/test_pi0_import.py checks it against HF transformers).
 
 Masks: every token carries a block id (D=0, O=1, S=2, A=3 block-causal; D+O=0, S=1, A=2 in "paper" mode);
 token i may attend to token j iff block(j) <= block(i) and j is valid. Tokens already in a `KVCache` belong to
@@ -28,23 +30,23 @@ def _cat(xs: list[torch.Tensor]) -> torch.Tensor:
 
 
 class ExpertLayer(nn.Module):
-    def __init__(self, cfg: ExpertConfig) -> None:
+    def __init__(self, cfg: ExpertConfig, pi0: bool = False) -> None:
         super().__init__()
-        self.input_norm = RMSNorm(cfg.width)
+        self.input_norm = RMSNorm(cfg.width, offset=pi0)
         self.q = nn.Linear(cfg.width, cfg.heads * cfg.head_dim, bias=False)
         self.k = nn.Linear(cfg.width, cfg.kv_heads * cfg.head_dim, bias=False)
         self.v = nn.Linear(cfg.width, cfg.kv_heads * cfg.head_dim, bias=False)
         self.o = nn.Linear(cfg.heads * cfg.head_dim, cfg.width, bias=False)
-        self.post_norm = RMSNorm(cfg.width)
+        self.post_norm = RMSNorm(cfg.width, offset=pi0)
         self.mlp = GatedMLP(cfg.width, cfg.mlp)
 
 
 class Expert(nn.Module):
-    def __init__(self, cfg: ExpertConfig) -> None:
+    def __init__(self, cfg: ExpertConfig, pi0: bool = False) -> None:
         super().__init__()
         self.cfg = cfg
-        self.layers = nn.ModuleList(ExpertLayer(cfg) for _ in range(cfg.depth))
-        self.final_norm = RMSNorm(cfg.width)
+        self.layers = nn.ModuleList(ExpertLayer(cfg, pi0) for _ in range(cfg.depth))
+        self.final_norm = RMSNorm(cfg.width, offset=pi0)
 
 
 def block_mask(blocks: torch.Tensor, valid: torch.Tensor, past_valid: torch.Tensor | None) -> torch.Tensor:
@@ -56,10 +58,10 @@ def block_mask(blocks: torch.Tensor, valid: torch.Tensor, past_valid: torch.Tens
 
 
 class JointTransformer(nn.Module):
-    def __init__(self, context: ExpertConfig, action: ExpertConfig, rope_base: float) -> None:
+    def __init__(self, context: ExpertConfig, action: ExpertConfig, rope_base: float, pi0: bool = False) -> None:
         super().__init__()
-        self.experts = nn.ModuleList([Expert(context), Expert(action)])
-        self.rope_base = rope_base
+        self.experts = nn.ModuleList([Expert(context, pi0), Expert(action, pi0)])
+        self.rope_base, self.pi0 = rope_base, pi0
         self.depth = context.depth
         self.heads, self.kv_heads, self.head_dim = context.heads, context.kv_heads, context.head_dim
 
@@ -106,7 +108,7 @@ class JointTransformer(nn.Module):
             b = valid.shape[0]
             k = _cat([layer.k(x) for layer, x in zip(layers, normed)])
             v = _cat([layer.v(x) for layer, x in zip(layers, normed)])
-            k = rope(k.view(b, -1, self.kv_heads, self.head_dim), positions, self.rope_base).transpose(1, 2)
+            k = rope(k.view(b, -1, self.kv_heads, self.head_dim), positions, self.rope_base, self.pi0).transpose(1, 2)
             v = v.view(b, -1, self.kv_heads, self.head_dim).transpose(1, 2)  # [B, kvh, T, hd]
             new_k.append(k)
             new_v.append(v)
@@ -115,7 +117,7 @@ class JointTransformer(nn.Module):
                 break
             q = _cat([layer.q(x) for layer, x, w in zip(layers, normed, want_out) if w or not last])
             q_pos = positions[:, rows] if last else positions
-            q = rope(q.view(b, -1, self.heads, self.head_dim), q_pos, self.rope_base).transpose(1, 2)
+            q = rope(q.view(b, -1, self.heads, self.head_dim), q_pos, self.rope_base, self.pi0).transpose(1, 2)
             if write_at is not None:
                 past.keys[li][:, :, write_at:write_at + k.shape[2]] = k
                 past.values[li][:, :, write_at:write_at + k.shape[2]] = v

@@ -8,12 +8,18 @@
 - `diffusion`: the same tokens with the noise level as time; epsilon prediction; DDIM in K steps (diffusion.py).
 The state token S is Linear(P -> C2) of the normalized, padded state for every head.
 
+Numerics "pi0" (config.py) embed the noise level t = 1 - s, pi0's time variable, in float64 as openpi does, so pi0's
+action_time_mlp_* weights see the inputs they were trained on; "legacy" embeds s in float32. pi0 predicts the
+velocity noise - actions, the negative of ours: its action_out_proj is imported negated (model/pi0.py).
+
 Padded action dims (action_dim..P) are exactly zero everywhere: no noise is drawn on them (`real_dims` masks the
 noise in training and in `ContextFlowPolicy.make_noise`) and the readout is zero there, so sampling keeps them at
 zero as training saw them (an untrained velocity on them would otherwise drift the action expert's inputs).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -22,6 +28,16 @@ from torch import nn
 from .config import ModelConfig
 from .diffusion import ddim_sample, diffusion_inputs
 from .flow import Predict, euler_sample, flow_targets, sample_time, time_embedding
+
+
+def pi0_time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
+    """pi0's sin-cos embedding of the noise level t [B] -> float32 [B, dim]: periods geometric from min to max,
+    computed in float64 (float32 on MPS, which has no float64), as openpi's create_sinusoidal_pos_embedding."""
+    dtype = torch.float32 if t.device.type == "mps" else torch.float64
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=dtype, device=t.device)
+    period = min_period * (max_period / min_period) ** fraction
+    angle = (1.0 / period * 2 * math.pi)[None, :] * t.to(dtype)[:, None]
+    return torch.cat([torch.sin(angle), torch.cos(angle)], dim=1).float()
 
 
 class ActionHead(nn.Module):
@@ -50,7 +66,11 @@ class ActionHead(nn.Module):
         """x [B, H, P], s [B] -> A tokens [B, H, C2]."""
         dtype = self.action_in.weight.dtype
         a = self.action_in(x.to(dtype))
-        t = time_embedding(s, a.shape[-1]).to(dtype)[:, None].expand_as(a)
+        if self.cfg.numerics == "pi0":
+            t = pi0_time_embedding(1.0 - s.float(), a.shape[-1])
+        else:
+            t = time_embedding(s, a.shape[-1])
+        t = t.to(dtype)[:, None].expand_as(a)
         return self.time_mlp_out(F.silu(self.time_mlp_in(torch.cat([a, t], dim=-1))))
 
     def readout(self, h: torch.Tensor) -> torch.Tensor:

@@ -10,17 +10,36 @@ from torch import nn
 
 
 class RMSNorm(nn.Module):
-    """Gemma-style RMSNorm, computed in float32 for stability under bf16."""
+    """Gemma-style RMSNorm, computed in float32 for stability under bf16.
 
-    def __init__(self, dim: int, eps: float = 1e-6) -> None:
+    offset=True is Gemma's (and pi0's) parameterization: x * rsqrt(mean(x^2) + eps) * (1 + w), w initialized to 0,
+    so a pi0 norm weight is copied as is; offset=False scales by w itself (initialized to 1; "legacy" numerics)."""
+
+    def __init__(self, dim: int, eps: float = 1e-6, offset: bool = False) -> None:
         super().__init__()
-        self.eps = eps
-        self.weight = nn.Parameter(torch.ones(dim))
+        self.eps, self.offset = eps, offset
+        self.weight = nn.Parameter(torch.zeros(dim) if offset else torch.ones(dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x32 = x.float()
         x32 = x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + self.eps)
-        return (x32 * self.weight.float()).to(x.dtype)
+        w = self.weight.float()
+        return (x32 * (1.0 + w if self.offset else w)).to(x.dtype)
+
+
+class ScaledEmbedding(nn.Embedding):
+    """Token embedding times a constant (pi0: language tokens x sqrt(width), in the weight's dtype). The table is
+    initialized with std 1/scale, so the scaled tokens start at unit scale like an unscaled N(0, 1) table."""
+
+    def __init__(self, num: int, dim: int, scale: float = 1.0) -> None:
+        super().__init__(num, dim)
+        self.scale = scale
+        if scale != 1.0:
+            nn.init.normal_(self.weight, std=1.0 / scale)
+
+    def forward(self, ids: torch.Tensor) -> torch.Tensor:
+        out = super().forward(ids)
+        return out if self.scale == 1.0 else out * torch.tensor(self.scale, dtype=out.dtype)
 
 
 class GatedMLP(nn.Module):
@@ -102,10 +121,13 @@ def sincos_embedding(n: int, dim: int, device: torch.device | str | None = None)
     return F.pad(emb, (0, dim - 2 * half))
 
 
-def rope(x: torch.Tensor, positions: torch.Tensor, base: float) -> torch.Tensor:
-    """Rotary position embedding (rotate-half). x: [B, T, h, hd]; positions: long [B, T]."""
+def rope(x: torch.Tensor, positions: torch.Tensor, base: float, pi0: bool = False) -> torch.Tensor:
+    """Rotary position embedding in the split-halves (rotate-half) layout, computed in float32.
+    x: [B, T, h, hd]; positions: long [B, T]. pi0=True takes the frequencies as pi0 / HF Gemma round them
+    (1 / base^(2i/hd)); False keeps base^(-2i/hd) ("legacy" numerics; they differ in the last bit)."""
     hd = x.shape[-1]
-    inv = base ** (-torch.arange(0, hd, 2, device=x.device, dtype=torch.float32) / hd)  # [hd/2]
+    expo = torch.arange(0, hd, 2, device=x.device, dtype=torch.float32) / hd
+    inv = 1.0 / (base ** expo) if pi0 else base ** (-expo)  # [hd/2]
     ang = positions.to(torch.float32)[..., None] * inv  # [B, T, hd/2]
     cos, sin = torch.cos(ang)[:, :, None], torch.sin(ang)[:, :, None]
     x32 = x.float()

@@ -8,6 +8,8 @@ S state (action expert) -> A H noisy action tokens (action expert).
   computes the D+O prefix KV once and reuses it for S and all K steps.
 `sample_actions_uncached` re-encodes the demo each call (vision on every demo frame, compressors, whole prefix),
 which is what the paper's code does. `compute_loss` runs one pass over D+O+S+A with the same masks.
+Real-time chunking (rtc.py): per-sample guidance toward the previous chunk's remainder, flow head only; a batch
+with any RTC request runs the guided sampler, whose zero-weight rows equal plain sampling bit for bit.
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ from .config import ModelConfig, get_config
 from .demo import DemoEncoder, encode_frames
 from .experts import ACTION, CONTEXT, JointTransformer
 from .heads import ActionHead
+from .layers import ScaledEmbedding
 from .normalize import NormStats
+from .rtc import Guidance, RTCConfig, guided_euler_sample
 from .text import make_tokenizer
 from .vision import VisionEncoder
 
@@ -37,11 +41,13 @@ class ContextFlowPolicy(nn.Module):
         c1 = config.context.width
         self.vision = VisionEncoder(config.vision, c1)
         self.demo_encoder = DemoEncoder(config)
-        self.text_embed = nn.Embedding(config.vocab_size, c1)
-        self.transformer = JointTransformer(config.context, config.action, config.rope_base)
+        pi0 = config.numerics == "pi0"  # pi0's numerics (config.py): sqrt(width) on text embeddings, (1 + w) norms
+        self.text_embed = ScaledEmbedding(config.vocab_size, c1, c1 ** 0.5 if pi0 else 1.0)
+        self.transformer = JointTransformer(config.context, config.action, config.rope_base, pi0)
         self.head = ActionHead(config)
         # block ids of D, O, S, A
         self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)
+        self.rtc_config = RTCConfig()
 
     # ---- plumbing -------------------------------------------------------------------------------------------
     @property
@@ -56,6 +62,11 @@ class ContextFlowPolicy(nn.Module):
     def action_expert(self) -> nn.Module:
         """The action expert's layers (where the paper puts LoRA)."""
         return self.transformer.experts[ACTION]
+
+    @property
+    def supports_rtc(self) -> bool:
+        """Real-time chunking guides the flow sampler; the l1 and diffusion heads have none."""
+        return self.config.head == "flow"
 
     @property
     def norm_stats(self) -> NormStats:
@@ -129,7 +140,7 @@ class ContextFlowPolicy(nn.Module):
         valid = torch.ones(s.shape[:2], dtype=torch.bool, device=s.device)
         return self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[False])[1]
 
-    def _sample(self, kv: KVCache, noise: torch.Tensor) -> torch.Tensor:
+    def _sample(self, kv: KVCache, noise: torch.Tensor, rtc: list[dict | None] | None = None) -> torch.Tensor:
         valid = torch.ones(noise.shape[:2], dtype=torch.bool, device=noise.device)
         # once per call, not per step: room for A's keys after the prefix, and A's additive mask (A sees every
         # valid prefix token and all of A)
@@ -144,7 +155,29 @@ class ContextFlowPolicy(nn.Module):
                                        write_at=start, mask=mask)
             return self.head.readout(h)
 
-        return self.head.sample(predict, noise)  # [B, H, P] normalized
+        guide = self._guidance(rtc, noise.shape[0])
+        if guide is None:
+            return self.head.sample(predict, noise)  # [B, H, P] normalized
+
+        def predict_fresh(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # the same step, for autograd:
+            a = self.head.embed_actions(x, s)  # A's keys go into a fresh copy of the buffer, not the shared one
+            (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv.with_room(noise.shape[1]),
+                                       want_kv=False, write_at=start, mask=mask)
+            return self.head.readout(h)
+
+        return guided_euler_sample(predict_fresh, noise, self.config.flow_steps, guide,
+                                   self.head.real_dims(noise.device))
+
+    def _guidance(self, rtc: list[dict | None] | None, b: int) -> Guidance | None:
+        """RTC targets and weights of a batch; None when no sample asks for RTC (the plain sampler runs)."""
+        if rtc is None or all(r is None for r in rtc):
+            return None
+        if len(rtc) != b:
+            raise ValueError(f"rtc: expected one entry (or None) per observation ({b}), got {len(rtc)}")
+        if not self.supports_rtc:
+            raise ValueError(f"rtc: real-time chunking needs the flow head; this model's head is {self.config.head!r}")
+        target, rows = self.collator.prev_chunks(rtc)
+        return Guidance.build(rtc, target.to(self.device), rows, self.head.real_dims(self.device), self.rtc_config)
 
     def _finish(self, x: torch.Tensor) -> np.ndarray:
         actions = self.norm_stats.unnormalize_actions(x.float().cpu().numpy())  # [B, H, Da] robot units
@@ -166,19 +199,21 @@ class ContextFlowPolicy(nn.Module):
         """A demo dict (robot units, subsampled) -> the session's DemoCache on self.device."""
         return self._encode(self.collator.demos([demo]).to(self.device))
 
-    @torch.inference_mode()
+    @torch.no_grad()  # not inference_mode: RTC guidance takes a VJP through the Euler steps (rtc.py)
     def sample_actions(self, observations: list[dict], caches: list[DemoCache],
-                       noise: torch.Tensor | None = None) -> np.ndarray:
-        """-> float32 [B, H, action_dim] in robot units; caches[i] is observation i's session cache."""
+                       noise: torch.Tensor | None = None, rtc: list[dict | None] | None = None) -> np.ndarray:
+        """-> float32 [B, H, action_dim] in robot units; caches[i] is observation i's session cache.
+        rtc[i] (optional): None, or real-time chunking for observation i: {"prev_actions": f32 [n <= H, Da] robot
+        units, "delay": d, "horizon": s (0 <= d <= s <= H), "beta": float (optional), "jacobian": bool (optional)}."""
         if len(observations) != len(caches) or not observations:
             raise ValueError(f"sample_actions: {len(observations)} observations but {len(caches)} caches")
         obs = self.collator.observations(observations).to(self.device)
         kv = self._prefix(obs, DemoCache.stack(caches))
-        return self._finish(self._sample(kv, self._noise(noise, len(observations))))
+        return self._finish(self._sample(kv, self._noise(noise, len(observations)), rtc))
 
-    @torch.inference_mode()
+    @torch.no_grad()
     def sample_actions_uncached(self, observations: list[dict], demos: list[dict],
-                                noise: torch.Tensor | None = None) -> np.ndarray:
+                                noise: torch.Tensor | None = None, rtc: list[dict | None] | None = None) -> np.ndarray:
         """Same result as encode_demo + sample_actions, re-encoding every demo in this call (the paper code's way)."""
         if len(observations) != len(demos) or not observations:
             raise ValueError(f"sample_actions_uncached: {len(observations)} observations but {len(demos)} demos")
@@ -187,7 +222,7 @@ class ContextFlowPolicy(nn.Module):
         d, d_mask = self.embed_demo(db)
         o, o_mask = self.embed_observation(obs, db.prompt_tokens, db.prompt_mask)
         kv = self._add_state(obs, self._prefix_from_tokens(d, d_mask, o, o_mask))
-        return self._finish(self._sample(kv, self._noise(noise, len(observations))))
+        return self._finish(self._sample(kv, self._noise(noise, len(observations)), rtc))
 
     # ---- training -------------------------------------------------------------------------------------------
     def predict_full(self, d: torch.Tensor, d_mask: torch.Tensor, obs: ObsBatch, prompt: torch.Tensor,

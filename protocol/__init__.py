@@ -6,12 +6,14 @@ from .episode import Episode
 from .errors import ContextFlowError, ProtocolError, ValidationError
 from .images import resize_with_pad, rotate_180, to_channels_last
 from .messages import (
+    FEATURE_RTC,
     OP_KEY,
     PROTOCOL,
     Infer,
     Limits,
     Metadata,
     Observation,
+    RealTimeChunking,
     Reset,
     SetDemo,
     check_protocol,
@@ -21,13 +23,14 @@ from .messages import (
     parse_error_text,
     parse_observation,
     parse_request,
+    parse_rtc,
 )
 from .subsample import DemoSpec, frame_indices, sequence_indices, subsample_episode
 
 __all__ = [
-    "DEFAULT_MAX_FRAME_BYTES", "OP_KEY", "PROTOCOL", "ContextFlowError", "DemoSpec", "Episode", "Infer", "Limits",
-    "Metadata", "Observation", "ProtocolError", "Reset", "SetDemo", "ValidationError", "check_protocol",
-    "error_text", "frame_indices", "make_set_demo", "packb", "parse_episode", "parse_error_text",
-    "parse_observation", "parse_request", "resize_with_pad", "rotate_180", "sequence_indices",
-    "subsample_episode", "to_channels_last", "unpackb",
+    "DEFAULT_MAX_FRAME_BYTES", "FEATURE_RTC", "OP_KEY", "PROTOCOL", "ContextFlowError", "DemoSpec", "Episode",
+    "Infer", "Limits", "Metadata", "Observation", "ProtocolError", "RealTimeChunking", "Reset", "SetDemo",
+    "ValidationError", "check_protocol", "error_text", "frame_indices", "make_set_demo", "packb", "parse_episode",
+    "parse_error_text", "parse_observation", "parse_request", "parse_rtc", "resize_with_pad", "rotate_180",
+    "sequence_indices", "subsample_episode", "to_channels_last", "unpackb",
 ]

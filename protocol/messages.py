@@ -4,6 +4,8 @@ Every refusal names the field and what was expected. Accepted observation layout
 ({"images": {cam: img}, "state", "prompt"}), openpi's LIBERO layout ("observation/image" -> first camera,
 "observation/wrist_image" -> second, "observation/state", "prompt") and its ALOHA layout ("images" of named
 cameras, channels first allowed, "state"). Images of another size are resized with padding.
+An infer request may carry real-time chunking (`"rtc"`, docs/PROTOCOL.md §5.1.1) when the metadata's "features"
+list "rtc".
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ PROTOCOL = "contextflow/1"
 OP_KEY = "op"
 OPENPI_LIBERO_IMAGES = ("observation/image", "observation/wrist_image")
 OPENPI_LIBERO_STATE = "observation/state"
+FEATURE_RTC = "rtc"  # metadata "features" entry: the server takes the "rtc" key of infer requests
 
 
 @dataclass(frozen=True)
@@ -97,12 +100,37 @@ def check_protocol(version: Any) -> None:
 
 
 @dataclass
+class RealTimeChunking:
+    """The `rtc` key of an infer request: guide this chunk to continue the previous one (Black et al. 2025)."""
+
+    prev_actions: np.ndarray  # float32 [n, action_dim], robot units: the previous chunk's unexecuted rest, n <= H
+    delay: int  # d: control steps that run (from prev_actions) before this chunk arrives; its first d rows freeze
+    horizon: int  # s: control steps executed before the next request; rows from H - s on are left free
+    beta: float | None = None  # cap on the guidance weight (unset: the server's, 5)
+    jacobian: bool | None = None  # False: Jacobian-free guidance (unset: the server's, True)
+
+    def to_wire(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"prev_actions": self.prev_actions, "delay": self.delay, "horizon": self.horizon}
+        if self.beta is not None:
+            out["beta"] = self.beta
+        if self.jacobian is not None:
+            out["jacobian"] = self.jacobian
+        return out
+
+    def to_model(self) -> dict[str, Any]:
+        """The per-sample dict model.sample_actions(rtc=[...]) takes (INTERFACES.md)."""
+        return {"prev_actions": self.prev_actions, "delay": self.delay, "horizon": self.horizon, "beta": self.beta,
+                "jacobian": self.jacobian}
+
+
+@dataclass
 class Observation:
     images: dict[str, np.ndarray]  # {camera: uint8 [H, W, 3]} at the model's image size
     state: np.ndarray  # float32 [state_dim]
     prompt: str | None = None
     seed: int | None = None  # makes the flow noise reproducible (tests, debugging)
     demo_id: str | None = None  # content hash of a demo the server already holds
+    rtc: RealTimeChunking | None = None  # absent: plain sampling
 
     def to_model(self, prompt: str) -> dict[str, Any]:
         """The plain dict model.sample_actions takes (INTERFACES.md)."""
@@ -181,6 +209,40 @@ def _cameras(images: Any, field: str, meta: Metadata) -> dict[str, Any]:
     return images
 
 
+def _int(value: Any, field: str, low: int, high: int, what: str) -> int:
+    if not isinstance(value, (int, np.integer)) or isinstance(value, (bool, np.bool_)) or not low <= value <= high:
+        raise expected(field, what, value)
+    return int(value)
+
+
+def parse_rtc(d: Any, meta: Metadata, field: str = "rtc") -> RealTimeChunking:
+    """Validate the `rtc` map of an infer request against the model's action_dim and horizon H."""
+    if FEATURE_RTC not in (meta.extra.get("features") or ()):
+        raise ValidationError("this server does not support real-time chunking (its metadata 'features' lacks "
+                              "'rtc', e.g. a model without the flow head); send the observation without 'rtc'", field)
+    if not isinstance(d, dict):
+        raise expected(field, "a map {prev_actions, delay, horizon[, beta, jacobian]}", d)
+    h, da = meta.action_horizon, meta.action_dim
+    what = f"a matrix [n, {da}] of actions with 1 <= n <= {h} (robot units)"
+    prev = _numeric(_require(d, "prev_actions", f"{field}.prev_actions"), f"{field}.prev_actions", 2, what)
+    if prev.shape[1] != da or not 1 <= prev.shape[0] <= h:
+        raise expected(f"{field}.prev_actions", what, prev)
+    horizon = _int(_require(d, "horizon", f"{field}.horizon"), f"{field}.horizon", 0, h,
+                   f"an integer execution horizon s with 0 <= s <= {h}")
+    delay = _int(_require(d, "delay", f"{field}.delay"), f"{field}.delay", 0, horizon,
+                 f"an integer delay d in control steps with 0 <= d <= horizon ({horizon})")
+    beta = d.get("beta")
+    if beta is not None:
+        if (not isinstance(beta, (int, float, np.integer, np.floating)) or isinstance(beta, (bool, np.bool_))
+                or not np.isfinite(beta) or beta <= 0):
+            raise expected(f"{field}.beta", "a finite number > 0", beta)
+        beta = float(beta)
+    jacobian = d.get("jacobian")
+    if jacobian is not None and not isinstance(jacobian, (bool, np.bool_)):
+        raise expected(f"{field}.jacobian", "true or false", jacobian)
+    return RealTimeChunking(prev, delay, horizon, beta, None if jacobian is None else bool(jacobian))
+
+
 def _require(d: dict, key: str, field: str) -> Any:
     if key not in d:
         raise ValidationError(f"required key missing (has {sorted(map(str, d))[:10]})", field, code="missing_field")
@@ -213,8 +275,10 @@ def parse_observation(d: Any, meta: Metadata, field: str = "") -> Observation:
     demo_id = d.get("demo_id")
     if demo_id is not None and not isinstance(demo_id, str):
         raise expected(prefix + "demo_id", "a string (a demo's content hash)", demo_id)
+    rtc = d.get("rtc")
     return Observation(images=images, state=state, prompt=_prompt(d.get("prompt"), prefix + "prompt", meta.limits),
-                       seed=None if seed is None else int(seed), demo_id=demo_id)
+                       seed=None if seed is None else int(seed), demo_id=demo_id,
+                       rtc=None if rtc is None else parse_rtc(rtc, meta, prefix + "rtc"))
 
 
 def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:

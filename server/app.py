@@ -16,6 +16,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from ..protocol import (
+    FEATURE_RTC,
     OP_KEY,
     ContextFlowError,
     DemoSpec,
@@ -54,15 +55,17 @@ class _Stored:
 
 
 def metadata_for(loaded: LoadedPolicy, config: ServerConfig) -> Metadata:
-    """The metadata frame: the pinned keys, plus what was loaded ("weights": trained | random, "precision") and what
-    the checkpoint's state and actions mean ("semantics", from its training record; {} when unknown)."""
+    """The metadata frame: the pinned keys, plus what was loaded ("weights": trained | random, "precision"), what
+    the checkpoint's state and actions mean ("semantics", from its training record; {} when unknown) and the optional
+    request features the model supports ("features": "rtc" for real-time chunking, flow head only)."""
     c = loaded.policy.config
+    features = [FEATURE_RTC] if getattr(loaded.policy, "supports_rtc", False) else []
     return Metadata(
         preset=c.preset, cameras=tuple(c.cameras), image_size=tuple(c.image_size), state_dim=c.state_dim,
         action_dim=c.action_dim, action_horizon=c.action_horizon, flow_steps=c.flow_steps,
         demo_spec=DemoSpec(c.demo_frames, c.demo_states, c.demo_actions), limits=protocol_limits(config),
         extra={"attention": getattr(c, "attention", None), "weights": loaded.weights,
-               "precision": loaded.precision, "semantics": loaded.semantics},
+               "precision": loaded.precision, "semantics": loaded.semantics, "features": features},
     )
 
 
@@ -109,6 +112,9 @@ class App:
                "state": np.zeros(m.state_dim, np.float32), "prompt": ""}
         cache = self.policy.encode_demo(demo)
         self.policy.sample_actions([obs], [cache], noise=self.policy.make_noise([0]))
+        if FEATURE_RTC in self.meta.extra["features"]:  # the guided sampler's first call is slower: make it here
+            rtc = {"prev_actions": np.zeros((m.action_horizon, m.action_dim), np.float32), "delay": 1, "horizon": 1}
+            self.policy.sample_actions([obs], [cache], noise=self.policy.make_noise([0]), rtc=[rtc])
 
     async def run(self, stop: asyncio.Event, on_listening: Callable[[str, int], None] | None = None) -> None:
         """Serve until `stop` is set; then finish in-flight requests, close sessions with 1001, return."""
@@ -246,7 +252,8 @@ class App:
                 "no demo for this session: send {'op': 'set_demo', 'demo': episode} first "
                 "(or start the server with --default-demo)", "demo", code="no_demo",
             )
-        actions, timing = await self.batcher.infer(obs.to_model(stored.prompt), stored.cache, obs.seed)
+        rtc = obs.rtc.to_model() if obs.rtc is not None else None
+        actions, timing = await self.batcher.infer(obs.to_model(stored.prompt), stored.cache, obs.seed, rtc)
         return {"actions": actions, "server_timing": timing}
 
     async def _store_demo(self, episode: Episode, pinned: bool = False) -> tuple[Demo, bool, float]:

@@ -5,7 +5,8 @@ at a time), so pings, handshakes and other sessions stay responsive during a lon
 while the worker is busy queue up and go into the next call together. An idle worker waits at most
 `batch_window_ms` for more, and only when requests have been seen to coincide (one of the last few calls held
 more than one); it stops waiting once every session that holds a demo has a request in. A lone robot, or robots
-whose requests never overlap, never wait."""
+whose requests never overlap, never wait. Requests with real-time chunking batch with plain ones: the model gives
+each row its own guidance weights (zero for plain rows)."""
 
 from __future__ import annotations
 
@@ -50,6 +51,7 @@ class _Pending:
     observation: dict  # the model's observation dict (INTERFACES.md)
     cache: Any  # DemoCache
     seed: int | None
+    rtc: dict | None  # real-time chunking for this request (the model's per-sample dict), None: plain
     future: asyncio.Future
     enqueued: float = field(default_factory=time.perf_counter)
 
@@ -74,9 +76,10 @@ class Batcher:
             self._task.cancel()
             await asyncio.gather(self._task, return_exceptions=True)
 
-    async def infer(self, observation: dict, cache: Any, seed: int | None) -> tuple[np.ndarray, dict[str, float]]:
+    async def infer(self, observation: dict, cache: Any, seed: int | None,
+                    rtc: dict | None = None) -> tuple[np.ndarray, dict[str, float]]:
         """actions float32 [H, Da] and timing; the caller bounds the wait (a timed-out request is skipped)."""
-        item = _Pending(observation, cache, seed, asyncio.get_running_loop().create_future())
+        item = _Pending(observation, cache, seed, rtc, asyncio.get_running_loop().create_future())
         self._queue.put_nowait(item)
         return await item.future
 
@@ -130,7 +133,9 @@ class Batcher:
     def _sample(self, batch: list[_Pending]) -> list[np.ndarray | BaseException]:
         # Runs on the worker thread.
         noise = self.policy.make_noise([p.seed for p in batch])
-        actions = self.policy.sample_actions([p.observation for p in batch], [p.cache for p in batch], noise=noise)
+        rtc = [p.rtc for p in batch]
+        actions = self.policy.sample_actions([p.observation for p in batch], [p.cache for p in batch], noise=noise,
+                                             rtc=rtc if any(r is not None for r in rtc) else None)
         out: list[np.ndarray | BaseException] = []
         for row in np.asarray(actions, dtype=np.float32):
             if np.isfinite(row).all():

@@ -13,6 +13,13 @@ its cameras. A success table is printed and written as results.md + results.json
 per trial shows the demo (left) and the rollout (right) at the replan frames. --prompt replaces the task string sent
 with the demo and every observation (`--prompt ""`: none, so the task can come from the demo alone, as in training
 with --prompt-dropout); demos are still matched by the task's own string.
+
+--executor picks how chunks are executed (contextflow.client.ChunkExecutor): `sync` (default: replan every
+--replan actions and wait for the answer), `async` (the next chunk is requested in the background every --replan
+steps and spliced in when it arrives) or `rtc` (async with real-time chunking: the server guides the new chunk to
+continue the old one). --latency-ms adds a delay to every request (a slow network). With async/rtc or a latency the
+loop runs in wall-clock real time at --control-hz (default: the sim's control rate), and the table adds the action
+jump at chunk switches over the jump elsewhere ("switch ratio") and the control steps lost waiting for a chunk.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +41,8 @@ from ..protocol import Episode
 from ..protocol.cli_help import HelpFormatter
 from .collect import episode_rng, slug
 from .rollout import ExpertAgent, PolicyAgent, run_episode
+
+EXECUTORS = ("sync", "async", "rtc")
 from .sims import SIMS, SimSpec, get_sim, select_tasks
 
 DEMO_LAYOUT_OFFSET = 100_000  # first episode index of the fresh layouts demos come from when none is left
@@ -67,16 +77,64 @@ def expert_demo(spec: SimSpec, env, after: int, seed: int, task: str) -> tuple[E
     raise RuntimeError(f"the expert failed {DEMO_ATTEMPTS} demo attempts for {env.prompt!r}")
 
 
+class _EvalPolicy:
+    """What the executor calls: the client, with the --prompt override and the injected --latency-ms per request."""
+
+    def __init__(self, client: Any, prompt: str | None, latency_ms: float) -> None:
+        self.client, self.prompt, self.latency_s = client, prompt, latency_ms / 1000.0
+
+    @property
+    def metadata(self) -> dict:
+        return self.client.metadata
+
+    def infer(self, obs: dict, rtc: dict | None = None) -> np.ndarray:
+        if self.prompt is not None:
+            obs = {**obs, "prompt": self.prompt}
+        if self.latency_s > 0:
+            time.sleep(self.latency_s)
+        return self.client.infer(obs, rtc=rtc)
+
+
+def execution_summary(rows: list[dict]) -> dict:
+    """Pooled over trials: mean action jump at chunk switches / elsewhere (the switch ratio), slots lost per trial."""
+    def total(key: str) -> float:
+        return float(sum(r[key] for r in rows))
+
+    switch = total("switch_jump_sum") / max(total("switches"), 1)
+    other = total("other_jump_sum") / max(total("others"), 1)
+    n = max(len(rows), 1)
+    return {"switch_jump": switch, "other_jump": other, "switch_ratio": switch / other if other > 0 else float("nan"),
+            "lost_waiting_per_trial": total("lost_waiting") / n, "lost_other_per_trial": total("lost_other") / n,
+            "mean_delay_steps": float(np.mean([r["mean_delay"] for r in rows])) if rows else 0.0,
+            "late_switches": int(total("late_switches")) if all("late_switches" in r for r in rows) else 0,
+            "mean_latency_ms": float(np.mean([r["mean_latency_ms"] for r in rows])) if rows else 0.0}
+
+
 def markdown_table(results: dict) -> str:
+    pacing = results.get("control_hz")
     lines = [f"# {results['sim']} {results['suite']}: {results['server']} ({results['metadata'].get('preset')})", "",
              f"seed {results['seed']}, replan every {results['replan']}, {results['trials']} trials per task"
-             + ("" if results.get("prompt_override") is None else f", prompt sent: {results['prompt_override']!r}"), "",
-             "| # | task | success | rate | mean steps | demo |", "|---|---|---|---|---|---|"]
+             + ("" if results.get("prompt_override") is None else f", prompt sent: {results['prompt_override']!r}")
+             + f", executor {results.get('executor', 'sync')}"
+             + (f", {results.get('latency_ms', 0):g} ms injected latency, real time at {pacing:g} Hz"
+                if pacing else ""),
+             ""]
+    head = "| # | task | success | rate | mean steps | demo |"
+    rule = "|---|---|---|---|---|---|"
+    if pacing:
+        head += " switch ratio | steps lost waiting / trial | steps lost to the sim / trial | delay (steps) |"
+        rule += "---|---|---|---|"
+    lines += [head, rule]
     for r in results["tasks"]:
-        lines.append(f"| {r['id']} | {r['task']} | {r['successes']}/{r['trials']} | {r['success_rate']:.0%} | "
-                     f"{r['mean_steps']:.0f} | {r['demo']} |")
+        line = (f"| {r['id']} | {r['task']} | {r['successes']}/{r['trials']} | {r['success_rate']:.0%} | "
+                f"{r['mean_steps']:.0f} | {r['demo']} |")
+        if pacing:
+            x = r["execution"]
+            line += (f" {x['switch_ratio']:.2f} | {x['lost_waiting_per_trial']:.1f} | {x['lost_other_per_trial']:.1f} |"
+                     f" {x['mean_delay_steps']:.1f} |")
+        lines.append(line)
     lines.append(f"| | **mean** | {results['successes']}/{results['total_trials']} | "
-                 f"**{results['success_rate']:.1%}** | | |")
+                 f"**{results['success_rate']:.1%}** | | |" + (" | | | |" if pacing else ""))
     return "\n".join(lines) + "\n"
 
 
@@ -84,20 +142,29 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
              replan: int = 5, demo_from: str | Path | None = None, video_dir: str | Path | None = None,
              out: str | Path | None = "eval_results", render_size: int = 256, fast_render: bool = False,
              api_key: str | None = None, max_steps: int | None = None, first_trial: int = 0, progress: bool = True,
-             prompt: str | None = None, log=print) -> dict:
+             prompt: str | None = None, executor: str = "sync", latency_ms: float = 0.0,
+             control_hz: float | None = None, rtc_jacobian: bool | None = None, log=print) -> dict:
     from tqdm import tqdm
 
     from ..client import ContextFlowClient
 
+    if executor not in EXECUTORS:
+        raise ValueError(f"--executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if latency_ms < 0 or (control_hz is not None and control_hz <= 0):
+        raise ValueError("--latency-ms must be >= 0 and --control-hz > 0")
     spec = get_sim(sim)
     suite = spec.check_suite(suite)
+    if control_hz is None and (executor != "sync" or latency_ms > 0):
+        control_hz = float(spec.control_hz)  # async execution only means something in real time
     task_ids = select_tasks(spec, suite, tasks)
     demos = load_demos(demo_from) if demo_from else {}
     client = ContextFlowClient(server, api_key=api_key)
     meta = client.meta
     image_size, cameras = tuple(meta.image_size), tuple(meta.cameras)
     results = {"server": server, "sim": sim, "suite": suite, "seed": seed, "replan": replan, "trials": trials,
-               "prompt_override": prompt,
+               "prompt_override": prompt, "executor": executor, "latency_ms": latency_ms, "control_hz": control_hz,
+               "rtc_jacobian": rtc_jacobian,
+               "rtc": "rtc" in (client.metadata.get("features") or []),
                "metadata": {k: v for k, v in client.metadata.items() if k in ("preset", "cameras", "image_size",
                                                                             "state_dim", "action_dim",
                                                                             "action_horizon")},
@@ -127,19 +194,18 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
                 env.max_steps = int(max_steps)
             current = {"trial": 0}
 
-            def infer(obs, _task=zlib.crc32(task.encode())):  # reproducible flow noise per (seed, task, trial, step)
-                if prompt is not None:
-                    obs = {**obs, "prompt": prompt}
-                key = np.random.SeedSequence([seed, _task, current["trial"], agent.executor.t])
-                return client.infer(obs, seed=int(key.generate_state(1)[0] % 2**31))
+            def seed_for(t, _task=zlib.crc32(task.encode())):  # reproducible flow noise per (seed, task, trial, step)
+                key = np.random.SeedSequence([seed, _task, current["trial"], t])
+                return int(key.generate_state(1)[0] % 2**31)
 
-            agent = PolicyAgent(infer, replan_every=replan)
+            agent = PolicyAgent(_EvalPolicy(client, prompt, latency_ms), replan_every=replan, mode=executor,
+                                realtime_hz=control_hz, seed_for=seed_for, rtc_jacobian=rtc_jacobian)
             trial_rows = []
             for trial in range(first_trial, first_trial + trials):
                 current["trial"] = trial
                 rec = run_episode(env, trial, agent, render_every=replan, keep_images=video_dir is not None)
                 trial_rows.append({"episode": trial, "success": rec.success, "steps": rec.steps,
-                                   "seconds": round(rec.seconds, 2)})
+                                   "seconds": round(rec.seconds, 2), **agent.episode_stats()})
                 if video_dir is not None:
                     from .video import side_by_side, write_mp4
 
@@ -154,7 +220,9 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
             results["tasks"].append({"id": task, "task": env.prompt, "trials": trials, "successes": wins,
                                      "success_rate": wins / trials,
                                      "mean_steps": float(np.mean([r["steps"] for r in trial_rows])),
-                                     "demo": demo_source, "episodes": trial_rows})
+                                     "demo": demo_source, "execution": execution_summary(trial_rows),
+                                     "episodes": trial_rows})
+            agent.close()
             env.close()
     finally:
         bar.close()
@@ -189,7 +257,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", help="write one side-by-side mp4 per trial here")
     p.add_argument("--out", default="eval_results", help="folder for results.md and results.json")
     p.add_argument("--seed", type=int, default=7, help="seeds the sim layouts and the flow noise per trial step")
-    p.add_argument("--replan", type=int, default=5, help="actions executed per inference")
+    p.add_argument("--replan", type=int, default=5, help="actions executed per inference (async/rtc: steps between "
+                   "requests, or back to back when a round trip is longer)")
+    p.add_argument("--executor", choices=EXECUTORS, default="sync",
+                   help="sync: wait for each chunk; async: request the next in the background; rtc: async with "
+                   "real-time chunking (falls back to async if the server lacks it)")
+    p.add_argument("--latency-ms", type=float, default=0.0, help="extra delay injected into every request")
+    p.add_argument("--rtc-no-jacobian", action="store_const", const=False, dest="rtc_jacobian",
+                   help="rtc: Jacobian-free guidance (correction = error; about half the server time)")
+    p.add_argument("--control-hz", type=float, help="run in wall-clock real time at this rate (default: the sim's "
+                   "control rate with --executor async/rtc or --latency-ms; else as fast as possible)")
     p.add_argument("--max-steps", type=int, help="cap each trial at this many steps (unset: the suite's limit; "
                    "demos the expert collects keep the suite's limit)")
     p.add_argument("--render-size", type=int, default=256, help="square render size before resizing to the model's")
@@ -209,7 +286,9 @@ def main(argv: list[str] | None = None) -> int:
         evaluate(args.server, args.sim, args.suite, args.tasks, args.trials, seed=args.seed, replan=args.replan,
                  demo_from=args.demo_from, video_dir=args.video, out=args.out, render_size=args.render_size,
                  fast_render=args.fast_render, api_key=args.api_key, max_steps=args.max_steps,
-                 first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress)
+                 first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress,
+                 executor=args.executor, latency_ms=args.latency_ms, control_hz=args.control_hz,
+                 rtc_jacobian=args.rtc_jacobian)
     except (ValueError, FileNotFoundError) as exc:
         print(f"contextflow-eval: {exc}", file=sys.stderr)
         return 2

@@ -76,6 +76,18 @@ class ServerProcess:
         return "".join(self.output)
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """2 shared cores: one torch thread per process is several times faster than two fighting ones. Modules that
+    train or run models in-process use it: pytestmark = pytest.mark.usefixtures("one_torch_thread")."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def tiny_policy():
     from contextflow.model import build_policy
@@ -99,6 +111,27 @@ def meta(tiny_policy):
     from contextflow.server.loading import LoadedPolicy
 
     return metadata_for(LoadedPolicy(tiny_policy, "trained", "tiny test checkpoint", "fp32"), ServerConfig())
+
+
+def infer_together(clients: list, requests: list[dict]) -> tuple[list, list]:
+    """Every client sends its infer request (kwargs of client.infer) at the same moment, from its own thread behind
+    a barrier, so the server can batch them -> (actions per client, the batch size each reply reports)."""
+    n = len(clients)
+    together: list = [None] * n
+    sizes: list = [0] * n
+    barrier = threading.Barrier(n)
+
+    def run(i: int) -> None:
+        barrier.wait()
+        together[i] = clients[i].infer(**requests[i])
+        sizes[i] = clients[i].server_timing["batch_size"]
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return together, sizes
 
 
 def make_episode(meta, seed: int, steps: int = 40, image_side: int | None = None) -> Episode:

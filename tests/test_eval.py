@@ -95,3 +95,58 @@ def test_max_steps_caps_trials_not_the_experts_demo_and_prompt_override(tiny_ser
     (task,) = results["tasks"]
     assert task["demo"].startswith("expert") and task["episodes"][0]["steps"] == 10
     assert results["prompt_override"] == "" and "prompt sent: ''" in (tmp_path / "results/results.md").read_text()
+
+
+class Endless(FakeEnv):
+    """FakeEnv that runs to max_steps whatever the actions."""
+
+    def success(self) -> bool:
+        return False
+
+
+@pytest.mark.parametrize("mode", ["sync", "rtc"])
+def test_rollout_in_real_time_renders_only_for_requests(tiny_server, mode):
+    from contextflow.client import ContextFlowClient
+
+    env = Endless(max_steps=40)
+    with ContextFlowClient(tiny_server.url) as client:
+        rng = np.random.default_rng(0)
+        client.set_demo(Episode(images={c: rng.integers(0, 255, (20, 16, 16, 3), dtype=np.uint8) for c in env.cameras},
+                                state=rng.normal(size=(20, 8)), actions=rng.normal(size=(20, 7)), prompt="reach"))
+        agent = PolicyAgent(client, replan_every=4, mode=mode, realtime_hz=50.0, seed_for=lambda t: t)
+        rec = run_episode(env, 0, agent, render_every=0)
+        stats = agent.episode_stats()
+        agent.close()
+    assert rec.steps == 40 and [t for t, _, _ in agent.executor.trace] == list(range(40))
+    assert env.renders == stats["requests"]  # images only for the requests sent
+    assert stats["switches"] == stats["chunks"] - 1 and stats["switches"] + stats["others"] == 39
+    if mode == "sync":
+        assert rec.image_steps == list(range(0, 40, 4)) and stats["mean_delay"] == 0
+    else:  # the server answers within a few 20 ms slots: the queue never runs dry, no slot is lost waiting
+        assert stats["lost_waiting"] == 0 and stats["mean_delay"] >= 1
+
+
+def test_execution_summary_pools_trials():
+    rows = [{"switch_jump_sum": 2.0, "switches": 2, "other_jump_sum": 3.0, "others": 6, "lost_waiting": 4,
+             "lost_other": 0, "mean_delay": 3.0, "mean_latency_ms": 100.0},
+            {"switch_jump_sum": 1.0, "switches": 1, "other_jump_sum": 1.0, "others": 2, "lost_waiting": 0,
+             "lost_other": 2, "mean_delay": 5.0, "mean_latency_ms": 120.0}]
+    got = eval_mod.execution_summary(rows)
+    assert got["switch_jump"] == 1.0 and got["other_jump"] == 0.5 and got["switch_ratio"] == 2.0
+    assert got["lost_waiting_per_trial"] == 2.0 and got["lost_other_per_trial"] == 1.0 and got["mean_delay_steps"] == 4
+
+
+@needs_libero
+@pytest.mark.slow
+def test_eval_with_the_rtc_executor_and_injected_latency(tiny_server, tmp_path):
+    rc = eval_mod.main(["--server", tiny_server.url, "--sim", "libero", "--suite", "libero_object",
+                        "--tasks", "0", "--trials", "1", "--max-steps", "30", "--out", str(tmp_path / "results"),
+                        "--render-size", "64", "--fast-render", "--executor", "rtc", "--latency-ms", "100",
+                        "--no-progress"])
+    assert rc == 0
+    results = json.loads((tmp_path / "results/results.json").read_text())
+    (task,) = results["tasks"]
+    assert results["executor"] == "rtc" and results["control_hz"] == 20.0 and results["rtc"]
+    episode = task["episodes"][0]
+    assert episode["steps"] == 30 and episode["requests"] >= 3 and episode["mean_delay"] >= 2  # 100 ms = 2 slots
+    assert "switch ratio" in (tmp_path / "results/results.md").read_text()

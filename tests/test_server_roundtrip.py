@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-import threading
 
 import numpy as np
 import pytest
-from conftest import ServerProcess, expected_actions, make_episode, make_obs
+from conftest import ServerProcess, expected_actions, infer_together, make_episode, make_obs
 from websockets.sync.client import connect
 
 from contextflow.client import AsyncContextFlowClient, ChunkExecutor, ContextFlowClient, NoDemoError
@@ -64,20 +63,7 @@ def test_batched_answers_equal_unbatched(server, meta):
             c.set_demo(ep)
         alone = [c.infer(make_obs(meta, i), seed=i) for i, c in enumerate(clients)]  # one at a time
         batches_before = server.metric("contextflow_batch_size_count")
-        together: list = [None] * n
-        sizes: list = [None] * n
-        barrier = threading.Barrier(n)
-
-        def run(i: int) -> None:
-            barrier.wait()
-            together[i] = clients[i].infer(make_obs(meta, i), seed=i)
-            sizes[i] = clients[i].server_timing["batch_size"]
-
-        threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        together, sizes = infer_together(clients, [{"obs": make_obs(meta, i), "seed": i} for i in range(n)])
         assert max(sizes) > 1, f"requests were never batched: {sizes}"
         assert server.metric("contextflow_batch_size_count") - batches_before < n
         for i in range(n):

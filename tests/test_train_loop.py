@@ -23,13 +23,7 @@ from train_fixtures import make_episodes, write_lerobot, write_libero_hdf5
 pytest.importorskip("pyarrow")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """2 shared cores: one torch thread per process is several times faster than two fighting ones."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -2,6 +2,8 @@
 
     contextflow-train --data PATH --preset cpu --out CKPT [--split none|paper|FILE] [--steps N] [--resume] ...
     torchrun --nproc-per-node 2 -m contextflow.train --data PATH --preset cpu --out CKPT
+    torchrun --nproc-per-node 8 -m contextflow.train --data PATH --preset paper --out CKPT \
+        --init-pi0 PI0_FOLDER --tokenizer paligemma_tokenizer.model --fsdp      # the paper's recipe, from pi0
 
 --preset names a recipe (train/recipes.py: paper, cpu, tiny), which names its model preset. Any flag given
 overrides the recipe. --resume continues the run in --out from its latest checkpoint (same recipe, split and
@@ -26,7 +28,8 @@ _OVERRIDES = {
     "lora_rank": "lora_rank", "lora_alpha": "lora_alpha", "ema": "ema_decay", "samples_per_demo": "samples_per_demo",
     "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "val_episodes": "val_episodes",
     "val_every": "val_every", "val_samples": "val_samples",
-    "precision": "precision", "save_every": "save_every", "keep": "keep_checkpoints", "log_every": "log_every",
+    "precision": "precision", "fsdp": "fsdp", "save_every": "save_every", "keep": "keep_checkpoints",
+    "log_every": "log_every",
     "seed": "seed", "workers": "workers", "cache_gb": "cache_gb",
 }
 
@@ -45,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "JSON feature map (unset: auto)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     p.add_argument("--init", default=None, help="start from this checkpoint's weights (not its optimizer)")
+    p.add_argument("--init-pi0", default=None, metavar="PATH",
+                   help="start SigLIP, the action expert and pi0's state/action/time projections from a pi0 PyTorch "
+                        "checkpoint (openpi's converted folder or LeRobot's pi0 / pi0_base: model.safetensors + "
+                        "config.json); the context expert and compressors stay random (paper Sec. 4)")
     p.add_argument("--stop-at", type=int, default=None, help="stop after this step (the schedule still spans --steps)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (unset: torch's)")
@@ -69,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="supervise chunk rows past an episode's end with the held last action (unset: masked)")
     g.add_argument("--precision", choices=("auto", "fp32", "bf16"),
                    help="auto: bf16 autocast on CUDA, fp32 on CPU")
+    g.add_argument("--fsdp", action="store_true", default=None,
+                   help="shard parameters, gradients and AdamW state over the torchrun processes (FSDP, "
+                        "fully_shard) instead of replicating them (DDP); bf16 compute, fp32 gradient reduction")
     g.add_argument("--save-every", type=int, help="steps between step checkpoints")
     g.add_argument("--val-episodes", type=int, help="per seen task, its last N episodes are held out of training "
                                                     "for a validation loss in loss.csv (0: none)")
@@ -90,13 +100,16 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--variant", choices=("contextflow", "plain", "text_only"),
                    help="plain: no compressors; text_only: no demo")
     m.add_argument("--action-horizon", type=int, help="actions per chunk")
+    m.add_argument("--tokenizer", metavar="PATH.model",
+                   help="SentencePiece model for prompts (PaliGemma's paligemma_tokenizer.model with --init-pi0), "
+                        "in pi0's prompt format; copied into the checkpoint (unset: byte-level)")
     return p
 
 
 def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
     """-> (train config, split, features, model overrides), from the saved run when resuming."""
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
-    model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon")
+    model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer")
                        if getattr(args, k) is not None}
     out = Path(args.out)
     if args.resume:
@@ -113,7 +126,13 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
         split = args.split or str(out / "split.json")
         features = args.features or saved.get("features", "auto")
         args.init = args.init or saved.get("init")  # the model config came from it
-        return cfg.replace(**overrides), split, features, saved.get("model_overrides", {})
+        args.init_pi0 = args.init_pi0 or saved.get("init_pi0")
+        model_overrides = dict(saved.get("model_overrides", {}))
+        config_path = out / "config.json"  # a run started before ModelConfig.numerics existed keeps its numerics
+        if "numerics" not in model_overrides and config_path.is_file() and \
+                "numerics" not in json.loads(config_path.read_text()):
+            model_overrides["numerics"] = "legacy"
+        return cfg.replace(**overrides), split, features, model_overrides
     cfg = get_recipe(args.preset or "cpu", **overrides)
     return cfg, args.split or "none", args.features or "auto", model_overrides
 
@@ -132,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         trainer = Trainer(args.data, args.out, cfg, split=split, features=features, device=args.device,
                           init=args.init, model_overrides=model_overrides, progress=not args.no_progress,
-                          tensorboard=args.tensorboard)
+                          tensorboard=args.tensorboard, init_pi0=args.init_pi0)
     except (DatasetError, ValueError, FileNotFoundError) as exc:
         print(f"contextflow-train: {exc}", file=sys.stderr)
         return 2

@@ -2,7 +2,9 @@
 
 - `paper`: the paper's recipe (Sec. 4 / Supp. S1): AdamW, cosine with warmup (peak 2.5e-5, floor 2.5e-6,
   1,000 warmup steps), batch 32, 20k steps, LoRA rank 32 / alpha 32 on the action expert (the paper starts it
-  from pi0's weights; here it starts from whatever --init gives), bf16 autocast on GPU.
+  from pi0's weights: --init-pi0; without it, from whatever --init gives), bf16 autocast on GPU. 1.95 B parameters,
+  1.65 B of them trainable with LoRA: ~27 GiB of fp32 weights, gradients and AdamW moments before activations,
+  so several processes shard them with --fsdp rather than replicate them.
 - `cpu`: the `cpu` model on a 2-core CPU in about an hour: higher rates for a small model trained from scratch,
   no LoRA (a randomly initialized action expert must train in full), 4 samples share each demo (the demo's
   images dominate the step time).
@@ -38,6 +40,7 @@ class TrainConfig:
     prompt_dropout: float = 0.0  # fraction of demo groups trained with an empty prompt (the demo must tell the task)
     hold_last: bool = False  # supervise chunk rows past an episode's end with its held last action (else masked)
     precision: str = "auto"  # "auto" (bf16 autocast on CUDA, fp32 on CPU) | "fp32" | "bf16"
+    fsdp: bool = False  # shard params, grads and AdamW state over processes (train/fsdp.py) instead of DDP
     save_every: int = 500  # steps between checkpoints (and at the end)
     val_episodes: int = 0  # per seen task, its last N episodes are held out of training for the validation loss
     val_every: int = 0  # steps between validation losses (0: at every checkpoint)

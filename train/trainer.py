@@ -6,6 +6,12 @@ Output folder `out/`:
   loss.csv, loss.png                                the loss curve
   checkpoints/step_NNNNNN/                          every `save_every` steps: the same files + train_state/
   latest.json                                       which step folder `--resume` continues from
+  tokenizer.model                                   with a SentencePiece tokenizer (--tokenizer), beside the weights
+
+Starting points: random (the model preset), `init` (a ContextFlow checkpoint's weights) or `init_pi0` (a pi0
+checkpoint: SigLIP, the action expert and pi0's projections, model/pi0.py; the context expert and compressors stay
+random, as in the paper). `config.fsdp` shards parameters, gradients and optimizer state over the processes
+(train/fsdp.py) instead of replicating them (DDP).
 """
 
 from __future__ import annotations
@@ -25,6 +31,8 @@ from torch import nn
 
 from ..datasets import EpisodeReader, EpisodeStore, open_dataset
 from ..model import ContextFlowPolicy, build_policy, get_config, load_checkpoint, save_checkpoint
+from ..model.checkpoint import TOKENIZER
+from ..model.text import SentencePieceTokenizer
 from ..protocol import DemoSpec
 from . import curve, distributed
 from .ema import EMA
@@ -117,10 +125,19 @@ def _decay_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -
 class Trainer:
     def __init__(self, data: "str | os.PathLike | list", out: str | os.PathLike, config: TrainConfig,
                  split: str = "none", features: str = "auto", device: str = "auto", init: str | None = None,
-                 model_overrides: dict | None = None, progress: bool = True, tensorboard: bool = False) -> None:
+                 model_overrides: dict | None = None, progress: bool = True, tensorboard: bool = False,
+                 init_pi0: str | None = None) -> None:
         self.cfg, self.out, self.progress = config, Path(out), progress
+        if init and init_pi0:
+            raise ValueError("--init and --init-pi0 exclude each other (one starting point)")
+        if model_overrides and model_overrides.get("tokenizer", "byte") != "byte":
+            tok = os.path.abspath(model_overrides["tokenizer"])  # one embedding row per tokenizer id
+            model_overrides = {"vocab_size": SentencePieceTokenizer(tok).vocab_size, **model_overrides,
+                               "tokenizer": tok}
         self.model_overrides = dict(model_overrides or {})
         self.init = os.path.abspath(init) if init else None
+        self.init_pi0 = os.path.abspath(init_pi0) if init_pi0 else None
+        self.pi0_report = None
         self.dist = distributed.setup(device)
         self.reader = open_dataset(data, features)
         self.split = load_split(split)
@@ -151,20 +168,35 @@ class Trainer:
             policy.set_norm_stats(self.stats)
         else:
             policy = build_policy(mcfg, self.stats, device="cpu", seed=config.seed)
+            if init_pi0:
+                from ..model.pi0 import import_pi0
+
+                self.pi0_report = import_pi0(policy, init_pi0)
+                if self.dist.main:
+                    log.info("%s", self.pi0_report.table())
         # the process's torch RNG drives LoRA init and the flow-matching noise/time draws: seed it per rank
         torch.manual_seed(config.seed * 1_000_003 + self.dist.rank)
         self.lora_layers = apply_lora(action_expert(policy), config.lora_rank, config.lora_alpha) \
             if config.lora_rank else []
         self.policy = policy.to(dev).train()
+        self._loss_module = LossModule(self.policy)
+        self.fsdp = config.fsdp and self.dist.enabled
+        if config.fsdp and not self.dist.enabled:
+            log.warning("--fsdp with one process: nothing to shard, training as usual")
+        if self.fsdp:
+            if config.ema_decay:
+                raise ValueError("--fsdp with --ema is not supported (the EMA shadow would need sharding too)")
+            from . import fsdp
+
+            fsdp.shard(self._loss_module, self.policy, bf16=self._bf16())
         named = [(n, p) for n, p in self.policy.named_parameters() if p.requires_grad]
         self.params = [p for _, p in named]
-        fused = dev.type == "cuda"
+        fused = dev.type == "cuda" and not self.fsdp
         self.opt = torch.optim.AdamW(_decay_groups(named, config.weight_decay), lr=config.lr, betas=config.betas,
                                      eps=config.eps, fused=fused or None)
         self.ema = EMA(self.policy, config.ema_decay) if config.ema_decay else None
-        self._loss_module = LossModule(self.policy)
         self.module: nn.Module = self._loss_module
-        if self.dist.enabled:
+        if self.dist.enabled and not self.fsdp:
             self.module = nn.parallel.DistributedDataParallel(
                 self._loss_module, device_ids=[dev.index] if dev.type == "cuda" else None,
                 find_unused_parameters=True)  # the last layer's context-expert outputs feed nothing
@@ -196,8 +228,9 @@ class Trainer:
                      sum(p.numel() for p in self.params) / 1e6,
                      f" (LoRA rank {config.lora_rank} on {len(self.lora_layers)} action-expert layers)"
                      if self.lora_layers else "", config.batch_size * config.grad_accum, self.dist.world, dev)
-            if self.lora_layers and not init:
-                log.warning("LoRA on a randomly initialized action expert (no --init): its base weights stay random")
+            if self.lora_layers and not (init or init_pi0):
+                log.warning("LoRA on a randomly initialized action expert (no --init / --init-pi0): its base weights "
+                            "stay random")
         self.tensorboard = curve.TensorBoard(self.out / "tensorboard") if tensorboard and self.dist.main else None
         self.step = 0
         self.history: list[dict] = []
@@ -215,9 +248,11 @@ class Trainer:
                    single_episode_tasks=self.sampler.single_episode_tasks)
         return rec
 
-    def _servable_policy(self) -> ContextFlowPolicy:
-        """A plain policy (LoRA merged, EMA weights when on) on the meta device with the real tensors assigned."""
-        values = self.ema.values(self.policy) if self.ema is not None else None
+    def _servable_policy(self, values: dict | None = None) -> ContextFlowPolicy:
+        """A plain policy (LoRA merged, EMA weights when on) on the meta device with the real tensors assigned.
+        `values`: the full state dict gathered from FSDP shards."""
+        if self.ema is not None:
+            values = self.ema.values(self.policy)
         state = {k: v.detach().to("cpu") for k, v in merged_state_dict(self.policy, values).items()}
         with torch.device("meta"):
             plain = ContextFlowPolicy(self.model_config, self.stats)
@@ -227,9 +262,16 @@ class Trainer:
     def save(self) -> Path:
         """Write checkpoints/step_N (all ranks take part: each writes its RNG) and refresh out/'s servable files."""
         d, step = self.dist, self.step
-        checksum = float(sum(p.detach().double().sum() for p in self.params))
-        if not distributed.same_on_all(d, checksum):
-            raise RuntimeError(f"step {step}: the {d.world} processes hold different weights (DDP out of sync)")
+        gathered, module, opt = None, self.policy, self.opt
+        if self.fsdp:  # every rank takes part in the gather; rank 0 gets the full tensors
+            from . import fsdp
+
+            gathered, opt_state = fsdp.gather(self._loss_module, self.opt)
+            module, opt = fsdp.Gathered(gathered), fsdp.Gathered(opt_state)
+        else:
+            checksum = float(sum(p.detach().double().sum() for p in self.params))
+            if not distributed.same_on_all(d, checksum):
+                raise RuntimeError(f"step {step}: the {d.world} processes hold different weights (DDP out of sync)")
         final = self.out / "checkpoints" / f"step_{step:06d}"
         tmp = self.out / "checkpoints" / f".step_{step:06d}.tmp"
         with torch.random.fork_rng(devices=[]):
@@ -242,19 +284,19 @@ class Trainer:
             _save_tensors(rng_state(), tmp / "train_state" / f"rng_rank{d.rank}.safetensors")
             distributed.barrier(d)
             if d.main:
-                save_checkpoint(self._servable_policy(), tmp)
+                save_checkpoint(self._servable_policy(gathered), tmp)
                 (tmp / SPLIT_FILE).write_text(json.dumps(self.split_record(), indent=1))
                 (tmp / "train_config.json").write_text(json.dumps(
                     {"train": self.cfg.to_dict(), "model_preset": self.model_config.preset,
-                     "model_overrides": self.model_overrides, "init": self.init,
+                     "model_overrides": self.model_overrides, "init": self.init, "init_pi0": self.init_pi0,
                      "features": self.reader.features.to_dict(), "dataset": dataset_record(self.reader),
                      "world_size": d.world, "lora_layers": self.lora_layers}, indent=1))
                 info = {"step": step, "history": self.history, "window": self._window,
                         "window_dims": self._window_dims, "elapsed_s": self._elapsed}
-                save_train_state(tmp, self.policy, self.opt, self.ema, info, d.rank, d.world, [])
+                save_train_state(tmp, module, opt, self.ema, info, d.rank, d.world, [])
                 shutil.rmtree(final, ignore_errors=True)
                 os.replace(tmp, final)
-                for name in SERVABLE:
+                for name in SERVABLE + ((TOKENIZER,) if (final / TOKENIZER).is_file() else ()):
                     shutil.copyfile(final / name, self.out / f".{name}.tmp")
                     os.replace(self.out / f".{name}.tmp", self.out / name)
                 write_latest(self.out, final, step)
@@ -285,7 +327,12 @@ class Trainer:
         if folder is None:
             raise FileNotFoundError(f"{self.out / 'latest.json'}: missing (no checkpoint to resume in {self.out})")
         read_state_info(folder)
-        info, rng_ok = load_train_state(folder, self.policy, self.opt, self.ema, self.dist.rank, self.dist.world)
+        module, opt = self.policy, self.opt
+        if self.fsdp:
+            from . import fsdp
+
+            module, opt = fsdp.ShardedModule(self._loss_module), fsdp.ShardedOptimizer(self._loss_module, self.opt)
+        info, rng_ok = load_train_state(folder, module, opt, self.ema, self.dist.rank, self.dist.world)
         if not rng_ok:
             log.warning("resuming with %d processes from a run with %d: RNG streams start fresh (not bit-exact)",
                         self.dist.world, info.get("world_size"))
@@ -297,11 +344,12 @@ class Trainer:
         return self.step
 
     # ---- the loop -------------------------------------------------------------------------------------------
+    def _bf16(self) -> bool:
+        prec = self.cfg.precision
+        return prec == "bf16" or (prec == "auto" and self.dist.device.type == "cuda")
+
     def _autocast(self):
-        dev, prec = self.dist.device, self.cfg.precision
-        if prec == "bf16" or (prec == "auto" and dev.type == "cuda"):
-            return torch.autocast(dev.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        return torch.autocast(self.dist.device.type, dtype=torch.bfloat16) if self._bf16() else contextlib.nullcontext()
 
     def _loader(self, start: int, stop: int):
         cfg = self.cfg
@@ -326,7 +374,10 @@ class Trainer:
             torch.manual_seed(cfg.seed + 7919)
             for n in range(n_batches):
                 with self._autocast():
-                    out = self.policy.compute_loss(data[n].to(dev))
+                    if self.fsdp:  # through the FSDP root, on every rank (its all-gathers need them all)
+                        out = {"loss": self.module(data[n].to(dev)), "loss_dims": self._loss_module.last_dims}
+                    else:
+                        out = self.policy.compute_loss(data[n].to(dev))
                 total += float(out["loss"]) / n_batches
                 dims += out["loss_dims"].float().cpu() / n_batches
         return {"val_loss": total, **{f"val_loss_d{i}": float(v) for i, v in
@@ -387,7 +438,7 @@ class Trainer:
             self._window[1] += 1
             for i, v in enumerate(dims[: len(self._window_dims)].tolist()):  # this rank's; the mean is for loss
                 self._window_dims[i] += v
-            val = self.validate() if d.main and self._validation_due(stop) else {}
+            val = self.validate() if (d.main or self.fsdp) and self._validation_due(stop) else {}
             if self.step % cfg.log_every == 0 or self.step == stop or val:
                 n = self._window[1]
                 self.history.append({"step": self.step, "loss": self._window[0] / n, "lr": lr,

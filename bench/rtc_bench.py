@@ -1,0 +1,186 @@
+"""Real-time chunking benchmark: synchronous vs naive asynchronous vs RTC chunk execution, in wall-clock real time.
+
+    MUJOCO_GL=egl python bench/rtc_bench.py --aloha-ckpt CKPT --libero-ckpt checkpoints/default --libero-task 0 \\
+        --latency 100 200 --trials 2 --control-hz 20 --out bench_results/rtc
+
+For each sim (ALOHA transfer-cube, one LIBERO task) it serves the checkpoint (`contextflow-serve --torch-threads 1`)
+and, for each injected latency, runs `contextflow-eval`'s loop (sim_clients/evaluate.py) three times: `--executor
+sync` (wait for each chunk, replan every --replan steps), `async` (next chunk requested in the background, spliced
+in at the measured delay), `rtc` (async with real-time chunking guidance through the Jacobian, the paper's) and
+`rtc-nojac` (the Jacobian-free guidance, correction = error). Every run steps the sim at
+--control-hz in wall-clock time and counts:
+- success (only meaningful where the policy succeeds at all),
+- control steps lost waiting for a chunk per trial (after the episode's first chunk),
+- the switch ratio: mean |a_t - a_(t-1)| at chunk switches over the mean at the other steps (1 = no jump),
+- the measured delay (control steps between a request and its chunk) and the mean round trip.
+The last line is the ratio that matters: RTC's switch ratio against naive async's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+# name -> (contextflow-eval --executor, rtc jacobian); rtc-nojac: the Jacobian-free variant (correction = error)
+EXECUTORS = {"sync": ("sync", None), "async": ("async", None), "rtc": ("rtc", None), "rtc-nojac": ("rtc", False)}
+
+
+def serve(ckpt: str) -> tuple[subprocess.Popen, str]:
+    """contextflow-serve on a free port with one torch thread; -> (process, ws url)."""
+    proc = subprocess.Popen([sys.executable, "-m", "contextflow.server.cli", "--ckpt", str(ckpt), "--port", "0",
+                             "--torch-threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    found: dict[str, str] = {}
+    ready = threading.Event()
+
+    def read() -> None:
+        for line in proc.stdout:
+            m = re.search(r"listening on (ws://\S+)", line)
+            if m:
+                found["url"] = m.group(1)
+                ready.set()
+        ready.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    if not ready.wait(300) or "url" not in found:
+        proc.kill()
+        raise RuntimeError(f"contextflow-serve --ckpt {ckpt} did not start")
+    return proc, found["url"]
+
+
+def record_demo(url: str, sim: str, suite: str | None, task: str, args: argparse.Namespace, folder: Path) -> Path:
+    """One expert demo from a configuration no trial uses, saved once so every run of this sim sees the same demo."""
+    from contextflow.client import ContextFlowClient
+    from contextflow.sim_clients.evaluate import expert_demo
+    from contextflow.sim_clients.sims import get_sim, select_tasks
+
+    spec = get_sim(sim)
+    suite = spec.check_suite(suite)
+    (task_id,) = select_tasks(spec, suite, [task])
+    with ContextFlowClient(url) as client:
+        meta = client.meta
+    env = spec.make_env(suite, task_id, tuple(meta.image_size), render=True, cameras=tuple(meta.cameras),
+                        seed=args.seed, render_size=args.render_size, fast_render=True)
+    try:
+        demo, _ = expert_demo(spec, env, args.trials, args.seed, task_id)
+    finally:
+        env.close()
+    folder.mkdir(parents=True, exist_ok=True)
+    demo.save(folder / f"{sim}_demo.npz")
+    return folder
+
+
+def run(args: argparse.Namespace) -> list[dict]:
+    import tempfile
+
+    from contextflow.sim_clients.evaluate import evaluate
+
+    sims = []
+    if args.aloha_ckpt:
+        sims.append(("aloha", None, "transfer_cube", args.aloha_ckpt, args.aloha_demos, args.aloha_max_steps))
+    if args.libero_ckpt:
+        sims.append(("libero", args.libero_suite, str(args.libero_task), args.libero_ckpt, args.libero_demos,
+                     args.libero_max_steps))
+    rows = []
+    scratch = Path(tempfile.mkdtemp(prefix="rtc_bench_"))
+    for sim, suite, task, ckpt, demos, max_steps in sims:
+        proc, url = serve(ckpt)
+        try:
+            demos = demos or record_demo(url, sim, suite, task, args, scratch / sim)
+            for latency in args.latency:
+                for executor in args.executors:
+                    mode, jacobian = EXECUTORS[executor]
+                    started = time.perf_counter()
+                    res = evaluate(url, sim, suite, [task], trials=args.trials, seed=args.seed, replan=args.replan,
+                                   demo_from=demos, out=None, render_size=args.render_size, fast_render=True,
+                                   max_steps=max_steps, progress=False, executor=mode, rtc_jacobian=jacobian,
+                                   latency_ms=float(latency), control_hz=args.control_hz, log=lambda *a: None)
+                    (t,) = res["tasks"]
+                    x = t["execution"]
+                    row = {"sim": sim, "task": t["task"], "latency_ms": latency, "executor": executor,
+                           "rtc_served": res["rtc"], "successes": t["successes"], "trials": t["trials"],
+                           "mean_steps": t["mean_steps"], **x, "seconds": round(time.perf_counter() - started, 1)}
+                    rows.append(row)
+                    print(f"{sim:6s} {latency:4d} ms {executor:9s}  success {t['successes']}/{t['trials']}  "
+                          f"lost waiting {x['lost_waiting_per_trial']:5.1f}/trial  switch ratio "
+                          f"{x['switch_ratio']:5.2f}  delay {x['mean_delay_steps']:4.1f} steps  round trip "
+                          f"{x['mean_latency_ms']:5.0f} ms  late splices {x['late_switches']}  "
+                          f"({row['seconds']:.0f} s)", flush=True)
+        finally:
+            proc.terminate()
+            proc.wait(30)
+    return rows
+
+
+def markdown(rows: list[dict], args: argparse.Namespace) -> str:
+    lines = [f"{args.control_hz:g} Hz control in wall-clock time, replan/execution horizon {args.replan}, "
+             f"{args.trials} trials per row, seed {args.seed}; trial length: ALOHA "
+             f"{args.aloha_max_steps or 'the sim limit'} steps, LIBERO {args.libero_max_steps or 'the suite limit'}",
+             "",
+             "| sim | latency | executor | success | steps lost waiting / trial | switch ratio | "
+             "jump at switches | jump elsewhere | delay (steps) | round trip (ms) | late splices | "
+             "steps lost to the sim / trial |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['sim']} | {r['latency_ms']} ms | {r['executor']} | {r['successes']}/{r['trials']} | "
+                     f"{r['lost_waiting_per_trial']:.1f} | **{r['switch_ratio']:.2f}** | {r['switch_jump']:.4f} | "
+                     f"{r['other_jump']:.4f} | {r['mean_delay_steps']:.1f} | {r['mean_latency_ms']:.0f} | "
+                     f"{r['late_switches']} | {r['lost_other_per_trial']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--aloha-ckpt", help="checkpoint for ALOHA transfer-cube (state/actions 14, camera 'top')")
+    p.add_argument("--aloha-demos", help="demo folder for ALOHA (unset: the scripted expert records one)")
+    p.add_argument("--libero-ckpt", default=str(ROOT / "checkpoints" / "default"), help="checkpoint for LIBERO "
+                   "('' to skip)")
+    p.add_argument("--libero-suite", default="libero_object")
+    p.add_argument("--libero-task", default="0", help="task index, id or language")
+    p.add_argument("--libero-demos", help="demo folder for LIBERO (unset: the scripted expert records one)")
+    p.add_argument("--latency", type=int, nargs="+", default=[100, 200], help="injected latency per request, ms")
+    p.add_argument("--trials", type=int, default=2)
+    p.add_argument("--aloha-max-steps", type=int, default=200, help="cap ALOHA trials (0: the sim's 400)")
+    p.add_argument("--libero-max-steps", type=int, default=0, help="cap LIBERO trials (0: the suite's limit)")
+    p.add_argument("--replan", type=int, default=5)
+    p.add_argument("--control-hz", type=float, default=20.0)
+    p.add_argument("--render-size", type=int, default=128)
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--executors", nargs="+", choices=list(EXECUTORS), default=list(EXECUTORS))
+    p.add_argument("--out", help="write rtc_bench.md and rtc_bench.json here")
+    args = p.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    rows = run(args)
+    table = markdown(rows, args)
+    print("\n" + table)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "rtc_bench.md").write_text(table)
+        (out / "rtc_bench.json").write_text(json.dumps({"args": vars(args), "rows": rows}, indent=2))
+    for sim in dict.fromkeys(r["sim"] for r in rows):
+        for latency in args.latency:
+            by = {r["executor"]: r for r in rows if r["sim"] == sim and r["latency_ms"] == latency}
+            ratios = ", ".join(f"{k} {r['switch_ratio']:.2f}" for k, r in by.items())
+            lost = ", ".join(f"{k} {r['lost_waiting_per_trial']:.1f}" for k, r in by.items())
+            print(f"{sim} {latency} ms: switch ratio {ratios}; steps lost waiting / trial {lost}")
+    mean = {k: np.mean([r["switch_ratio"] for r in rows if r["executor"] == k]) for k in args.executors}
+    if "async" in mean:
+        print("switch ratio, mean over runs: " + ", ".join(f"{k} {v:.2f}" for k, v in mean.items())
+              + "".join(f"; {k} {mean['async'] / v:.1f}x lower than naive async" for k, v in mean.items()
+                        if k.startswith("rtc")))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
