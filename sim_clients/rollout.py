@@ -108,7 +108,7 @@ class PolicyAgent:
         return self.executor.needs_observation()
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
-        if self.seed_for is not None:
+        if self.seed_for is not None and "images" in obs:  # rendered: the executor sends this one
             obs = {**obs, "seed": self.seed_for(self.executor.t)}
         waits = len(self.executor.waits)
         action = self.executor.step(obs)

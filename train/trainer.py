@@ -207,6 +207,7 @@ class Trainer:
         self.val_sampler = InContextSampler(self.store, self.val_episodes, mcfg.action_horizon, spec,
                                             seed=config.seed + 1, samples_per_demo=config.samples_per_demo,
                                             demo_episodes=self.train_episodes) if self.val_episodes else None
+        self._val_batches: list | None = None  # validate()'s collated samples, built at its first call
         if self.dist.main:
             rec = self.split.describe(self.reader.tasks)
             log.info("%s: %d episodes, %d tasks (cameras %s, state %d, actions %d); split %s: %d seen tasks / %d "
@@ -367,17 +368,19 @@ class Trainer:
         if self.val_sampler is None:
             return {}
         cfg, dev = self.cfg, self.dist.device
-        data = MicroBatches(self.val_sampler, self.policy.collator, cfg.batch_size, 0, 1)
-        n_batches = max(1, math.ceil(cfg.val_samples / cfg.batch_size))
+        if self._val_batches is None:  # the samples are fixed: read and collate them once per run
+            data = MicroBatches(self.val_sampler, self.policy.collator, cfg.batch_size, 0, 1)
+            self._val_batches = [data[n] for n in range(max(1, math.ceil(cfg.val_samples / cfg.batch_size)))]
+        n_batches = len(self._val_batches)
         total, dims = 0.0, torch.zeros(self.model_config.pad_dim)
         with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []), torch.no_grad():
             torch.manual_seed(cfg.seed + 7919)
-            for n in range(n_batches):
+            for batch in self._val_batches:
                 with self._autocast():
                     if self.fsdp:  # through the FSDP root, on every rank (its all-gathers need them all)
-                        out = {"loss": self.module(data[n].to(dev)), "loss_dims": self._loss_module.last_dims}
+                        out = {"loss": self.module(batch.to(dev)), "loss_dims": self._loss_module.last_dims}
                     else:
-                        out = self.policy.compute_loss(data[n].to(dev))
+                        out = self.policy.compute_loss(batch.to(dev))
                 total += float(out["loss"]) / n_batches
                 dims += out["loss_dims"].float().cpu() / n_batches
         return {"val_loss": total, **{f"val_loss_d{i}": float(v) for i, v in
