@@ -10,6 +10,8 @@ dtypes, unknown msgpack extension types, and arrays whose shape disagrees with t
 
 from __future__ import annotations
 
+import math
+from functools import lru_cache
 from typing import Any
 
 import msgpack
@@ -44,24 +46,29 @@ def _parse_dtype(raw: Any) -> np.dtype:
         raw = raw.decode("ascii", "replace")
     if not isinstance(raw, str) or len(raw) > 16:
         raise ProtocolError(f"array dtype must be a short numpy dtype string, got {type(raw).__name__}", "dtype")
+    return _dtype_of(raw)
+
+
+@lru_cache(maxsize=256)  # every frame names the same few dtypes; refusals raise, so they are never cached
+def _dtype_of(name: str) -> np.dtype:
     try:
-        dtype = np.dtype(raw)
+        dtype = np.dtype(name)
     except TypeError as exc:
-        raise ProtocolError(f"unknown dtype {raw!r}", "dtype") from exc
+        raise ProtocolError(f"unknown dtype {name!r}", "dtype") from exc
     return _check_dtype(dtype, "dtype")
 
 
 def _decode(obj: dict) -> Any:
+    _refuse_timestamps(obj)
+    _refuse_timestamps(obj.values())
     if b"__ndarray__" in obj:
         dtype = _parse_dtype(obj.get(b"dtype"))
         shape, data = obj.get(b"shape"), obj.get(b"data")
-        if not isinstance(shape, list) or len(shape) > _MAX_NDIM or not all(
-            isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape
-        ):
+        if type(shape) is not list or len(shape) > _MAX_NDIM or not all(type(n) is int and n >= 0 for n in shape):
             raise ProtocolError(f"array shape must be a list of at most {_MAX_NDIM} non-negative ints", "shape")
         if not isinstance(data, bytes):
             raise ProtocolError(f"array data must be bytes, got {type(data).__name__}", "data")
-        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+        count = math.prod(shape)  # exact (no int64 wrap-around for absurd shapes)
         if count * dtype.itemsize != len(data):
             raise ProtocolError(
                 f"array of shape {shape} and dtype {dtype.str} needs {count * dtype.itemsize} bytes, got {len(data)}", "data"
@@ -95,24 +102,24 @@ def unpackb(data: bytes, max_bytes: int | None = DEFAULT_MAX_FRAME_BYTES) -> Any
     if max_bytes is not None and len(data) > max_bytes:
         raise ProtocolError(f"frame of {len(data)} bytes exceeds the limit of {max_bytes} bytes", None, code="frame_too_large")
     try:
-        obj = msgpack.unpackb(data, object_hook=_decode, ext_hook=_refuse_ext, raw=False, strict_map_key=False)
+        obj = msgpack.unpackb(data, object_hook=_decode, list_hook=_decode_list, ext_hook=_refuse_ext, raw=False,
+                              strict_map_key=False)
     except ProtocolError:
         raise
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
         raise ProtocolError(f"malformed msgpack frame ({type(exc).__name__}: {str(exc) or 'invalid bytes'})") from exc
-    _refuse_timestamps(obj)
+    _refuse_timestamps((obj,))
     return obj
 
 
-def _refuse_timestamps(obj: Any) -> None:
-    # msgpack decodes extension -1 (timestamp) itself, without asking ext_hook: find and refuse it here.
-    stack = [obj]
-    while stack:
-        item = stack.pop()
-        if isinstance(item, msgpack.Timestamp):
+def _refuse_timestamps(items: Any) -> None:
+    # msgpack decodes extension -1 (timestamp) itself, without asking ext_hook. The hooks see every map (its keys and
+    # values) and list as it is built, innermost first, so checking direct items covers the frame in the one pass.
+    for item in items:
+        if type(item) is msgpack.Timestamp:
             _refuse_ext(-1, b"")
-        elif isinstance(item, dict):
-            stack.extend(item.keys())
-            stack.extend(item.values())
-        elif isinstance(item, list):
-            stack.extend(item)
+
+
+def _decode_list(items: list) -> list:
+    _refuse_timestamps(items)
+    return items

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from .errors import expected
@@ -25,19 +27,34 @@ def rotate_180(img: np.ndarray) -> np.ndarray:
     return img[..., ::-1, ::-1, :]
 
 
-def _resize_bilinear(img: np.ndarray, height: int, width: int) -> np.ndarray:
-    # [..., H, W, C] uint8 -> [..., height, width, C] uint8, half-pixel centers (as PIL and OpenCV).
-    h, w = img.shape[-3], img.shape[-2]
+@lru_cache(maxsize=64)
+def _bilinear_taps(h: int, w: int, height: int, width: int) -> tuple[np.ndarray, ...]:
+    """An h x w -> height x width resize's source rows y0, y1 and columns x0, x1, with the weights of the second
+    ones (wy, wx) and of the first (1 - wy, 1 - wx); half-pixel centers, as PIL and OpenCV. Cached: a robot sends
+    the same image size every time."""
     ys = np.clip((np.arange(height) + 0.5) * (h / height) - 0.5, 0, h - 1)
     xs = np.clip((np.arange(width) + 0.5) * (w / width) - 0.5, 0, w - 1)
-    y0, x0 = ys.astype(np.int64), xs.astype(np.int64)
+    y0, x0 = ys.astype(np.intp), xs.astype(np.intp)
     y1, x1 = np.minimum(y0 + 1, h - 1), np.minimum(x0 + 1, w - 1)
     wy = (ys - y0)[:, None, None].astype(np.float32)
     wx = (xs - x0)[None, :, None].astype(np.float32)
-    src = img.astype(np.float32)
-    top = src[..., y0, :, :][..., :, x0, :] * (1 - wx) + src[..., y0, :, :][..., :, x1, :] * wx
-    bottom = src[..., y1, :, :][..., :, x0, :] * (1 - wx) + src[..., y1, :, :][..., :, x1, :] * wx
-    return np.clip(np.rint(top * (1 - wy) + bottom * wy), 0, 255).astype(np.uint8)
+    taps = (y0, y1, x0, x1, wy, wx, 1 - wy, 1 - wx)
+    for a in taps:
+        a.setflags(write=False)
+    return taps
+
+
+def _resize_bilinear(img: np.ndarray, height: int, width: int) -> np.ndarray:
+    # [..., H, W, C] uint8 -> [..., height, width, C] uint8. The rows, then the columns, each output pixel reads are
+    # gathered while still uint8 and only those are converted: the client resizes every request (a robot's hot path).
+    y0, y1, x0, x1, wy, wx, vy, vx = _bilinear_taps(img.shape[-3], img.shape[-2], height, width)
+    top_rows, bottom_rows = np.take(img, y0, axis=-3), np.take(img, y1, axis=-3)
+    top = np.take(top_rows, x0, axis=-2).astype(np.float32) * vx + np.take(top_rows, x1, axis=-2).astype(np.float32) * wx
+    bottom = (np.take(bottom_rows, x0, axis=-2).astype(np.float32) * vx
+              + np.take(bottom_rows, x1, axis=-2).astype(np.float32) * wx)
+    out = top * vy + bottom * wy
+    np.rint(out, out=out)
+    return np.clip(out, 0, 255, out=out).astype(np.uint8)
 
 
 def resize_with_pad(img: np.ndarray, height: int, width: int) -> np.ndarray:

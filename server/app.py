@@ -82,7 +82,7 @@ class App:
         self.worker = ModelWorker(loaded.compute)
         self.batcher = Batcher(
             self.policy, self.worker, self.metrics, window_ms=config.batch_window_ms, max_batch=config.max_batch,
-            could_join=self.sessions.with_demo,
+            could_join=self.sessions.with_demo, inline_max_ms=config.inline_max_ms,
         )
         self._default_episode = default_demo
         self.default_demo: Demo | None = None
@@ -176,8 +176,9 @@ class App:
                 await ws.close(1001, "server shutting down")
                 return False
             async with asyncio.timeout(self.config.request_timeout_s):  # no extra task, unlike wait_for
-                reply = await self._answer(session, message)
-            if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it
+                reply = await self._answer(session, message, started)
+            if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it (the
+                # stages: parse_ms decode + validation, queue_ms -> model call, infer_ms the call; docs/SERVING.md)
                 reply["server_timing"]["total_ms"] = (time.perf_counter() - started) * 1e3
             await ws.send(packb(reply))
             return True
@@ -206,12 +207,13 @@ class App:
 
     # ------------------------------------------------------------ requests
 
-    async def _answer(self, session: Session, message: Any) -> dict[str, Any]:
+    async def _answer(self, session: Session, message: Any, received: float) -> dict[str, Any]:
         if isinstance(message, dict) and message.get(OP_KEY) == "set_demo":
             # Validation, subsampling, resizing and hashing of a multi-MB demo: off the event loop.
             request = await asyncio.to_thread(_parse_demo_request, message, self.meta)
-        else:
+        else:  # an observation is small (the client resized it): parsing it here beats a thread handoff
             request = parse_request(message, self.meta)
+        parse_ms = (time.perf_counter() - received) * 1e3
         if isinstance(request, Infer) and OP_KEY not in message and "demo" in message:
             # An openpi client cannot send set_demo: it may carry the demo in every observation instead.
             # Identical demos hash to the cached entry, so only the first one is encoded.
@@ -227,7 +229,9 @@ class App:
             session.reset()
             return {"ok": True}
         assert isinstance(request, Infer)
-        return await self._infer(session, request)
+        reply = await self._infer(session, request)
+        reply["server_timing"]["parse_ms"] = parse_ms
+        return reply
 
     async def _infer(self, session: Session, request: Infer) -> dict[str, Any]:
         obs = request.observation

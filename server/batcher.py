@@ -6,13 +6,21 @@ while the worker is busy queue up and go into the next call together. An idle wo
 `batch_window_ms` for more, and only when requests have been seen to coincide (one of the last few calls held
 more than one); it stops waiting once every session that holds a demo has a request in. A lone robot, or robots
 whose requests never overlap, never wait. Requests with real-time chunking batch with plain ones: the model gives
-each row its own guidance weights (zero for plain rows)."""
+each row its own guidance weights (zero for plain rows).
+
+One exception to "never on the loop": a lone request (batches have been of one lately) whose model calls are short
+(`inline_max_ms`) runs on the event loop thread itself, when the worker is idle. Handing it to the worker and back
+costs two thread wake-ups (~0.5 ms on a VM, where waking an idle vCPU is slow: docs/SERVING.md) and the loop has
+nothing else to do meanwhile; other sessions' frames wait at most one short call. Once requests coincide, calls go
+back to the worker so the loop keeps parsing the next batch while the model runs."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 import logging
+import math
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -34,13 +42,25 @@ class ModelWorker:
     def __init__(self, context: Callable[[], ContextManager] = contextlib.nullcontext) -> None:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="contextflow-model")
         self._context = context
+        self._busy = threading.Lock()  # held by whoever calls the model: one caller at a time (INTERFACES.md)
 
     def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
-        with self._context():
+        with self._busy, self._context():
             return fn(*args)
 
     async def run(self, fn: Callable[..., Any], *args: Any) -> Any:
         return await asyncio.get_running_loop().run_in_executor(self._executor, self._call, fn, *args)
+
+    def run_here(self, fn: Callable[..., Any], *args: Any) -> tuple[bool, Any]:
+        """Call fn on this thread if the model is free: (True, result); (False, None) while the worker is busy
+        (e.g. encoding a demo), and the caller should queue the call with run() instead."""
+        if not self._busy.acquire(blocking=False):
+            return False, None
+        try:
+            with self._context():
+                return True, fn(*args)
+        finally:
+            self._busy.release()
 
     def shutdown(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
@@ -59,10 +79,13 @@ class _Pending:
 class Batcher:
     def __init__(
         self, policy: Any, worker: ModelWorker, metrics: Metrics, *, window_ms: float, max_batch: int,
-        could_join: Callable[[], int],
+        could_join: Callable[[], int], inline_max_ms: float = 0.0,
     ) -> None:
         self.policy, self.worker, self.metrics = policy, worker, metrics
         self.window_s, self.max_batch = window_ms / 1000.0, max_batch
+        self.inline_max_ms = inline_max_ms
+        self._last_model_ms = math.inf  # the first call goes to the worker and tells how long calls take
+        self._idle = True  # no batch being gathered results for (the batcher task waits on the queue)
         self._could_join = could_join  # sessions that hold a demo: an upper bound on who could join
         self._recent_sizes: deque[int] = deque([1], maxlen=8)  # batch sizes of the last calls: do requests coincide?
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
@@ -80,8 +103,21 @@ class Batcher:
                     rtc: dict | None = None) -> tuple[np.ndarray, dict[str, float]]:
         """actions float32 [H, Da] and timing; the caller bounds the wait (a timed-out request is skipped)."""
         item = _Pending(observation, cache, seed, rtc, asyncio.get_running_loop().create_future())
+        if self._idle and self._queue.empty() and self._inline_ok(1) and self._could_join() == 1:
+            # The only session that could infer, and the batcher idle: it would take this request alone and run it
+            # inline, so run it here and spare the two task switches through the queue. (With more sessions the
+            # queue stays in the way: requests that pile up while an inline call blocks the loop must batch.)
+            ran, out = self.worker.run_here(self._sample, [item])
+            if ran:
+                self._recent_sizes.append(1)
+                self.metrics.model_calls.inc("loop")
+                self._deliver([item], out)
+                return await item.future
         self._queue.put_nowait(item)
         return await item.future
+
+    def _inline_ok(self, n: int) -> bool:
+        return n == 1 and max(self._recent_sizes) == 1 and self._last_model_ms < self.inline_max_ms
 
     async def _gather(self) -> list[_Pending]:
         batch = [await self._queue.get()]
@@ -107,31 +143,52 @@ class Batcher:
             batch = await self._gather()
             if not batch:
                 continue
-            started = time.perf_counter()
+            self._idle = False
             try:
-                results = await self.worker.run(self._sample, batch)
-            except Exception:  # one bad request must not fail its neighbours: retry them one by one
-                log.exception("batch of %d failed; retrying one by one", len(batch))
-                results = []
-                for p in batch:
-                    try:
-                        results.extend(await self.worker.run(self._sample, [p]))
-                    except Exception as exc:
-                        results.append(exc)
-            model_ms = (time.perf_counter() - started) * 1e3
-            self.metrics.batch_size.observe(len(batch))
-            self.metrics.model_latency.observe(model_ms / 1e3, "infer")
-            for p, result in zip(batch, results):
-                if p.future.done():
-                    continue
-                if isinstance(result, BaseException):
-                    p.future.set_exception(result)
-                else:
-                    timing = {"infer_ms": model_ms, "queue_ms": (started - p.enqueued) * 1e3, "batch_size": len(batch)}
-                    p.future.set_result((result, timing))
+                self._deliver(batch, await self._call(batch))
+            finally:
+                self._idle = True
 
-    def _sample(self, batch: list[_Pending]) -> list[np.ndarray | BaseException]:
-        # Runs on the worker thread.
+    async def _call(self, batch: list[_Pending]) -> tuple[list[np.ndarray | BaseException], float, float]:
+        """The model call for one batch, inline or on the worker (see the module docstring); a failed batch is
+        retried one request at a time, so one bad request does not fail its neighbours."""
+        try:
+            if self._inline_ok(len(batch)):
+                ran, out = self.worker.run_here(self._sample, batch)
+                if ran:
+                    self.metrics.model_calls.inc("loop")
+                    return out
+            self.metrics.model_calls.inc("worker")
+            return await self.worker.run(self._sample, batch)
+        except Exception:
+            log.exception("batch of %d failed; retrying one by one", len(batch))
+        results, started, model_ms = [], time.perf_counter(), 0.0
+        for p in batch:
+            try:
+                row, _, ms = await self.worker.run(self._sample, [p])
+                results.extend(row)
+                model_ms += ms
+            except Exception as exc:
+                results.append(exc)
+        return results, started, model_ms
+
+    def _deliver(self, batch: list[_Pending], outcome: tuple[list[np.ndarray | BaseException], float, float]) -> None:
+        results, started, model_ms = outcome
+        self._last_model_ms = model_ms
+        self.metrics.batch_size.observe(len(batch))
+        self.metrics.model_latency.observe(model_ms / 1e3, "infer")
+        for p, result in zip(batch, results):
+            if p.future.done():
+                continue
+            if isinstance(result, BaseException):
+                p.future.set_exception(result)
+            else:
+                timing = {"infer_ms": model_ms, "queue_ms": (started - p.enqueued) * 1e3, "batch_size": len(batch)}
+                p.future.set_result((result, timing))
+
+    def _sample(self, batch: list[_Pending]) -> tuple[list[np.ndarray | BaseException], float, float]:
+        """(one result per request, when the model call started, its ms): the model's own time, no handoffs."""
+        started = time.perf_counter()
         noise = self.policy.make_noise([p.seed for p in batch])
         rtc = [p.rtc for p in batch]
         actions = self.policy.sample_actions([p.observation for p in batch], [p.cache for p in batch], noise=noise,
@@ -142,4 +199,4 @@ class Batcher:
                 out.append(np.ascontiguousarray(row))
             else:  # never hand a robot NaN
                 out.append(ContextFlowError("the model produced non-finite actions", code="internal"))
-        return out
+        return out, started, (time.perf_counter() - started) * 1e3

@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-window-ms", type=float, default=d.batch_window_ms,
                    help="longest wait for other sessions' requests to batch with (only when requests coincide)")
     p.add_argument("--max-batch", type=int, default=d.max_batch, help="most requests in one model call")
+    p.add_argument("--inline-max-ms", type=float, default=d.inline_max_ms,
+                   help="a lone request whose model calls take less than this runs on the event loop thread, "
+                        "saving two thread handoffs; other sessions wait at most one such call (0: never)")
     p.add_argument("--drain-timeout", type=float, default=d.drain_timeout_s, dest="drain_timeout_s",
                    help="on SIGTERM, seconds in-flight requests may take before sessions are closed")
     p.add_argument("--no-warmup", action="store_false", dest="warmup", help="skip the start-up warm-up call")

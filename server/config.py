@@ -33,6 +33,9 @@ class ServerConfig:
     # batching: gather requests of different sessions while the worker is busy, or for at most this window
     batch_window_ms: float = 2.0  # only waited when recent batches show requests arriving together
     max_batch: int = 16
+    # a lone request whose model calls take less than this runs on the event loop thread, without the two thread
+    # handoffs of the worker (server/batcher.py); other sessions' frames wait at most that long. 0: never
+    inline_max_ms: float = 30.0
 
     # start-up: one throwaway encode + infer before "listening", so the first robot does not pay for lazy init
     warmup: bool = True

@@ -93,7 +93,7 @@ def load_policy(ckpt: Path | None, preset: str | None, device: str, torch_thread
     from ..model import CheckpointError, build_policy, load_checkpoint
 
     if torch_threads is not None:
-        torch.set_num_threads(torch_threads)  # process-wide: the model worker thread uses it too
+        torch.set_num_threads(torch_threads)  # process-wide: the model worker and the loop thread alike
 
     device = resolve_device(device)
     precision = resolve_precision(dtype, device)

@@ -86,6 +86,9 @@ class Metrics:
         self.model_latency = Histogram(
             "contextflow_model_latency_seconds", "Model time per call, by kind.", LATENCY_BUCKETS_S, ("kind",)
         )
+        self.model_calls = Counter("contextflow_model_calls_total",
+                                   "Infer model calls, by the thread that made them (loop: inline, worker).",
+                                   ("thread",))
         self.sessions = Gauge("contextflow_sessions", "Open sessions.")
         self.cache_bytes = Gauge("contextflow_demo_cache_bytes", "Bytes held by cached demo encodings.")
         self.cache_entries = Gauge("contextflow_demo_cache_entries", "Cached demo encodings.")

@@ -92,9 +92,14 @@ def test_unknown_ext_type_refused():
         unpackb(msgpack.packb({"x": msgpack.ExtType(42, b"evil")}))
 
 
-def test_timestamp_ext_refused():
+@pytest.mark.parametrize("obj", [
+    lambda ts: [ts], lambda ts: ts, lambda ts: {"a": ts}, lambda ts: {ts: 1}, lambda ts: {"a": [1, {"b": [ts]}]},
+    lambda ts: [[[{"x": ts}]]],
+], ids=["in list", "top level", "map value", "map key", "nested", "deep list"])
+def test_timestamp_ext_refused(obj):
+    # msgpack decodes timestamps itself (ext_hook never sees them): refused wherever they sit, keys included
     with pytest.raises(ProtocolError, match="extension type -1"):
-        unpackb(msgpack.packb([msgpack.Timestamp(1, 0)]))
+        unpackb(msgpack.packb(obj(msgpack.Timestamp(1, 0))))
 
 
 @pytest.mark.parametrize("shape,nbytes", [([3], 8), ([2, 2], 4), ([1], 0), ([10**12, 10**12], 4)])
