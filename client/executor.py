@@ -66,12 +66,15 @@ class ChunkExecutor:
         self, policy: Callable[..., Any] | Any, replan_every: int = 5, ensemble_decay: float | None = None,
         mode: str = "sync", queue_threshold: int | None = None, delay_window: int = 20,
         control_hz: float | None = None, rtc_beta: float | None = None, rtc_jacobian: bool | None = None,
+        history: int = 10_000,
     ) -> None:
         """policy: a callable obs -> float32 [H, Da], or an object with .infer (e.g. a ContextFlowClient).
         queue_threshold (async, rtc): request the next chunk when at most this many actions remain (default
         H - replan_every). delay_window: how many recent requests the delay estimate is the max of. control_hz: the
         loop's rate, to count the steps a robot stood waiting into a request's delay (unset: waiting adds nothing).
-        rtc_beta, rtc_jacobian: override the server's guidance cap (5) and Jacobian choice (True)."""
+        rtc_beta, rtc_jacobian: override the server's guidance cap (5) and Jacobian choice (True). history: how many
+        of the latest entries `trace`, `switches` and `waits` keep (a robot that never resets would grow them
+        forever); `wait_count` counts every wait."""
         if replan_every < 1:
             raise ValueError(f"replan_every must be >= 1, got {replan_every}")
         if mode not in MODES:
@@ -82,6 +85,9 @@ class ChunkExecutor:
             raise ValueError(f"queue_threshold must be >= 0, got {queue_threshold}")
         if delay_window < 1:
             raise ValueError(f"delay_window must be >= 1, got {delay_window}")
+        if history < 1:
+            raise ValueError(f"history must be >= 1, got {history}")
+        self.history = history
         self._policy = policy
         self._infer = policy.infer if hasattr(policy, "infer") else policy
         self._is_async = inspect.iscoroutinefunction(self._infer)
@@ -103,9 +109,11 @@ class ChunkExecutor:
         self._polled_at: int | None = None
         self._count = 0  # chunks received this episode
         self.requests = 0  # requests sent this episode (the last may still be in flight)
-        self.trace: List[Tuple[int, int, int]] = []  # (step, chunk number, row) of every executed action
-        self.switches: List[Switch] = []
-        self.waits: List[Tuple[int, float]] = []  # (step, seconds) the loop stood waiting for a chunk
+        # The latest `history` entries of each, this episode:
+        self.trace: Deque[Tuple[int, int, int]] = deque(maxlen=self.history)  # (step, chunk, row) of executed actions
+        self.switches: Deque[Switch] = deque(maxlen=self.history)
+        self.waits: Deque[Tuple[int, float]] = deque(maxlen=self.history)  # (step, seconds) stood waiting for a chunk
+        self.wait_count = 0  # every wait this episode, also those `waits` no longer holds
 
     def close(self) -> None:
         """Stop the background thread (a request in flight finishes first)."""
@@ -190,7 +198,7 @@ class ChunkExecutor:
         self.requests += 1
         self._chunks.append((self.t, chunk))
         self._count += 1
-        self.waits.append((self.t, waited_s))
+        self._waited(waited_s)
         self.switches.append(Switch(self.t, self._count, 0, self.t, 0, None, waited_s))
 
     def _sync_action(self) -> np.ndarray:
@@ -260,11 +268,15 @@ class ChunkExecutor:
         delay = index + (math.ceil(waited_s * self.control_hz - 1e-9) if self.control_hz and waited_s > 0 else 0)
         self.delays.append(delay)
         if waited_s > 0:
-            self.waits.append((self.t, waited_s))
+            self._waited(waited_s)
         self._chunk, self._start = chunk, req.launched
         self._count += 1
         self.switches.append(Switch(self.t, self._count, index, req.launched, delay, req.sent_delay,
                                     time.perf_counter() - req.started))
+
+    def _waited(self, seconds: float) -> None:
+        self.waits.append((self.t, seconds))
+        self.wait_count += 1
 
     def _emit(self) -> np.ndarray:
         row = self.t - self._start

@@ -110,10 +110,10 @@ class PolicyAgent:
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         if self.seed_for is not None and "images" in obs:  # rendered: the executor sends this one
             obs = {**obs, "seed": self.seed_for(self.executor.t)}
-        waits = len(self.executor.waits)
+        waits = self.executor.wait_count
         action = self.executor.step(obs)
         if self.clock is not None:
-            self.lost["waiting" if len(self.executor.waits) > waits else "other"] += self.clock.tick()
+            self.lost["waiting" if self.executor.wait_count > waits else "other"] += self.clock.tick()
         self.actions.append(action)
         return action
 
@@ -124,7 +124,7 @@ class PolicyAgent:
         jumps = np.abs(np.diff(a, axis=0)).mean(1) if len(a) > 1 else np.zeros(0)  # jumps[k] = |a_k+1 - a_k|
         chunk = np.array([c for _, c, _ in ex.trace])
         switch = chunk[1:] != chunk[:-1] if len(chunk) > 1 else np.zeros(0, bool)
-        delays = [s.delay for s in ex.switches[1:]]
+        delays = [s.delay for s in list(ex.switches)[1:]]
         late = [s for s in ex.switches if s.sent_delay is not None and s.index > s.sent_delay]
         return {"switch_jump_sum": float(jumps[switch].sum()), "switches": int(switch.sum()),
                 "other_jump_sum": float(jumps[~switch].sum()), "others": int((~switch).sum()),

@@ -79,3 +79,19 @@ def test_bad_arguments_are_refused():
     ex = ChunkExecutor(CountingPolicy(), replan_every=H + 1)
     with pytest.raises(ValueError, match="chunk"):
         ex.step({})
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_history_is_bounded_and_waits_are_still_counted(mode):
+    # A robot that never resets must not grow the executor's records without bound.
+    ex = ChunkExecutor(CountingPolicy(), replan_every=2, mode=mode, history=5)
+    for _ in range(40):
+        ex.step({})
+    ex.close()
+    assert len(ex.trace) == 5 and [t for t, _, _ in ex.trace] == list(range(35, 40))
+    assert len(ex.switches) <= 5 and len(ex.waits) <= 5
+    assert ex.wait_count >= len(ex.waits) and ex.wait_count >= 1
+    if mode == "sync":  # every sync request is a wait: 20 of them
+        assert ex.wait_count == 20
+    with pytest.raises(ValueError, match="history"):
+        ChunkExecutor(CountingPolicy(), history=0)
