@@ -331,8 +331,8 @@ def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
             frames = np.moveaxis(frames, 1, -1)
         if frames.shape[-1] != 3:
             raise expected(f, "3 color channels, first or last", frames)
-        if max(frames.shape[1:3]) > meta.limits.max_image_side:
-            raise expected(f, f"image sides of at most {meta.limits.max_image_side}", frames)
+        if max(frames.shape[1:3]) > meta.limits.max_image_side or min(frames.shape[1:3]) < 1:
+            raise expected(f, f"image sides between 1 and {meta.limits.max_image_side}", frames)
         images[cam] = np.ascontiguousarray(resize_with_pad(frames, *meta.image_size))
     return Episode(images=images, state=demo.state, actions=demo.actions, prompt=prompt)
 

@@ -156,6 +156,14 @@ def test_demo_too_short_to_show_anything_refused():
     assert parse_request(unpackb(packb({"op": "set_demo", "demo": demo(T=4)})), META).episode.num_steps == 128
 
 
+@pytest.mark.parametrize("shape", [(40, 0, 32, 3), (40, 32, 0, 3), (40, 3, 0, 0)])
+def test_demo_with_empty_frames_refused(shape):
+    # zero-size frames used to reach the resize (a division by zero: an internal error, not a named refusal)
+    images = {c: np.zeros(shape, np.uint8) for c in META.cameras}
+    refused({"op": "set_demo", "demo": demo(images=images)}, "invalid_field", "demo.images.image",
+            "image sides between 1 and 2048")
+
+
 def test_demo_missing_actions_named():
     d = demo()
     del d["actions"]
