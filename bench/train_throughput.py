@@ -1,6 +1,6 @@
 """Training throughput of the `cpu` recipe on a real dataset: samples/s and loss at equal samples, side by side.
 
-    python bench/train_throughput.py --data DATASET [DATASET ...] [--samples 3200] [--threads 1]
+    python bench/train_throughput.py --data DATASET [DATASET ...] [--samples 3200] [--threads 1] [--init CKPT]
 
 Each setting trains a fresh `cpu` model (same seed, same data order) with contextflow-train's Trainer for the same
 number of samples, then every setting's model is scored on the same held-out batches (fixed samples, noise and
@@ -78,7 +78,7 @@ def fixed_loss(policy: ContextFlowPolicy, sampler: InContextSampler, batches: in
     return float(np.mean(losses))
 
 
-def run(name: str, data: list[str], samples: int, work: str, **setting) -> dict:
+def run(name: str, data: list[str], samples: int, work: str, init: str | None = None, **setting) -> dict:
     per_sample = setting.pop("per_sample_demo", False)
     lr_scale = setting.pop("lr_scale", 1.0)
     base = get_recipe("cpu")
@@ -86,7 +86,7 @@ def run(name: str, data: list[str], samples: int, work: str, **setting) -> dict:
     steps = max(1, samples // cfg.batch_size)
     cfg = cfg.replace(steps=steps, lr=base.lr * lr_scale, warmup_steps=min(base.warmup_steps, steps // 10),
                       save_every=steps, log_every=max(1, steps // 20))
-    trainer = Trainer(data, f"{work}/{name}", cfg, split="paper", progress=False)
+    trainer = Trainer(data, f"{work}/{name}", cfg, split="paper", progress=False, init=init)
     if per_sample:
         trainer._loss_module = trainer.module = PerSampleDemoLoss(trainer.policy)
     t0 = time.perf_counter()
@@ -105,13 +105,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", nargs="+", required=True)
     p.add_argument("--samples", type=int, default=3200, help="training samples per setting")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--init", help="start every setting from this checkpoint's weights (fresh optimizer), as a "
+                                  "continued run does: quality per sample in the regime the sessions train in")
     p.add_argument("--settings", nargs="*", default=list(SETTINGS), choices=list(SETTINGS))
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     rows = []
     with tempfile.TemporaryDirectory() as work:
         for name in args.settings:
-            row = run(name, args.data, args.samples, work, **dict(SETTINGS[name]))
+            row = run(name, args.data, args.samples, work, init=args.init, **dict(SETTINGS[name]))
             rows.append(row)
             print(f"{row['setting']:<10} {row['samples']:>6} samples  {row['samples_per_s']:6.1f} samples/s  "
                   f"train loss {row['train_loss_last']:.4f}  fixed-batch loss {row['fixed_loss']:.4f}", flush=True)
