@@ -29,12 +29,20 @@ class AsyncContextFlowClient:
         self.url, self.api_key, self.timeout, self.connect_timeout = url, api_key, timeout, connect_timeout
         self.backoff = backoff or wire.Backoff()
         self._ws: ClientConnection | None = None
-        self._lock = asyncio.Lock()
+        self._lock_made: asyncio.Lock | None = None
         self._episode: Episode | dict | None = None
         self._demo: bytes | None = None
         self.metadata: dict[str, Any] = {}
         self.meta: Metadata | None = None
         self.last_reply: dict[str, Any] = {}
+
+    @property
+    def _lock(self) -> asyncio.Lock:
+        # Made on first use, inside the running loop: before Python 3.10 a Lock binds to the event loop current when
+        # it is created, and a client made outside asyncio.run() would then fail once two calls contend for it.
+        if self._lock_made is None:
+            self._lock_made = asyncio.Lock()
+        return self._lock_made
 
     @classmethod
     async def connect(cls, url: str, **kwargs: Any) -> "AsyncContextFlowClient":

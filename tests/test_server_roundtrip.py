@@ -143,6 +143,21 @@ def test_async_client_round_trip(server, meta, tiny_policy):
         np.testing.assert_allclose(got, expected_actions(tiny_policy, meta, ep, obs, 5), atol=TOL)
 
 
+def test_async_client_made_outside_any_loop(server, meta, tiny_policy):
+    # A robot script may build the client before asyncio.run(); its lock must belong to the loop that uses it
+    # (before Python 3.10 an asyncio.Lock binds to the loop current at creation, and contention then fails).
+    ep, obs = make_episode(meta, seed=9), make_obs(meta, 4)
+    client = AsyncContextFlowClient(server.url)
+
+    async def go() -> list[np.ndarray]:
+        async with client:
+            await client.set_demo(ep)
+            return await asyncio.gather(*(client.infer(obs, seed=5) for _ in range(3)))
+
+    for got in asyncio.run(go()):
+        np.testing.assert_allclose(got, expected_actions(tiny_policy, meta, ep, obs, 5), atol=TOL)
+
+
 def test_chunk_executor_drives_a_client(server, meta):
     with ContextFlowClient(server.url) as client:
         client.set_demo(make_episode(meta, seed=11))
