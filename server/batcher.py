@@ -85,7 +85,7 @@ class Batcher:
         self.window_s, self.max_batch = window_ms / 1000.0, max_batch
         self.inline_max_ms = inline_max_ms
         self._last_model_ms = math.inf  # the first call goes to the worker and tells how long calls take
-        self._idle = True  # no batch being gathered results for (the batcher task waits on the queue)
+        self._idle = True  # the batcher task waits on an empty queue: no batch is being gathered or run
         self._could_join = could_join  # sessions that hold a demo: an upper bound on who could join
         self._recent_sizes: deque[int] = deque([1], maxlen=8)  # batch sizes of the last calls: do requests coincide?
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
@@ -121,6 +121,7 @@ class Batcher:
 
     async def _gather(self) -> list[_Pending]:
         batch = [await self._queue.get()]
+        self._idle = False  # from here until _run has delivered: items may sit in `batch`, out of the queue
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.window_s
         expected = self._could_join() if max(self._recent_sizes) > 1 else 1
@@ -141,11 +142,9 @@ class Batcher:
     async def _run(self) -> None:
         while True:
             batch = await self._gather()
-            if not batch:
-                continue
-            self._idle = False
             try:
-                self._deliver(batch, await self._call(batch))
+                if batch:
+                    self._deliver(batch, await self._call(batch))
             finally:
                 self._idle = True
 
