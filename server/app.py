@@ -237,10 +237,15 @@ class App:
         obs = request.observation
         if obs.demo_id is not None and (session.demo is None or session.demo.key != obs.demo_id):
             stored = self.store.get(obs.demo_id)
+            if stored is None and self.store.was_evicted(obs.demo_id):
+                raise ValidationError(
+                    f"demo {obs.demo_id[:16]}... was evicted from the server's cache (--cache-bytes); send set_demo "
+                    "again", "demo_id", code="demo_evicted",
+                )
             if stored is None:
                 raise ValidationError(
-                    f"demo {obs.demo_id[:16]}... is not held by this server (evicted or never sent); send set_demo",
-                    "demo_id", code="no_demo",
+                    f"demo {obs.demo_id[:16]}... is not held by this server (never sent, or evicted long ago); send "
+                    "set_demo", "demo_id", code="no_demo",
                 )
             session.use(Demo(obs.demo_id, stored.prompt))
         stored = self.store.get(session.demo.key) if session.demo is not None else None

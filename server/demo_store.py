@@ -2,7 +2,8 @@
 
 A session holds a hash, not the cache: an identical demo (a reconnect, a second robot with the same task) is
 encoded once. Entries no session references are evicted before referenced ones; the pinned default demo never
-is. A session whose entry was evicted gets `demo_evicted` on its next infer and its client re-sends the demo."""
+is. A session whose entry was evicted gets `demo_evicted` on its next infer and its client re-sends the demo; so
+does an observation that names an evicted demo by `demo_id` (the store remembers the latest evicted hashes)."""
 
 from __future__ import annotations
 
@@ -20,9 +21,12 @@ class _Entry:
 
 
 class DemoStore:
+    REMEMBER_EVICTED = 4096  # hashes (64 chars each) kept to tell "evicted" from "never sent"
+
     def __init__(self, budget_bytes: int) -> None:
         self.budget_bytes = budget_bytes
         self._entries: OrderedDict[str, _Entry] = OrderedDict()  # oldest use first
+        self._evicted: OrderedDict[str, None] = OrderedDict()  # evicted and not stored again, oldest first
         self.nbytes = 0
         self.evictions = 0
 
@@ -40,6 +44,10 @@ class DemoStore:
         self._entries.move_to_end(key)
         return entry.cache
 
+    def was_evicted(self, key: str) -> bool:
+        """Whether `key` was stored here and evicted since (as far as the last REMEMBER_EVICTED evictions go)."""
+        return key in self._evicted
+
     def fits(self, nbytes: int) -> bool:
         """Whether an entry of this size could ever be stored next to the pinned ones."""
         pinned = sum(e.nbytes for e in self._entries.values() if e.pinned)
@@ -51,6 +59,7 @@ class DemoStore:
             self.get(key)
             return []
         evicted = self._make_room(nbytes)
+        self._evicted.pop(key, None)
         self._entries[key] = _Entry(cache, nbytes, pinned=pinned)
         self.nbytes += nbytes
         return evicted
@@ -73,5 +82,8 @@ class DemoStore:
                 break
             self.nbytes -= self._entries.pop(key).nbytes
             evicted.append(key)
+            self._evicted[key] = None
+            if len(self._evicted) > self.REMEMBER_EVICTED:
+                self._evicted.popitem(last=False)
         self.evictions += len(evicted)
         return evicted

@@ -66,6 +66,30 @@ def test_eviction_gives_demo_evicted_until_resent(server, meta):
     assert server.metric("contextflow_demo_cache_bytes") > 0
 
 
+def test_an_evicted_demo_named_by_demo_id_is_demo_evicted(server, meta):
+    # An observation may name a held demo by its hash instead of set_demo on this session; once that demo is evicted
+    # the answer says so (demo_evicted: send it again), where a hash never sent stays no_demo.
+    a, b = raw_session(server.url, AUTH), raw_session(server.url, AUTH)
+    try:
+        a.send(demo_frame(meta, 21))
+        key = unpackb(a.recv())["demo_id"]
+        b.send(demo_frame(meta, 22))  # evicts a's demo
+        assert unpackb(b.recv())["ok"]
+        b.send(packb({**make_obs(meta, 0), "demo_id": key}))
+        reply = b.recv()
+        assert isinstance(reply, str) and '"demo_evicted"' in reply and '"field": "demo_id"' in reply, reply
+        b.send(packb({**make_obs(meta, 0), "demo_id": "f" * 64}))
+        reply = b.recv()
+        assert isinstance(reply, str) and '"no_demo"' in reply, reply
+        a.send(demo_frame(meta, 21))  # stored again: the hash works once more
+        assert unpackb(a.recv())["demo_id"] == key
+        b.send(packb({**make_obs(meta, 0), "demo_id": key}))
+        assert unpackb(b.recv())["actions"].shape == (50, 7)
+    finally:
+        a.close()
+        b.close()
+
+
 def test_client_resends_an_evicted_demo_automatically(server, meta, tiny_policy):
     ep1, ep2, obs = make_episode(meta, seed=3), make_episode(meta, seed=4), make_obs(meta, 1)
     with ContextFlowClient(server.url, api_key=TOKEN) as c1, ContextFlowClient(server.url, api_key=TOKEN) as c2:
