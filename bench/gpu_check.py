@@ -46,6 +46,12 @@ def free() -> None:
         torch.cuda.empty_cache()
 
 
+def batch_ms(p, obs: dict, cache, b: int, repeats: int, warmup: int) -> float:
+    """Median ms of one sample_actions call for b sessions sharing one observation and demo cache."""
+    obs_b, caches, noise = [obs] * b, [cache] * b, p.make_noise(list(range(b)))
+    return median_ms({"s": lambda: p.sample_actions(obs_b, caches, noise)}, DEVICE, repeats, warmup)["s"]
+
+
 def serving(cfg, budget: float, repeats: int) -> dict[str, float]:
     demo, obs = inputs(cfg, np.random.default_rng(0))
     out: dict[str, float] = {}
@@ -57,9 +63,7 @@ def serving(cfg, budget: float, repeats: int) -> dict[str, float]:
         if left(budget) < 60:
             say(f"3. batch {b}: skipped (time budget)")
             break
-        obs_b, caches, noise = [obs] * b, [cache] * b, p.make_noise(list(range(b)))
-        ms = median_ms({"s": lambda: p.sample_actions(obs_b, caches, noise)}, DEVICE, repeats, 2)["s"]
-        out[f"eager_b{b}_ms"] = ms
+        ms = out[f"eager_b{b}_ms"] = batch_ms(p, obs, cache, b, repeats, warmup=2)
         say(f"{'2' if b == 1 else '3'}. eager bf16, {b:2d} session(s): {ms:8.1f} ms per call, "
             f"{b / ms * 1e3:8.1f} chunks/s ({b * cfg.action_horizon / ms * 1e3:9.0f} actions/s)")
     del p, cache
@@ -80,12 +84,10 @@ def serving_compiled(cfg, budget: float, repeats: int) -> dict[str, float]:
         if left(budget) < 90:
             say(f"   compiled, batch {b}: skipped (time budget)")
             break
-        obs_b, caches, noise = [obs] * b, [cache] * b, p.make_noise(list(range(b)))
         t = time.monotonic()
-        p.sample_actions(obs_b, caches, noise)  # compiles this batch size's graphs
+        batch_ms(p, obs, cache, b, repeats=1, warmup=0)  # compiles this batch size's graphs
         say(f"   compiled batch {b} in {time.monotonic() - t:.0f} s")
-        ms = median_ms({"s": lambda: p.sample_actions(obs_b, caches, noise)}, DEVICE, repeats, 3)["s"]
-        out[f"compiled_b{b}_ms"] = ms
+        ms = out[f"compiled_b{b}_ms"] = batch_ms(p, obs, cache, b, repeats, warmup=3)
         say(f"{'2' if b == 1 else '3'}. compiled bf16, {b:2d} session(s): {ms:8.1f} ms per call, "
             f"{b / ms * 1e3:8.1f} chunks/s")
     del p, cache

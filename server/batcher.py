@@ -103,21 +103,28 @@ class Batcher:
                     rtc: dict | None = None) -> tuple[np.ndarray, dict[str, float]]:
         """actions float32 [H, Da] and timing; the caller bounds the wait (a timed-out request is skipped)."""
         item = _Pending(observation, cache, seed, rtc, asyncio.get_running_loop().create_future())
-        if self._idle and self._queue.empty() and self._inline_ok(1) and self._could_join() == 1:
+        if self._idle and self._queue.empty() and self._could_join() == 1:
             # The only session that could infer, and the batcher idle: it would take this request alone and run it
             # inline, so run it here and spare the two task switches through the queue. (With more sessions the
             # queue stays in the way: requests that pile up while an inline call blocks the loop must batch.)
-            ran, out = self.worker.run_here(self._sample, [item])
-            if ran:
+            out = self._run_inline([item])
+            if out is not None:
                 self._recent_sizes.append(1)
-                self.metrics.model_calls.inc("loop")
                 self._deliver([item], out)
                 return await item.future
         self._queue.put_nowait(item)
         return await item.future
 
-    def _inline_ok(self, n: int) -> bool:
-        return n == 1 and max(self._recent_sizes) == 1 and self._last_model_ms < self.inline_max_ms
+    def _run_inline(self, batch: list[_Pending]) -> tuple[list[np.ndarray | BaseException], float, float] | None:
+        """The model call on the loop thread when inline calls are due (one short request, batches of one lately)
+        and the model is free; None when the call must go to the worker."""
+        if len(batch) != 1 or max(self._recent_sizes) != 1 or self._last_model_ms >= self.inline_max_ms:
+            return None
+        ran, out = self.worker.run_here(self._sample, batch)
+        if not ran:
+            return None
+        self.metrics.model_calls.inc("loop")
+        return out
 
     async def _gather(self) -> list[_Pending]:
         batch = [await self._queue.get()]
@@ -152,11 +159,9 @@ class Batcher:
         """The model call for one batch, inline or on the worker (see the module docstring); a failed batch is
         retried one request at a time, so one bad request does not fail its neighbours."""
         try:
-            if self._inline_ok(len(batch)):
-                ran, out = self.worker.run_here(self._sample, batch)
-                if ran:
-                    self.metrics.model_calls.inc("loop")
-                    return out
+            out = self._run_inline(batch)
+            if out is not None:
+                return out
             self.metrics.model_calls.inc("worker")
             return await self.worker.run(self._sample, batch)
         except Exception:

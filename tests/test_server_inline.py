@@ -56,7 +56,8 @@ def test_requests_that_pile_up_behind_an_inline_call_are_batched(inline_server, 
 
 def test_inline_calls_never_overlap_a_demo_encoding(inline_server, meta, tiny_policy):
     # B keeps encoding new demos on the worker while A infers: A's calls then go to the worker (run_here finds the
-    # model busy) or run inline between encodings; either way every answer is the in-process one.
+    # model busy) or run inline between encodings; either way every answer is the in-process one. (This checks the
+    # answers and that nothing errors; that the lock keeps the two callers apart is not observable from outside.)
     ep = make_episode(meta, seed=60)
     errors: list[BaseException] = []
     stop = threading.Event()
