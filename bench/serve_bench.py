@@ -2,8 +2,10 @@
 
 (a) overhead: loopback round trip of a LIBERO-size request (2 x 224x224x3 uint8 + 8-d state + prompt) minus the
     in-process time of the same call (observation preparation + sample_actions on the same weights), beside the
-    transport floor (the same frame echoed by a server that does nothing but hold the CPU as long); goal: overhead
-    <= floor + 0.5 ms.
+    transport floor (the same frame echoed by a server that does nothing but hold the CPU as long, read with
+    websockets' own sync client); goal: overhead <= floor + 0.5 ms. Also printed: the same echo read with
+    ContextFlow's transport (client/transport.py), and the server's model time minus the in-process one (two copies
+    of the same weights in two processes: their speeds differ by a few tenths of a ms, which moves the overhead).
 (b) throughput: aggregate requests/s with 1, 4, 8, 16 concurrent sessions (each its own demo), ratio to 1;
     goal >= 1.5x at 8 sessions on CPU (>= 3x on a GPU).
 (c) latency: p50 / p99 per concurrency level.
@@ -69,26 +71,31 @@ asyncio.run(main())
 
 class EchoServer:
     """A websockets server that does nothing but answer `reply_bytes` after holding the CPU for as long as the frame
-    asks: the transport floor, i.e. what moving the bytes costs when both ends wait as around a real model call."""
+    asks: the transport floor, i.e. what moving the bytes costs when both ends wait as around a real model call.
+    Two connections to it: websockets' own sync client (`stock`, the floor) and ContextFlow's transport (`ours`)."""
 
     def __init__(self, reply_bytes: int) -> None:
         from websockets.sync.client import connect
 
+        from contextflow.client.transport import Connection
+
         self.proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, str(reply_bytes)], stdout=subprocess.PIPE,
                                      text=True)
         port = int(self.proc.stdout.readline())
-        self.ws = connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None, legacy=True)
+        self.stock = connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None, legacy=True)
+        self.ours = Connection.connect(f"ws://127.0.0.1:{port}")
 
-    def round_trip(self, frame_bytes: int, hold_s: float) -> float:
-        """Seconds for one echo of a frame_bytes frame whose answer waits hold_s (not included)."""
+    def round_trip(self, frame_bytes: int, hold_s: float, ws) -> float:
+        """Seconds for one echo over `ws` of a frame_bytes frame whose answer waits hold_s (not included)."""
         payload = struct.pack("<d", hold_s) + bytes(max(0, frame_bytes - 8))
         t = time.perf_counter()
-        self.ws.send(payload)
-        self.ws.recv()
+        ws.send(payload)
+        ws.recv()
         return time.perf_counter() - t - hold_s
 
     def close(self) -> None:
-        self.ws.close()
+        self.stock.close()
+        self.ours.close()
         self.proc.terminate()
         self.proc.wait(10)
 
@@ -97,7 +104,10 @@ def pin(server_pid: int, cpus: set[int]) -> None:
     """Every thread of this process and of the server to these CPUs (affinity is per thread on Linux)."""
     for pid in (os.getpid(), server_pid):
         for tid in os.listdir(f"/proc/{pid}/task"):
-            os.sched_setaffinity(int(tid), cpus)
+            try:
+                os.sched_setaffinity(int(tid), cpus)
+            except ProcessLookupError:  # a thread that ended since the listing (e.g. a finished to_thread call)
+                pass
 
 
 def libero_obs(rng: np.random.Generator) -> dict:
@@ -159,7 +169,8 @@ def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]
             t2 = time.perf_counter()
             client.infer(obs, seed=i)
             t3 = time.perf_counter()
-            floor = echo.round_trip(frame_bytes, model)
+            floor = echo.round_trip(frame_bytes, model, echo.stock)
+            floor_ours = echo.round_trip(frame_bytes, model, echo.ours)
             # The same request step by step, as client.infer does it: encode, send, receive, decode.
             t4 = time.perf_counter()
             frame = wire.infer_frame(obs, meta, i)
@@ -173,7 +184,7 @@ def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]
                 continue
             st = parsed["server_timing"]
             for key, value in (("local", prepare + model), ("prepare", prepare), ("model", model),
-                               ("client", t3 - t2), ("floor", floor), ("encode", t5 - t4),
+                               ("client", t3 - t2), ("floor", floor), ("floor_ours", floor_ours), ("encode", t5 - t4),
                                ("wire", t6 - t5 - st["total_ms"] / 1e3), ("decode", t7 - t6)):
                 t[key].append(value * 1e3)
             t["server_model"].append(st["infer_ms"])
@@ -182,6 +193,7 @@ def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]
             t["server_rest"].append(st["total_ms"] - st["parse_ms"] - st["queue_ms"] - st["infer_ms"])
             t["client_overhead"].append(t["client"][-1] - t["local"][-1])
             t["client_minus_server_model"].append((t3 - t2) * 1e3 - client.server_timing["infer_ms"])
+            t["server_minus_local_model"].append(client.server_timing["infer_ms"] - model * 1e3)
     echo.close()
     with connect(url, compression=None, max_size=None, legacy=True) as raw:
         raw.recv()  # metadata
@@ -277,11 +289,15 @@ def main() -> None:
         print(f"    server-reported model time                 {o['server_model']:8.3f} ms")
         print(f"    ContextFlowClient round trip               {o['client']:8.3f} ms   (resizes before sending)")
         print(f"    client - server model time (paired)        {o['client_minus_server_model']:8.3f} ms")
+        print(f"    server model - in-process model (paired)   {o['server_minus_local_model']:8.3f} ms   "
+              "(the same weights, two processes)")
         print(f"    raw openpi-style frame round trip          {o['raw']:8.3f} ms   (224x224 on the wire)")
         print(f"    raw frame - in-process                     {o['raw_overhead']:8.3f} ms")
         floor = o["floor"]
         print(f"    transport floor                            {floor:8.3f} ms   (the client's frame echoed after "
-              "holding the CPU as long as the model)")
+              "holding the CPU as long as the model; websockets' sync client)")
+        print(f"    the same echo, ContextFlow's transport     {o['floor_ours']:8.3f} ms   (the reply read by the waiting "
+              "thread: client/transport.py)")
         met = o["client_overhead"] <= floor + 0.5
         print(f"    ContextFlowClient round trip - in-process  {o['client_overhead']:8.3f} ms   "
               f"(goal <= floor + 0.5 = {floor + 0.5:.3f} ms: {'met' if met else 'NOT met'})")

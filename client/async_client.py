@@ -13,11 +13,12 @@ from typing import Any
 import numpy as np
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.protocol import State
 
 from ..protocol import Episode, Metadata
 from . import wire
 from .errors import ConnectionLostError, DemoEvictedError, ReceiveTimeoutError, ServerError
-from .sync_client import _close_info, _is_open
+from .sync_client import _close_info
 
 
 class AsyncContextFlowClient:
@@ -175,3 +176,9 @@ class AsyncContextFlowClient:
                 await ws.close()
             except Exception:
                 pass
+
+
+def _is_open(ws: Any) -> bool:
+    # `connection.protocol.state`, not `connection.state`: websockets 13 (the last release for Python 3.8) has
+    # only the former.
+    return ws.protocol.state is State.OPEN

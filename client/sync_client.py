@@ -5,23 +5,23 @@
         actions = client.infer(obs)       # every replan -> float32 [H, action_dim]
 
 Dropped connections are re-opened with backoff and the demo re-sent; an evicted demo is re-sent and the
-request retried once. One request at a time per client (a lock keeps replies paired with requests)."""
+request retried once. One request at a time per client (a lock keeps replies paired with requests); the thread
+that waits for a reply reads it off the socket itself (client/transport.py), one thread wake-up fewer per request
+than websockets' sync client."""
 
 from __future__ import annotations
 
-import inspect
 import threading
 import time
 from typing import Any
 
 import numpy as np
 from websockets.exceptions import ConnectionClosed, InvalidStatus
-from websockets.protocol import State
-from websockets.sync.client import ClientConnection, connect
 
 from ..protocol import Episode, Metadata
 from . import wire
 from .errors import ConnectionLostError, DemoEvictedError, ReceiveTimeoutError, ServerError
+from .transport import Connection
 
 
 class ContextFlowClient:
@@ -31,7 +31,7 @@ class ContextFlowClient:
     ) -> None:
         self.url, self.api_key, self.timeout, self.connect_timeout = url, api_key, timeout, connect_timeout
         self.backoff = backoff or wire.Backoff()
-        self._ws: ClientConnection | None = None
+        self._ws: Connection | None = None
         self._lock = threading.Lock()
         self._episode: Episode | dict | None = None  # kept to re-prepare the demo if a new server differs
         self._demo: bytes | None = None  # the prepared set_demo frame, re-sent after reconnects
@@ -122,7 +122,7 @@ class ContextFlowClient:
         raise ConnectionLostError(f"lost the connection to {self.url} and could not restore it")
 
     def _ensure_connected(self) -> None:
-        if self._ws is not None and _is_open(self._ws):
+        if self._ws is not None and self._ws.open:
             return
         self._drop()
         last: Exception | None = None
@@ -143,10 +143,7 @@ class ContextFlowClient:
         raise ConnectionLostError(f"cannot connect to {self.url}: {last}") from last
 
     def _open(self) -> None:
-        ws = connect(
-            self.url, additional_headers=wire.auth_headers(self.api_key), compression=None, max_size=None,
-            open_timeout=self.connect_timeout, **_LEGACY,
-        )
+        ws = Connection.connect(self.url, headers=wire.auth_headers(self.api_key), timeout=self.connect_timeout)
         try:
             raw, meta = wire.parse_metadata(ws.recv(timeout=self.connect_timeout))
             if self.meta is not None and self._episode is not None and meta != self.meta:
@@ -166,16 +163,6 @@ class ContextFlowClient:
             except Exception:
                 pass
             self._ws = None
-
-
-# websockets >= 17 wants `legacy=True` to hand back a plain connection without a deprecation warning.
-_LEGACY = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
-
-
-def _is_open(ws: Any) -> bool:
-    # `connection.protocol.state`, not `connection.state`: websockets 13 (the last release for Python 3.8) has
-    # only the former, on its sync and asyncio connections alike.
-    return ws.protocol.state is State.OPEN
 
 
 def _close_info(exc: Exception) -> tuple[int | None, str | None]:

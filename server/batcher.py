@@ -76,6 +76,10 @@ class _Pending:
     enqueued: float = field(default_factory=time.perf_counter)
 
 
+# A model call's results (one per request), when it started, its ms, and the thread it ran on ("loop" | "worker").
+_Outcome = tuple[list, float, float, str]
+
+
 class Batcher:
     def __init__(
         self, policy: Any, worker: ModelWorker, metrics: Metrics, *, window_ms: float, max_batch: int,
@@ -115,16 +119,13 @@ class Batcher:
         self._queue.put_nowait(item)
         return await item.future
 
-    def _run_inline(self, batch: list[_Pending]) -> tuple[list[np.ndarray | BaseException], float, float] | None:
+    def _run_inline(self, batch: list[_Pending]) -> _Outcome | None:
         """The model call on the loop thread when inline calls are due (one short request, batches of one lately)
         and the model is free; None when the call must go to the worker."""
         if len(batch) != 1 or max(self._recent_sizes) != 1 or self._last_model_ms >= self.inline_max_ms:
             return None
         ran, out = self.worker.run_here(self._sample, batch)
-        if not ran:
-            return None
-        self.metrics.model_calls.inc("loop")
-        return out
+        return (*out, "loop") if ran else None
 
     async def _gather(self) -> list[_Pending]:
         batch = [await self._queue.get()]
@@ -155,15 +156,14 @@ class Batcher:
             finally:
                 self._idle = True
 
-    async def _call(self, batch: list[_Pending]) -> tuple[list[np.ndarray | BaseException], float, float]:
+    async def _call(self, batch: list[_Pending]) -> _Outcome:
         """The model call for one batch, inline or on the worker (see the module docstring); a failed batch is
         retried one request at a time, so one bad request does not fail its neighbours."""
         try:
             out = self._run_inline(batch)
             if out is not None:
                 return out
-            self.metrics.model_calls.inc("worker")
-            return await self.worker.run(self._sample, batch)
+            return (*await self.worker.run(self._sample, batch), "worker")
         except Exception:
             log.exception("batch of %d failed; retrying one by one", len(batch))
         results, started, model_ms = [], time.perf_counter(), 0.0
@@ -174,13 +174,15 @@ class Batcher:
                 model_ms += ms
             except Exception as exc:
                 results.append(exc)
-        return results, started, model_ms
+        return results, started, model_ms, "worker"
 
-    def _deliver(self, batch: list[_Pending], outcome: tuple[list[np.ndarray | BaseException], float, float]) -> None:
-        results, started, model_ms = outcome
+    def _deliver(self, batch: list[_Pending], outcome: _Outcome) -> None:
+        results, started, model_ms, thread = outcome
         self._last_model_ms = model_ms
-        self.metrics.batch_size.observe(len(batch))
-        self.metrics.model_latency.observe(model_ms / 1e3, "infer")
+        # The metrics after the replies have gone out (the loop runs this once the handlers have sent): code run
+        # right after a 15 ms model call is slow on a VM (docs/SERVING.md), so none runs before the reply that
+        # need not.
+        asyncio.get_running_loop().call_soon(self._account, thread, len(batch), model_ms)
         for p, result in zip(batch, results):
             if p.future.done():
                 continue
@@ -189,6 +191,11 @@ class Batcher:
             else:
                 timing = {"infer_ms": model_ms, "queue_ms": (started - p.enqueued) * 1e3, "batch_size": len(batch)}
                 p.future.set_result((result, timing))
+
+    def _account(self, thread: str, size: int, model_ms: float) -> None:
+        self.metrics.model_calls.inc(thread)
+        self.metrics.batch_size.observe(size)
+        self.metrics.model_latency.observe(model_ms / 1e3, "infer")
 
     def _sample(self, batch: list[_Pending]) -> tuple[list[np.ndarray | BaseException], float, float]:
         """(one result per request, when the model call started, its ms): the model's own time, no handoffs."""

@@ -1,0 +1,121 @@
+"""client/transport.py against websockets' own asyncio server (a peer, not our server): keepalive pings answered
+while the client sits idle, fragmented and text messages, close codes, timeouts. The client against our server is
+tested everywhere else (every ContextFlowClient test runs over this transport)."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import pytest
+from websockets.asyncio.server import serve
+from websockets.exceptions import ConnectionClosed
+
+from contextflow.client.transport import Connection
+
+
+class PeerServer:
+    """A websockets server on 127.0.0.1 in a thread of its own; `handler(ws)` per connection."""
+
+    def __init__(self, handler, **serve_kwargs) -> None:
+        self.closed_codes: list[int | None] = []
+        self._handler, self._kwargs = handler, serve_kwargs
+        self._ready = threading.Event()
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_until_complete, args=(self._main(),), daemon=True)
+        self._thread.start()
+        assert self._ready.wait(10)
+
+    async def _main(self) -> None:
+        self._stop = asyncio.Event()
+
+        async def handler(ws):
+            try:
+                await self._handler(ws)
+            finally:
+                await ws.wait_closed()
+                self.closed_codes.append(ws.close_code)
+
+        async with serve(handler, "127.0.0.1", 0, **self._kwargs) as server:
+            self.url = f"ws://127.0.0.1:{server.sockets[0].getsockname()[1]}"
+            self._ready.set()
+            await self._stop.wait()
+
+    def close(self) -> None:
+        self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(10)
+
+
+@pytest.fixture
+def echo():
+    async def handler(ws):
+        async for message in ws:
+            await ws.send(message)
+
+    server = PeerServer(handler, ping_interval=0.2, ping_timeout=0.3)
+    yield server
+    server.close()
+
+
+def test_idle_connection_survives_the_servers_keepalive(echo):
+    conn = Connection.connect(echo.url, keepalive_s=0.05)
+    time.sleep(1.5)  # five ping intervals without a request: the keeper answers the pings
+    conn.send(b"still here")
+    assert conn.recv(timeout=5) == b"still here"
+    assert conn.open and echo.closed_codes == []
+    conn.close()
+
+
+def test_without_the_keeper_the_server_drops_an_idle_connection(echo):
+    # The control for the test above: nobody reads while idle, the pings go unanswered, the server gives up.
+    conn = Connection.connect(echo.url, keepalive_s=3600)
+    time.sleep(1.5)
+    with pytest.raises(ConnectionClosed) as info:
+        conn.send(b"too late")
+        conn.recv(timeout=5)
+    assert info.value.rcvd.code == 1011  # the server's keepalive ping timeout
+    conn.close()
+
+
+def test_fragmented_and_text_messages_and_the_servers_close():
+    async def handler(ws):
+        await ws.send([b"ab", b"cd", b"ef"])  # one message in three frames
+        await ws.send("a text frame")
+        await ws.close(1008, "policy violation: bad frame")
+
+    server = PeerServer(handler)
+    try:
+        conn = Connection.connect(server.url)
+        assert conn.recv(timeout=5) == b"abcdef"
+        assert conn.recv(timeout=5) == "a text frame"
+        with pytest.raises(ConnectionClosed) as info:
+            conn.recv(timeout=5)
+        assert (info.value.rcvd.code, info.value.rcvd.reason) == (1008, "policy violation: bad frame")
+        assert not conn.open
+        conn.close()
+    finally:
+        server.close()
+
+
+def test_recv_times_out_and_close_is_a_normal_close():
+    async def handler(ws):
+        async for _ in ws:
+            pass  # never answers
+
+    server = PeerServer(handler)
+    try:
+        conn = Connection.connect(server.url)
+        conn.send(b"hello?")
+        started = time.monotonic()
+        with pytest.raises(TimeoutError):
+            conn.recv(timeout=0.3)
+        assert 0.25 < time.monotonic() - started < 5
+        conn.close()
+        for _ in range(100):
+            if server.closed_codes:
+                break
+            time.sleep(0.05)
+        assert server.closed_codes == [1000]
+    finally:
+        server.close()
