@@ -72,30 +72,29 @@ asyncio.run(main())
 class EchoServer:
     """A websockets server that does nothing but answer `reply_bytes` after holding the CPU for as long as the frame
     asks: the transport floor, i.e. what moving the bytes costs when both ends wait as around a real model call.
-    Two connections to it: websockets' own sync client (`stock`, the floor) and ContextFlow's transport (`ours`)."""
+    Read with websockets' own sync client (`ours=False`, the floor) or ContextFlow's transport (`ours=True`); one
+    process per client, so each echo wakes a server that has been idle as long as the real one."""
 
-    def __init__(self, reply_bytes: int) -> None:
+    def __init__(self, reply_bytes: int, ours: bool = False) -> None:
         from websockets.sync.client import connect
 
         from contextflow.client.transport import Connection
 
         self.proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, str(reply_bytes)], stdout=subprocess.PIPE,
                                      text=True)
-        port = int(self.proc.stdout.readline())
-        self.stock = connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None, legacy=True)
-        self.ours = Connection.connect(f"ws://127.0.0.1:{port}")
+        url = f"ws://127.0.0.1:{int(self.proc.stdout.readline())}"
+        self.ws = Connection.connect(url) if ours else connect(url, compression=None, max_size=None, legacy=True)
 
-    def round_trip(self, frame_bytes: int, hold_s: float, ws) -> float:
-        """Seconds for one echo over `ws` of a frame_bytes frame whose answer waits hold_s (not included)."""
+    def round_trip(self, frame_bytes: int, hold_s: float) -> float:
+        """Seconds for one echo of a frame_bytes frame whose answer waits hold_s (not included)."""
         payload = struct.pack("<d", hold_s) + bytes(max(0, frame_bytes - 8))
         t = time.perf_counter()
-        ws.send(payload)
-        ws.recv()
+        self.ws.send(payload)
+        self.ws.recv()
         return time.perf_counter() - t - hold_s
 
     def close(self) -> None:
-        self.stock.close()
-        self.ours.close()
+        self.ws.close()
         self.proc.terminate()
         self.proc.wait(10)
 
@@ -161,7 +160,7 @@ def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]
                              "server_timing": {k: 0.0 for k in ("infer_ms", "queue_ms", "batch_size", "parse_ms",
                                                                 "total_ms")}}))
     t: dict[str, list[float]] = defaultdict(list)
-    echo = EchoServer(reply_bytes)
+    echo, echo_ours = EchoServer(reply_bytes), EchoServer(reply_bytes, ours=True)
     with ContextFlowClient(url) as client:
         client.set_demo(ep)
         for i in range(n + 10):
@@ -169,8 +168,8 @@ def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]
             t2 = time.perf_counter()
             client.infer(obs, seed=i)
             t3 = time.perf_counter()
-            floor = echo.round_trip(frame_bytes, model, echo.stock)
-            floor_ours = echo.round_trip(frame_bytes, model, echo.ours)
+            floor = echo.round_trip(frame_bytes, model)
+            floor_ours = echo_ours.round_trip(frame_bytes, model)
             # The same request step by step, as client.infer does it: encode, send, receive, decode.
             t4 = time.perf_counter()
             frame = wire.infer_frame(obs, meta, i)
@@ -195,6 +194,7 @@ def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]
             t["client_minus_server_model"].append((t3 - t2) * 1e3 - client.server_timing["infer_ms"])
             t["server_minus_local_model"].append(client.server_timing["infer_ms"] - model * 1e3)
     echo.close()
+    echo_ours.close()
     with connect(url, compression=None, max_size=None, legacy=True) as raw:
         raw.recv()  # metadata
         raw.send(packb({"op": "set_demo", "demo": demo.to_wire()}))
