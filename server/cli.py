@@ -10,10 +10,10 @@ import os
 import signal
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 from ..protocol.cli_help import HelpFormatter
-from .config import DTYPES, ServerConfig
+from .config import DTYPES, EVENT_LOOPS, ServerConfig
 
 log = logging.getLogger("contextflow.server")
 
@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-queued-frames", type=int, default=d.max_queued_frames,
                    help="per session, received but not yet handled (memory bound: this x --max-frame-bytes)")
     p.add_argument("--cache-bytes", type=int, default=d.cache_bytes, help="demo cache budget (LRU eviction)")
+    p.add_argument("--event-loop", default=d.event_loop, choices=EVENT_LOOPS,
+                   help="auto = uvloop when installed (less Python per request than asyncio's loop), else asyncio")
     p.add_argument("--auth-token", help="require 'Authorization: Api-Key|Bearer <token>' (unset: "
                                         "$CONTEXTFLOW_AUTH_TOKEN, which keeps the token out of the process list; "
                                         "neither: no auth)")
@@ -86,12 +88,26 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def event_loop_factory(name: str) -> "Callable[[], asyncio.AbstractEventLoop] | None":
+    """The event loop to serve on: uvloop's (asked for, or auto and installed) or asyncio's own (None)."""
+    if name == "asyncio":
+        return None
+    try:
+        import uvloop
+    except ImportError:
+        if name == "uvloop":
+            raise
+        return None
+    return uvloop.new_event_loop
+
+
 async def _serve(config: ServerConfig, default_demo: "Episode | None") -> None:
     from .app import App
     from .loading import load_policy
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
+    log.info("event loop: %s", type(loop).__module__.partition(".")[0])  # uvloop | asyncio
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     loaded = await asyncio.to_thread(load_policy, config.ckpt, config.preset, config.device, config.torch_threads,
@@ -116,7 +132,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"contextflow-serve: --default-demo: {exc}", file=sys.stderr)
         return 2
     try:
-        asyncio.run(_serve(config, default_demo))
+        loop_factory = event_loop_factory(config.event_loop)
+    except ImportError as exc:
+        print(f"contextflow-serve: --event-loop uvloop: {exc} (pip install uvloop, or --event-loop asyncio)",
+              file=sys.stderr)
+        return 2
+    try:
+        with asyncio.Runner(loop_factory=loop_factory) as runner:
+            runner.run(_serve(config, default_demo))
     except (NoModelError, ContextFlowError) as exc:  # no model to serve, a default demo the model cannot take
         print(f"contextflow-serve: {exc}", file=sys.stderr)
         return 2

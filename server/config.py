@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 DTYPES = ("auto", "fp32", "bf16")
+EVENT_LOOPS = ("auto", "asyncio", "uvloop")
 
 
 @dataclass
@@ -22,6 +23,9 @@ class ServerConfig:
     host: str = "127.0.0.1"  # loopback only; 0.0.0.0 serves other machines (robots): then set auth_token
     port: int = 8000  # 0 picks a free port; the real one is printed
     auth_token: str | None = None  # `Authorization: Api-Key <t>` or `Bearer <t>` at the handshake
+    # uvloop (libuv, in C) runs the websocket path with less Python per request than asyncio's own loop: ~0.05 ms
+    # per round trip on a VM (docs/SERVING.md). auto: uvloop when installed (the [server] extra has it), else asyncio
+    event_loop: str = "auto"
 
     # limits (sent to clients in metadata["limits"])
     max_sessions: int = 64

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -191,6 +192,30 @@ def test_metadata_says_trained_weights_and_what_the_actions_mean(tiny_ckpt, tmp_
         assert srv.get("/healthz") == (200, "ok\n")
     finally:
         assert srv.stop() == 0
+
+
+@pytest.mark.parametrize("loop", ["asyncio", "uvloop", "auto"])
+def test_either_event_loop_serves_the_same_answers(loop, tiny_ckpt, meta, tiny_policy):
+    ep, obs = make_episode(meta, seed=4), make_obs(meta, 4)
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--event-loop", loop])
+    try:
+        with ContextFlowClient(srv.url) as c:
+            c.set_demo(ep)
+            got = c.infer(obs, seed=2)
+    finally:
+        assert srv.stop() == 0
+    ran = "asyncio" if loop == "asyncio" else "uvloop"  # auto: uvloop, which the [server] extra installs
+    assert any(f"event loop: {ran}" in line for line in srv.output), "".join(srv.output)
+    np.testing.assert_allclose(got, expected_actions(tiny_policy, meta, ep, obs, 2), atol=1e-5)
+
+
+def test_uvloop_asked_for_but_missing_is_a_clear_error(tiny_ckpt, tmp_path):
+    (tmp_path / "uvloop.py").write_text("raise ImportError('No module named uvloop')\n")  # shadows the real one
+    out = subprocess.run([sys.executable, "-m", "contextflow.server.cli", "--ckpt", str(tiny_ckpt), "--event-loop",
+                          "uvloop"], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(tmp_path)})
+    assert out.returncode == 2
+    assert "--event-loop uvloop" in out.stderr and "--event-loop asyncio" in out.stderr, out.stderr
 
 
 def test_bf16_serving_answers_close_to_fp32(tiny_ckpt, meta):
