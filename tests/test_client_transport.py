@@ -119,3 +119,37 @@ def test_recv_times_out_and_close_is_a_normal_close():
         assert server.closed_codes == [1000]
     finally:
         server.close()
+
+
+def test_wss_through_tls(tmp_path, monkeypatch):
+    # What a lab gets with a TLS-terminating proxy in front of the server: wss://, the certificate verified against
+    # the default trust store (here a self-signed one, made trusted through SSL_CERT_FILE).
+    import shutil
+    import ssl
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command to make a certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out",
+                    str(cert), "-days", "1", "-subj", "/CN=localhost", "-addext",
+                    "subjectAltName=DNS:localhost,IP:127.0.0.1"], check=True, capture_output=True)
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    context.load_cert_chain(cert, key)
+
+    async def handler(ws):
+        async for message in ws:
+            await ws.send(message)
+
+    server = PeerServer(handler, ssl=context)
+    try:
+        url = server.url.replace("ws://127.0.0.1", "wss://localhost")
+        with pytest.raises(ssl.SSLCertVerificationError):  # not trusted yet: refused, not silently accepted
+            Connection.connect(url)
+        monkeypatch.setenv("SSL_CERT_FILE", str(cert))
+        conn = Connection.connect(url)
+        conn.send(b"over tls")
+        assert conn.recv(timeout=5) == b"over tls"
+        conn.close()
+    finally:
+        server.close()
