@@ -37,10 +37,10 @@ from contextflow.client import AsyncContextFlowClient, ContextFlowClient
 from contextflow.protocol import Episode, Metadata, packb, parse_episode, parse_observation
 
 
-def start_server(args: list[str]) -> tuple[subprocess.Popen, str]:
+def start_server(args: list[str], env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen([sys.executable, "-m", "contextflow.server.cli", "--port", "0", "--log-level", "WARNING",
                              *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
     lines = []
     for line in proc.stdout:
         lines.append(line)

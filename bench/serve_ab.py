@@ -1,0 +1,76 @@
+"""A/B of two contextflow-serve processes side by side: the same client, requests alternating between them, so the
+machine's drift hits both alike. Prints, per server, the median round trip minus the server's own model time (what
+the path around the model costs) and the paired difference B - A.
+
+    python bench/serve_ab.py --b-args "--event-loop uvloop" --a-args "--event-loop asyncio"
+    python bench/serve_ab.py --a-pythonpath /tmp/old   # A: another checkout (a folder holding `contextflow/`)
+
+Both run random weights of --preset (the same seed), one torch thread, pinned with this process to one CPU (as
+serve_bench's section (a): docs/SERVING.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from serve_bench import episode, libero_obs, pin, start_server  # noqa: E402
+
+from contextflow.client import ContextFlowClient  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--requests", type=int, default=300, help="requests to each server (after 20 of warm-up)")
+    for side in ("a", "b"):
+        ap.add_argument(f"--{side}-args", default="", help=f"extra contextflow-serve flags for server {side.upper()}")
+        ap.add_argument(f"--{side}-pythonpath", default="",
+                        help=f"PYTHONPATH for server {side.upper()} (another checkout's code; unset: this one)")
+    ap.add_argument("--cpu", type=int, help="the CPU everything runs on (default: the last one)")
+    args = ap.parse_args()
+
+    servers = {}
+    for side in ("a", "b"):
+        env = {"PYTHONPATH": getattr(args, f"{side}_pythonpath")} if getattr(args, f"{side}_pythonpath") else {}
+        servers[side] = start_server(["--preset", args.preset, "--torch-threads", "1",
+                                      *getattr(args, f"{side}_args").split()], env)
+    try:
+        obs = libero_obs(np.random.default_rng(0))
+        clients = {side: ContextFlowClient(url) for side, (_, url) in servers.items()}
+        for c in clients.values():
+            c.set_demo(episode(c.meta, seed=0, steps=40))
+        cpu = {args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))}
+        for proc, _ in servers.values():
+            pin(proc.pid, cpu)
+        rest: dict[str, list[float]] = {"a": [], "b": []}
+        for i in range(args.requests + 20):
+            for side in ("a", "b") if i % 2 else ("b", "a"):
+                t = time.perf_counter()
+                clients[side].infer(obs, seed=i)
+                ms = (time.perf_counter() - t) * 1e3
+                if i >= 20:
+                    rest[side].append(ms - clients[side].server_timing["infer_ms"])
+        for c in clients.values():
+            c.close()
+    finally:
+        for proc, _ in servers.values():
+            proc.terminate()
+            proc.wait(30)
+    for side in ("a", "b"):
+        print(f"{side.upper()} ({getattr(args, f'{side}_args') or 'defaults'}"
+              f"{', PYTHONPATH ' + getattr(args, f'{side}_pythonpath') if getattr(args, f'{side}_pythonpath') else ''}):"
+              f" round trip - server model time {statistics.median(rest[side]):.3f} ms")
+    paired = [b - a for a, b in zip(rest["a"], rest["b"])]
+    print(f"B - A, paired median of {len(paired)}: {statistics.median(paired):+.3f} ms")
+
+
+if __name__ == "__main__":
+    main()
