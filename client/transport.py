@@ -156,7 +156,10 @@ class Connection:
 
 
 def _flush(sock: socket.socket, protocol: ClientProtocol) -> None:
-    for data in protocol.data_to_send():
+    chunks = protocol.data_to_send()
+    if chunks:
+        sock.settimeout(None)  # not the last read's leftover deadline: a big demo may wait for the server to read
+    for data in chunks:
         if data:
             sock.sendall(data)
         else:  # the protocol is done writing (the closing handshake)

@@ -153,3 +153,42 @@ def test_wss_through_tls(tmp_path, monkeypatch):
         conn.close()
     finally:
         server.close()
+
+
+ECHO = """
+import asyncio, sys
+from websockets.asyncio.server import serve
+async def echo(ws):
+    async for message in ws:
+        await ws.send(message[:16])
+async def main():
+    async with serve(echo, "127.0.0.1", 0, max_size=None) as s:
+        print(s.sockets[0].getsockname()[1], flush=True)
+        await asyncio.Future()
+asyncio.run(main())
+"""
+
+
+def test_a_big_send_waits_for_a_paused_server_whatever_the_last_reads_deadline():
+    # A read with a short timeout must not leave that deadline on the socket for the next send: a multi-MB demo
+    # to a server that is briefly not reading (here: stopped for 1 s) fills the socket buffers and has to wait.
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", ECHO], stdout=subprocess.PIPE, text=True)
+    try:
+        conn = Connection.connect(f"ws://127.0.0.1:{int(proc.stdout.readline())}")
+        conn.send(b"x" * 16)
+        assert conn.recv(timeout=0.2) == b"x" * 16  # leaves < 0.2 s of that read's deadline
+        proc.send_signal(signal.SIGSTOP)
+        threading.Timer(1.0, proc.send_signal, (signal.SIGCONT,)).start()
+        started = time.monotonic()
+        conn.send(b"y" * (64 << 20))  # far beyond the socket buffers: blocks until the server reads again
+        assert time.monotonic() - started > 0.5
+        assert conn.recv(timeout=30) == b"y" * 16
+        conn.close()
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        proc.kill()
+        proc.wait(10)
