@@ -138,6 +138,11 @@ class Connection:
             return ConnectionClosedError(None, None)
         return self._protocol.close_exc
 
+    def _readable(self) -> bool:
+        # TLS may hold decrypted bytes that select() cannot see
+        pending = self._sock.pending() if isinstance(self._sock, ssl.SSLSocket) else 0
+        return pending > 0 or bool(select.select([self._sock], [], [], 0)[0])
+
     def _keep_alive(self, every_s: float) -> None:
         """While no request is in flight and nothing was read for `every_s`, read what the server sent: its
         keepalive pings are answered (it closes a connection that stays silent), a close is taken in. Data frames
@@ -147,7 +152,7 @@ class Connection:
             if time.monotonic() - self._last_io < every_s or not self._io.acquire(blocking=False):
                 continue
             try:
-                while self._protocol.state is State.OPEN and select.select([self._sock], [], [], 0)[0]:
+                while self._protocol.state is State.OPEN and self._readable():
                     self._read(None)
             except (OSError, ValueError):
                 pass  # the caller's next send or recv meets the failure and reconnects

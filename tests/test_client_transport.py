@@ -141,15 +141,17 @@ def test_wss_through_tls(tmp_path, monkeypatch):
         async for message in ws:
             await ws.send(message)
 
-    server = PeerServer(handler, ssl=context)
+    server = PeerServer(handler, ssl=context, ping_interval=0.2, ping_timeout=0.3)
     try:
         url = server.url.replace("ws://127.0.0.1", "wss://localhost")
         with pytest.raises(ssl.SSLCertVerificationError):  # not trusted yet: refused, not silently accepted
             Connection.connect(url)
         monkeypatch.setenv("SSL_CERT_FILE", str(cert))
-        conn = Connection.connect(url)
+        conn = Connection.connect(url, keepalive_s=0.05)
+        time.sleep(1.2)  # idle through several pings, which the keeper answers through TLS too
         conn.send(b"over tls")
         assert conn.recv(timeout=5) == b"over tls"
+        assert server.closed_codes == []
         conn.close()
     finally:
         server.close()
