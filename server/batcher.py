@@ -179,10 +179,6 @@ class Batcher:
     def _deliver(self, batch: list[_Pending], outcome: _Outcome) -> None:
         results, started, model_ms, thread = outcome
         self._last_model_ms = model_ms
-        # The metrics after the replies have gone out (the loop runs this once the handlers have sent): code run
-        # right after a 15 ms model call is slow on a VM (docs/SERVING.md), so none runs before the reply that
-        # need not.
-        asyncio.get_running_loop().call_soon(self._account, thread, len(batch), model_ms)
         for p, result in zip(batch, results):
             if p.future.done():
                 continue
@@ -191,6 +187,10 @@ class Batcher:
             else:
                 timing = {"infer_ms": model_ms, "queue_ms": (started - p.enqueued) * 1e3, "batch_size": len(batch)}
                 p.future.set_result((result, timing))
+        # The metrics once the replies have gone out: scheduled after the waiting handlers (or, inline, after this
+        # handler's send). Code run right after a 15 ms model call is slow on a VM (docs/SERVING.md), so nothing
+        # that can wait runs before a reply.
+        asyncio.get_running_loop().call_soon(self._account, thread, len(batch), model_ms)
 
     def _account(self, thread: str, size: int, model_ms: float) -> None:
         self.metrics.model_calls.inc(thread)
