@@ -12,6 +12,7 @@ ConnectionClosed (with the close frames), TimeoutError, OSError."""
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import ssl
@@ -34,8 +35,10 @@ class Connection:
     """One websocket connection, used by one caller at a time (ContextFlowClient holds its lock around each
     request); `send`, `recv`, `close` and `open` are what the client uses of websockets' sync connection."""
 
-    def __init__(self, sock: socket.socket, protocol: ClientProtocol, frames: list[Frame], keepalive_s: float) -> None:
+    def __init__(self, sock: socket.socket, protocol: ClientProtocol, frames: list[Frame], keepalive_s: float,
+                 poller: Any = None) -> None:
         self._sock, self._protocol = sock, protocol
+        self._poll = poller if poller is not None else _poller(sock)
         self._frames = frames  # read but not yet returned (e.g. the metadata that came with the 101 response)
         self._io = threading.Lock()  # the caller's send/recv, or the keeper's idle read: never both
         self._closed = threading.Event()
@@ -56,23 +59,26 @@ class Connection:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # a frame goes out at once
             if uri.secure:
                 sock = ssl.create_default_context().wrap_socket(sock, server_hostname=uri.host)
+            # Blocking from here on, deadlines kept by poll(): no mode switch (one more syscall each) per operation.
+            sock.settimeout(None)
             protocol = ClientProtocol(uri, max_size=None)  # the server's replies are not size-limited here
             request = protocol.connect()
             for name, value in (headers or {}).items():
                 request.headers[name] = value
             protocol.send_request(request)
             _flush(sock, protocol)
+            poller = _poller(sock)
             events: list[Any] = []
             while not any(isinstance(e, Response) for e in events):
                 if getattr(protocol, "handshake_exc", None) is not None:  # (websockets 13 sets it on failure only)
                     break
-                events += _read(sock, protocol, deadline)
+                events += _read(sock, protocol, deadline, poller)
             if getattr(protocol, "handshake_exc", None) is not None:
                 raise protocol.handshake_exc
         except BaseException:
             sock.close()
             raise
-        return cls(sock, protocol, [e for e in events if isinstance(e, Frame)], keepalive_s)
+        return cls(sock, protocol, [e for e in events if isinstance(e, Frame)], keepalive_s, poller)
 
     @property
     def open(self) -> bool:
@@ -122,7 +128,7 @@ class Connection:
                 self._sock.close()
 
     def _read(self, deadline: float | None) -> list[Any]:
-        events = _read(self._sock, self._protocol, deadline)
+        events = _read(self._sock, self._protocol, deadline, self._poll)
         self._last_io = time.monotonic()
         return events
 
@@ -138,11 +144,6 @@ class Connection:
             return ConnectionClosedError(None, None)
         return self._protocol.close_exc
 
-    def _readable(self) -> bool:
-        # TLS may hold decrypted bytes that select() cannot see
-        pending = self._sock.pending() if isinstance(self._sock, ssl.SSLSocket) else 0
-        return pending > 0 or bool(select.select([self._sock], [], [], 0)[0])
-
     def _keep_alive(self, every_s: float) -> None:
         """While no request is in flight and nothing was read for `every_s`, read what the server sent: its
         keepalive pings are answered (it closes a connection that stays silent), a close is taken in. Data frames
@@ -152,7 +153,7 @@ class Connection:
             if time.monotonic() - self._last_io < every_s or not self._io.acquire(blocking=False):
                 continue
             try:
-                while self._protocol.state is State.OPEN and self._readable():
+                while self._protocol.state is State.OPEN and _readable(self._sock, 0.0, self._poll):
                     self._read(None)
             except (OSError, ValueError):
                 pass  # the caller's next send or recv meets the failure and reconnects
@@ -161,12 +162,9 @@ class Connection:
 
 
 def _flush(sock: socket.socket, protocol: ClientProtocol) -> None:
-    chunks = protocol.data_to_send()
-    if chunks:
-        sock.settimeout(None)  # not the last read's leftover deadline: a big demo may wait for the server to read
-    for data in chunks:
+    for data in protocol.data_to_send():
         if data:
-            sock.sendall(data)
+            sock.sendall(data)  # blocking: a big demo may wait for the server to read
         else:  # the protocol is done writing (the closing handshake)
             try:
                 sock.shutdown(socket.SHUT_WR)
@@ -174,17 +172,32 @@ def _flush(sock: socket.socket, protocol: ClientProtocol) -> None:
                 pass
 
 
-def _read(sock: socket.socket, protocol: ClientProtocol, deadline: float | None) -> list[Any]:
+def _poller(sock: socket.socket) -> Any:
+    """A poll object watching `sock` for input (None where the platform has no poll: Windows)."""
+    if not hasattr(select, "poll"):
+        return None
+    poller = select.poll()
+    poller.register(sock, select.POLLIN)
+    return poller
+
+
+def _readable(sock: socket.socket, timeout: float, poller: Any = None) -> bool:
+    """Whether `sock` has input within `timeout` seconds (None: wait for it)."""
+    if isinstance(sock, ssl.SSLSocket) and sock.pending():  # decrypted bytes poll() cannot see
+        return True
+    if poller is not None:
+        return bool(poller.poll(None if timeout is None else max(0, math.ceil(timeout * 1000))))
+    return bool(select.select([sock], [], [], timeout)[0])
+
+
+def _read(sock: socket.socket, protocol: ClientProtocol, deadline: float | None, poller: Any = None) -> list[Any]:
     """Read what the socket has (waiting until `deadline`, None: for ever), feed the protocol, send what it answers
     (pongs, a close); the events it parsed."""
-    remaining = None if deadline is None else deadline - time.monotonic()
-    if remaining is not None and remaining <= 0:
-        raise TimeoutError("no data before the deadline")
-    sock.settimeout(remaining)
-    try:
-        data = sock.recv(_READ_BYTES)
-    except socket.timeout:
-        raise TimeoutError("no data before the deadline") from None
+    if deadline is not None:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0 or not _readable(sock, remaining, poller):
+            raise TimeoutError("no data before the deadline")
+    data = sock.recv(_READ_BYTES)
     if data:
         protocol.receive_data(data)
     else:
