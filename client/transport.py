@@ -69,9 +69,8 @@ class Connection:
             _flush(sock, protocol)
             poller = _poller(sock)
             events: list[Any] = []
-            while not any(isinstance(e, Response) for e in events):
-                if getattr(protocol, "handshake_exc", None) is not None:  # (websockets 13 sets it on failure only)
-                    break
+            # (getattr: websockets 13 sets handshake_exc on failure only)
+            while getattr(protocol, "handshake_exc", None) is None and not any(isinstance(e, Response) for e in events):
                 events += _read(sock, protocol, deadline, poller)
             if getattr(protocol, "handshake_exc", None) is not None:
                 raise protocol.handshake_exc
@@ -182,11 +181,11 @@ def _poller(sock: socket.socket) -> Any:
 
 
 def _readable(sock: socket.socket, timeout: float, poller: Any = None) -> bool:
-    """Whether `sock` has input within `timeout` seconds (None: wait for it)."""
+    """Whether `sock` has input within `timeout` seconds."""
     if isinstance(sock, ssl.SSLSocket) and sock.pending():  # decrypted bytes poll() cannot see
         return True
     if poller is not None:
-        return bool(poller.poll(None if timeout is None else max(0, math.ceil(timeout * 1000))))
+        return bool(poller.poll(max(0, math.ceil(timeout * 1000))))
     return bool(select.select([sock], [], [], timeout)[0])
 
 
