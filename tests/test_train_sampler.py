@@ -202,3 +202,49 @@ def test_hold_last_supervises_the_rows_past_the_end(store):
     full = store.episode(s.episode)
     assert s.action_mask.all() and len(s.chunk) == H
     np.testing.assert_array_equal(s.chunk[-1], full.actions[-1])
+
+
+def test_shift_moves_observation_and_demo_frames_and_leaves_plans_alone(store):
+    plain = InContextSampler(store, list(range(6)), H, SPEC, seed=4, samples_per_demo=2)
+    aug = InContextSampler(store, list(range(6)), H, SPEC, seed=4, samples_per_demo=2, shift=3)
+    assert plain.offsets(0) is None
+    seen = set()
+    for k in range(40):
+        assert aug.plan(k) == plain.plan(k)
+        (r, c), demo_off = aug.offsets(k)
+        assert demo_off == aug.offsets(k - k % 2)[1]  # a group's samples share their demo's offset
+        seen.add((r, c))
+        s, ref = aug.sample(k), plain.sample(k)
+        for cam, im in s.observation["images"].items():
+            orig = ref.observation["images"][cam]
+            assert im.shape == orig.shape and im.dtype == orig.dtype
+            # pixel (i, j) of the crop is pixel (i + r - 3, j + c - 3) of the original, clamped at its edges
+            rows = np.clip(np.arange(orig.shape[0]) + r - 3, 0, orig.shape[0] - 1)
+            cols = np.clip(np.arange(orig.shape[1]) + c - 3, 0, orig.shape[1] - 1)
+            np.testing.assert_array_equal(im, orig[rows][:, cols])
+        for cam, frames in s.demo.images.items():
+            dr, dc = demo_off
+            rows = np.clip(np.arange(frames.shape[1]) + dr - 3, 0, frames.shape[1] - 1)
+            cols = np.clip(np.arange(frames.shape[2]) + dc - 3, 0, frames.shape[2] - 1)
+            np.testing.assert_array_equal(frames, ref.demo.images[cam][:, rows][:, :, cols])
+        np.testing.assert_array_equal(s.actions, ref.actions)
+        assert s.demo_offset == demo_off
+    assert len(seen) > 10 and all(0 <= v <= 6 for rc in seen for v in rc)
+    np.testing.assert_array_equal(aug.sample(7).observation["images"]["image"],
+                                  InContextSampler(store, list(range(6)), H, SPEC, seed=4, samples_per_demo=2,
+                                                   shift=3).sample(7).observation["images"]["image"])
+    with pytest.raises(ValueError, match="shift"):
+        InContextSampler(store, list(range(6)), H, SPEC, shift=-1)
+
+
+def test_collate_keeps_one_demo_under_two_crops_apart(store):
+    cfg = get_config("tiny")
+    cfg = cfg.replace(action_horizon=H, demo_frames=SPEC.frames, demo_states=SPEC.states, demo_actions=SPEC.actions,
+                      vision=cfg.vision.__class__(image_size=(16, 16), patch=8, width=32, depth=1, mlp=64, heads=2))
+    policy = ContextFlowPolicy(cfg, compute_norm_stats(store, list(range(6))))
+    sampler = InContextSampler(store, list(range(6)), H, SPEC, seed=0, shift=2)
+    first = sampler.sample(0)
+    other = next(sampler.sample(k) for k in range(1, 200) if sampler.plan(k)[2] == first.demo_episode
+                 and sampler.offsets(k)[1] != first.demo_offset)
+    batch = collate([first, other, first], policy.collator)
+    assert batch.demo_index.tolist() == [0, 1, 0]

@@ -26,7 +26,7 @@ _OVERRIDES = {
     "steps": "steps", "batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "min_lr": "min_lr",
     "warmup_steps": "warmup_steps", "weight_decay": "weight_decay", "grad_clip": "grad_clip",
     "lora_rank": "lora_rank", "lora_alpha": "lora_alpha", "ema": "ema_decay", "samples_per_demo": "samples_per_demo",
-    "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "val_episodes": "val_episodes",
+    "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "shift": "shift", "val_episodes": "val_episodes",
     "val_every": "val_every", "val_samples": "val_samples",
     "precision": "precision", "fsdp": "fsdp", "save_every": "save_every", "keep": "keep_checkpoints",
     "log_every": "log_every",
@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--ema", type=float, help="EMA decay (0: off)")
     g.add_argument("--samples-per-demo", type=int, help="samples drawn per demo (the demo is encoded once for them)")
     g.add_argument("--prompt-dropout", type=float, help="fraction of demo groups trained without the prompt")
+    g.add_argument("--shift", type=int, metavar="PX", help="image augmentation: observations and each demo shifted by "
+                   "up to +-PX pixels (edge-padded random crop); 0: off")
     g.add_argument("--hold-last", action="store_true", default=None,
                    help="supervise chunk rows past an episode's end with the held last action (unset: masked)")
     g.add_argument("--precision", choices=("auto", "fp32", "bf16"),

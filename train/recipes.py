@@ -38,6 +38,7 @@ class TrainConfig:
     ema_decay: float = 0.0  # 0: no EMA; else checkpoints hold the EMA weights
     samples_per_demo: int = 1  # consecutive samples sharing one demo (encoded once per batch)
     prompt_dropout: float = 0.0  # fraction of demo groups trained with an empty prompt (the demo must tell the task)
+    shift: int = 0  # image augmentation: random crop offset up to +-shift pixels (train/sampler.py); 0: off
     hold_last: bool = False  # supervise chunk rows past an episode's end with its held last action (else masked)
     precision: str = "auto"  # "auto" (bf16 autocast on CUDA, fp32 on CPU) | "fp32" | "bf16"
     fsdp: bool = False  # shard params, grads and AdamW state over processes (train/fsdp.py) instead of DDP
@@ -63,6 +64,7 @@ class TrainConfig:
         need(self.precision in ("auto", "fp32", "bf16"), f"precision must be auto, fp32 or bf16, got {self.precision}")
         need(self.samples_per_demo >= 1 and self.workers >= 0, "samples_per_demo >= 1 and workers >= 0")
         need(0.0 <= self.prompt_dropout <= 1.0, f"prompt_dropout must be in [0, 1], got {self.prompt_dropout}")
+        need(self.shift >= 0, f"shift must be >= 0 pixels, got {self.shift}")
         need(self.val_episodes >= 0 and self.val_every >= 0 and self.val_samples >= 1,
              "val_episodes >= 0, val_every >= 0, val_samples >= 1")
 

@@ -12,6 +12,11 @@ group's further samples are frames of the task's episodes other than the demo's.
 is then told only by the demo, so training cannot ignore it (a seen task's prompt alone names it). `hold_last`
 supervises the chunk rows past an episode's end with the held last action instead of masking them.
 
+`shift` (pixels) augments images DrQ-style: each observation is padded by `shift` pixels (edge-replicated) and
+cropped back at a random offset, and each group's demo frames share one such offset (a camera moved between the
+demo and the run moves every demo frame alike). The model then cannot key on exact pixels of the few training
+scenes. Offsets are drawn from (seed, k) like everything else, so resuming re-creates them.
+
 `demo_episodes` draws the demos from other episodes than the frames (validation: frames of held-out episodes,
 demos from the training episodes of the same task, as a deployed robot meets a new configuration).
 """
@@ -37,6 +42,7 @@ class Sample:
     demo_episode: int
     demo_is_self: bool  # the task has a single training episode: the demo is the observation's own episode
     prompt_dropped: bool = False  # the prompt was emptied (observation and demo): the demo alone tells the task
+    demo_offset: tuple[int, int] | None = None  # the demo frames' crop offset (shift augmentation), None: unshifted
 
     @property
     def chunk(self) -> np.ndarray:
@@ -47,15 +53,18 @@ class Sample:
 class InContextSampler:
     def __init__(self, store: EpisodeStore, episodes: list[int], horizon: int, spec: DemoSpec, seed: int = 0,
                  samples_per_demo: int = 1, prompt_dropout: float = 0.0, hold_last: bool = False,
-                 demo_episodes: list[int] | None = None) -> None:
+                 demo_episodes: list[int] | None = None, shift: int = 0) -> None:
         if not episodes:
             raise ValueError("sampler: no training episodes")
         if samples_per_demo < 1:
             raise ValueError("sampler: samples_per_demo must be >= 1")
         if not 0.0 <= prompt_dropout <= 1.0:
             raise ValueError(f"sampler: prompt_dropout must be in [0, 1], got {prompt_dropout}")
+        if shift < 0:
+            raise ValueError(f"sampler: shift must be >= 0 pixels, got {shift}")
         self.store, self.horizon, self.spec, self.seed = store, horizon, spec, seed
         self.samples_per_demo, self.prompt_dropout, self.hold_last = samples_per_demo, prompt_dropout, hold_last
+        self.shift = shift
         self.episodes = list(episodes)
         infos = store.episodes
         self.lengths = np.array([infos[i].length for i in self.episodes], dtype=np.int64)
@@ -109,6 +118,15 @@ class InContextSampler:
         group = k // self.samples_per_demo
         return bool(np.random.default_rng([self.seed, group, 1]).random() < self.prompt_dropout)
 
+    def offsets(self, k: int) -> tuple[tuple[int, int], tuple[int, int]] | None:
+        """Sample k's crop offsets (row, col) in [0, 2 * shift]: its observation's and its group's demo's."""
+        if self.shift <= 0:
+            return None
+        hi = 2 * self.shift + 1
+        obs = np.random.default_rng([self.seed, k, 2]).integers(hi, size=2)
+        demo = np.random.default_rng([self.seed, k // self.samples_per_demo, 3]).integers(hi, size=2)
+        return (int(obs[0]), int(obs[1])), (int(demo[0]), int(demo[1]))
+
     def sample(self, k: int) -> Sample:
         ep, t, demo_ep = self.plan(k)
         full = self.store.episode(ep)
@@ -119,17 +137,31 @@ class InContextSampler:
         demo = self.store.demo(demo_ep, self.spec)
         if drop:
             demo = replace(demo, prompt="", _hash=None)
-        obs = {"images": {cam: frames[t] for cam, frames in full.images.items()}, "state": full.state[t],
-               "prompt": "" if drop else full.prompt}
-        return Sample(obs, full.actions[np.minimum(idx, n - 1)], mask, demo, ep, t, demo_ep, demo_ep == ep, drop)
+        images = {cam: frames[t] for cam, frames in full.images.items()}
+        offsets = self.offsets(k)
+        if offsets is not None:
+            images = {cam: shift_crop(im, self.shift, offsets[0]) for cam, im in images.items()}
+            demo = replace(demo, images={cam: shift_crop(f, self.shift, offsets[1]) for cam, f in demo.images.items()},
+                           _hash=None)
+        obs = {"images": images, "state": full.state[t], "prompt": "" if drop else full.prompt}
+        return Sample(obs, full.actions[np.minimum(idx, n - 1)], mask, demo, ep, t, demo_ep, demo_ep == ep, drop,
+                      None if offsets is None else offsets[1])
+
+
+def shift_crop(images: np.ndarray, pad: int, offset: tuple[int, int]) -> np.ndarray:
+    """Pad the last-but-one two axes ([..., H, W, C]) by `pad` edge pixels and crop H x W back at `offset`."""
+    h, w = images.shape[-3], images.shape[-2]
+    widths = [(0, 0)] * (images.ndim - 3) + [(pad, pad), (pad, pad), (0, 0)]
+    r, c = offset
+    return np.pad(images, widths, mode="edge")[..., r:r + h, c:c + w, :]
 
 
 def collate(samples: list[Sample], collator) -> "object":
     """Samples -> the model's TrainBatch via its Collator (normalization, padding, masks live there); samples
-    that share a demo episode (and whether its prompt was dropped) share one demo entry."""
+    that share a demo episode (and whether its prompt was dropped, and its crop) share one demo entry."""
     demos, index, slot = [], [], {}
     for s in samples:
-        key = (s.demo_episode, s.prompt_dropped)
+        key = (s.demo_episode, s.prompt_dropped, s.demo_offset)
         if key not in slot:
             slot[key] = len(demos)
             demos.append(s.demo.to_wire())

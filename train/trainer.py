@@ -203,7 +203,8 @@ class Trainer:
         spec = DemoSpec(mcfg.demo_frames, mcfg.demo_states, mcfg.demo_actions)
         self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
                                         seed=config.seed, samples_per_demo=config.samples_per_demo,
-                                        prompt_dropout=config.prompt_dropout, hold_last=config.hold_last)
+                                        prompt_dropout=config.prompt_dropout, hold_last=config.hold_last,
+                                        shift=config.shift)
         self.val_sampler = InContextSampler(self.store, self.val_episodes, mcfg.action_horizon, spec,
                                             seed=config.seed + 1, samples_per_demo=config.samples_per_demo,
                                             demo_episodes=self.train_episodes) if self.val_episodes else None
