@@ -33,6 +33,14 @@ def store(tmp_path_factory):
     return EpisodeStore(open_dataset(root), (16, 16))
 
 
+def tiny_policy(stats) -> ContextFlowPolicy:
+    """The tiny model at the store's 16x16 images and this file's horizon and demo spec."""
+    cfg = get_config("tiny")
+    cfg = cfg.replace(action_horizon=H, demo_frames=SPEC.frames, demo_states=SPEC.states, demo_actions=SPEC.actions,
+                      vision=cfg.vision.__class__(image_size=(16, 16), patch=8, width=32, depth=1, mlp=64, heads=2))
+    return ContextFlowPolicy(cfg, stats)
+
+
 def test_demo_is_another_episode_of_the_same_task(store):
     sampler = InContextSampler(store, list(range(6)), H, SPEC, seed=3)
     self_demos = set()
@@ -102,11 +110,8 @@ def test_samples_share_a_demo_in_groups(store):
 
 
 def test_collate_masks_the_chunk_and_shares_demos(store):
-    cfg = get_config("tiny")
-    cfg = cfg.replace(action_horizon=H, demo_frames=SPEC.frames, demo_states=SPEC.states, demo_actions=SPEC.actions,
-                      vision=cfg.vision.__class__(image_size=(16, 16), patch=8, width=32, depth=1, mlp=64, heads=2))
     stats = compute_norm_stats(store, list(range(6)))
-    policy = ContextFlowPolicy(cfg, stats)
+    policy = tiny_policy(stats)
     sampler = InContextSampler(store, list(range(6)), H, SPEC, seed=0, samples_per_demo=2)
     samples = [sampler.sample(k) for k in range(8)]
     batch = collate(samples, policy.collator)
@@ -179,10 +184,7 @@ def test_prompt_dropout_empties_whole_groups_and_leaves_plans_alone(store):
 
 
 def test_collate_keeps_a_demo_with_and_without_its_prompt_apart(store):
-    cfg = get_config("tiny")
-    cfg = cfg.replace(action_horizon=H, demo_frames=SPEC.frames, demo_states=SPEC.states, demo_actions=SPEC.actions,
-                      vision=cfg.vision.__class__(image_size=(16, 16), patch=8, width=32, depth=1, mlp=64, heads=2))
-    policy = ContextFlowPolicy(cfg, compute_norm_stats(store, list(range(6))))
+    policy = tiny_policy(compute_norm_stats(store, list(range(6))))
     sampler = InContextSampler(store, list(range(6)), H, SPEC, seed=0, prompt_dropout=0.5)
     with_prompt = next(sampler.sample(k) for k in range(100) if not sampler.drops_prompt(k))
     without = next(sampler.sample(k) for k in range(100) if sampler.drops_prompt(k)
@@ -238,10 +240,7 @@ def test_shift_moves_observation_and_demo_frames_and_leaves_plans_alone(store):
 
 
 def test_collate_keeps_one_demo_under_two_crops_apart(store):
-    cfg = get_config("tiny")
-    cfg = cfg.replace(action_horizon=H, demo_frames=SPEC.frames, demo_states=SPEC.states, demo_actions=SPEC.actions,
-                      vision=cfg.vision.__class__(image_size=(16, 16), patch=8, width=32, depth=1, mlp=64, heads=2))
-    policy = ContextFlowPolicy(cfg, compute_norm_stats(store, list(range(6))))
+    policy = tiny_policy(compute_norm_stats(store, list(range(6))))
     sampler = InContextSampler(store, list(range(6)), H, SPEC, seed=0, shift=2)
     first = sampler.sample(0)
     other = next(sampler.sample(k) for k in range(1, 200) if sampler.plan(k)[2] == first.demo_episode
