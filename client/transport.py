@@ -27,6 +27,8 @@ from websockets.http11 import Response
 from websockets.protocol import State
 from websockets.uri import parse_uri
 
+from .proxy import open_socket
+
 _READ_BYTES = 1 << 18
 _DATA = (Opcode.TEXT, Opcode.BINARY, Opcode.CONT)
 
@@ -51,10 +53,11 @@ class Connection:
     def connect(cls, url: str, headers: dict[str, str] | None = None, timeout: float = 10.0,
                 keepalive_s: float = 5.0) -> "Connection":
         """Open `ws://` or `wss://` (TLS to a proxy in front of the server) and complete the handshake; raises
-        InvalidStatus when the server answers it with another status than 101."""
+        InvalidStatus when the server answers it with another status than 101. A proxy from the environment is
+        used as websockets' clients use it (client/proxy.py)."""
         uri = parse_uri(url)
         deadline = time.monotonic() + timeout
-        sock = socket.create_connection((uri.host, uri.port), timeout=timeout)
+        sock = open_socket(uri.host, uri.port, uri.secure, timeout)  # directly, or through the environment's proxy
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # a frame goes out at once
             if uri.secure:
