@@ -11,7 +11,7 @@
 # Knobs (environment): OUT, PRESET, IMAGE, RENDER, EPISODES (per seen task), STEPS (per variant), TRIALS (per held-out
 # task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
 # thread each: 3 on 2 cores keeps both busy while one job's sim waits on its server), VARIANTS, SEED, TRAIN_FLAGS,
-# DATA, EVAL_FLAGS, CURVE_VARIANT, CURVE_STEPS, CURVE_TRIALS (see below).
+# DATA, EXTRA_DATA, EVAL_FLAGS, CURVE_VARIANT, CURVE_STEPS, CURVE_TRIALS (see below).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 BIN=${BIN:-.venv/bin}
@@ -25,6 +25,7 @@ SEED=${SEED:-7}
 VARIANTS=${VARIANTS:-"contextflow paper_attention plain mlp_l1 text_only"}
 STAGES=${STAGES:-"collect demos variants offline report"}
 DATA=${DATA:-$OUT/data}    # the training datasets (collect writes here); data/incontext holds a committed copy
+EXTRA_DATA=${EXTRA_DATA:-}    # more training datasets beside DATA's two (e.g. a LIBERO-90 collection); space-separated
 TRAIN_FLAGS=${TRAIN_FLAGS:-}  # more contextflow-train flags for every variant (e.g. --init checkpoints/default)
 EVAL_FLAGS=${EVAL_FLAGS:-}    # more contextflow-eval flags for every evaluation (e.g. --prompt=  : no task string, the demo alone)
 CURVE_VARIANT=${CURVE_VARIANT:-contextflow}  # `curve`: every saved step of this variant's run ...
@@ -74,7 +75,7 @@ demos_suite() {  # one demo per evaluated task from an init state past the trial
     --start-index 30 --npz "$OUT/heldout/$1" "${IMG[@]}" --seed 2 > "$OUT/logs/heldout_$1.log" 2>&1
 }
 train_variant() {
-  timed "train_$1" "$BIN/contextflow-train" --data "$DATA/libero_object" "$DATA/libero_spatial" \
+  timed "train_$1" "$BIN/contextflow-train" --data "$DATA/libero_object" "$DATA/libero_spatial" $EXTRA_DATA \
     --preset "$PRESET" --steps "$STEPS" --split paper --threads 1 --out "$OUT/ckpt/$1" ${FLAGS[$1]} $TRAIN_FLAGS \
     > "$OUT/logs/train_$1.log" 2>&1
 }
