@@ -128,6 +128,12 @@ def episode(meta: Metadata, seed: int, steps: int = 200) -> Episode:
     )
 
 
+def reply_frame(meta: Metadata) -> bytes:
+    """A reply of the server's shape (an action chunk and its server_timing), for echoes and decode timings."""
+    return packb({"actions": np.zeros((meta.action_horizon, meta.action_dim), np.float32),
+                  "server_timing": {k: 0.0 for k in ("infer_ms", "queue_ms", "batch_size", "parse_ms", "total_ms")}})
+
+
 def pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q))
 
@@ -156,9 +162,7 @@ def bench_overhead(url: str, policy, meta: Metadata, n: int) -> dict[str, float]
         return t1 - t0, time.perf_counter() - t1
 
     frame_bytes = len(wire.infer_frame(obs, meta, 0))
-    reply_bytes = len(packb({"actions": np.zeros((meta.action_horizon, meta.action_dim), np.float32),
-                             "server_timing": {k: 0.0 for k in ("infer_ms", "queue_ms", "batch_size", "parse_ms",
-                                                                "total_ms")}}))
+    reply_bytes = len(reply_frame(meta))
     t: dict[str, list[float]] = defaultdict(list)
     echo, echo_ours = EchoServer(reply_bytes), EchoServer(reply_bytes, ours=True)
     with ContextFlowClient(url) as client:

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from serve_bench import libero_obs
+from serve_bench import libero_obs, reply_frame
 
 
 def main() -> None:
@@ -33,7 +33,7 @@ def main() -> None:
 
     from contextflow.client import wire
     from contextflow.model import build_policy
-    from contextflow.protocol import packb, parse_observation, parse_request, resize_with_pad, unpackb
+    from contextflow.protocol import parse_observation, parse_request, resize_with_pad, unpackb
     from contextflow.server.app import metadata_for
     from contextflow.server.config import ServerConfig
     from contextflow.server.loading import LoadedPolicy
@@ -44,8 +44,7 @@ def main() -> None:
     obs = libero_obs(np.random.default_rng(0))
     image = next(v for k, v in obs.items() if isinstance(v, np.ndarray) and v.ndim == 3)
     frame = wire.infer_frame(obs, meta, 0)
-    reply = packb({"actions": np.zeros((meta.action_horizon, meta.action_dim), np.float32),
-                   "server_timing": {k: 0.0 for k in ("infer_ms", "queue_ms", "batch_size", "parse_ms", "total_ms")}})
+    reply = reply_frame(meta)
     stages = {
         "client: infer_frame": lambda: wire.infer_frame(obs, meta, 1),
         "client: parse_observation": lambda: parse_observation(obs, meta),

@@ -2,8 +2,8 @@
 
 websockets' clients (from 15.0) honour the proxy variables (`HTTP_PROXY`, `HTTPS_PROXY`, `WS_PROXY`/`WSS_PROXY`,
 `NO_PROXY`, or the system's settings, through urllib); client/transport.py opens its own socket, so it picks the
-proxy by the same rule: a `wss_proxy` for wss:// (else https), a `ws_proxy` for ws:// (else https, then http), none
-when `NO_PROXY` covers host:port. http:// and https:// proxies are tunnelled with CONNECT; SOCKS proxies and
+proxy by the same rule: for wss:// `wss_proxy`, else `socks_proxy`, else `https_proxy`; for ws:// `ws_proxy`, else
+`socks_proxy`, `https_proxy`, `http_proxy`; none when `NO_PROXY` covers host:port. http:// and https:// proxies are tunnelled with CONNECT; SOCKS proxies and
 wss:// through an https:// proxy (TLS inside TLS) are refused with a ValueError that says what to do instead.
 No torch."""
 

@@ -150,7 +150,10 @@ def test_proxy_credentials_and_a_refusal(server, env, meta):
     ("https://127.0.0.1:3129", True, "TLS inside TLS"),
 ])
 def test_unsupported_proxies_are_refused_before_connecting(env, url, secure, match):
-    env(socks_proxy=url) if url.startswith("socks") else env(wss_proxy=url)
+    if url.startswith("socks"):
+        env(socks_proxy=url)
+    else:
+        env(wss_proxy=url)
     with pytest.raises(ValueError, match=match) as info:
         Connection.connect(("wss" if secure else "ws") + "://127.0.0.1:9", timeout=2)
     assert "NO_PROXY" in str(info.value)
