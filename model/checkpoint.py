@@ -2,7 +2,11 @@
 tokenizer.model when the model uses a SentencePiece tokenizer (config.json then names it relative to the folder).
 
 Never pickle: weights go through safetensors, the rest is JSON. Loading builds the model on the meta device
-and assigns the stored tensors, so a paper-size checkpoint is never initialized twice.
+and assigns the stored tensors, so a paper-size checkpoint is never initialized twice. Each stored tensor is first
+copied into an allocation of its own: safetensors hands out views at the file's byte offsets, which need not be
+64-byte aligned, and CPU kernels round differently on unaligned data, so a policy computing on those views would
+not reproduce the saved one bit for bit (issue 22). The copy is made one tensor at a time from the memory-mapped
+file, so the peak is one copy of the weights plus page cache.
 """
 
 from __future__ import annotations
@@ -12,8 +16,8 @@ import os
 import shutil
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 
 from .config import ModelConfig
 from .normalize import NormStats
@@ -67,7 +71,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
     stats = _read(path, NORM_STATS, lambda f: NormStats.from_dict(json.load(f)))
     weights_path = os.path.join(path, WEIGHTS)
     try:
-        tensors = load_file(weights_path, device=str(device))
+        tensors = _read_weights(weights_path, device)
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"checkpoint: cannot read {weights_path}: {e}") from e
     try:
@@ -88,6 +92,12 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
     policy.load_state_dict(tensors, strict=True, assign=True)
     policy = policy.to(device=device, dtype=dtype) if dtype is not None else policy.to(device)
     return policy.eval()
+
+
+def _read_weights(path: str, device: str | torch.device) -> dict[str, torch.Tensor]:
+    """Every tensor of a safetensors file in its own (allocator-aligned) storage on `device`."""
+    with safe_open(path, framework="pt", device=str(device)) as f:
+        return {k: f.get_tensor(k).clone(memory_format=torch.contiguous_format) for k in f.keys()}
 
 
 def _read(folder: str, name: str, parse):  # noqa: ANN001, ANN202 - tiny local helper

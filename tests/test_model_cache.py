@@ -8,6 +8,7 @@ import torch
 from test_model_common import make_demo, make_obs
 
 from contextflow.model import DemoCache, build_policy, get_config
+from contextflow.model.diffusion import alpha_bar
 from contextflow.model.experts import ACTION, CONTEXT
 
 MODES = ["block_causal", "paper"]
@@ -148,4 +149,9 @@ def test_sampler_equals_integration_over_the_training_forward(policy, head):
         db, ob = p.collator.demos(demos), p.collator.observations(obs)
         d, dm = p.embed_demo(db)
         x = p.head.sample(lambda x, s: p.predict_full(d, dm, ob, db.prompt_tokens, db.prompt_mask, x, s), noise)
-    np.testing.assert_allclose(served, p.norm_stats.unnormalize_actions(x.numpy()), atol=1e-5, rtol=0)
+    # The two paths sum in different orders (cached prefix vs one pass), so each prediction differs by float32
+    # rounding; the flow head's Euler steps add those differences up (1e-5 holds them with a margin of 10x). DDIM's
+    # first step divides the predicted noise by sqrt(alpha_bar(1)) (the cosine schedule's floor, about 32x), so
+    # the diffusion head's answers agree only to that multiple of the same tolerance.
+    gain = 1.0 if head == "flow" else float(1.0 / alpha_bar(torch.ones(1)).sqrt())
+    np.testing.assert_allclose(served, p.norm_stats.unnormalize_actions(x.numpy()), atol=1e-5 * gain, rtol=0)

@@ -39,6 +39,28 @@ def test_round_trip_gives_the_same_actions(saved):
                                   q.sample_actions([obs], [q.encode_demo(demo)], noise=noise))
 
 
+def test_loaded_weights_sit_in_their_own_aligned_storage(saved):
+    """safetensors' views sit at the file's byte offsets (often not 64-byte aligned); loading copies each tensor."""
+    _, path = saved
+    tensors = list(load_checkpoint(path).state_dict().values())
+    assert all(t.data_ptr() % 64 == 0 for t in tensors)
+    assert len({t.untyped_storage().data_ptr() for t in tensors}) == len(tensors)
+
+
+def test_checkpoint_from_disk_reproduces_the_policy_exactly_on_one_thread(saved, one_torch_thread):
+    """What a served checkpoint computes is what the in-process policy computed, bit for bit: the same code path,
+    one thread (no split of the reductions), and weights in storage of the same kind (issue 22)."""
+    p, path = saved
+    q = load_checkpoint(path)
+    rng = np.random.default_rng(3)
+    for batch in (1, 3):
+        demos = [make_demo(p.config, rng) for _ in range(batch)]
+        obs = [make_obs(p.config, rng) for _ in range(batch)]
+        noise = p.make_noise(list(range(batch)))
+        np.testing.assert_array_equal(p.sample_actions(obs, [p.encode_demo(d) for d in demos], noise=noise),
+                                      q.sample_actions(obs, [q.encode_demo(d) for d in demos], noise=noise))
+
+
 def test_missing_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match="folder not found"):
         load_checkpoint(tmp_path / "nope")
