@@ -1,0 +1,243 @@
+"""Replicas behind a real HAProxy running the shipped deploy/haproxy.cfg (only its addresses changed): a replica
+killed mid-loop, a replica drained by SIGTERM, sessions spread over the replicas. Real `contextflow-serve`
+processes, real clients; docs/DEPLOY.md."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ServerProcess, make_episode, make_obs, wait_until
+
+from contextflow.client import ContextFlowClient
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "deploy"))
+from local_haproxy import CONFIG, Balancer, find_haproxy  # noqa: E402
+
+pytestmark = pytest.mark.skipif(
+    find_haproxy() is None,
+    reason="haproxy is not installed (apt-get install -y haproxy; .ci/run does it): these tests need the real one",
+)
+
+TOKEN = "deploy-test-token"  # replicas run with auth, as deployed: probes pass without it, robots send it
+REPLICAS = 3
+ROBOTS = 9
+SETTLE_CALLS = 5  # successful calls each robot must make after an event before the test looks at the outcome
+
+
+class Fleet:
+    """REPLICAS `contextflow-serve` processes (started side by side) behind one HAProxy."""
+
+    def __init__(self, ckpt: Path) -> None:
+        self.args = ["--ckpt", str(ckpt), "--auth-token", TOKEN]
+        self.replicas: list[ServerProcess] = [None] * REPLICAS  # type: ignore[list-item]
+        self._start_all()
+        self.lb = Balancer([r.port for r in self.replicas])
+
+    def _start_all(self) -> None:
+        def start(i: int) -> None:
+            self.replicas[i] = ServerProcess(self.args)
+
+        threads = [threading.Thread(target=start, args=(i,)) for i in range(REPLICAS)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if not all(self.replicas):
+            self.stop()
+            raise RuntimeError("a replica did not start")
+
+    def restart(self, i: int) -> None:
+        self.replicas[i] = ServerProcess(self.args, port=self.replicas[i].port)
+
+    def sessions(self) -> list[int]:
+        """Open sessions per replica (each replica's own /metrics, not the balancer's view); 0 for a dead one."""
+        return [int(r.metric("contextflow_sessions")) if r.proc.poll() is None else 0 for r in self.replicas]
+
+    def client(self) -> ContextFlowClient:
+        return ContextFlowClient(self.lb.url, api_key=TOKEN)
+
+    def stop(self) -> None:
+        if getattr(self, "lb", None) is not None:
+            self.lb.stop()
+        for r in self.replicas:
+            if r is not None and r.proc.poll() is None:
+                r.stop()
+
+
+@pytest.fixture
+def fleet(tiny_ckpt):
+    f = Fleet(tiny_ckpt)
+    yield f
+    f.stop()
+
+
+@dataclass
+class Call:
+    started: float
+    outcome: object  # True: the robot's own answer; else "wrong answer" or the exception
+
+
+@dataclass
+class Robot:
+    """A robot loop through the balancer: its own demo, the same observation and seed every call, so every answer
+    must equal its first one, whichever replica computes it (a replica without the demo could not)."""
+
+    client: ContextFlowClient
+    obs: dict
+    seed: int
+    expected: np.ndarray = field(init=False)
+    calls: list[Call] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.expected = self.client.infer(self.obs, seed=self.seed)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            started = time.monotonic()
+            try:
+                actions = self.client.infer(self.obs, seed=self.seed)
+                outcome: object = True if np.allclose(actions, self.expected, atol=1e-4) else "wrong answer"
+            except Exception as exc:  # recorded, not raised: the test says which calls failed and when
+                outcome = exc
+            self.calls.append(Call(started, outcome))
+
+    def ok_since(self, t: float) -> int:
+        return sum(1 for c in self.calls if c.started >= t and c.outcome is True)
+
+    def failures(self, since: float = 0.0) -> list[Call]:
+        return [c for c in self.calls if c.started >= since and c.outcome is not True]
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(60)
+
+
+def start_robots(fleet: Fleet, meta, n: int) -> list[Robot]:
+    robots = []
+    for i in range(n):
+        client = fleet.client()
+        client.set_demo(make_episode(meta, seed=i))
+        robots.append(Robot(client, make_obs(meta, i), seed=i))
+    return robots
+
+
+def settle(robots: list[Robot], since: float) -> None:
+    """Wait until every robot made SETTLE_CALLS good calls that started after `since` (a liveness bound only)."""
+    assert wait_until(lambda: all(r.ok_since(since) >= SETTLE_CALLS for r in robots), timeout=90), \
+        [(r.ok_since(since), r.failures()[-1:]) for r in robots]
+
+
+def stop_robots(robots: list[Robot]) -> None:
+    for r in robots:
+        r.stop()
+
+
+def set_demos(fleet: Fleet, replicas: range | list[int]) -> int:
+    return sum(int(fleet.replicas[i].metric('contextflow_requests_total{op="set_demo"}')) for i in replicas)
+
+
+def test_shipped_config_is_valid_and_pins_the_tested_settings():
+    text = CONFIG.read_text()
+    for line in ("balance leastconn", "option httpchk GET /healthz", "timeout tunnel 1h"):
+        assert line in text, line
+    result = subprocess.run([find_haproxy(), "-c", "-f", str(CONFIG)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_sigkill_mid_loop_every_robot_carries_on_with_its_demo_resent(fleet, meta):
+    robots = start_robots(fleet, meta, ROBOTS)
+    try:
+        settle(robots, 0.0)
+        before = fleet.sessions()
+        assert sum(before) == ROBOTS and before[0] >= 1, before
+        fleet.replicas[0].proc.kill()
+        assert fleet.lb.wait_status({"r1": "DOWN"}, timeout=30), fleet.lb.status()
+        outage_over = time.monotonic()  # the balancer knows: from here on no call may fail
+        settle(robots, outage_over)
+    finally:
+        stop_robots(robots)
+    late = [(i, c.outcome) for i, r in enumerate(robots) for c in r.failures(since=outage_over)]
+    assert not late, late
+    wrong = [(i, c) for i, r in enumerate(robots) for c in r.calls if c.outcome == "wrong answer"]
+    assert not wrong, wrong  # never an answer computed without the robot's own demo
+    after = fleet.sessions()
+    assert after[0] == 0 and sum(after) == ROBOTS, after
+    # The survivors' robots set their demo once; each of the killed replica's robots re-sent its demo once.
+    assert set_demos(fleet, [1, 2]) == ROBOTS
+
+    # A replica that comes back on its address is probed up again, and leastconn gives it the new sessions.
+    fleet.restart(0)
+    assert fleet.lb.wait_status({"r1": "UP"}, timeout=30), fleet.lb.status()
+    newcomers = [fleet.client() for _ in range(3)]
+    try:
+        assert fleet.sessions()[0] == 3, fleet.sessions()
+    finally:
+        for c in newcomers:
+            c.close()
+        for r in robots:
+            r.client.close()
+
+
+def test_sigterm_drains_a_replica_and_new_sessions_land_on_the_others(fleet, meta):
+    robots = start_robots(fleet, meta, ROBOTS)
+    newcomers: list[ContextFlowClient] = []
+    try:
+        settle(robots, 0.0)
+        before = fleet.sessions()
+        assert before[0] >= 1, before
+        drained = fleet.replicas[0]
+        drained.proc.send_signal(signal.SIGTERM)
+        assert drained.proc.wait(60) == 0, drained.log()
+        assert "server stopped" in drained.log()
+        exited = time.monotonic()
+        for i in range(4):
+            newcomers.append(fleet.client())
+            newcomers[-1].set_demo(make_episode(meta, seed=100 + i))
+        assert fleet.lb.wait_status({"r1": "DOWN"}, timeout=30), fleet.lb.status()
+        settle(robots, exited)
+    finally:
+        stop_robots(robots)
+    failed = [(i, c.outcome) for i, r in enumerate(robots) for c in r.failures()]
+    assert not failed, failed  # a drain loses nothing: in-flight calls answered, unanswered ones re-sent
+    after = fleet.sessions()
+    assert after[0] == 0 and sum(after) == ROBOTS + len(newcomers), after
+    for c in newcomers:
+        assert c.infer(make_obs(meta, 0)).shape == (meta.action_horizon, meta.action_dim)
+        c.close()
+    for r in robots:
+        r.client.close()
+
+
+def test_sixteen_sessions_spread_within_two_of_even(fleet, meta):
+    clients: list[ContextFlowClient | None] = [None] * 16
+    barrier = threading.Barrier(len(clients))
+
+    def connect(i: int) -> None:  # all at once, as robots after a site's power cut
+        barrier.wait()
+        clients[i] = fleet.client()
+
+    threads = [threading.Thread(target=connect, args=(i,)) for i in range(len(clients))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    try:
+        assert all(clients)
+        counts = fleet.sessions()
+        even = len(clients) / REPLICAS
+        assert sum(counts) == len(clients) and all(abs(n - even) <= 2 for n in counts), counts
+    finally:
+        for c in clients:
+            if c is not None:
+                c.close()
