@@ -12,9 +12,11 @@ RUN apt-get update \
     && python3 -m venv $VIRTUAL_ENV
 
 WORKDIR /app
-# Dependencies first (cached layer), then the source.
+# Dependencies first (cached layer), then the source. torch: the CUDA build from PyTorch's index (the Makefile
+# pins the CPU build for CPU machines; constraints.txt leaves torch out, since its build depends on the machine).
+# Everything else at the versions `make install` uses: constraints.txt, the last green CI run.
 RUN pip install --index-url https://download.pytorch.org/whl/cu126 "torch>=2.4"
-COPY pyproject.toml README.md ./
+COPY constraints.txt pyproject.toml README.md ./
 COPY protocol protocol
 COPY client client
 COPY model model
@@ -22,9 +24,9 @@ COPY server server
 COPY datasets datasets
 COPY train train
 COPY sim_clients sim_clients
-RUN pip install ".[server]"
+RUN pip install -c constraints.txt ".[server]"
 
-# Sessions are soft state: run as many replicas as you like behind a load balancer.
+# Sessions are soft state: run as many replicas as you like behind a load balancer (docs/DEPLOY.md).
 EXPOSE 8000
 RUN useradd --create-home contextflow
 USER contextflow
