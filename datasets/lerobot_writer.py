@@ -9,7 +9,9 @@
     root/videos/<camera>/chunk-000/file-000.mp4   with `video=True`: each camera's episodes back to back
 
 Frame columns: every camera as `struct<bytes: binary, path: string>` holding PNG bytes, vectors as
-`fixed_size_list<float32>[n]`, and `timestamp` (float32), `frame_index`, `episode_index`, `index`, `task_index`
+`fixed_size_list<float32>[n]`, extra per-frame arrays (`add_episode(..., extras=)`: simulator labels such as object
+positions, float32, or segmentation, uint8 [H, W]) flattened as `fixed_size_list` of their dtype with their shape
+in info.json (readers that do not ask for them never read them), and `timestamp` (float32), `frame_index`, `episode_index`, `index`, `task_index`
 (int64). Image stats are per channel over pixels scaled to [0, 1] (shape [3, 1, 1]), as LeRobot computes them.
 Video is H.264 in 4:4:4 at CRF 15 (`VIDEO`): on the 64x64 LIBERO set a frame takes ~200 bytes (agent view) to
 ~700 (wrist) instead of PNG's ~7.8 kB, off by 1-1.7/255 on average (4:2:0, LeRobot's default, halves the colour
@@ -123,6 +125,7 @@ class LeRobotWriter:
         self.episodes: list[dict] = []
         self.shapes: dict[str, list[int]] = {}
         self.stats: dict[str, _Stats] = {}
+        self.extra_dtypes: dict[str, str] = {}  # extras' keys -> dtype name, from the first episode
         self.total_frames = 0
         self._writer = None
         self._file_index = -1
@@ -133,8 +136,10 @@ class LeRobotWriter:
         self._video_frames = 0  # frames already in each camera's video
 
     # --- writing ----------------------------------------------------------------------------------------------
-    def add_episode(self, episode: Episode, task: str | None = None) -> int:
-        """Write one episode; returns its episode_index."""
+    def add_episode(self, episode: Episode, task: str | None = None,
+                    extras: dict[str, np.ndarray] | None = None) -> int:
+        """Write one episode; returns its episode_index. `extras`: more per-frame columns, {key: [T, ...] float32
+        or uint8}, the same keys and shapes in every episode."""
         pa = self.pa
         task = task if task is not None else episode.prompt
         n = episode.num_steps
@@ -146,15 +151,23 @@ class LeRobotWriter:
         for cam in self.cameras:
             if len(episode.images[cam]) != n:
                 raise ValueError(f"camera {cam}: {len(episode.images[cam])} frames for {n} steps")
+        extras = {k: np.ascontiguousarray(v) for k, v in (extras or {}).items()}
+        for key, arr in extras.items():
+            if len(arr) != n or arr.dtype not in (np.float32, np.uint8):
+                raise ValueError(f"extras[{key!r}]: expected float32 or uint8 [{n}, ...], got {arr.dtype} "
+                                 f"{list(arr.shape)}")
         shapes = {**{self.columns[c]: list(episode.images[c].shape[1:]) for c in self.cameras},
-                  self.state_key: [episode.state.shape[1]], self.actions_key: [episode.actions.shape[1]]}
+                  self.state_key: [episode.state.shape[1]], self.actions_key: [episode.actions.shape[1]],
+                  **{k: list(v.shape[1:]) for k, v in extras.items()}}
         if not self.shapes:
             for key, names in self.names.items():
                 if key in shapes and len(names) != shapes[key][0]:
                     raise ValueError(f"names[{key!r}]: {len(names)} names for {shapes[key][0]} dims")
             self.shapes = shapes
+            self.extra_dtypes = {k: v.dtype.name for k, v in extras.items()}
             images = set(self.columns.values())
-            self.stats = {k: _Stats(image=k in images) for k in (*shapes, *INDEX_FEATURES)}
+            self.stats = {k: _Stats(image=k in images) for k in (*shapes, *INDEX_FEATURES)
+                          if self.extra_dtypes.get(k) != "uint8"}  # no mean/std of class ids
         elif shapes != self.shapes:
             raise ValueError(f"episode shapes {shapes} differ from the dataset's {self.shapes}")
         ep_index = len(self.episodes)
@@ -178,6 +191,10 @@ class LeRobotWriter:
             arr = np.ascontiguousarray(arr, dtype=np.float32)
             columns[key] = pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), arr.shape[1])
             nbytes += arr.nbytes
+        for key, arr in extras.items():
+            flat = arr.reshape(n, -1)
+            columns[key] = pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1)), flat.shape[1])
+            nbytes += arr.nbytes
         index_cols = {
             "timestamp": (np.arange(n) / self.fps).astype(np.float32),
             "frame_index": np.arange(n, dtype=np.int64),
@@ -194,7 +211,9 @@ class LeRobotWriter:
         self._file_bytes += nbytes
 
         ep_stats = {}
-        for key, values in ((self.state_key, episode.state), (self.actions_key, episode.actions), *index_cols.items()):
+        float_extras = [(k, v) for k, v in extras.items() if k in self.stats]
+        for key, values in ((self.state_key, episode.state), (self.actions_key, episode.actions), *float_extras,
+                            *index_cols.items()):
             s = _Stats(image=False)
             s.add(values)
             self.stats[key].add(values)
@@ -250,7 +269,7 @@ class LeRobotWriter:
         path = self.root / DATA_PATH.format(chunk_index=chunk, file_index=file)
         path.parent.mkdir(parents=True, exist_ok=True)
         schema = schema.with_metadata({"huggingface": json.dumps({"info": {"features": self._hf_features()}})})
-        self._writer = pq.ParquetWriter(path, schema)
+        self._writer = pq.ParquetWriter(path, schema, compression="zstd")  # label masks: ~3x smaller than snappy
 
     # --- metadata ---------------------------------------------------------------------------------------------
     def features(self) -> dict[str, dict]:
@@ -265,6 +284,8 @@ class LeRobotWriter:
                                       "video.fps": self.fps, "video.channels": 3, "has_audio": False}
         for key in (self.state_key, self.actions_key):
             feats[key] = {"dtype": "float32", "shape": self.shapes[key], "names": self.names.get(key) or [key]}
+        for key, dtype in self.extra_dtypes.items():
+            feats[key] = {"dtype": dtype, "shape": self.shapes[key], "names": None}
         for key, dtype in INDEX_FEATURES.items():
             feats[key] = {"dtype": dtype, "shape": [1], "names": None}
         return feats
@@ -273,6 +294,9 @@ class LeRobotWriter:
         out: dict[str, dict] = {} if self.video else {col: {"_type": "Image"} for col in self.columns.values()}
         for key in (self.state_key, self.actions_key):
             out[key] = {"feature": {"dtype": "float32", "_type": "Value"}, "length": self.shapes[key][0],
+                        "_type": "Sequence"}
+        for key, dtype in self.extra_dtypes.items():
+            out[key] = {"feature": {"dtype": dtype, "_type": "Value"}, "length": int(np.prod(self.shapes[key])),
                         "_type": "Sequence"}
         out.update({k: {"dtype": v, "_type": "Value"} for k, v in INDEX_FEATURES.items()})
         return out

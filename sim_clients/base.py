@@ -54,6 +54,11 @@ class SimEnv(ABC):
     def close(self) -> None:
         """Free the renderer and the sim."""
 
+    def labels(self) -> dict[str, np.ndarray]:
+        """Privileged per-frame labels for training-only supervision (object positions, segmentation); a driver
+        that has none says so."""
+        raise NotImplementedError(f"{type(self).__name__} records no simulator labels")
+
 
 class Expert(ABC):
     """A scripted policy that solves a task from privileged sim state.

@@ -8,7 +8,9 @@ Episode k of a task starts from the task's k-th initial configuration (LIBERO: t
 seeded layouts past the last one) with expert noise seeded by (--seed, task, k). Failed episodes are dropped and
 counted (`--fill` keeps trying new episodes until each task has --episodes successes, at most twice as many tries).
 Images are rendered every step at --render-size and resized to --image-size (the model's size); --video stores
-them as H.264 video instead of PNG.
+them as H.264 video instead of PNG. --labels also records what the simulator knows and the cameras do not, for
+training-only supervision (LIBERO: the target object's and the destination's positions relative to the hand, and
+per camera the role of every pixel: background, robot, target, destination, other object) as `label.*` columns.
 """
 
 from __future__ import annotations
@@ -41,7 +43,8 @@ def episode_rng(seed: int, task: str, episode_index: int) -> np.random.Generator
 def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int, out: str | Path | None,
             image_size: tuple[int, int] = (224, 224), render_size: int = 256, seed: int = 0,
             npz_dir: str | Path | None = None, start_index: int = 0, fill: bool = False, overwrite: bool = False,
-            fast_render: bool = False, video: bool = False, progress: bool = True, log=print) -> dict:
+            fast_render: bool = False, video: bool = False, labels: bool = False, progress: bool = True,
+            log=print) -> dict:
     """Collect; returns a summary dict (also written as `meta/collect.json` beside the dataset)."""
     from tqdm import tqdm
 
@@ -55,7 +58,7 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
     if npz_path:
         npz_path.mkdir(parents=True, exist_ok=True)
     summary: dict = {"sim": sim, "suite": suite, "seed": seed, "image_size": list(image_size),
-                     "render_size": render_size, "fast_render": fast_render, "tasks": []}
+                     "render_size": render_size, "fast_render": fast_render, "labels": labels, "tasks": []}
     total_steps, t0 = 0, time.perf_counter()
     bar = tqdm(total=episodes * len(task_ids), desc=f"collect {suite}", unit="ep", disable=not progress,
                dynamic_ncols=True)
@@ -69,7 +72,8 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
             index = start_index
             limit = start_index + (2 * episodes if fill else episodes)
             while index < limit and kept < episodes:
-                rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)), render_every=1)
+                rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)), render_every=1,
+                                  labels=labels)
                 total_steps += rec.steps
                 if rec.success:
                     ep = rec.to_episode()
@@ -81,7 +85,8 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
                                                    video=video, **layout,
                                                    names={layout["state_key"]: env.state_names,
                                                           layout["actions_key"]: env.action_names})
-                        writer.add_episode(ep, task=env.prompt)
+                        writer.add_episode(ep, task=env.prompt,
+                                           extras={f"label.{k}": np.stack(v) for k, v in rec.labels.items()})
                     if npz_path:
                         ep.save(npz_path / f"{slug(env.prompt)}_{index:04d}.npz")
                     kept += 1
@@ -138,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fill", action="store_true", help="retry new episodes until --episodes successes per task")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.add_argument("--video", action="store_true", help="cameras as H.264 video (~20x smaller than PNG in parquet)")
+    p.add_argument("--labels", action="store_true", help="also record simulator labels (label.* columns; LIBERO)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -151,8 +157,9 @@ def main(argv: list[str] | None = None) -> int:
         summary = collect(args.sim, args.suite, args.tasks, args.episodes, args.out, image_size=args.image_size,
                           render_size=args.render_size, seed=args.seed, npz_dir=args.npz,
                           start_index=args.start_index, fill=args.fill, overwrite=args.overwrite,
-                          fast_render=args.fast_render, video=args.video, progress=not args.no_progress)
-    except (ValueError, FileExistsError) as exc:
+                          fast_render=args.fast_render, video=args.video, labels=args.labels,
+                          progress=not args.no_progress)
+    except (ValueError, FileExistsError, NotImplementedError) as exc:
         print(f"contextflow-collect: {exc}", file=sys.stderr)
         return 2
     return 0 if summary["kept"] > 0 else 1

@@ -35,6 +35,11 @@ MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "l
 SUITES = tuple(MAX_STEPS)
 CAMERAS = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}  # protocol name -> LIBERO camera
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
+# Simulator labels (`labels()`, training-only supervision): what each pixel shows, by its role in the task's first
+# goal predicate (obj, destination), so the classes mean the same in every scene.
+SEG_ROLES = ("background", "robot", "target", "destination", "other_object")
+SEG_BACKGROUND, SEG_ROBOT, SEG_TARGET, SEG_DESTINATION, SEG_OTHER = range(len(SEG_ROLES))
+_MJOBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM: the object type of a segmentation pixel that shows a geom
 
 
 def _import_libero():
@@ -165,6 +170,7 @@ class LiberoEnv(SimEnv):
         self._raw_obs: dict[str, Any] = {}
         self._steps = 0
         self._success = False
+        self._geom_roles: np.ndarray | None = None  # geom id -> SEG_* (labels(); the scene's geoms never change)
 
     # --- SimEnv -----------------------------------------------------------------------------------------------
     @property
@@ -313,6 +319,52 @@ class LiberoEnv(SimEnv):
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
         corners = centers[:, None, :] + np.einsum("gij,kgj->gki", rots, signs[:, None, :] * halves[None])
         return corners.reshape(-1, 3)
+
+    # --- simulator labels (contextflow-collect --labels): training-only supervision -----------------------------
+    def target_and_destination(self) -> tuple[str, str]:
+        """The first goal predicate's object and the thing it goes on/in (a region site's owner for a site)."""
+        _, obj, dest = self.goal()[0][:3]
+        if self.is_site(dest):
+            dest = next((n for n in self.things() if dest.startswith(n + "_")), dest)
+        return obj, dest
+
+    def labels(self) -> dict[str, np.ndarray]:
+        """Per frame: the target object's and the destination's positions relative to the hand (world frame, m),
+        float32 [3] each, and per camera the role of every pixel (SEG_ROLES), uint8 [H, W], upright at image_size
+        like the images (rendered at that size: a square render resized to a square samples the same centers)."""
+        obj, dest = self.target_and_destination()
+        hand = self.eef_pos()
+        out = {"target_pos": (self.body_pose(obj)[0] - hand).astype(np.float32),
+               "destination_pos": (self.body_pose(dest)[0] - hand).astype(np.float32)}
+        h, w = self.image_size
+        if h != w:
+            raise ValueError(f"segmentation labels need square images, got image_size {self.image_size}")
+        roles = self._roles()
+        for cam, name in CAMERAS.items():
+            seg = self._env.sim.render(camera_name=name, width=w, height=h, segmentation=True)
+            ids = np.where(seg[..., 0] == _MJOBJ_GEOM, seg[..., 1], -1)
+            role = np.where(ids >= 0, roles[ids], SEG_BACKGROUND).astype(np.uint8)
+            out[f"seg.{cam}"] = np.ascontiguousarray(rotate_180(role[..., None])[..., 0])
+        return out
+
+    def _roles(self) -> np.ndarray:
+        if self._geom_roles is None:
+            m = self.raw.sim.model
+            obj, dest = self.target_and_destination()
+            owner = np.full(m.nbody, -1)  # body -> root body of the object/fixture it belongs to
+            roots = {int(b): name for name, b in self.raw.obj_body_id.items()}
+            role_of_root = {b: SEG_TARGET if n == obj else SEG_DESTINATION if n == dest else SEG_OTHER
+                            for b, n in roots.items()}
+            body_roles = np.full(m.nbody, SEG_BACKGROUND, dtype=np.uint8)
+            for b in range(m.nbody):  # parents come first
+                owner[b] = b if b in roots else owner[m.body_parentid[b]] if b else -1
+                name = m.body(b).name
+                if owner[b] >= 0:
+                    body_roles[b] = role_of_root[owner[b]]
+                elif name.startswith(("robot", "gripper", "mount")):
+                    body_roles[b] = SEG_ROBOT
+            self._geom_roles = body_roles[m.geom_bodyid]
+        return self._geom_roles
 
     def things(self) -> list[str]:
         """Every object and fixture by name (what region sites and goals refer to)."""

@@ -115,14 +115,32 @@ def test_failed_episodes_are_dropped_and_counted(tmp_path, monkeypatch):
 
 @needs_libero
 @pytest.mark.slow
+def check_libero_labels(root, info) -> None:
+    """--labels: the target's position relative to the hand goes to ~0 where the expert closes the gripper on it,
+    and every camera's role mask shows the target."""
+    from contextflow.sim_clients.libero import SEG_ROLES, SEG_TARGET
+
+    feats = info["features"]
+    assert feats["label.target_pos"] == {"dtype": "float32", "shape": [3], "names": None}
+    assert feats["label.seg.image"]["shape"] == feats["label.seg.wrist_image"]["shape"] == [32, 32]
+    data = pq.read_table(root / "data/chunk-000/file-000.parquet")
+    target = np.array(data.column("label.target_pos").to_pylist())
+    close = int(np.argmax(np.array(data.column("actions").to_pylist())[:, -1] > 0))  # the expert's first close
+    assert close > 0 and np.linalg.norm(target[close]) < 0.05 < np.linalg.norm(target[0])
+    for cam in ("image", "wrist_image"):
+        seg = np.array(data.column(f"label.seg.{cam}").to_pylist(), dtype=np.uint8).reshape(-1, 32, 32)
+        assert seg.max() < len(SEG_ROLES) and (seg[close] == SEG_TARGET).sum() > 0
+
+
 def test_collect_cli_writes_a_libero_dataset_train_reads(tmp_path):
     out, npz = tmp_path / "libero_object", tmp_path / "demos"
     rc = collect_mod.main(["--sim", "libero", "--suite", "libero_object", "--tasks", "alphabet soup",
                            "--episodes", "1", "--out", str(out), "--npz", str(npz), "--image-size", "32",
-                           "--render-size", "64", "--fast-render", "--no-progress"])
+                           "--render-size", "64", "--fast-render", "--labels", "--no-progress"])
     assert rc == 0
     info = json.loads((out / "meta/info.json").read_text())
     check_v3_layout(out, 1, info["total_frames"], ["pick up the alphabet soup and place it in the basket"], (32, 32))
+    check_libero_labels(out, info)
     summary = json.loads((out / "meta/collect.json").read_text())
     assert summary["kept"] == 1 and summary["steps_per_second"] > 0
     demo = Episode.load(next(npz.glob("*.npz")))

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Issue 23's data at scale, in rounds: each round adds EPISODES expert episodes per task, from fresh layouts that
+# LIBERO samples from each scene's bddl regions (episode indices >= 1000: no evaluation (0-19), eval demo (45+) or
+# offline episode (30+) uses them), with simulator labels (--labels), as one complete LeRobot dataset per suite and
+# round, H.264 video. A round that finished is a dataset to train on and commit, whenever the run stops.
+#
+#   bench/incontext/collect_scale.sh                 # rounds 0.. into data/scale/rRR_SUITE, until killed
+#   ROUNDS="3 4" EPISODES=2 bench/incontext/collect_scale.sh
+#
+# Seen tasks: the benchmark's 16 (LIBERO-Object and -Spatial minus the paper's four held-out ones) and 25
+# LIBERO-90 tasks the expert solves whose scenes hold neither held-out object (tomato sauce, milk): docs/RESULTS.md.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+BIN=${BIN:-.venv/bin}
+OUT=${OUT:-data/scale}
+EPISODES=${EPISODES:-2}
+ROUNDS=${ROUNDS:-$(seq 0 99)}
+declare -A TASKS=([libero_object]="0 1 2 3 4 6 8 9" [libero_spatial]="0 1 2 4 5 6 7 9"
+                  [libero_90]="46 47 48 50 51 53 55 56 57 58 60 61 62 67 72 85 74 77 87 9 14 19 27 36 69")
+mkdir -p "$OUT/logs"
+for r in $ROUNDS; do
+  for suite in libero_object libero_spatial libero_90; do
+    dest=$(printf '%s/r%02d_%s' "$OUT" "$r" "$suite")
+    [[ -f $dest/meta/info.json ]] && continue  # finished earlier
+    rm -rf "$dest"
+    # --fill retries up to 2x EPISODES indices per task: rounds are 100 indices apart, so they never overlap
+    "$BIN/contextflow-collect" --suite "$suite" --tasks ${TASKS[$suite]} --episodes "$EPISODES" --fill \
+      --start-index $((1000 + 100 * r)) --seed "$r" --out "$dest" --image-size 64 --render-size 128 --fast-render \
+      --video --labels > "$OUT/logs/$(basename "$dest").log" 2>&1
+    echo "$(date -u +%FT%TZ) done $dest: $(tail -1 "$OUT/logs/$(basename "$dest").log")"
+  done
+done
