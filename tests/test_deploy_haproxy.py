@@ -38,6 +38,7 @@ class Fleet:
     def __init__(self, ckpt: Path) -> None:
         self.args = ["--ckpt", str(ckpt), "--auth-token", TOKEN]
         self.replicas: list[ServerProcess] = [None] * REPLICAS  # type: ignore[list-item]
+        self.clients: list[ContextFlowClient] = []  # the current test's, closed after it
         self._start_all()
         self.lb = Balancer([r.port for r in self.replicas])
 
@@ -62,7 +63,13 @@ class Fleet:
         return [int(r.metric("contextflow_sessions")) if r.proc.poll() is None else 0 for r in self.replicas]
 
     def client(self) -> ContextFlowClient:
-        return ContextFlowClient(self.lb.url, api_key=TOKEN)
+        self.clients.append(ContextFlowClient(self.lb.url, api_key=TOKEN))
+        return self.clients[-1]
+
+    def close_clients(self) -> None:
+        for c in self.clients:
+            c.close()
+        self.clients.clear()
 
     def stop(self) -> None:
         if getattr(self, "lb", None) is not None:
@@ -72,11 +79,24 @@ class Fleet:
                 r.stop()
 
 
-@pytest.fixture
-def fleet(tiny_ckpt):
+@pytest.fixture(scope="module")
+def whole_fleet(tiny_ckpt):
     f = Fleet(tiny_ckpt)
     yield f
     f.stop()
+
+
+@pytest.fixture
+def fleet(whole_fleet):
+    """The module's fleet as a test should find it: every replica up (a test may have killed one), no sessions."""
+    for i, r in enumerate(whole_fleet.replicas):
+        if r.proc.poll() is not None:
+            whole_fleet.restart(i)
+    lb = whole_fleet.lb
+    assert lb.wait_status({name: "UP" for name in lb.names}, timeout=30), lb.status()
+    assert wait_until(lambda: whole_fleet.sessions() == [0] * REPLICAS, timeout=30), whole_fleet.sessions()
+    yield whole_fleet
+    whole_fleet.close_clients()
 
 
 @dataclass
@@ -143,7 +163,7 @@ def stop_robots(robots: list[Robot]) -> None:
         r.stop()
 
 
-def set_demos(fleet: Fleet, replicas: range | list[int]) -> int:
+def set_demos(fleet: Fleet, replicas: list[int]) -> int:
     return sum(int(fleet.replicas[i].metric('contextflow_requests_total{op="set_demo"}')) for i in replicas)
 
 
@@ -156,6 +176,7 @@ def test_shipped_config_is_valid_and_pins_the_tested_settings():
 
 
 def test_sigkill_mid_loop_every_robot_carries_on_with_its_demo_resent(fleet, meta):
+    demos_before = set_demos(fleet, [1, 2])
     robots = start_robots(fleet, meta, ROBOTS)
     try:
         settle(robots, 0.0)
@@ -174,19 +195,14 @@ def test_sigkill_mid_loop_every_robot_carries_on_with_its_demo_resent(fleet, met
     after = fleet.sessions()
     assert after[0] == 0 and sum(after) == ROBOTS, after
     # The survivors' robots set their demo once; each of the killed replica's robots re-sent its demo once.
-    assert set_demos(fleet, [1, 2]) == ROBOTS
+    assert set_demos(fleet, [1, 2]) - demos_before == ROBOTS
 
     # A replica that comes back on its address is probed up again, and leastconn gives it the new sessions.
     fleet.restart(0)
     assert fleet.lb.wait_status({"r1": "UP"}, timeout=30), fleet.lb.status()
-    newcomers = [fleet.client() for _ in range(3)]
-    try:
-        assert fleet.sessions()[0] == 3, fleet.sessions()
-    finally:
-        for c in newcomers:
-            c.close()
-        for r in robots:
-            r.client.close()
+    for _ in range(3):
+        fleet.client()
+    assert fleet.sessions()[0] == 3, fleet.sessions()
 
 
 def test_sigterm_drains_a_replica_and_new_sessions_land_on_the_others(fleet, meta):
@@ -214,9 +230,6 @@ def test_sigterm_drains_a_replica_and_new_sessions_land_on_the_others(fleet, met
     assert after[0] == 0 and sum(after) == ROBOTS + len(newcomers), after
     for c in newcomers:
         assert c.infer(make_obs(meta, 0)).shape == (meta.action_horizon, meta.action_dim)
-        c.close()
-    for r in robots:
-        r.client.close()
 
 
 def test_sixteen_sessions_spread_within_two_of_even(fleet, meta):
@@ -232,12 +245,7 @@ def test_sixteen_sessions_spread_within_two_of_even(fleet, meta):
         t.start()
     for t in threads:
         t.join()
-    try:
-        assert all(clients)
-        counts = fleet.sessions()
-        even = len(clients) / REPLICAS
-        assert sum(counts) == len(clients) and all(abs(n - even) <= 2 for n in counts), counts
-    finally:
-        for c in clients:
-            if c is not None:
-                c.close()
+    assert all(clients)
+    counts = fleet.sessions()
+    even = len(clients) / REPLICAS
+    assert sum(counts) == len(clients) and all(abs(n - even) <= 2 for n in counts), counts
