@@ -23,6 +23,10 @@ from dataclasses import dataclass, field
 from .errors import DatasetError
 
 LEROBOT_IMAGE_PREFIX = "observation.images."
+LABEL_PREFIX = "label."  # simulator labels (contextflow-collect --labels): extra columns only trainers ask for
+# The classes of the `label.seg.<camera>` masks: each pixel's role in the task's first goal predicate (obj, dest), so
+# a class means the same in every scene (the collector writes them, training-only heads read them).
+SEG_ROLES = ("background", "robot", "target", "destination", "other_object")
 
 
 @dataclass(frozen=True)

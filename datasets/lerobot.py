@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DatasetError, need_file
-from .features import FeatureMap, resolve
+from .features import LABEL_PREFIX, FeatureMap, resolve
 from .reader import EpisodeInfo, EpisodeReader
 from .video import decode_episode
 
@@ -303,6 +303,18 @@ class LeRobotReader(EpisodeReader):
         state = np.concatenate([column_vectors(table, k, path) for k in fm.state], axis=1)
         actions = np.concatenate([column_vectors(table, k, path) for k in fm.actions], axis=1)
         return state, actions
+
+    def labels(self, i: int) -> dict[str, np.ndarray]:
+        keys = [k for k in self.feature_info if k.startswith(LABEL_PREFIX)]
+        if not keys:
+            return {}
+        table, path = self._frames(i, keys)
+        out = {}
+        for key in keys:
+            shape = [int(d) for d in self.feature_info[key].get("shape") or [1]]
+            dtype = np.uint8 if self.feature_info[key].get("dtype") == "uint8" else np.float32
+            out[key[len(LABEL_PREFIX):]] = column_vectors(table, key, path).astype(dtype).reshape(-1, *shape)
+        return out
 
     def raw_images(self, i: int, frames: np.ndarray | None = None) -> dict[str, np.ndarray]:
         n = self.episodes[i].length

@@ -47,6 +47,11 @@ class EpisodeReader:
         """{model camera: uint8 [n, H, W, 3]} at the dataset's resolution; frames None: every frame."""
         raise NotImplementedError
 
+    def labels(self, i: int) -> dict[str, np.ndarray]:
+        """Simulator labels of episode i ({name: [T, ...]}, the collector's `label.*` columns without the prefix:
+        training-only supervision); {} for a dataset without them."""
+        return {}
+
     # -- shared
     @property
     def paths(self) -> list[str]:
@@ -128,6 +133,10 @@ class ConcatReader(EpisodeReader):
         k, j = self._where[i]
         return self.parts[k].raw_images(j, frames)
 
+    def labels(self, i: int) -> dict[str, np.ndarray]:
+        k, j = self._where[i]
+        return self.parts[k].labels(j)
+
     def images(self, i: int, image_size: tuple[int, int] | None,
                frames: np.ndarray | None = None) -> dict[str, np.ndarray]:
         k, j = self._where[i]  # each part turns and resizes by its own feature map
@@ -198,8 +207,9 @@ class EpisodeStore:
         self.reader = reader
         self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
         self._low: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._episodes = _LRU(cache_bytes * 3 // 4)
+        self._episodes = _LRU(cache_bytes * 5 // 8)
         self._demos = _LRU(cache_bytes // 4)
+        self._labels = _LRU(cache_bytes // 8)
 
     @property
     def episodes(self) -> list[EpisodeInfo]:
@@ -217,6 +227,14 @@ class EpisodeStore:
             ep = Episode(self.reader.images(i, self.image_size), state, actions, self.reader.episodes[i].task)
             self._episodes.put(i, ep, _episode_nbytes(ep))
         return ep
+
+    def labels(self, i: int) -> dict[str, np.ndarray]:
+        """Episode i's simulator labels (reader.labels), cached."""
+        out = self._labels.get(i)
+        if out is None:
+            out = self.reader.labels(i)
+            self._labels.put(i, out, sum(a.nbytes for a in out.values()))
+        return out
 
     def demo(self, i: int, spec: DemoSpec) -> Episode:
         """Episode i as the model's demo: protocol's `subsample_episode`, decoding only the frames it keeps."""

@@ -31,6 +31,15 @@ from .text import make_tokenizer
 from .vision import VisionEncoder
 
 
+class NonFiniteActions(FloatingPointError):
+    """The one guard against handing a robot NaN: `rows` of a batch came out non-finite. Rows are independent, so
+    `actions` [B, H, Da] holds valid answers for every other row (the server's batcher answers those)."""
+
+    def __init__(self, actions: np.ndarray, rows: list[int]) -> None:
+        super().__init__(f"model produced non-finite actions in rows {rows} of a batch of {len(actions)}")
+        self.actions, self.rows = actions, rows
+
+
 class ContextFlowPolicy(nn.Module):
     def __init__(self, config: ModelConfig, norm_stats: NormStats | None = None) -> None:
         super().__init__()
@@ -181,8 +190,9 @@ class ContextFlowPolicy(nn.Module):
 
     def _finish(self, x: torch.Tensor) -> np.ndarray:
         actions = self.norm_stats.unnormalize_actions(x.float().cpu().numpy())  # [B, H, Da] robot units
-        if not np.all(np.isfinite(actions)):
-            raise FloatingPointError("model produced non-finite actions")
+        bad = ~np.isfinite(actions).reshape(len(actions), -1).all(1)
+        if bad.any():
+            raise NonFiniteActions(actions, np.flatnonzero(bad).tolist())
         return actions
 
     def _noise(self, noise: torch.Tensor | None, b: int) -> torch.Tensor:
@@ -226,47 +236,73 @@ class ContextFlowPolicy(nn.Module):
 
     # ---- training -------------------------------------------------------------------------------------------
     def predict_full(self, d: torch.Tensor, d_mask: torch.Tensor, obs: ObsBatch, prompt: torch.Tensor,
-                     prompt_mask: torch.Tensor, x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        """One pass over D+O+S+A with the block mask (no cache) -> head output [B, H, P]."""
+                     prompt_mask: torch.Tensor, x: torch.Tensor, s: torch.Tensor,
+                     features: dict | None = None) -> torch.Tensor:
+        """One pass over D+O+S+A with the block mask (no cache) -> head output [B, H, P]; `features`: see
+        compute_loss."""
         o, o_mask = self.embed_observation(obs, prompt, prompt_mask)
         st = self.head.embed_state(obs.state)
         a = self.head.embed_actions(x, s)
         ones = torch.ones(a.shape[0], 1 + a.shape[1], dtype=torch.bool, device=a.device)
         segs = [(d, CONTEXT, self.blocks[0]), (o, CONTEXT, self.blocks[1]), (st, ACTION, self.blocks[2]),
                 (a, ACTION, self.blocks[3])]
+        want = features is not None
         outs, _ = self.transformer(segs, torch.cat([d_mask, o_mask, ones], 1), want_kv=False,
-                                   want_out=[False, False, False, True])
+                                   want_out=[False, want, want, True])
+        self._keep_features(features, o, outs[1], outs[2])
         return self.head.readout(outs[3])
 
     def predict_after_demo(self, demo_kv: KVCache, obs: ObsBatch, prompt: torch.Tensor, prompt_mask: torch.Tensor,
-                           x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+                           x: torch.Tensor, s: torch.Tensor, features: dict | None = None) -> torch.Tensor:
         """Block-causal: one pass over O+S+A attending to block D's KV (the same result as predict_full)."""
         o, o_mask = self.embed_observation(obs, prompt, prompt_mask)
         st = self.head.embed_state(obs.state)
         a = self.head.embed_actions(x, s)
         ones = torch.ones(a.shape[0], 1 + a.shape[1], dtype=torch.bool, device=a.device)
         segs = [(o, CONTEXT, self.blocks[1]), (st, ACTION, self.blocks[2]), (a, ACTION, self.blocks[3])]
+        want = features is not None
         outs, _ = self.transformer(segs, torch.cat([o_mask, ones], 1), past=demo_kv, want_kv=False,
-                                   want_out=[False, False, True])
+                                   want_out=[want, want, True])
+        self._keep_features(features, o, outs[0], outs[1])
         return self.head.readout(outs[2])
 
-    def compute_loss(self, batch: TrainBatch) -> dict[str, torch.Tensor]:
+    def _keep_features(self, features: dict | None, o_in: torch.Tensor, o_out: torch.Tensor | None,
+                       s_out: torch.Tensor | None) -> None:
+        if features is None:
+            return
+        ncam, npatch = len(self.config.cameras), self.config.vision.num_patches
+        b = o_in.shape[0]
+        features["patches"] = o_in[:, :ncam * npatch].reshape(b, ncam, npatch, -1)  # vision tokens [B, C, P, C1]
+        features["obs_patches"] = o_out[:, :ncam * npatch].reshape(b, ncam, npatch, -1)  # after D, O [B, C, P, C1]
+        features["state"] = s_out[:, 0]  # S's output: has read D and O [B, C2]
+
+    def compute_loss(self, batch: TrainBatch, features: bool = False) -> dict:
         """Training loss of the configured head over a collated batch (see Collator.training):
         {"loss": scalar, "loss_dims": [pad_dim] per action dim, detached}.
 
         Each demo is encoded once and shared by its samples. Block-causal: its block-D KV too (as a serving
-        session's cache), so the transformer runs over D once per demo rather than once per sample."""
+        session's cache), so the transformer runs over D once per demo rather than once per sample.
+
+        `features=True` adds "features", what training-only heads read (train/aux.py; never part of serving):
+        "patches" the current images' vision tokens [B, C, P, C1] (P patches row-major), "obs_patches" the same
+        tokens after the context expert, having attended to the demo [B, C, P, C1], and "state" block S's output,
+        having attended to D and O [B, C2]. O and S do not depend on the noisy actions, so they come from the
+        head's one forward pass at no extra cost but the last layer's rows."""
         d, d_mask = self.embed_demo(batch.demos)
         idx = batch.demo_index
         prompt, prompt_mask = batch.demos.prompt_tokens[idx], batch.demos.prompt_mask[idx]
         weight = batch.action_valid[:, :, None].float() * self.head.real_dims(d.device)  # [B, H, P]
+        feats = {} if features else None
         if self.config.attention == "block_causal":
             kv = self._demo_kv(d, d_mask).rows(idx)
-            predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask, x, s)  # noqa: E731
+            predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
+                                                           feats)
         else:  # paper: D and O are one bidirectional block, so D's KV depends on the observation
             d, d_mask = d[idx], d_mask[idx]
-            predict = lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s)  # noqa: E731
-        return self.head.loss(predict, batch.actions, weight)
+            predict = lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
+                                                     feats)
+        out = self.head.loss(predict, batch.actions, weight)
+        return out if feats is None else {**out, "features": feats}
 
 
 def build_policy(config: ModelConfig | str, norm_stats: NormStats | None = None, device: str | torch.device = "cpu",

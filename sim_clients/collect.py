@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..datasets import LAYOUTS, LeRobotWriter
+from ..datasets import LABEL_PREFIX, LAYOUTS, LeRobotWriter
 from ..protocol.cli_help import HelpFormatter
 from .rollout import ExpertAgent, run_episode
 from .sims import SIMS, get_sim, select_tasks
@@ -86,7 +86,7 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
                                                    names={layout["state_key"]: env.state_names,
                                                           layout["actions_key"]: env.action_names})
                         writer.add_episode(ep, task=env.prompt,
-                                           extras={f"label.{k}": np.stack(v) for k, v in rec.labels.items()})
+                                           extras={LABEL_PREFIX + k: np.stack(v) for k, v in rec.labels.items()})
                     if npz_path:
                         ep.save(npz_path / f"{slug(env.prompt)}_{index:04d}.npz")
                     kept += 1

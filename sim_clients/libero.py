@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from ..datasets import SEG_ROLES
 from ..protocol import resize_with_pad, rotate_180
 from .base import SimEnv
 
@@ -35,9 +36,7 @@ MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "l
 SUITES = tuple(MAX_STEPS)
 CAMERAS = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}  # protocol name -> LIBERO camera
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
-# Simulator labels (`labels()`, training-only supervision): what each pixel shows, by its role in the task's first
-# goal predicate (obj, destination), so the classes mean the same in every scene.
-SEG_ROLES = ("background", "robot", "target", "destination", "other_object")
+# Simulator labels (`labels()`, training-only supervision): each pixel's role, datasets' SEG_ROLES.
 SEG_BACKGROUND, SEG_ROBOT, SEG_TARGET, SEG_DESTINATION, SEG_OTHER = range(len(SEG_ROLES))
 _MJOBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM: the object type of a segmentation pixel that shows a geom
 

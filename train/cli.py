@@ -28,6 +28,7 @@ _OVERRIDES = {
     "lora_rank": "lora_rank", "lora_alpha": "lora_alpha", "ema": "ema_decay", "samples_per_demo": "samples_per_demo",
     "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "shift": "shift", "val_episodes": "val_episodes",
     "val_every": "val_every", "val_samples": "val_samples",
+    "aux_pos": "aux_pos", "aux_role": "aux_role", "aux_objectness": "aux_objectness",
     "precision": "precision", "fsdp": "fsdp", "save_every": "save_every", "keep": "keep_checkpoints",
     "log_every": "log_every",
     "seed": "seed", "workers": "workers", "cache_gb": "cache_gb",
@@ -74,6 +75,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--prompt-dropout", type=float, help="fraction of demo groups trained without the prompt")
     g.add_argument("--shift", type=int, metavar="PX", help="image augmentation: observations and each demo shifted by "
                    "up to +-PX pixels (edge-padded random crop); 0: off")
+    g.add_argument("--aux-pos", type=float, metavar="W", help="loss weight of the training-only head that predicts "
+                   "where the demo's object is now and where it goes, relative to the hand (train/aux.py; needs "
+                   "datasets collected with --labels); 0: off")
+    g.add_argument("--aux-role", type=float, metavar="W", help="loss weight of the per-patch role head (the demo's "
+                   "target, its destination, other objects, robot, background) on the demo-aware image tokens")
+    g.add_argument("--aux-objectness", type=float, metavar="W", help="loss weight of the per-patch objectness head "
+                   "(background, robot, object) on the vision tokens")
     g.add_argument("--hold-last", action="store_true", default=None,
                    help="supervise chunk rows past an episode's end with the held last action (unset: masked)")
     g.add_argument("--precision", choices=("auto", "fp32", "bf16"),

@@ -40,6 +40,9 @@ class TrainConfig:
     prompt_dropout: float = 0.0  # fraction of demo groups trained with an empty prompt (the demo must tell the task)
     shift: int = 0  # image augmentation: random crop offset up to +-shift pixels (train/sampler.py); 0: off
     hold_last: bool = False  # supervise chunk rows past an episode's end with its held last action (else masked)
+    aux_pos: float = 0.0  # loss weights of the training-only heads on simulator labels (train/aux.py); 0: off
+    aux_role: float = 0.0
+    aux_objectness: float = 0.0
     precision: str = "auto"  # "auto" (bf16 autocast on CUDA, fp32 on CPU) | "fp32" | "bf16"
     fsdp: bool = False  # shard params, grads and AdamW state over processes (train/fsdp.py) instead of DDP
     save_every: int = 500  # steps between checkpoints (and at the end)
@@ -65,8 +68,14 @@ class TrainConfig:
         need(self.samples_per_demo >= 1 and self.workers >= 0, "samples_per_demo >= 1 and workers >= 0")
         need(0.0 <= self.prompt_dropout <= 1.0, f"prompt_dropout must be in [0, 1], got {self.prompt_dropout}")
         need(self.shift >= 0, f"shift must be >= 0 pixels, got {self.shift}")
+        need(min(self.aux_weights.values()) >= 0, f"aux loss weights must be >= 0, got {self.aux_weights}")
         need(self.val_episodes >= 0 and self.val_every >= 0 and self.val_samples >= 1,
              "val_episodes >= 0, val_every >= 0, val_samples >= 1")
+
+    @property
+    def aux_weights(self) -> dict[str, float]:
+        """{aux head name: loss weight} (train/aux.py NAMES)."""
+        return {"pos": self.aux_pos, "role": self.aux_role, "objectness": self.aux_objectness}
 
     def replace(self, **changes: Any) -> "TrainConfig":
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})

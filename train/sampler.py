@@ -17,6 +17,9 @@ cropped back at a random offset, and each group's demo frames share one such off
 demo and the run moves every demo frame alike). The model then cannot key on exact pixels of the few training
 scenes. Offsets are drawn from (seed, k) like everything else, so resuming re-creates them.
 
+`labels` adds each sample's simulator labels at its frame (`Sample.labels`, for train/aux.py; segmentation masks
+get the observation's crop offset): {} for an episode from a dataset without them.
+
 `demo_episodes` draws the demos from other episodes than the frames (validation: frames of held-out episodes,
 demos from the training episodes of the same task, as a deployed robot meets a new configuration).
 """
@@ -43,6 +46,7 @@ class Sample:
     demo_is_self: bool  # the task has a single training episode: the demo is the observation's own episode
     prompt_dropped: bool = False  # the prompt was emptied (observation and demo): the demo alone tells the task
     demo_offset: tuple[int, int] | None = None  # the demo frames' crop offset (shift augmentation), None: unshifted
+    labels: dict | None = None  # simulator labels at frame t (sampler labels=True): {name: array}
 
     @property
     def chunk(self) -> np.ndarray:
@@ -53,7 +57,7 @@ class Sample:
 class InContextSampler:
     def __init__(self, store: EpisodeStore, episodes: list[int], horizon: int, spec: DemoSpec, seed: int = 0,
                  samples_per_demo: int = 1, prompt_dropout: float = 0.0, hold_last: bool = False,
-                 demo_episodes: list[int] | None = None, shift: int = 0) -> None:
+                 demo_episodes: list[int] | None = None, shift: int = 0, labels: bool = False) -> None:
         if not episodes:
             raise ValueError("sampler: no training episodes")
         if samples_per_demo < 1:
@@ -64,7 +68,7 @@ class InContextSampler:
             raise ValueError(f"sampler: shift must be >= 0 pixels, got {shift}")
         self.store, self.horizon, self.spec, self.seed = store, horizon, spec, seed
         self.samples_per_demo, self.prompt_dropout, self.hold_last = samples_per_demo, prompt_dropout, hold_last
-        self.shift = shift
+        self.shift, self.labels = shift, labels
         self.episodes = list(episodes)
         infos = store.episodes
         self.lengths = np.array([infos[i].length for i in self.episodes], dtype=np.int64)
@@ -144,8 +148,14 @@ class InContextSampler:
             demo = replace(demo, images={cam: shift_crop(f, self.shift, offsets[1]) for cam, f in demo.images.items()},
                            _hash=None)
         obs = {"images": images, "state": full.state[t], "prompt": "" if drop else full.prompt}
+        labels = None
+        if self.labels:
+            labels = {k: v[t] for k, v in self.store.labels(ep).items()}
+            if offsets is not None:  # masks move with their images
+                labels = {k: shift_crop(v[..., None], self.shift, offsets[0])[..., 0] if k.startswith("seg.") else v
+                          for k, v in labels.items()}
         return Sample(obs, full.actions[np.minimum(idx, n - 1)], mask, demo, ep, t, demo_ep, demo_ep == ep, drop,
-                      None if offsets is None else offsets[1])
+                      None if offsets is None else offsets[1], labels)
 
 
 def shift_crop(images: np.ndarray, pad: int, offset: tuple[int, int]) -> np.ndarray:

@@ -35,6 +35,7 @@ from ..model.checkpoint import TOKENIZER
 from ..model.text import SentencePieceTokenizer
 from ..protocol import DemoSpec
 from . import curve, distributed
+from .aux import AuxHeads, LabeledBatch, collate_labels
 from .ema import EMA
 from .lora import apply_lora, merged_state_dict
 from .recipes import TrainConfig
@@ -55,21 +56,32 @@ def action_expert(policy: ContextFlowPolicy) -> nn.Module:
 
 
 class LossModule(nn.Module):
-    """forward(batch) -> scalar loss, so DDP sees a forward call; `last_dims` keeps the per-dim loss."""
+    """forward(batch) -> scalar loss, so DDP sees a forward call; `last_dims` keeps the per-dim loss and
+    `last_aux` the training-only heads' losses (unweighted) when `aux` trains beside the policy: the objective is
+    then the action loss plus their weighted sum, and the loss curve's "loss" stays the action loss alone."""
 
-    def __init__(self, policy: ContextFlowPolicy) -> None:
+    def __init__(self, policy: ContextFlowPolicy, aux: AuxHeads | None = None,
+                 aux_weights: dict[str, float] | None = None) -> None:
         super().__init__()
-        self.policy = policy
+        self.policy, self.aux, self.aux_weights = policy, aux, dict(aux_weights or {})
         self.last_dims: torch.Tensor | None = None
+        self.last_aux: dict[str, torch.Tensor] = {}
 
-    def forward(self, batch) -> torch.Tensor:  # noqa: ANN001 - model.batch.TrainBatch
-        out = self.policy.compute_loss(batch)
+    def forward(self, batch) -> torch.Tensor:  # noqa: ANN001 - model.batch.TrainBatch, or LabeledBatch with aux
+        if self.aux is None:
+            out = self.policy.compute_loss(batch)
+            self.last_dims = out["loss_dims"]
+            return out["loss"]
+        out = self.policy.compute_loss(batch.train, features=True)
         self.last_dims = out["loss_dims"]
-        return out["loss"]
+        aux = self.aux(out["features"], batch.labels)
+        self.last_aux = {"action": out["loss"].detach(), **{k: v.detach() for k, v in aux.items()}}
+        return out["loss"] + sum(self.aux_weights[k] * v for k, v in aux.items() if self.aux_weights[k])
 
 
 class MicroBatches(torch.utils.data.Dataset):
-    """Item n = this process's n-th micro-batch: samples ((n * world + rank) * B + b) for b < B, collated."""
+    """Item n = this process's n-th micro-batch: samples ((n * world + rank) * B + b) for b < B, collated (with
+    their simulator labels when the sampler reads them)."""
 
     def __init__(self, sampler: InContextSampler, collator, batch_size: int, rank: int, world: int) -> None:
         self.sampler, self.collator, self.b, self.rank, self.world = sampler, collator, batch_size, rank, world
@@ -82,7 +94,12 @@ class MicroBatches(torch.utils.data.Dataset):
         return range(start, start + self.b)
 
     def __getitem__(self, n: int):
-        return collate([self.sampler.sample(k) for k in self.sample_ids(n)], self.collator)
+        samples = [self.sampler.sample(k) for k in self.sample_ids(n)]
+        batch = collate(samples, self.collator)
+        if not self.sampler.labels:
+            return batch
+        cfg = self.collator.config
+        return LabeledBatch(batch, collate_labels([s.labels for s in samples], cfg.cameras, cfg.image_size))
 
 
 @dataclass
@@ -179,7 +196,15 @@ class Trainer:
         self.lora_layers = apply_lora(action_expert(policy), config.lora_rank, config.lora_alpha) \
             if config.lora_rank else []
         self.policy = policy.to(dev).train()
-        self._loss_module = LossModule(self.policy)
+        self.aux = None
+        if any(config.aux_weights.values()):  # training-only heads on simulator labels (train/aux.py)
+            if config.fsdp:
+                raise ValueError("--aux-* with --fsdp is not supported (the heads are not sharded)")
+            with torch.random.fork_rng(devices=[]):  # the heads' init must not move the run's RNG streams
+                torch.manual_seed(config.seed + 104729)
+                grid = (mcfg.image_size[0] // mcfg.vision.patch, mcfg.image_size[1] // mcfg.vision.patch)
+                self.aux = AuxHeads(mcfg.context.width, mcfg.action.width, grid).to(dev).train()
+        self._loss_module = LossModule(self.policy, self.aux, config.aux_weights)
         self.fsdp = config.fsdp and self.dist.enabled
         if config.fsdp and not self.dist.enabled:
             log.warning("--fsdp with one process: nothing to shard, training as usual")
@@ -190,6 +215,7 @@ class Trainer:
 
             fsdp.shard(self._loss_module, self.policy, bf16=self._bf16())
         named = [(n, p) for n, p in self.policy.named_parameters() if p.requires_grad]
+        named += [(f"aux.{n}", p) for n, p in (self.aux.named_parameters() if self.aux is not None else ())]
         self.params = [p for _, p in named]
         fused = dev.type == "cuda" and not self.fsdp
         self.opt = torch.optim.AdamW(_decay_groups(named, config.weight_decay), lr=config.lr, betas=config.betas,
@@ -204,10 +230,11 @@ class Trainer:
         self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
                                         seed=config.seed, samples_per_demo=config.samples_per_demo,
                                         prompt_dropout=config.prompt_dropout, hold_last=config.hold_last,
-                                        shift=config.shift)
+                                        shift=config.shift, labels=self.aux is not None)
         self.val_sampler = InContextSampler(self.store, self.val_episodes, mcfg.action_horizon, spec,
                                             seed=config.seed + 1, samples_per_demo=config.samples_per_demo,
-                                            demo_episodes=self.train_episodes) if self.val_episodes else None
+                                            demo_episodes=self.train_episodes, labels=self.aux is not None) \
+            if self.val_episodes else None
         self._val_batches: list | None = None  # validate()'s collated samples, built at its first call
         if self.dist.main:
             rec = self.split.describe(self.reader.tasks)
@@ -238,6 +265,7 @@ class Trainer:
         self.history: list[dict] = []
         self._window = [0.0, 0]  # loss sum and count since the last loss row
         self._window_dims = [0.0] * mcfg.action_dim  # per-action-dim loss sums since the last row
+        self._window_aux = {k: 0.0 for k, w in config.aux_weights.items() if w} if self.aux is not None else {}
         self._elapsed = 0.0
 
     # ---- records ---------------------------------------------------------------------------------------------
@@ -295,7 +323,7 @@ class Trainer:
                      "world_size": d.world, "lora_layers": self.lora_layers}, indent=1))
                 info = {"step": step, "history": self.history, "window": self._window,
                         "window_dims": self._window_dims, "elapsed_s": self._elapsed}
-                save_train_state(tmp, module, opt, self.ema, info, d.rank, d.world, [])
+                save_train_state(tmp, self._state_module(module), opt, self.ema, info, d.rank, d.world, [])
                 shutil.rmtree(final, ignore_errors=True)
                 os.replace(tmp, final)
                 for name in SERVABLE + ((TOKENIZER,) if (final / TOKENIZER).is_file() else ()):
@@ -306,6 +334,10 @@ class Trainer:
                 self._prune()
             distributed.barrier(d)
         return final
+
+    def _state_module(self, module: nn.Module) -> nn.Module:
+        """What the training state's weights hold: the policy, and the aux heads beside it when they train."""
+        return module if self.aux is None else self._loss_module
 
     def _prune(self) -> None:
         keep = self.cfg.keep_checkpoints
@@ -334,7 +366,8 @@ class Trainer:
             from . import fsdp
 
             module, opt = fsdp.ShardedModule(self._loss_module), fsdp.ShardedOptimizer(self._loss_module, self.opt)
-        info, rng_ok = load_train_state(folder, module, opt, self.ema, self.dist.rank, self.dist.world)
+        info, rng_ok = load_train_state(folder, self._state_module(module), opt, self.ema, self.dist.rank,
+                                        self.dist.world)
         if not rng_ok:
             log.warning("resuming with %d processes from a run with %d: RNG streams start fresh (not bit-exact)",
                         self.dist.world, info.get("world_size"))
@@ -381,6 +414,7 @@ class Trainer:
                     if self.fsdp:  # through the FSDP root, on every rank (its all-gathers need them all)
                         out = {"loss": self.module(batch.to(dev)), "loss_dims": self._loss_module.last_dims}
                     else:
+                        batch = batch.train if isinstance(batch, LabeledBatch) else batch
                         out = self.policy.compute_loss(batch.to(dev))
                 total += float(out["loss"]) / n_batches
                 dims += out["loss_dims"].float().cpu() / n_batches
@@ -423,8 +457,11 @@ class Trainer:
                     with self._autocast():
                         loss = self.module(batch) / cfg.grad_accum
                     loss.backward()
-                total += loss.detach().float()
+                last = self._loss_module.last_aux.get("action") if self.aux is not None else None
+                total += loss.detach().float() if last is None else last.float() / cfg.grad_accum
                 dims += self._loss_module.last_dims.float() / cfg.grad_accum
+                for k in self._window_aux:
+                    self._window_aux[k] += float(self._loss_module.last_aux[k]) / cfg.grad_accum
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
             self.opt.step()
@@ -447,9 +484,11 @@ class Trainer:
                 n = self._window[1]
                 self.history.append({"step": self.step, "loss": self._window[0] / n, "lr": lr,
                                      "samples_per_s": per_step / dt, "elapsed_s": self._elapsed,
-                                     **{f"loss_d{i}": v / n for i, v in enumerate(self._window_dims)}, **val})
+                                     **{f"loss_d{i}": v / n for i, v in enumerate(self._window_dims)},
+                                     **{f"aux_{k}": v / n for k, v in self._window_aux.items()}, **val})
                 self._window = [0.0, 0]
                 self._window_dims = [0.0] * len(self._window_dims)
+                self._window_aux = dict.fromkeys(self._window_aux, 0.0)
                 if self.tensorboard is not None:
                     self.tensorboard.write(self.history[-1])
             if bar is not None:
