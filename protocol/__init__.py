@@ -1,7 +1,7 @@
 """The wire: msgpack codec (openpi's array encoding), message schemas and validation, `Episode`, demo subsampling,
 image preparation. numpy + msgpack only, so every robot computer can import it."""
 
-from .codec import DEFAULT_MAX_FRAME_BYTES, packb, unpackb
+from .codec import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_FRAME_ELEMENTS, packb, unpackb
 from .episode import Episode
 from .errors import ContextFlowError, ProtocolError, ValidationError
 from .images import resize_with_pad, rotate_180, to_channels_last
@@ -28,7 +28,7 @@ from .messages import (
 from .subsample import DemoSpec, frame_indices, sequence_indices, subsample_episode
 
 __all__ = [
-    "DEFAULT_MAX_FRAME_BYTES", "FEATURE_RTC", "OP_KEY", "PROTOCOL", "ContextFlowError", "DemoSpec", "Episode",
+    "DEFAULT_MAX_FRAME_BYTES", "DEFAULT_MAX_FRAME_ELEMENTS", "FEATURE_RTC", "OP_KEY", "PROTOCOL", "ContextFlowError", "DemoSpec", "Episode",
     "Infer", "Limits", "Metadata", "Observation", "ProtocolError", "RealTimeChunking", "Reset", "SetDemo",
     "ValidationError", "check_protocol", "error_text", "frame_indices", "make_set_demo", "packb", "parse_episode",
     "parse_error_text", "parse_observation", "parse_request", "parse_rtc", "resize_with_pad", "rotate_180",

@@ -6,6 +6,9 @@ b"dtype": numpy dtype string ("<f4", "|u1"), b"shape": list of ints. A numpy sca
 
 Decoding builds read-only arrays on the received bytes (no copy) and never unpickles: object, void and complex
 dtypes, unknown msgpack extension types, and arrays whose shape disagrees with their byte length are refused.
+Decoding is bounded in work and memory: a frame may hold at most `max_elements` msgpack elements (every array and
+map, plus the items each holds), counted as they are built, so a frame of a million 1-byte empty arrays is refused
+after `max_elements` of them instead of costing ~70x its size in Python objects.
 """
 
 from __future__ import annotations
@@ -20,6 +23,10 @@ import numpy as np
 from .errors import ProtocolError
 
 DEFAULT_MAX_FRAME_BYTES = 64 * 1024 * 1024
+# Every array and map of a frame, plus the items each holds: an observation or a numpy-encoded demo holds a few
+# dozen; a demo sent as nested msgpack lists [T, Ds] holds about T * (Ds + 1) per matrix. Each element costs
+# ~0.3-0.5 us and ~60-80 bytes to build, so this bounds a frame's decoding to ~50 ms and ~10 MB beyond its bytes.
+DEFAULT_MAX_FRAME_ELEMENTS = 2**17
 _REFUSED_KINDS = ("O", "V", "c")
 _MAX_NDIM = 32
 
@@ -95,21 +102,58 @@ def packb(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_encode, use_bin_type=True)
 
 
-def unpackb(data: bytes, max_bytes: int | None = DEFAULT_MAX_FRAME_BYTES) -> Any:
-    """Decode one frame; raises ProtocolError for anything but well-formed msgpack with our array encoding."""
+def unpackb(data: bytes, max_bytes: int | None = DEFAULT_MAX_FRAME_BYTES,
+            max_elements: int = DEFAULT_MAX_FRAME_ELEMENTS) -> Any:
+    """Decode one frame; raises ProtocolError for anything but well-formed msgpack with our array encoding, and for a
+    frame of more than `max_bytes` bytes or `max_elements` elements (arrays and maps, plus the items they hold)."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"a frame must be binary msgpack, got {type(data).__name__}")
     if max_bytes is not None and len(data) > max_bytes:
         raise ProtocolError(f"frame of {len(data)} bytes exceeds the limit of {max_bytes} bytes", None, code="frame_too_large")
+    budget = _Budget(max_elements)
     try:
-        obj = msgpack.unpackb(data, object_hook=_decode, list_hook=_decode_list, ext_hook=_refuse_ext, raw=False,
-                              strict_map_key=False)
+        # max_array_len / max_map_len refuse one huge container at its header, before its item table is allocated
+        obj = msgpack.unpackb(data, object_hook=budget.map, list_hook=budget.list, ext_hook=_refuse_ext, raw=False,
+                              strict_map_key=False, max_array_len=max_elements, max_map_len=max_elements)
     except ProtocolError:
         raise
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
+    except ValueError as exc:
+        if "exceeds max_" in str(exc):  # msgpack's own length caps
+            raise budget.refusal() from exc
+        raise ProtocolError(f"malformed msgpack frame (ValueError: {str(exc) or 'invalid bytes'})") from exc
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, TypeError) as exc:
         raise ProtocolError(f"malformed msgpack frame ({type(exc).__name__}: {str(exc) or 'invalid bytes'})") from exc
     _refuse_timestamps((obj,))
     return obj
+
+
+class FrameBudgetError(ProtocolError):
+    """A frame holds more elements than the decoder was allowed (`bad_frame`, like every broken frame)."""
+
+
+class _Budget:
+    """The msgpack hooks of one frame: every map and list counts 1 + its items against `max_elements`."""
+
+    def __init__(self, max_elements: int) -> None:
+        self.max_elements, self.left = max_elements, max_elements
+
+    def refusal(self) -> ProtocolError:
+        return FrameBudgetError(f"frame holds more than {self.max_elements} msgpack elements (arrays and maps, plus "
+                             "their items; limit max_frame_elements): send arrays numpy-encoded")
+
+    def _spend(self, n: int) -> None:
+        self.left -= n
+        if self.left < 0:
+            raise self.refusal()
+
+    def map(self, obj: dict) -> Any:
+        self._spend(1 + len(obj))
+        return _decode(obj)
+
+    def list(self, items: list) -> list:
+        self._spend(1 + len(items))
+        _refuse_timestamps(items)
+        return items
 
 
 def _refuse_timestamps(items: Any) -> None:
@@ -118,8 +162,3 @@ def _refuse_timestamps(items: Any) -> None:
     for item in items:
         if type(item) is msgpack.Timestamp:
             _refuse_ext(-1, b"")
-
-
-def _decode_list(items: list) -> list:
-    _refuse_timestamps(items)
-    return items

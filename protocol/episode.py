@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -65,14 +66,24 @@ class Episode:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Episode":
+        """Raises ValueError, naming the file, for anything that is not an episode .npz (what --default-demo reports)."""
         try:
-            with np.load(path, allow_pickle=False) as npz:
+            loaded = np.load(path, allow_pickle=False)
+            if not isinstance(loaded, np.lib.npyio.NpzFile):
+                raise ValueError("a single .npy array, not an .npz archive")
+            with loaded as npz:
                 data = {k: npz[k] for k in npz.files}
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
             raise ValueError(f"{path}: not a readable episode .npz ({exc})") from exc
         missing = [k for k in ("state", "actions") if k not in data]
         if missing:
             raise ValueError(f"{path}: episode file lacks {missing} (has {sorted(data)})")
         images = {k[len(_PREFIX):]: v for k, v in data.items() if k.startswith(_PREFIX)}
+        bad = [k for k, v in images.items() if v.ndim == 0]
+        if bad:
+            raise ValueError(f"{path}: {_PREFIX}{bad[0]} must be frames [T,H,W,3], got a 0-d array")
         prompt = str(data["prompt"]) if "prompt" in data else ""
-        return cls(images=images, state=data["state"], actions=data["actions"], prompt=prompt)
+        try:
+            return cls(images=images, state=data["state"], actions=data["actions"], prompt=prompt)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: not a valid episode ({exc})") from exc

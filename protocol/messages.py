@@ -16,6 +16,7 @@ from typing import Any, Union
 
 import numpy as np
 
+from .codec import DEFAULT_MAX_FRAME_ELEMENTS
 from .episode import Episode
 from .errors import ContextFlowError, ProtocolError, ValidationError, expected
 from .images import resize_with_pad, to_channels_last
@@ -33,6 +34,7 @@ class Limits:
     """Bounds on what a client may send; published in the metadata so clients can check before sending."""
 
     max_frame_bytes: int = 64 * 1024 * 1024
+    max_frame_elements: int = DEFAULT_MAX_FRAME_ELEMENTS  # msgpack arrays and maps per frame, plus their items
     max_demo_steps: int = 10_000
     min_demo_steps: int = 4  # a demo shorter than this shows no motion to imitate
     max_image_side: int = 2048
@@ -345,7 +347,11 @@ def parse_request(d: Any, meta: Metadata) -> Request:
     if op is None:
         return Infer(parse_observation(d, meta))
     if op == "infer":
-        return Infer(parse_observation(_require(d, "obs", "obs"), meta, field="obs"))
+        obs = _require(d, "obs", "obs")
+        if isinstance(obs, dict) and "demo" in obs:  # would be silently ignored: the demo travels on its own
+            raise ValidationError("a demo does not travel inside {'op': 'infer'}: send it with set_demo, or as "
+                                  "'demo' of a plain (no-'op') observation frame", "obs.demo")
+        return Infer(parse_observation(obs, meta, field="obs"))
     if op == "set_demo":
         return SetDemo(parse_episode(_require(d, "demo", "demo"), meta))
     if op == "reset":

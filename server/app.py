@@ -33,19 +33,27 @@ from ..protocol import (
     parse_request,
     unpackb,
 )
+from ..protocol.codec import FrameBudgetError
 from .batcher import Batcher, ModelWorker
 from .config import ServerConfig
 from .demo_store import DemoStore
+from .guard import check_demo, check_observation, encoding_is_finite
 from .http import make_process_request
 from .limits import protocol_limits, published_limits
 from .loading import LoadedPolicy
 from .metrics import Metrics
 from .sessions import Demo, Session, SessionRegistry
+from .watchdog import connection_class, watch
 
 log = logging.getLogger("contextflow.server")
 
 _OPS = ("infer", "set_demo", "reset")
 _CLOSE_REASON_BYTES = 120  # a close reason must fit a 125-byte control frame
+# A frame is first decoded on the event loop within this many elements (~2 ms at most; an observation holds a few
+# dozen), and only frames of at most _INLINE_DECODE_BYTES; anything bigger is decoded on a thread within
+# --max-frame-elements, so a heavy frame never stalls the other sessions for its whole decoding.
+_INLINE_DECODE_ELEMENTS = 4096
+_INLINE_DECODE_BYTES = 1 << 20
 
 
 @dataclass
@@ -99,6 +107,7 @@ class App:
             await self.worker.run(self._warmup)
         if self._default_episode is not None:
             episode = parse_episode(self._default_episode.to_wire(), self.meta, field="default_demo")
+            check_demo(episode, self.policy.norm_stats, self.config.max_normalized_abs, field="default_demo")
             self.default_demo, _, _ = await self._store_demo(episode, pinned=True)
         self.ready = True
 
@@ -119,12 +128,16 @@ class App:
     async def run(self, stop: asyncio.Event, on_listening: Callable[[str, int], None] | None = None) -> None:
         """Serve until `stop` is set; then finish in-flight requests, close sessions with 1001, return."""
         await self.start()
+        cfg = self.config
         async with serve(
-            self.handle_connection, self.config.host, self.config.port,
-            process_request=make_process_request(self), max_size=self.config.max_frame_bytes,
-            max_queue=self.config.max_queued_frames,  # bounds a session's memory: frames x max_frame_bytes
+            self.handle_connection, cfg.host, cfg.port,
+            process_request=make_process_request(self), max_size=cfg.max_frame_bytes,
+            max_queue=cfg.max_queued_frames,  # bounds a session's memory: frames x max_frame_bytes
             compression=None,  # frames are mostly raw pixels: deflate costs CPU and saves little
+            create_connection=connection_class(cfg.max_write_buffer_bytes, self.metrics.errors.inc),
+            ping_interval=cfg.ping_interval_s, ping_timeout=cfg.ping_timeout_s,
         ) as server:
+            watchdog = asyncio.get_running_loop().create_task(watch(self.sessions, cfg, self.metrics.errors.inc))
             host, port = server.sockets[0].getsockname()[:2]
             if on_listening is not None:
                 on_listening(host, port)
@@ -134,6 +147,7 @@ class App:
             deadline = time.monotonic() + self.config.drain_timeout_s
             while self.in_flight and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
+            watchdog.cancel()
             server.close(close_connections=True, code=1001, reason="server shutting down")
             await server.wait_closed()
         await self.batcher.stop()
@@ -142,11 +156,16 @@ class App:
     # ------------------------------------------------------------ connections
 
     async def handle_connection(self, ws: ServerConnection) -> None:
-        if self.sessions.full or self.draining:  # the handshake check can race with other handshakes
-            self.metrics.errors.inc("overloaded")
-            await ws.close(1013, _close_reason(f"server full: {self.sessions.max_sessions} sessions (--max-sessions)"))
-            return
         session = Session(ws, self.store, self.default_demo)
+        per_address = self.config.max_sessions_per_address
+        crowded = per_address and self.sessions.from_address(session.address) >= per_address
+        if self.sessions.full or self.draining or crowded:  # the handshake check can race with other handshakes
+            self.metrics.errors.inc("overloaded")
+            why = (f"server full: {self.sessions.max_sessions} sessions (--max-sessions)" if not crowded else
+                   f"too many sessions from {session.address}: {per_address} (--max-sessions-per-address)")
+            session.close()
+            await ws.close(1013, _close_reason(why))
+            return
         self.sessions.add(session)
         self.metrics.sessions.set(len(self.sessions))
         try:
@@ -166,16 +185,17 @@ class App:
         started, op = time.perf_counter(), "unknown"
         ws = session.connection
         self.in_flight += 1
+        session.busy += 1
         try:
             if isinstance(frame, str):
                 raise ProtocolError("expected binary msgpack frames, got a text frame")
-            message = unpackb(frame, max_bytes=self.config.max_frame_bytes)
-            op = _op_name(message)
-            self.metrics.requests.inc(op)
-            if self.draining:  # not answered: the client reconnects (another replica) and sends it again
-                await ws.close(1001, "server shutting down")
-                return False
-            async with asyncio.timeout(self.config.request_timeout_s):  # no extra task, unlike wait_for
+            async with asyncio.timeout(self.config.request_timeout_s):  # decoding included; no extra task
+                message = await self._decode(frame)
+                op = _op_name(message)
+                self.metrics.requests.inc(op)
+                if self.draining:  # not answered: the client reconnects (another replica) and sends it again
+                    await ws.close(1001, "server shutting down")
+                    return False
                 reply = await self._answer(session, message, started)
             if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it (the
                 # stages: parse_ms decode + validation, queue_ms -> model call, infer_ms the call; docs/SERVING.md)
@@ -198,8 +218,22 @@ class App:
             await self._send_error(ws, ContextFlowError("internal server error; see the server log", code="internal"))
         finally:
             self.in_flight -= 1
+            session.busy -= 1
+            session.last_frame = time.monotonic()
             self.metrics.latency.observe(time.perf_counter() - started, op)
         return True
+
+    async def _decode(self, frame: bytes) -> Any:
+        """unpackb within the frame limits: on the loop when the frame is small and holds few elements (every
+        observation), else on a thread (see _INLINE_DECODE_ELEMENTS)."""
+        limit, max_bytes = self.config.max_frame_elements, self.config.max_frame_bytes
+        if len(frame) <= _INLINE_DECODE_BYTES:
+            try:
+                return unpackb(frame, max_bytes=max_bytes, max_elements=min(limit, _INLINE_DECODE_ELEMENTS))
+            except FrameBudgetError:
+                if limit <= _INLINE_DECODE_ELEMENTS:
+                    raise
+        return await asyncio.to_thread(unpackb, frame, max_bytes, limit)
 
     async def _send_error(self, ws: ServerConnection, err: ContextFlowError) -> None:
         self.metrics.errors.inc(err.code)
@@ -213,12 +247,18 @@ class App:
             request = await asyncio.to_thread(_parse_demo_request, message, self.meta)
         else:  # an observation is small (the client resized it): parsing it here beats a thread handoff
             request = parse_request(message, self.meta)
+        stats, bound = self.policy.norm_stats, self.config.max_normalized_abs
+        if isinstance(request, SetDemo):
+            check_demo(request.episode, stats, bound)
+        elif isinstance(request, Infer):
+            check_observation(request.observation, stats, bound, message)
         parse_ms = (time.perf_counter() - received) * 1e3
         if isinstance(request, Infer) and OP_KEY not in message and "demo" in message:
             # An openpi client cannot send set_demo: it may carry the demo in every observation instead.
             # Identical demos hash to the cached entry, so only the first one is encoded.
             carried = {OP_KEY: "set_demo", "demo": message["demo"]}
             carried_request = await asyncio.to_thread(_parse_demo_request, carried, self.meta)
+            check_demo(carried_request.episode, stats, bound)
             demo, _, _ = await self._store_demo(carried_request.episode)
             session.use(demo)
         if isinstance(request, SetDemo):
@@ -277,9 +317,12 @@ class App:
         done = self._encoding[key] = asyncio.Event()
         try:
             started = time.perf_counter()
-            cache = await self.worker.run(self.policy.encode_demo, episode.to_wire())
+            cache, finite = await self.worker.run(self._encode, episode.to_wire())
             encode_s = time.perf_counter() - started
             self.metrics.model_latency.observe(encode_s, "encode_demo")
+            if not finite:  # every infer on it would fail: refused here, once
+                raise ValidationError("expected a demo whose encoding is finite; this one's is not (NaN or inf in "
+                                      "its encoded tokens or KV)", "demo")
             nbytes = int(cache.nbytes)
             if not self.store.fits(nbytes):
                 raise ValidationError(
@@ -294,6 +337,11 @@ class App:
         finally:
             del self._encoding[key]
             done.set()
+
+    def _encode(self, demo: dict) -> tuple[Any, bool]:
+        """On the model worker: the DemoCache and whether it is finite."""
+        cache = self.policy.encode_demo(demo)
+        return cache, encoding_is_finite(cache)
 
     def _detach(self, evicted: list[str]) -> None:
         if not evicted:

@@ -29,10 +29,30 @@ from typing import Any, Callable, ContextManager
 
 import numpy as np
 
+from ..model.policy import NonFiniteActions
 from ..protocol import ContextFlowError
 from .metrics import Metrics
 
 log = logging.getLogger("contextflow.server")
+
+
+class RateLimitedLog:
+    """At most one log record per `every_s` for a kind of failure, with how many were left out since the last:
+    a client that makes every batch fail must not fill the log (or spend the loop on tracebacks)."""
+
+    def __init__(self, every_s: float = 10.0) -> None:
+        self.every_s = every_s
+        self._last: dict[str, float] = {}
+        self._left_out: dict[str, int] = {}
+
+    def __call__(self, kind: str, msg: str, *args: Any, exc_info: bool = False) -> None:
+        now = time.monotonic()
+        if now - self._last.get(kind, -math.inf) < self.every_s:
+            self._left_out[kind] = self._left_out.get(kind, 0) + 1
+            return
+        left_out, self._left_out[kind], self._last[kind] = self._left_out.get(kind, 0), 0, now
+        suffix = f" ({left_out} more like it in the last {self.every_s:g} s not logged)" if left_out else ""
+        log.error(msg + suffix, *args, exc_info=exc_info)
 
 
 class ModelWorker:
@@ -94,6 +114,7 @@ class Batcher:
         self._recent_sizes: deque[int] = deque([1], maxlen=8)  # batch sizes of the last calls: do requests coincide?
         self._queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self._task: asyncio.Task | None = None
+        self._log = RateLimitedLog()
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run(), name="contextflow-batcher")
@@ -157,15 +178,16 @@ class Batcher:
                 self._idle = True
 
     async def _call(self, batch: list[_Pending]) -> _Outcome:
-        """The model call for one batch, inline or on the worker (see the module docstring); a failed batch is
-        retried one request at a time, so one bad request does not fail its neighbours."""
+        """The model call for one batch, inline or on the worker (see the module docstring). Non-finite rows are not
+        failures (`_sample` answers them); a batch that raises (a bug) is retried one request at a time, so one bad
+        request does not fail its neighbours, and its traceback is logged at most every 10 s."""
         try:
             out = self._run_inline(batch)
             if out is not None:
                 return out
             return (*await self.worker.run(self._sample, batch), "worker")
         except Exception:
-            log.exception("batch of %d failed; retrying one by one", len(batch))
+            self._log("batch", "batch of %d failed; retrying one by one", len(batch), exc_info=True)
         results, started, model_ms = [], time.perf_counter(), 0.0
         for p in batch:
             try:
@@ -202,12 +224,14 @@ class Batcher:
         started = time.perf_counter()
         noise = self.policy.make_noise([p.seed for p in batch])
         rtc = [p.rtc for p in batch]
-        actions = self.policy.sample_actions([p.observation for p in batch], [p.cache for p in batch], noise=noise,
-                                             rtc=rtc if any(r is not None for r in rtc) else None)
-        out: list[np.ndarray | BaseException] = []
-        for row in np.asarray(actions, dtype=np.float32):
-            if np.isfinite(row).all():
-                out.append(np.ascontiguousarray(row))
-            else:  # never hand a robot NaN
-                out.append(ContextFlowError("the model produced non-finite actions", code="internal"))
+        bad: list[int] = []
+        try:
+            actions = self.policy.sample_actions([p.observation for p in batch], [p.cache for p in batch],
+                                                 noise=noise, rtc=rtc if any(r is not None for r in rtc) else None)
+        except NonFiniteActions as exc:  # the model's guard: never hand a robot NaN; the other rows are answers
+            actions, bad = exc.actions, exc.rows
+            self._log("non_finite", "%s (answered with an `internal` error each)", exc)
+        out: list[np.ndarray | BaseException] = [np.ascontiguousarray(row, dtype=np.float32) for row in actions]
+        for i in bad:
+            out[i] = ContextFlowError("the model produced non-finite actions for this request", code="internal")
         return out, started, (time.perf_counter() - started) * 1e3

@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-sessions", type=int, default=d.max_sessions, help="connections served at once")
     p.add_argument("--max-frame-bytes", type=int, default=d.max_frame_bytes,
                    help="largest websocket frame accepted (a subsampled demo must fit)")
+    p.add_argument("--max-frame-elements", type=int, default=d.max_frame_elements,
+                   help="msgpack arrays and maps per frame, plus their items: bounds decoding work and memory "
+                        "(numpy-encoded frames hold a few dozen)")
     p.add_argument("--max-queued-frames", type=int, default=d.max_queued_frames,
                    help="per session, received but not yet handled (memory bound: this x --max-frame-bytes)")
     p.add_argument("--cache-bytes", type=int, default=d.cache_bytes, help="demo cache budget (LRU eviction)")
@@ -49,6 +52,19 @@ def build_parser() -> argparse.ArgumentParser:
                                         "neither: no auth)")
     p.add_argument("--request-timeout", type=float, default=d.request_timeout_s, dest="request_timeout_s",
                    help="seconds an infer or set_demo may take before it is answered with a timeout error")
+    p.add_argument("--max-sessions-per-address", type=int, default=d.max_sessions_per_address,
+                   help="sessions one client IP address may hold (0: no cap; behind a proxy every robot shares one)")
+    p.add_argument("--max-write-buffer", type=int, default=d.max_write_buffer_bytes, dest="max_write_buffer_bytes",
+                   help="bytes queued for a peer that does not read (pongs included) before its connection is cut")
+    p.add_argument("--ping-interval", type=float, default=d.ping_interval_s, dest="ping_interval_s",
+                   help="seconds between keepalive pings")
+    p.add_argument("--ping-timeout", type=float, default=d.ping_timeout_s, dest="ping_timeout_s",
+                   help="seconds a ping may go unanswered, or replies unread, before the connection is cut")
+    p.add_argument("--idle-timeout", type=float, default=d.idle_timeout_s, dest="idle_timeout_s",
+                   help="close a session that sent no frame for this many seconds (0: never)")
+    p.add_argument("--max-normalized-abs", type=float, default=d.max_normalized_abs,
+                   help="refuse demo/observation values more than this many of the checkpoint's standard "
+                        "deviations from its mean (0: no bound; non-finite values are always refused)")
     p.add_argument("--batch-window-ms", type=float, default=d.batch_window_ms,
                    help="longest wait for other sessions' requests to batch with (only when requests coincide)")
     p.add_argument("--max-batch", type=int, default=d.max_batch, help="most requests in one model call")
@@ -66,9 +82,16 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
     p = build_parser()
     args = vars(p.parse_args(argv))
     logging.basicConfig(level=args.pop("log_level").upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    for name in ("max_sessions", "max_frame_bytes", "max_queued_frames", "cache_bytes", "max_batch"):
+    for name in ("max_sessions", "max_frame_bytes", "max_frame_elements", "max_queued_frames", "cache_bytes",
+                 "max_batch", "max_write_buffer_bytes"):
         if args[name] < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1")
+            p.error(f"--{_flag(name)} must be >= 1")
+    for name in ("max_sessions_per_address", "idle_timeout_s", "max_normalized_abs"):
+        if args[name] < 0:
+            p.error(f"--{_flag(name)} must be >= 0")
+    for name in ("ping_interval_s", "ping_timeout_s"):
+        if args[name] <= 0:
+            p.error(f"--{_flag(name)} must be > 0")
     if args["auth_token"] is None:  # resolved here, not as the flag's default: --help must not print the token
         args["auth_token"] = os.environ.get("CONTEXTFLOW_AUTH_TOKEN") or None
     config = ServerConfig(**args)
@@ -76,6 +99,28 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         log.warning("listening on %s (beyond this machine) without --auth-token: anyone who can reach port %d can "
                     "drive this policy; set --auth-token or $CONTEXTFLOW_AUTH_TOKEN", config.host, config.port)
     return config
+
+
+def _flag(name: str) -> str:
+    return {"max_write_buffer_bytes": "max-write-buffer"}.get(name, name.removesuffix("_s").replace("_", "-"))
+
+
+def raise_open_files_limit() -> None:
+    """Raise the soft RLIMIT_NOFILE to the hard one: every session, handshake and probe is a descriptor, and the
+    common soft limit of 1024 locks robots out long before --max-sessions would."""
+    try:
+        import resource
+    except ImportError:  # not POSIX
+        return
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard == resource.RLIM_INFINITY or soft == hard:  # nothing to raise to (or no finite hard limit to name)
+        return
+    try:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+    except (ValueError, OSError) as exc:
+        log.warning("could not raise the open-files limit from %d to %d: %s", soft, hard, exc)
+        return
+    log.info("open-files limit raised from %d to %d", soft, hard)
 
 
 def is_loopback(host: str) -> bool:
@@ -123,6 +168,7 @@ async def _serve(config: ServerConfig, default_demo: "Episode | None") -> None:
 
 def main(argv: list[str] | None = None) -> int:
     config = parse_args(argv)
+    raise_open_files_limit()
     from ..protocol import ContextFlowError, Episode
     from .loading import NoModelError
 

@@ -30,9 +30,24 @@ class ServerConfig:
     # limits (sent to clients in metadata["limits"])
     max_sessions: int = 64
     max_frame_bytes: int = 64 * 2**20  # a subsampled 3-camera 224x224 demo is ~4 MB; raw episodes are refused
+    # msgpack arrays and maps per frame, plus their items (protocol/codec.py): bounds a frame's decoding to ~50 ms
+    # and ~10 MB of Python objects; numpy-encoded frames hold a few dozen, nested-list matrices ~T x (dim + 1)
+    max_frame_elements: int = 2**17
     max_queued_frames: int = 4  # per session, received but not yet handled; beyond it TCP pushes back
     cache_bytes: int = 4 * 2**30  # demo cache budget, least recently used demos evicted beyond it
-    request_timeout_s: float = 30.0  # an infer/set_demo not answered by then gets a `timeout` error
+    request_timeout_s: float = 30.0  # an infer/set_demo not answered by then (decoding included): `timeout`
+    max_sessions_per_address: int = 0  # sessions from one client IP address; 0: no cap (behind a proxy all share one)
+
+    # connections: what a peer may hold without using it (server/watchdog.py)
+    max_write_buffer_bytes: int = 2**20  # bytes queued for a peer that does not read (pongs included): then cut
+    ping_interval_s: float = 20.0  # keepalive ping every this many seconds
+    ping_timeout_s: float = 20.0  # no pong within this, or replies unread (write buffer not draining) this long: cut
+    idle_timeout_s: float = 300.0  # a session that sends no frame for this long is closed (1000); 0: never
+
+    # inputs the checkpoint's normalization stats allow: |x - mean| / std per dim, for demo and observation states
+    # and demo actions. Values far beyond any training data (3e38 passes float32 checks) make the model's activations
+    # overflow; this refuses them with invalid_field before they reach it. 0: no bound (finiteness still checked)
+    max_normalized_abs: float = 1e6
 
     # batching: gather requests of different sessions while the worker is busy, or for at most this window
     batch_window_ms: float = 2.0  # only waited when recent batches show requests arriving together

@@ -49,7 +49,9 @@ def make_process_request(app: "App"):
             return connection.respond(
                 HTTPStatus.UNAUTHORIZED, "unauthorized: send 'Authorization: Api-Key <token>' or 'Bearer <token>'\n"
             )
-        refusal = refuse_connection(app.ready, app.draining, app.sessions)
+        address = connection.remote_address[0] if connection.remote_address else None
+        refusal = refuse_connection(app.ready, app.draining, app.sessions, address,
+                                    app.config.max_sessions_per_address)
         if refusal is not None:
             app.metrics.errors.inc("overloaded")
             return connection.respond(*refusal)

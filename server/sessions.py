@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +26,11 @@ class Session:
         self._default = default_demo
         self.demo: Demo | None = None
         self.evicted = False  # its demo was evicted: the next infer says `demo_evicted`, not `no_demo`
+        remote = getattr(connection, "remote_address", None)
+        self.address = remote[0] if remote else None  # the client's IP (--max-sessions-per-address)
+        self.last_frame = time.monotonic()  # when the last frame arrived or was answered (--idle-timeout)
+        self.busy = 0  # frames being answered now: a session with a request in flight is not idle
+        self.unread_since: float | None = None  # since when its write buffer has not drained (server/watchdog.py)
         self.use(default_demo)
 
     def use(self, demo: Demo | None) -> None:
@@ -64,6 +70,9 @@ class SessionRegistry:
     def remove(self, session: Session) -> None:
         self.sessions.pop(session.id, None)
         session.close()
+
+    def from_address(self, address: str | None) -> int:
+        return sum(1 for s in self.sessions.values() if s.address == address)
 
     def with_demo(self) -> int:
         """Sessions that could send an infer now (the batcher waits for them only)."""

@@ -121,6 +121,29 @@ REFUSED = {  # name: (frame builder(meta), code, field)
     "demo_wrong_action_dim": (
         lambda m: demo_with(m, actions=np.zeros((40, 5), np.float32)), "invalid_field", "demo.actions",
     ),
+    # finite but far beyond the checkpoint's normalization (issue 24): refused before they reach the model
+    "huge_state": (lambda m: obs_with(m, state=np.full(8, 3e38, np.float32)), "invalid_field", "state"),
+    "huge_state_under_op_infer": (
+        lambda m: {"op": "infer", "obs": obs_with(m, state=np.full(8, -3e38, np.float32))}, "invalid_field",
+        "obs.state",
+    ),
+    "huge_rtc_prev_actions": (
+        lambda m: obs_with(m, rtc={"prev_actions": np.full((10, 7), 3e38, np.float32), "delay": 2, "horizon": 5}),
+        "invalid_field", "rtc.prev_actions",
+    ),
+    "demo_huge_state": (
+        lambda m: demo_with(m, state=np.full((40, 8), 3e38, np.float32)), "invalid_field", "demo.state",
+    ),
+    "demo_huge_actions": (
+        lambda m: demo_with(m, actions=np.full((40, 7), 1e30, np.float32)), "invalid_field", "demo.actions",
+    ),
+    "carried_huge_demo": (
+        lambda m: obs_with(m, demo={**make_episode(m, 3).to_wire(), "state": np.full((40, 8), 3e38, np.float32)}),
+        "invalid_field", "demo.state",
+    ),
+    "demo_inside_op_infer": (  # would be silently ignored: refused instead (docs/PROTOCOL.md §5)
+        lambda m: {"op": "infer", "obs": obs_with(m, demo=make_episode(m, 3).to_wire())}, "invalid_field", "obs.demo",
+    ),
     "demo_unknown_camera": (
         lambda m: demo_with(m, images={"periscope": np.zeros((2, 32, 32, 3), np.uint8)}),
         "unknown_camera", "demo.images.periscope",
