@@ -4,6 +4,7 @@ Presets
 - `paper`: the paper's sizes (Sec. 3, Supp. S1): SigLIP So400m/14-shaped ViT (224 px -> 256 tokens per camera),
   context expert 2048/18/4096, action expert 1024/18/4096, 8 heads, 1 KV head, head dim 256, PaliGemma vocab.
 - `cpu`: trains the in-context benchmark on a 2-core CPU in tens of minutes (64x64 images as 64 patch tokens).
+- `cpu_conv`: `cpu` whose image tokens come from a convolutional stem (model/vision.py) instead of one linear map.
 - `tiny`: tests and server smoke runs in well under a second per call.
 """
 
@@ -18,6 +19,7 @@ ATTENTION_MODES = ("block_causal", "paper")
 NUMERICS = ("pi0", "legacy")
 VARIANTS = ("contextflow", "plain", "text_only")
 HEADS = ("flow", "l1", "diffusion")
+VISION_STEMS = ("patch", "conv")
 
 
 @dataclass(frozen=True)
@@ -30,6 +32,7 @@ class VisionConfig:
     depth: int = 27
     mlp: int = 4304
     heads: int = 16
+    stem: str = "patch"  # "patch" (linear patch embedding, SigLIP's) | "conv" (stride-2 convolutions, vision.py)
 
     @property
     def num_patches(self) -> int:
@@ -115,6 +118,9 @@ class ModelConfig:
         v = self.vision
         need(v.image_size[0] % v.patch == 0 and v.image_size[1] % v.patch == 0, "image_size must be a multiple of patch")
         need(v.width % v.heads == 0, "vision width must be a multiple of its heads")
+        need(v.stem in VISION_STEMS, f"vision stem must be one of {VISION_STEMS}, got {v.stem!r}")
+        need(v.stem != "conv" or (v.patch & (v.patch - 1) == 0 and v.patch >= 2),
+             f"the conv stem needs a power-of-two patch, got {v.patch}")
         for comp in (self.image_compressor, self.state_compressor, self.action_compressor):
             need(comp.width % comp.heads == 0, "compressor width must be a multiple of its heads")
         side = int(round(self.plain_tokens_per_frame ** 0.5))
@@ -189,6 +195,12 @@ def _cpu() -> ModelConfig:
     )
 
 
+def _cpu_conv() -> ModelConfig:
+    """`cpu` with the convolutional stem (issue 23: an encoder that localizes); everything else as `cpu`."""
+    cfg = _cpu()
+    return cfg.replace(preset="cpu_conv", vision=dataclasses.replace(cfg.vision, stem="conv"))
+
+
 def _tiny() -> ModelConfig:
     return ModelConfig(
         preset="tiny",
@@ -202,7 +214,7 @@ def _tiny() -> ModelConfig:
     )
 
 
-PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+PRESETS = {"paper": _paper, "cpu": _cpu, "cpu_conv": _cpu_conv, "tiny": _tiny}
 
 
 def get_config(preset: str, **overrides: Any) -> ModelConfig:

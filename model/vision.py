@@ -1,11 +1,17 @@
 """Vision encoder: a ViT with SigLIP So400m/14 shapes for `paper`, a small patch encoder for the CPU presets.
 
+Tokens come from a stem: `patch` (one linear map of each patch's pixels, as ViTs and SigLIP do) or `conv` (log2(patch)
+stride-2 3x3 convolutions with GroupNorm, the early-convolution stem that ViTs trained from scratch on little data
+localize better with: each token then sees its patch through a hierarchy of small filters, not one 8x8 template).
+
 Pixels come in as uint8 [N, H, W, 3]; they are scaled to [-1, 1] (SigLIP's convention) here, so serving and
 training share one conversion. Output tokens are projected to the context expert's width (PaliGemma's
 multimodal projector), and the same tokens feed block O (current images) and the image compressor (demo frames).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
@@ -27,11 +33,32 @@ class ViTBlock(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+class ConvStem(nn.Module):
+    """Pixels [N, 3, H, W] -> [N, width, H / patch, W / patch] through log2(patch) stride-2 3x3 convolutions."""
+
+    def __init__(self, width: int, patch: int) -> None:
+        super().__init__()
+        steps = int(round(math.log2(patch)))
+        chans = [3] + [max(16, width >> (steps - i)) for i in range(1, steps)] + [width]
+        layers: list[nn.Module] = []
+        for i in range(steps):
+            layers.append(nn.Conv2d(chans[i], chans[i + 1], kernel_size=3, stride=2, padding=1))
+            if i < steps - 1:
+                layers += [nn.GroupNorm(min(8, chans[i + 1]), chans[i + 1]), nn.GELU()]
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
 class VisionEncoder(nn.Module):
     def __init__(self, cfg: VisionConfig, out_dim: int) -> None:
         super().__init__()
         self.cfg = cfg
-        self.patch_embed = nn.Conv2d(3, cfg.width, kernel_size=cfg.patch, stride=cfg.patch)
+        if cfg.stem == "conv":
+            self.stem = ConvStem(cfg.width, cfg.patch)
+        else:  # the attribute keeps its name: SigLIP's weights (model/pi0.py) and older checkpoints load into it
+            self.patch_embed = nn.Conv2d(3, cfg.width, kernel_size=cfg.patch, stride=cfg.patch)
         self.pos_embed = nn.Parameter(torch.randn(1, cfg.num_patches, cfg.width) * 0.02)  # learned, as SigLIP
         self.blocks = nn.ModuleList(ViTBlock(cfg) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(cfg.width, eps=1e-6)
@@ -43,9 +70,10 @@ class VisionEncoder(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """images: uint8 [N, H, W, 3] -> tokens [N, P, out_dim] (P patches, row-major)."""
-        dtype = self.patch_embed.weight.dtype
+        dtype = self.pos_embed.dtype
         x = images.permute(0, 3, 1, 2).to(dtype) * (2.0 / 255.0) - 1.0  # [N, 3, H, W] in [-1, 1]
-        x = self.patch_embed(x).flatten(2).transpose(1, 2) + self.pos_embed  # [N, P, width]
+        stem = self.stem if self.cfg.stem == "conv" else self.patch_embed
+        x = stem(x).flatten(2).transpose(1, 2) + self.pos_embed  # [N, P, width]
         for block in self.blocks:
             x = block(x)
         return self.projector(self.norm(x))

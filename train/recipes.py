@@ -8,6 +8,7 @@
 - `cpu`: the `cpu` model on a 2-core CPU in about an hour: higher rates for a small model trained from scratch,
   no LoRA (a randomly initialized action expert must train in full), 4 samples share each demo (the demo's
   images dominate the step time).
+- `cpu_conv`: the `cpu` recipe for the `cpu_conv` model (a convolutional stem under the same ViT).
 - `tiny`: the `tiny` model, for tests and smoke runs in seconds.
 """
 
@@ -100,6 +101,8 @@ RECIPES: dict[str, TrainConfig] = {
                          warmup_steps=1000, weight_decay=1e-10, lora_rank=32, lora_alpha=32.0, save_every=2000),
     "cpu": TrainConfig(recipe="cpu", model="cpu", steps=2000, batch_size=16, lr=3e-4, min_lr=3e-5,
                        warmup_steps=100, samples_per_demo=4, save_every=500),
+    "cpu_conv": TrainConfig(recipe="cpu_conv", model="cpu_conv", steps=2000, batch_size=16, lr=3e-4, min_lr=3e-5,
+                            warmup_steps=100, samples_per_demo=4, save_every=500),  # `cpu` on the conv stem
     "tiny": TrainConfig(recipe="tiny", model="tiny", steps=200, batch_size=8, lr=1e-3, min_lr=1e-4,
                         warmup_steps=10, samples_per_demo=2, save_every=100, log_every=5, cache_gb=1.0),
 }

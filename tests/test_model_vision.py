@@ -1,0 +1,84 @@
+"""The vision stems: the conv stem (preset cpu_conv) makes the same token grid as the patch stem, learns, round-trips
+through a checkpoint, and the bundled checkpoint (patch stem, written before the field existed) still loads and
+answers as it did."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_model_common import make_demo, make_obs
+
+from contextflow.model import VisionConfig, build_policy, get_config, load_checkpoint, save_checkpoint
+from contextflow.model.vision import ConvStem
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+BUNDLE = Path(__file__).resolve().parents[1] / "checkpoints" / "default"
+GOLDEN = Path(__file__).resolve().parent / "data" / "bundle_actions_seed0.npy"
+
+
+def bundle_actions(policy) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    demo, obs = make_demo(policy.config, rng), make_obs(policy.config, rng)
+    return policy.sample_actions([obs], [policy.encode_demo(demo)], noise=policy.make_noise([0]))
+
+
+def test_conv_stem_makes_the_patch_stems_grid():
+    patch, conv = build_policy("cpu").vision, build_policy("cpu_conv").vision
+    images = torch.randint(0, 256, (3, 64, 64, 3), dtype=torch.uint8)
+    assert patch(images).shape == conv(images).shape == (3, 64, 128)
+    assert isinstance(conv.stem, ConvStem) and not hasattr(conv, "patch_embed")
+    assert len([m for m in conv.stem.net if isinstance(m, torch.nn.Conv2d)]) == 3  # 8 = 2^3
+
+
+def test_conv_stem_is_refused_for_a_patch_that_is_no_power_of_two():
+    with pytest.raises(ValueError, match="power-of-two patch"):
+        get_config("tiny", vision=VisionConfig(image_size=(36, 36), patch=6, width=32, depth=1, mlp=64, heads=2,
+                                               stem="conv"))
+
+
+def test_conv_stem_checkpoint_round_trips_exactly(tmp_path):
+    cfg = get_config("tiny")
+    p = build_policy(cfg.replace(vision=dataclasses.replace(cfg.vision, stem="conv")), seed=3)
+    save_checkpoint(p, tmp_path / "ck")
+    q = load_checkpoint(tmp_path / "ck")
+    assert q.config.vision.stem == "conv"
+    np.testing.assert_array_equal(bundle_actions(p), bundle_actions(q))
+
+
+def test_conv_stem_learns_where_a_bright_square_is():
+    """A few steps of regression of a square's position from the tokens: the stem's gradients reach its pixels."""
+    torch.manual_seed(0)
+    enc = build_policy("cpu_conv").vision
+    readout = torch.nn.Linear(128, 2)
+    opt = torch.optim.Adam([*enc.parameters(), *readout.parameters()], lr=1e-3)
+    rng = np.random.default_rng(0)
+
+    def batch(n: int = 16):
+        img = np.zeros((n, 64, 64, 3), np.uint8)
+        pos = rng.integers(0, 56, size=(n, 2))
+        for i, (r, c) in enumerate(pos):
+            img[i, r:r + 8, c:c + 8] = 255
+        return torch.from_numpy(img), torch.from_numpy(pos / 56.0 - 0.5).float()
+
+    losses = []
+    for _ in range(60):
+        img, pos = batch()
+        loss = ((readout(enc(img).mean(1)) - pos) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+
+
+def test_bundled_checkpoint_loads_with_the_patch_stem_and_answers_as_before():
+    """The golden actions were computed when the stem field was added (its patch path computes what it did: the
+    one change there is where the input dtype is read), on one thread; float tolerance, as another CPU's vector
+    units may round the last bits differently. Regenerate only for a deliberate change of the bundle."""
+    policy = load_checkpoint(BUNDLE)
+    assert policy.config.vision.stem == "patch" and hasattr(policy.vision, "patch_embed")
+    np.testing.assert_allclose(bundle_actions(policy), np.load(GOLDEN), atol=1e-5, rtol=0)
