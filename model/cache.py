@@ -15,6 +15,7 @@ config, so caches of different sessions stack into one batch.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 
@@ -89,6 +90,23 @@ class DemoCache:
     @property
     def device(self) -> torch.device:
         return self.prompt_tokens.device
+
+    def tensors(self) -> list[torch.Tensor]:
+        """Every tensor this cache holds (what `map_tensors` visits, in the same order)."""
+        out = [self.prompt_tokens, self.prompt_mask]
+        out += [t for t in (self.tokens, self.token_mask) if t is not None]
+        if self.kv is not None:
+            out += [*self.kv.keys, *self.kv.values, self.kv.valid, self.kv.count]
+        return out
+
+    def map_tensors(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> "DemoCache":
+        """A cache of fn(t) for every tensor t (e.g. moved into a server's memory pool); same shapes expected."""
+        kv = self.kv
+        if kv is not None:
+            kv = KVCache([fn(k) for k in kv.keys], [fn(v) for v in kv.values], fn(kv.valid), fn(kv.count))
+        maybe = lambda t: None if t is None else fn(t)  # noqa: E731
+        return DemoCache(self.attention, fn(self.prompt_tokens), fn(self.prompt_mask), kv, maybe(self.tokens),
+                         maybe(self.token_mask))
 
     @property
     def nbytes(self) -> int:

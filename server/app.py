@@ -36,6 +36,7 @@ from ..protocol import (
 from ..protocol.codec import FrameBudgetError
 from .batcher import Batcher, ModelWorker
 from .config import ServerConfig
+from .demo_pool import DemoPool
 from .demo_store import DemoStore
 from .guard import check_demo, check_observation, encoding_is_finite
 from .http import make_process_request
@@ -86,6 +87,7 @@ class App:
         self.meta_frame = packb(frame)
         self.metrics = Metrics()
         self.store = DemoStore(config.cache_bytes)
+        self.pool = DemoPool(config.cache_bytes)
         self.sessions = SessionRegistry(config.max_sessions)
         self.worker = ModelWorker(loaded.compute)
         self.batcher = Batcher(
@@ -323,7 +325,7 @@ class App:
             if not finite:  # every infer on it would fail: refused here, once
                 raise ValidationError("expected a demo whose encoding is finite; this one's is not (NaN or inf in "
                                       "its encoded tokens or KV)", "demo")
-            nbytes = int(cache.nbytes)
+            nbytes = self.pool.entry_bytes(cache)
             if not self.store.fits(nbytes):
                 raise ValidationError(
                     f"the encoded demo needs {nbytes} bytes but the cache budget is {self.store.budget_bytes} "
@@ -332,6 +334,7 @@ class App:
             evicted = self.store.put(key, _Stored(cache, episode.prompt), nbytes, pinned=pinned)
             self._detach(evicted)
             self.metrics.cache_bytes.set(self.store.nbytes)
+            self.metrics.cache_pool_bytes.set(self.pool.allocated_bytes)
             self.metrics.cache_entries.set(len(self.store))
             return Demo(key, episode.prompt), False, encode_s * 1e3
         finally:
@@ -339,9 +342,10 @@ class App:
             done.set()
 
     def _encode(self, demo: dict) -> tuple[Any, bool]:
-        """On the model worker: the DemoCache and whether it is finite."""
+        """On the model worker: the DemoCache (in a pool slot) and whether it is finite."""
         cache = self.policy.encode_demo(demo)
-        return cache, encoding_is_finite(cache)
+        finite = encoding_is_finite(cache)
+        return (self.pool.adopt(cache) if finite else cache), finite
 
     def _detach(self, evicted: list[str]) -> None:
         if not evicted:

@@ -5,6 +5,7 @@ Only the event loop thread updates these, so no locks."""
 from __future__ import annotations
 
 import bisect
+import os
 from collections import defaultdict
 
 LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
@@ -73,6 +74,15 @@ class Histogram:
         return out
 
 
+def resident_bytes() -> int:
+    """This process's RSS (Linux /proc; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
 class Metrics:
     """The server's metrics; `render()` is the body of GET /metrics."""
 
@@ -91,14 +101,20 @@ class Metrics:
                                    ("thread",))
         self.sessions = Gauge("contextflow_sessions", "Open sessions.")
         self.cache_bytes = Gauge("contextflow_demo_cache_bytes", "Bytes held by cached demo encodings.")
+        self.cache_pool_bytes = Gauge("contextflow_demo_cache_pool_bytes",
+                                      "Bytes allocated for demo-cache slots (server/demo_pool.py).")
+        self.resident_bytes = Gauge("contextflow_process_resident_bytes",
+                                    "The server process's resident memory (RSS), read at each scrape.")
         self.cache_entries = Gauge("contextflow_demo_cache_entries", "Cached demo encodings.")
         self.cache_hits = Counter("contextflow_demo_cache_hits_total", "set_demo answered from the cache.")
         self.evictions = Counter("contextflow_demo_cache_evictions_total", "Demo encodings evicted by the budget.")
         self.sessions.set(0)
         self.cache_bytes.set(0)
+        self.cache_pool_bytes.set(0)
         self.cache_entries.set(0)
 
     def render(self) -> str:
+        self.resident_bytes.set(resident_bytes())
         lines = []
         for m in vars(self).values():
             lines.append(f"# HELP {m.name} {m.help}")

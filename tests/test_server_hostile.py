@@ -4,6 +4,7 @@ taking every slot, poisoned demos beside benign robots. Each test states the bou
 from __future__ import annotations
 
 import base64
+import itertools
 import json
 import os
 import resource
@@ -21,7 +22,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from contextflow.client import ContextFlowClient
-from contextflow.protocol import packb
+from contextflow.protocol import make_set_demo, packb, parse_episode, unpackb
 
 
 def proc_status(pid: int, key: str) -> int:
@@ -314,7 +315,7 @@ def test_poisoned_demos_do_not_slow_benign_robots(tiny_ckpt, meta):
             t.start()
         assert wait_until(lambda: sum(counts) > 20, timeout=60)
         alone = beside = 0
-        for phase in range(6):
+        for phase in range(8):  # alternating, so the box's slow phases hit both alike
             poisoned = phase % 2 == 1
             (active.set if poisoned else active.clear)()
             time.sleep(0.3)  # let the phase settle
@@ -332,4 +333,42 @@ def test_poisoned_demos_do_not_slow_benign_robots(tiny_ckpt, meta):
         active.set()
         for t in threads:
             t.join(timeout=60)
+        srv.stop()
+
+
+# ------------------------------------------------------------------ the demo cache's budget is real memory
+
+
+def distinct_demo_frames(meta, n: int):
+    """n set_demo frames of one subsampled demo under n prompts: n distinct demos, cheap to build."""
+    episode = parse_episode(make_episode(meta, seed=7).to_wire(), meta)
+    for i in range(n):
+        episode.prompt = f"distinct demo {i}"
+        episode._hash = None
+        yield packb(make_set_demo(episode))
+
+
+def test_many_distinct_demos_keep_rss_within_the_budget(tiny_ckpt, meta):
+    # 16 MiB of budget, ~3000 distinct demos (about 3x what fits). Before: ~150 KiB of RSS per demo against 8.5 KiB
+    # counted, so RSS grew ~30x the budget; now RSS grows at most 1.5x the budget, and /metrics shows both figures.
+    budget = 16 * 2**20
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--cache-bytes", str(budget)])
+    ws = raw_session(srv.url)
+    try:
+        frames = distinct_demo_frames(meta, 3000)
+        for frame in itertools.islice(frames, 20):  # the set_demo path's own first allocations
+            ws.send(frame)
+            assert unpackb(ws.recv(timeout=60))["ok"]
+        rss_before = proc_status(srv.proc.pid, "VmRSS")
+        for frame in frames:
+            ws.send(frame)
+            assert unpackb(ws.recv(timeout=60))["ok"]
+        grown = proc_status(srv.proc.pid, "VmRSS") - rss_before
+        assert srv.metric("contextflow_demo_cache_evictions_total") > 1000  # the budget was passed many times over
+        assert grown < 1.5 * budget, (grown / budget, srv.metric("contextflow_demo_cache_bytes"))
+        assert srv.metric("contextflow_demo_cache_bytes") <= budget
+        assert srv.metric("contextflow_process_resident_bytes") > 0
+        assert 0 < srv.metric("contextflow_demo_cache_pool_bytes") <= 1.5 * budget
+    finally:
+        ws.close()
         srv.stop()

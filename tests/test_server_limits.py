@@ -30,7 +30,11 @@ def raw_session(url: str, headers: dict | None = None):
 
 @pytest.fixture(scope="module")
 def demo_nbytes(tiny_policy, meta) -> int:
-    return tiny_policy.encode_demo(parse_episode(make_episode(meta, seed=0).to_wire(), meta).to_wire()).nbytes
+    from contextflow.server.demo_pool import DemoPool
+
+    # what the server's cache counts per demo: its pool slot and the objects around its tensors
+    return DemoPool(0).entry_bytes(tiny_policy.encode_demo(parse_episode(make_episode(meta, seed=0).to_wire(),
+                                                                         meta).to_wire()))
 
 
 @pytest.fixture(scope="module")
