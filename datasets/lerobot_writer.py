@@ -408,3 +408,45 @@ def reencode_as_video(src: str | Path, dst: str | Path, overwrite: bool = False,
     if (src / "meta" / "collect.json").exists():
         shutil.copyfile(src / "meta" / "collect.json", dst / "meta" / "collect.json")
     return writer.close()
+
+
+def add_frame_columns(src: str | Path, dst: str | Path, columns: dict[int, dict[str, np.ndarray]],
+                      overwrite: bool = False) -> dict:
+    """A copy of a v3.0 dataset this writer wrote with more per-frame columns (e.g. simulator labels recorded by
+    replaying its episodes): `columns` {episode_index: {key: [length, ...] float32 or uint8}}, the same keys and
+    shapes for every episode. Frames, videos and the rest of the metadata are copied unchanged. -> the new info."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    src, dst = Path(src), Path(dst)
+    if dst.exists() and any(dst.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"{dst} exists and is not empty (pass overwrite=True / --overwrite)")
+        shutil.rmtree(dst)
+    info = json.loads((src / "meta" / "info.json").read_text())
+    if not str(info.get("codebase_version", "")).startswith("v3"):
+        raise ValueError(f"{src}: add_frame_columns writes v3.0 datasets, got {info.get('codebase_version')!r}")
+    missing = sorted(set(range(info["total_episodes"])) - set(columns))
+    if missing:
+        raise ValueError(f"columns: no values for episodes {missing[:5]} of {src}")
+    first = columns[min(columns)]
+    shutil.copytree(src, dst)
+    for path in sorted((dst / "data").rglob("*.parquet")):
+        table = pq.read_table(path)
+        eps = table.column("episode_index").to_numpy()
+        frames = table.column("frame_index").to_numpy()
+        for key, like in first.items():
+            rows = np.stack([columns[int(e)][key][int(f)] for e, f in zip(eps, frames)]).astype(like.dtype)
+            flat = rows.reshape(len(rows), -1)
+            table = table.append_column(key, pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1)),
+                                                                               flat.shape[1]))
+        hf = json.loads(table.schema.metadata[b"huggingface"]) if table.schema.metadata else {"info": {"features": {}}}
+        for key, like in first.items():
+            hf["info"]["features"][key] = {"feature": {"dtype": like.dtype.name, "_type": "Value"},
+                                           "length": int(np.prod(like.shape[1:])), "_type": "Sequence"}
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), b"huggingface": json.dumps(hf)})
+        pq.write_table(table, path, compression="zstd")
+    for key, like in first.items():
+        info["features"][key] = {"dtype": like.dtype.name, "shape": list(like.shape[1:]), "names": None}
+    (dst / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    return info

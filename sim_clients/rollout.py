@@ -148,7 +148,7 @@ class EpisodeRecord:
     actions: list[np.ndarray] = field(default_factory=list)
     image_steps: list[int] = field(default_factory=list)  # the steps that were rendered
     images: dict[str, list[np.ndarray]] = field(default_factory=dict)  # camera -> frames at image_steps
-    labels: dict[str, list[np.ndarray]] = field(default_factory=dict)  # env.labels() at image_steps (labels=True)
+    labels: dict[str, list[np.ndarray]] = field(default_factory=dict)  # env.labels() per step (labels=True)
 
     def to_episode(self) -> Episode:
         """The episode as a protocol `Episode` (needs a frame at every step: render_every=1)."""
@@ -161,7 +161,7 @@ class EpisodeRecord:
 def run_episode(env: SimEnv, episode_index: int, agent: Agent, render_every: int = 1,
                 keep_images: bool = True, labels: bool = False) -> EpisodeRecord:
     """Reset env to episode_index and run agent until env.done(); see the module docstring. With `labels`, the
-    sim's privileged labels (`env.labels()`: object positions, segmentation) are recorded beside each frame."""
+    sim's privileged labels (`env.labels()`: object positions, segmentation) are recorded at every step."""
     start = time.perf_counter()
     env.reset(episode_index)
     agent.reset(env)
@@ -177,8 +177,8 @@ def run_episode(env: SimEnv, episode_index: int, agent: Agent, render_every: int
             rec.image_steps.append(rec.steps)
             for cam, img in obs["images"].items():
                 rec.images.setdefault(cam, []).append(img)
-            for key, value in (env.labels().items() if labels else ()):
-                rec.labels.setdefault(key, []).append(value)
+        for key, value in (env.labels().items() if labels else ()):  # every step, rendered or not
+            rec.labels.setdefault(key, []).append(value)
         rec.states.append(np.asarray(obs["state"], dtype=np.float32))
         rec.actions.append(agent.label(action) if hasattr(agent, "label") else action)
         env.step(action)

@@ -153,3 +153,22 @@ def test_collect_cli_writes_a_libero_dataset_train_reads(tmp_path):
     np.testing.assert_allclose(ep.state, demo.state)
     np.testing.assert_allclose(ep.actions, demo.actions)
     assert ep.prompt == demo.prompt
+
+
+@needs_libero
+@pytest.mark.slow
+def test_relabel_adds_the_labels_a_labelled_collection_has(tmp_path):
+    """A dataset collected without --labels gets them by replaying its episodes; a wrong start index is refused."""
+    from contextflow.sim_clients.relabel import ReplayMismatch, relabel
+
+    out = tmp_path / "plain"
+    assert collect_mod.main(["--sim", "libero", "--suite", "libero_object", "--tasks", "1", "--episodes", "1",
+                             "--start-index", "3", "--out", str(out), "--image-size", "32", "--render-size", "64",
+                             "--fast-render", "--no-progress"]) == 0
+    with pytest.raises(ReplayMismatch, match="does not reproduce"):
+        relabel(out, tmp_path / "wrong", start_index=4, progress=False)
+    info = relabel(out, tmp_path / "labelled", start_index=3, progress=False)
+    check_libero_labels(tmp_path / "labelled", info)
+    before, after = open_dataset(out).episode(0), open_dataset(tmp_path / "labelled").episode(0)
+    np.testing.assert_array_equal(before.images["image"], after.images["image"])
+    np.testing.assert_array_equal(before.state, after.state)
