@@ -66,6 +66,13 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
         for number, task in enumerate(task_ids):
             env = spec.make_env(suite, task, image_size, render=True, seed=seed, render_size=render_size,
                                 fast_render=fast_render)
+            # datasets key tasks by their prompt: two tasks with one prompt (LIBERO-90 has such pairs, in
+            # different scenes) would train as one, each scene's demos conditioning the other's frames
+            clash = next((t["id"] for t in summary["tasks"] if t["task"] == env.prompt), None)
+            if clash is not None:
+                env.close()
+                raise ValueError(f"--tasks: {suite} tasks {clash} and {task} share the prompt {env.prompt!r}; a "
+                                 "dataset keys tasks by prompt, so collect them into different datasets")
             expert = spec.make_expert(env)
             kept = failed = 0
             lengths = []

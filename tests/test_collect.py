@@ -113,6 +113,20 @@ def test_failed_episodes_are_dropped_and_counted(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "ds2/meta/info.json").read_text())["total_episodes"] == 3
 
 
+def test_two_tasks_with_one_prompt_are_refused(tmp_path, monkeypatch):
+    """A dataset keys tasks by prompt: two tasks that share one would train as one task."""
+    prompts = {"0": "put the bowl away", "1": "stack the cups", "2": "put the bowl away"}
+    fake = SimSpec("fake", fps=10, control_hz=20, robot_type="fake", layout="libero", suites=("s",),
+                   default_suite="s", list_tasks=lambda s: list(prompts), resolve_task=lambda s, t: t,
+                   make_env=lambda suite, task, *a, **k: FakeEnv(prompt=prompts[task]),
+                   make_expert=lambda env: FakeExpert())
+    monkeypatch.setitem(SIMS, "fake", fake)
+    assert collect_mod.collect("fake", None, ["0", "1"], 1, tmp_path / "ok", progress=False,
+                               log=lambda *_: None)["kept"] == 2
+    with pytest.raises(ValueError, match="tasks 0 and 2 share the prompt 'put the bowl away'"):
+        collect_mod.collect("fake", None, ["0", "1", "2"], 1, tmp_path / "clash", progress=False, log=lambda *_: None)
+
+
 @needs_libero
 @pytest.mark.slow
 def check_libero_labels(root, info) -> None:

@@ -7,8 +7,10 @@
 #   bench/incontext/collect_scale.sh                 # rounds 0.. into data/scale/rRR_SUITE, until killed
 #   ROUNDS="3 4" EPISODES=2 bench/incontext/collect_scale.sh
 #
-# Seen tasks: the benchmark's 16 (LIBERO-Object and -Spatial minus the paper's four held-out ones) and 25
-# LIBERO-90 tasks the expert solves whose scenes hold neither held-out object (tomato sauce, milk): docs/RESULTS.md.
+# Seen tasks: the benchmark's 16 (LIBERO-Object and -Spatial minus the paper's four held-out ones) and 24
+# LIBERO-90 tasks the expert solves whose scenes hold neither held-out object (tomato sauce, milk): docs/RESULTS.md
+# session 6's 25 without task 50, whose prompt is task 46's (datasets key tasks by prompt; the collector refuses
+# such a pair).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 BIN=${BIN:-.venv/bin}
@@ -16,7 +18,7 @@ OUT=${OUT:-data/scale}
 EPISODES=${EPISODES:-2}
 ROUNDS=${ROUNDS:-$(seq 0 99)}
 declare -A TASKS=([libero_object]="0 1 2 3 4 6 8 9" [libero_spatial]="0 1 2 4 5 6 7 9"
-                  [libero_90]="46 47 48 50 51 53 55 56 57 58 60 61 62 67 72 85 74 77 87 9 14 19 27 36 69")
+                  [libero_90]="46 47 48 51 53 55 56 57 58 60 61 62 67 72 85 74 77 87 9 14 19 27 36 69")
 mkdir -p "$OUT/logs"
 for r in $ROUNDS; do
   for suite in libero_object libero_spatial libero_90; do
