@@ -1,6 +1,6 @@
 """`AsyncContextFlowClient`: the asyncio twin of ContextFlowClient (same behaviour, same errors). No torch.
 
-    async with AsyncContextFlowClient("ws://gpu-box:8000") as client:   # or: await ...connect(url)
+    async with AsyncContextFlowClient("ws://gpu-box:8000") as client:   # or grpc://; or: await ...connect(url)
         await client.set_demo(episode)
         actions = await client.infer(obs)
 """
@@ -11,7 +11,7 @@ import asyncio
 from typing import Any
 
 import numpy as np
-from websockets.asyncio.client import ClientConnection, connect
+from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.protocol import State
 
@@ -29,7 +29,7 @@ class AsyncContextFlowClient:
         """Does not connect: use `await AsyncContextFlowClient.connect(...)` or `await client.open()`."""
         self.url, self.api_key, self.timeout, self.connect_timeout = url, api_key, timeout, connect_timeout
         self.backoff = backoff or wire.Backoff()
-        self._ws: ClientConnection | None = None
+        self._ws: Any = None  # websockets' ClientConnection, or an AsyncGrpcConnection for grpc:// URLs
         self._lock_made: asyncio.Lock | None = None
         self._episode: Episode | dict | None = None
         self._demo: bytes | None = None
@@ -142,9 +142,10 @@ class AsyncContextFlowClient:
             try:
                 await self._open()
                 return
-            except InvalidStatus as exc:
-                last = wire.handshake_error(exc.response.status_code, exc.response.body)
-                if exc.response.status_code != 503:
+            except (InvalidStatus, wire.Refused) as exc:
+                status, body = wire.refusal(exc)
+                last = wire.handshake_error(status, body)
+                if status != 503:
                     raise last from None
             except (ConnectionClosed, OSError, asyncio.TimeoutError) as exc:
                 last = wire.overloaded_close(*_close_info(exc)) or exc
@@ -153,10 +154,15 @@ class AsyncContextFlowClient:
         raise ConnectionLostError(f"cannot connect to {self.url}: {last}") from last
 
     async def _open(self) -> None:
-        ws = await connect(
-            self.url, additional_headers=wire.auth_headers(self.api_key), compression=None, max_size=None,
-            open_timeout=self.connect_timeout,
-        )
+        if wire.is_grpc(self.url):  # grpcio only for grpc:// URLs (contextflow-client[grpc])
+            from .grpc_transport import AsyncGrpcConnection
+
+            ws: Any = await AsyncGrpcConnection.connect(self.url, self.api_key, timeout=self.connect_timeout)
+        else:
+            ws = await connect(
+                self.url, additional_headers=wire.auth_headers(self.api_key), compression=None, max_size=None,
+                open_timeout=self.connect_timeout,
+            )
         try:
             raw, meta = wire.parse_metadata(await asyncio.wait_for(ws.recv(), self.connect_timeout))
             if self.meta is not None and self._episode is not None and meta != self.meta:
@@ -180,5 +186,6 @@ class AsyncContextFlowClient:
 
 def _is_open(ws: Any) -> bool:
     # `connection.protocol.state`, not `connection.state`: websockets 13 (the last release for Python 3.8) has
-    # only the former.
-    return ws.protocol.state is State.OPEN
+    # only the former. A gRPC connection says it itself.
+    protocol = getattr(ws, "protocol", None)
+    return ws.open if protocol is None else protocol.state is State.OPEN

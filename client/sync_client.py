@@ -1,6 +1,6 @@
 """`ContextFlowClient`: the blocking client a robot loop calls (websockets.sync). No torch.
 
-    with ContextFlowClient("ws://gpu-box:8000") as client:
+    with ContextFlowClient("ws://gpu-box:8000") as client:   # or "grpc://gpu-box:50051" (contextflow-client[grpc])
         client.set_demo(episode)          # once per task
         actions = client.infer(obs)       # every replan -> float32 [H, action_dim]
 
@@ -31,7 +31,7 @@ class ContextFlowClient:
     ) -> None:
         self.url, self.api_key, self.timeout, self.connect_timeout = url, api_key, timeout, connect_timeout
         self.backoff = backoff or wire.Backoff()
-        self._ws: Connection | None = None
+        self._ws: Any = None  # a websocket Connection, or a GrpcConnection for grpc:// URLs
         self._lock = threading.Lock()
         self._episode: Episode | dict | None = None  # kept to re-prepare the demo if a new server differs
         self._demo: bytes | None = None  # the prepared set_demo frame, re-sent after reconnects
@@ -132,9 +132,10 @@ class ContextFlowClient:
             try:
                 self._open()
                 return
-            except InvalidStatus as exc:
-                last = wire.handshake_error(exc.response.status_code, exc.response.body)
-                if exc.response.status_code != 503:  # only "full"/"shutting down" may pass
+            except (InvalidStatus, wire.Refused) as exc:
+                status, body = wire.refusal(exc)
+                last = wire.handshake_error(status, body)
+                if status != 503:  # only "full"/"shutting down" may pass
                     raise last from None
             except (ConnectionClosed, OSError, TimeoutError) as exc:
                 last = wire.overloaded_close(*_close_info(exc)) or exc
@@ -143,7 +144,12 @@ class ContextFlowClient:
         raise ConnectionLostError(f"cannot connect to {self.url}: {last}") from last
 
     def _open(self) -> None:
-        ws = Connection.connect(self.url, headers=wire.auth_headers(self.api_key), timeout=self.connect_timeout)
+        if wire.is_grpc(self.url):  # grpcio only for grpc:// URLs (contextflow-client[grpc])
+            from .grpc_transport import GrpcConnection
+
+            ws: Any = GrpcConnection.connect(self.url, self.api_key, timeout=self.connect_timeout)
+        else:
+            ws = Connection.connect(self.url, headers=wire.auth_headers(self.api_key), timeout=self.connect_timeout)
         try:
             raw, meta = wire.parse_metadata(ws.recv(timeout=self.connect_timeout))
             if self.meta is not None and self._episode is not None and meta != self.meta:

@@ -73,11 +73,12 @@ def check_size(frame: bytes, meta: Metadata) -> None:
                                  code="frame_too_large")
 
 
-def decode_reply(frame: bytes | str) -> dict[str, Any]:
-    """A reply dict, or the typed ServerError of an error text frame (raised)."""
+def decode_reply(frame: bytes | str | dict) -> dict[str, Any]:
+    """A reply dict, or the typed ServerError of an error text frame (raised). A gRPC connection hands over the
+    reply's map itself (client/grpc_transport.py)."""
     if isinstance(frame, str):
         raise server_error(frame)
-    reply = unpackb(frame, max_bytes=None)
+    reply = frame if isinstance(frame, dict) else unpackb(frame, max_bytes=None)
     if not isinstance(reply, dict):
         raise ServerError(f"expected a map from the server, got {type(reply).__name__}", code="bad_frame")
     return reply
@@ -113,14 +114,35 @@ def handshake_error(status: int, body: bytes | None) -> ServerError:
     return ServerError(f"handshake refused with HTTP {status}: {text}", code="internal")
 
 
-def parse_metadata(frame: bytes | str) -> tuple[dict[str, Any], Metadata]:
+def parse_metadata(frame: bytes | str | dict) -> tuple[dict[str, Any], Metadata]:
     if isinstance(frame, str):
         raise server_error(frame)
-    raw = unpackb(frame, max_bytes=None)
+    raw = frame if isinstance(frame, dict) else unpackb(frame, max_bytes=None)
     try:
         return raw, Metadata.from_dict(raw)
     except ContextFlowError as err:  # e.g. incompatible_protocol: the typed client error
         raise error_for(err.code, err.message, err.field) from None
+
+
+class Refused(Exception):
+    """A gRPC server refused the session as the websocket handshake would have, by this HTTP status (401: wrong
+    token; 503: full or shutting down, worth retrying); the clients treat it as they treat websockets'
+    InvalidStatus."""
+
+    def __init__(self, status: int, body: bytes) -> None:
+        super().__init__(f"HTTP {status}: {body.decode(errors='replace')}")
+        self.status, self.body = status, body
+
+
+def refusal(exc: Exception) -> tuple[int, bytes | None]:
+    """(status, body) of a refused session: websockets' InvalidStatus or a gRPC Refused."""
+    if isinstance(exc, Refused):
+        return exc.status, exc.body
+    return exc.response.status_code, exc.response.body
+
+
+def is_grpc(url: str) -> bool:
+    return url.startswith(("grpc://", "grpcs://"))
 
 
 def auth_headers(api_key: str | None) -> dict[str, str] | None:

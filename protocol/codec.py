@@ -69,18 +69,7 @@ def _decode(obj: dict) -> Any:
     _refuse_timestamps(obj)
     _refuse_timestamps(obj.values())
     if b"__ndarray__" in obj:
-        dtype = _parse_dtype(obj.get(b"dtype"))
-        shape, data = obj.get(b"shape"), obj.get(b"data")
-        if type(shape) is not list or len(shape) > _MAX_NDIM or not all(type(n) is int and n >= 0 for n in shape):
-            raise ProtocolError(f"array shape must be a list of at most {_MAX_NDIM} non-negative ints", "shape")
-        if not isinstance(data, bytes):
-            raise ProtocolError(f"array data must be bytes, got {type(data).__name__}", "data")
-        count = math.prod(shape)  # exact (no int64 wrap-around for absurd shapes)
-        if count * dtype.itemsize != len(data):
-            raise ProtocolError(
-                f"array of shape {shape} and dtype {dtype.str} needs {count * dtype.itemsize} bytes, got {len(data)}", "data"
-            )
-        return np.frombuffer(data, dtype=dtype).reshape(shape)  # read-only view on the frame: no copy
+        return array_from_parts(obj.get(b"dtype"), obj.get(b"shape"), obj.get(b"data"))
     if b"__npgeneric__" in obj:
         dtype = _parse_dtype(obj.get(b"dtype"))
         value = obj.get(b"data")
@@ -91,6 +80,22 @@ def _decode(obj: dict) -> Any:
         except (TypeError, ValueError, OverflowError) as exc:
             raise ProtocolError(f"scalar {value!r} does not fit dtype {dtype.str}", "data") from exc
     return obj
+
+
+def array_from_parts(dtype_name: Any, shape: Any, data: Any) -> np.ndarray:
+    """An array from its dtype string, shape (list of ints) and raw C-order bytes, with the wire's rules (refused:
+    ProtocolError); a read-only view on `data`, no copy. The msgpack decoder and the gRPC Tensor use it."""
+    dtype = _parse_dtype(dtype_name)
+    if type(shape) is not list or len(shape) > _MAX_NDIM or not all(type(n) is int and n >= 0 for n in shape):
+        raise ProtocolError(f"array shape must be a list of at most {_MAX_NDIM} non-negative ints", "shape")
+    if not isinstance(data, bytes):
+        raise ProtocolError(f"array data must be bytes, got {type(data).__name__}", "data")
+    count = math.prod(shape)  # exact (no int64 wrap-around for absurd shapes)
+    if count * dtype.itemsize != len(data):
+        raise ProtocolError(
+            f"array of shape {shape} and dtype {dtype.str} needs {count * dtype.itemsize} bytes, got {len(data)}", "data"
+        )
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
 def _refuse_ext(code: int, data: bytes) -> Any:

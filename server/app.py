@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import ssl
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from functools import partial
+from typing import Any, Awaitable, Callable
 
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
@@ -58,6 +60,18 @@ _INLINE_DECODE_BYTES = 1 << 20
 
 
 @dataclass
+class Outcome:
+    """What became of one request: a reply map, or an error (`close`: a protocol violation, the session ends after
+    the error), or nothing (`draining`: not answered, the session ends)."""
+
+    op: str  # infer | set_demo | reset | unknown
+    reply: dict[str, Any] | None = None
+    error: ContextFlowError | None = None
+    close: bool = False
+    draining: bool = False
+
+
+@dataclass
 class _Stored:
     cache: Any  # model DemoCache
     prompt: str
@@ -84,6 +98,7 @@ class App:
         self.meta = metadata_for(loaded, config)
         frame = self.meta.to_dict()
         frame["limits"] = published_limits(config)
+        self.meta_dict = frame  # the metadata frame's map (gRPC sends it as ServerMetadata)
         self.meta_frame = packb(frame)
         self.metrics = Metrics()
         self.store = DemoStore(config.cache_bytes)
@@ -127,107 +142,160 @@ class App:
             rtc = {"prev_actions": np.zeros((m.action_horizon, m.action_dim), np.float32), "delay": 1, "horizon": 1}
             self.policy.sample_actions([obs], [cache], noise=self.policy.make_noise([0]), rtc=[rtc])
 
-    async def run(self, stop: asyncio.Event, on_listening: Callable[[str, int], None] | None = None) -> None:
-        """Serve until `stop` is set; then finish in-flight requests, close sessions with 1001, return."""
+    async def run(self, stop: asyncio.Event, on_listening: Callable[[str, str, int], None] | None = None) -> None:
+        """Serve until `stop` is set; then finish in-flight requests, close sessions with 1001 (gRPC streams with
+        UNAVAILABLE), return. `on_listening(scheme, host, port)` for each transport: ws | wss, grpc | grpcs."""
         await self.start()
         cfg = self.config
+        tls = load_tls(cfg.tls_cert, cfg.tls_key) if cfg.tls_cert else None
         async with serve(
             self.handle_connection, cfg.host, cfg.port,
             process_request=make_process_request(self), max_size=cfg.max_frame_bytes,
             max_queue=cfg.max_queued_frames,  # bounds a session's memory: frames x max_frame_bytes
             compression=None,  # frames are mostly raw pixels: deflate costs CPU and saves little
-            create_connection=connection_class(cfg.max_write_buffer_bytes, self.metrics.errors.inc),
-            ping_interval=cfg.ping_interval_s, ping_timeout=cfg.ping_timeout_s,
+            create_connection=connection_class(cfg.max_write_buffer_bytes, self._count_cut),
+            ping_interval=cfg.ping_interval_s, ping_timeout=cfg.ping_timeout_s, ssl=tls[2] if tls else None,
         ) as server:
-            watchdog = asyncio.get_running_loop().create_task(watch(self.sessions, cfg, self.metrics.errors.inc))
+            grpc_transport = None
+            if cfg.grpc_port is not None:  # grpcio only where it is asked for
+                from .grpc_app import GrpcTransport
+
+                grpc_transport = GrpcTransport(self)
+                grpc_port = await grpc_transport.start(cfg.host, cfg.grpc_port, tls[:2] if tls else None)
+            watchdog = asyncio.get_running_loop().create_task(watch(self.sessions, cfg, self._count_cut))
             host, port = server.sockets[0].getsockname()[:2]
             if on_listening is not None:
-                on_listening(host, port)
+                on_listening("wss" if tls else "ws", host, port)
+                if grpc_transport is not None:
+                    on_listening("grpcs" if tls else "grpc", host, grpc_port)
             await stop.wait()
             self.draining = True
             server.server.close()  # stop accepting; open sessions finish what they sent
+            if grpc_transport is not None:
+                grpc_transport.stop_accepting(self.config.drain_timeout_s + 5.0)
             deadline = time.monotonic() + self.config.drain_timeout_s
             while self.in_flight and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
             watchdog.cancel()
+            if grpc_transport is not None:
+                await grpc_transport.close()
             server.close(close_connections=True, code=1001, reason="server shutting down")
             await server.wait_closed()
         await self.batcher.stop()
         self.worker.shutdown()
 
+    def _count_cut(self, why: str, transport: str = "websocket") -> None:
+        self.metrics.count_error(why, transport)
+
     # ------------------------------------------------------------ connections
 
     async def handle_connection(self, ws: ServerConnection) -> None:
         session = Session(ws, self.store, self.default_demo)
-        per_address = self.config.max_sessions_per_address
-        crowded = per_address and self.sessions.from_address(session.address) >= per_address
-        if self.sessions.full or self.draining or crowded:  # the handshake check can race with other handshakes
-            self.metrics.errors.inc("overloaded")
-            why = (f"server full: {self.sessions.max_sessions} sessions (--max-sessions)" if not crowded else
-                   f"too many sessions from {session.address}: {per_address} (--max-sessions-per-address)")
+        refusal = self.admission(session)
+        if refusal is not None:  # the handshake check can race with other handshakes
+            self.metrics.count_error("overloaded", "websocket")
             session.close()
-            await ws.close(1013, _close_reason(why))
+            await ws.close(1013, _close_reason(refusal))
             return
-        self.sessions.add(session)
-        self.metrics.sessions.set(len(self.sessions))
+        self.open_session(session)
         try:
             await ws.send(self.meta_frame)
             async for frame in ws:
-                if not await self._serve_frame(session, frame):
+                if not await self.serve_request(session, partial(self._decode, frame), partial(self._deliver, ws)):
                     break
         except ConnectionClosed as exc:
             if exc.sent is not None and exc.sent.code == 1009:  # websockets refused an oversized frame
-                self.metrics.errors.inc("frame_too_large")
+                self.metrics.count_error("frame_too_large", "websocket")
         finally:
-            self.sessions.remove(session)
-            self.metrics.sessions.set(len(self.sessions))
+            self.close_session(session)
 
-    async def _serve_frame(self, session: Session, frame: bytes | str) -> bool:
-        """Answer one frame; False when the connection must close (a protocol violation)."""
-        started, op = time.perf_counter(), "unknown"
-        ws = session.connection
+    async def _deliver(self, ws: ServerConnection, outcome: Outcome) -> bool:
+        """Send one request's outcome on a websocket; False when the connection is closed after it."""
+        if outcome.draining:  # not answered: the client reconnects (another replica) and sends it again
+            await ws.close(1001, "server shutting down")
+            return False
+        if outcome.error is None:
+            await ws.send(packb(outcome.reply))
+            return True
+        await ws.send(error_text(outcome.error))
+        if outcome.close:  # a protocol violation: the error frame, then the close
+            await ws.close(1008, _close_reason(f"{outcome.error.code}: {outcome.error}"))
+            return False
+        return True
+
+    # ------------------------------------------------------------ sessions (both transports)
+
+    def admission(self, session: Session) -> str | None:
+        """Why this new session cannot open now (full, crowded address, draining), or None."""
+        per_address = self.config.max_sessions_per_address
+        if per_address and self.sessions.from_address(session.address) >= per_address:
+            return f"too many sessions from {session.address}: {per_address} (--max-sessions-per-address)"
+        if self.sessions.full or self.draining:
+            return f"server full: {self.sessions.max_sessions} sessions (--max-sessions)"
+        return None
+
+    def open_session(self, session: Session) -> None:
+        self.sessions.add(session)
+        self._count_sessions(session.transport)
+
+    def close_session(self, session: Session) -> None:
+        self.sessions.remove(session)
+        self._count_sessions(session.transport)
+
+    def _count_sessions(self, transport: str) -> None:
+        self.metrics.sessions.set(len(self.sessions))
+        self.metrics.transport_sessions.set(self.sessions.count(transport), transport)
+
+    async def serve_request(self, session: Session, decode: Callable[[], Awaitable[Any]],
+                            deliver: Callable[[Outcome], Awaitable[bool]]) -> bool:
+        """Answer one request of a session, whatever its transport: `decode()` gives the request's map (a frame's,
+        or a gRPC Request's), `deliver(outcome)` sends the reply or error and says whether the session goes on.
+        The request counts as in flight (the drain waits for it) until its reply is delivered."""
+        started = time.perf_counter()
         self.in_flight += 1
         session.busy += 1
+        outcome = Outcome("unknown")
         try:
-            if isinstance(frame, str):
-                raise ProtocolError("expected binary msgpack frames, got a text frame")
-            async with asyncio.timeout(self.config.request_timeout_s):  # decoding included; no extra task
-                message = await self._decode(frame)
-                op = _op_name(message)
-                self.metrics.requests.inc(op)
-                if self.draining:  # not answered: the client reconnects (another replica) and sends it again
-                    await ws.close(1001, "server shutting down")
-                    return False
-                reply = await self._answer(session, message, started)
-            if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it (the
-                # stages: parse_ms decode + validation, queue_ms -> model call, infer_ms the call; docs/SERVING.md)
-                reply["server_timing"]["total_ms"] = (time.perf_counter() - started) * 1e3
-            await ws.send(packb(reply))
-            return True
-        except ProtocolError as err:
-            await self._send_error(ws, err)
-            await ws.close(1008, _close_reason(f"{err.code}: {err}"))
-            return False
-        except ContextFlowError as err:
-            await self._send_error(ws, err)
-        except TimeoutError:
-            err = ValidationError(f"no answer within {self.config.request_timeout_s:g} s", code="timeout")
-            await self._send_error(ws, err)
-        except ConnectionClosed:
-            raise
-        except Exception:  # a bug of ours: answer, log, keep the session and the server alive
-            log.exception("session %d: %s failed", session.id, op)
-            await self._send_error(ws, ContextFlowError("internal server error; see the server log", code="internal"))
+            outcome = await self._outcome(session, decode, started)
+            if outcome.error is not None:
+                self.metrics.count_error(outcome.error.code, session.transport)
+            return await deliver(outcome)
         finally:
             self.in_flight -= 1
             session.busy -= 1
             session.last_frame = time.monotonic()
-            self.metrics.latency.observe(time.perf_counter() - started, op)
-        return True
+            self.metrics.observe_latency(time.perf_counter() - started, outcome.op, session.transport)
 
-    async def _decode(self, frame: bytes) -> Any:
+    async def _outcome(self, session: Session, decode: Callable[[], Awaitable[Any]], started: float) -> Outcome:
+        op = "unknown"
+        try:
+            async with asyncio.timeout(self.config.request_timeout_s):  # decoding included; no extra task
+                message = await decode()
+                op = _op_name(message)
+                self.metrics.count_request(op, session.transport)
+                if self.draining:
+                    return Outcome(op, draining=True)
+                reply = await self._answer(session, message, started)
+            if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it (the
+                # stages: parse_ms decode + validation, queue_ms -> model call, infer_ms the call; docs/SERVING.md)
+                reply["server_timing"]["total_ms"] = (time.perf_counter() - started) * 1e3
+            return Outcome(op, reply=reply)
+        except ProtocolError as err:
+            return Outcome(op, error=err, close=True)
+        except ContextFlowError as err:
+            return Outcome(op, error=err)
+        except TimeoutError:
+            return Outcome(op, error=ValidationError(f"no answer within {self.config.request_timeout_s:g} s",
+                                                     code="timeout"))
+        except Exception:  # a bug of ours: answer, log, keep the session and the server alive
+            log.exception("session %d: %s failed", session.id, op)
+            return Outcome(op, error=ContextFlowError("internal server error; see the server log", code="internal"))
+
+    async def _decode(self, frame: bytes | str) -> Any:
         """unpackb within the frame limits: on the loop when the frame is small and holds few elements (every
         observation), else on a thread (see _INLINE_DECODE_ELEMENTS)."""
+        if isinstance(frame, str):
+            raise ProtocolError("expected binary msgpack frames, got a text frame")
         limit, max_bytes = self.config.max_frame_elements, self.config.max_frame_bytes
         if len(frame) <= _INLINE_DECODE_BYTES:
             try:
@@ -236,10 +304,6 @@ class App:
                 if limit <= _INLINE_DECODE_ELEMENTS:
                     raise
         return await asyncio.to_thread(unpackb, frame, max_bytes, limit)
-
-    async def _send_error(self, ws: ServerConnection, err: ContextFlowError) -> None:
-        self.metrics.errors.inc(err.code)
-        await ws.send(error_text(err))
 
     # ------------------------------------------------------------ requests
 
@@ -355,6 +419,14 @@ class App:
         for s in self.sessions.sessions.values():
             if s.demo is not None and s.demo.key in gone:
                 s.mark_evicted()
+
+
+def load_tls(cert: Any, key: Any) -> tuple[bytes, bytes, ssl.SSLContext]:
+    """--tls-cert/--tls-key: (certificate chain PEM, private key PEM) for gRPC, the SSLContext for websockets."""
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    context.load_cert_chain(str(cert), str(key))
+    with open(cert, "rb") as c, open(key, "rb") as k:
+        return c.read(), k.read(), context
 
 
 def _parse_demo_request(message: dict, meta: Metadata) -> SetDemo:

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 
 def build_parser() -> argparse.ArgumentParser:
     d = ServerConfig()
-    p = argparse.ArgumentParser(prog="contextflow-serve", description="Serve a ContextFlow policy over websockets.",
+    p = argparse.ArgumentParser(prog="contextflow-serve", description="Serve a ContextFlow policy over websockets (and gRPC with --grpc-port).",
                                 formatter_class=HelpFormatter)
     p.add_argument("--ckpt", type=Path, help="checkpoint folder to serve (unset: the bundled checkpoints/default)")
     p.add_argument("--preset", help="serve this model preset with RANDOM weights (smoke tests, benchmarks); "
@@ -31,6 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=d.host, help="address to listen on: 0.0.0.0 (or the LAN address) to serve "
                                                   "robots on other machines, with --auth-token")
     p.add_argument("--port", type=int, default=d.port, help="0 picks a free port (printed when listening)")
+    p.add_argument("--grpc-port", type=int, help="also serve gRPC (protocol/contextflow.proto) on this port, same "
+                                                 "sessions, model and limits; 0 picks a free port (printed); needs "
+                                                 "grpcio (the [server] extra)")
+    p.add_argument("--tls-cert", type=Path, help="PEM certificate chain: serve wss:// and grpcs:// (with --tls-key)")
+    p.add_argument("--tls-key", type=Path, help="PEM private key of --tls-cert")
     p.add_argument("--device", default=d.device, help="auto | cpu | cuda[:N]")
     p.add_argument("--dtype", default=d.dtype, choices=DTYPES,
                    help="compute precision: auto = bf16 autocast on a bf16-capable GPU, fp32 elsewhere")
@@ -92,6 +97,10 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
     for name in ("ping_interval_s", "ping_timeout_s"):
         if args[name] <= 0:
             p.error(f"--{_flag(name)} must be > 0")
+    if (args["tls_cert"] is None) != (args["tls_key"] is None):
+        p.error("--tls-cert and --tls-key go together")
+    if args["grpc_port"] is not None and not 0 <= args["grpc_port"] <= 65535:
+        p.error("--grpc-port must be 0 to 65535")
     if args["auth_token"] is None:  # resolved here, not as the flag's default: --help must not print the token
         args["auth_token"] = os.environ.get("CONTEXTFLOW_AUTH_TOKEN") or None
     config = ServerConfig(**args)
@@ -159,8 +168,11 @@ async def _serve(config: ServerConfig, default_demo: "Episode | None") -> None:
                                    config.dtype)
     app = App(loaded, config, default_demo=default_demo)
 
-    def announce(host: str, port: int) -> None:
-        print(f"listening on ws://{host}:{port}", flush=True)
+    def announce(scheme: str, host: str, port: int) -> None:
+        if scheme.startswith("ws"):
+            print(f"listening on {scheme}://{host}:{port}", flush=True)
+        else:  # grpc | grpcs
+            print(f"{scheme} listening on {host}:{port}", flush=True)
 
     await app.run(stop, on_listening=announce)
     print("server stopped", flush=True)
@@ -177,6 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # an unreadable --default-demo file
         print(f"contextflow-serve: --default-demo: {exc}", file=sys.stderr)
         return 2
+    if config.grpc_port is not None:
+        try:
+            import grpc  # noqa: F401  (imported where it is used; asked here to fail before loading the model)
+        except ImportError as exc:
+            print(f"contextflow-serve: --grpc-port: {exc} (pip install grpcio, or the [server] extra)", file=sys.stderr)
+            return 2
     try:
         loop_factory = event_loop_factory(config.event_loop)
     except ImportError as exc:

@@ -23,6 +23,10 @@ class ServerConfig:
     host: str = "127.0.0.1"  # loopback only; 0.0.0.0 serves other machines (robots): then set auth_token
     port: int = 8000  # 0 picks a free port; the real one is printed
     auth_token: str | None = None  # `Authorization: Api-Key <t>` or `Bearer <t>` at the handshake
+    grpc_port: int | None = None  # also serve gRPC (protocol/contextflow.proto) here; 0 picks a free port; None: off
+    # TLS for both transports (wss://, grpcs://): PEM certificate chain and private key; None: plain
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
     # uvloop (libuv, in C) runs the websocket path with less Python per request than asyncio's own loop: ~0.05 ms
     # per round trip on a VM (docs/SERVING.md). auto: uvloop when installed (the [server] extra has it), else asyncio
     event_loop: str = "auto"

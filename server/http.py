@@ -45,7 +45,7 @@ def make_process_request(app: "App"):
         token = app.config.auth_token
         values = request.headers.get_all("Authorization")
         if token and not (len(values) == 1 and authorized(values[0], token)):
-            app.metrics.errors.inc("unauthorized")
+            app.metrics.count_error("unauthorized", "websocket")
             return connection.respond(
                 HTTPStatus.UNAUTHORIZED, "unauthorized: send 'Authorization: Api-Key <token>' or 'Bearer <token>'\n"
             )
@@ -53,7 +53,7 @@ def make_process_request(app: "App"):
         refusal = refuse_connection(app.ready, app.draining, app.sessions, address,
                                     app.config.max_sessions_per_address)
         if refusal is not None:
-            app.metrics.errors.inc("overloaded")
+            app.metrics.count_error("overloaded", "websocket")
             return connection.respond(*refusal)
         return None
 

@@ -108,10 +108,32 @@ class Metrics:
         self.cache_entries = Gauge("contextflow_demo_cache_entries", "Cached demo encodings.")
         self.cache_hits = Counter("contextflow_demo_cache_hits_total", "set_demo answered from the cache.")
         self.evictions = Counter("contextflow_demo_cache_evictions_total", "Demo encodings evicted by the budget.")
+        # The same counts by transport ("websocket", "grpc"). Separate series, so the unlabelled ones above keep
+        # their samples (dashboards and the tests read contextflow_errors_total{code="..."} as it always was).
+        self.transport_requests = Counter("contextflow_transport_requests_total", "Requests received, by transport "
+                                          "and op.", ("transport", "op"))
+        self.transport_errors = Counter("contextflow_transport_errors_total", "Error replies and closes, by transport "
+                                        "and error code.", ("transport", "code"))
+        self.transport_latency = Histogram("contextflow_transport_request_latency_seconds", "Request received to "
+                                           "reply sent, by transport and op.", LATENCY_BUCKETS_S, ("transport", "op"))
+        self.transport_sessions = Gauge("contextflow_transport_sessions", "Open sessions, by transport.",
+                                        ("transport",))
         self.sessions.set(0)
         self.cache_bytes.set(0)
         self.cache_pool_bytes.set(0)
         self.cache_entries.set(0)
+
+    def count_request(self, op: str, transport: str) -> None:
+        self.requests.inc(op)
+        self.transport_requests.inc(transport, op)
+
+    def count_error(self, code: str, transport: str) -> None:
+        self.errors.inc(code)
+        self.transport_errors.inc(transport, code)
+
+    def observe_latency(self, seconds: float, op: str, transport: str) -> None:
+        self.latency.observe(seconds, op)
+        self.transport_latency.observe(seconds, transport, op)
 
     def render(self) -> str:
         self.resident_bytes.set(resident_bytes())

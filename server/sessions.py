@@ -1,4 +1,4 @@
-"""One connection is one session: it names the demo it infers against (by content hash in the DemoStore)."""
+"""One connection (a websocket, or a gRPC Session stream) is one session: it names the demo it infers against (by content hash in the DemoStore)."""
 
 from __future__ import annotations
 
@@ -19,9 +19,11 @@ class Demo:
 
 
 class Session:
-    def __init__(self, connection: Any, store: DemoStore, default_demo: Demo | None) -> None:
+    def __init__(self, connection: Any, store: DemoStore, default_demo: Demo | None,
+                 transport: str = "websocket") -> None:
         self.id = next(_ids)
-        self.connection = connection
+        self.connection = connection  # a websocket ServerConnection, or server/grpc_app.py's GrpcStream
+        self.transport = transport  # "websocket" | "grpc" (metrics label)
         self._store = store
         self._default = default_demo
         self.demo: Demo | None = None
@@ -70,6 +72,9 @@ class SessionRegistry:
     def remove(self, session: Session) -> None:
         self.sessions.pop(session.id, None)
         session.close()
+
+    def count(self, transport: str) -> int:
+        return sum(1 for s in self.sessions.values() if s.transport == transport)
 
     def from_address(self, address: str | None) -> int:
         return sum(1 for s in self.sessions.values() if s.address == address)

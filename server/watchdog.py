@@ -59,8 +59,9 @@ def connection_class(max_write_buffer: int, on_cut: Callable[[str], None]) -> ty
                                                              "on_cut": staticmethod(on_cut)})
 
 
-async def watch(sessions: SessionRegistry, config: ServerConfig, on_cut: Callable[[str], None]) -> None:
-    """Run until cancelled: cut stalled readers, close idle sessions."""
+async def watch(sessions: SessionRegistry, config: ServerConfig, on_cut: Callable[..., None]) -> None:
+    """Run until cancelled: cut stalled readers, close idle sessions (of both transports). `on_cut(why[,
+    transport])` counts each."""
     timeouts = [t for t in (config.ping_timeout_s, config.idle_timeout_s) if t]
     period = max(0.05, min(1.0, min(timeouts) / 4))
     closing: set[asyncio.Task] = set()
@@ -69,6 +70,11 @@ async def watch(sessions: SessionRegistry, config: ServerConfig, on_cut: Callabl
         now = time.monotonic()
         for session in list(sessions.sessions.values()):
             ws = session.connection
+            if session.transport != "websocket":  # gRPC: HTTP/2 flow control bounds its writes (server/grpc_app.py)
+                if config.idle_timeout_s and not session.busy and now - session.last_frame > config.idle_timeout_s:
+                    on_cut("idle_timeout", session.transport)
+                    ws.end("idle_timeout", f"idle for {config.idle_timeout_s:g} s (--idle-timeout)")
+                continue
             if ws.state is not State.OPEN:
                 continue
             if ws.transport.get_write_buffer_size() == 0:

@@ -157,8 +157,9 @@ def test_wheel_holds_protocol_and_client_only(client_wheel):
     want = sorted("/".join([ROBOT_FOLDERS[parts[0]], *parts[1:]]) for parts in rels)
     assert code == want
     assert "Requires-Python: >=3.8" in wheel_meta
-    assert {line.split(": ", 1)[1].split(">")[0] for line in wheel_meta.splitlines()
-            if line.startswith("Requires-Dist:")} == {"numpy", "msgpack", "websockets"}
+    requires = [line.split(": ", 1)[1] for line in wheel_meta.splitlines() if line.startswith("Requires-Dist:")]
+    assert {r.split(">")[0] for r in requires if "extra ==" not in r} == {"numpy", "msgpack", "websockets"}
+    assert {r.split(">")[0] for r in requires if "extra ==" in r} == {"grpcio", "protobuf"}  # [grpc] only
 
 
 ROBOT_SCRIPT = r"""

@@ -1,0 +1,195 @@
+"""The gRPC transport (protocol/contextflow.proto) beside the websocket one, on the same event loop and App.
+
+Thin: a Session stream is one Session of the App's registry; each Request becomes the map a websocket frame would
+decode to (protocol/grpc_wire.py) and goes through the same `App.serve_request` (validation, demo store, batcher,
+limits, metrics with transport="grpc"), and its outcome goes back as a Reply. Refusals of a request are error
+replies; where a websocket connection would be refused or closed, the stream ends with a gRPC status and the code
+in the trailing metadata `contextflow-error-code` (contextflow.proto, message Error).
+
+Limits: a message over --max-frame-bytes is refused by grpc itself (RESOURCE_EXHAUSTED); a stream's unread
+requests and unsent replies are bounded by HTTP/2 flow control (a reply the peer does not take within
+--ping-timeout ends the stream: not_reading); keepalive pings every --ping-interval, --ping-timeout to answer;
+--idle-timeout, --max-sessions, --max-sessions-per-address, --request-timeout and the drain as for websockets."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import TYPE_CHECKING, Any
+
+import grpc
+
+from ..protocol import contextflow_pb2 as pb
+from ..protocol import contextflow_pb2_grpc as pb_grpc
+from ..protocol.grpc_wire import ERROR_CODE_KEY, error_proto, metadata_proto, reply_proto, request_message
+from .http import authorized
+from .sessions import Session
+
+if TYPE_CHECKING:
+    from .app import App, Outcome
+
+log = logging.getLogger("contextflow.server")
+
+_UNAUTHORIZED = "unauthorized: send metadata 'authorization: Api-Key <token>' or 'Bearer <token>'"
+
+
+class GrpcStream:
+    """What a Session holds of its gRPC stream: the peer's address, and a way to end the stream from outside (idle
+    timeout, drain) that the stream's handler takes up between requests."""
+
+    def __init__(self, context: grpc.aio.ServicerContext) -> None:
+        self.context = context
+        self.remote_address = (_peer_address(context.peer()), 0)
+        self.ending: asyncio.Future = asyncio.get_running_loop().create_future()  # -> (code, message)
+
+    def end(self, code: str, message: str) -> None:
+        if not self.ending.done():
+            self.ending.set_result((code, message))
+
+
+class GrpcTransport(pb_grpc.ContextFlowServicer):
+    def __init__(self, app: "App") -> None:
+        self.app = app
+        self.streams: set[GrpcStream] = set()
+        cfg = app.config
+        self.server = grpc.aio.server(options=[
+            ("grpc.max_receive_message_length", cfg.max_frame_bytes),
+            ("grpc.max_send_message_length", -1),
+            ("grpc.keepalive_time_ms", int(cfg.ping_interval_s * 1000)),
+            ("grpc.keepalive_timeout_ms", int(cfg.ping_timeout_s * 1000)),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.min_ping_interval_without_data_ms", 5000),  # clients may ping every 5 s, not faster
+            ("grpc.so_reuseport", 0),  # port 0 must be a port of our own
+        ])
+        pb_grpc.add_ContextFlowServicer_to_server(self, self.server)
+        self._stopping: asyncio.Task | None = None
+
+    async def start(self, host: str, port: int, tls: tuple[bytes, bytes] | None) -> int:
+        """Listen on host:port (0: a free port); the port."""
+        address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        if tls is not None:
+            bound = self.server.add_secure_port(address, grpc.ssl_server_credentials([(tls[1], tls[0])]))
+        else:
+            bound = self.server.add_insecure_port(address)
+        await self.server.start()
+        return bound
+
+    def stop_accepting(self, grace_s: float) -> None:
+        """The drain begins: no new RPCs; open streams go on (their requests get UNAVAILABLE)."""
+        self._stopping = asyncio.get_running_loop().create_task(self.server.stop(grace_s))
+
+    async def close(self) -> None:
+        """The drain ends: every open stream ends with UNAVAILABLE 'server shutting down'."""
+        for stream in list(self.streams):
+            stream.end("overloaded", "server shutting down")
+        if self._stopping is None:
+            self.stop_accepting(1.0)
+        await self._stopping
+
+    # ------------------------------------------------------------ RPCs
+
+    async def Health(self, request: pb.HealthRequest, context: grpc.aio.ServicerContext) -> pb.HealthReply:
+        app = self.app
+        if not app.ready or app.draining:
+            return pb.HealthReply(serving=False, status="draining" if app.draining else "loading")
+        if app.loaded.weights == "random":
+            return pb.HealthReply(serving=True, status=f"ok: RANDOM WEIGHTS ({app.loaded.source}), not a trained policy")
+        return pb.HealthReply(serving=True, status="ok")
+
+    async def Metadata(self, request: pb.MetadataRequest, context: grpc.aio.ServicerContext) -> pb.ServerMetadata:
+        await self._authorize(context)
+        return self.app_metadata
+
+    @property
+    def app_metadata(self) -> pb.ServerMetadata:
+        if not hasattr(self, "_metadata"):
+            self._metadata = metadata_proto(self.app.meta_dict)
+        return self._metadata
+
+    async def Session(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> None:
+        app = self.app
+        await self._authorize(context)
+        stream = GrpcStream(context)
+        if not app.ready or app.draining:
+            await self._abort(context, grpc.StatusCode.UNAVAILABLE, "overloaded",
+                              "server is shutting down; connect to another replica" if app.draining else
+                              "server is loading the model; retry shortly")
+        session = Session(stream, app.store, app.default_demo, transport="grpc")
+        refusal = app.admission(session)
+        if refusal is not None:
+            session.close()
+            await self._abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, "overloaded", refusal)
+        app.open_session(session)
+        self.streams.add(stream)
+        try:
+            await context.write(pb.Reply(metadata=self.app_metadata))
+            while True:
+                read = asyncio.ensure_future(context.read())
+                await asyncio.wait((read, stream.ending), return_when=asyncio.FIRST_COMPLETED)
+                if stream.ending.done():
+                    read.cancel()
+                    code, message = stream.ending.result()
+                    await self._abort(context, grpc.StatusCode.UNAVAILABLE, code, message, count=False)
+                request = read.result()
+                if request is grpc.aio.EOF:  # the client closed its side: the session ends
+                    return
+                if not await app.serve_request(session, _decoder(request), _Deliver(self, context)):
+                    return
+        finally:
+            self.streams.discard(stream)
+            app.close_session(session)
+
+    # ------------------------------------------------------------ helpers
+
+    async def _authorize(self, context: grpc.aio.ServicerContext) -> None:
+        token = self.app.config.auth_token
+        if not token:
+            return
+        values = [v for k, v in (context.invocation_metadata() or ()) if k == "authorization"]
+        if not (len(values) == 1 and authorized(values[0], token)):
+            await self._abort(context, grpc.StatusCode.UNAUTHENTICATED, "unauthorized", _UNAUTHORIZED)
+
+    async def _abort(self, context: grpc.aio.ServicerContext, status: grpc.StatusCode, code: str,
+                     message: str, count: bool = True) -> None:
+        """End the RPC with `status`, our `code` in the trailing metadata (counted as the websocket's refusals,
+        unless the watchdog or the drain counted it already, or it is no error)."""
+        if count:
+            self.app.metrics.count_error(code, "grpc")
+        await context.abort(status, message, trailing_metadata=((ERROR_CODE_KEY, code),))
+
+
+class _Deliver:
+    """App.serve_request's `deliver` for one stream: the Reply, or the end of the stream."""
+
+    def __init__(self, transport: GrpcTransport, context: grpc.aio.ServicerContext) -> None:
+        self.transport, self.context = transport, context
+
+    async def __call__(self, outcome: "Outcome") -> bool:
+        t, context = self.transport, self.context
+        if outcome.draining:  # not answered: the client reconnects (another replica) and sends it again
+            await t._abort(context, grpc.StatusCode.UNAVAILABLE, "overloaded", "server shutting down")
+        reply = error_proto(outcome.error) if outcome.error is not None else reply_proto(outcome.op, outcome.reply)
+        timeout = t.app.config.ping_timeout_s
+        try:
+            await asyncio.wait_for(context.write(reply), timeout)
+        except asyncio.TimeoutError:
+            await t._abort(context, grpc.StatusCode.UNAVAILABLE, "not_reading",
+                           f"peer does not read: reply unread for {timeout:g} s")
+        if outcome.close:  # bad_frame: the error reply, then the stream ends
+            await t._abort(context, grpc.StatusCode.INVALID_ARGUMENT, outcome.error.code,
+                           f"{outcome.error.code}: {outcome.error}")
+        return True
+
+
+def _decoder(request: pb.Request):
+    async def decode() -> dict:
+        return request_message(request)
+    return decode
+
+
+def _peer_address(peer: str) -> str | None:
+    """'ipv4:127.0.0.1:5000' -> '127.0.0.1', 'ipv6:[::1]:5000' -> '::1' (grpc's peer strings)."""
+    kind, _, rest = peer.partition(":")
+    if kind not in ("ipv4", "ipv6"):
+        return peer or None
+    return rest.rpartition(":")[0].strip("[]")
