@@ -4,10 +4,12 @@ sessions of both transports batched together, the same token, the same drain; th
 from __future__ import annotations
 
 import asyncio
+import os
 import queue
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -272,3 +274,51 @@ def test_the_base_client_imports_no_grpc():
     code = ("import sys, contextflow.client, contextflow.protocol; "
             "assert not [m for m in sys.modules if m.split('.')[0] in ('grpc', 'google')], 'grpc imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+TLS_SCRIPT = r"""
+import sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[3])
+import numpy as np
+from conftest import make_episode, make_obs
+from contextflow.client import ContextFlowClient
+answers = []
+for url in sys.argv[1:3]:
+    with ContextFlowClient(url) as client:
+        client.set_demo(make_episode(client.meta, seed=4))
+        answers.append(client.infer(make_obs(client.meta, 0), seed=2))
+assert np.array_equal(answers[0], answers[1])
+print("same over", sys.argv[1].split(":")[0], "and", sys.argv[2].split(":")[0])
+"""
+
+
+def test_tls_serves_wss_and_grpcs_with_one_certificate(tiny_ckpt, tmp_path):
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    made = subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj",
+                           "/CN=localhost", "-addext", "subjectAltName=DNS:localhost", "-keyout", str(key),
+                           "-out", str(cert)], capture_output=True, timeout=60)
+    if made.returncode != 0:
+        pytest.skip(f"openssl could not make a certificate: {made.stderr.decode()[-500:]}")
+    proc = subprocess.Popen([sys.executable, "-m", "contextflow.server.cli", "--ckpt", str(tiny_ckpt), "--port", "0",
+                             "--grpc-port", "0", "--torch-threads", "1", "--tls-cert", str(cert), "--tls-key",
+                             str(key)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines, ports = [], {}
+        for line in proc.stdout:
+            lines.append(line)
+            found = re.search(r"(?:listening on (wss)://|(grpcs) listening on )[\d.]+:(\d+)", line)
+            if found:
+                ports[found.group(1) or found.group(2)] = found.group(3)
+            if len(ports) == 2:
+                break
+        assert len(ports) == 2, "".join(lines)
+        env = {**os.environ, "SSL_CERT_FILE": str(cert), "GRPC_DEFAULT_SSL_ROOTS_FILE_PATH": str(cert)}
+        result = subprocess.run([sys.executable, "-c", TLS_SCRIPT, f"wss://localhost:{ports['wss']}",
+                                 f"grpcs://localhost:{ports['grpcs']}", str(Path(__file__).parent)],
+                                capture_output=True, text=True, timeout=120, env=env)
+        assert result.returncode == 0, result.stdout + result.stderr
+        assert "same over wss and grpcs" in result.stdout
+    finally:
+        proc.terminate()
+        assert proc.wait(30) == 0
