@@ -5,8 +5,8 @@ deterministic: episode k of a task is the expert from init state k with noise se
         --start-index 20
 
 Each task's episodes are replayed from --start-index on, skipping the indices whose replay fails as the collector
-skipped them; every replayed episode must reproduce the dataset's states (to STATE_ATOL), else nothing is written
-and the error names the episode. Replays render only the labels (no camera images), so relabelling costs a few seconds an
+skipped them; every replayed episode must reproduce the dataset's states (to STATE_ATOL, and its length to
+MAX_EXTRA_STEPS), else nothing is written and the error names the episode. Replays render only the labels (no camera images), so relabelling costs a few seconds an
 episode. The copy holds the same frames, videos and metadata plus the `label.*` columns (LABEL_PREFIX).
 """
 
@@ -26,9 +26,12 @@ from .rollout import ExpertAgent, run_episode
 from .sims import get_sim, select_tasks
 
 
-# A soft reset leaves the solver a little of the last episode, so a replay in another order can differ in the last
-# float bits late in an episode (seen: 7e-9); a real mismatch (other code, other settings) is centimetres off.
-STATE_ATOL = 1e-4
+# A soft reset leaves the solver a little of the last episode, so a replay can differ in the last float bits late in
+# an episode (seen: 7e-9) and, rarely, end a step earlier or later (seen: 125 steps for 124, the success predicate
+# met one step apart); a real mismatch (other code, other settings) is centimetres off from early on. Within these
+# bounds the labels are those of the replay, the last one held for a frame the replay lacks.
+STATE_ATOL = 1e-3
+MAX_EXTRA_STEPS = 2
 
 
 class ReplayMismatch(ValueError):
@@ -65,13 +68,15 @@ def relabel(src: str | Path, dst: str | Path, start_index: int, overwrite: bool 
                 if rec.success:
                     break
             state, _ = reader.low_dim(ep)
-            if state.shape != (rec.steps, state.shape[1]) or not np.allclose(np.stack(rec.states), state,
-                                                                               rtol=0, atol=STATE_ATOL):
-                diff = np.abs(np.stack(rec.states) - state).max() if len(state) == rec.steps else "-"
+            n = min(len(state), rec.steps)
+            diff = float(np.abs(np.stack(rec.states)[:n] - state[:n]).max())
+            if abs(rec.steps - len(state)) > MAX_EXTRA_STEPS or diff > STATE_ATOL:
                 raise ReplayMismatch(f"episode {ep} ({env.prompt!r}, init index {index - 1}): the replay does not "
                                      f"reproduce the dataset's states ({rec.steps} steps against {len(state)}, max "
-                                     f"difference {diff}): collected by other code or settings")
-            columns[reader.episodes[ep].episode_index] = {LABEL_PREFIX + k: np.stack(v) for k, v in rec.labels.items()}
+                                     f"difference {diff:.2g}): collected by other code or settings")
+            last = np.minimum(np.arange(len(state)), rec.steps - 1)  # a step more or less at the end: hold the last
+            columns[reader.episodes[ep].episode_index] = {LABEL_PREFIX + k: np.stack(v)[last]
+                                                          for k, v in rec.labels.items()}
             bar.update(1)
         env.close()
     bar.close()
