@@ -127,8 +127,6 @@ def test_two_tasks_with_one_prompt_are_refused(tmp_path, monkeypatch):
         collect_mod.collect("fake", None, ["0", "1", "2"], 1, tmp_path / "clash", progress=False, log=lambda *_: None)
 
 
-@needs_libero
-@pytest.mark.slow
 def check_libero_labels(root, info) -> None:
     """--labels: the target's position relative to the hand goes to ~0 where the expert closes the gripper on it,
     and every camera's role mask shows the target."""
@@ -146,6 +144,9 @@ def check_libero_labels(root, info) -> None:
         assert seg.max() < len(SEG_ROLES) and (seg[close] == SEG_TARGET).sum() > 0
 
 
+@needs_libero
+@pytest.mark.slow
+@pytest.mark.timeout(600)  # one LIBERO episode rendered with labels: ~40 s alone, several minutes on a busy machine
 def test_collect_cli_writes_a_libero_dataset_train_reads(tmp_path):
     out, npz = tmp_path / "libero_object", tmp_path / "demos"
     rc = collect_mod.main(["--sim", "libero", "--suite", "libero_object", "--tasks", "alphabet soup",
@@ -171,6 +172,7 @@ def test_collect_cli_writes_a_libero_dataset_train_reads(tmp_path):
 
 @needs_libero
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_relabel_adds_the_labels_a_labelled_collection_has(tmp_path):
     """A dataset collected without --labels gets them by replaying its episodes; a wrong start index is refused."""
     from contextflow.sim_clients.relabel import ReplayMismatch, relabel
