@@ -74,6 +74,8 @@ def test_heads_learn_the_labels_and_stay_out_of_the_served_checkpoint(data, tmp_
     for name, ratio in (("aux_pos", 0.8), ("aux_role", 0.3), ("aux_objectness", 0.3)):
         first, last = np.mean([r[name] for r in rows[:5]]), np.mean([r[name] for r in rows[-5:]])
         assert last < ratio * first, (name, first, last)
+    with open(tmp_path / "out" / "loss.csv") as f:  # the curve keeps the heads' losses beside the action loss
+        assert {"aux_pos", "aux_role", "aux_objectness"} <= set(f.readline().strip().split(","))
     served = load_file(str(tmp_path / "out" / "model.safetensors"))
     assert not [k for k in served if k.startswith("aux")]
     policy = load_checkpoint(tmp_path / "out")  # a plain policy: the heads are not part of it

@@ -1,5 +1,6 @@
-"""The loss curve: loss.csv (step, loss, lr, samples_per_s, elapsed_s, then loss_d0.. per action dim, then val_loss
-and val_loss_d0.. on the rows where the validation loss was measured) and loss.png (matplotlib, Agg); optionally the
+"""The loss curve: loss.csv (step, loss, lr, samples_per_s, elapsed_s, then loss_d0.. per action dim, then the
+training-only heads' aux_pos, aux_role, aux_objectness when they train (train/aux.py), then val_loss and
+val_loss_d0.. on the rows where the validation loss was measured) and loss.png (matplotlib, Agg); optionally the
 same rows as TensorBoard scalars. The per-dim columns show what the total hides (a noisy label dim at its floor, an
 underfit one); the validation loss shows overfitting the training loss cannot."""
 
@@ -22,7 +23,7 @@ def _val_keys(rows: list[dict]) -> list[str]:
 
 def write_csv(rows: list[dict], path: Path) -> None:
     tmp = Path(str(path) + ".tmp")
-    extra = _dim_keys(rows) + _val_keys(rows)
+    extra = _dim_keys(rows) + sorted({k for r in rows for k in r if k.startswith("aux_")}) + _val_keys(rows)
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=[*FIELDS, *extra])
         w.writeheader()
