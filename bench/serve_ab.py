@@ -26,6 +26,23 @@ from serve_bench import episode, libero_obs, pin, start_server  # noqa: E402
 from contextflow.client import ContextFlowClient  # noqa: E402
 
 
+def alternate(clients: dict[str, ContextFlowClient], obs: dict, requests: int, warmup: int = 20,
+              ) -> dict[str, list[tuple[float, dict]]]:
+    """`requests` infers on each client (after `warmup`), alternating between them, the order flipped every round
+    (A B, B A, ...) so the machine's drift hits every side alike. Per side, each request's round trip in ms and its
+    server_timing, in order: the i-th entries of two sides are a pair."""
+    runs: dict[str, list[tuple[float, dict]]] = {side: [] for side in clients}
+    sides = list(clients)
+    for i in range(requests + warmup):
+        for side in sides if i % 2 else sides[::-1]:
+            t = time.perf_counter()
+            clients[side].infer(obs, seed=i)
+            ms = (time.perf_counter() - t) * 1e3
+            if i >= warmup:
+                runs[side].append((ms, dict(clients[side].server_timing)))
+    return runs
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="tiny")
@@ -50,14 +67,8 @@ def main() -> None:
         cpu = {args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))}
         for proc, _ in servers.values():
             pin(proc.pid, cpu)
-        rest: dict[str, list[float]] = {"a": [], "b": []}
-        for i in range(args.requests + 20):
-            for side in ("a", "b") if i % 2 else ("b", "a"):
-                t = time.perf_counter()
-                clients[side].infer(obs, seed=i)
-                ms = (time.perf_counter() - t) * 1e3
-                if i >= 20:
-                    rest[side].append(ms - clients[side].server_timing["infer_ms"])
+        rest = {side: [ms - timing["infer_ms"] for ms, timing in runs]
+                for side, runs in alternate(clients, obs, args.requests).items()}
         for c in clients.values():
             c.close()
     finally:

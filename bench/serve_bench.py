@@ -38,16 +38,27 @@ from contextflow.protocol import Episode, Metadata, packb, parse_episode, parse_
 
 
 def start_server(args: list[str], env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
+    proc, urls = start_server_urls(args, env)
+    return proc, urls["ws"]
+
+
+def start_server_urls(args: list[str], env: dict[str, str] | None = None) -> tuple[subprocess.Popen, dict[str, str]]:
+    """A `contextflow-serve` process and its URLs once it listens: {"ws": "ws://..."}, and "grpc": "grpc://..." when
+    `args` open the gRPC port (`--grpc-port 0`: a free one)."""
     proc = subprocess.Popen([sys.executable, "-m", "contextflow.server.cli", "--port", "0", "--log-level", "WARNING",
                              *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
-    lines = []
+    wanted = {"ws", "grpc"} if "--grpc-port" in args else {"ws"}
+    lines, urls = [], {}
     for line in proc.stdout:
         lines.append(line)
-        found = re.search(r"listening on (ws://\S+)", line)
-        if found:
+        if found := re.search(r"listening on (ws://\S+)", line):
+            urls["ws"] = found.group(1)
+        elif found := re.search(r"^grpc listening on (\S+)", line):
+            urls["grpc"] = f"grpc://{found.group(1)}"
+        if wanted <= urls.keys():
             threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()  # keep the pipe drained
-            return proc, found.group(1)
+            return proc, urls
     raise SystemExit("server did not start:\n" + "".join(lines))
 
 

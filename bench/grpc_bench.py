@@ -1,0 +1,287 @@
+"""gRPC against websockets on one `contextflow-serve` process (both ports open, one model, one batcher, one demo store).
+
+(1) overhead: a LIBERO-size request's round trip minus the server's reported model time (server_timing.infer_ms),
+    a websocket and a gRPC ContextFlowClient alternating request by request (A B, B A, ...: drift hits both alike),
+    everything pinned to one CPU (as serve_ab.py); median and p90 of each, and the paired difference gRPC - websocket,
+    split into the server's side (total_ms - infer_ms) and the rest (client + network: round trip - total_ms).
+    Goal (issue 25): the difference within 0.5 ms. Then the gRPC client's stages, timed one by one on the same
+    request, so a gap can be read: msgpack frame -> protobuf Request, its serialization (and the server's parse),
+    the hops to and from the client's event loop thread (client/grpc_transport.py), the Reply -> map decode.
+(2) throughput: 8 concurrent sessions (threads, each its own sync client and demo): 8 websocket, 8 gRPC, and 4 + 4
+    mixed; rounds of the three alternate (order flipped each round), requests/s per configuration and the ratio
+    gRPC / websocket.
+
+    python bench/grpc_bench.py [--preset tiny | --ckpt DIR] [--requests 300] [--duration 4] [--rounds 3]
+Random weights of --preset (or a saved checkpoint), one torch thread in the server. Other load on the machine shows
+up in every figure; the pairing and the alternation cancel its drift, not its level.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from serve_ab import alternate  # noqa: E402
+from serve_bench import episode, libero_obs, pct, pin, start_server_urls  # noqa: E402
+
+from contextflow.client import ContextFlowClient, wire  # noqa: E402
+
+SIDES = ("ws", "grpc")
+
+
+def overhead(urls: dict[str, str], obs: dict, requests: int, cpu: set[int], server_pid: int,
+             profile: bool) -> dict:
+    clients = {side: ContextFlowClient(urls[side]) for side in SIDES}
+    for c in clients.values():
+        c.set_demo(episode(c.meta, seed=0, steps=40))
+    everywhere = os.sched_getaffinity(0)
+    pin(server_pid, cpu)  # after connecting: the gRPC client's event loop thread and grpc's own threads exist now
+    try:
+        runs = alternate(clients, obs, requests)
+        stages = grpc_stages(clients["grpc"], obs, requests)
+        stages["profile"] = profile_grpc_client(clients["grpc"], obs, min(requests, 200)) if profile else ""
+    finally:
+        pin(server_pid, everywhere)
+        for c in clients.values():
+            c.close()
+    out: dict = {"stages": stages}
+    for side in SIDES:
+        out[side] = {
+            "rest": [ms - st["infer_ms"] for ms, st in runs[side]],
+            "server_side": [st["total_ms"] - st["infer_ms"] for _, st in runs[side]],
+            "outside": [ms - st["total_ms"] for ms, st in runs[side]],
+            "parse": [st["parse_ms"] for _, st in runs[side]],
+            "model": [st["infer_ms"] for _, st in runs[side]],
+        }
+    for key in ("rest", "server_side", "outside"):
+        out[f"diff_{key}"] = [g - w for w, g in zip(out["ws"][key], out["grpc"][key])]
+    return out
+
+
+def grpc_stages(client: ContextFlowClient, obs: dict, requests: int) -> dict[str, float]:
+    """The gRPC client's path of one infer, stage by stage (medians, ms), on the live stream of `client`: what
+    ContextFlowClient.infer -> GrpcConnection.send/recv do, taken apart."""
+    from contextflow.protocol import contextflow_pb2 as pb
+    from contextflow.protocol import unpackb
+    from contextflow.protocol.grpc_wire import reply_message, request_proto
+
+    conn = client._ws  # GrpcConnection
+    loop_conn = conn._conn  # AsyncGrpcConnection
+
+    async def nothing() -> None:
+        return None
+
+    async def write(request: pb.Request) -> None:
+        await loop_conn._call.write(request)
+
+    async def read() -> pb.Reply:
+        return await loop_conn._call.read()
+
+    t: dict[str, list[float]] = {k: [] for k in ("frame", "to_proto", "serialize", "server_parse", "hop", "write",
+                                                 "read", "decode", "whole", "server_total", "model")}
+    for i in range(requests):
+        t0 = time.perf_counter()
+        frame = wire.infer_frame(obs, client.meta, i)  # the msgpack frame (both transports build it)
+        t1 = time.perf_counter()
+        request = request_proto(unpackb(frame, max_bytes=None))  # GrpcConnection.send: frame -> Request
+        t2 = time.perf_counter()
+        data = request.SerializeToString()  # what grpc does to it on the loop thread
+        t3 = time.perf_counter()
+        pb.Request.FromString(data)  # what the server's grpc does before the handler (not in server_timing)
+        t4 = time.perf_counter()
+        conn._run(nothing()).result()  # one hop to the event loop thread and back: a thread wake-up each way
+        t5 = time.perf_counter()
+        conn._run(write(request)).result()  # grpc send (serialization included), waited for
+        t6 = time.perf_counter()
+        reply = conn._run(read()).result()  # the server's work + grpc recv (parse of the Reply included)
+        t7 = time.perf_counter()
+        message = reply_message(reply)  # Reply -> the reply map
+        wire.actions_of(message)
+        t8 = time.perf_counter()
+        for key, value in (("frame", t1 - t0), ("to_proto", t2 - t1), ("serialize", t3 - t2),
+                           ("server_parse", t4 - t3), ("hop", t5 - t4), ("write", t6 - t5), ("read", t7 - t6),
+                           ("decode", t8 - t7), ("whole", t8 - t0)):
+            t[key].append(value * 1e3)
+        t["server_total"].append(message["server_timing"]["total_ms"])
+        t["model"].append(message["server_timing"]["infer_ms"])
+    # The same request as client.infer does it (send: one hop, recv: another, then the wake-up back), against one
+    # coroutine that writes and reads (one hop there and one back), paired, each minus its server model time.
+    async def write_read(request: pb.Request) -> pb.Reply:
+        await loop_conn._call.write(request)
+        return await loop_conn._call.read()
+
+    for i in range(requests):
+        for order in ((0, 1) if i % 2 else (1, 0)):
+            t0 = time.perf_counter()
+            if order == 0:
+                client.infer(obs, seed=i)
+                st = client.server_timing
+            else:
+                request = request_proto(unpackb(wire.infer_frame(obs, client.meta, i), max_bytes=None))
+                message = reply_message(conn._run(write_read(request)).result())
+                wire.actions_of(message)
+                st = message["server_timing"]
+            t.setdefault(("client", "one_hop")[order], []).append((time.perf_counter() - t0) * 1e3 - st["infer_ms"])
+    t["one_hop_saves"] = [c - o for c, o in zip(t["client"], t["one_hop"])]
+    med = {k: statistics.median(v) for k, v in t.items()}
+    med["wire"] = statistics.median(w + r - s for w, r, s in zip(t["write"], t["read"], t["server_total"]))
+    return med
+
+
+def profile_grpc_client(client: ContextFlowClient, obs: dict, requests: int, top: int = 10) -> str:
+    """cProfile of `requests` gRPC infers, in the calling thread and in the client's event loop thread (grpc's aio
+    layer is Cython: its calls show as the asyncio callbacks and awaits that run them)."""
+    import cProfile
+    import io
+    import pstats
+
+    conn = client._ws
+    loop_prof, main_prof = cProfile.Profile(), cProfile.Profile()
+
+    async def switch(on: bool) -> None:
+        loop_prof.enable() if on else loop_prof.disable()
+
+    conn._run(switch(True)).result()
+    main_prof.enable()
+    for i in range(requests):
+        client.infer(obs, seed=i)
+    main_prof.disable()
+    conn._run(switch(False)).result()
+    out = io.StringIO()
+    for name, prof in (("calling thread", main_prof), ("event loop thread (contextflow-grpc)", loop_prof)):
+        out.write(f"    --- {name}, {requests} infers, by own time\n")
+        stats = pstats.Stats(prof, stream=out).sort_stats("tottime")
+        stats.print_stats(top)
+    return "\n".join("    " + line for line in out.getvalue().splitlines()
+                      if line.strip() and not line.lstrip().startswith(("Ordered by", "List reduced")))
+
+
+def throughput(clients: list[ContextFlowClient], obs: list[dict], duration: float) -> float:
+    """Aggregate requests/s of `clients`, one thread each, for `duration` seconds."""
+    counts = [0] * len(clients)
+    start = threading.Barrier(len(clients) + 1)
+    stop_at = [0.0]
+
+    def robot(i: int) -> None:
+        start.wait()
+        while time.perf_counter() < stop_at[0]:
+            clients[i].infer(obs[i])
+            counts[i] += 1
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(len(clients))]
+    for th in threads:
+        th.start()
+    stop_at[0] = time.perf_counter() + duration
+    started = time.perf_counter()
+    start.wait()
+    for th in threads:
+        th.join()
+    return sum(counts) / (time.perf_counter() - started)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--ckpt", help="a saved checkpoint instead of --preset's random weights")
+    ap.add_argument("--requests", type=int, default=300, help="(1): requests per transport, after 20 of warm-up")
+    ap.add_argument("--duration", type=float, default=4.0, help="(2): seconds per configuration and round")
+    ap.add_argument("--rounds", type=int, default=3, help="(2): rounds of the three configurations")
+    ap.add_argument("--sessions", type=int, default=8, help="(2): concurrent sessions")
+    ap.add_argument("--cpu", type=int, help="(1): the CPU everything runs on (default: the last one)")
+    ap.add_argument("--profile", choices=("auto", "yes", "no"), default="auto",
+                    help="(1): cProfile the gRPC client's threads (auto: printed when the gap is over 0.5 ms)")
+    args = ap.parse_args()
+
+    n = args.sessions
+    weights = ["--ckpt", args.ckpt] if args.ckpt else ["--preset", args.preset]
+    proc, urls = start_server_urls([*weights, "--torch-threads", "1", "--grpc-port", "0",
+                                    "--max-sessions", str(2 * n + 4)])
+    try:
+        print(f"{args.ckpt or 'preset ' + args.preset}, server torch threads 1; {os.cpu_count()} CPUs; "
+              f"load average {os.getloadavg()[0]:.2f}; {urls['ws']} + {urls['grpc']}")
+        obs = libero_obs(np.random.default_rng(0))
+        cpu = {args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))}
+        o = overhead(urls, obs, args.requests, cpu, proc.pid, args.profile != "no")
+        print(f"\n(1) LIBERO-size request, round trip - server model time, {args.requests} per transport, alternating, "
+              f"all on CPU {min(cpu)}")
+        print("                                   websocket            gRPC       gRPC - ws (paired)")
+        print("                                  median   p90     median   p90     median   p90")
+        for key, name in (("rest", "round trip - model (infer_ms)"), ("server_side", "  server: total - model"),
+                          ("outside", "  client + network: rt - total")):
+            w, g, d = o["ws"][key], o["grpc"][key], o[f"diff_{key}"]
+            print(f"    {name:30s} {statistics.median(w):6.3f} {pct(w, 90):6.3f}    {statistics.median(g):6.3f} "
+                  f"{pct(g, 90):6.3f}    {statistics.median(d):+6.3f} {pct(d, 90):+6.3f}")
+        print(f"    (server parse_ms: ws {statistics.median(o['ws']['parse']):.3f}, gRPC "
+              f"{statistics.median(o['grpc']['parse']):.3f}; model: ws {statistics.median(o['ws']['model']):.3f}, "
+              f"gRPC {statistics.median(o['grpc']['model']):.3f} ms)")
+        gap = statistics.median(o["diff_rest"])
+        s = o["stages"]
+        print(f"\n    the gRPC client's stages, taken apart (medians of {args.requests}, ms; "
+              "client/grpc_transport.py)")
+        for key, name in (("frame", "msgpack frame (wire.infer_frame; ws too)"),
+                          ("to_proto", "frame -> protobuf Request (send)"),
+                          ("serialize", "  Request.SerializeToString (in grpc)"),
+                          ("server_parse", "  Request.FromString (server's grpc)"),
+                          ("hop", "hop to the event loop thread and back"),
+                          ("write", "call.write (hop + serialize + send)"),
+                          ("read", "call.read (hop + server + recv)"),
+                          ("server_total", "  of which server total_ms"),
+                          ("wire", "write + read - server total_ms"),
+                          ("decode", "Reply -> map (reply_message)"),
+                          ("whole", "all of it, stage by stage")):
+            print(f"    {name:44s} {s[key]:7.3f}")
+        print(f"    client.infer, round trip - model                 {s['client']:7.3f}")
+        print(f"    the same with write + read in one coroutine      {s['one_hop']:7.3f}   (one hop each way; paired "
+              f"saving {s['one_hop_saves']:+.3f})")
+        print(f"    extra work gRPC does that ws does not, at least: to_proto {s['to_proto']:.3f} + server parse "
+              f"{s['server_parse']:.3f} + decode {s['decode']:.3f} + 2 extra hops "
+              f"{2 * s['hop']:.3f} = {s['to_proto'] + s['server_parse'] + s['decode'] + 2 * s['hop']:.3f} ms")
+
+        if s["profile"] and (args.profile == "yes" or abs(gap) > 0.5):
+            print(f"\n    cProfile of the gRPC client (gap {gap:+.3f} ms > 0.5 ms)\n{s['profile']}")
+        print(f"\n(2) throughput, {n} concurrent sessions (threads, each its own sync client and demo), "
+              f"{args.rounds} rounds x {args.duration:g} s, order flipped each round")
+        configs = {f"{n} websocket": ["ws"] * n, f"{n // 2} + {n - n // 2} mixed": ["ws", "grpc"] * (n // 2) +
+                   ["ws"] * (n % 2), f"{n} gRPC": ["grpc"] * n}
+        pool = {side: [ContextFlowClient(urls[side], timeout=60) for _ in range(n)] for side in SIDES}
+        for side in SIDES:
+            for i, c in enumerate(pool[side]):
+                c.set_demo(episode(c.meta, seed=100 + i, steps=40))
+        observations = [libero_obs(np.random.default_rng(i)) for i in range(n)]
+        members = {name: [pool[side][i] for i, side in enumerate(sides)] for name, sides in configs.items()}
+        for name in configs:  # warm-up
+            throughput(members[name], observations, 1.0)
+        rps: dict[str, list[float]] = {name: [] for name in configs}
+        for r in range(args.rounds):
+            for name in list(configs) if r % 2 == 0 else list(configs)[::-1]:
+                rps[name].append(throughput(members[name], observations, args.duration))
+        for side in SIDES:
+            for c in pool[side]:
+                c.close()
+        print("    configuration        req/s (median of rounds)   rounds")
+        for name in configs:
+            print(f"    {name:20s} {statistics.median(rps[name]):10.1f}              "
+                  + " ".join(f"{v:.1f}" for v in rps[name]))
+        w, g = statistics.median(rps[f"{n} websocket"]), statistics.median(rps[f"{n} gRPC"])
+        paired = statistics.median(gr / wr for wr, gr in zip(rps[f"{n} websocket"], rps[f"{n} gRPC"]))
+        print(f"    throughput at {n} sessions, gRPC / websocket: {g / w:.2f}x (per round, median {paired:.2f}x); "
+              f"mixed / websocket {statistics.median(rps[list(configs)[1]]) / w:.2f}x")
+
+        print(f"\ngRPC - websocket, round trip minus model time, paired median: {gap:+.3f} ms "
+              f"(goal within 0.5 ms: {'met' if abs(gap) <= 0.5 else 'NOT met'})")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+
+
+if __name__ == "__main__":
+    main()
