@@ -6,7 +6,8 @@ demo-aware patches). Each frame's demo is another episode of its task, as in tra
     python bench/incontext/aux_probe.py --run runs/s16b/ckpt/contextflow \\
         --data runs/heldout_labels/libero_object runs/heldout_labels/libero_spatial --samples 64
 
-Prints per task: the median error (cm) of the predicted target position, and the share of the patches mostly
+Prints per task: the median error (cm) of the predicted target position (over all frames, and over the frames
+before the expert's first close, while the object still stands where the scene put it), and the share of the patches mostly
 showing the target (label share > 1/2) that the role head calls target. A run's seen tasks against its held-out
 ones say whether the features that localize the object carry over to objects it never grasped.
 """
@@ -57,10 +58,17 @@ def probe(policy, heads: AuxHeads, data: list[str], samples: int, seed: int) -> 
         feats = policy.compute_loss(tb, features=True)["features"]
         pred = heads.pos(feats["state"].float())[:, :3] * POS_UNIT_M
         err_cm = (pred - labels.pos[:, :3] * POS_UNIT_M).norm(dim=-1) * 100
+        # before the expert's first close the object is still where it was placed: the part that needs finding
+        first_close = {e: int(np.argmax(store.low_dim(e)[1][:, -1] > 0)) for e in eps}
+        before = torch.tensor([s.frame < first_close[s.episode] for s in batch])
         shares = patch_histograms(labels.seg, heads.grid, len(SEG_ROLES))[..., TARGET]  # [B, C, P]
         called = heads.role(feats["obs_patches"]).argmax(-1) == TARGET
         mostly = shares > 0.5
-        out[task] = {"pos_err_cm_median": float(err_cm.median()), "target_patches": int(mostly.sum()),
+        out[task] = {"pos_err_cm_median": float(err_cm.median()), "before_close": int(before.sum()),
+                     "pos_err_cm_median_before_close": float(err_cm[before].median()) if before.any() else None,
+                     "distance_cm_median_before_close": float((labels.pos[before, :3] * POS_UNIT_M).norm(dim=-1)
+                                                              .median() * 100) if before.any() else None,
+                     "target_patches": int(mostly.sum()),
                      "target_patches_called_target": float(called[mostly].float().mean()) if mostly.any() else None,
                      "distance_cm_median": float((labels.pos[:, :3] * POS_UNIT_M).norm(dim=-1).median() * 100)}
     return out
@@ -77,13 +85,16 @@ def main() -> None:
     policy, heads, step = load_run(Path(args.run))
     rows = probe(policy, heads, args.data, args.samples, args.seed)
     print(f"{step}: {args.samples} frames per task")
-    print("| task | target's distance from the hand, median cm | predicted position's error, median cm | "
-          "patches mostly target | of them called target |")
+    print("| task | target's distance from the hand, median cm: all frames / before the first close | predicted "
+          "position's error, median cm: all / before the close (frames) | patches mostly target | of them called "
+          "target |")
     print("|---|---|---|---|---|")
+    fmt = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
     for task, r in rows.items():
         called = "-" if r["target_patches_called_target"] is None else f"{r['target_patches_called_target']:.0%}"
-        print(f"| {task} | {r['distance_cm_median']:.1f} | {r['pos_err_cm_median']:.1f} | {r['target_patches']} "
-              f"| {called} |")
+        print(f"| {task} | {r['distance_cm_median']:.1f} / {fmt(r['distance_cm_median_before_close'])} | "
+              f"{r['pos_err_cm_median']:.1f} / {fmt(r['pos_err_cm_median_before_close'])} ({r['before_close']}) | "
+              f"{r['target_patches']} | {called} |")
 
 
 if __name__ == "__main__":
