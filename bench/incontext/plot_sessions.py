@@ -5,7 +5,8 @@ trials per point leave a wide band.
     python bench/incontext/plot_sessions.py docs/curve_sessions.csv docs/curve.png
 
 CSV columns: session, step (within the session's run), samples (cumulative over all sessions), heldout_wins,
-heldout_trials, seen_wins, seen_trials (from `bench/incontext/report.py`'s curve table of each session's run).
+heldout_trials, seen_wins, seen_trials (from `bench/incontext/report.py`'s curve table of each session's run; 0
+trials: not evaluated on that split). A session whose runs branch from an earlier point shares its sample count.
 """
 
 from __future__ import annotations
@@ -36,17 +37,24 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    for split, label, style in (("heldout", "held-out tasks (one demo)", "-o"), ("seen", "seen tasks", "--s")):
-        pts = [(int(r["samples"]), *wilson(int(r[f"{split}_wins"]), int(r[f"{split}_trials"]))) for r in rows]
-        x = [q[0] for q in pts]
-        y = [q[1] for q in pts]
-        err = [[q[1] - q[2] for q in pts], [q[3] - q[1] for q in pts]]
-        ax.errorbar(x, y, yerr=err, fmt=style, capsize=3, label=label)
+    # runs branch (each session continues from the bundled checkpoint): lines join the points of one session only
+    for split, label, marker, line, colour in (("heldout", "held-out tasks (one demo)", "o", "-", "tab:blue"),
+                                               ("seen", "seen tasks", "s", "--", "tab:orange")):
+        for k, session in enumerate(dict.fromkeys(r["session"] for r in rows)):
+            pts = [(int(r["samples"]), *wilson(int(r[f"{split}_wins"]), int(r[f"{split}_trials"]))) for r in rows
+                   if r["session"] == session and int(r[f"{split}_trials"])]  # 0 trials: that split not evaluated
+            if not pts:
+                continue
+            err = [[q[1] - q[2] for q in pts], [q[3] - q[1] for q in pts]]
+            ax.errorbar([q[0] for q in pts], [q[1] for q in pts], yerr=err, marker=marker, ls=line, color=colour,
+                        capsize=3, label=label if k == 0 else None)
+    starts: dict[int, list[str]] = {}
     for session in dict.fromkeys(r["session"] for r in rows):
-        first = min(int(r["samples"]) for r in rows if r["session"] == session)
+        starts.setdefault(min(int(r["samples"]) for r in rows if r["session"] == session), []).append(session)
+    for first, names in starts.items():
         ax.axvline(first, color="grey", lw=0.5, alpha=0.5)
-        ax.text(first, 97, f" {session}", fontsize=7, va="top", color="grey")
-    ax.axhline(60, color="tab:green", lw=0.8, ls=":", label="goal, seen (60%)")
+        ax.text(first, 97, " " + " / ".join(names), fontsize=7, va="top", color="grey")
+    ax.axhline(75, color="tab:green", lw=0.8, ls=":", label="goal, seen (75%, issue 23)")
     ax.axhline(40, color="tab:red", lw=0.8, ls=":", label="goal, held-out (40%)")
     ax.set_xlabel("training samples, cumulative over sessions")
     ax.set_ylabel("success (%), 95% Wilson interval")
