@@ -301,16 +301,29 @@ def _poisoned_loop(url: str, meta, seed: int, active: threading.Event, stop: thr
         ws.close()
 
 
+def _poisoned_robots(url: str, meta, active, stop) -> None:
+    """Four poisoned robots in a process of their own, so that their client work does not take the benign clients'
+    interpreter lock: what the benign robots measure is the server."""
+    robots = [threading.Thread(target=_poisoned_loop, args=(url, meta, 10 + i, active, stop)) for i in range(4)]
+    for t in robots:
+        t.start()
+    for t in robots:
+        t.join(timeout=120)
+
+
 def test_poisoned_demos_do_not_slow_benign_robots(tiny_ckpt, meta):
     # Four benign robots infer as fast as they can; four poisoned ones join in every other phase. Benign answers per
     # phase with poisoned neighbours must stay within 20% of those without (before: ~25%, a retry storm).
+    import multiprocessing
+
     srv = ServerProcess(["--ckpt", str(tiny_ckpt)])
-    stop, active = threading.Event(), threading.Event()
+    ctx = multiprocessing.get_context("fork")
+    stop, active = ctx.Event(), ctx.Event()
     counts = [0] * 4
     threads = [threading.Thread(target=_benign_loop, args=(srv.url, meta, i, stop, counts, i)) for i in range(4)]
-    threads += [threading.Thread(target=_poisoned_loop, args=(srv.url, meta, 10 + i, active, stop))
-                for i in range(4)]
+    poisoners = ctx.Process(target=_poisoned_robots, args=(srv.url, meta, active, stop), daemon=True)
     try:
+        poisoners.start()
         for t in threads:
             t.start()
         assert wait_until(lambda: sum(counts) > 20, timeout=60)
@@ -333,6 +346,7 @@ def test_poisoned_demos_do_not_slow_benign_robots(tiny_ckpt, meta):
         active.set()
         for t in threads:
             t.join(timeout=60)
+        poisoners.join(timeout=60)
         srv.stop()
 
 
