@@ -284,7 +284,8 @@ def _benign_loop(url: str, meta, seed: int, stop: threading.Event, counts: list,
 
 
 def _poisoned_loop(url: str, meta, seed: int, active: threading.Event, stop: threading.Event) -> None:
-    """A robot whose demo holds finite but absurd states (3e38): set_demo once, then an infer every 10 ms."""
+    """A robot whose demo holds finite but absurd states (3e38): set_demo once, then an infer every 50 ms (a robot
+    replanning at 20 Hz)."""
     episode = make_episode(meta, seed=seed)
     demo = {**episode.to_wire(), "state": np.full_like(episode.state, 3e38)}
     ws = raw_session(url)
@@ -296,7 +297,7 @@ def _poisoned_loop(url: str, meta, seed: int, active: threading.Event, stop: thr
             if active.wait(0.05):
                 ws.send(frame)
                 ws.recv(timeout=60)
-                time.sleep(0.01)
+                time.sleep(0.05)
     finally:
         ws.close()
 
