@@ -202,8 +202,7 @@ class Trainer:
                 raise ValueError("--aux-* with --fsdp is not supported (the heads are not sharded)")
             with torch.random.fork_rng(devices=[]):  # the heads' init must not move the run's RNG streams
                 torch.manual_seed(config.seed + 104729)
-                grid = (mcfg.image_size[0] // mcfg.vision.patch, mcfg.image_size[1] // mcfg.vision.patch)
-                self.aux = AuxHeads(mcfg.context.width, mcfg.action.width, grid).to(dev).train()
+                self.aux = AuxHeads(mcfg.context.width, mcfg.action.width, self.policy.vision.grid).to(dev).train()
         self._loss_module = LossModule(self.policy, self.aux, config.aux_weights)
         self.fsdp = config.fsdp and self.dist.enabled
         if config.fsdp and not self.dist.enabled:

@@ -35,8 +35,7 @@ def load_run(run: Path):
     step = latest_step_folder(run)
     policy = load_checkpoint(step).eval()
     cfg = policy.config
-    heads = AuxHeads(cfg.context.width, cfg.action.width, (cfg.image_size[0] // cfg.vision.patch,
-                                                           cfg.image_size[1] // cfg.vision.patch))
+    heads = AuxHeads(cfg.context.width, cfg.action.width, policy.vision.grid)
     weights = load_file(str(step / "train_state" / "weights.safetensors"))
     heads.load_state_dict({k[len("aux."):]: v for k, v in weights.items() if k.startswith("aux.")}, strict=True)
     return policy, heads.eval(), step
