@@ -5,6 +5,8 @@ answers as it did."""
 from __future__ import annotations
 
 import dataclasses
+import json
+import platform
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,7 @@ from contextflow.model.vision import ConvStem
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 BUNDLE = Path(__file__).resolve().parents[1] / "checkpoints" / "default"
 GOLDEN = Path(__file__).resolve().parent / "data" / "bundle_actions_seed0.npy"
+GOLDEN_MACHINE = GOLDEN.with_suffix(".json")  # the CPU and torch build that wrote GOLDEN
 
 
 def bundle_actions(policy) -> np.ndarray:
@@ -75,10 +78,25 @@ def test_conv_stem_learns_where_a_bright_square_is():
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
 
 
+def _cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor()
+
+
 def test_bundled_checkpoint_loads_with_the_patch_stem_and_answers_as_before():
     """The golden actions were computed when the stem field was added (its patch path computes what it did: the
-    one change there is where the input dtype is read), on one thread; float tolerance, as another CPU's vector
-    units may round the last bits differently. Regenerate only for a deliberate change of the bundle."""
+    one change there is where the input dtype is read), on one thread. On the CPU and torch build that wrote them
+    (GOLDEN_MACHINE) the answer is bit-identical: refactors (issue 26) must not move a bit. Elsewhere another
+    CPU's vector units may round the last bits differently, so there it is a float tolerance. Regenerate only for
+    a deliberate change of the bundle, and then rewrite GOLDEN_MACHINE too."""
     policy = load_checkpoint(BUNDLE)
     assert policy.config.vision.stem == "patch" and hasattr(policy.vision, "patch_embed")
-    np.testing.assert_allclose(bundle_actions(policy), np.load(GOLDEN), atol=1e-5, rtol=0)
+    actions, golden = bundle_actions(policy), np.load(GOLDEN)
+    machine = json.loads(GOLDEN_MACHINE.read_text())
+    if machine == {"cpu": _cpu_model(), "torch": torch.__version__}:
+        np.testing.assert_array_equal(actions, golden)
+    else:
+        np.testing.assert_allclose(actions, golden, atol=1e-5, rtol=0,
+                                   err_msg=f"not the golden's machine {machine}: compared to 1e-5")
