@@ -12,10 +12,10 @@ from __future__ import annotations
 
 from .episodes import EpisodeList, read_episodes, task_key
 from .errors import DatasetError
-from .features import LABEL_PREFIX, PRESETS, SEG_ROLES, FeatureMap, get_feature_map
+from .features import FEATURE_MAPS, LABEL_PREFIX, SEG_ROLES, FeatureMap, get_feature_map
 from .lerobot_writer import LAYOUTS, LeRobotWriter, reencode_as_video
 from .reader import ConcatReader, EpisodeInfo, EpisodeReader, EpisodeStore, open_dataset
 
 __all__ = ["ConcatReader", "DatasetError", "EpisodeInfo", "EpisodeList", "EpisodeReader", "EpisodeStore",
-           "FeatureMap", "LABEL_PREFIX", "LAYOUTS", "LeRobotWriter", "PRESETS", "SEG_ROLES", "get_feature_map",
+           "FEATURE_MAPS", "FeatureMap", "LABEL_PREFIX", "LAYOUTS", "LeRobotWriter", "SEG_ROLES", "get_feature_map",
            "open_dataset", "read_episodes", "reencode_as_video", "task_key"]

@@ -1,7 +1,7 @@
 """Feature mapping: which dataset columns are the model's cameras, its state and its actions.
 
 A dataset names its columns its own way; the model sees cameras by name, one state vector, one action vector.
-A `FeatureMap` says, per dataset, which key feeds which. Presets:
+A `FeatureMap` says, per dataset, which key feeds which. The named ones (`FEATURE_MAPS`):
 - `libero`: the public LIBERO LeRobot set (and what `contextflow-collect` writes): `image`, `wrist_image`,
   `state`, `actions`.
 - `lerobot`: LeRobot's own names: every `observation.images.<cam>` (camera `<cam>`), `observation.state`, `action`.
@@ -51,7 +51,7 @@ class FeatureMap:
                 "actions": list(self.actions), "rotate_180": self.rotate_180}
 
 
-PRESETS: dict[str, FeatureMap] = {
+FEATURE_MAPS: dict[str, FeatureMap] = {
     "libero": FeatureMap((("image", "image"), ("wrist_image", "wrist_image")), ("state",), ("actions",),
                          name="libero"),
     "lerobot": FeatureMap(None, ("observation.state",), ("action",), name="lerobot"),
@@ -92,15 +92,15 @@ def feature_map_from_dict(d: dict, path: str = "<feature map>") -> FeatureMap:
 
 
 def get_feature_map(spec: "str | FeatureMap | dict") -> FeatureMap | str:
-    """A preset name, a JSON file, a dict or a FeatureMap -> FeatureMap ("auto" stays "auto")."""
+    """A name of FEATURE_MAPS, a JSON file, a dict or a FeatureMap -> FeatureMap ("auto" stays "auto")."""
     if isinstance(spec, FeatureMap):
         return spec
     if isinstance(spec, dict):
         return feature_map_from_dict(spec)
     if spec == "auto":
         return "auto"
-    if spec in PRESETS:
-        return PRESETS[spec]
+    if spec in FEATURE_MAPS:
+        return FEATURE_MAPS[spec]
     if os.path.isfile(spec):
         try:
             with open(spec) as f:
@@ -108,7 +108,7 @@ def get_feature_map(spec: "str | FeatureMap | dict") -> FeatureMap | str:
         except (OSError, json.JSONDecodeError) as exc:
             raise DatasetError(spec, f"feature map: not readable JSON ({exc})") from exc
         return feature_map_from_dict(d, spec)
-    raise DatasetError(spec, f"feature map: neither a preset ({', '.join(['auto', *PRESETS])}) nor a JSON file")
+    raise DatasetError(spec, f"feature map: neither a named map ({', '.join(['auto', *FEATURE_MAPS])}) nor a JSON file")
 
 
 def resolve(spec: "str | FeatureMap | dict", available: dict[str, str], source: str,
@@ -117,10 +117,10 @@ def resolve(spec: "str | FeatureMap | dict", available: dict[str, str], source: 
     "vector". `auto` picks `libero` when its keys are present, else `default_auto`, else `lerobot`."""
     fmap = get_feature_map(spec)
     if fmap == "auto":
-        if all(k in available for k in PRESETS["libero"].keys()):
-            fmap = PRESETS["libero"]
+        if all(k in available for k in FEATURE_MAPS["libero"].keys()):
+            fmap = FEATURE_MAPS["libero"]
         else:
-            fmap = PRESETS[default_auto or "lerobot"]
+            fmap = FEATURE_MAPS[default_auto or "lerobot"]
     if fmap.cameras is None:
         cams = tuple((k[len(LEROBOT_IMAGE_PREFIX):], k) for k in sorted(available)
                      if k.startswith(LEROBOT_IMAGE_PREFIX) and available[k] in ("image", "video"))
@@ -131,7 +131,7 @@ def resolve(spec: "str | FeatureMap | dict", available: dict[str, str], source: 
     missing = [k for k in fmap.keys() if k not in available]
     if missing:
         raise DatasetError(source, f"feature map {fmap.name!r} needs {missing}, which the dataset lacks; it has "
-                                   f"{sorted(available)} (pass --features with a preset or a JSON mapping)")
+                                   f"{sorted(available)} (pass --features with a named map or a JSON mapping)")
     not_images = [key for _, key in fmap.cameras if available[key] not in ("image", "video")]
     not_vectors = [k for k in (*fmap.state, *fmap.actions) if available[k] not in ("vector",)]
     if not_images:
