@@ -25,8 +25,10 @@ EXPECTED = ("expected a folder of Episode .npz files (contextflow-collect --npz)
 
 
 def task_key(text: str) -> str:
-    """A task string as matched: case, underscores and runs of spaces do not matter."""
-    return " ".join(str(text).lower().replace("_", " ").split())
+    """A task string as matched everywhere (demos, `--tasks`, training splits): case, underscores, runs of spaces
+    and a trailing period do not matter: "put_the_bowl_on_the_plate" (LIBERO's file-name style) is "Put the bowl on
+    the plate."."""
+    return " ".join(str(text).lower().replace("_", " ").split()).rstrip(" .")
 
 
 class EpisodeList(Sequence):

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from ..datasets import SEG_ROLES
+from ..datasets import SEG_ROLES, task_key
 from ..protocol import resize_with_pad, rotate_180
 from .base import SimEnv
 
@@ -91,18 +91,18 @@ def list_tasks(suite: str) -> list[LiberoTask]:
 
 
 def find_task(suite: str, task: int | str) -> LiberoTask:
-    """A task by index ("3" too) or by language (case-insensitive; exact, else a unique substring)."""
+    """A task by index ("3" too) or by language (matched by `task_key`: exact, else a unique substring)."""
     tasks = list_tasks(suite)
     if isinstance(task, int) or (isinstance(task, str) and task.strip().isdigit()):
         i = int(task)
         if not 0 <= i < len(tasks):
             raise ValueError(f"{suite} has tasks 0..{len(tasks) - 1}, got index {i}")
         return tasks[i]
-    want = " ".join(str(task).lower().replace("_", " ").split())
-    exact = [t for t in tasks if t.language.lower() == want]
+    want = task_key(task)
+    exact = [t for t in tasks if task_key(t.language) == want]
     if exact:
         return exact[0]
-    partial = [t for t in tasks if want in t.language.lower()]
+    partial = [t for t in tasks if want in task_key(t.language)]
     if len(partial) == 1:
         return partial[0]
     hint = "; ".join(f"{t.index}: {t.language}" for t in (partial or tasks))

@@ -149,6 +149,28 @@ def test_split_from_files(tmp_path, store):
         load_split("no-such-file")
 
 
+def test_split_entry_in_libero_underscore_style_holds_its_task_out(tmp_path, store):
+    (tmp_path / "s.txt").write_text("Put_the_bowl_on_the_plate.\n")  # LIBERO's file-name style, a trailing period
+    split = load_split(str(tmp_path / "s.txt"))
+    assert select_episodes(store.reader, split) == [3, 4, 5]
+    assert split.describe(store.reader.tasks)["unseen_tasks"] == ["put the bowl on the plate"]
+
+
+def test_split_entry_that_matches_no_task_is_an_error_that_names_it(tmp_path, store):
+    (tmp_path / "s.json").write_text(json.dumps({"unseen": ["put the bowl on the plate", "teh lonely task"]}))
+    split = load_split(str(tmp_path / "s.json"))
+    assert split.unmatched(store.reader.tasks) == ["teh lonely task"]
+    with pytest.raises(DatasetError, match=r"s\.json: split: 'teh lonely task' match no task"):
+        split.describe(store.reader.tasks)
+    (tmp_path / "seen.json").write_text(json.dumps({"seen": ["the lonley task"]}))
+    with pytest.raises(DatasetError, match="'the lonley task'"):
+        load_split(str(tmp_path / "seen.json")).check(store.reader.tasks)
+    paper = load_split("paper")
+    paper.check(store.reader.tasks)  # the preset spans four suites: this dataset has one of its tasks
+    (tmp_path / "split.json").write_text(json.dumps(paper.describe(store.reader.tasks)))
+    load_split(str(tmp_path / "split.json")).check(store.reader.tasks)  # as --resume reads it back
+
+
 def test_stats_cover_the_training_split_only(store):
     train = select_episodes(store.reader, load_split("paper"))
     stats = compute_norm_stats(store, train)
