@@ -1,7 +1,7 @@
 """A websocket connection whose replies are read by the thread that waits for them. No torch.
 
 websockets' own sync client reads the socket on a background thread and hands every frame to the caller through
-a condition variable: one more thread wake-up per reply, ~0.1 ms on a VM (docs/SERVING.md). A robot's client sends
+a condition variable: one more thread wake-up per reply (its cost: docs/SERVING.md). A robot's client sends
 one request at a time and blocks until its answer, so here the blocked caller reads the socket itself, through
 websockets' sans-I/O protocol (framing, masking, pings answered, the closing handshake). Between requests nobody
 reads, so a keeper thread wakes every `keepalive_s` and, while the connection sits idle, answers the server's

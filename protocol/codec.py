@@ -24,8 +24,9 @@ from .errors import ProtocolError
 
 DEFAULT_MAX_FRAME_BYTES = 64 * 1024 * 1024
 # Every array and map of a frame, plus the items each holds: an observation or a numpy-encoded demo holds a few
-# dozen; a demo sent as nested msgpack lists [T, Ds] holds about T * (Ds + 1) per matrix. Each element costs
-# ~0.3-0.5 us and ~60-80 bytes to build, so this bounds a frame's decoding to ~50 ms and ~10 MB beyond its bytes.
+# dozen; a demo sent as nested msgpack lists [T, Ds] holds about T * (Ds + 1) per matrix. Each element costs time
+# and memory to build, so this bounds a frame's decoding work (what that comes to: docs/SERVING.md, "Under hostile
+# load").
 DEFAULT_MAX_FRAME_ELEMENTS = 2**17
 _REFUSED_KINDS = ("O", "V", "c")
 _MAX_NDIM = 32

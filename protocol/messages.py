@@ -16,7 +16,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from .codec import DEFAULT_MAX_FRAME_ELEMENTS
+from .codec import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_FRAME_ELEMENTS
 from .episode import Episode
 from .errors import ContextFlowError, ProtocolError, ValidationError, expected
 from .images import resize_with_pad, to_channels_last
@@ -33,7 +33,7 @@ FEATURE_RTC = "rtc"  # metadata "features" entry: the server takes the "rtc" key
 class Limits:
     """Bounds on what a client may send; published in the metadata so clients can check before sending."""
 
-    max_frame_bytes: int = 64 * 1024 * 1024
+    max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES
     max_frame_elements: int = DEFAULT_MAX_FRAME_ELEMENTS  # msgpack arrays and maps per frame, plus their items
     max_demo_steps: int = 10_000
     min_demo_steps: int = 4  # a demo shorter than this shows no motion to imitate

@@ -52,9 +52,9 @@ log = logging.getLogger("contextflow.server")
 
 _OPS = ("infer", "set_demo", "reset")
 _CLOSE_REASON_BYTES = 120  # a close reason must fit a 125-byte control frame
-# A frame is first decoded on the event loop within this many elements (~2 ms at most; an observation holds a few
-# dozen), and only frames of at most _INLINE_DECODE_BYTES; anything bigger is decoded on a thread within
-# --max-frame-elements, so a heavy frame never stalls the other sessions for its whole decoding.
+# A frame is first decoded on the event loop within this many elements (an observation holds a few dozen; what the
+# loop may stall for: docs/SERVING.md), and only frames of at most _INLINE_DECODE_BYTES; anything bigger is decoded
+# on a thread within --max-frame-elements, so a heavy frame never stalls the other sessions for its whole decoding.
 _INLINE_DECODE_ELEMENTS = 4096
 _INLINE_DECODE_BYTES = 1 << 20
 

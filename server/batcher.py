@@ -10,7 +10,7 @@ each row its own guidance weights (zero for plain rows).
 
 One exception to "never on the loop": a lone request (batches have been of one lately) whose model calls are short
 (`inline_max_ms`) runs on the event loop thread itself, when the worker is idle. Handing it to the worker and back
-costs two thread wake-ups (~0.5 ms on a VM, where waking an idle vCPU is slow: docs/SERVING.md) and the loop has
+costs two thread wake-ups (waking an idle vCPU is slow on a VM: docs/SERVING.md) and the loop has
 nothing else to do meanwhile; other sessions' frames wait at most one short call. Once requests coincide, calls go
 back to the worker so the loop keeps parsing the next batch while the model runs."""
 
@@ -210,7 +210,7 @@ class Batcher:
                 timing = {"infer_ms": model_ms, "queue_ms": (started - p.enqueued) * 1e3, "batch_size": len(batch)}
                 p.future.set_result((result, timing))
         # The metrics once the replies have gone out: scheduled after the waiting handlers (or, inline, after this
-        # handler's send). Code run right after a 15 ms model call is slow on a VM (docs/SERVING.md), so nothing
+        # handler's send). Code run right after a model call is slow on a VM (docs/SERVING.md), so nothing
         # that can wait runs before a reply.
         asyncio.get_running_loop().call_soon(self._account, thread, len(batch), model_ms)
 

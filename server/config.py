@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..protocol.codec import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_FRAME_ELEMENTS
+
 DTYPES = ("auto", "fp32", "bf16")
 EVENT_LOOPS = ("auto", "asyncio", "uvloop")
 
@@ -27,16 +29,18 @@ class ServerConfig:
     # TLS for both transports (wss://, grpcs://): PEM certificate chain and private key; None: plain
     tls_cert: Path | None = None
     tls_key: Path | None = None
-    # uvloop (libuv, in C) runs the websocket path with less Python per request than asyncio's own loop: ~0.05 ms
-    # per round trip on a VM (docs/SERVING.md). auto: uvloop when installed (the [server] extra has it), else asyncio
+    # uvloop (libuv, in C) runs the websocket path with less Python per request than asyncio's own loop (measured:
+    # docs/SERVING.md). auto: uvloop when installed (the [server] extra has it), else asyncio
     event_loop: str = "auto"
 
     # limits (sent to clients in metadata["limits"])
     max_sessions: int = 64
-    max_frame_bytes: int = 64 * 2**20  # a subsampled 3-camera 224x224 demo is ~4 MB; raw episodes are refused
-    # msgpack arrays and maps per frame, plus their items (protocol/codec.py): bounds a frame's decoding to ~50 ms
-    # and ~10 MB of Python objects; numpy-encoded frames hold a few dozen, nested-list matrices ~T x (dim + 1)
-    max_frame_elements: int = 2**17
+    # a subsampled 3-camera 224x224 demo is ~4 MB; raw episodes are refused
+    max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES
+    # msgpack arrays and maps per frame, plus their items (protocol/codec.py): bounds a frame's decoding work and
+    # memory (docs/SERVING.md, "Under hostile load"); numpy-encoded frames hold a few dozen, nested-list matrices
+    # ~T x (dim + 1)
+    max_frame_elements: int = DEFAULT_MAX_FRAME_ELEMENTS
     max_queued_frames: int = 4  # per session, received but not yet handled; beyond it TCP pushes back
     cache_bytes: int = 4 * 2**30  # demo cache budget, least recently used demos evicted beyond it
     request_timeout_s: float = 30.0  # an infer/set_demo not answered by then (decoding included): `timeout`
