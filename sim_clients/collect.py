@@ -28,7 +28,7 @@ import numpy as np
 from ..datasets import LABEL_PREFIX, LAYOUTS, LeRobotWriter
 from ..protocol.cli_help import HelpFormatter
 from .rollout import ExpertAgent, run_episode
-from .sims import SIMS, get_sim, select_tasks
+from .sims import SIMS, get_sim, select_tasks, suite_help
 
 
 def slug(text: str, limit: int = 80) -> str:
@@ -137,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="contextflow-collect", description=__doc__.splitlines()[0],
                                 formatter_class=HelpFormatter, epilog=__doc__)
     p.add_argument("--sim", choices=sorted(SIMS), default="libero", help="simulator")
-    p.add_argument("--suite", help="LIBERO suite (libero_spatial/object/goal/10/90); unset: libero_object")
+    p.add_argument("--suite", help=suite_help())
     p.add_argument("--tasks", nargs="*", help="task indices, ids or language (default: every task of the suite)")
     p.add_argument("--episodes", type=int, required=True, help="episodes per task")
     p.add_argument("--out", help="the LeRobotDataset folder to write (must be empty unless --overwrite)")

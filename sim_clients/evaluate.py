@@ -36,32 +36,27 @@ from typing import Any
 
 import numpy as np
 
-from ..datasets import read_episodes
+from ..client.executor import MODES as EXECUTORS
+from ..datasets import read_episodes, task_key
 from ..protocol import Episode
 from ..protocol.cli_help import HelpFormatter
 from .collect import episode_rng, slug
 from .rollout import ExpertAgent, PolicyAgent, run_episode
-
-EXECUTORS = ("sync", "async", "rtc")
-from .sims import SIMS, SimSpec, get_sim, select_tasks
+from .sims import SIMS, SimSpec, get_sim, select_tasks, suite_help
 
 DEMO_LAYOUT_OFFSET = 100_000  # first episode index of the fresh layouts demos come from when none is left
 DEMO_ATTEMPTS = 8
 
 
-def _norm(text: str) -> str:
-    return " ".join(str(text).lower().replace("_", " ").split())
-
-
 def load_demos(source: str | Path) -> dict[str, Sequence[Episode]]:
-    """prompt (normalized) -> that task's episodes, from whatever `contextflow.datasets.read_episodes` reads: a folder
-    of .npz Episodes (or one file), a LeRobot dataset (v2.x or v3.0, PNG or video cameras) or LIBERO hdf5 — the
-    layouts contextflow-train reads, through the same reader. Episodes decode when indexed (one per task is used).
-    Raises DatasetError (a ValueError naming the path and what was expected) for a source it cannot read."""
+    """task key (`contextflow.datasets.task_key`) -> that task's episodes, from whatever
+    `contextflow.datasets.read_episodes` reads: a folder of .npz Episodes (or one file), a LeRobot dataset (v2.x or
+    v3.0, PNG or video cameras) or LIBERO hdf5 — the layouts contextflow-train reads, through the same reader.
+    Episodes decode when indexed (one per task is used). Raises DatasetError (a ValueError naming the path and what was expected) for a source it cannot read."""
     episodes = read_episodes(source)
     groups: dict[str, list[int]] = {}
     for k, prompt in enumerate(episodes.prompts):
-        groups.setdefault(_norm(prompt), []).append(k)
+        groups.setdefault(task_key(prompt), []).append(k)
     return {task: episodes.select(positions) for task, positions in groups.items()}
 
 
@@ -77,7 +72,7 @@ def expert_demo(spec: SimSpec, env, after: int, seed: int, task: str) -> tuple[E
     raise RuntimeError(f"the expert failed {DEMO_ATTEMPTS} demo attempts for {env.prompt!r}")
 
 
-class _EvalPolicy:
+class EvalPolicy:
     """What the executor calls: the client, with the --prompt override and the injected --latency-ms per request."""
 
     def __init__(self, client: Any, prompt: str | None, latency_ms: float) -> None:
@@ -179,7 +174,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
             if (env.state_dim, env.action_dim) != (meta.state_dim, meta.action_dim):
                 raise ValueError(f"the served model has state/action dims {meta.state_dim}/{meta.action_dim}; "
                                  f"{sim} has {env.state_dim}/{env.action_dim}")
-            matches = demos.get(_norm(env.prompt), [])
+            matches = demos.get(task_key(env.prompt), [])
             if matches:
                 demo, demo_source = matches[0], f"from {Path(demo_from).name}"
             else:
@@ -198,7 +193,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
                 key = np.random.SeedSequence([seed, _task, current["trial"], t])
                 return int(key.generate_state(1)[0] % 2**31)
 
-            agent = PolicyAgent(_EvalPolicy(client, prompt, latency_ms), replan_every=replan, mode=executor,
+            agent = PolicyAgent(EvalPolicy(client, prompt, latency_ms), replan_every=replan, mode=executor,
                                 realtime_hz=control_hz, seed_for=seed_for, rtc_jacobian=rtc_jacobian)
             trial_rows = []
             for trial in range(first_trial, first_trial + trials):
@@ -248,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--server", required=True, help="ws://host:port of a contextflow-serve")
     p.add_argument("--api-key", help="token for a server started with --auth-token")
     p.add_argument("--sim", choices=sorted(SIMS), default="libero", help="simulator")
-    p.add_argument("--suite", help="LIBERO suite (libero_spatial/object/goal/10/90); unset: libero_object")
+    p.add_argument("--suite", help=suite_help())
     p.add_argument("--tasks", nargs="*", help="task indices, ids or language (default: every task of the suite)")
     p.add_argument("--trials", type=int, default=50, help="trials per task")
     p.add_argument("--first-trial", type=int, default=0, help="initial configuration of the first trial")

@@ -2,7 +2,8 @@
 
 A sim is a `SimSpec`: how to list and resolve its tasks, build a driver (`SimEnv`) and its scripted expert.
 Adding a simulator is adding a driver, an expert and one entry in `SIMS`; the CLIs and the rollout loop are shared.
-Drivers are imported lazily, so `--sim aloha` never imports LIBERO and the other way round.
+The simulators are imported lazily, so `--sim aloha` never imports LIBERO and the other way round (the LIBERO
+driver's module is light: it imports LIBERO when it lists or builds a task).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from .base import Expert, SimEnv
+from .libero import SUITES as LIBERO_SUITES
 
 
 @dataclass(frozen=True)
@@ -100,7 +102,7 @@ def _aloha_expert(env: SimEnv) -> Expert:
 
 SIMS: dict[str, SimSpec] = {
     "libero": SimSpec("libero", fps=10, control_hz=20, robot_type="panda", layout="libero",
-                      suites=("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90"),
+                      suites=LIBERO_SUITES,
                       default_suite="libero_object", list_tasks=_libero_tasks, resolve_task=_libero_resolve,
                       make_env=_libero_env, make_expert=_libero_expert),
     "aloha": SimSpec("aloha", fps=50, control_hz=50, robot_type="aloha", layout="lerobot", suites=("aloha",),
@@ -114,6 +116,11 @@ def get_sim(name: str) -> SimSpec:
     if name not in SIMS:
         raise ValueError(f"--sim: expected one of {', '.join(SIMS)}, got {name!r}")
     return SIMS[name]
+
+
+def suite_help() -> str:
+    """--suite's help text, from `SIMS` (the CLIs share it)."""
+    return "suite: " + "; ".join(f"{s.name}: {', '.join(s.suites)} (unset: {s.default_suite})" for s in SIMS.values())
 
 
 def select_tasks(spec: SimSpec, suite: str, tasks: list[str] | None) -> list[str]:

@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
-from contextflow.datasets import DatasetError, LeRobotWriter
+from contextflow.datasets import DatasetError, LeRobotWriter, task_key
 from contextflow.protocol import Episode
 from contextflow.sim_clients import evaluate as eval_mod
 from contextflow.sim_clients.sims import SIMS, SimSpec
@@ -27,9 +27,9 @@ def episodes():
 
 
 def _check_demos(demos, episodes, video: bool, cameras=("image", "wrist_image")) -> None:
-    assert sorted(demos) == sorted({eval_mod._norm(e.task) for e in episodes})
+    assert sorted(demos) == sorted({task_key(e.task) for e in episodes})
     for task in demos:
-        want = [e for e in episodes if eval_mod._norm(e.task) == task]
+        want = [e for e in episodes if task_key(e.task) == task]
         assert len(demos[task]) == len(want)
         for got, src in zip(demos[task], want):
             assert isinstance(got, Episode) and got.prompt == src.task
@@ -80,7 +80,7 @@ def test_npz_folder_and_file(tmp_path, episodes):
         Episode(images=e.images, state=e.state, actions=e.actions, prompt=e.task).save(tmp_path / f"d{k}.npz")
     _check_demos(eval_mod.load_demos(tmp_path), episodes, video=False)
     one = eval_mod.load_demos(tmp_path / "d0.npz")
-    assert list(one) == [eval_mod._norm(episodes[0].task)] and len(one[eval_mod._norm(episodes[0].task)]) == 1
+    assert list(one) == [task_key(episodes[0].task)] and len(one[task_key(episodes[0].task)]) == 1
 
 
 def test_frames_are_decoded_only_when_a_demo_is_used(tmp_path, episodes):
@@ -88,7 +88,7 @@ def test_frames_are_decoded_only_when_a_demo_is_used(tmp_path, episodes):
     demos = eval_mod.load_demos(root)
     shutil.rmtree(root / "videos")  # listing tasks needed no video
     with pytest.raises(DatasetError, match="episode_000000.mp4"):
-        demos[eval_mod._norm(episodes[0].task)][0]
+        demos[task_key(episodes[0].task)][0]
 
 
 def _raises_naming(path_part: str, source) -> str:

@@ -17,7 +17,8 @@ import numpy as np
 from tqdm import tqdm
 
 from contextflow.client import ContextFlowClient
-from contextflow.sim_clients.evaluate import _EvalPolicy, _norm, load_demos
+from contextflow.datasets import task_key
+from contextflow.sim_clients.evaluate import EvalPolicy, load_demos
 from contextflow.sim_clients.rollout import PolicyAgent
 from contextflow.sim_clients.sims import get_sim
 
@@ -70,10 +71,10 @@ def main() -> None:
     for (suite, task), shown in jobs:
         env = spec.make_env(suite, task, tuple(client.meta.image_size), render=True, cameras=tuple(client.meta.cameras),
                             seed=7, render_size=128, fast_render=True)
-        demo = load_demos(Path(args.demos) / suite)[_norm(shown or env.prompt)][0]
+        demo = load_demos(Path(args.demos) / suite)[task_key(shown or env.prompt)][0]
         client.set_demo(demo)
         for index in range(args.trials):
-            agent = PolicyAgent(_EvalPolicy(client, shown, 0.0), replan_every=5,
+            agent = PolicyAgent(EvalPolicy(client, shown, 0.0), replan_every=5,
                                 seed_for=lambda t, _i=index: _i * 1000 + t)
             rows.append({"suite": suite, "task": env.prompt, "demo": demo.prompt, **trial(env, agent, index)})
             agent.close()

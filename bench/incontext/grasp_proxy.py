@@ -37,9 +37,10 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
+from contextflow.datasets import task_key
 from contextflow.protocol import Episode
 from contextflow.sim_clients.collect import episode_rng
-from contextflow.sim_clients.evaluate import _norm, load_demos
+from contextflow.sim_clients.evaluate import load_demos
 from contextflow.sim_clients.libero import find_task
 from contextflow.sim_clients.rollout import ExpertAgent
 from contextflow.sim_clients.sims import get_sim
@@ -258,7 +259,7 @@ def main() -> None:
             runs += [run] if run is not None else []
             index += 1
         for condition, demo_task in jobs:
-            demo = demos[_norm(find_task(suite, demo_task).language)][0]
+            demo = demos[task_key(find_task(suite, demo_task).language)][0]
             policy.set_demo(demo)
             for run in runs:
                 for t in probe_frames(run.close_step, args.offsets):
