@@ -30,7 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
                                     "ignored with --ckpt")
     p.add_argument("--host", default=d.host, help="address to listen on: 0.0.0.0 (or the LAN address) to serve "
                                                   "robots on other machines, with --auth-token")
-    p.add_argument("--port", type=int, default=d.port, help="0 picks a free port (printed when listening)")
+    def knob(flag: str, kind: type, help: str, dest: str | None = None) -> None:
+        """A flag for a ServerConfig field (`dest`, else the flag's name), defaulting to the field's default."""
+        dest = dest or flag[2:].replace("-", "_")
+        p.add_argument(flag, type=kind, default=getattr(d, dest), dest=dest, help=help)
+
+    knob("--port", int, "0 picks a free port (printed when listening)")
     p.add_argument("--grpc-port", type=int, help="also serve gRPC (protocol/contextflow.proto) on this port, same "
                                                  "sessions, model and limits; 0 picks a free port (printed); needs "
                                                  "grpcio (the [server] extra)")
@@ -41,43 +46,40 @@ def build_parser() -> argparse.ArgumentParser:
                    help="compute precision: auto = bf16 autocast on a bf16-capable GPU, fp32 elsewhere")
     p.add_argument("--default-demo", type=Path, help="Episode .npz every session starts with (openpi clients)")
     p.add_argument("--torch-threads", type=int, help="torch intra-op threads for CPU serving (unset: torch's)")
-    p.add_argument("--max-sessions", type=int, default=d.max_sessions, help="connections served at once")
-    p.add_argument("--max-frame-bytes", type=int, default=d.max_frame_bytes,
-                   help="largest websocket frame accepted (a subsampled demo must fit)")
-    p.add_argument("--max-frame-elements", type=int, default=d.max_frame_elements,
-                   help="msgpack arrays and maps per frame, plus their items: bounds decoding work and memory "
-                        "(numpy-encoded frames hold a few dozen)")
-    p.add_argument("--max-queued-frames", type=int, default=d.max_queued_frames,
-                   help="per session, received but not yet handled (memory bound: this x --max-frame-bytes)")
-    p.add_argument("--cache-bytes", type=int, default=d.cache_bytes, help="demo cache budget (LRU eviction)")
+    knob("--max-sessions", int, "connections served at once")
+    knob("--max-frame-bytes", int, "largest websocket frame accepted (a subsampled demo must fit)")
+    knob("--max-frame-elements", int, "msgpack arrays and maps per frame, plus their items: bounds decoding work and "
+                                      "memory (numpy-encoded frames hold a few dozen)")
+    knob("--max-queued-frames", int, "per session, received but not yet handled (memory bound: this x "
+                                     "--max-frame-bytes)")
+    knob("--cache-bytes", int, "demo cache budget (LRU eviction)")
     p.add_argument("--event-loop", default=d.event_loop, choices=EVENT_LOOPS,
                    help="auto = uvloop when installed (less Python per request than asyncio's loop), else asyncio")
     p.add_argument("--auth-token", help="require 'Authorization: Api-Key|Bearer <token>' (unset: "
                                         "$CONTEXTFLOW_AUTH_TOKEN, which keeps the token out of the process list; "
                                         "neither: no auth)")
-    p.add_argument("--request-timeout", type=float, default=d.request_timeout_s, dest="request_timeout_s",
-                   help="seconds an infer or set_demo may take before it is answered with a timeout error")
-    p.add_argument("--max-sessions-per-address", type=int, default=d.max_sessions_per_address,
-                   help="sessions one client IP address may hold (0: no cap; behind a proxy every robot shares one)")
-    p.add_argument("--max-write-buffer", type=int, default=d.max_write_buffer_bytes, dest="max_write_buffer_bytes",
-                   help="bytes queued for a peer that does not read (pongs included) before its connection is cut")
-    p.add_argument("--ping-interval", type=float, default=d.ping_interval_s, dest="ping_interval_s",
-                   help="seconds between keepalive pings")
-    p.add_argument("--ping-timeout", type=float, default=d.ping_timeout_s, dest="ping_timeout_s",
-                   help="seconds a ping may go unanswered, or replies unread, before the connection is cut")
-    p.add_argument("--idle-timeout", type=float, default=d.idle_timeout_s, dest="idle_timeout_s",
-                   help="close a session that sent no frame for this many seconds (0: never)")
-    p.add_argument("--max-normalized-abs", type=float, default=d.max_normalized_abs,
-                   help="refuse demo/observation values more than this many of the checkpoint's standard "
-                        "deviations from its mean (0: no bound; non-finite values are always refused)")
-    p.add_argument("--batch-window-ms", type=float, default=d.batch_window_ms,
-                   help="longest wait for other sessions' requests to batch with (only when requests coincide)")
-    p.add_argument("--max-batch", type=int, default=d.max_batch, help="most requests in one model call")
-    p.add_argument("--inline-max-ms", type=float, default=d.inline_max_ms,
-                   help="a lone request whose model calls take less than this runs on the event loop thread, "
-                        "saving two thread handoffs; other sessions wait at most one such call (0: never)")
-    p.add_argument("--drain-timeout", type=float, default=d.drain_timeout_s, dest="drain_timeout_s",
-                   help="on SIGTERM, seconds in-flight requests may take before sessions are closed")
+    knob("--request-timeout", float, "seconds an infer or set_demo may take before it is answered with a timeout "
+                                     "error", dest="request_timeout_s")
+    knob("--max-sessions-per-address", int, "sessions one client IP address may hold (0: no cap; behind a proxy every "
+                                            "robot shares one)")
+    knob("--max-write-buffer", int, "bytes queued for a peer that does not read (pongs included) before its "
+                                    "connection is cut", dest="max_write_buffer_bytes")
+    knob("--ping-interval", float, "seconds between keepalive pings", dest="ping_interval_s")
+    knob("--ping-timeout", float, "seconds a ping may go unanswered, or replies unread, before the connection is cut",
+         dest="ping_timeout_s")
+    knob("--idle-timeout", float, "close a session that sent no frame for this many seconds (0: never)",
+         dest="idle_timeout_s")
+    knob("--max-normalized-abs", float, "refuse demo/observation values more than this many of the checkpoint's "
+                                        "standard deviations from its mean (0: no bound; non-finite values are "
+                                        "always refused)")
+    knob("--batch-window-ms", float, "longest wait for other sessions' requests to batch with (only when requests "
+                                     "coincide)")
+    knob("--max-batch", int, "most requests in one model call")
+    knob("--inline-max-ms", float, "a lone request whose model calls take less than this runs on the event loop "
+                                   "thread, saving two thread handoffs; other sessions wait at most one such call "
+                                   "(0: never)")
+    knob("--drain-timeout", float, "on SIGTERM, seconds in-flight requests may take before sessions are closed",
+         dest="drain_timeout_s")
     p.add_argument("--no-warmup", action="store_false", dest="warmup", help="skip the start-up warm-up call")
     p.add_argument("--log-level", default="INFO", help="DEBUG | INFO | WARNING | ERROR")
     return p
