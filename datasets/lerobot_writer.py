@@ -445,8 +445,23 @@ def add_frame_columns(src: str | Path, dst: str | Path, columns: dict[int, dict[
             hf["info"]["features"][key] = {"feature": {"dtype": like.dtype.name, "_type": "Value"},
                                            "length": int(np.prod(like.shape[1:])), "_type": "Sequence"}
         table = table.replace_schema_metadata({**(table.schema.metadata or {}), b"huggingface": json.dumps(hf)})
-        pq.write_table(table, path, compression="zstd")
+        write_episode_row_groups(table, path)
     for key, like in first.items():
         info["features"][key] = {"dtype": like.dtype.name, "shape": list(like.shape[1:]), "names": None}
     (dst / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     return info
+
+
+def write_episode_row_groups(table, path: str | Path) -> None:
+    """Write a frames table (rows grouped by episode, as every v3.0 file is) with one parquet row group per
+    episode, as LeRobotWriter does: a reader's episode filter then decodes that episode's rows alone instead of the
+    whole file (the 64 x 64 label masks make a whole LIBERO file several seconds of decoding)."""
+    import pyarrow.parquet as pq
+
+    eps = table.column("episode_index").to_numpy()
+    starts = np.flatnonzero(np.r_[True, eps[1:] != eps[:-1]])
+    if len(set(eps[starts].tolist())) != len(starts):
+        raise ValueError(f"{path}: an episode's rows are not contiguous")
+    with pq.ParquetWriter(path, table.schema, compression="zstd") as writer:
+        for a, b in zip(starts, [*starts[1:], len(eps)]):
+            writer.write_table(table.slice(a, b - a))

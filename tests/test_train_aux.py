@@ -52,6 +52,32 @@ def data(tmp_path_factory):
     return root
 
 
+
+def test_added_label_columns_read_back_one_row_group_per_episode(tmp_path):
+    """add_frame_columns (how sim_clients/relabel.py labels committed data) keeps one parquet row group per
+    episode, so reading one episode's labels decodes that episode alone (a whole-file row group made it ~80x
+    slower on data/incontext)."""
+    import pyarrow.parquet as pq
+
+    from contextflow.datasets.lerobot_writer import add_frame_columns
+
+    rng = np.random.default_rng(1)
+    made = [labeled_episode(rng, task, t=10 + task) for task in range(3)]
+    with LeRobotWriter(tmp_path / "plain", fps=10) as w:
+        for ep, _ in made:
+            w.add_episode(ep)
+    add_frame_columns(tmp_path / "plain", tmp_path / "labeled",
+                      {i: {LABEL_PREFIX + k: v for k, v in labels.items()} for i, (_, labels) in enumerate(made)})
+    files = sorted((tmp_path / "labeled" / "data").rglob("*.parquet"))
+    assert sum(pq.ParquetFile(f).metadata.num_row_groups for f in files) == 3
+    reader = open_dataset(tmp_path / "labeled")
+    for i, (_, labels) in enumerate(made):
+        got = reader.labels(i)
+        assert sorted(got) == sorted(labels)
+        for k, v in labels.items():
+            np.testing.assert_array_equal(got[k], v)
+
+
 def aux_recipe(**kw):
     base = dict(steps=60, batch_size=8, warmup_steps=2, log_every=1, save_every=60, samples_per_demo=2, lr=2e-3,
                 aux_pos=1.0, aux_role=1.0, aux_objectness=1.0)
