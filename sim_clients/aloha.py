@@ -1,4 +1,4 @@
-"""ALOHA driver: gym-aloha's bimanual ViperX MuJoCo scenes (transfer cube, insertion) as a `SimEnv`.
+"""ALOHA driver: gym-aloha's bimanual ViperX MuJoCo scenes (the tasks of `TASKS`) as a `SimEnv`.
 
 gym-aloha's own env renders three 640x480 views (shadow map 4096, 4x multisampling) on every step (~5 steps/s on
 CPU). This driver keeps gym-aloha's scenes, tasks, layouts and reward, but drives the dm_control physics and task
@@ -17,6 +17,7 @@ there too).
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,21 +26,35 @@ from contextflow.sim_clients.base import SimEnv
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-TASKS = ("transfer_cube", "insertion")
-# gym-aloha's gymnasium ids name the same scenes; accepted as aliases.
-TASK_ALIASES = {
-    "AlohaTransferCube-v0": "transfer_cube",
-    "gym_aloha/AlohaTransferCube-v0": "transfer_cube",
-    "AlohaInsertion-v0": "insertion",
-    "gym_aloha/AlohaInsertion-v0": "insertion",
-}
-PROMPTS = {
-    "transfer_cube": "transfer the cube from the right arm to the left arm",
-    "insertion": "insert the peg into the socket",
-}
-SCENE_XML = {"transfer_cube": "bimanual_viperx_transfer_cube.xml", "insertion": "bimanual_viperx_insertion.xml"}
-# The free joints of each task's objects, in the order of gym-aloha's env_state (qpos[16:]).
-OBJECT_JOINTS = {"transfer_cube": ("red_box_joint",), "insertion": ("red_peg_joint", "blue_socket_joint")}
+
+
+@dataclass(frozen=True)
+class AlohaTask:
+    """One gym-aloha task: what the driver and the scripted expert know about it. The names of gym-aloha's pieces
+    and of the planner are looked up when a scene or an expert is built (gym-aloha is imported only then)."""
+
+    name: str
+    prompt: str
+    scene_xml: str  # the joint-controlled scene, in gym-aloha's assets
+    mocap_xml: str  # its end-effector (mocap) variant, in which the expert plans
+    sim_task: str  # the class in gym_aloha.tasks.sim that resets the scene and gives the reward
+    sample_poses: str  # the function in gym_aloha.utils: seed -> the objects' poses (one array or a tuple)
+    objects: tuple[str, ...]  # the objects' free joints, in the order of gym-aloha's env_state (qpos[16:])
+    plan: str  # the expert's planner in aloha_expert.py (object poses, start poses, rng, noise -> waypoints per arm)
+    gym_ids: tuple[str, ...] = ()  # gym-aloha's gymnasium ids of the same scene, accepted as aliases
+
+
+TASKS: dict[str, AlohaTask] = {t.name: t for t in (
+    AlohaTask("transfer_cube", "transfer the cube from the right arm to the left arm",
+              scene_xml="bimanual_viperx_transfer_cube.xml", mocap_xml="bimanual_viperx_end_effector_transfer_cube.xml",
+              sim_task="TransferCubeTask", sample_poses="sample_box_pose", objects=("red_box_joint",),
+              plan="plan_transfer_cube", gym_ids=("AlohaTransferCube-v0", "gym_aloha/AlohaTransferCube-v0")),
+    AlohaTask("insertion", "insert the peg into the socket",
+              scene_xml="bimanual_viperx_insertion.xml", mocap_xml="bimanual_viperx_end_effector_insertion.xml",
+              sim_task="InsertionTask", sample_poses="sample_insertion_pose",
+              objects=("red_peg_joint", "blue_socket_joint"),
+              plan="plan_insertion", gym_ids=("AlohaInsertion-v0", "gym_aloha/AlohaInsertion-v0")),
+)}
 
 MAX_STEPS = 400  # gym-aloha registers 300; LeRobot and ACT evaluate 400
 SUCCESS_REWARD = 4
@@ -49,15 +64,21 @@ JOINT_NAMES = tuple(f"{side}_{j}" for side in ("left", "right") for j in (
     "waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper"))
 
 
+def get_task(task: "str | AlohaTask") -> AlohaTask:
+    """The task named `task` (a name of TASKS or a gym-aloha id); ValueError names the choices."""
+    if isinstance(task, AlohaTask):
+        return task
+    found = TASKS.get(task) or next((t for t in TASKS.values() if task in t.gym_ids), None)
+    if found is None:
+        ids = [i for t in TASKS.values() for i in t.gym_ids if "/" in i]
+        raise ValueError(f"unknown ALOHA task {task!r}: expected one of {', '.join(TASKS)} "
+                         f"(or a gym-aloha id: {', '.join(ids)})")
+    return found
+
+
 def resolve_task(task: str) -> str:
     """The driver's task name for `task` (a name of TASKS or a gym-aloha id); ValueError names the choices."""
-    name = TASK_ALIASES.get(task, task)
-    if name not in TASKS:
-        raise ValueError(
-            f"unknown ALOHA task {task!r}: expected one of {', '.join(TASKS)} "
-            f"(or a gym-aloha id: {', '.join(k for k in TASK_ALIASES if '/' in k)})"
-        )
-    return name
+    return get_task(task).name
 
 
 def layout_seed(seed: int, episode_index: int) -> int:
@@ -65,13 +86,12 @@ def layout_seed(seed: int, episode_index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(episode_index)]).generate_state(1)[0])
 
 
-def sample_object_poses(task: str, seed: int) -> np.ndarray:
-    """gym-aloha's seeded layout: [7] cube pose, or [14] peg pose then socket pose (xyz + wxyz quaternion)."""
-    from gym_aloha.utils import sample_box_pose, sample_insertion_pose
+def sample_object_poses(task: "str | AlohaTask", seed: int) -> np.ndarray:
+    """gym-aloha's seeded layout: [7 per object] xyz + wxyz quaternion, objects in the order of the task's `objects`."""
+    from gym_aloha import utils
 
-    if task == "transfer_cube":
-        return sample_box_pose(seed)
-    return np.concatenate(sample_insertion_pose(seed))
+    poses = getattr(utils, get_task(task).sample_poses)(seed)
+    return np.concatenate(poses) if isinstance(poses, tuple) else poses
 
 
 class AlohaEnv(SimEnv):
@@ -90,7 +110,7 @@ class AlohaEnv(SimEnv):
 
     def __init__(
         self,
-        task: str,
+        task: "str | AlohaTask",
         image_size: tuple[int, int] = (224, 224),
         cameras: tuple[str, ...] = ("top",),
         seed: int = 0,
@@ -103,8 +123,8 @@ class AlohaEnv(SimEnv):
         from gym_aloha.constants import ASSETS_DIR, DT
         from gym_aloha.tasks import sim
 
-        self.task = resolve_task(task)
-        self.prompt = PROMPTS[self.task]
+        self.task = get_task(task)
+        self.prompt = self.task.prompt
         self.seed = int(seed)
         self.max_steps = int(max_steps)
         self.end_on_success = bool(end_on_success)
@@ -115,8 +135,8 @@ class AlohaEnv(SimEnv):
         if min(self.image_size) < 1:
             raise ValueError(f"image_size: expected (H, W) >= 1, got {image_size!r}")
 
-        self._physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / SCENE_XML[self.task]))
-        self._sim_task = sim.TransferCubeTask() if self.task == "transfer_cube" else sim.InsertionTask()
+        self._physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / self.task.scene_xml))
+        self._sim_task = getattr(sim, self.task.sim_task)()
         self._box_pose = sim.BOX_POSE  # gym-aloha's module-level slot its tasks read at reset
         self._n_sub_steps = control.compute_n_steps(DT, self._physics.timestep())
 
@@ -124,7 +144,7 @@ class AlohaEnv(SimEnv):
         known = [model.id2name(i, "camera") for i in range(model.ncam)]
         unknown = [c for c in self.cameras if c not in known]
         if unknown:
-            raise ValueError(f"cameras: {unknown} not in the {self.task} scene; expected some of {known}")
+            raise ValueError(f"cameras: {unknown} not in the {self.task.name} scene; expected some of {known}")
         # Rendering settings live in the model; they change only how images look, not the physics.
         model.light_castshadow[:] = 0
         model.vis.quality.offsamples = int(multisample)
@@ -196,7 +216,7 @@ class AlohaEnv(SimEnv):
     def object_poses(self) -> dict[str, np.ndarray]:
         """Privileged object state: {free joint name: [7] xyz + wxyz quaternion} (cube, or peg and socket)."""
         qpos = self._physics.named.data.qpos
-        return {name: np.array(qpos[name], dtype=np.float64) for name in OBJECT_JOINTS[self.task]}
+        return {name: np.array(qpos[name], dtype=np.float64) for name in self.task.objects}
 
     @property
     def physics(self):
@@ -215,11 +235,11 @@ class AlohaEnv(SimEnv):
 
 
 def make_aloha_env(
-    task: str,
+    task: "str | AlohaTask",
     image_size: tuple[int, int] = (224, 224),
     cameras: tuple[str, ...] = ("top",),
     seed: int = 0,
     end_on_success: bool = True,
 ) -> AlohaEnv:
-    """An ALOHA scene for task "transfer_cube" or "insertion"; episode i's layout is fixed by (seed, i)."""
+    """An ALOHA scene for a task of `TASKS` (or its gym-aloha id); episode i's layout is fixed by (seed, i)."""
     return AlohaEnv(task, image_size=image_size, cameras=cameras, seed=seed, end_on_success=end_on_success)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from contextflow.sim_clients.aloha import MAX_STEPS, OBJECT_JOINTS, resolve_task
+from contextflow.sim_clients.aloha import MAX_STEPS, AlohaTask, get_task
 from contextflow.sim_clients.base import Expert, SimEnv
 
 
@@ -88,13 +88,16 @@ def waypoints(plan: list[tuple], dxyz: np.ndarray, dt: np.ndarray) -> list[Waypo
     return out
 
 
-def plan_transfer_cube(box_pose, start_left, start_right, rng, noise: ExpertNoise):
+# A planner (`AlohaTask.plan` names it): (object poses {free joint: [7]}, start mocap poses [7] of the left and the
+# right arm, rng, noise) -> the left and the right arm's waypoints.
+def plan_transfer_cube(poses: dict[str, np.ndarray], start_left: np.ndarray, start_right: np.ndarray,
+                       rng: np.random.Generator, noise: ExpertNoise) -> tuple[list[Waypoint], list[Waypoint]]:
     """Right arm picks the cube and holds it at the meeting point; then the left arm comes in and takes it.
 
     ACT's waypoints, except that the left arm waits beside the meeting point until the cube is there (ACT's moves
     in while the cube arrives, brushes it, and gym-aloha's reward reads that touch as the transfer).
     """
-    box_xyz = np.asarray(box_pose[:3])
+    box_xyz = np.asarray(poses["red_box_joint"][:3])
     pick_quat = axis_angle_quat([0, 1, 0], -60)  # tilted down onto the cube
     meet_left_quat = axis_angle_quat([1, 0, 0], 90)  # left gripper turned to grasp across the right's fingers
     meet = np.array([0.0, 0.5, 0.25]) + rng.uniform(-1, 1, 3) * noise.meet
@@ -123,13 +126,14 @@ def plan_transfer_cube(box_pose, start_left, start_right, rng, noise: ExpertNois
             waypoints(right, *draw_noise(rng, noise, len(right))))
 
 
-def plan_insertion(object_poses, start_left, start_right, rng, noise: ExpertNoise):
+def plan_insertion(poses: dict[str, np.ndarray], start_left: np.ndarray, start_right: np.ndarray,
+                   rng: np.random.Generator, noise: ExpertNoise) -> tuple[list[Waypoint], list[Waypoint]]:
     """Right arm picks the peg, left arm the socket; both meet in the middle and the peg slides in.
 
     ACT's waypoints, except that the final push ends 1 cm deeper (grippers 9 cm apart, not 10): with grasp noise
     along the peg, ACT's depth left 7% of the pegs short of the pin (measured, 100 episodes).
     """
-    peg_xyz, socket_xyz = np.asarray(object_poses[0][:3]), np.asarray(object_poses[1][:3])
+    peg_xyz, socket_xyz = np.asarray(poses["red_peg_joint"][:3]), np.asarray(poses["blue_socket_joint"][:3])
     pick_quat_right = axis_angle_quat([0, 1, 0], -60)
     pick_quat_left = axis_angle_quat([0, 1, 0], 60)
     meet = np.array([0.0, 0.5, 0.15]) + rng.uniform(-1, 1, 3) * noise.meet
@@ -163,16 +167,14 @@ def plan_insertion(object_poses, start_left, start_right, rng, noise: ExpertNois
 class MocapScene:
     """gym-aloha's end-effector (mocap) variant of a task's scene: waypoints in, joint trajectory out."""
 
-    def __init__(self, task: str):
+    def __init__(self, task: "str | AlohaTask"):
         from dm_control import mujoco as dm_mujoco
         from dm_control.rl import control
         from gym_aloha.constants import ASSETS_DIR, DT
         from gym_aloha.tasks.sim_end_effector import BimanualViperXEndEffectorTask
 
-        self.task = resolve_task(task)
-        self._physics = dm_mujoco.Physics.from_xml_path(
-            str(ASSETS_DIR / f"bimanual_viperx_end_effector_{self.task}.xml")
-        )
+        self.task = get_task(task)
+        self._physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / self.task.mocap_xml))
         # Each weld holds its gripper link 13.5 cm behind the mocap body (MuJoCo's relpose from qpos0): the mocap
         # pose is the fingertip point, which is what the waypoints target. The scene's weld is soft (solimp
         # .25 .25): under MuJoCo 3 the arms' joint friction then leaves the fingertips 5-10 cm behind the mocap
@@ -192,7 +194,7 @@ class MocapScene:
         physics = self._physics
         with physics.reset_context():
             self._robots.initialize_robots(physics)
-            for name in OBJECT_JOINTS[self.task]:
+            for name in self.task.objects:
                 physics.named.data.qpos[name] = object_poses[name]
         model, data = physics.model, physics.data
         for eq in range(model.neq):  # weld: gripper = mocap * relpose  =>  mocap = gripper * relpose^-1
@@ -234,8 +236,9 @@ class MocapScene:
 class AlohaExpert(Expert):
     """Plans at reset (one mocap rollout of the episode, 0.2-0.5 s of CPU), then replays the joint trajectory."""
 
-    def __init__(self, task: str, noise: ExpertNoise = ExpertNoise(), n_steps: int = MAX_STEPS):
-        self.task = resolve_task(task)
+    def __init__(self, task: "str | AlohaTask", noise: ExpertNoise = ExpertNoise(), n_steps: int = MAX_STEPS):
+        self.task = get_task(task)
+        self._plan = globals()[self.task.plan]  # a planner of this module, by the name the task gives
         self.noise = noise
         self.n_steps = int(n_steps)
         self._scene = MocapScene(self.task)
@@ -245,15 +248,11 @@ class AlohaExpert(Expert):
 
     def reset(self, env: SimEnv, rng: np.random.Generator) -> None:
         if getattr(env, "task", None) != self.task:
-            raise ValueError(f"env: expected an ALOHA {self.task} env, got {type(env).__name__} "
-                             f"task={getattr(env, 'task', None)!r}")
+            raise ValueError(f"env: expected an ALOHA {self.task.name} env, got {type(env).__name__} "
+                             f"task={getattr(getattr(env, 'task', None), 'name', None)!r}")
         poses = env.object_poses()
         start_left, start_right = self._scene.reset(poses)
-        if self.task == "transfer_cube":
-            left, right = plan_transfer_cube(poses["red_box_joint"], start_left, start_right, rng, self.noise)
-        else:
-            left, right = plan_insertion([poses[j] for j in OBJECT_JOINTS["insertion"]],
-                                         start_left, start_right, rng, self.noise)
+        left, right = self._plan(poses, start_left, start_right, rng, self.noise)
         self.waypoints = {"left": left, "right": right}
         self._actions = self._scene.run(left, right, self.n_steps)
         self._t = 0
@@ -273,6 +272,6 @@ class AlohaExpert(Expert):
         return self._actions
 
 
-def make_aloha_expert(task: str) -> AlohaExpert:
-    """The scripted expert for "transfer_cube" or "insertion"."""
+def make_aloha_expert(task: "str | AlohaTask") -> AlohaExpert:
+    """The scripted expert for a task of `aloha.TASKS` (or its gym-aloha id)."""
     return AlohaExpert(task)

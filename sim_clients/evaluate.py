@@ -52,7 +52,8 @@ def load_demos(source: str | Path) -> dict[str, Sequence[Episode]]:
     """task key (`contextflow.datasets.task_key`) -> that task's episodes, from whatever
     `contextflow.datasets.read_episodes` reads: a folder of .npz Episodes (or one file), a LeRobot dataset (v2.x or
     v3.0, PNG or video cameras) or LIBERO hdf5 — the layouts contextflow-train reads, through the same reader.
-    Episodes decode when indexed (one per task is used). Raises DatasetError (a ValueError naming the path and what was expected) for a source it cannot read."""
+    Episodes decode when indexed (one per task is used). Raises DatasetError (a ValueError naming the path and what
+    was expected) for a source it cannot read."""
     episodes = read_episodes(source)
     groups: dict[str, list[int]] = {}
     for k, prompt in enumerate(episodes.prompts):

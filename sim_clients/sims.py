@@ -84,7 +84,7 @@ def _aloha_resolve(suite: str, task: str) -> str:
     from .aloha import TASKS, resolve_task
 
     if str(task).isdigit() and int(task) < len(TASKS):
-        return TASKS[int(task)]
+        return list(TASKS)[int(task)]
     return resolve_task(task)
 
 

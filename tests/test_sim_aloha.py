@@ -9,7 +9,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 pytest.importorskip("gym_aloha", reason="needs the [sim] extra (gym-aloha, dm-control, mujoco)")
 
 from contextflow.protocol import Metadata, packb, parse_observation, unpackb  # noqa: E402
-from contextflow.sim_clients.aloha import MAX_STEPS, PROMPTS, make_aloha_env  # noqa: E402
+from contextflow.sim_clients import aloha_expert  # noqa: E402
+from contextflow.sim_clients.aloha import MAX_STEPS, TASKS, get_task, make_aloha_env  # noqa: E402
 from contextflow.sim_clients.aloha_expert import make_aloha_expert  # noqa: E402
 from contextflow.sim_clients.base import Expert, SimEnv  # noqa: E402
 
@@ -50,7 +51,7 @@ def test_observation_matches_the_protocol():
     assert set(obs) == {"images", "state", "prompt"}
     assert obs["images"]["top"].shape == (224, 224, 3) and obs["images"]["top"].dtype == np.uint8
     assert obs["state"].shape == (14,) and obs["state"].dtype == np.float32
-    assert obs["prompt"] == PROMPTS["transfer_cube"] == env.prompt
+    assert obs["prompt"] == TASKS["transfer_cube"].prompt == env.prompt
     meta = Metadata(preset="tiny", cameras=("top",), image_size=(224, 224), state_dim=14, action_dim=14,
                     action_horizon=50, flow_steps=10)
     parsed = parse_observation(unpackb(packb(obs)), meta)  # what a server makes of it after the wire
@@ -83,9 +84,22 @@ def test_transfer_cube_expert_succeeds_by_gym_alohas_reward():
 
 
 @pytest.mark.slow
-def test_insertion_expert_succeeds_by_gym_alohas_reward():
-    env, _ = run_expert("insertion", episode=0)
+@pytest.mark.parametrize("task", list(TASKS))
+def test_every_tasks_expert_succeeds_by_gym_alohas_reward(task):
+    env, _ = run_expert(task, episode=0)
     assert env.success() and env.reward == 4
+
+
+def test_every_task_names_gym_alohas_pieces_and_a_planner():
+    from gym_aloha import utils
+    from gym_aloha.constants import ASSETS_DIR
+    from gym_aloha.tasks import sim
+
+    for name, task in TASKS.items():
+        assert task.name == name and (ASSETS_DIR / task.scene_xml).is_file() and (ASSETS_DIR / task.mocap_xml).is_file()
+        assert callable(getattr(sim, task.sim_task)) and callable(getattr(utils, task.sample_poses))
+        assert callable(getattr(aloha_expert, task.plan))
+        assert all(get_task(i) is task for i in task.gym_ids)
 
 
 @pytest.mark.slow
@@ -108,7 +122,7 @@ def test_expert_plans_vary_per_episode_and_repeat_per_seed():
 @pytest.mark.slow
 def test_unknown_task_is_refused_with_the_choices():
     for make in (make_aloha_env, make_aloha_expert):
-        with pytest.raises(ValueError, match=r"unknown ALOHA task 'stack_cups'.*transfer_cube, insertion"):
+        with pytest.raises(ValueError, match=rf"unknown ALOHA task 'stack_cups'.*{', '.join(TASKS)}"):
             make("stack_cups")
 
 
