@@ -17,9 +17,8 @@ from typing import Any
 
 ATTENTION_MODES = ("block_causal", "paper")
 NUMERICS = ("pi0", "legacy")
-VARIANTS = ("contextflow", "plain", "text_only")
-HEADS = ("flow", "l1", "diffusion")
 VISION_STEMS = ("patch", "conv")
+# the variants (demo encoders) and heads are the keys of model/registry.py's DEMO_ENCODERS and ACTION_HEADS
 
 
 @dataclass(frozen=True)
@@ -72,8 +71,8 @@ class ModelConfig:
     action_horizon: int = 50  # H
     flow_steps: int = 10  # K Euler steps (also DDIM steps for the diffusion head)
     attention: str = "block_causal"  # "block_causal" (D -> O -> S -> A) | "paper" (D+O one block)
-    variant: str = "contextflow"  # "contextflow" | "plain" (no compressors) | "text_only" (no demo block)
-    head: str = "flow"  # "flow" | "l1" | "diffusion"
+    variant: str = "contextflow"  # demo encoder (model/registry.py): "contextflow" | "plain" | "text_only"
+    head: str = "flow"  # action head (model/registry.py): "flow" | "l1" | "diffusion"
     demo_frames: int = 8  # N1
     demo_states: int = 128  # N2
     demo_actions: int = 128  # N3
@@ -102,9 +101,11 @@ class ModelConfig:
             if not ok:
                 raise ValueError(f"ModelConfig: {what}")
 
+        from .registry import ACTION_HEADS, DEMO_ENCODERS  # here: the registered classes import this module
+
         need(self.attention in ATTENTION_MODES, f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
-        need(self.variant in VARIANTS, f"variant must be one of {VARIANTS}, got {self.variant!r}")
-        need(self.head in HEADS, f"head must be one of {HEADS}, got {self.head!r}")
+        need(self.variant in DEMO_ENCODERS, f"variant must be one of {tuple(DEMO_ENCODERS)}, got {self.variant!r}")
+        need(self.head in ACTION_HEADS, f"head must be one of {tuple(ACTION_HEADS)}, got {self.head!r}")
         need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras), "cameras must be unique, >= 1")
         need(0 < self.state_dim <= self.pad_dim, f"state_dim must be in 1..{self.pad_dim}")
@@ -132,15 +133,10 @@ class ModelConfig:
 
     @property
     def demo_tokens(self) -> int:
-        """Token count of block D (fixed, so caches of different sessions stack)."""
-        if self.variant == "text_only":
-            return 0
-        if self.variant == "plain":
-            # pooled patch tokens of every demo frame + states/actions subsampled to `queries` rows each
-            return (len(self.cameras) * self.demo_frames * self.plain_tokens_per_frame
-                    + self.state_compressor.queries + self.action_compressor.queries)
-        return (len(self.cameras) * self.image_compressor.queries + self.state_compressor.queries
-                + self.action_compressor.queries)
+        """Token count of block D (fixed, so caches of different sessions stack): the variant's encoder says."""
+        from .registry import DEMO_ENCODERS
+
+        return DEMO_ENCODERS[self.variant].num_tokens(self)
 
     def replace(self, **changes: Any) -> "ModelConfig":
         return dataclasses.replace(self, **changes)

@@ -1,12 +1,12 @@
 """Action heads: how the action expert's tokens are built and read out, trained and sampled.
 
-- `flow` (ContextFlow): H noisy action tokens; pi0-style token MLP
-  Linear(P -> C2)(x) ++ time_embedding(s) -> Linear(2*C2 -> C2) -> swish -> Linear(C2 -> C2); out Linear(C2 -> P)
-  predicts the velocity; K Euler steps (flow.py).
-- `l1`: the same H tokens built from a zero chunk at s = 0, one forward, an MLP readout regresses the
-  chunk; L1 loss.
-- `diffusion`: the same tokens with the noise level as time; epsilon prediction; DDIM in K steps (diffusion.py).
-The state token S is Linear(P -> C2) of the normalized, padded state for every head.
+`ActionHead` holds what every head shares: the state token S = Linear(P -> C2) of the normalized, padded state,
+and the H action tokens, pi0-style token MLP Linear(P -> C2)(x) ++ time_embedding(s) -> Linear(2*C2 -> C2) ->
+swish -> Linear(C2 -> C2), read out by `action_out`. Each head (registered by name in model/registry.py) says what
+the tokens carry and how a chunk is trained and sampled:
+- `flow` (ContextFlow): noisy chunks x_s; out Linear(C2 -> P) predicts the velocity; K Euler steps (flow.py).
+- `l1`: the tokens built from a zero chunk at s = 0, one forward, an MLP readout regresses the chunk; L1 loss.
+- `diffusion`: the noisy chunk with the noise level as time; epsilon prediction; DDIM in K steps (diffusion.py).
 
 Numerics "pi0" (config.py) embed the noise level t = 1 - s, pi0's time variable, in float64 as openpi does, so pi0's
 action_time_mlp_* weights see the inputs they were trained on; "legacy" embeds s in float32. pi0 predicts the
@@ -41,6 +41,13 @@ def pi0_time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_
 
 
 class ActionHead(nn.Module):
+    """The shared tokens and readout; a head overrides `error` and `sample` (and `make_readout` for another
+    readout). Class attributes: `supports_rtc` (real-time chunking guides its sampler, model/rtc.py) and
+    `pi0_readout` (its readout predicts what pi0's action_out_proj did, so model/pi0.py imports it)."""
+
+    supports_rtc = False
+    pi0_readout = False
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
@@ -49,10 +56,11 @@ class ActionHead(nn.Module):
         self.action_in = nn.Linear(p, w)
         self.time_mlp_in = nn.Linear(2 * w, w)
         self.time_mlp_out = nn.Linear(w, w)
-        if cfg.head == "l1":
-            self.action_out = nn.Sequential(nn.Linear(w, w), nn.GELU(approximate="tanh"), nn.Linear(w, p))
-        else:
-            self.action_out = nn.Linear(w, p)
+        self.action_out = self.make_readout(w, p)
+
+    def make_readout(self, width: int, pad_dim: int) -> nn.Module:
+        """A outputs [.., C2] -> [.., P]."""
+        return nn.Linear(width, pad_dim)
 
     def real_dims(self, device: torch.device | str) -> torch.Tensor:
         """[P]: 1 on the robot's action dims, 0 on padding."""
@@ -80,31 +88,66 @@ class ActionHead(nn.Module):
     def loss(self, predict: Predict, actions: torch.Tensor, weight: torch.Tensor) -> dict[str, torch.Tensor]:
         """actions [B, H, P] normalized targets; weight [B, H, P] (valid steps x real dims) ->
         {"loss": the weighted mean, "loss_dims": [P] the same mean per action dim (detached, for the curve)}."""
-        cfg = self.cfg
+        # drawn for every head, l1 too, so the global RNG stream (hence a training run) does not depend on the head
         noise = torch.randn_like(actions) * self.real_dims(actions.device)
-        if cfg.head == "flow":
-            s = sample_time(actions.shape[0], cfg.flow_beta, actions.device)
-            x, target = flow_targets(actions, noise, s)
-            err = (predict(x, s) - target) ** 2
-        elif cfg.head == "diffusion":
-            x, tau = diffusion_inputs(actions, noise, cfg.diffusion_train_steps)
-            err = (predict(x, tau) - noise) ** 2
-        else:
-            err = (predict(torch.zeros_like(actions), torch.zeros(actions.shape[0], device=actions.device))
-                   - actions).abs()
-        werr = err * weight
+        werr = self.error(predict, actions, noise) * weight
         per_dim = werr.detach().sum((0, 1)) / weight.sum((0, 1)).clamp(min=1.0)
         return {"loss": werr.sum() / weight.sum().clamp(min=1.0), "loss_dims": per_dim}
 
+    def error(self, predict: Predict, actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Per-element training error [B, H, P] of one batch (noise: standard normal on the real dims)."""
+        raise NotImplementedError
+
     def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
         """noise [B, H, P] -> normalized, padded actions [B, H, P]."""
-        cfg = self.cfg
-        if cfg.head == "flow":
-            return euler_sample(predict, noise, cfg.flow_steps)
-        if cfg.head == "diffusion":
-            return ddim_sample(predict, noise, cfg.flow_steps, cfg.diffusion_train_steps)
-        return predict(torch.zeros_like(noise), torch.zeros(noise.shape[0], device=noise.device))
+        raise NotImplementedError
 
     @property
     def forwards_per_sample(self) -> int:
-        return 1 if self.cfg.head == "l1" else self.cfg.flow_steps
+        return self.cfg.flow_steps
+
+
+class FlowHead(ActionHead):
+    """Flow matching (flow.py): squared error of the velocity at a Beta-drawn time; K Euler steps."""
+
+    supports_rtc = True
+    pi0_readout = True  # the velocity, negated on import (model/pi0.py)
+
+    def error(self, predict: Predict, actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        s = sample_time(actions.shape[0], self.cfg.flow_beta, actions.device)
+        x, target = flow_targets(actions, noise, s)
+        return (predict(x, s) - target) ** 2
+
+    def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
+        return euler_sample(predict, noise, self.cfg.flow_steps)
+
+
+class L1Head(ActionHead):
+    """MLP regression of the whole chunk in one forward (inputs: a zero chunk at s = 0); L1 loss."""
+
+    def make_readout(self, width: int, pad_dim: int) -> nn.Module:
+        return nn.Sequential(nn.Linear(width, width), nn.GELU(approximate="tanh"), nn.Linear(width, pad_dim))
+
+    def _regress(self, predict: Predict, like: torch.Tensor) -> torch.Tensor:
+        return predict(torch.zeros_like(like), torch.zeros(like.shape[0], device=like.device))
+
+    def error(self, predict: Predict, actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        return (self._regress(predict, actions) - actions).abs()
+
+    def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
+        return self._regress(predict, noise)
+
+    @property
+    def forwards_per_sample(self) -> int:
+        return 1
+
+
+class DiffusionHead(ActionHead):
+    """DDPM epsilon prediction at a uniformly drawn level; deterministic DDIM in K steps (diffusion.py)."""
+
+    def error(self, predict: Predict, actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        x, tau = diffusion_inputs(actions, noise, self.cfg.diffusion_train_steps)
+        return (predict(x, tau) - noise) ** 2
+
+    def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
+        return ddim_sample(predict, noise, self.cfg.flow_steps, self.cfg.diffusion_train_steps)

@@ -8,24 +8,21 @@ import torch
 
 from .config import PRESETS, ModelConfig, get_config
 from .policy import ContextFlowPolicy
+from .registry import DEMO_ENCODERS, demo_encoder_parts
 
 
-def _count(module: torch.nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
+def _count(module: torch.nn.Module, prefixes: tuple[str, ...] = ("",)) -> int:
+    return sum(p.numel() for n, p in module.named_parameters() if n.startswith(prefixes))
 
 
 def param_counts(config: ModelConfig) -> dict[str, int]:
     """Parameters per part of the model, plus "total"."""
     with torch.device("meta"):
         policy = ContextFlowPolicy(config)
-    de = policy.demo_encoder
     parts = {
         "vision encoder": _count(policy.vision),
         "text embedding": _count(policy.text_embed),
-        "image compressor": _count(getattr(de, "image_compressor", torch.nn.Module())),
-        "state compressor": _count(getattr(de, "state_compressor", torch.nn.Module())),
-        "action compressor": _count(getattr(de, "action_compressor", torch.nn.Module())),
-        "plain demo projections": _count(de) if config.variant == "plain" else 0,
+        **{row: _count(policy.demo_encoder, prefixes) for row, prefixes in demo_encoder_parts().items()},
         "context expert": _count(policy.transformer.experts[0]),
         "action expert": _count(policy.transformer.experts[1]),
         "action head (state/action/time)": _count(policy.head),
@@ -39,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="contextflow-model-info", description=__doc__,
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="model preset")
-    ap.add_argument("--variant", default=None, help="contextflow | plain | text_only (unset: the preset's)")
+    ap.add_argument("--variant", default=None, choices=list(DEMO_ENCODERS), help="demo encoder (unset: the preset's)")
     ap.add_argument("--vocab-size", type=int, default=None, help="override (paper: PaliGemma's 257,152)")
     return ap
 

@@ -40,6 +40,7 @@ from safetensors import SafetensorError, safe_open
 
 from .experts import ACTION
 from .policy import ContextFlowPolicy
+from .registry import demo_encoder_parts
 
 P = "paligemma_with_expert.paligemma.model."  # PaliGemma
 V = P + "vision_tower.vision_model."  # SigLIP So400m/14
@@ -55,10 +56,7 @@ OUR_PARTS = {  # row -> our parameter prefixes
     PROJECTOR: ("vision.projector.",),
     TEXT: ("text_embed.",),
     "context expert": (f"transformer.experts.{1 - ACTION}.",),
-    "image compressor": ("demo_encoder.image_compressor.",),
-    "state compressor": ("demo_encoder.state_compressor.",),
-    "action compressor": ("demo_encoder.action_compressor.",),
-    "plain demo projections": ("demo_encoder.state_proj.", "demo_encoder.action_proj."),
+    **{row: tuple(f"demo_encoder.{p}" for p in prefixes) for row, prefixes in demo_encoder_parts().items()},
     EXPERT: (f"transformer.experts.{ACTION}.",),
     HEADS: ("head.state_proj.", "head.action_in.", "head.time_mlp_in.", "head.time_mlp_out."),
     READOUT: ("head.action_out.",),
@@ -139,7 +137,7 @@ def mapping(policy: ContextFlowPolicy) -> list[Entry]:
     for ours, theirs in (("state_proj", "state_proj"), ("action_in", "action_in_proj"),
                          ("time_mlp_in", "action_time_mlp_in"), ("time_mlp_out", "action_time_mlp_out")):
         _linear(rows, f"head.{ours}", theirs, HEADS)
-    if cfg.head == "flow":  # the l1 / diffusion readouts predict other things than pi0's velocity
+    if policy.head.pi0_readout:  # the flow head's velocity; the l1 / diffusion readouts predict other things
         _linear(rows, "head.action_out", "action_out_proj", READOUT, transform="negate")
     if cfg.tokenizer != "byte":
         rows.append(Entry("text_embed.weight", (LM + "embed_tokens.weight",), "copy", TEXT, required=False))
@@ -398,7 +396,7 @@ def import_pi0(policy: ContextFlowPolicy, path: str | os.PathLike) -> Pi0Report:
 
     # every parameter of a part we load must be written (nothing of a loaded part silently stays random)
     planned = {e.target for e in plan}
-    for part in (VISION, EXPERT, HEADS) + ((READOUT,) if cfg.head == "flow" else ()):
+    for part in (VISION, EXPERT, HEADS) + ((READOUT,) if policy.head.pi0_readout else ()):
         left = [k for k in ours if k.startswith(OUR_PARTS[part]) and k not in planned]
         if left:
             raise Pi0ImportError(f"pi0 import: internal: {part} parameters without a source: {', '.join(left[:5])}")

@@ -21,11 +21,11 @@ from torch import nn
 from .batch import Collator, DemoBatch, ObsBatch, TrainBatch
 from .cache import DemoCache, KVCache
 from .config import ModelConfig, get_config
-from .demo import DemoEncoder, encode_frames
+from .demo import encode_frames
 from .experts import ACTION, CONTEXT, JointTransformer
-from .heads import ActionHead
 from .layers import ScaledEmbedding
 from .normalize import NormStats
+from .registry import ACTION_HEADS, DEMO_ENCODERS
 from .rtc import Guidance, RTCConfig, guided_euler_sample
 from .text import make_tokenizer
 from .vision import VisionEncoder
@@ -49,11 +49,11 @@ class ContextFlowPolicy(nn.Module):
         self.set_norm_stats(norm_stats or self.collator.stats)
         c1 = config.context.width
         self.vision = VisionEncoder(config.vision, c1)
-        self.demo_encoder = DemoEncoder(config)
+        self.demo_encoder = DEMO_ENCODERS[config.variant](config)
         pi0 = config.numerics == "pi0"  # pi0's numerics (config.py): sqrt(width) on text embeddings, (1 + w) norms
         self.text_embed = ScaledEmbedding(config.vocab_size, c1, c1 ** 0.5 if pi0 else 1.0)
         self.transformer = JointTransformer(config.context, config.action, config.rope_base, pi0)
-        self.head = ActionHead(config)
+        self.head = ACTION_HEADS[config.head](config)
         # block ids of D, O, S, A
         self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)
         self.rtc_config = RTCConfig()
@@ -75,7 +75,7 @@ class ContextFlowPolicy(nn.Module):
     @property
     def supports_rtc(self) -> bool:
         """Real-time chunking guides the flow sampler; the l1 and diffusion heads have none."""
-        return self.config.head == "flow"
+        return self.head.supports_rtc
 
     @property
     def norm_stats(self) -> NormStats:

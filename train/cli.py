@@ -36,6 +36,9 @@ _OVERRIDES = {
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ..model.config import ATTENTION_MODES  # the model's lists (importing them loads torch: not at import time)
+    from ..model.registry import ACTION_HEADS, DEMO_ENCODERS
+
     p = argparse.ArgumentParser(prog="contextflow-train", description=__doc__.split("\n\n")[0],
                                 formatter_class=HelpFormatter)
     p.add_argument("--data", required=True, nargs="+",
@@ -104,11 +107,11 @@ def build_parser() -> argparse.ArgumentParser:
         values = " / ".join(str(getattr(RECIPES[r], name)) for r in ("cpu", "paper", "tiny"))
         action.help = f"{action.help + ' ' if action.help else ''}[{values}]"
     m = p.add_argument_group("model overrides (new runs; unset: the model preset's)")
-    m.add_argument("--attention", choices=("block_causal", "paper"), help="block_causal (demo KV cached) or paper "
+    m.add_argument("--attention", choices=ATTENTION_MODES, help="block_causal (demo KV cached) or paper "
                                                                            "(demo and observation one block)")
-    m.add_argument("--head", choices=("flow", "l1", "diffusion"), help="action head")
-    m.add_argument("--variant", choices=("contextflow", "plain", "text_only"),
-                   help="plain: no compressors; text_only: no demo")
+    m.add_argument("--head", choices=list(ACTION_HEADS), help="action head (model/registry.py)")
+    m.add_argument("--variant", choices=list(DEMO_ENCODERS),
+                   help="demo encoder (model/registry.py); plain: no compressors; text_only: no demo")
     m.add_argument("--action-horizon", type=int, help="actions per chunk")
     m.add_argument("--tokenizer", metavar="PATH.model",
                    help="SentencePiece model for prompts (PaliGemma's paligemma_tokenizer.model with --init-pi0), "

@@ -30,8 +30,7 @@ ROOT_PREFIX = "policy."  # the loss module (the FSDP root) holds the policy unde
 def units(policy: nn.Module) -> list[nn.Module]:
     """The modules sharded as one unit each, in forward order (bottom-up before the root)."""
     out: list[nn.Module] = list(policy.vision.blocks)
-    de = policy.demo_encoder
-    out += [getattr(de, n) for n in ("image_compressor", "state_compressor", "action_compressor") if hasattr(de, n)]
+    out += policy.demo_encoder.shard_units()
     for expert in policy.transformer.experts:
         for layer in expert.layers:
             out += [layer.q, layer.k, layer.v, layer.o, layer.mlp]
