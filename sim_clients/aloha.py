@@ -1,7 +1,7 @@
 """ALOHA driver: gym-aloha's bimanual ViperX MuJoCo scenes (the tasks of `TASKS`) as a `SimEnv`.
 
-gym-aloha's own env renders three 640x480 views (shadow map 4096, 4x multisampling) on every step (~5 steps/s on
-CPU). This driver keeps gym-aloha's scenes, tasks, layouts and reward, but drives the dm_control physics and task
+gym-aloha's own env renders three 640x480 views (shadow map 4096, 4x multisampling) on every step, which dominates
+its step time on a CPU. This driver keeps gym-aloha's scenes, tasks, layouts and reward, but drives the dm_control physics and task
 directly (as dm_control's `control.Environment.step` does: `task.before_step`, `physics.step(n_sub_steps)`,
 `task.get_reward`) and renders only the configured cameras, at the configured size, shadows off, and only when
 `observation(render=True)` asks.
@@ -97,8 +97,8 @@ def sample_object_poses(task: "str | AlohaTask", seed: int) -> np.ndarray:
 class AlohaEnv(SimEnv):
     """One gym-aloha scene (joint-position controlled), rendering only `cameras` at `image_size` on request.
 
-    multisample: MSAA samples of the offscreen buffer (gym-aloha's scene asks for 4; 0 renders about 2x faster on
-    CPU and is the default — the policy sees 224x224 images either way).
+    multisample: MSAA samples of the offscreen buffer (gym-aloha's scene asks for 4; 0 renders faster on a CPU
+    and is the default — the policy sees 224x224 images either way).
     end_on_success: `done()` once the reward first reaches 4, as gym-aloha's episodes terminate (default). False
     runs every episode to max_steps (full-length demonstrations: the hand-over completes and the arms retreat);
     `success()` stays latched either way.

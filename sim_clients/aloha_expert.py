@@ -234,7 +234,7 @@ class MocapScene:
 
 
 class AlohaExpert(Expert):
-    """Plans at reset (one mocap rollout of the episode, 0.2-0.5 s of CPU), then replays the joint trajectory."""
+    """Plans at reset (one mocap rollout of the whole episode, no rendering), then replays the joint trajectory."""
 
     def __init__(self, task: "str | AlohaTask", noise: ExpertNoise = ExpertNoise(), n_steps: int = MAX_STEPS):
         self.task = get_task(task)

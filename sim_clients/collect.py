@@ -144,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--npz", help="also write each episode as a protocol Episode .npz here (eval demos)")
     p.add_argument("--image-size", type=_size, default=(224, 224), help="N or HxW: the model's image size")
     p.add_argument("--render-size", type=int, default=256, help="square render size before resizing")
-    p.add_argument("--fast-render", action="store_true", help="LIBERO: no table reflection (about 2x faster)")
+    p.add_argument("--fast-render", action="store_true", help="LIBERO: no table reflection (faster; docs/EXPERTS.md)")
     p.add_argument("--seed", type=int, default=0, help="seeds the expert's noise per (task, episode)")
     p.add_argument("--start-index", type=int, default=0, help="first episode (init state) index per task")
     p.add_argument("--fill", action="store_true", help="retry new episodes until --episodes successes per task")

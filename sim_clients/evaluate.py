@@ -260,13 +260,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "real-time chunking (falls back to async if the server lacks it)")
     p.add_argument("--latency-ms", type=float, default=0.0, help="extra delay injected into every request")
     p.add_argument("--rtc-no-jacobian", action="store_const", const=False, dest="rtc_jacobian",
-                   help="rtc: Jacobian-free guidance (correction = error; about half the server time)")
+                   help="rtc: Jacobian-free guidance (correction = error; cheaper on the server: docs/RTC.md)")
     p.add_argument("--control-hz", type=float, help="run in wall-clock real time at this rate (default: the sim's "
                    "control rate with --executor async/rtc or --latency-ms; else as fast as possible)")
     p.add_argument("--max-steps", type=int, help="cap each trial at this many steps (unset: the suite's limit; "
                    "demos the expert collects keep the suite's limit)")
     p.add_argument("--render-size", type=int, default=256, help="square render size before resizing to the model's")
-    p.add_argument("--fast-render", action="store_true", help="LIBERO: no table reflection (about 2x faster)")
+    p.add_argument("--fast-render", action="store_true", help="LIBERO: no table reflection (faster; docs/EXPERTS.md)")
     p.add_argument("--prompt", help="task string sent with the demo and every observation instead of the task's own "
                    "('' = none: the demo alone tells the task); default: the task's")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -14,8 +14,8 @@ OSC_POSE controller at 20 Hz. Conventions follow the LIBERO evaluation of openpi
 
 Rendering dominates CPU time, so nothing is rendered unless `observation(render=True)` asks for it; an env built
 with `render=False` has no renderer at all (experts measuring success). `fast_render=True` turns off the table's
-reflection, which about halves the render time on a CPU renderer (the images lose the faint mirror image; train and
-evaluate with the same setting).
+reflection, which re-renders the scene (docs/EXPERTS.md has the speeds; the images lose the faint mirror image:
+train and evaluate with the same setting).
 """
 
 from __future__ import annotations
@@ -177,7 +177,7 @@ class LiberoEnv(SimEnv):
         return len(self.init_states)
 
     def reset(self, episode_index: int) -> None:
-        # A soft reset (hard_reset=False: seconds faster) keeps the Panda gripper's integrated command; a hard
+        # A soft reset (hard_reset=False: no model rebuild) keeps the Panda gripper's integrated command; a hard
         # reset would rebuild it at zero. Zero it so that reset(i) is the same episode whatever ran before.
         for robot in self.raw.robots:
             gripper = getattr(robot, "gripper", None)
@@ -242,7 +242,7 @@ class LiberoEnv(SimEnv):
         if not self._can_render:
             raise RuntimeError("this LiberoEnv was built with render=False")
         size = size or self.render_size
-        if self.fast_render:  # the table's reflection re-renders the scene: about half of the CPU time
+        if self.fast_render:  # the table's reflection renders the scene a second time
             import mujoco
 
             self._env.sim._render_context_offscreen.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0

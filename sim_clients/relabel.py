@@ -6,8 +6,8 @@ deterministic: episode k of a task is the expert from init state k with noise se
 
 Each task's episodes are replayed from --start-index on, skipping the indices whose replay fails as the collector
 skipped them; every replayed episode must reproduce the dataset's states (to STATE_ATOL, and its length to
-MAX_EXTRA_STEPS), else nothing is written and the error names the episode. Replays render only the labels (no camera images), so relabelling costs a few seconds an
-episode. The copy holds the same frames, videos and metadata plus the `label.*` columns (LABEL_PREFIX).
+MAX_EXTRA_STEPS), else nothing is written and the error names the episode. Replays render only the labels (no camera
+images). The copy holds the same frames, videos and metadata plus the `label.*` columns (LABEL_PREFIX).
 """
 
 from __future__ import annotations

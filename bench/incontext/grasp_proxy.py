@@ -1,5 +1,5 @@
 """Grasp-point proxy (issue 23, part 1): how far from the scripted expert's first grasp the policy's chunk closes the
-gripper, on expert episodes, in minutes instead of a 20-trial evaluation.
+gripper, on expert episodes: a much cheaper signal than a 20-trial evaluation.
 
 For each task and expert episode (env.reset(index), the expert with episode_rng(seed, task, index), as
 contextflow-collect runs it) the expert's first gripper close (action[-1] > 0) is at step t_c, the hand then at
