@@ -8,7 +8,7 @@ so it runs in a couple of minutes; on a GPU use `--device cuda --preset paper --
 (b) ContextFlow re-encoding the demo every call (vision on all demo frames, compressors, whole prefix: the paper
     code's way)
 (c) ContextFlow-Plain (no compressors), session cache
-(d) attention="paper" (D+O one block), cached compressed demo tokens, prefix KV per call
+(d) attention="demo_obs_joint" (D+O one block), cached compressed demo tokens, prefix KV per call
 Last line: `ratio reencode/cached: X` = (b) / (a).
 """
 
@@ -102,7 +102,7 @@ def main() -> None:
 
     p = make(cfg, args.device, dtype, mode)
     plain = make(cfg.replace(variant="plain"), args.device, dtype, mode)
-    paper = make(cfg.replace(attention="paper"), args.device, dtype, mode)
+    paper = make(cfg.replace(attention="demo_obs_joint"), args.device, dtype, mode)
     cache, plain_cache, paper_cache = p.encode_demo(demo), plain.encode_demo(demo), paper.encode_demo(demo)
     noise = p.make_noise([0])
     calls = {
@@ -110,7 +110,7 @@ def main() -> None:
         "(b) ContextFlow, re-encode demo each call (paper code)": lambda: p.sample_actions_uncached([obs], [demo],
                                                                                                     noise),
         "(c) ContextFlow-Plain, session cache": lambda: plain.sample_actions([obs], [plain_cache], noise),
-        "(d) attention=paper, cached compressed demo tokens": lambda: paper.sample_actions([obs], [paper_cache],
+        "(d) attention=demo_obs_joint, cached compressed demo tokens": lambda: paper.sample_actions([obs], [paper_cache],
                                                                                          noise),
         "    encode_demo alone (once per set_demo)": lambda: p.encode_demo(demo),
     }

@@ -7,7 +7,8 @@ valid cached tokens, which is exactly what the block-causal mask allows them.
 `DemoCache` is what a session keeps after `encode_demo`:
 - attention="block_causal": the demo block D's per-layer KV (D attends only to itself, so its KV depends on the
   demo alone);
-- attention="paper": the compressed demo tokens (D and O form one block, so their KV depends on the observation).
+- attention="demo_obs_joint": the compressed demo tokens (D and O form one block, so their KV depends on the
+  observation).
 Both hold the demo's prompt tokens, used when an observation comes without a prompt. Token counts are fixed per
 config, so caches of different sessions stack into one batch.
 """
@@ -76,12 +77,12 @@ class KVCache:
 
 @dataclass
 class DemoCache:
-    attention: str  # "block_causal" | "paper"
+    attention: str  # "block_causal" | "demo_obs_joint"
     prompt_tokens: torch.Tensor  # long [B, L]: the demo's prompt (fallback for observations without one)
     prompt_mask: torch.Tensor  # bool [B, L]
     kv: KVCache | None = None  # block_causal: block D's per-layer KV
-    tokens: torch.Tensor | None = None  # paper: compressed demo tokens [B, N_D, C1]
-    token_mask: torch.Tensor | None = None  # paper: bool [B, N_D]
+    tokens: torch.Tensor | None = None  # demo_obs_joint: compressed demo tokens [B, N_D, C1]
+    token_mask: torch.Tensor | None = None  # demo_obs_joint: bool [B, N_D]
 
     @property
     def batch_size(self) -> int:

@@ -15,10 +15,18 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-ATTENTION_MODES = ("block_causal", "paper")
+# "block_causal": D -> O -> S -> A, each block attends to itself and the earlier ones (the demo's KV is cached);
+# "demo_obs_joint": D and O one bidirectional block, then S -> A (as the official code runs it)
+ATTENTION_MODES = ("block_causal", "demo_obs_joint")
+ATTENTION_ALIASES = {"paper": "demo_obs_joint"}  # old names, still read (config.json files, flags) and mapped
 NUMERICS = ("pi0", "legacy")
 VISION_STEMS = ("patch", "conv")
 # the variants (demo encoders) and heads are the keys of model/registry.py's DEMO_ENCODERS and ACTION_HEADS
+
+
+def canonical_attention(mode: str) -> str:
+    """An attention mode's current name (an old one, e.g. "paper", mapped; anything else as it is)."""
+    return ATTENTION_ALIASES.get(mode, mode)
 
 
 @dataclass(frozen=True)
@@ -70,7 +78,7 @@ class ModelConfig:
     pad_dim: int = 32  # states and actions are zero-padded to this width inside the model
     action_horizon: int = 50  # H
     flow_steps: int = 10  # K Euler steps (also DDIM steps for the diffusion head)
-    attention: str = "block_causal"  # "block_causal" (D -> O -> S -> A) | "paper" (D+O one block)
+    attention: str = "block_causal"  # "block_causal" (D -> O -> S -> A) | "demo_obs_joint" (D+O one block)
     variant: str = "contextflow"  # demo encoder (model/registry.py): "contextflow" | "plain" | "text_only"
     head: str = "flow"  # action head (model/registry.py): "flow" | "l1" | "diffusion"
     demo_frames: int = 8  # N1
@@ -103,6 +111,7 @@ class ModelConfig:
 
         from .registry import ACTION_HEADS, DEMO_ENCODERS  # here: the registered classes import this module
 
+        object.__setattr__(self, "attention", canonical_attention(self.attention))  # frozen: set once, here
         need(self.attention in ATTENTION_MODES, f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
         need(self.variant in DEMO_ENCODERS, f"variant must be one of {tuple(DEMO_ENCODERS)}, got {self.variant!r}")
         need(self.head in ACTION_HEADS, f"head must be one of {tuple(ACTION_HEADS)}, got {self.head!r}")
@@ -214,7 +223,7 @@ PRESETS = {"paper": _paper, "cpu": _cpu, "cpu_conv": _cpu_conv, "tiny": _tiny}
 
 
 def get_config(preset: str, **overrides: Any) -> ModelConfig:
-    """A preset by name, with field overrides (e.g. `get_config("tiny", attention="paper", head="l1")`)."""
+    """A preset by name, with field overrides (e.g. `get_config("tiny", variant="plain", head="l1")`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
     return PRESETS[preset]().replace(**overrides)

@@ -4,8 +4,8 @@ Token blocks in attention order (the paper, Sec. 3): D demo (context expert) -> 
 S state (action expert) -> A H noisy action tokens (action expert).
 - attention="block_causal": D's per-layer KV is computed once by `encode_demo`; every `sample_actions` computes
   O against the cached D, then S once (S does not see A), then K Euler steps of A against the cached D+O+S.
-- attention="paper": D and O are one bidirectional block; the cache holds the compressed demo tokens; each call
-  computes the D+O prefix KV once and reuses it for S and all K steps.
+- attention="demo_obs_joint" (formerly "paper"): D and O are one bidirectional block; the cache holds the
+  compressed demo tokens; each call computes the D+O prefix KV once and reuses it for S and all K steps.
 `sample_actions_uncached` re-encodes the demo each call (vision on every demo frame, compressors, whole prefix),
 which is what the paper's code does. `compute_loss` runs one pass over D+O+S+A with the same masks.
 Real-time chunking (rtc.py): per-sample guidance toward the previous chunk's remainder, flow head only; a batch
@@ -116,7 +116,7 @@ class ContextFlowPolicy(nn.Module):
     def _encode(self, demo: DemoBatch) -> DemoCache:
         tokens, mask = self.embed_demo(demo)
         cache = DemoCache(self.config.attention, demo.prompt_tokens, demo.prompt_mask)
-        if self.config.attention == "paper":
+        if self.config.attention == "demo_obs_joint":
             cache.tokens, cache.token_mask = tokens, mask
         else:
             cache.kv = self._demo_kv(tokens, mask)
@@ -131,7 +131,7 @@ class ContextFlowPolicy(nn.Module):
 
     def _prefix_from_tokens(self, d: torch.Tensor, d_mask: torch.Tensor, o: torch.Tensor,
                             o_mask: torch.Tensor) -> KVCache:
-        """KV of D and O computed in one pass (paper mode; and the re-encoding path)."""
+        """KV of D and O computed in one pass (demo_obs_joint; and the re-encoding path)."""
         segs = [(d, CONTEXT, self.blocks[0]), (o, CONTEXT, self.blocks[1])]
         return self.transformer(segs, torch.cat([d_mask, o_mask], 1), want_out=[False, False])[1]
 
@@ -297,7 +297,7 @@ class ContextFlowPolicy(nn.Module):
             kv = self._demo_kv(d, d_mask).rows(idx)
             predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
                                                            feats)
-        else:  # paper: D and O are one bidirectional block, so D's KV depends on the observation
+        else:  # demo_obs_joint: D and O are one bidirectional block, so D's KV depends on the observation
             d, d_mask = d[idx], d_mask[idx]
             predict = lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
                                                      feats)

@@ -102,8 +102,8 @@ def test_prompt_falls_back_to_demo_prompt(tiny):
 
 
 @pytest.mark.parametrize("overrides", [dict(variant="plain"), dict(head="l1"), dict(head="diffusion"),
-                                       dict(variant="text_only"), dict(variant="plain", attention="paper"),
-                                       dict(variant="text_only", attention="paper")])
+                                       dict(variant="text_only"), dict(variant="plain", attention="demo_obs_joint"),
+                                       dict(variant="text_only", attention="demo_obs_joint")])
 def test_variants_build_run_and_train(overrides):
     p = build_policy(get_config("tiny", **overrides))
     c = p.config

@@ -11,7 +11,7 @@ from contextflow.model import DemoCache, build_policy, get_config
 from contextflow.model.diffusion import alpha_bar
 from contextflow.model.experts import ACTION, CONTEXT
 
-MODES = ["block_causal", "paper"]
+MODES = ["block_causal", "demo_obs_joint"]
 
 
 @pytest.fixture(scope="module", params=MODES)
@@ -111,7 +111,7 @@ def test_demo_kv_does_not_change_with_observation():
 
 def test_paper_mode_demo_kv_does_depend_on_observation():
     """Control for the test above: with D and O one block, D's KV sees the observation."""
-    p = build_policy(get_config("tiny", attention="paper"))
+    p = build_policy(get_config("tiny", attention="demo_obs_joint"))
     rng = np.random.default_rng(5)
     demo = make_demo(p.config, rng)
     kv_a, nd, _ = _full_kv(p, demo, make_obs(p.config, rng), p.make_noise([0]))
@@ -122,7 +122,7 @@ def test_paper_mode_demo_kv_does_depend_on_observation():
 def test_cache_holds_kv_or_tokens_and_reports_bytes():
     rng = np.random.default_rng(6)
     bc = build_policy(get_config("tiny", attention="block_causal"))
-    pm = build_policy(get_config("tiny", attention="paper"))
+    pm = build_policy(get_config("tiny", attention="demo_obs_joint"))
     demo = make_demo(bc.config, rng)
     c_bc, c_pm = bc.encode_demo(demo), pm.encode_demo(demo)
     cfg = bc.config

@@ -39,6 +39,23 @@ def test_round_trip_gives_the_same_actions(saved):
                                   q.sample_actions([obs], [q.encode_demo(demo)], noise=noise))
 
 
+def test_attention_paper_is_the_old_name_of_demo_obs_joint(tmp_path):
+    """Configs and checkpoints written before the rename say "paper": they load as demo_obs_joint, unchanged."""
+    assert get_config("tiny", attention="paper") == get_config("tiny", attention="demo_obs_joint")
+    p = build_policy(get_config("tiny", attention="demo_obs_joint"), seed=2)
+    save_checkpoint(p, tmp_path)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["attention"] == "demo_obs_joint"
+    (tmp_path / "config.json").write_text(json.dumps({**config, "attention": "paper"}))
+    q = load_checkpoint(tmp_path)
+    assert q.config == p.config and q.encode_demo(make_demo(q.config, np.random.default_rng(0))).kv is None
+    rng = np.random.default_rng(1)
+    demo, obs = make_demo(p.config, rng), make_obs(p.config, rng)
+    noise = p.make_noise([5])
+    np.testing.assert_array_equal(p.sample_actions([obs], [p.encode_demo(demo)], noise=noise),
+                                  q.sample_actions([obs], [q.encode_demo(demo)], noise=noise))
+
+
 def test_loaded_weights_sit_in_their_own_aligned_storage(saved):
     """safetensors' views sit at the file's byte offsets (often not 64-byte aligned); loading copies each tensor."""
     _, path = saved

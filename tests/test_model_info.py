@@ -42,7 +42,7 @@ def test_sentencepiece_model_missing_is_a_clear_error(tmp_path):
 
 def test_config_json_round_trip():
     from contextflow.model import ModelConfig
-    c = get_config("tiny", attention="paper", head="diffusion")
+    c = get_config("tiny", attention="demo_obs_joint", head="diffusion")
     assert ModelConfig.from_dict(c.to_dict()) == c
     with pytest.raises(ValueError, match="attention"):
         get_config("tiny", attention="causal")

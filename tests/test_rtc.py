@@ -403,8 +403,8 @@ def test_a_failed_background_request_is_raised_and_dropped(server, rtc_meta):
             assert len(ex.switches) >= 2 and [t for t, _, _ in ex.trace] == list(range(ex.t))
 
 
-def test_paper_attention_mode_is_guided_too(rtc_meta):
-    p = build_policy(get_config("tiny", attention="paper"), seed=0)
+def test_demo_obs_joint_attention_is_guided_too(rtc_meta):
+    p = build_policy(get_config("tiny", attention="demo_obs_joint"), seed=0)
     demo = parse_episode(make_episode(rtc_meta, seed=3).to_wire(), rtc_meta)
     cache = p.encode_demo(demo.to_wire())
     obs = [parse_observation(make_obs(rtc_meta, 0), rtc_meta).to_model(demo.prompt)]

@@ -36,7 +36,7 @@ _OVERRIDES = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..model.config import ATTENTION_MODES  # the model's lists (importing them loads torch: not at import time)
+    from ..model.config import ATTENTION_MODES, canonical_attention  # (they load torch: not at import time)
     from ..model.registry import ACTION_HEADS, DEMO_ENCODERS
 
     p = argparse.ArgumentParser(prog="contextflow-train", description=__doc__.split("\n\n")[0],
@@ -107,8 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
         values = " / ".join(str(getattr(RECIPES[r], name)) for r in ("cpu", "paper", "tiny"))
         action.help = f"{action.help + ' ' if action.help else ''}[{values}]"
     m = p.add_argument_group("model overrides (new runs; unset: the model preset's)")
-    m.add_argument("--attention", choices=ATTENTION_MODES, help="block_causal (demo KV cached) or paper "
-                                                                           "(demo and observation one block)")
+    m.add_argument("--attention", choices=ATTENTION_MODES, type=canonical_attention,
+                   help="block_causal (demo KV cached) or demo_obs_joint (demo and observation one bidirectional "
+                        "block; its old name `paper` is accepted)")
     m.add_argument("--head", choices=list(ACTION_HEADS), help="action head (model/registry.py)")
     m.add_argument("--variant", choices=list(DEMO_ENCODERS),
                    help="demo encoder (model/registry.py); plain: no compressors; text_only: no demo")
@@ -121,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
     """-> (train config, split, features, model overrides), from the saved run when resuming."""
+    from ..model.config import canonical_attention
+
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
     model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer")
                        if getattr(args, k) is not None}
@@ -134,13 +137,16 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
         if args.preset is not None and args.preset != cfg.recipe:
             raise SystemExit(f"contextflow-train: --resume: the run in {out} uses recipe {cfg.recipe!r}, "
                              f"not {args.preset!r}")
-        if model_overrides and model_overrides != saved.get("model_overrides", {}):
+        saved_overrides = dict(saved.get("model_overrides", {}))
+        if "attention" in saved_overrides:  # a run started before the rename may say "paper"
+            saved_overrides["attention"] = canonical_attention(saved_overrides["attention"])
+        if model_overrides and model_overrides != saved_overrides:
             raise SystemExit("contextflow-train: --resume: model overrides cannot change on resume")
         split = args.split or str(out / "split.json")
         features = args.features or saved.get("features", "auto")
         args.init = args.init or saved.get("init")  # the model config came from it
         args.init_pi0 = args.init_pi0 or saved.get("init_pi0")
-        model_overrides = dict(saved.get("model_overrides", {}))
+        model_overrides = saved_overrides
         config_path = out / "config.json"  # a run started before ModelConfig.numerics existed keeps its numerics
         if "numerics" not in model_overrides and config_path.is_file() and \
                 "numerics" not in json.loads(config_path.read_text()):
