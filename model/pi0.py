@@ -8,7 +8,7 @@ random weights. `import_pi0` reads a pi0 PyTorch checkpoint into a freshly built
     report = import_pi0(policy, "pi0_base")   # a folder (model.safetensors + config.json) or a .safetensors file
     print(report.table())                      # loaded / left random / ignored, per part, in parameters
 
-(`contextflow-train --preset paper --init-pi0 PATH` does this, then puts LoRA on the action expert.)
+(`contextflow-train --recipe paper --init-pi0 PATH` does this, then puts LoRA on the action expert.)
 
 Layouts read: openpi's converted folder (examples/convert_jax_model_to_pytorch.py: model.safetensors, config.json,
 assets/) and LeRobot's (`lerobot/pi0`, `pi0_base`: the same key tree, optionally under `model.`, with

@@ -133,7 +133,7 @@ def test_split_that_holds_out_everything_is_refused(tmp_path, data):
 
 def test_cli_trains_resumes_and_extends(data, tmp_path, capsys):
     out = tmp_path / "ckpt"
-    args = ["--data", str(data), "--out", str(out), "--preset", "tiny", "--split", "none", "--batch-size", "2",
+    args = ["--data", str(data), "--out", str(out), "--recipe", "tiny", "--split", "none", "--batch-size", "2",
             "--save-every", "2", "--log-every", "1", "--threads", "1"]
     assert cli.main([*args, "--steps", "4", "--stop-at", "2"]) == 0
     assert cli.main(["--data", str(data), "--out", str(out), "--resume", "--no-progress"]) == 0
@@ -144,6 +144,19 @@ def test_cli_trains_resumes_and_extends(data, tmp_path, capsys):
     assert steps == ["1", "2", "3", "4", "5"]
     assert cli.main(["--data", str(tmp_path / "nothing"), "--out", str(out)]) == 2
     assert "nothing" in capsys.readouterr().err
+
+
+def test_cli_preset_is_the_old_name_of_recipe(data, tmp_path):
+    """contextflow-train's --recipe was --preset (and --attention demo_obs_joint was paper): the old flags still
+    train, with the recipe and mode they name."""
+    out = tmp_path / "ckpt"
+    assert cli.main(["--data", str(data), "--out", str(out), "--preset", "tiny", "--steps", "1", "--batch-size", "2",
+                     "--attention", "paper", "--no-progress", "--threads", "1"]) == 0
+    saved = json.loads((out / "train_config.json").read_text())
+    assert saved["train"]["recipe"] == "tiny" and saved["model_overrides"] == {"attention": "demo_obs_joint"}
+    assert load_checkpoint(out).config.attention == "demo_obs_joint"
+    with pytest.raises(SystemExit, match="uses recipe 'tiny', not 'cpu'"):
+        cli.main(["--data", str(data), "--out", str(out), "--resume", "--preset", "cpu"])
 
 
 def test_cli_on_libero_hdf5(tmp_path):

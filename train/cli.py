@@ -1,13 +1,14 @@
 """contextflow-train: a LeRobot / LIBERO dataset -> a checkpoint folder `contextflow-serve --ckpt` loads.
 
-    contextflow-train --data PATH --preset cpu --out CKPT [--split none|paper|FILE] [--steps N] [--resume] ...
-    torchrun --nproc-per-node 2 -m contextflow.train --data PATH --preset cpu --out CKPT
-    torchrun --nproc-per-node 8 -m contextflow.train --data PATH --preset paper --out CKPT \
+    contextflow-train --data PATH --recipe cpu --out CKPT [--split none|paper|FILE] [--steps N] [--resume] ...
+    torchrun --nproc-per-node 2 -m contextflow.train --data PATH --recipe cpu --out CKPT
+    torchrun --nproc-per-node 8 -m contextflow.train --data PATH --recipe paper --out CKPT \
         --init-pi0 PI0_FOLDER --tokenizer paligemma_tokenizer.model --fsdp      # the paper's recipe, from pi0
 
---preset names a recipe (train/recipes.py: paper, cpu, tiny), which names its model preset. Any flag given
-overrides the recipe. --resume continues the run in --out from its latest checkpoint (same recipe, split and
-model unless flags say otherwise; extend a run with a larger --steps).
+--recipe names a training recipe (train/recipes.py: paper, cpu, cpu_conv, tiny), which names its model preset
+(--preset, its old name, still works). Any flag given overrides the recipe. --resume continues the run in --out
+from its latest checkpoint (same recipe, split and model unless flags say otherwise; extend a run with a larger
+--steps).
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, nargs="+",
                    help="LeRobot dataset folder (v2.x / v3.0) or LIBERO .hdf5 file/folder; several are read as one")
     p.add_argument("--out", required=True, help="checkpoint folder to write (servable: model.safetensors, ...)")
-    p.add_argument("--preset", choices=sorted(RECIPES), default=None, help="training recipe (unset: cpu)")
+    p.add_argument("--recipe", "--preset", dest="recipe", choices=sorted(RECIPES), default=None,
+                   help="training recipe, which names its model preset (unset: cpu; --preset is its old name)")
     p.add_argument("--split", default=None, help="tasks held out of training: none (unset: train on every task), "
                                                   "paper (the paper's eight held-out LIBERO tasks), or a JSON/text "
                                                   "task file")
@@ -134,9 +136,9 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
             raise SystemExit(f"contextflow-train: --resume: {saved_path} missing (no run to resume in {out})")
         saved = json.loads(saved_path.read_text())
         cfg = TrainConfig.from_dict(saved["train"])
-        if args.preset is not None and args.preset != cfg.recipe:
+        if args.recipe is not None and args.recipe != cfg.recipe:
             raise SystemExit(f"contextflow-train: --resume: the run in {out} uses recipe {cfg.recipe!r}, "
-                             f"not {args.preset!r}")
+                             f"not {args.recipe!r}")
         saved_overrides = dict(saved.get("model_overrides", {}))
         if "attention" in saved_overrides:  # a run started before the rename may say "paper"
             saved_overrides["attention"] = canonical_attention(saved_overrides["attention"])
@@ -152,7 +154,7 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
                 "numerics" not in json.loads(config_path.read_text()):
             model_overrides["numerics"] = "legacy"
         return cfg.replace(**overrides), split, features, model_overrides
-    cfg = get_recipe(args.preset or "cpu", **overrides)
+    cfg = get_recipe(args.recipe or "cpu", **overrides)
     return cfg, args.split or "none", args.features or "auto", model_overrides
 
 

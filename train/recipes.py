@@ -1,4 +1,4 @@
-"""Training recipes: every training hyperparameter in one dataclass, the presets as plain data.
+"""Training recipes: every training hyperparameter in one dataclass, the recipes as plain data.
 
 - `paper`: the paper's recipe (Sec. 4 / Supp. S1): AdamW, cosine with warmup (peak 2.5e-5, floor 2.5e-6,
   1,000 warmup steps), batch 32, 20k steps, LoRA rank 32 / alpha 32 on the action expert (the paper starts it
