@@ -12,13 +12,13 @@ import numpy as np
 
 from .collect import episode_rng
 from .rollout import ExpertAgent, run_episode
-from .sims import SIMS, get_sim
+from .sims import SIMS, get_sim, suite_help
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sim", choices=sorted(SIMS), default="libero")
-    p.add_argument("--suite", help="LIBERO suite (default libero_object)")
+    p.add_argument("--suite", help=suite_help())
     p.add_argument("--task", default="0", help="task index or language")
     p.add_argument("--episode", type=int, default=0, help="init state / layout index")
     p.add_argument("--size", type=int, default=256, help="image size of the video's camera tiles")
