@@ -140,6 +140,9 @@ def _decay_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -
 
 
 class Trainer:
+    """Built top-down, in the order a training script reads (nanoGPT's train.py, openpi's scripts/train.py): the
+    data, then the policy, then the optimizer, then the data-parallel wrapper; `train` runs the loop."""
+
     def __init__(self, data: "str | os.PathLike | list", out: str | os.PathLike, config: TrainConfig,
                  split: str = "none", features: str = "auto", device: str = "auto", init: str | None = None,
                  model_overrides: dict | None = None, progress: bool = True, tensorboard: bool = False,
@@ -154,8 +157,32 @@ class Trainer:
         self.model_overrides = dict(model_overrides or {})
         self.init = os.path.abspath(init) if init else None
         self.init_pi0 = os.path.abspath(init_pi0) if init_pi0 else None
-        self.pi0_report = None
         self.dist = distributed.setup(device)
+        self.build_data(data, split, features, init)
+        self.build_policy(init_pi0)
+        self.build_optimizer()
+        self.module: nn.Module = self._loss_module
+        if self.dist.enabled and not self.fsdp:  # after the optimizer, as nanoGPT wraps its model
+            dev = self.dist.device
+            self.module = nn.parallel.DistributedDataParallel(
+                self._loss_module, device_ids=[dev.index] if dev.type == "cuda" else None,
+                find_unused_parameters=True)  # the last layer's context-expert outputs feed nothing
+        if self.dist.main:
+            self._log_setup()
+        self.tensorboard = curve.TensorBoard(self.out / "tensorboard") if tensorboard and self.dist.main else None
+        self.step = 0
+        self.history: list[dict] = []
+        self._window = [0.0, 0]  # loss sum and count since the last loss row
+        self._window_dims = [0.0] * self.model_config.action_dim  # per-action-dim loss sums since the last row
+        self._window_aux = {k: 0.0 for k, w in config.aux_weights.items() if w} if self.aux is not None else {}
+        self._elapsed = 0.0
+
+    # ---- building ------------------------------------------------------------------------------------------
+    def build_data(self, data: "str | os.PathLike | list", split: str, features: str, init: str | None) -> None:
+        """The dataset and its task split; the model config they fix (the recipe's model preset at the dataset's
+        cameras and dims, or --init's checkpoint, checked against them; build_policy starts from its weights);
+        normalization stats over the training episodes; the in-context samplers (training, validation)."""
+        config = self.cfg
         self.reader = open_dataset(data, features)
         self.split = load_split(split)
         self.train_episodes, self.val_episodes = hold_out_validation(
@@ -164,10 +191,10 @@ class Trainer:
             raise ValueError(f"split {split!r} holds out every task of {data}: nothing to train on "
                              f"(tasks: {self.reader.tasks[:5]}...)")
         state, actions = self.reader.low_dim(self.train_episodes[0])
-        overrides = dict(model_overrides or {})
+        self._init_policy = None
         if init:
-            base = load_checkpoint(init, device="cpu")
-            mcfg = base.config
+            self._init_policy = load_checkpoint(init, device="cpu")
+            mcfg = self._init_policy.config
             if tuple(mcfg.cameras) != self.reader.cameras or (mcfg.state_dim, mcfg.action_dim) != (
                     state.shape[1], actions.shape[1]):
                 raise ValueError(f"--init {init}: cameras {mcfg.cameras}, dims ({mcfg.state_dim}, {mcfg.action_dim})"
@@ -175,13 +202,29 @@ class Trainer:
                                  f"({state.shape[1]}, {actions.shape[1]})")
         else:
             mcfg = get_config(config.model, cameras=self.reader.cameras, state_dim=int(state.shape[1]),
-                              action_dim=int(actions.shape[1]), **overrides)
+                              action_dim=int(actions.shape[1]), **self.model_overrides)
         self.model_config = mcfg
         self.store = EpisodeStore(self.reader, mcfg.image_size, int(config.cache_gb * (1 << 30)))
         self.stats = compute_norm_stats(self.store, self.train_episodes)
-        dev = self.dist.device
-        if init:
-            policy = base
+        labels = any(config.aux_weights.values())  # the training-only heads read the simulator labels
+        spec = DemoSpec(mcfg.demo_frames, mcfg.demo_states, mcfg.demo_actions)
+        self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
+                                        seed=config.seed, samples_per_demo=config.samples_per_demo,
+                                        prompt_dropout=config.prompt_dropout, hold_last=config.hold_last,
+                                        shift=config.shift, labels=labels)
+        self.val_sampler = InContextSampler(self.store, self.val_episodes, mcfg.action_horizon, spec,
+                                            seed=config.seed + 1, samples_per_demo=config.samples_per_demo,
+                                            demo_episodes=self.train_episodes, labels=labels) \
+            if self.val_episodes else None
+        self._val_batches: list | None = None  # validate()'s collated samples, built at its first call
+
+    def build_policy(self, init_pi0: str | None) -> None:
+        """The policy on the device in training mode: --init's weights, or random at the recipe's seed (pi0's
+        imported over them with --init-pi0); LoRA on the action expert; the training-only heads; FSDP's shards."""
+        config, mcfg, dev = self.cfg, self.model_config, self.dist.device
+        self.pi0_report = None
+        if self._init_policy is not None:
+            policy, self._init_policy = self._init_policy, None
             policy.set_norm_stats(self.stats)
         else:
             policy = build_policy(mcfg, self.stats, device="cpu", seed=config.seed)
@@ -213,6 +256,11 @@ class Trainer:
             from . import fsdp
 
             fsdp.shard(self._loss_module, self.policy, bf16=self._bf16())
+
+    def build_optimizer(self) -> None:
+        """AdamW over the trainable parameters (the aux heads' too; no decay on biases, norms, embeddings) and the
+        EMA shadow of the policy's."""
+        config, dev = self.cfg, self.dist.device
         named = [(n, p) for n, p in self.policy.named_parameters() if p.requires_grad]
         named += [(f"aux.{n}", p) for n, p in (self.aux.named_parameters() if self.aux is not None else ())]
         self.params = [p for _, p in named]
@@ -220,52 +268,33 @@ class Trainer:
         self.opt = torch.optim.AdamW(_decay_groups(named, config.weight_decay), lr=config.lr, betas=config.betas,
                                      eps=config.eps, fused=fused or None)
         self.ema = EMA(self.policy, config.ema_decay) if config.ema_decay else None
-        self.module: nn.Module = self._loss_module
-        if self.dist.enabled and not self.fsdp:
-            self.module = nn.parallel.DistributedDataParallel(
-                self._loss_module, device_ids=[dev.index] if dev.type == "cuda" else None,
-                find_unused_parameters=True)  # the last layer's context-expert outputs feed nothing
-        spec = DemoSpec(mcfg.demo_frames, mcfg.demo_states, mcfg.demo_actions)
-        self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
-                                        seed=config.seed, samples_per_demo=config.samples_per_demo,
-                                        prompt_dropout=config.prompt_dropout, hold_last=config.hold_last,
-                                        shift=config.shift, labels=self.aux is not None)
-        self.val_sampler = InContextSampler(self.store, self.val_episodes, mcfg.action_horizon, spec,
-                                            seed=config.seed + 1, samples_per_demo=config.samples_per_demo,
-                                            demo_episodes=self.train_episodes, labels=self.aux is not None) \
-            if self.val_episodes else None
-        self._val_batches: list | None = None  # validate()'s collated samples, built at its first call
-        if self.dist.main:
-            rec = self.split.describe(self.reader.tasks)
-            log.info("%s: %d episodes, %d tasks (cameras %s, state %d, actions %d); split %s: %d seen tasks / %d "
-                     "episodes train, %d unseen tasks held out", self.reader.path, len(self.reader.episodes),
-                     len(self.reader.tasks), ",".join(self.reader.cameras), mcfg.state_dim, mcfg.action_dim,
-                     self.split.name, len(rec["seen_tasks"]), len(self.train_episodes), len(rec["unseen_tasks"]))
-            if config.val_episodes:
-                log.info("validation: %d episodes of %d tasks (last %d per task), %d samples every %d steps",
-                         len(self.val_episodes), len({self.reader.episodes[i].task for i in self.val_episodes}),
-                         config.val_episodes, config.val_samples, config.val_every or config.save_every)
-                if not self.val_episodes:
-                    log.warning("--val-episodes %d: no task has %d episodes to spare: no validation loss",
-                                config.val_episodes, config.val_episodes + 2)
-            if self.sampler.single_episode_tasks:
-                log.warning("%d task(s) have a single training episode: their demo is the episode itself (%s)",
-                            len(self.sampler.single_episode_tasks), "; ".join(self.sampler.single_episode_tasks[:3]))
-            log.info("model %s: %.2fM trainable parameters%s; %d samples per step per process, %d process(es), %s",
-                     mcfg.preset,
-                     sum(p.numel() for p in self.params) / 1e6,
-                     f" (LoRA rank {config.lora_rank} on {len(self.lora_layers)} action-expert layers)"
-                     if self.lora_layers else "", config.batch_size * config.grad_accum, self.dist.world, dev)
-            if self.lora_layers and not (init or init_pi0):
-                log.warning("LoRA on a randomly initialized action expert (no --init / --init-pi0): its base weights "
-                            "stay random")
-        self.tensorboard = curve.TensorBoard(self.out / "tensorboard") if tensorboard and self.dist.main else None
-        self.step = 0
-        self.history: list[dict] = []
-        self._window = [0.0, 0]  # loss sum and count since the last loss row
-        self._window_dims = [0.0] * mcfg.action_dim  # per-action-dim loss sums since the last row
-        self._window_aux = {k: 0.0 for k, w in config.aux_weights.items() if w} if self.aux is not None else {}
-        self._elapsed = 0.0
+
+    def _log_setup(self) -> None:
+        config, mcfg = self.cfg, self.model_config
+        rec = self.split.describe(self.reader.tasks)
+        log.info("%s: %d episodes, %d tasks (cameras %s, state %d, actions %d); split %s: %d seen tasks / %d "
+                 "episodes train, %d unseen tasks held out", self.reader.path, len(self.reader.episodes),
+                 len(self.reader.tasks), ",".join(self.reader.cameras), mcfg.state_dim, mcfg.action_dim,
+                 self.split.name, len(rec["seen_tasks"]), len(self.train_episodes), len(rec["unseen_tasks"]))
+        if config.val_episodes:
+            log.info("validation: %d episodes of %d tasks (last %d per task), %d samples every %d steps",
+                     len(self.val_episodes), len({self.reader.episodes[i].task for i in self.val_episodes}),
+                     config.val_episodes, config.val_samples, config.val_every or config.save_every)
+            if not self.val_episodes:
+                log.warning("--val-episodes %d: no task has %d episodes to spare: no validation loss",
+                            config.val_episodes, config.val_episodes + 2)
+        if self.sampler.single_episode_tasks:
+            log.warning("%d task(s) have a single training episode: their demo is the episode itself (%s)",
+                        len(self.sampler.single_episode_tasks), "; ".join(self.sampler.single_episode_tasks[:3]))
+        log.info("model %s: %.2fM trainable parameters%s; %d samples per step per process, %d process(es), %s",
+                 mcfg.preset,
+                 sum(p.numel() for p in self.params) / 1e6,
+                 f" (LoRA rank {config.lora_rank} on {len(self.lora_layers)} action-expert layers)"
+                 if self.lora_layers else "", config.batch_size * config.grad_accum, self.dist.world,
+                 self.dist.device)
+        if self.lora_layers and not (self.init or self.init_pi0):
+            log.warning("LoRA on a randomly initialized action expert (no --init / --init-pi0): its base weights "
+                        "stay random")
 
     # ---- records ---------------------------------------------------------------------------------------------
     def split_record(self) -> dict:
