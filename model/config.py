@@ -3,9 +3,9 @@
 Presets
 - `paper`: the paper's sizes (Sec. 3, Supp. S1): SigLIP So400m/14-shaped ViT (224 px -> 256 tokens per camera),
   context expert 2048/18/4096, action expert 1024/18/4096, 8 heads, 1 KV head, head dim 256, PaliGemma vocab.
-- `cpu`: trains the in-context benchmark on a 2-core CPU in tens of minutes (64x64 images as 64 patch tokens).
+- `cpu`: trains the in-context benchmark on a 2-core CPU (64x64 images as 64 patch tokens; times: docs/RESULTS.md).
 - `cpu_conv`: `cpu` whose image tokens come from a convolutional stem (model/vision.py) instead of one linear map.
-- `tiny`: tests and server smoke runs in well under a second per call.
+- `tiny`: tests and server smoke runs.
 """
 
 from __future__ import annotations

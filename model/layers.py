@@ -76,7 +76,8 @@ def guard_rows(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None,
               enable_gqa: bool = False) -> torch.Tensor:
     """scaled_dot_product_attention; under CPU autocast it runs in float32: the CPU's bf16 attention backward is
-    several times slower than fp32's (measured: 460 vs 134 ms a step), while the matmuls around it gain from bf16."""
+    slower than fp32's, while the matmuls around it gain from bf16 (measured: docs/RESULTS.md, "Training
+    throughput")."""
     if q.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
         with torch.autocast("cpu", enabled=False):
             mask = mask if mask is None or mask.dtype == torch.bool else mask.float()

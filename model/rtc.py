@@ -35,7 +35,7 @@ class RTCConfig:
     """Defaults a request may override (its `beta`, `jacobian`)."""
 
     beta: float = 5.0  # cap on the guidance weight (the paper's max guidance weight)
-    jacobian: bool = True  # False: correction = error (LeRobot's variant; no backward pass, about 3x cheaper)
+    jacobian: bool = True  # False: correction = error (LeRobot's variant; no backward pass: cheaper, docs/RTC.md)
 
 
 def prefix_weights(delay: int, horizon: int, rows: int, chunk: int) -> np.ndarray:

@@ -5,11 +5,11 @@
   from pi0's weights: --init-pi0; without it, from whatever --init gives), bf16 autocast on GPU. 1.95 B parameters,
   1.65 B of them trainable with LoRA: ~27 GiB of fp32 weights, gradients and AdamW moments before activations,
   so several processes shard them with --fsdp rather than replicate them.
-- `cpu`: the `cpu` model on a 2-core CPU in about an hour: higher rates for a small model trained from scratch,
-  no LoRA (a randomly initialized action expert must train in full), 4 samples share each demo (the demo's
-  images dominate the step time).
+- `cpu`: the `cpu` model on a 2-core CPU (wall times: docs/RESULTS.md): higher rates for a small model trained
+  from scratch, no LoRA (a randomly initialized action expert must train in full), 4 samples share each demo (the
+  demo's images dominate the step time).
 - `cpu_conv`: the `cpu` recipe for the `cpu_conv` model (a convolutional stem under the same ViT).
-- `tiny`: the `tiny` model, for tests and smoke runs in seconds.
+- `tiny`: the `tiny` model, for tests and smoke runs.
 """
 
 from __future__ import annotations
