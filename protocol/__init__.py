@@ -8,17 +8,21 @@ from .images import resize_with_pad, rotate_180, to_channels_last
 from .messages import (
     FEATURE_RTC,
     OP_KEY,
+    OPS,
+    PLAIN_OP,
     PROTOCOL,
     Infer,
     Limits,
     Metadata,
     Observation,
+    Op,
     RealTimeChunking,
     Reset,
     SetDemo,
     check_protocol,
     error_text,
     make_set_demo,
+    op_named,
     parse_episode,
     parse_error_text,
     parse_observation,
@@ -28,9 +32,10 @@ from .messages import (
 from .subsample import DemoSpec, frame_indices, sequence_indices, subsample_episode
 
 __all__ = [
-    "DEFAULT_MAX_FRAME_BYTES", "DEFAULT_MAX_FRAME_ELEMENTS", "FEATURE_RTC", "OP_KEY", "PROTOCOL", "ContextFlowError", "DemoSpec", "Episode",
-    "Infer", "Limits", "Metadata", "Observation", "ProtocolError", "RealTimeChunking", "Reset", "SetDemo",
-    "ValidationError", "check_protocol", "error_text", "frame_indices", "make_set_demo", "packb", "parse_episode",
+    "DEFAULT_MAX_FRAME_BYTES", "DEFAULT_MAX_FRAME_ELEMENTS", "FEATURE_RTC", "OPS", "OP_KEY", "PLAIN_OP", "PROTOCOL",
+    "ContextFlowError", "DemoSpec", "Episode", "Infer", "Limits", "Metadata", "Observation", "Op", "ProtocolError",
+    "RealTimeChunking", "Reset", "SetDemo", "ValidationError", "check_protocol", "error_text", "frame_indices",
+    "make_set_demo", "op_named", "packb", "parse_episode",
     "parse_error_text", "parse_observation", "parse_request", "parse_rtc", "resize_with_pad", "rotate_180",
     "sequence_indices", "subsample_episode", "to_channels_last", "unpackb",
 ]

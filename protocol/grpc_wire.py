@@ -8,14 +8,15 @@ generated stubs need grpcio), which the robot-side base install does not have.""
 from __future__ import annotations
 
 import json
-from typing import Any, Dict, Optional, Union
+from functools import lru_cache
+from typing import Any, Dict, Optional, Tuple, Union
 
 import numpy as np
 
 from . import contextflow_pb2 as pb
 from .codec import array_from_parts
 from .errors import ContextFlowError, ValidationError
-from .messages import OP_KEY
+from .messages import OP_KEY, OPS, PLAIN_OP
 
 ERROR_CODE_KEY = "contextflow-error-code"  # trailing metadata of a stream ended with a status (contextflow.proto)
 SERVICE = "contextflow.v1.ContextFlow"
@@ -34,68 +35,88 @@ def from_tensor(tensor: pb.Tensor) -> np.ndarray:
     return array_from_parts(tensor.dtype, list(tensor.shape), tensor.data)
 
 
-def _images(images: Any) -> Dict[str, np.ndarray]:
-    return {cam: from_tensor(t) for cam, t in images.items()}
+# ---------------------------------------------------------------- messages <-> maps, by field name
+# Each op's field in Request and Reply is named for the op (messages.OPS), and every message's fields for the map's
+# keys, so these conversions go by name: an op added to OPS and contextflow.proto needs nothing here.
+
+_SCALAR, _OPTIONAL, _LIST, _TENSOR, _TENSORS, _MESSAGE = range(6)
+
+
+@lru_cache(maxsize=None)
+def _fields(descriptor: Any) -> Tuple[Tuple[str, int, Any], ...]:
+    """(name, kind, message class) of each field of a message type, in the .proto's order (the map's key order)."""
+    out = []
+    for f in descriptor.fields:
+        sub = f.message_type
+        if sub is not None and sub.GetOptions().map_entry:
+            out.append((f.name, _TENSORS, None))  # the only maps: camera -> Tensor
+        elif sub is not None and f.is_repeated:
+            raise TypeError(f"{descriptor.full_name}.{f.name}: repeated messages have no map form here")
+        elif sub is not None:
+            out.append((f.name, _TENSOR if sub.name == "Tensor" else _MESSAGE, getattr(pb, sub.name)))
+        else:
+            out.append((f.name, _LIST if f.is_repeated else _OPTIONAL if f.has_presence else _SCALAR, None))
+    return tuple(out)
+
+
+def _to_map(message: Any) -> Dict[str, Any]:
+    """A message as the msgpack map: Tensors as arrays. A field with presence (a message, an `optional` scalar)
+    that is unset is no key, so the validators refuse it as they refuse a websocket frame without it."""
+    out: Dict[str, Any] = {}
+    for name, kind, _ in _fields(message.DESCRIPTOR):
+        value = getattr(message, name)
+        if kind == _SCALAR:
+            out[name] = value
+        elif kind == _LIST:
+            out[name] = list(value)
+        elif kind == _TENSORS:
+            out[name] = {key: from_tensor(t) for key, t in value.items()}
+        elif message.HasField(name):
+            out[name] = from_tensor(value) if kind == _TENSOR else _to_map(value) if kind == _MESSAGE else value
+    return out
+
+
+def _from_map(cls: Any, d: Dict[str, Any]) -> Any:
+    """The message `cls` from a msgpack map: the keys that name its fields; a None or absent one is left unset."""
+    values: Dict[str, Any] = {}
+    for name, kind, sub in _fields(cls.DESCRIPTOR):
+        value = d.get(name)
+        if value is None:
+            continue
+        if kind == _TENSOR:
+            value = to_tensor(value)
+        elif kind == _TENSORS:
+            value = {key: to_tensor(v) for key, v in value.items()}
+        elif kind == _MESSAGE:
+            value = _from_map(sub, value)
+        values[name] = value
+    return cls(**values)
+
+
+@lru_cache(maxsize=None)
+def _op_class(container: Any, op: str) -> Any:
+    """The message class of `op`'s field in Request or Reply."""
+    return getattr(pb, container.DESCRIPTOR.fields_by_name[op].message_type.name)
 
 
 # ---------------------------------------------------------------- server side: Request -> the frame's map
 
 
 def request_message(request: pb.Request) -> Dict[str, Any]:
-    """The map a websocket frame with this request decodes to: set_demo and reset under "op", infer as a plain
-    observation frame (so refusals name the same fields: "state", "images.<cam>", "rtc.delay")."""
+    """The map a websocket frame with this request decodes to: infer as a plain observation frame (so refusals name
+    the same fields: "state", "images.<cam>", "rtc.delay"), the other ops under "op"."""
     op = request.WhichOneof("op")
-    if op == "set_demo":
-        if not request.set_demo.HasField("demo"):
-            return {OP_KEY: "set_demo"}  # -> missing_field demo
-        return {OP_KEY: "set_demo", "demo": _episode(request.set_demo.demo)}
-    if op == "infer":
-        return _observation(request.infer.obs)
-    if op == "reset":
-        return {OP_KEY: "reset"}
-    raise ValidationError("expected one of set_demo, infer, reset in Request.op, got none (an op this server does "
-                          "not know?)", OP_KEY, code="unknown_op")
-
-
-def _episode(demo: pb.Episode) -> Dict[str, Any]:
-    out: Dict[str, Any] = {"images": _images(demo.images)}
-    for key in ("state", "actions"):
-        if demo.HasField(key):
-            out[key] = from_tensor(getattr(demo, key))
-    if demo.HasField("prompt"):
-        out["prompt"] = demo.prompt
-    return out
-
-
-def _observation(obs: pb.Observation) -> Dict[str, Any]:
-    out: Dict[str, Any] = {"images": _images(obs.images)}
-    if obs.HasField("state"):
-        out["state"] = from_tensor(obs.state)
-    for key in ("prompt", "seed", "demo_id"):
-        if obs.HasField(key):
-            out[key] = getattr(obs, key)
-    if obs.HasField("rtc"):
-        rtc, r = obs.rtc, {}
-        if rtc.HasField("prev_actions"):
-            r["prev_actions"] = from_tensor(rtc.prev_actions)
-        for key in ("delay", "horizon", "beta", "jacobian"):
-            if rtc.HasField(key):
-                r[key] = getattr(rtc, key)
-        out["rtc"] = r
-    return out
+    if op is None:
+        raise ValidationError(f"expected one of {', '.join(OPS)} in Request.op, got none (an op this server does "
+                              "not know?)", OP_KEY, code="unknown_op")
+    if op == PLAIN_OP:  # Infer's one field, the observation
+        return _to_map(getattr(request, op).obs)
+    return {OP_KEY: op, **_to_map(getattr(request, op))}
 
 
 def reply_proto(op: str, reply: Dict[str, Any]) -> pb.Reply:
     """The Reply for the reply map of a request with this op (infer, set_demo, reset)."""
-    if op == "infer":
-        t = reply.get("server_timing", {})
-        timing = pb.ServerTiming(**{k: t[k] for k in ("infer_ms", "queue_ms", "batch_size", "parse_ms", "total_ms")
-                                    if k in t})
-        return pb.Reply(infer=pb.InferReply(actions=to_tensor(reply["actions"]), server_timing=timing))
-    if op == "set_demo":
-        return pb.Reply(set_demo=pb.DemoReply(ok=True, demo_id=reply["demo_id"], cached=reply["cached"],
-                                              encode_ms=reply["encode_ms"]))
-    return pb.Reply(reset=pb.ResetReply(ok=True))
+    return pb.Reply(**{op: _from_map(_op_class(pb.Reply, op), reply)})
 
 
 def error_proto(err: ContextFlowError) -> pb.Reply:
@@ -121,51 +142,25 @@ def metadata_proto(meta: Dict[str, Any]) -> pb.ServerMetadata:
 
 
 def request_proto(message: Dict[str, Any]) -> pb.Request:
-    """The Request for a map the clients send as a frame (client/wire.py): set_demo, reset, or a plain infer."""
+    """The Request for a map the clients send as a frame (client/wire.py): a plain one is an infer request."""
     op = message.get(OP_KEY)
-    if op == "set_demo":
-        d = message["demo"]
-        demo = pb.Episode(images={c: to_tensor(v) for c, v in d["images"].items()}, state=to_tensor(d["state"]),
-                          actions=to_tensor(d["actions"]))
-        if d.get("prompt") is not None:
-            demo.prompt = d["prompt"]
-        return pb.Request(set_demo=pb.SetDemo(demo=demo))
-    if op == "reset":
-        return pb.Request(reset=pb.Reset())
-    obs = pb.Observation(images={c: to_tensor(v) for c, v in message["images"].items()},
-                         state=to_tensor(message["state"]))
-    for key in ("prompt", "seed", "demo_id"):
-        if message.get(key) is not None:
-            setattr(obs, key, message[key])
-    rtc = message.get("rtc")
-    if rtc is not None:
-        obs.rtc.prev_actions.CopyFrom(to_tensor(rtc["prev_actions"]))
-        for key in ("delay", "horizon", "beta", "jacobian"):
-            if rtc.get(key) is not None:
-                setattr(obs.rtc, key, rtc[key])
-    return pb.Request(infer=pb.Infer(obs=obs))
+    if op is None:  # infer, the frame its observation: as the frame {"op": "infer", "obs": frame}
+        op, message = PLAIN_OP, {"obs": message}
+    return pb.Request(**{op: _from_map(_op_class(pb.Request, op), message)})
 
 
 def reply_message(reply: pb.Reply) -> Union[Dict[str, Any], ContextFlowError]:
     """The reply map a websocket reply frame would carry, or the error of an error reply."""
     kind = reply.WhichOneof("kind")
-    if kind == "infer":
-        t = reply.infer.server_timing
-        timing = {"infer_ms": t.infer_ms, "queue_ms": t.queue_ms, "batch_size": t.batch_size, "parse_ms": t.parse_ms,
-                  "total_ms": t.total_ms}
-        return {"actions": from_tensor(reply.infer.actions), "server_timing": timing}
-    if kind == "set_demo":
-        r = reply.set_demo
-        return {"ok": r.ok, "demo_id": r.demo_id, "cached": r.cached, "encode_ms": r.encode_ms}
-    if kind == "reset":
-        return {"ok": reply.reset.ok}
     if kind == "error":
         e = reply.error
         field: Optional[str] = e.field if e.HasField("field") else None
         return ContextFlowError(e.message, field=field, code=e.code)
     if kind == "metadata":
         return metadata_message(reply.metadata)
-    return ContextFlowError(f"expected a reply, got an empty Reply (kind {kind!r})", code="internal")
+    if kind is None:
+        return ContextFlowError(f"expected a reply, got an empty Reply (kind {kind!r})", code="internal")
+    return _to_map(getattr(reply, kind))
 
 
 def metadata_message(meta: pb.ServerMetadata) -> Dict[str, Any]:

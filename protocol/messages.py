@@ -1,4 +1,5 @@
-"""Message schemas and their validation: metadata, set_demo, infer, reset, error (names as in docs/PROTOCOL.md).
+"""Message schemas and their validation: metadata, the ops (`OPS`: set_demo, infer, reset), error (names as in
+docs/PROTOCOL.md).
 
 Every refusal names the field and what was expected. Accepted observation layouts: ours
 ({"images": {cam: img}, "state", "prompt"}), openpi's LIBERO layout ("observation/image" -> first camera,
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any, Union
+from typing import Any, Dict, Union
 
 import numpy as np
 
@@ -139,22 +140,71 @@ class Observation:
         return {"images": self.images, "state": self.state, "prompt": self.prompt or prompt}
 
 
+# ---------------------------------------------------------------- the ops: one request class each, from_frame validates
+
+
 @dataclass
 class SetDemo:
+    """{"op": "set_demo", "demo": episode}: the session's demo from now on."""
+
     episode: Episode
+
+    @classmethod
+    def from_frame(cls, d: dict, meta: Metadata) -> "SetDemo":
+        return cls(parse_episode(_require(d, "demo", "demo"), meta))
 
 
 @dataclass
 class Infer:
+    """{"op": "infer", "obs": observation}, or the observation itself as a frame without "op" (openpi clients)."""
+
     observation: Observation
+
+    @classmethod
+    def from_frame(cls, d: dict, meta: Metadata) -> "Infer":
+        obs = _require(d, "obs", "obs")
+        if isinstance(obs, dict) and "demo" in obs:  # would be silently ignored: the demo travels on its own
+            raise ValidationError("a demo does not travel inside {'op': 'infer'}: send it with set_demo, or as "
+                                  "'demo' of a plain (no-'op') observation frame", "obs.demo")
+        return cls(parse_observation(obs, meta, field="obs"))
 
 
 @dataclass
 class Reset:
-    pass
+    """{"op": "reset"}: the session forgets its demo."""
+
+    @classmethod
+    def from_frame(cls, d: dict, meta: Metadata) -> "Reset":
+        return cls()
 
 
 Request = Union[SetDemo, Infer, Reset]  # typing.Union: `X | Y` at run time needs Python 3.10
+
+
+@dataclass(frozen=True)
+class Op:
+    """A wire op: the frame's "op" value, also the name of its field in the gRPC Request and Reply (grpc_wire.py
+    converts by name); its request class, whose `from_frame(map, meta)` validates a frame; and whether parsing is
+    heavy (a multi-MB demo: the server parses it off its event loop)."""
+
+    name: str
+    request: type
+    heavy: bool = False
+
+
+# Every op, once: parse_request, the server's dispatch and metrics labels and the gRPC mapping read this (to add
+# one: docs/INTERFACES.md). Refusals list the ops in this order.
+OPS: Dict[str, Op] = {op.name: op for op in (
+    Op("set_demo", SetDemo, heavy=True),
+    Op("infer", Infer),
+    Op("reset", Reset),
+)}
+PLAIN_OP = "infer"  # a frame without "op" is this op's request, the frame its observation (how openpi clients talk)
+
+
+def op_named(name: Any) -> Op | None:
+    """The op of a frame's "op" value, None for anything else (an unknown name, a number, a list)."""
+    return OPS.get(name) if isinstance(name, str) else None
 
 
 # ---------------------------------------------------------------- field checks
@@ -346,17 +396,11 @@ def parse_request(d: Any, meta: Metadata) -> Request:
     op = d.get(OP_KEY)
     if op is None:
         return Infer(parse_observation(d, meta))
-    if op == "infer":
-        obs = _require(d, "obs", "obs")
-        if isinstance(obs, dict) and "demo" in obs:  # would be silently ignored: the demo travels on its own
-            raise ValidationError("a demo does not travel inside {'op': 'infer'}: send it with set_demo, or as "
-                                  "'demo' of a plain (no-'op') observation frame", "obs.demo")
-        return Infer(parse_observation(obs, meta, field="obs"))
-    if op == "set_demo":
-        return SetDemo(parse_episode(_require(d, "demo", "demo"), meta))
-    if op == "reset":
-        return Reset()
-    raise ValidationError(f"unknown op {op!r}; expected one of 'set_demo', 'infer', 'reset'", OP_KEY, code="unknown_op")
+    spec = op_named(op)
+    if spec is None:
+        raise ValidationError(f"unknown op {op!r}; expected one of {', '.join(map(repr, OPS))}", OP_KEY,
+                              code="unknown_op")
+    return spec.request.from_frame(d, meta)
 
 
 def make_set_demo(episode: Episode) -> dict[str, Any]:

@@ -11,7 +11,7 @@ import ssl
 import time
 from dataclasses import dataclass
 from functools import partial
-from typing import Any, Awaitable, Callable
+from typing import Any, Awaitable, Callable, ClassVar
 
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
@@ -20,6 +20,8 @@ from websockets.exceptions import ConnectionClosed
 from ..protocol import (
     FEATURE_RTC,
     OP_KEY,
+    OPS,
+    PLAIN_OP,
     ContextFlowError,
     DemoSpec,
     Episode,
@@ -36,6 +38,7 @@ from ..protocol import (
     unpackb,
 )
 from ..protocol.codec import FrameBudgetError
+from ..protocol.messages import Request
 from .batcher import Batcher, ModelWorker
 from .config import ServerConfig
 from .demo_pool import DemoPool
@@ -50,7 +53,6 @@ from .watchdog import connection_class, watch
 
 log = logging.getLogger("contextflow.server")
 
-_OPS = ("infer", "set_demo", "reset")
 _CLOSE_REASON_BYTES = 120  # a close reason must fit a 125-byte control frame
 # A frame is first decoded on the event loop within this many elements (an observation holds a few dozen; what the
 # loop may stall for: docs/SERVING.md), and only frames of at most _INLINE_DECODE_BYTES; anything bigger is decoded
@@ -64,7 +66,7 @@ class Outcome:
     """What became of one request: a reply map, or an error (`close`: a protocol violation, the session ends after
     the error), or nothing (`draining`: not answered, the session ends)."""
 
-    op: str  # infer | set_demo | reset | unknown
+    op: str  # a name of protocol.OPS, or unknown
     reply: dict[str, Any] | None = None
     error: ContextFlowError | None = None
     close: bool = False
@@ -275,7 +277,7 @@ class App:
                 self.metrics.count_request(op, session.transport)
                 if self.draining:
                     return Outcome(op, draining=True)
-                reply = await self._answer(session, message, started)
+                reply = await self._answer(session, message, op, started)
             if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it (the
                 # stages: parse_ms decode + validation, queue_ms -> model call, infer_ms the call; docs/SERVING.md)
                 reply["server_timing"]["total_ms"] = (time.perf_counter() - started) * 1e3
@@ -307,37 +309,44 @@ class App:
 
     # ------------------------------------------------------------ requests
 
-    async def _answer(self, session: Session, message: Any, received: float) -> dict[str, Any]:
-        if isinstance(message, dict) and message.get(OP_KEY) == "set_demo":
-            # Validation, subsampling, resizing and hashing of a multi-MB demo: off the event loop.
-            request = await asyncio.to_thread(_parse_demo_request, message, self.meta)
+    async def _answer(self, session: Session, message: Any, op: str, received: float) -> dict[str, Any]:
+        if op in OPS and OPS[op].heavy:  # e.g. validating, subsampling, resizing, hashing a multi-MB demo
+            request = await asyncio.to_thread(_parse_off_loop, message, self.meta)
         else:  # an observation is small (the client resized it): parsing it here beats a thread handoff
             request = parse_request(message, self.meta)
+        return await self.HANDLERS[type(request)](self, session, request, message, received)
+
+    async def _set_demo(self, session: Session, request: SetDemo, message: dict, received: float) -> dict[str, Any]:
+        check_demo(request.episode, self.policy.norm_stats, self.config.max_normalized_abs)
+        demo, cached, encode_ms = await self._store_demo(request.episode)
+        session.use(demo)
+        return {"ok": True, "demo_id": demo.key, "cached": cached, "encode_ms": encode_ms}
+
+    async def _reset(self, session: Session, request: Reset, message: dict, received: float) -> dict[str, Any]:
+        session.reset()
+        return {"ok": True}
+
+    async def _infer_request(self, session: Session, request: Infer, message: dict,
+                             received: float) -> dict[str, Any]:
         stats, bound = self.policy.norm_stats, self.config.max_normalized_abs
-        if isinstance(request, SetDemo):
-            check_demo(request.episode, stats, bound)
-        elif isinstance(request, Infer):
-            check_observation(request.observation, stats, bound, message)
+        check_observation(request.observation, stats, bound, message)
         parse_ms = (time.perf_counter() - received) * 1e3
-        if isinstance(request, Infer) and OP_KEY not in message and "demo" in message:
+        if OP_KEY not in message and "demo" in message:
             # An openpi client cannot send set_demo: it may carry the demo in every observation instead.
             # Identical demos hash to the cached entry, so only the first one is encoded.
-            carried = {OP_KEY: "set_demo", "demo": message["demo"]}
-            carried_request = await asyncio.to_thread(_parse_demo_request, carried, self.meta)
-            check_demo(carried_request.episode, stats, bound)
-            demo, _, _ = await self._store_demo(carried_request.episode)
+            carried = await asyncio.to_thread(_parse_off_loop, {OP_KEY: "set_demo", "demo": message["demo"]},
+                                              self.meta)
+            check_demo(carried.episode, stats, bound)
+            demo, _, _ = await self._store_demo(carried.episode)
             session.use(demo)
-        if isinstance(request, SetDemo):
-            demo, cached, encode_ms = await self._store_demo(request.episode)
-            session.use(demo)
-            return {"ok": True, "demo_id": demo.key, "cached": cached, "encode_ms": encode_ms}
-        if isinstance(request, Reset):
-            session.reset()
-            return {"ok": True}
-        assert isinstance(request, Infer)
         reply = await self._infer(session, request)
         reply["server_timing"]["parse_ms"] = parse_ms
         return reply
+
+    # What each op does: its request class (protocol.OPS) -> its handler (tests/test_protocol_ops.py checks all are)
+    HANDLERS: ClassVar[dict[type, Callable[..., Awaitable[dict[str, Any]]]]] = {
+        SetDemo: _set_demo, Infer: _infer_request, Reset: _reset,
+    }
 
     async def _infer(self, session: Session, request: Infer) -> dict[str, Any]:
         obs = request.observation
@@ -429,10 +438,10 @@ def load_tls(cert: Any, key: Any) -> tuple[bytes, bytes, ssl.SSLContext]:
         return c.read(), k.read(), context
 
 
-def _parse_demo_request(message: dict, meta: Metadata) -> SetDemo:
+def _parse_off_loop(message: dict, meta: Metadata) -> Request:
     request = parse_request(message, meta)
-    assert isinstance(request, SetDemo)
-    request.episode.content_hash()  # computed here, in the thread, and remembered by the Episode
+    if isinstance(request, SetDemo):
+        request.episode.content_hash()  # computed here, in the thread, and remembered by the Episode
     return request
 
 
@@ -443,5 +452,5 @@ def _close_reason(text: str) -> str:
 def _op_name(message: Any) -> str:
     if not isinstance(message, dict):
         return "unknown"
-    op = message.get(OP_KEY, "infer")
-    return op if isinstance(op, str) and op in _OPS else "unknown"
+    op = message.get(OP_KEY, PLAIN_OP)  # a nil "op" parses as infer but is counted as unknown
+    return op if isinstance(op, str) and op in OPS else "unknown"
