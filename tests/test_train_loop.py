@@ -13,6 +13,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from contextflow.datasets import DatasetError, open_dataset
 from contextflow.model import load_checkpoint
 from contextflow.train import cli
 from contextflow.train.lora import LoRALinear
@@ -126,8 +127,14 @@ def test_checkpoint_folder_and_records(data, tmp_path):
 
 
 def test_split_that_holds_out_everything_is_refused(tmp_path, data):
-    (tmp_path / "split.json").write_text(json.dumps({"seen": ["no such task"]}))
+    (tmp_path / "split.json").write_text(json.dumps({"unseen": open_dataset(data).tasks}))
     with pytest.raises(ValueError, match="nothing to train on"):
+        Trainer(data, tmp_path / "out", tiny(), split=str(tmp_path / "split.json"), progress=False)
+
+
+def test_split_entry_that_matches_no_task_is_refused_before_training(tmp_path, data):
+    (tmp_path / "split.json").write_text(json.dumps({"seen": ["no such task"]}))
+    with pytest.raises(DatasetError, match="'no such task' match no task"):
         Trainer(data, tmp_path / "out", tiny(), split=str(tmp_path / "split.json"), progress=False)
 
 

@@ -185,6 +185,7 @@ class Trainer:
         config = self.cfg
         self.reader = open_dataset(data, features)
         self.split = load_split(split)
+        self.split.check(self.reader.tasks)  # on every rank: a rank that raised alone would leave the rest waiting
         self.train_episodes, self.val_episodes = hold_out_validation(
             self.reader, select_episodes(self.reader, self.split), config.val_episodes)
         if not self.train_episodes:
