@@ -24,6 +24,14 @@ def saved(tmp_path):
     return p, path
 
 
+def assert_same_actions(p, q, seed: int, noise_seed: int) -> None:
+    """p and q answer one random demo and observation with the same actions, bit for bit."""
+    rng = np.random.default_rng(seed)
+    demo, obs = make_demo(p.config, rng), make_obs(p.config, rng)
+    noise = p.make_noise([noise_seed])
+    np.testing.assert_array_equal(p.sample_actions([obs], [p.encode_demo(demo)], noise=noise),
+                                  q.sample_actions([obs], [q.encode_demo(demo)], noise=noise))
+
 def test_round_trip_gives_the_same_actions(saved):
     p, path = saved
     assert sorted(os.listdir(path)) == ["config.json", "model.safetensors", "norm_stats.json"]
@@ -32,11 +40,7 @@ def test_round_trip_gives_the_same_actions(saved):
     np.testing.assert_array_equal(q.norm_stats.action_std, p.norm_stats.action_std)
     for (k, a), (k2, b) in zip(p.state_dict().items(), q.state_dict().items()):
         assert k == k2 and torch.equal(a, b)
-    rng = np.random.default_rng(0)
-    demo, obs = make_demo(p.config, rng), make_obs(p.config, rng)
-    noise = p.make_noise([4])
-    np.testing.assert_array_equal(p.sample_actions([obs], [p.encode_demo(demo)], noise=noise),
-                                  q.sample_actions([obs], [q.encode_demo(demo)], noise=noise))
+    assert_same_actions(p, q, seed=0, noise_seed=4)
 
 
 def test_attention_paper_is_the_old_name_of_demo_obs_joint(tmp_path):
@@ -49,11 +53,7 @@ def test_attention_paper_is_the_old_name_of_demo_obs_joint(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({**config, "attention": "paper"}))
     q = load_checkpoint(tmp_path)
     assert q.config == p.config and q.encode_demo(make_demo(q.config, np.random.default_rng(0))).kv is None
-    rng = np.random.default_rng(1)
-    demo, obs = make_demo(p.config, rng), make_obs(p.config, rng)
-    noise = p.make_noise([5])
-    np.testing.assert_array_equal(p.sample_actions([obs], [p.encode_demo(demo)], noise=noise),
-                                  q.sample_actions([obs], [q.encode_demo(demo)], noise=noise))
+    assert_same_actions(p, q, seed=1, noise_seed=5)
 
 
 def test_loaded_weights_sit_in_their_own_aligned_storage(saved):
