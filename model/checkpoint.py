@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from typing import Any
 
 import torch
 from safetensors import SafetensorError, safe_open
@@ -21,7 +22,7 @@ from safetensors.torch import save_file
 
 from .config import ModelConfig
 from .normalize import NormStats
-from .policy import ContextFlowPolicy
+from .policy import ContextFlowPolicy, build_policy
 
 WEIGHTS, CONFIG, NORM_STATS, TOKENIZER = "model.safetensors", "config.json", "norm_stats.json", "tokenizer.model"
 
@@ -107,3 +108,17 @@ def _read(folder: str, name: str, parse):  # noqa: ANN001, ANN202 - tiny local h
             return parse(f)
     except (ValueError, TypeError, KeyError) as e:
         raise CheckpointError(f"checkpoint: invalid {p}: {e}") from e
+
+
+def extend_policy(policy: ContextFlowPolicy, seed: int = 0, **changes: Any) -> ContextFlowPolicy:
+    """The policy under a config with `changes` that add layers (e.g. object_cues=True): its weights carried over,
+    the new layers at their initialization (seeded). Refused when a change would drop or reshape a weight."""
+    config = policy.config.replace(**changes)
+    new = build_policy(config, policy.norm_stats, device=policy.device, seed=seed)
+    old, want = policy.state_dict(), new.state_dict()
+    problems = [f"drops {k}" for k in sorted(set(old) - set(want))][:5]
+    problems += [f"reshapes {k}" for k in sorted(set(old) & set(want)) if old[k].shape != want[k].shape][:5]
+    if problems:
+        raise ValueError(f"extend_policy {changes}: not an extension of {policy.config.preset!r}: " + "; ".join(problems))
+    new.load_state_dict({**want, **old}, strict=True)
+    return new.to(dtype=policy.dtype).train(policy.training)

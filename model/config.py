@@ -97,6 +97,7 @@ class ModelConfig:
     flow_beta: tuple[float, float] = (1.5, 1.0)  # Beta(a, b) of the noise level t = 1 - s (see flow.py)
     diffusion_train_steps: int = 100  # DDPM steps of the `diffusion` head
     plain_tokens_per_frame: int = 4  # `plain`: patch tokens of a demo frame average-pooled to this many
+    object_cues: bool = False  # block S estimates where the demo's object is; the action tokens get it (cues.py)
     vision: VisionConfig = field(default_factory=VisionConfig)
     context: ExpertConfig = field(default_factory=lambda: ExpertConfig(2048, 18, 4096))
     action: ExpertConfig = field(default_factory=lambda: ExpertConfig(1024, 18, 4096))
@@ -115,6 +116,8 @@ class ModelConfig:
         need(self.attention in ATTENTION_MODES, f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
         need(self.variant in DEMO_ENCODERS, f"variant must be one of {tuple(DEMO_ENCODERS)}, got {self.variant!r}")
         need(self.head in ACTION_HEADS, f"head must be one of {tuple(ACTION_HEADS)}, got {self.head!r}")
+        need(not self.object_cues or self.attention == "block_causal",
+             "object_cues needs attention='block_causal' (the cues are read from block S, computed after O)")
         need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras), "cameras must be unique, >= 1")
         need(0 < self.state_dim <= self.pad_dim, f"state_dim must be in 1..{self.pad_dim}")

@@ -21,14 +21,19 @@ from torch import nn
 from .batch import Collator, DemoBatch, ObsBatch, TrainBatch
 from .cache import DemoCache, KVCache
 from .config import ModelConfig, get_config
+from .cues import CueLabels, ObjectCues
 from .demo import encode_frames
 from .experts import ACTION, CONTEXT, JointTransformer
+from .flow import Predict
 from .layers import ScaledEmbedding
 from .normalize import NormStats
 from .registry import ACTION_HEADS, DEMO_ENCODERS
 from .rtc import Guidance, RTCConfig, guided_euler_sample
 from .text import make_tokenizer
 from .vision import VisionEncoder
+
+
+Prefix = tuple[KVCache, "torch.Tensor | None"]  # D+O+S's KV, and the cues' bias of the action tokens (or None)
 
 
 class NonFiniteActions(FloatingPointError):
@@ -54,6 +59,7 @@ class ContextFlowPolicy(nn.Module):
         self.text_embed = ScaledEmbedding(config.vocab_size, c1, c1 ** 0.5 if pi0 else 1.0)
         self.transformer = JointTransformer(config.context, config.action, config.rope_base, pi0)
         self.head = ACTION_HEADS[config.head](config)
+        self.cues = ObjectCues(config.action.width) if config.object_cues else None  # cues.py
         # block ids of D, O, S, A
         self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)
         self.rtc_config = RTCConfig()
@@ -135,8 +141,8 @@ class ContextFlowPolicy(nn.Module):
         segs = [(d, CONTEXT, self.blocks[0]), (o, CONTEXT, self.blocks[1])]
         return self.transformer(segs, torch.cat([d_mask, o_mask], 1), want_out=[False, False])[1]
 
-    def _prefix(self, obs: ObsBatch, cache: DemoCache) -> KVCache:
-        """KV of D + O + S for one call: computed once, reused by every Euler step."""
+    def _prefix(self, obs: ObsBatch, cache: DemoCache) -> Prefix:
+        """KV of D + O + S for one call (and the cues' action bias): computed once, reused by every Euler step."""
         o, o_mask = self.embed_observation(obs, cache.prompt_tokens, cache.prompt_mask)
         if cache.kv is not None:  # block-causal: O attends to the session's cached D
             kv = self.transformer([(o, CONTEXT, self.blocks[1])], o_mask, past=cache.kv, want_out=[False])[1]
@@ -144,12 +150,14 @@ class ContextFlowPolicy(nn.Module):
             kv = self._prefix_from_tokens(cache.tokens, cache.token_mask, o, o_mask)
         return self._add_state(obs, kv)
 
-    def _add_state(self, obs: ObsBatch, kv: KVCache) -> KVCache:
+    def _add_state(self, obs: ObsBatch, kv: KVCache) -> Prefix:
         s = self.head.embed_state(obs.state)
         valid = torch.ones(s.shape[:2], dtype=torch.bool, device=s.device)
-        return self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[False])[1]
+        (out,), kv = self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[self.cues is not None])
+        return kv, None if self.cues is None else self.cues.action_bias(self.cues(out[:, 0]))
 
-    def _sample(self, kv: KVCache, noise: torch.Tensor, rtc: list[dict | None] | None = None) -> torch.Tensor:
+    def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None) -> torch.Tensor:
+        kv, bias = prefix
         valid = torch.ones(noise.shape[:2], dtype=torch.bool, device=noise.device)
         # once per call, not per step: room for A's keys after the prefix, and A's additive mask (A sees every
         # valid prefix token and all of A)
@@ -159,7 +167,7 @@ class ContextFlowPolicy(nn.Module):
         mask = mask.masked_fill(~buf.valid, float("-inf"))[:, None, None]  # [B, 1, 1, Tk]
 
         def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # one Euler step's network call
-            a = self.head.embed_actions(x, s)
+            a = self._action_tokens(x, s, bias)
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=buf, want_kv=False,
                                        write_at=start, mask=mask)
             return self.head.readout(h)
@@ -169,13 +177,17 @@ class ContextFlowPolicy(nn.Module):
             return self.head.sample(predict, noise)  # [B, H, P] normalized
 
         def predict_fresh(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # the same step, for autograd:
-            a = self.head.embed_actions(x, s)  # A's keys go into a fresh copy of the buffer, not the shared one
+            a = self._action_tokens(x, s, bias)  # A's keys go into a fresh copy of the buffer, not the shared one
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv.with_room(noise.shape[1]),
                                        want_kv=False, write_at=start, mask=mask)
             return self.head.readout(h)
 
         return guided_euler_sample(predict_fresh, noise, self.config.flow_steps, guide,
                                    self.head.real_dims(noise.device))
+
+    def _action_tokens(self, x: torch.Tensor, s: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        a = self.head.embed_actions(x, s)
+        return a if bias is None else a + bias
 
     def _guidance(self, rtc: list[dict | None] | None, b: int) -> Guidance | None:
         """RTC targets and weights of a batch; None when no sample asks for RTC (the plain sampler runs)."""
@@ -218,8 +230,8 @@ class ContextFlowPolicy(nn.Module):
         if len(observations) != len(caches) or not observations:
             raise ValueError(f"sample_actions: {len(observations)} observations but {len(caches)} caches")
         obs = self.collator.observations(observations).to(self.device)
-        kv = self._prefix(obs, DemoCache.stack(caches))
-        return self._finish(self._sample(kv, self._noise(noise, len(observations)), rtc))
+        prefix = self._prefix(obs, DemoCache.stack(caches))
+        return self._finish(self._sample(prefix, self._noise(noise, len(observations)), rtc))
 
     @torch.no_grad()
     def sample_actions_uncached(self, observations: list[dict], demos: list[dict],
@@ -231,8 +243,8 @@ class ContextFlowPolicy(nn.Module):
         obs = self.collator.observations(observations).to(self.device)
         d, d_mask = self.embed_demo(db)
         o, o_mask = self.embed_observation(obs, db.prompt_tokens, db.prompt_mask)
-        kv = self._add_state(obs, self._prefix_from_tokens(d, d_mask, o, o_mask))
-        return self._finish(self._sample(kv, self._noise(noise, len(observations)), rtc))
+        prefix = self._add_state(obs, self._prefix_from_tokens(d, d_mask, o, o_mask))
+        return self._finish(self._sample(prefix, self._noise(noise, len(observations)), rtc))
 
     # ---- training -------------------------------------------------------------------------------------------
     def predict_full(self, d: torch.Tensor, d_mask: torch.Tensor, obs: ObsBatch, prompt: torch.Tensor,
@@ -266,6 +278,32 @@ class ContextFlowPolicy(nn.Module):
         self._keep_features(features, o, outs[0], outs[1])
         return self.head.readout(outs[2])
 
+    def _predict_with_cues(self, demo_kv: KVCache, obs: ObsBatch, prompt: torch.Tensor, prompt_mask: torch.Tensor,
+                           cues: CueLabels | None, features: dict | None) -> tuple[Predict, torch.Tensor]:
+        """Block-causal with object cues: one pass over O+S attending to block D's KV gives S's output, hence the
+        cue estimate; the action tokens, biased by it (or, where `cues.teacher`, by the label), then attend to
+        D+O+S's KV. -> (predict(x, s) -> head output [B, H, P], the estimate [B, CUE_DIM])."""
+        o, o_mask = self.embed_observation(obs, prompt, prompt_mask)
+        st = self.head.embed_state(obs.state)
+        one = torch.ones(st.shape[0], 1, dtype=torch.bool, device=st.device)
+        (o_out, s_out), kv = self.transformer([(o, CONTEXT, self.blocks[1]), (st, ACTION, self.blocks[2])],
+                                              torch.cat([o_mask, one], 1), past=demo_kv,
+                                              want_out=[features is not None, True])
+        self._keep_features(features, o, o_out, s_out)
+        estimate = self.cues(s_out[:, 0])
+        fed = estimate.detach()  # the action loss does not train the estimate: its own loss does (cues.py)
+        if cues is not None:
+            fed = torch.where((cues.teacher & cues.valid)[:, None], cues.target.to(fed.dtype), fed)
+        bias = self.cues.action_bias(fed)
+
+        def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+            a = self._action_tokens(x, s, bias)
+            valid = torch.ones(a.shape[:2], dtype=torch.bool, device=a.device)
+            (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv, want_kv=False)
+            return self.head.readout(h)
+
+        return predict, estimate
+
     def _keep_features(self, features: dict | None, o_in: torch.Tensor, o_out: torch.Tensor | None,
                        s_out: torch.Tensor | None) -> None:
         if features is None:
@@ -276,7 +314,7 @@ class ContextFlowPolicy(nn.Module):
         features["obs_patches"] = o_out[:, :ncam * npatch].reshape(b, ncam, npatch, -1)  # after D, O [B, C, P, C1]
         features["state"] = s_out[:, 0]  # S's output: has read D and O [B, C2]
 
-    def compute_loss(self, batch: TrainBatch, features: bool = False) -> dict:
+    def compute_loss(self, batch: TrainBatch, features: bool = False, cues: CueLabels | None = None) -> dict:
         """Training loss of the configured head over a collated batch (see Collator.training):
         {"loss": scalar, "loss_dims": [pad_dim] per action dim, detached}.
 
@@ -287,13 +325,20 @@ class ContextFlowPolicy(nn.Module):
         "patches" the current images' vision tokens [B, C, P, C1] (P patches row-major), "obs_patches" the same
         tokens after the context expert, having attended to the demo [B, C, P, C1], and "state" block S's output,
         having attended to D and O [B, C2]. O and S do not depend on the noisy actions, so they come from the
-        head's one forward pass at no extra cost but the last layer's rows."""
+        head's one forward pass at no extra cost but the last layer's rows.
+
+        With `config.object_cues` the result also has "cue_loss" (the estimate against `cues`' labels; 0 without
+        labels), which the trainer adds to "loss"."""
         d, d_mask = self.embed_demo(batch.demos)
         idx = batch.demo_index
         prompt, prompt_mask = batch.demos.prompt_tokens[idx], batch.demos.prompt_mask[idx]
         weight = batch.action_valid[:, :, None].float() * self.head.real_dims(d.device)  # [B, H, P]
         feats = {} if features else None
-        if self.config.attention == "block_causal":
+        estimate = None
+        if self.cues is not None:  # block-causal (config.py checks it)
+            kv = self._demo_kv(d, d_mask).rows(idx)
+            predict, estimate = self._predict_with_cues(kv, batch.obs, prompt, prompt_mask, cues, feats)
+        elif self.config.attention == "block_causal":
             kv = self._demo_kv(d, d_mask).rows(idx)
             predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
                                                            feats)
@@ -302,6 +347,8 @@ class ContextFlowPolicy(nn.Module):
             predict = lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
                                                      feats)
         out = self.head.loss(predict, batch.actions, weight)
+        if estimate is not None:
+            out["cue_loss"] = estimate.sum() * 0 if cues is None else ObjectCues.loss(estimate, cues.target, cues.valid)
         return out if feats is None else {**out, "features": feats}
 
 

@@ -143,3 +143,21 @@ def test_patch_histograms_are_each_patchs_role_shares():
     h = patch_histograms(seg, (2, 2), len(SEG_ROLES))[0, 0]
     assert h[:, TARGET].tolist() == [1.0, 0.0, 0.0, 0.25] and torch.allclose(h.sum(-1), torch.ones(4))
 
+
+
+def test_object_cues_learn_the_labels_and_are_served(data, tmp_path):
+    """--object-cues from a checkpoint without them (--init): the cue estimate learns the labels' positions, the
+    curve keeps its loss, and the served checkpoint carries the cue layers (they are part of inference)."""
+    base = Trainer(data, tmp_path / "base", aux_recipe(steps=4, save_every=4, aux_pos=0.0, aux_role=0.0,
+                                                       aux_objectness=0.0), split="none", progress=False)
+    base.train()
+    trainer = Trainer(data, tmp_path / "out", aux_recipe(aux_pos=0.0, aux_role=0.0, aux_objectness=0.0),
+                      split="none", progress=False, init=str(tmp_path / "base"), model_overrides={"object_cues": True})
+    trainer.train()
+    cue = [r["aux_cue"] for r in trainer.history]
+    assert np.mean(cue[-5:]) < 0.8 * np.mean(cue[:5]), cue
+    with open(tmp_path / "out" / "loss.csv") as f:
+        assert "aux_cue" in f.readline().strip().split(",")
+    policy = load_checkpoint(tmp_path / "out")
+    assert policy.config.object_cues and policy.cues is not None
+    assert float(policy.cues.embed.weight.detach().abs().sum()) > 0  # the action loss trained the embedding

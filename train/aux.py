@@ -26,8 +26,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..datasets import SEG_ROLES
+from ..model.cues import CUE_DIM, CUE_UNIT_M, ObjectCues
 
-POS_UNIT_M = 0.1  # positions are predicted in 10 cm units (the scene spans about +-0.5 m around the hand)
+POS_UNIT_M = CUE_UNIT_M  # positions in 10 cm units, as the model's object cues (model/cues.py) take them
 POS_KEYS = ("target_pos", "destination_pos")
 # objectness classes: background, robot, any object
 _OBJECTNESS = torch.tensor([0 if r == "background" else 1 if r == "robot" else 2 for r in SEG_ROLES])
@@ -99,18 +100,16 @@ class AuxHeads(nn.Module):
     def __init__(self, context_width: int, action_width: int, grid: tuple[int, int]) -> None:
         super().__init__()
         self.grid = grid
-        self.pos = nn.Sequential(nn.Linear(action_width, action_width), nn.GELU(), nn.Linear(action_width, 6))
+        self.pos = nn.Sequential(nn.Linear(action_width, action_width), nn.GELU(), nn.Linear(action_width, CUE_DIM))
         self.role = nn.Linear(context_width, len(SEG_ROLES))
         self.objectness = nn.Linear(context_width, 3)
 
     def forward(self, features: dict, labels: AuxLabels) -> dict[str, torch.Tensor]:
         """-> {"pos", "role", "objectness"}: each loss a scalar (0 when no sample of the batch has its labels)."""
-        valid = labels.pos_valid.float()
-        err = F.smooth_l1_loss(self.pos(features["state"].float()), labels.pos, beta=0.1, reduction="none").mean(-1)
         roles = patch_histograms(labels.seg, self.grid, len(SEG_ROLES))  # [B, C, P, K]
         objectness = torch.zeros(*roles.shape[:-1], 3, device=roles.device).index_add_(
             -1, _OBJECTNESS.to(roles.device), roles)
-        return {"pos": (err * valid).sum() / valid.sum().clamp(min=1),
+        return {"pos": ObjectCues.loss(self.pos(features["state"].float()), labels.pos, labels.pos_valid),
                 "role": _soft_cross_entropy(self.role(features["obs_patches"]), roles, labels.seg_valid),
                 "objectness": _soft_cross_entropy(self.objectness(features["patches"]), objectness,
                                                   labels.seg_valid)}

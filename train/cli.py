@@ -29,7 +29,7 @@ _OVERRIDES = {
     "lora_rank": "lora_rank", "lora_alpha": "lora_alpha", "ema": "ema_decay", "samples_per_demo": "samples_per_demo",
     "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "shift": "shift", "val_episodes": "val_episodes",
     "val_every": "val_every", "val_samples": "val_samples",
-    "aux_pos": "aux_pos", "aux_role": "aux_role", "aux_objectness": "aux_objectness",
+    "aux_pos": "aux_pos", "aux_role": "aux_role", "aux_objectness": "aux_objectness", "cue_teacher": "cue_teacher",
     "precision": "precision", "fsdp": "fsdp", "save_every": "save_every", "keep": "keep_checkpoints",
     "log_every": "log_every",
     "seed": "seed", "workers": "workers", "cache_gb": "cache_gb",
@@ -87,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "target, its destination, other objects, robot, background) on the demo-aware image tokens")
     g.add_argument("--aux-objectness", type=float, metavar="W", help="loss weight of the per-patch objectness head "
                    "(background, robot, object) on the vision tokens")
+    g.add_argument("--cue-teacher", type=float, metavar="P", help="with --object-cues: the share of labelled "
+                   "samples whose action tokens get the label instead of the model's own estimate")
     g.add_argument("--hold-last", action="store_true", default=None,
                    help="supervise chunk rows past an episode's end with the held last action (unset: masked)")
     g.add_argument("--precision", choices=("auto", "fp32", "bf16"),
@@ -116,6 +118,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--variant", choices=list(DEMO_ENCODERS),
                    help="demo encoder (model/registry.py); plain: no compressors; text_only: no demo")
     m.add_argument("--action-horizon", type=int, help="actions per chunk")
+    m.add_argument("--object-cues", action="store_true", default=None,
+                   help="block S estimates where the demo's object and its destination are, relative to the hand, "
+                        "and the action tokens get the estimate (model/cues.py; trained on datasets collected with "
+                        "--labels). With --init, the checkpoint is extended by the cue layers (its answers "
+                        "unchanged until they train)")
     m.add_argument("--tokenizer", metavar="PATH.model",
                    help="SentencePiece model for prompts (PaliGemma's paligemma_tokenizer.model with --init-pi0), "
                         "in pi0's prompt format; copied into the checkpoint (unset: byte-level)")
@@ -127,8 +134,8 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
     from ..model.config import canonical_attention
 
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
-    model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer")
-                       if getattr(args, k) is not None}
+    model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer",
+                                                     "object_cues") if getattr(args, k) is not None}
     out = Path(args.out)
     if args.resume:
         saved_path = out / "train_config.json"

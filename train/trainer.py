@@ -31,7 +31,8 @@ from torch import nn
 
 from ..datasets import EpisodeReader, EpisodeStore, open_dataset
 from ..model import ContextFlowPolicy, build_policy, get_config, load_checkpoint, save_checkpoint
-from ..model.checkpoint import TOKENIZER
+from ..model.checkpoint import TOKENIZER, extend_policy
+from ..model.cues import CueLabels
 from ..model.text import SentencePieceTokenizer
 from ..protocol import DemoSpec
 from . import curve, distributed
@@ -61,22 +62,30 @@ class LossModule(nn.Module):
     then the action loss plus their weighted sum, and the loss curve's "loss" stays the action loss alone."""
 
     def __init__(self, policy: ContextFlowPolicy, aux: AuxHeads | None = None,
-                 aux_weights: dict[str, float] | None = None) -> None:
+                 aux_weights: dict[str, float] | None = None, cue_teacher: float = 0.0) -> None:
         super().__init__()
         self.policy, self.aux, self.aux_weights = policy, aux, dict(aux_weights or {})
+        self.cue_teacher = cue_teacher
         self.last_dims: torch.Tensor | None = None
         self.last_aux: dict[str, torch.Tensor] = {}
 
-    def forward(self, batch) -> torch.Tensor:  # noqa: ANN001 - model.batch.TrainBatch, or LabeledBatch with aux
-        if self.aux is None:
+    def forward(self, batch) -> torch.Tensor:  # noqa: ANN001 - model.batch.TrainBatch, or LabeledBatch with labels
+        if not isinstance(batch, LabeledBatch):
             out = self.policy.compute_loss(batch)
             self.last_dims = out["loss_dims"]
             return out["loss"]
-        out = self.policy.compute_loss(batch.train, features=True)
+        cues = None
+        if self.policy.cues is not None:  # a share of the labelled samples feed the label (model/cues.py)
+            pos, valid = batch.labels.pos, batch.labels.pos_valid
+            cues = CueLabels(pos, valid, torch.rand(len(valid), device=pos.device) < self.cue_teacher)
+        out = self.policy.compute_loss(batch.train, features=self.aux is not None, cues=cues)
         self.last_dims = out["loss_dims"]
-        aux = self.aux(out["features"], batch.labels)
+        aux = self.aux(out["features"], batch.labels) if self.aux is not None else {}
+        if cues is not None:
+            aux["cue"] = out["cue_loss"]  # weight 1: the estimate's only teacher
         self.last_aux = {"action": out["loss"].detach(), **{k: v.detach() for k, v in aux.items()}}
-        return out["loss"] + sum(self.aux_weights[k] * v for k, v in aux.items() if self.aux_weights[k])
+        return out["loss"] + sum(self.aux_weights.get(k, 1.0) * v for k, v in aux.items()
+                                 if self.aux_weights.get(k, 1.0))
 
 
 class MicroBatches(torch.utils.data.Dataset):
@@ -175,6 +184,8 @@ class Trainer:
         self._window = [0.0, 0]  # loss sum and count since the last loss row
         self._window_dims = [0.0] * self.model_config.action_dim  # per-action-dim loss sums since the last row
         self._window_aux = {k: 0.0 for k, w in config.aux_weights.items() if w} if self.aux is not None else {}
+        if self.model_config.object_cues:
+            self._window_aux["cue"] = 0.0
         self._elapsed = 0.0
 
     # ---- building ------------------------------------------------------------------------------------------
@@ -201,13 +212,16 @@ class Trainer:
                 raise ValueError(f"--init {init}: cameras {mcfg.cameras}, dims ({mcfg.state_dim}, {mcfg.action_dim})"
                                  f" do not match the dataset's {self.reader.cameras}, "
                                  f"({state.shape[1]}, {actions.shape[1]})")
+            if self.model_overrides.get("object_cues") and not mcfg.object_cues:  # the cue layers join it
+                self._init_policy = extend_policy(self._init_policy, object_cues=True)
+                mcfg = self._init_policy.config
         else:
             mcfg = get_config(config.model, cameras=self.reader.cameras, state_dim=int(state.shape[1]),
                               action_dim=int(actions.shape[1]), **self.model_overrides)
         self.model_config = mcfg
         self.store = EpisodeStore(self.reader, mcfg.image_size, int(config.cache_gb * (1 << 30)))
         self.stats = compute_norm_stats(self.store, self.train_episodes)
-        labels = any(config.aux_weights.values())  # the training-only heads read the simulator labels
+        labels = any(config.aux_weights.values()) or mcfg.object_cues  # heads and cues read simulator labels
         spec = DemoSpec(mcfg.demo_frames, mcfg.demo_states, mcfg.demo_actions)
         self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
                                         seed=config.seed, samples_per_demo=config.samples_per_demo,
@@ -247,7 +261,7 @@ class Trainer:
             with torch.random.fork_rng(devices=[]):  # the heads' init must not move the run's RNG streams
                 torch.manual_seed(config.seed + 104729)
                 self.aux = AuxHeads(mcfg.context.width, mcfg.action.width, self.policy.vision.grid).to(dev).train()
-        self._loss_module = LossModule(self.policy, self.aux, config.aux_weights)
+        self._loss_module = LossModule(self.policy, self.aux, config.aux_weights, config.cue_teacher)
         self.fsdp = config.fsdp and self.dist.enabled
         if config.fsdp and not self.dist.enabled:
             log.warning("--fsdp with one process: nothing to shard, training as usual")
@@ -486,7 +500,7 @@ class Trainer:
                     with self._autocast():
                         loss = self.module(batch) / cfg.grad_accum
                     loss.backward()
-                last = self._loss_module.last_aux.get("action") if self.aux is not None else None
+                last = self._loss_module.last_aux.get("action") if self._window_aux else None  # action loss alone
                 total += loss.detach().float() if last is None else last.float() / cfg.grad_accum
                 dims += self._loss_module.last_dims.float() / cfg.grad_accum
                 for k in self._window_aux:

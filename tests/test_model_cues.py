@@ -1,0 +1,102 @@
+"""Object cues (model/cues.py): block S's estimate of where the demo's object is, fed to the action tokens. The
+extension starts exact (zero embedding), the cached sampler equals the re-encoding one and the training forward,
+the layers round-trip through a checkpoint, and the config refuses the attention mode they cannot work in."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from test_model_common import make_demo, make_obs
+
+from contextflow.model import build_policy, get_config, load_checkpoint, save_checkpoint
+from contextflow.model.checkpoint import extend_policy
+from contextflow.model.cues import CUE_DIM, CueLabels
+from contextflow.model.experts import ACTION
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def answers(policy, seed: int = 0, n: int = 2) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    demos = [make_demo(policy.config, rng) for _ in range(n)]
+    obs = [make_obs(policy.config, rng) for _ in range(n)]
+    return policy.sample_actions(obs, [policy.encode_demo(d) for d in demos], noise=policy.make_noise(list(range(n))))
+
+
+def with_live_cues(policy):
+    """The cue embedding at random values (it starts at zero), so the estimate moves the actions."""
+    torch.manual_seed(5)
+    with torch.no_grad():
+        policy.cues.embed.weight.normal_(0, 0.5)
+        policy.cues.embed.bias.normal_(0, 0.5)
+    return policy
+
+
+def test_extending_a_policy_with_cues_leaves_its_answers_bit_identical():
+    plain = build_policy("tiny", seed=1)
+    cued = extend_policy(plain, object_cues=True)
+    assert cued.config.object_cues and cued.cues is not None and plain.cues is None
+    np.testing.assert_array_equal(answers(plain), answers(cued))
+    assert not np.array_equal(answers(plain), answers(with_live_cues(cued)))  # ... until the embedding moves
+    with pytest.raises(ValueError, match="drops cues"):
+        extend_policy(cued, object_cues=False)
+
+
+def test_cached_sampling_equals_re_encoding_with_live_cues():
+    policy = with_live_cues(build_policy(get_config("tiny", object_cues=True), seed=2))
+    rng = np.random.default_rng(3)
+    demos = [make_demo(policy.config, rng) for _ in range(2)]
+    obs = [make_obs(policy.config, rng) for _ in range(2)]
+    noise = policy.make_noise([0, 1])
+    cached = policy.sample_actions(obs, [policy.encode_demo(d) for d in demos], noise=noise)
+    fresh = policy.sample_actions_uncached(obs, demos, noise=noise)
+    np.testing.assert_allclose(cached, fresh, atol=1e-5, rtol=0)
+
+
+def test_training_forward_equals_the_cached_step_and_teacher_cues_feed_the_labels():
+    """compute_loss's predict (O+S, then A against their KV) is the cached sampler's step; with every sample
+    taught, the action tokens get the labels instead of the estimate, so the loss changes; the cue loss is the
+    estimate's error against the labels."""
+    policy = with_live_cues(build_policy(get_config("tiny", object_cues=True), seed=2))
+    cfg, rng = policy.config, np.random.default_rng(4)
+    demo, obs = make_demo(cfg, rng), make_obs(cfg, rng)
+    actions = rng.normal(size=(cfg.action_horizon, cfg.action_dim)).astype(np.float32)
+    batch = policy.collator.training([obs], [actions], [demo], [0])
+    target = torch.randn(1, CUE_DIM)
+    taught = CueLabels(target, torch.tensor([True]), torch.tensor([True]))
+    untaught = CueLabels(target, torch.tensor([True]), torch.tensor([False]))
+    torch.manual_seed(0)
+    est = policy.compute_loss(batch, cues=untaught)
+    torch.manual_seed(0)
+    none = policy.compute_loss(batch)
+    torch.manual_seed(0)
+    label = policy.compute_loss(batch, cues=taught)
+    assert torch.equal(est["loss"], none["loss"])  # untaught samples run on the estimate, as serving does
+    assert not torch.allclose(est["loss"], label["loss"])
+    assert float(none["cue_loss"].detach()) == 0.0 and float(est["cue_loss"].detach()) > 0
+    torch.testing.assert_close(est["cue_loss"], label["cue_loss"])  # the estimate is the same either way
+
+    # one Euler step through the serving cache = the training forward's prediction
+    with torch.no_grad():
+        db, ob = policy.collator.demos([demo]), policy.collator.observations([obs])
+        kv, bias = policy._prefix(ob, policy._encode(db))
+        x, s = policy.make_noise([3]), torch.tensor([0.3])
+        (h,), _ = policy.transformer([(policy.head.embed_actions(x, s) + bias, ACTION, policy.blocks[3])],
+                                     torch.ones(1, cfg.action_horizon, dtype=torch.bool), past=kv, want_kv=False)
+        d, dm = policy.embed_demo(db)
+        predict, _ = policy._predict_with_cues(policy._demo_kv(d, dm), ob, db.prompt_tokens, db.prompt_mask, None, None)
+        torch.testing.assert_close(policy.head.readout(h), predict(x, s), atol=1e-5, rtol=0)
+
+
+def test_cue_layers_round_trip_through_a_checkpoint(tmp_path):
+    policy = with_live_cues(build_policy(get_config("tiny", object_cues=True), seed=2))
+    save_checkpoint(policy, tmp_path / "ck")
+    again = load_checkpoint(tmp_path / "ck")
+    assert again.config.object_cues
+    np.testing.assert_array_equal(answers(policy), answers(again))
+
+
+def test_cues_need_block_causal_attention():
+    with pytest.raises(ValueError, match="object_cues needs attention='block_causal'"):
+        get_config("tiny", object_cues=True, attention="demo_obs_joint")
