@@ -55,8 +55,7 @@ def data(tmp_path_factory):
 
 def test_added_label_columns_read_back_one_row_group_per_episode(tmp_path):
     """add_frame_columns (how sim_clients/relabel.py labels committed data) keeps one parquet row group per
-    episode, so reading one episode's labels decodes that episode alone (a whole-file row group made it ~80x
-    slower on data/incontext)."""
+    episode, so reading one episode's labels decodes that episode alone, not the whole file."""
     import pyarrow.parquet as pq
 
     from contextflow.datasets.lerobot_writer import add_frame_columns
