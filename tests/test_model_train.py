@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from test_model_common import make_demo, make_obs
 
 from contextflow.model import build_policy, get_config
+
+# it trains in-process: with two torch threads beside other jobs on 2 cores it ran past its timeout (conftest.py)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _task_batch(cfg, rng, n_tasks, per_task):
