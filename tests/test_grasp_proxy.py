@@ -74,3 +74,38 @@ def test_a_replay_that_misses_the_experts_run_is_refused(proxy, scene):
     moved = replace(run, hand=run.hand + np.array([0.0, 0.0, 0.01]))
     with pytest.raises(RuntimeError, match="not deterministic"):
         proxy.probe(env, moved, 3, lambda obs: run.actions[3:53])
+
+
+def test_oracle_cues_are_the_labels_and_replace_the_estimate_for_one_call(proxy, scene):
+    """--oracle-cues: the true cues are what training's labels say (relative positions / CUE_UNIT_M); an infer
+    given them answers as a model whose estimate were them, and the next plain infer uses the estimate again."""
+    import torch
+
+    from contextflow.model import build_policy, get_config
+    from contextflow.model.cues import CUE_UNIT_M
+    from contextflow.protocol import Episode
+
+    env, run = scene
+    env.reset(run.index)
+    labels = env.labels()
+    cues = proxy.true_cues(env)
+    np.testing.assert_allclose(cues, np.concatenate([labels["target_pos"], labels["destination_pos"]]) / CUE_UNIT_M,
+                               atol=1e-6)
+    cfg = get_config("tiny", object_cues=True, cameras=tuple(env.cameras))  # the server resizes to its images
+    model = build_policy(cfg, seed=0)
+    with torch.no_grad():
+        model.cues.embed.weight.normal_(0, 0.5)  # a live channel (it starts closed)
+    policy = proxy.InProcessPolicy(model)
+    rng = np.random.default_rng(0)
+    frames = 8
+    policy.set_demo(Episode({c: rng.integers(0, 256, (frames, 64, 64, 3), dtype=np.uint8) for c in env.cameras},
+                            rng.normal(size=(frames, 8)).astype(np.float32),
+                            rng.normal(size=(frames, 7)).astype(np.float32), env.prompt))
+    obs = env.observation(render=True)
+    estimated = policy.infer(obs, 3)
+    oracle = policy.infer(obs, 3, cues)
+    assert not np.allclose(estimated, oracle)
+    np.testing.assert_array_equal(policy.infer(obs, 3), estimated)  # the estimate is back
+    given = torch.as_tensor(cues, dtype=torch.float32)[None]
+    model.cues.forward = lambda state_out: given  # what "the estimate were the true cues" means
+    np.testing.assert_array_equal(policy.infer(obs, 3), oracle)

@@ -154,12 +154,33 @@ class InProcessPolicy:
         episode = parse_episode(demo.to_wire(), self.meta)
         self.cache, self.prompt = self.policy.encode_demo(episode.to_wire()), episode.prompt
 
-    def infer(self, obs: dict, seed: int) -> np.ndarray:
+    def infer(self, obs: dict, seed: int, cues: np.ndarray | None = None) -> np.ndarray:
+        """`cues` (object-cue models, --oracle-cues): the model's cue estimate replaced by these values, an
+        intervention that asks whether the action expert follows the cue it is given."""
         from contextflow.protocol.messages import parse_observation
 
         o = parse_observation({**obs, "prompt": self.prompt}, self.meta)  # the demo's task string (swap: its own)
-        return self.policy.sample_actions([o.to_model(self.prompt)], [self.cache],
-                                          noise=self.policy.make_noise([seed]))[0]
+        estimate = self.policy.cues.forward if cues is not None else None
+        if cues is not None:
+            import torch
+
+            given = torch.as_tensor(cues, dtype=torch.float32)[None]
+            self.policy.cues.forward = lambda state_out: given.expand(len(state_out), -1)
+        try:
+            return self.policy.sample_actions([o.to_model(self.prompt)], [self.cache],
+                                              noise=self.policy.make_noise([seed]))[0]
+        finally:
+            if estimate is not None:
+                self.policy.cues.forward = estimate
+
+
+def true_cues(env) -> np.ndarray:
+    """The scene's task object and destination relative to the hand, in the cues' units (what training labels)."""
+    from contextflow.model.cues import CUE_UNIT_M
+
+    obj, dest = env.target_and_destination()
+    hand = env.eef_pos()
+    return np.concatenate([env.body_pose(obj)[0] - hand, env.body_pose(dest)[0] - hand]) / CUE_UNIT_M
 
 
 def load_policy(ckpt: Path, random: bool):
@@ -224,6 +245,8 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, help="default: the model's")
     ap.add_argument("--render-size", type=int, default=128)
     ap.add_argument("--no-fast-render", dest="fast_render", action="store_false")
+    ap.add_argument("--oracle-cues", action="store_true", help="object-cue models: feed the scene's true cues instead "
+                    "of the model's estimate (does the action expert follow them?); held_out and seen conditions")
     args = ap.parse_args()
     if args.tables:
         result = json.loads(args.tables.read_text())
@@ -231,12 +254,16 @@ def main() -> None:
         return
     if args.demos is None or args.out is None:
         ap.error("--demos and --out are required (unless --tables)")
+    if args.oracle_cues and "wrong_demo" in args.conditions:
+        ap.error("--oracle-cues: the true cues are the scene's task's; pass --conditions held_out seen")
 
     import torch
 
     torch.set_num_threads(1)
     started = time.perf_counter()
     policy = InProcessPolicy(load_policy(args.ckpt, args.random))
+    if args.oracle_cues and policy.policy.cues is None:
+        ap.error(f"--oracle-cues: {args.ckpt} has no object cues (trained without --object-cues)")
     meta, spec = policy.meta, get_sim("libero")
     image_size = (args.image_size,) * 2 if args.image_size else tuple(meta.image_size)
     scenes = []  # (suite, task, [(condition, the task whose demo it is shown)])
@@ -264,7 +291,8 @@ def main() -> None:
             for run in runs:
                 for t in probe_frames(run.close_step, args.offsets):
                     seed = noise_seed(args.noise_seed, f"{suite}/{task}", run.index, t)
-                    row = probe(env, run, t, lambda obs, _s=seed: policy.infer(obs, _s))
+                    row = probe(env, run, t, lambda obs, _s=seed: policy.infer(
+                        obs, _s, true_cues(env) if args.oracle_cues else None))
                     rows.append({"condition": condition, "suite": suite, "task": env.prompt, "demo": demo.prompt,
                                  "expert_close_step": run.close_step, **row})
                     bar.update(1)
@@ -273,7 +301,7 @@ def main() -> None:
     seconds = time.perf_counter() - started
     result = {"ckpt": str(args.ckpt), "weights": "random" if args.random else "trained", "episodes": args.episodes,
               "first_episode": args.first_episode, "offsets": args.offsets, "seed": args.seed,
-              "noise_seed": args.noise_seed, "render_size": args.render_size, "fast_render": args.fast_render,
+              "noise_seed": args.noise_seed, "oracle_cues": args.oracle_cues, "render_size": args.render_size, "fast_render": args.fast_render,
               "image_size": list(image_size), "seconds": round(seconds, 1),
               "summaries": summaries(rows, args.conditions), "probes": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
