@@ -51,9 +51,11 @@ def main() -> None:
     starts: dict[int, list[str]] = {}
     for session in dict.fromkeys(r["session"] for r in rows):
         starts.setdefault(min(int(r["samples"]) for r in rows if r["session"] == session), []).append(session)
-    for first, names in starts.items():
+    for first, names in starts.items():  # branches of one start (screening runs) share a line: name the sessions
         ax.axvline(first, color="grey", lw=0.5, alpha=0.5)
-        ax.text(first, 97, " " + " / ".join(names), fontsize=7, va="top", color="grey")
+        sessions = dict.fromkeys(" ".join(n.split()[:2]) for n in names)
+        ax.text(first, 97, " " + ", ".join(sessions) + (f" ({len(names)} runs)" if len(names) > 1 else ""),
+                fontsize=7, va="top", ha="right", rotation=90, color="grey")
     ax.axhline(75, color="tab:green", lw=0.8, ls=":", label="goal, seen (75%, issue 23)")
     ax.axhline(40, color="tab:red", lw=0.8, ls=":", label="goal, held-out (40%)")
     ax.set_xlabel("training samples, cumulative over sessions")
@@ -61,7 +63,7 @@ def main() -> None:
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, 0.9))
-    ax.set_title("ContextFlow (cpu preset, 3.4 M parameters) on LIBERO, 2-core CPU")
+    ax.set_title("ContextFlow (cpu preset, 3.4 M parameters) on LIBERO, 2-core CPU", fontsize=10)
     fig.tight_layout()
     args.png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.png, dpi=120)
