@@ -335,13 +335,13 @@ class ContextFlowPolicy(nn.Module):
         weight = batch.action_valid[:, :, None].float() * self.head.real_dims(d.device)  # [B, H, P]
         feats = {} if features else None
         estimate = None
-        if self.cues is not None:  # block-causal (config.py checks it)
+        if self.config.attention == "block_causal":
             kv = self._demo_kv(d, d_mask).rows(idx)
-            predict, estimate = self._predict_with_cues(kv, batch.obs, prompt, prompt_mask, cues, feats)
-        elif self.config.attention == "block_causal":
-            kv = self._demo_kv(d, d_mask).rows(idx)
-            predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
-                                                           feats)
+            if self.cues is not None:  # (config.py allows cues with block_causal only)
+                predict, estimate = self._predict_with_cues(kv, batch.obs, prompt, prompt_mask, cues, feats)
+            else:
+                predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask,  # noqa: E731
+                                                               x, s, feats)
         else:  # demo_obs_joint: D and O are one bidirectional block, so D's KV depends on the observation
             d, d_mask = d[idx], d_mask[idx]
             predict = lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731

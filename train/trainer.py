@@ -64,8 +64,8 @@ class LossModule(nn.Module):
     def __init__(self, policy: ContextFlowPolicy, aux: AuxHeads | None = None,
                  aux_weights: dict[str, float] | None = None, cue_teacher: float = 0.0) -> None:
         super().__init__()
-        self.policy, self.aux, self.aux_weights = policy, aux, dict(aux_weights or {})
-        self.cue_teacher = cue_teacher
+        self.policy, self.aux, self.cue_teacher = policy, aux, cue_teacher
+        self.aux_weights = {**(aux_weights or {}), "cue": 1.0}  # the cue estimate's loss: weight 1, its only teacher
         self.last_dims: torch.Tensor | None = None
         self.last_aux: dict[str, torch.Tensor] = {}
 
@@ -82,10 +82,9 @@ class LossModule(nn.Module):
         self.last_dims = out["loss_dims"]
         aux = self.aux(out["features"], batch.labels) if self.aux is not None else {}
         if cues is not None:
-            aux["cue"] = out["cue_loss"]  # weight 1: the estimate's only teacher
+            aux["cue"] = out["cue_loss"]
         self.last_aux = {"action": out["loss"].detach(), **{k: v.detach() for k, v in aux.items()}}
-        return out["loss"] + sum(self.aux_weights.get(k, 1.0) * v for k, v in aux.items()
-                                 if self.aux_weights.get(k, 1.0))
+        return out["loss"] + sum(self.aux_weights[k] * v for k, v in aux.items() if self.aux_weights[k])
 
 
 class MicroBatches(torch.utils.data.Dataset):
