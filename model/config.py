@@ -20,7 +20,7 @@ from typing import Any
 ATTENTION_MODES = ("block_causal", "demo_obs_joint")
 ATTENTION_ALIASES = {"paper": "demo_obs_joint"}  # old names, still read (config.json files, flags) and mapped
 NUMERICS = ("pi0", "legacy")
-VISION_STEMS = ("patch", "conv")
+VISION_STEMS = ("patch", "conv", "patch_conv")
 # the variants (demo encoders) and heads are the keys of model/registry.py's DEMO_ENCODERS and ACTION_HEADS
 
 
@@ -39,7 +39,7 @@ class VisionConfig:
     depth: int = 27
     mlp: int = 4304
     heads: int = 16
-    stem: str = "patch"  # "patch" (linear patch embedding, SigLIP's) | "conv" (stride-2 convolutions, vision.py)
+    stem: str = "patch"  # "patch" (SigLIP's linear map) | "conv" (stride-2 convolutions) | "patch_conv" (vision.py)
 
     @property
     def num_patches(self) -> int:
@@ -132,7 +132,7 @@ class ModelConfig:
         need(v.image_size[0] % v.patch == 0 and v.image_size[1] % v.patch == 0, "image_size must be a multiple of patch")
         need(v.width % v.heads == 0, "vision width must be a multiple of its heads")
         need(v.stem in VISION_STEMS, f"vision stem must be one of {VISION_STEMS}, got {v.stem!r}")
-        need(v.stem != "conv" or (v.patch & (v.patch - 1) == 0 and v.patch >= 2),
+        need("conv" not in v.stem or (v.patch & (v.patch - 1) == 0 and v.patch >= 2),
              f"the conv stem needs a power-of-two patch, got {v.patch}")
         for comp in (self.image_compressor, self.state_compressor, self.action_compressor):
             need(comp.width % comp.heads == 0, "compressor width must be a multiple of its heads")

@@ -1,6 +1,6 @@
 """The vision stems: the conv stem (preset cpu_conv) makes the same token grid as the patch stem, learns, round-trips
-through a checkpoint, and the bundled checkpoint (patch stem, written before the field existed) still loads and
-answers as it did."""
+through a checkpoint; `patch_conv` extends a patch policy exactly; and the bundled checkpoint (patch stem, written
+before the field existed) still loads and answers as it did."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import torch
 from test_model_common import make_demo, make_obs
 
 from contextflow.model import VisionConfig, build_policy, get_config, load_checkpoint, save_checkpoint
+from contextflow.model.checkpoint import extend_policy
 from contextflow.model.vision import ConvStem
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -50,6 +51,23 @@ def test_conv_stem_checkpoint_round_trips_exactly(tmp_path):
     q = load_checkpoint(tmp_path / "ck")
     assert q.config.vision.stem == "conv"
     np.testing.assert_array_equal(bundle_actions(p), bundle_actions(q))
+
+
+def test_patch_conv_extends_a_patch_policy_exactly(tmp_path):
+    """A conv stem beside a trained patch map (stem `patch_conv`) answers bit for bit as the patch policy did until
+    its last layer moves (it starts at zero), and round-trips through a checkpoint."""
+    plain = build_policy("tiny", seed=1)
+    both = extend_policy(plain, vision=dataclasses.replace(plain.config.vision, stem="patch_conv"))
+    assert isinstance(both.vision.stem, ConvStem) and hasattr(both.vision, "patch_embed")
+    np.testing.assert_array_equal(bundle_actions(plain), bundle_actions(both))
+    with torch.no_grad():
+        both.vision.stem.net[-1].weight.normal_(0, 0.1)
+    moved = bundle_actions(both)
+    assert not np.array_equal(bundle_actions(plain), moved)
+    save_checkpoint(both, tmp_path / "ck")
+    again = load_checkpoint(tmp_path / "ck")
+    assert again.config.vision.stem == "patch_conv"
+    np.testing.assert_array_equal(moved, bundle_actions(again))
 
 
 def test_conv_stem_learns_where_a_bright_square_is():

@@ -153,6 +153,26 @@ def test_cli_trains_resumes_and_extends(data, tmp_path, capsys):
     assert "nothing" in capsys.readouterr().err
 
 
+def test_cli_init_extends_a_patch_checkpoint_with_a_conv_stem(data, tmp_path, capsys):
+    """--init with --vision-stem patch_conv: the run starts from the checkpoint's weights plus a zero-started conv
+    stem, trains it and serves it; a trained stem cannot be swapped for another; a new run takes any stem."""
+    args = ["--data", str(data), "--recipe", "tiny", "--split", "none", "--batch-size", "2", "--threads", "1",
+            "--no-progress"]
+    assert cli.main([*args, "--out", str(tmp_path / "base"), "--steps", "2"]) == 0
+    assert cli.main([*args, "--out", str(tmp_path / "both"), "--steps", "3", "--init", str(tmp_path / "base"),
+                     "--vision-stem", "patch_conv"]) == 0
+    policy = load_checkpoint(tmp_path / "both")
+    assert policy.config.vision.stem == "patch_conv"
+    assert float(policy.vision.stem.net[-1].weight.abs().sum()) > 0  # it trained
+    base = load_checkpoint(tmp_path / "base").state_dict()
+    assert all(k in policy.state_dict() for k in base)
+    assert cli.main([*args, "--out", str(tmp_path / "no"), "--steps", "1", "--init", str(tmp_path / "both"),
+                     "--vision-stem", "conv"]) == 2
+    assert "can only be extended" in capsys.readouterr().err
+    assert cli.main([*args, "--out", str(tmp_path / "conv"), "--steps", "1", "--vision-stem", "conv"]) == 0
+    assert load_checkpoint(tmp_path / "conv").config.vision.stem == "conv"  # a new run takes any stem
+
+
 def test_cli_preset_is_the_old_name_of_recipe(data, tmp_path):
     """contextflow-train's --recipe was --preset (and --attention demo_obs_joint was paper): the old flags still
     train, with the recipe and mode they name."""

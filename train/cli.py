@@ -37,7 +37,7 @@ _OVERRIDES = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..model.config import ATTENTION_MODES, canonical_attention  # (they load torch: not at import time)
+    from ..model.config import ATTENTION_MODES, VISION_STEMS, canonical_attention  # (torch: not at import)
     from ..model.registry import ACTION_HEADS, DEMO_ENCODERS
 
     p = argparse.ArgumentParser(prog="contextflow-train", description=__doc__.split("\n\n")[0],
@@ -123,6 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "and the action tokens get the estimate (model/cues.py; trained on datasets collected with "
                         "--labels). With --init, the checkpoint is extended by the cue layers (its answers "
                         "unchanged until they train)")
+    m.add_argument("--vision-stem", choices=VISION_STEMS,
+                   help="how image tokens are made (model/vision.py); with --init, a 'patch' checkpoint is extended "
+                        "to 'patch_conv' (a conv stem beside its patch map, answers unchanged until it trains)")
     m.add_argument("--tokenizer", metavar="PATH.model",
                    help="SentencePiece model for prompts (PaliGemma's paligemma_tokenizer.model with --init-pi0), "
                         "in pi0's prompt format; copied into the checkpoint (unset: byte-level)")
@@ -135,7 +138,7 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
 
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
     model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer",
-                                                     "object_cues") if getattr(args, k) is not None}
+                                                     "object_cues", "vision_stem") if getattr(args, k) is not None}
     out = Path(args.out)
     if args.resume:
         saved_path = out / "train_config.json"

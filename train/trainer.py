@@ -23,6 +23,7 @@ import math
 import os
 import shutil
 import time
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from torch import nn
 from ..datasets import EpisodeReader, EpisodeStore, open_dataset
 from ..model import ContextFlowPolicy, build_policy, get_config, load_checkpoint, save_checkpoint
 from ..model.checkpoint import TOKENIZER, extend_policy
+from ..model.config import ModelConfig
 from ..model.cues import CueLabels
 from ..model.text import SentencePieceTokenizer
 from ..protocol import DemoSpec
@@ -141,6 +143,21 @@ def hold_out_validation(reader: EpisodeReader, episodes: list[int], per_task: in
     return [i for i in episodes if i not in val], [i for i in episodes if i in val]
 
 
+def _extensions(config: ModelConfig, overrides: dict) -> dict:
+    """The changes by which model overrides extend an --init checkpoint of `config` (`extend_policy`): object cues,
+    a conv stem beside a patch map. Other overrides of a trained model's shape are not applied to it."""
+    changes: dict = {}
+    if overrides.get("object_cues") and not config.object_cues:
+        changes["object_cues"] = True
+    stem = overrides.get("vision_stem")
+    if stem is not None and stem != config.vision.stem:
+        if (config.vision.stem, stem) != ("patch", "patch_conv"):
+            raise ValueError(f"--vision-stem {stem}: --init's checkpoint has the {config.vision.stem!r} stem; a "
+                             f"trained stem can only be extended, 'patch' to 'patch_conv'")
+        changes["vision"] = dataclasses.replace(config.vision, stem=stem)
+    return changes
+
+
 def _decay_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -> list[dict]:
     decay = [p for n, p in params if p.ndim >= 2 and "embed" not in n]
     rest = [p for n, p in params if not (p.ndim >= 2 and "embed" not in n)]
@@ -211,12 +228,16 @@ class Trainer:
                 raise ValueError(f"--init {init}: cameras {mcfg.cameras}, dims ({mcfg.state_dim}, {mcfg.action_dim})"
                                  f" do not match the dataset's {self.reader.cameras}, "
                                  f"({state.shape[1]}, {actions.shape[1]})")
-            if self.model_overrides.get("object_cues") and not mcfg.object_cues:  # the cue layers join it
-                self._init_policy = extend_policy(self._init_policy, object_cues=True)
+            changes = _extensions(mcfg, self.model_overrides)
+            if changes:  # new layers join the trained weights
+                self._init_policy = extend_policy(self._init_policy, **changes)
                 mcfg = self._init_policy.config
         else:
+            fields = {k: v for k, v in self.model_overrides.items() if k != "vision_stem"}
             mcfg = get_config(config.model, cameras=self.reader.cameras, state_dim=int(state.shape[1]),
-                              action_dim=int(actions.shape[1]), **self.model_overrides)
+                              action_dim=int(actions.shape[1]), **fields)
+            if "vision_stem" in self.model_overrides:
+                mcfg = mcfg.replace(vision=dataclasses.replace(mcfg.vision, stem=self.model_overrides["vision_stem"]))
         self.model_config = mcfg
         self.store = EpisodeStore(self.reader, mcfg.image_size, int(config.cache_gb * (1 << 30)))
         self.stats = compute_norm_stats(self.store, self.train_episodes)
