@@ -160,3 +160,24 @@ def test_object_cues_learn_the_labels_and_are_served(data, tmp_path):
     policy = load_checkpoint(tmp_path / "out")
     assert policy.config.object_cues and policy.cues is not None
     assert float(policy.cues.embed.weight.detach().abs().sum()) > 0  # the action loss trained the embedding
+
+
+def test_cue_lr_scale_speeds_only_the_cue_embedding(data, tmp_path):
+    """--cue-lr-scale: the zero-started cue embedding steps X times as far on the same first step (AdamW's first
+    update is lr * sign(grad)) while every other weight takes the very same step; without cues it is refused."""
+    def first_step(scale: float, name: str) -> dict[str, torch.Tensor]:
+        cfg = aux_recipe(steps=4, aux_pos=0.0, aux_role=0.0, aux_objectness=0.0, cue_lr_scale=scale)
+        trainer = Trainer(data, tmp_path / name, cfg, split="none", progress=False,
+                          model_overrides={"object_cues": True})
+        trainer.train(stop_at=1)
+        return {n: p.detach().clone() for n, p in trainer.policy.named_parameters()}
+
+    plain, fast = first_step(1.0, "x1"), first_step(10.0, "x10")
+    for n in plain:
+        if n.startswith("cues.embed."):
+            ratio = fast[n].abs().max() / plain[n].abs().max()
+            assert 9.9 < float(ratio) < 10.1, (n, float(ratio))
+        else:
+            assert torch.equal(plain[n], fast[n]), n
+    with pytest.raises(ValueError, match="no object cues"):
+        Trainer(data, tmp_path / "none", aux_recipe(cue_lr_scale=10.0), split="none", progress=False)

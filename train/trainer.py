@@ -158,10 +158,23 @@ def _extensions(config: ModelConfig, overrides: dict) -> dict:
     return changes
 
 
-def _decay_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -> list[dict]:
+CUE_EMBED = "cues.embed."  # the object-cue channel into the action tokens (model/cues.py)
+
+
+def _param_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float, cue_lr_scale: float = 1.0) -> list[dict]:
+    """AdamW groups: decay on weight matrices only (not biases, norms, embeddings). With cue_lr_scale != 1 the cue
+    embedding has a group of its own whose `lr_scale` the loop multiplies the schedule by; at 1 there are the two
+    groups of older runs, so they resume."""
+    own = [p for n, p in params if CUE_EMBED in n] if cue_lr_scale != 1.0 else []
+    params = [(n, p) for n, p in params if not any(p is q for q in own)]
     decay = [p for n, p in params if p.ndim >= 2 and "embed" not in n]
     rest = [p for n, p in params if not (p.ndim >= 2 and "embed" not in n)]
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+    if cue_lr_scale != 1.0 and not own:
+        raise ValueError(f"cue_lr_scale {cue_lr_scale}: the model has no object cues (train with --object-cues)")
+    if own:
+        groups.append({"params": own, "weight_decay": 0.0, "lr_scale": cue_lr_scale})
+    return groups
 
 
 class Trainer:
@@ -300,8 +313,8 @@ class Trainer:
         named += [(f"aux.{n}", p) for n, p in (self.aux.named_parameters() if self.aux is not None else ())]
         self.params = [p for _, p in named]
         fused = dev.type == "cuda" and not self.fsdp
-        self.opt = torch.optim.AdamW(_decay_groups(named, config.weight_decay), lr=config.lr, betas=config.betas,
-                                     eps=config.eps, fused=fused or None)
+        groups = _param_groups(named, config.weight_decay, config.cue_lr_scale)
+        self.opt = torch.optim.AdamW(groups, lr=config.lr, betas=config.betas, eps=config.eps, fused=fused or None)
         self.ema = EMA(self.policy, config.ema_decay) if config.ema_decay else None
 
     def _log_setup(self) -> None:
@@ -510,7 +523,7 @@ class Trainer:
             t0 = time.perf_counter()
             lr = cosine_lr(self.step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
             for g in self.opt.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             total = torch.zeros((), device=d.device)
             dims = torch.zeros(self.model_config.pad_dim, device=d.device)
             for micro in range(cfg.grad_accum):
