@@ -77,10 +77,13 @@ class VisionEncoder(nn.Module):
         """images: uint8 [N, H, W, 3] -> tokens [N, P, out_dim] (P patches, row-major)."""
         dtype = self.pos_embed.dtype
         x = images.permute(0, 3, 1, 2).to(dtype) * (2.0 / 255.0) - 1.0  # [N, 3, H, W] in [-1, 1]
-        stem = self.cfg.stem
-        x = self.stem(x) if stem == "conv" else self.patch_embed(x) if stem == "patch" else \
-            self.patch_embed(x) + self.stem(x)
-        x = x.flatten(2).transpose(1, 2) + self.pos_embed  # [N, P, width]
+        if self.cfg.stem == "conv":
+            y = self.stem(x)
+        else:
+            y = self.patch_embed(x)
+            if self.cfg.stem == "patch_conv":
+                y = y + self.stem(x)
+        x = y.flatten(2).transpose(1, 2) + self.pos_embed  # [N, P, width]
         for block in self.blocks:
             x = block(x)
         return self.projector(self.norm(x))

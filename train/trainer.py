@@ -23,8 +23,7 @@ import math
 import os
 import shutil
 import time
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -154,7 +153,7 @@ def _extensions(config: ModelConfig, overrides: dict) -> dict:
         if (config.vision.stem, stem) != ("patch", "patch_conv"):
             raise ValueError(f"--vision-stem {stem}: --init's checkpoint has the {config.vision.stem!r} stem; a "
                              f"trained stem can only be extended, 'patch' to 'patch_conv'")
-        changes["vision"] = dataclasses.replace(config.vision, stem=stem)
+        changes["vision"] = replace(config.vision, stem=stem)
     return changes
 
 
@@ -165,16 +164,15 @@ def _param_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float, c
     """AdamW groups: decay on weight matrices only (not biases, norms, embeddings). With cue_lr_scale != 1 the cue
     embedding has a group of its own whose `lr_scale` the loop multiplies the schedule by; at 1 there are the two
     groups of older runs, so they resume."""
-    own = [p for n, p in params if CUE_EMBED in n] if cue_lr_scale != 1.0 else []
-    params = [(n, p) for n, p in params if not any(p is q for q in own)]
+    own = cue_lr_scale != 1.0
+    cue = [p for n, p in params if own and CUE_EMBED in n]
+    if own and not cue:
+        raise ValueError(f"cue_lr_scale {cue_lr_scale}: the model has no object cues (train with --object-cues)")
+    params = [(n, p) for n, p in params if not (own and CUE_EMBED in n)]
     decay = [p for n, p in params if p.ndim >= 2 and "embed" not in n]
     rest = [p for n, p in params if not (p.ndim >= 2 and "embed" not in n)]
     groups = [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
-    if cue_lr_scale != 1.0 and not own:
-        raise ValueError(f"cue_lr_scale {cue_lr_scale}: the model has no object cues (train with --object-cues)")
-    if own:
-        groups.append({"params": own, "weight_decay": 0.0, "lr_scale": cue_lr_scale})
-    return groups
+    return groups + ([{"params": cue, "weight_decay": 0.0, "lr_scale": cue_lr_scale}] if cue else [])
 
 
 class Trainer:
@@ -250,7 +248,7 @@ class Trainer:
             mcfg = get_config(config.model, cameras=self.reader.cameras, state_dim=int(state.shape[1]),
                               action_dim=int(actions.shape[1]), **fields)
             if "vision_stem" in self.model_overrides:
-                mcfg = mcfg.replace(vision=dataclasses.replace(mcfg.vision, stem=self.model_overrides["vision_stem"]))
+                mcfg = mcfg.replace(vision=replace(mcfg.vision, stem=self.model_overrides["vision_stem"]))
         self.model_config = mcfg
         self.store = EpisodeStore(self.reader, mcfg.image_size, int(config.cache_gb * (1 << 30)))
         self.stats = compute_norm_stats(self.store, self.train_episodes)
