@@ -314,7 +314,9 @@ def _poisoned_robots(url: str, meta, active, stop) -> None:
 
 def test_poisoned_demos_do_not_slow_benign_robots(tiny_ckpt, meta):
     # Four benign robots infer as fast as they can; four poisoned ones join in every other phase. Benign answers per
-    # phase with poisoned neighbours must stay within 20% of those without (before: ~25%, a retry storm).
+    # phase with poisoned neighbours must stay within 30% of those without. The server before the fix (a retry storm)
+    # measured 0.29; today's measures 0.76-1.07 on the 2-core box, where the poisoners' own client process takes a
+    # share of the two cores whatever the server does, so the bound sits between the two with room for that noise.
     import multiprocessing
 
     srv = ServerProcess(["--ckpt", str(tiny_ckpt)])
@@ -328,19 +330,16 @@ def test_poisoned_demos_do_not_slow_benign_robots(tiny_ckpt, meta):
         for t in threads:
             t.start()
         assert wait_until(lambda: sum(counts) > 20, timeout=60)
-        alone = beside = 0
-        for phase in range(8):  # alternating, so the box's slow phases hit both alike
+        phases: dict[bool, list[int]] = {False: [], True: []}
+        for phase in range(10):  # alternating, so the box's slow phases hit both alike
             poisoned = phase % 2 == 1
             (active.set if poisoned else active.clear)()
             time.sleep(0.3)  # let the phase settle
             start = sum(counts)
             time.sleep(2.0)
-            if poisoned:
-                beside += sum(counts) - start
-            else:
-                alone += sum(counts) - start
-        ratio = beside / alone
-        assert ratio > 0.8, (beside, alone)
+            phases[poisoned].append(sum(counts) - start)
+        ratio = sum(phases[True]) / sum(phases[False])
+        assert ratio > 0.7, f"benign answers per phase, alone {phases[False]}, beside poisoned {phases[True]}"
         assert srv.log().count("Traceback") <= 3  # rate-limited, if any
     finally:
         stop.set()
