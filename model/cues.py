@@ -10,6 +10,12 @@ part can be learned on exact cues: in training a share of the samples get the la
 (`cue_teacher` in the training recipe), while serving always uses the estimate (no labels exist there).
 
 The embedding starts at zero, so a checkpoint extended with cues answers exactly as before until it trains.
+
+`cue_readout` adds a second, more direct path (`CueReadout`): the head's output gets sum_j G(h)_pj * cue_j, a gain
+per output dim and cue dim that the action token's output h sets. An approach "move toward the object" is then a
+gain the tokens choose per phase, not a position the transformer must carry from its input to its output: sessions
+8-9 measured that the input bias alone leaves the actions where the images put them (true cues moved the grasp
+proxy by 0.2 cm). It too starts at zero.
 """
 
 from __future__ import annotations
@@ -33,13 +39,32 @@ class CueLabels:
     teacher: torch.Tensor  # bool [B]: feed the label instead of the estimate (where valid)
 
 
+class CueReadout(nn.Module):
+    """What the cues add to the head's output: [B, H, P] = sum_j G(h)[.., p, j] * cue_j, G a linear map of A's
+    outputs h (zero at the start)."""
+
+    def __init__(self, width: int, pad_dim: int) -> None:
+        super().__init__()
+        self.pad_dim = pad_dim
+        self.gain = nn.Linear(width, pad_dim * CUE_DIM)
+        nn.init.zeros_(self.gain.weight)
+        nn.init.zeros_(self.gain.bias)
+
+    def forward(self, h: torch.Tensor, cues: torch.Tensor) -> torch.Tensor:
+        """h [B, H, C2], cues [B, CUE_DIM] -> [B, H, P] float32."""
+        g = self.gain(h).float().unflatten(-1, (self.pad_dim, CUE_DIM))
+        return torch.einsum("bhpj,bj->bhp", g, cues.float())
+
+
 class ObjectCues(nn.Module):
-    def __init__(self, width: int) -> None:
+    def __init__(self, width: int, readout_dim: int | None = None) -> None:
+        """`readout_dim` (the head's pad_dim): also the CueReadout path; None: the input bias only."""
         super().__init__()
         self.estimate = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, CUE_DIM))
         self.embed = nn.Linear(CUE_DIM, width)
         nn.init.zeros_(self.embed.weight)
         nn.init.zeros_(self.embed.bias)
+        self.readout = CueReadout(width, readout_dim) if readout_dim is not None else None
 
     def forward(self, state_out: torch.Tensor) -> torch.Tensor:
         """Block S's output [B, C2] -> the estimated cues [B, CUE_DIM] (float32, CUE_UNIT_M units)."""

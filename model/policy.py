@@ -33,7 +33,7 @@ from .text import make_tokenizer
 from .vision import VisionEncoder
 
 
-Prefix = tuple[KVCache, "torch.Tensor | None"]  # D+O+S's KV, and the cues' bias of the action tokens (or None)
+Prefix = tuple[KVCache, "torch.Tensor | None"]  # D+O+S's KV, and the object cues [B, CUE_DIM] (or None)
 
 
 class NonFiniteActions(FloatingPointError):
@@ -59,7 +59,8 @@ class ContextFlowPolicy(nn.Module):
         self.text_embed = ScaledEmbedding(config.vocab_size, c1, c1 ** 0.5 if pi0 else 1.0)
         self.transformer = JointTransformer(config.context, config.action, config.rope_base, pi0)
         self.head = ACTION_HEADS[config.head](config)
-        self.cues = ObjectCues(config.action.width) if config.object_cues else None  # cues.py
+        self.cues = (ObjectCues(config.action.width, config.pad_dim if config.cue_readout else None)
+                     if config.object_cues else None)  # cues.py
         # block ids of D, O, S, A
         self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)
         self.rtc_config = RTCConfig()
@@ -142,7 +143,7 @@ class ContextFlowPolicy(nn.Module):
         return self.transformer(segs, torch.cat([d_mask, o_mask], 1), want_out=[False, False])[1]
 
     def _prefix(self, obs: ObsBatch, cache: DemoCache) -> Prefix:
-        """KV of D + O + S for one call (and the cues' action bias): computed once, reused by every Euler step."""
+        """KV of D + O + S for one call (and the cue estimate): computed once, reused by every Euler step."""
         o, o_mask = self.embed_observation(obs, cache.prompt_tokens, cache.prompt_mask)
         if cache.kv is not None:  # block-causal: O attends to the session's cached D
             kv = self.transformer([(o, CONTEXT, self.blocks[1])], o_mask, past=cache.kv, want_out=[False])[1]
@@ -154,10 +155,10 @@ class ContextFlowPolicy(nn.Module):
         s = self.head.embed_state(obs.state)
         valid = torch.ones(s.shape[:2], dtype=torch.bool, device=s.device)
         (out,), kv = self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[self.cues is not None])
-        return kv, None if self.cues is None else self.cues.action_bias(self.cues(out[:, 0]))
+        return kv, None if self.cues is None else self.cues(out[:, 0])
 
     def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None) -> torch.Tensor:
-        kv, bias = prefix
+        kv, cues = prefix
         valid = torch.ones(noise.shape[:2], dtype=torch.bool, device=noise.device)
         # once per call, not per step: room for A's keys after the prefix, and A's additive mask (A sees every
         # valid prefix token and all of A)
@@ -167,27 +168,33 @@ class ContextFlowPolicy(nn.Module):
         mask = mask.masked_fill(~buf.valid, float("-inf"))[:, None, None]  # [B, 1, 1, Tk]
 
         def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # one Euler step's network call
-            a = self._action_tokens(x, s, bias)
+            a = self._action_tokens(x, s, cues)
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=buf, want_kv=False,
                                        write_at=start, mask=mask)
-            return self.head.readout(h)
+            return self._readout(h, cues)
 
         guide = self._guidance(rtc, noise.shape[0])
         if guide is None:
             return self.head.sample(predict, noise)  # [B, H, P] normalized
 
         def predict_fresh(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # the same step, for autograd:
-            a = self._action_tokens(x, s, bias)  # A's keys go into a fresh copy of the buffer, not the shared one
+            a = self._action_tokens(x, s, cues)  # A's keys go into a fresh copy of the buffer, not the shared one
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv.with_room(noise.shape[1]),
                                        want_kv=False, write_at=start, mask=mask)
-            return self.head.readout(h)
+            return self._readout(h, cues)
 
         return guided_euler_sample(predict_fresh, noise, self.config.flow_steps, guide,
                                    self.head.real_dims(noise.device))
 
-    def _action_tokens(self, x: torch.Tensor, s: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    def _action_tokens(self, x: torch.Tensor, s: torch.Tensor, cues: torch.Tensor | None) -> torch.Tensor:
         a = self.head.embed_actions(x, s)
-        return a if bias is None else a + bias
+        return a if cues is None else a + self.cues.action_bias(cues)
+
+    def _readout(self, h: torch.Tensor, cues: torch.Tensor | None) -> torch.Tensor:
+        out = self.head.readout(h)
+        if cues is None or self.cues.readout is None:
+            return out
+        return out + self.cues.readout(h, cues) * self.head.real_dims(h.device)
 
     def _guidance(self, rtc: list[dict | None] | None, b: int) -> Guidance | None:
         """RTC targets and weights of a batch; None when no sample asks for RTC (the plain sampler runs)."""
@@ -282,7 +289,7 @@ class ContextFlowPolicy(nn.Module):
                            cues: CueLabels | None, features: dict | None) -> tuple[Predict, torch.Tensor]:
         """Block-causal with object cues: one pass over O+S attending to block D's KV gives S's output, hence the
         cue estimate; the action tokens, biased by it (or, where `cues.teacher`, by the label), then attend to
-        D+O+S's KV. -> (predict(x, s) -> head output [B, H, P], the estimate [B, CUE_DIM])."""
+        D+O+S's KV (and with `cue_readout` the same cues enter their readout). -> (predict(x, s) -> head output [B, H, P], the estimate [B, CUE_DIM])."""
         o, o_mask = self.embed_observation(obs, prompt, prompt_mask)
         st = self.head.embed_state(obs.state)
         one = torch.ones(st.shape[0], 1, dtype=torch.bool, device=st.device)
@@ -294,13 +301,12 @@ class ContextFlowPolicy(nn.Module):
         fed = estimate.detach()  # the action loss does not train the estimate: its own loss does (cues.py)
         if cues is not None:
             fed = torch.where((cues.teacher & cues.valid)[:, None], cues.target.to(fed.dtype), fed)
-        bias = self.cues.action_bias(fed)
 
         def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-            a = self._action_tokens(x, s, bias)
+            a = self._action_tokens(x, s, fed)
             valid = torch.ones(a.shape[:2], dtype=torch.bool, device=a.device)
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv, want_kv=False)
-            return self.head.readout(h)
+            return self._readout(h, fed)
 
         return predict, estimate
 

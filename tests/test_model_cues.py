@@ -1,6 +1,7 @@
-"""Object cues (model/cues.py): block S's estimate of where the demo's object is, fed to the action tokens. The
-extension starts exact (zero embedding), the cached sampler equals the re-encoding one and the training forward,
-the layers round-trip through a checkpoint, and the config refuses the attention mode they cannot work in."""
+"""Object cues (model/cues.py): block S's estimate of where the demo's object is, fed to the action tokens (and,
+with cue_readout, to their readout). The extension starts exact (zero embedding and gain), the cached sampler equals
+the re-encoding one and the training forward, the readout moves the served actions by its gain times the cues, the
+layers round-trip through a checkpoint, and the config refuses the modes they cannot work in."""
 
 from __future__ import annotations
 
@@ -25,26 +26,59 @@ def answers(policy, seed: int = 0, n: int = 2) -> np.ndarray:
 
 
 def with_live_cues(policy):
-    """The cue embedding at random values (it starts at zero), so the estimate moves the actions."""
+    """The cue embedding (and readout gain) at random values (they start at zero), so the estimate moves the
+    actions."""
     torch.manual_seed(5)
     with torch.no_grad():
-        policy.cues.embed.weight.normal_(0, 0.5)
-        policy.cues.embed.bias.normal_(0, 0.5)
+        layers = [policy.cues.embed] + ([policy.cues.readout.gain] if policy.cues.readout is not None else [])
+        for layer in layers:
+            layer.weight.normal_(0, 0.5)
+            layer.bias.normal_(0, 0.5)
     return policy
 
 
-def test_extending_a_policy_with_cues_leaves_its_answers_bit_identical():
+def cued_config(readout: bool):
+    return get_config("tiny", object_cues=True, cue_readout=readout)
+
+
+@pytest.mark.parametrize("readout", [False, True])
+def test_extending_a_policy_with_cues_leaves_its_answers_bit_identical(readout):
     plain = build_policy("tiny", seed=1)
-    cued = extend_policy(plain, object_cues=True)
+    cued = extend_policy(plain, object_cues=True, cue_readout=readout)
     assert cued.config.object_cues and cued.cues is not None and plain.cues is None
+    assert (cued.cues.readout is not None) == readout
     np.testing.assert_array_equal(answers(plain), answers(cued))
     assert not np.array_equal(answers(plain), answers(with_live_cues(cued)))  # ... until the embedding moves
     with pytest.raises(ValueError, match="drops cues"):
-        extend_policy(cued, object_cues=False)
+        extend_policy(cued, object_cues=False, cue_readout=False)
 
 
-def test_cached_sampling_equals_re_encoding_with_live_cues():
-    policy = with_live_cues(build_policy(get_config("tiny", object_cues=True), seed=2))
+def test_the_readout_moves_served_actions_by_its_gain_times_the_cues():
+    """With the gain's bias B alone (weight zero, embedding zero) the velocity gains B @ cues, so a one-step sampler's
+    chunk moves by exactly B @ (c1 - c0) in normalized units: the path a cue takes to the actions served. (With more
+    steps the shifted chunk is also the next step's input, so the shift is no longer exact.)"""
+    policy = build_policy(get_config("tiny", object_cues=True, cue_readout=True, flow_steps=1), seed=3)
+    p = policy.config.pad_dim
+    gain = torch.randn(p, CUE_DIM)
+    with torch.no_grad():
+        policy.cues.readout.gain.bias.copy_(gain.flatten())
+    c0, c1 = torch.zeros(1, CUE_DIM), torch.randn(1, CUE_DIM)
+
+    def served(cues):
+        policy.cues.forward = lambda state_out: cues.expand(len(state_out), -1)  # the estimate replaced (oracle)
+        try:
+            return answers(policy, n=1)[0]
+        finally:
+            del policy.cues.forward
+
+    shift = (served(c1) - served(c0)) / (policy.norm_stats.action_std + 1e-6)
+    want = (gain @ c1[0])[: policy.config.action_dim].numpy()
+    np.testing.assert_allclose(shift, np.broadcast_to(want, shift.shape), atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("readout", [False, True])
+def test_cached_sampling_equals_re_encoding_with_live_cues(readout):
+    policy = with_live_cues(build_policy(cued_config(readout), seed=2))
     rng = np.random.default_rng(3)
     demos = [make_demo(policy.config, rng) for _ in range(2)]
     obs = [make_obs(policy.config, rng) for _ in range(2)]
@@ -54,11 +88,12 @@ def test_cached_sampling_equals_re_encoding_with_live_cues():
     np.testing.assert_allclose(cached, fresh, atol=1e-5, rtol=0)
 
 
-def test_training_forward_equals_the_cached_step_and_teacher_cues_feed_the_labels():
+@pytest.mark.parametrize("readout", [False, True])
+def test_training_forward_equals_the_cached_step_and_teacher_cues_feed_the_labels(readout):
     """compute_loss's predict (O+S, then A against their KV) is the cached sampler's step; with every sample
     taught, the action tokens get the labels instead of the estimate, so the loss changes; the cue loss is the
     estimate's error against the labels."""
-    policy = with_live_cues(build_policy(get_config("tiny", object_cues=True), seed=2))
+    policy = with_live_cues(build_policy(cued_config(readout), seed=2))
     cfg, rng = policy.config, np.random.default_rng(4)
     demo, obs = make_demo(cfg, rng), make_obs(cfg, rng)
     actions = rng.normal(size=(cfg.action_horizon, cfg.action_dim)).astype(np.float32)
@@ -80,23 +115,26 @@ def test_training_forward_equals_the_cached_step_and_teacher_cues_feed_the_label
     # one Euler step through the serving cache = the training forward's prediction
     with torch.no_grad():
         db, ob = policy.collator.demos([demo]), policy.collator.observations([obs])
-        kv, bias = policy._prefix(ob, policy._encode(db))
+        kv, cues = policy._prefix(ob, policy._encode(db))
         x, s = policy.make_noise([3]), torch.tensor([0.3])
-        (h,), _ = policy.transformer([(policy.head.embed_actions(x, s) + bias, ACTION, policy.blocks[3])],
+        (h,), _ = policy.transformer([(policy._action_tokens(x, s, cues), ACTION, policy.blocks[3])],
                                      torch.ones(1, cfg.action_horizon, dtype=torch.bool), past=kv, want_kv=False)
         d, dm = policy.embed_demo(db)
         predict, _ = policy._predict_with_cues(policy._demo_kv(d, dm), ob, db.prompt_tokens, db.prompt_mask, None, None)
-        torch.testing.assert_close(policy.head.readout(h), predict(x, s), atol=1e-5, rtol=0)
+        torch.testing.assert_close(policy._readout(h, cues), predict(x, s), atol=1e-5, rtol=0)
 
 
-def test_cue_layers_round_trip_through_a_checkpoint(tmp_path):
-    policy = with_live_cues(build_policy(get_config("tiny", object_cues=True), seed=2))
+@pytest.mark.parametrize("readout", [False, True])
+def test_cue_layers_round_trip_through_a_checkpoint(tmp_path, readout):
+    policy = with_live_cues(build_policy(cued_config(readout), seed=2))
     save_checkpoint(policy, tmp_path / "ck")
     again = load_checkpoint(tmp_path / "ck")
-    assert again.config.object_cues
+    assert again.config.object_cues and again.config.cue_readout == readout
     np.testing.assert_array_equal(answers(policy), answers(again))
 
 
-def test_cues_need_block_causal_attention():
+def test_cues_need_block_causal_attention_and_the_readout_needs_cues():
     with pytest.raises(ValueError, match="object_cues needs attention='block_causal'"):
         get_config("tiny", object_cues=True, attention="demo_obs_joint")
+    with pytest.raises(ValueError, match="cue_readout needs object_cues"):
+        get_config("tiny", cue_readout=True)

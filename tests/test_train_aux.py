@@ -15,7 +15,7 @@ from contextflow.protocol import Episode
 from contextflow.train.aux import patch_histograms
 from contextflow.train.recipes import get_recipe
 from contextflow.train.sampler import collate
-from contextflow.train.trainer import Trainer
+from contextflow.train.trainer import Trainer, _extensions
 
 pytest.importorskip("pyarrow")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -162,22 +162,31 @@ def test_object_cues_learn_the_labels_and_are_served(data, tmp_path):
     assert float(policy.cues.embed.weight.detach().abs().sum()) > 0  # the action loss trained the embedding
 
 
-def test_cue_lr_scale_speeds_only_the_cue_embedding(data, tmp_path):
-    """--cue-lr-scale: the zero-started cue embedding steps X times as far on the same first step (AdamW's first
+def test_cue_lr_scale_speeds_only_the_cue_channel(data, tmp_path):
+    """--cue-lr-scale: the zero-started cue embedding and readout gain step X times as far on the same first step (AdamW's first
     update is lr * sign(grad)) while every other weight takes the very same step; without cues it is refused."""
     def first_step(scale: float, name: str) -> dict[str, torch.Tensor]:
         cfg = aux_recipe(steps=4, aux_pos=0.0, aux_role=0.0, aux_objectness=0.0, cue_lr_scale=scale)
         trainer = Trainer(data, tmp_path / name, cfg, split="none", progress=False,
-                          model_overrides={"object_cues": True})
+                          model_overrides={"object_cues": True, "cue_readout": True})
         trainer.train(stop_at=1)
         return {n: p.detach().clone() for n, p in trainer.policy.named_parameters()}
 
     plain, fast = first_step(1.0, "x1"), first_step(10.0, "x10")
     for n in plain:
-        if n.startswith("cues.embed."):
+        if n.startswith(("cues.embed.", "cues.readout.")):
             ratio = fast[n].abs().max() / plain[n].abs().max()
             assert 9.9 < float(ratio) < 10.1, (n, float(ratio))
         else:
             assert torch.equal(plain[n], fast[n]), n
     with pytest.raises(ValueError, match="no object cues"):
         Trainer(data, tmp_path / "none", aux_recipe(cue_lr_scale=10.0), split="none", progress=False)
+
+
+def test_init_checkpoints_are_extended_by_the_cue_readout():
+    """--init CKPT --object-cues --cue-readout adds both (model/checkpoint.py extend_policy starts them at zero);
+    on a checkpoint that has cues, the readout alone."""
+    plain = get_config("tiny")
+    assert _extensions(plain, {"object_cues": True, "cue_readout": True}) == {"object_cues": True, "cue_readout": True}
+    assert _extensions(plain.replace(object_cues=True), {"object_cues": True, "cue_readout": True}) == {
+        "cue_readout": True}

@@ -126,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "and the action tokens get the estimate (model/cues.py; trained on datasets collected with "
                         "--labels). With --init, the checkpoint is extended by the cue layers (its answers "
                         "unchanged until they train)")
+    m.add_argument("--cue-readout", action="store_true", default=None,
+                   help="with --object-cues: the cues also enter the action readout, through a gain per action dim "
+                        "that the action tokens set (model/cues.py CueReadout); with --init, added at zero")
     m.add_argument("--vision-stem", choices=VISION_STEMS,
                    help="how image tokens are made (model/vision.py); with --init, a 'patch' checkpoint is extended "
                         "to 'patch_conv' (a conv stem beside its patch map, answers unchanged until it trains)")
@@ -141,7 +144,8 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
 
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
     model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer",
-                                                     "object_cues", "vision_stem") if getattr(args, k) is not None}
+                                                     "object_cues", "cue_readout", "vision_stem")
+                       if getattr(args, k) is not None}
     out = Path(args.out)
     if args.resume:
         saved_path = out / "train_config.json"

@@ -148,6 +148,8 @@ def _extensions(config: ModelConfig, overrides: dict) -> dict:
     changes: dict = {}
     if overrides.get("object_cues") and not config.object_cues:
         changes["object_cues"] = True
+    if overrides.get("cue_readout") and not config.cue_readout:
+        changes["cue_readout"] = True
     stem = overrides.get("vision_stem")
     if stem is not None and stem != config.vision.stem:
         if (config.vision.stem, stem) != ("patch", "patch_conv"):
@@ -157,18 +159,19 @@ def _extensions(config: ModelConfig, overrides: dict) -> dict:
     return changes
 
 
-CUE_EMBED = "cues.embed."  # the object-cue channel into the action tokens (model/cues.py)
+CUE_CHANNEL = ("cues.embed.", "cues.readout.")  # where the object cues enter the action side (model/cues.py)
 
 
 def _param_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float, cue_lr_scale: float = 1.0) -> list[dict]:
     """AdamW groups: decay on weight matrices only (not biases, norms, embeddings). With cue_lr_scale != 1 the cue
-    embedding has a group of its own whose `lr_scale` the loop multiplies the schedule by; at 1 there are the two
-    groups of older runs, so they resume."""
+    channel (its embedding, and the readout gain if any) has a group of its own whose `lr_scale` the loop multiplies
+    the schedule by; at 1 there are the two groups of older runs, so they resume."""
     own = cue_lr_scale != 1.0
-    cue = [p for n, p in params if own and CUE_EMBED in n]
+    in_channel = lambda n: own and any(c in n for c in CUE_CHANNEL)  # noqa: E731
+    cue = [p for n, p in params if in_channel(n)]
     if own and not cue:
         raise ValueError(f"cue_lr_scale {cue_lr_scale}: the model has no object cues (train with --object-cues)")
-    params = [(n, p) for n, p in params if not (own and CUE_EMBED in n)]
+    params = [(n, p) for n, p in params if not in_channel(n)]
     decay = [p for n, p in params if p.ndim >= 2 and "embed" not in n]
     rest = [p for n, p in params if not (p.ndim >= 2 and "embed" not in n)]
     groups = [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
