@@ -11,7 +11,7 @@
 # Knobs (environment): OUT, PRESET, IMAGE, RENDER, EPISODES (per seen task), STEPS (per variant), TRIALS (per held-out
 # task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
 # thread each: 3 on 2 cores keeps both busy while one job's sim waits on its server), VARIANTS, SEED, TRAIN_FLAGS,
-# DATA, EXTRA_DATA, EVAL_FLAGS, CURVE_VARIANT, CURVE_STEPS, CURVE_TRIALS (see below).
+# DATA, EXTRA_DATA, EVAL_FLAGS, DEMOS_ONLY, CURVE_VARIANT, CURVE_STEPS, CURVE_TRIALS (see below).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 BIN=${BIN:-.venv/bin}
@@ -28,6 +28,7 @@ DATA=${DATA:-$OUT/data}    # the training datasets (collect writes here); data/i
 EXTRA_DATA=${EXTRA_DATA:-}    # more training datasets beside DATA's two (e.g. a LIBERO-90 collection); space-separated
 TRAIN_FLAGS=${TRAIN_FLAGS:-}  # more contextflow-train flags for every variant (e.g. --init checkpoints/default)
 EVAL_FLAGS=${EVAL_FLAGS:-}    # more contextflow-eval flags for every evaluation (e.g. --prompt=  : no task string, the demo alone)
+DEMOS_ONLY=${DEMOS_ONLY:-0}    # 1: the demos stage makes the eval demos alone, not offline.py's held-out episodes
 CURVE_VARIANT=${CURVE_VARIANT:-contextflow}  # `curve`: every saved step of this variant's run ...
 CURVE_STEPS=${CURVE_STEPS:-}                 # ... or these step folders (step_001000 ...)
 CURVE_TRIALS=${CURVE_TRIALS:-$TRIALS}        # ... with this many trials per held-out and seen task
@@ -71,6 +72,7 @@ demos_suite() {  # one demo per evaluated task from an init state past the trial
   # and two more episodes of each held-out task for offline.py's action error
   timed "demos_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${UNSEEN[$1]} ${SEEN_EVAL[$1]} --episodes 1 \
     --fill --start-index 45 --npz "$OUT/demos/$1" "${IMG[@]}" --seed 1 > "$OUT/logs/demos_$1.log" 2>&1
+  [[ $DEMOS_ONLY == 1 ]] && return
   timed "heldout_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${UNSEEN[$1]} --episodes 2 --fill \
     --start-index 30 --npz "$OUT/heldout/$1" "${IMG[@]}" --seed 2 > "$OUT/logs/heldout_$1.log" 2>&1
 }
