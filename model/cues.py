@@ -16,6 +16,11 @@ per output dim and cue dim that the action token's output h sets. An approach "m
 gain the tokens choose per phase, not a position the transformer must carry from its input to its output: sessions
 8-9 measured that the input bias alone leaves the actions where the images put them (true cues moved the grasp
 proxy by 0.2 cm). It too starts at zero.
+
+Blind action tokens (`CueLabels.blind` in training, `ContextFlowPolicy.blind_actions` when sampling): the action
+tokens do not attend to the current images' tokens, so where the object is reaches them only through the cues (and
+block S's one token). Trained on a share of the taught samples, it is what makes the cue necessary: with the images
+in view the action expert learns to ignore it (session 10's run I: true cues moved the proxy by < 0.1 cm).
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ class CueLabels:
     target: torch.Tensor  # f32 [B, CUE_DIM] in CUE_UNIT_M (the simulator's target_pos, destination_pos)
     valid: torch.Tensor  # bool [B]: the sample's dataset has labels
     teacher: torch.Tensor  # bool [B]: feed the label instead of the estimate (where valid)
+    blind: torch.Tensor | None = None  # bool [B]: the action tokens do not see the current images (see below)
 
 
 class CueReadout(nn.Module):

@@ -60,7 +60,8 @@ class ContextFlowPolicy(nn.Module):
         self.transformer = JointTransformer(config.context, config.action, config.rope_base, pi0)
         self.head = ACTION_HEADS[config.head](config)
         self.cues = (ObjectCues(config.action.width, config.pad_dim if config.cue_readout else None)
-                     if config.object_cues else None)  # cues.py
+                     if config.object_cues else None)
+        self.blind_actions = False  # object cues: the action tokens sample without the current images (cues.py)
         # block ids of D, O, S, A
         self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)
         self.rtc_config = RTCConfig()
@@ -154,8 +155,21 @@ class ContextFlowPolicy(nn.Module):
     def _add_state(self, obs: ObsBatch, kv: KVCache) -> Prefix:
         s = self.head.embed_state(obs.state)
         valid = torch.ones(s.shape[:2], dtype=torch.bool, device=s.device)
+        o_start = kv.length - obs.image_mask.shape[1] * self.config.vision.num_patches - obs.prompt_tokens.shape[1]
         (out,), kv = self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[self.cues is not None])
-        return kv, None if self.cues is None else self.cues(out[:, 0])
+        if self.cues is None:
+            return kv, None
+        if self.blind_actions:
+            kv = self._hide_images(kv, o_start, torch.ones(len(obs.state), dtype=torch.bool, device=kv.valid.device))
+        return kv, self.cues(out[:, 0])
+
+    def _hide_images(self, kv: KVCache, o_start: int, rows: torch.Tensor) -> KVCache:
+        """The prefix KV with the current images' tokens (from o_start) invalid in `rows` (bool [B]): for the action
+        tokens only, which attend to it after S has read them (blind action tokens, cues.py)."""
+        n = len(self.config.cameras) * self.config.vision.num_patches
+        valid = kv.valid.clone()
+        valid[rows, o_start:o_start + n] = False
+        return KVCache(kv.keys, kv.values, valid, kv.count)
 
     def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None) -> torch.Tensor:
         kv, cues = prefix
@@ -289,7 +303,8 @@ class ContextFlowPolicy(nn.Module):
                            cues: CueLabels | None, features: dict | None) -> tuple[Predict, torch.Tensor]:
         """Block-causal with object cues: one pass over O+S attending to block D's KV gives S's output, hence the
         cue estimate; the action tokens, biased by it (or, where `cues.teacher`, by the label), then attend to
-        D+O+S's KV (and with `cue_readout` the same cues enter their readout). -> (predict(x, s) -> head output [B, H, P], the estimate [B, CUE_DIM])."""
+        D+O+S's KV (and with `cue_readout` the same cues enter their readout); `cues.blind` rows' action tokens do
+        not see the current images. -> (predict(x, s) -> head output [B, H, P], the estimate [B, CUE_DIM])."""
         o, o_mask = self.embed_observation(obs, prompt, prompt_mask)
         st = self.head.embed_state(obs.state)
         one = torch.ones(st.shape[0], 1, dtype=torch.bool, device=st.device)
@@ -301,6 +316,8 @@ class ContextFlowPolicy(nn.Module):
         fed = estimate.detach()  # the action loss does not train the estimate: its own loss does (cues.py)
         if cues is not None:
             fed = torch.where((cues.teacher & cues.valid)[:, None], cues.target.to(fed.dtype), fed)
+            if cues.blind is not None:
+                kv = self._hide_images(kv, demo_kv.length, cues.blind)
 
         def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
             a = self._action_tokens(x, s, fed)

@@ -124,6 +124,39 @@ def test_training_forward_equals_the_cached_step_and_teacher_cues_feed_the_label
         torch.testing.assert_close(policy._readout(h, cues), predict(x, s), atol=1e-5, rtol=0)
 
 
+def test_blind_action_tokens_train_as_they_sample():
+    """A `blind` row's training prediction is the cached sampler's step with `blind_actions` (the current images'
+    tokens hidden from the action tokens, after S has read them), and differs from the sighted one."""
+    policy = with_live_cues(build_policy(cued_config(True), seed=2))
+    cfg, rng = policy.config, np.random.default_rng(6)
+    demo, obs = make_demo(cfg, rng), make_obs(cfg, rng)
+    target = torch.randn(1, CUE_DIM)
+    x, s = policy.make_noise([3]), torch.tensor([0.3])
+    with torch.no_grad():
+        db, ob = policy.collator.demos([demo]), policy.collator.observations([obs])
+        d, dm = policy.embed_demo(db)
+
+        def trained(blind: bool) -> torch.Tensor:
+            cues = CueLabels(target, torch.tensor([True]), torch.tensor([False]), torch.tensor([blind]))
+            predict, _ = policy._predict_with_cues(policy._demo_kv(d, dm), ob, db.prompt_tokens, db.prompt_mask,
+                                                   cues, None)
+            return predict(x, s)
+
+        def sampled(blind: bool) -> torch.Tensor:
+            policy.blind_actions = blind
+            try:
+                kv, cues = policy._prefix(ob, policy._encode(db))
+            finally:
+                policy.blind_actions = False
+            (h,), _ = policy.transformer([(policy._action_tokens(x, s, cues), ACTION, policy.blocks[3])],
+                                         torch.ones(1, cfg.action_horizon, dtype=torch.bool), past=kv, want_kv=False)
+            return policy._readout(h, cues)
+
+        torch.testing.assert_close(trained(True), sampled(True), atol=1e-5, rtol=0)
+        torch.testing.assert_close(trained(False), sampled(False), atol=1e-5, rtol=0)
+        assert (trained(True) - trained(False)).abs().max() > 1e-3
+
+
 @pytest.mark.parametrize("readout", [False, True])
 def test_cue_layers_round_trip_through_a_checkpoint(tmp_path, readout):
     policy = with_live_cues(build_policy(cued_config(readout), seed=2))

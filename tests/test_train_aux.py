@@ -181,6 +181,8 @@ def test_cue_lr_scale_speeds_only_the_cue_channel(data, tmp_path):
             assert torch.equal(plain[n], fast[n]), n
     with pytest.raises(ValueError, match="no object cues"):
         Trainer(data, tmp_path / "none", aux_recipe(cue_lr_scale=10.0), split="none", progress=False)
+    with pytest.raises(ValueError, match="no object cues"):
+        Trainer(data, tmp_path / "none", aux_recipe(cue_blind=0.5), split="none", progress=False)
 
 
 def test_init_checkpoints_are_extended_by_the_cue_readout():
@@ -190,3 +192,18 @@ def test_init_checkpoints_are_extended_by_the_cue_readout():
     assert _extensions(plain, {"object_cues": True, "cue_readout": True}) == {"object_cues": True, "cue_readout": True}
     assert _extensions(plain.replace(object_cues=True), {"object_cues": True, "cue_readout": True}) == {
         "cue_readout": True}
+
+
+def test_cue_blind_hides_the_images_from_the_taught_samples_action_tokens(data, tmp_path):
+    """--cue-blind 1 --cue-teacher 1: every labelled sample trains blind (model/cues.py), so the very first loss
+    (same samples, same noise, same weights) differs from the sighted run's, and the run trains on."""
+    def first_losses(blind: float, name: str) -> list[float]:
+        cfg = aux_recipe(steps=2, aux_pos=0.0, aux_role=0.0, aux_objectness=0.0, cue_teacher=1.0, cue_blind=blind)
+        trainer = Trainer(data, tmp_path / name, cfg, split="none", progress=False,
+                          model_overrides={"object_cues": True, "cue_readout": True})
+        trainer.train(stop_at=2)
+        return [r["loss"] for r in trainer.history]
+
+    # a share of 1e-9 draws the same random numbers as 1 and hides nothing: the runs differ in blindness alone
+    sighted, blind = first_losses(1e-9, "sighted"), first_losses(1.0, "blind")
+    assert np.isfinite(blind).all() and sighted[0] != blind[0], (sighted, blind)

@@ -30,7 +30,7 @@ _OVERRIDES = {
     "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "shift": "shift", "val_episodes": "val_episodes",
     "val_every": "val_every", "val_samples": "val_samples",
     "aux_pos": "aux_pos", "aux_role": "aux_role", "aux_objectness": "aux_objectness", "cue_teacher": "cue_teacher",
-    "cue_lr_scale": "cue_lr_scale",
+    "cue_lr_scale": "cue_lr_scale", "cue_blind": "cue_blind",
     "precision": "precision", "fsdp": "fsdp", "save_every": "save_every", "keep": "keep_checkpoints",
     "log_every": "log_every",
     "seed": "seed", "workers": "workers", "cache_gb": "cache_gb",
@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "samples whose action tokens get the label instead of the model's own estimate")
     g.add_argument("--cue-lr-scale", type=float, metavar="X", help="with --object-cues: the cue embedding (which "
                    "starts at zero) learns at X times the learning rate, so the channel can open within a short run")
+    g.add_argument("--cue-blind", type=float, metavar="P", help="with --object-cues: the share of the taught "
+                   "samples whose action tokens do not see the current images, so the cue is what tells them where "
+                   "the object is (model/cues.py)")
     g.add_argument("--hold-last", action="store_true", default=None,
                    help="supervise chunk rows past an episode's end with the held last action (unset: masked)")
     g.add_argument("--precision", choices=("auto", "fp32", "bf16"),

@@ -46,6 +46,7 @@ class TrainConfig:
     aux_objectness: float = 0.0
     cue_teacher: float = 0.5  # object-cue models (model/cues.py): share of labelled samples fed the label, not the estimate
     cue_lr_scale: float = 1.0  # object-cue models: the cue embedding's (zero-started) learning rate over the rest's
+    cue_blind: float = 0.0  # object-cue models: share of taught samples whose action tokens do not see the images
     precision: str = "auto"  # "auto" (bf16 autocast on CUDA, fp32 on CPU) | "fp32" | "bf16"
     fsdp: bool = False  # shard params, grads and AdamW state over processes (train/fsdp.py) instead of DDP
     save_every: int = 500  # steps between checkpoints (and at the end)
@@ -73,6 +74,7 @@ class TrainConfig:
         need(self.shift >= 0, f"shift must be >= 0 pixels, got {self.shift}")
         need(0.0 <= self.cue_teacher <= 1.0, f"cue_teacher must be in [0, 1], got {self.cue_teacher}")
         need(self.cue_lr_scale > 0, f"cue_lr_scale must be > 0, got {self.cue_lr_scale}")
+        need(0.0 <= self.cue_blind <= 1.0, f"cue_blind must be in [0, 1], got {self.cue_blind}")
         need(min(self.aux_weights.values()) >= 0, f"aux loss weights must be >= 0, got {self.aux_weights}")
         need(self.val_episodes >= 0 and self.val_every >= 0 and self.val_samples >= 1,
              "val_episodes >= 0, val_every >= 0, val_samples >= 1")

@@ -63,9 +63,9 @@ class LossModule(nn.Module):
     then the action loss plus their weighted sum, and the loss curve's "loss" stays the action loss alone."""
 
     def __init__(self, policy: ContextFlowPolicy, aux: AuxHeads | None = None,
-                 aux_weights: dict[str, float] | None = None, cue_teacher: float = 0.0) -> None:
+                 aux_weights: dict[str, float] | None = None, cue_teacher: float = 0.0, cue_blind: float = 0.0) -> None:
         super().__init__()
-        self.policy, self.aux, self.cue_teacher = policy, aux, cue_teacher
+        self.policy, self.aux, self.cue_teacher, self.cue_blind = policy, aux, cue_teacher, cue_blind
         self.aux_weights = {**(aux_weights or {}), "cue": 1.0}  # the cue estimate's loss: weight 1, its only teacher
         self.last_dims: torch.Tensor | None = None
         self.last_aux: dict[str, torch.Tensor] = {}
@@ -79,6 +79,8 @@ class LossModule(nn.Module):
         if self.policy.cues is not None:  # a share of the labelled samples feed the label (model/cues.py)
             pos, valid = batch.labels.pos, batch.labels.pos_valid
             cues = CueLabels(pos, valid, torch.rand(len(valid), device=pos.device) < self.cue_teacher)
+            if self.cue_blind:  # drawn only when asked, so runs without it keep their random stream
+                cues.blind = cues.teacher & valid & (torch.rand(len(valid), device=pos.device) < self.cue_blind)
         out = self.policy.compute_loss(batch.train, features=self.aux is not None, cues=cues)
         self.last_dims = out["loss_dims"]
         aux = self.aux(out["features"], batch.labels) if self.aux is not None else {}
@@ -295,7 +297,10 @@ class Trainer:
             with torch.random.fork_rng(devices=[]):  # the heads' init must not move the run's RNG streams
                 torch.manual_seed(config.seed + 104729)
                 self.aux = AuxHeads(mcfg.context.width, mcfg.action.width, self.policy.vision.grid).to(dev).train()
-        self._loss_module = LossModule(self.policy, self.aux, config.aux_weights, config.cue_teacher)
+        if config.cue_blind and self.policy.cues is None:
+            raise ValueError(f"cue_blind {config.cue_blind}: the model has no object cues (train with --object-cues)")
+        self._loss_module = LossModule(self.policy, self.aux, config.aux_weights, config.cue_teacher,
+                                       config.cue_blind)
         self.fsdp = config.fsdp and self.dist.enabled
         if config.fsdp and not self.dist.enabled:
             log.warning("--fsdp with one process: nothing to shard, training as usual")

@@ -247,6 +247,8 @@ def main() -> None:
     ap.add_argument("--no-fast-render", dest="fast_render", action="store_false")
     ap.add_argument("--oracle-cues", action="store_true", help="object-cue models: feed the scene's true cues instead "
                     "of the model's estimate (does the action expert follow them?); held_out and seen conditions")
+    ap.add_argument("--blind-actions", action="store_true", help="object-cue models: the action tokens sample "
+                    "without the current images (model/cues.py), so the cues alone tell them where the object is")
     args = ap.parse_args()
     if args.tables:
         result = json.loads(args.tables.read_text())
@@ -262,8 +264,10 @@ def main() -> None:
     torch.set_num_threads(1)
     started = time.perf_counter()
     policy = InProcessPolicy(load_policy(args.ckpt, args.random))
-    if args.oracle_cues and policy.policy.cues is None:
-        ap.error(f"--oracle-cues: {args.ckpt} has no object cues (trained without --object-cues)")
+    for flag, asked in (("--oracle-cues", args.oracle_cues), ("--blind-actions", args.blind_actions)):
+        if asked and policy.policy.cues is None:
+            ap.error(f"{flag}: {args.ckpt} has no object cues (trained without --object-cues)")
+    policy.policy.blind_actions = args.blind_actions
     meta, spec = policy.meta, get_sim("libero")
     image_size = (args.image_size,) * 2 if args.image_size else tuple(meta.image_size)
     scenes = []  # (suite, task, [(condition, the task whose demo it is shown)])
@@ -301,7 +305,8 @@ def main() -> None:
     seconds = time.perf_counter() - started
     result = {"ckpt": str(args.ckpt), "weights": "random" if args.random else "trained", "episodes": args.episodes,
               "first_episode": args.first_episode, "offsets": args.offsets, "seed": args.seed,
-              "noise_seed": args.noise_seed, "oracle_cues": args.oracle_cues, "render_size": args.render_size, "fast_render": args.fast_render,
+              "noise_seed": args.noise_seed, "oracle_cues": args.oracle_cues,
+              "blind_actions": args.blind_actions, "render_size": args.render_size, "fast_render": args.fast_render,
               "image_size": list(image_size), "seconds": round(seconds, 1),
               "summaries": summaries(rows, args.conditions), "probes": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
