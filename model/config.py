@@ -99,6 +99,7 @@ class ModelConfig:
     plain_tokens_per_frame: int = 4  # `plain`: patch tokens of a demo frame average-pooled to this many
     object_cues: bool = False  # block S estimates where the demo's object is; the action tokens get it (cues.py)
     cue_readout: bool = False  # with object_cues: the cues also enter the readout, bilinearly (cues.py CueReadout)
+    blind_actions: bool = False  # with object_cues: sample with the current images hidden from the action tokens
     vision: VisionConfig = field(default_factory=VisionConfig)
     context: ExpertConfig = field(default_factory=lambda: ExpertConfig(2048, 18, 4096))
     action: ExpertConfig = field(default_factory=lambda: ExpertConfig(1024, 18, 4096))
@@ -119,7 +120,8 @@ class ModelConfig:
         need(self.head in ACTION_HEADS, f"head must be one of {tuple(ACTION_HEADS)}, got {self.head!r}")
         need(not self.object_cues or self.attention == "block_causal",
              "object_cues needs attention='block_causal' (the cues are read from block S, computed after O)")
-        need(not self.cue_readout or self.object_cues, "cue_readout needs object_cues (it reads the cues)")
+        need(not (self.cue_readout or self.blind_actions) or self.object_cues,
+             "cue_readout and blind_actions need object_cues (they read the cues)")
         need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras), "cameras must be unique, >= 1")
         need(0 < self.state_dim <= self.pad_dim, f"state_dim must be in 1..{self.pad_dim}")

@@ -17,7 +17,7 @@ gain the tokens choose per phase, not a position the transformer must carry from
 8-9 measured that the input bias alone leaves the actions where the images put them (true cues moved the grasp
 proxy by 0.2 cm). It too starts at zero.
 
-Blind action tokens (`CueLabels.blind` in training, `ContextFlowPolicy.blind_actions` when sampling): the action
+Blind action tokens (`CueLabels.blind` in training, `ModelConfig.blind_actions` when sampling): the action
 tokens do not attend to the current images' tokens, so where the object is reaches them only through the cues (and
 block S's one token). Trained on a share of the taught samples, it is what makes the cue necessary: with the images
 in view the action expert learns to ignore it (session 10's run I: true cues moved the proxy by < 0.1 cm).

@@ -61,7 +61,7 @@ class ContextFlowPolicy(nn.Module):
         self.head = ACTION_HEADS[config.head](config)
         self.cues = (ObjectCues(config.action.width, config.pad_dim if config.cue_readout else None)
                      if config.object_cues else None)
-        self.blind_actions = False  # object cues: the action tokens sample without the current images (cues.py)
+        self.blind_actions = config.blind_actions  # the action tokens sample without the current images (cues.py)
         # block ids of D, O, S, A
         self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)
         self.rtc_config = RTCConfig()

@@ -169,5 +169,6 @@ def test_cue_layers_round_trip_through_a_checkpoint(tmp_path, readout):
 def test_cues_need_block_causal_attention_and_the_readout_needs_cues():
     with pytest.raises(ValueError, match="object_cues needs attention='block_causal'"):
         get_config("tiny", object_cues=True, attention="demo_obs_joint")
-    with pytest.raises(ValueError, match="cue_readout needs object_cues"):
-        get_config("tiny", cue_readout=True)
+    for field in ("cue_readout", "blind_actions"):
+        with pytest.raises(ValueError, match="cue_readout and blind_actions need object_cues"):
+            get_config("tiny", **{field: True})

@@ -267,7 +267,7 @@ def main() -> None:
     for flag, asked in (("--oracle-cues", args.oracle_cues), ("--blind-actions", args.blind_actions)):
         if asked and policy.policy.cues is None:
             ap.error(f"{flag}: {args.ckpt} has no object cues (trained without --object-cues)")
-    policy.policy.blind_actions = args.blind_actions
+    policy.policy.blind_actions = args.blind_actions or policy.policy.config.blind_actions
     meta, spec = policy.meta, get_sim("libero")
     image_size = (args.image_size,) * 2 if args.image_size else tuple(meta.image_size)
     scenes = []  # (suite, task, [(condition, the task whose demo it is shown)])
