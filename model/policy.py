@@ -155,11 +155,12 @@ class ContextFlowPolicy(nn.Module):
     def _add_state(self, obs: ObsBatch, kv: KVCache) -> Prefix:
         s = self.head.embed_state(obs.state)
         valid = torch.ones(s.shape[:2], dtype=torch.bool, device=s.device)
-        o_start = kv.length - obs.image_mask.shape[1] * self.config.vision.num_patches - obs.prompt_tokens.shape[1]
         (out,), kv = self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[self.cues is not None])
         if self.cues is None:
             return kv, None
-        if self.blind_actions:
+        if self.blind_actions:  # the KV is D, then O (images, then prompt), then S
+            n_img = obs.image_mask.shape[1] * self.config.vision.num_patches
+            o_start = kv.length - 1 - obs.prompt_tokens.shape[1] - n_img
             kv = self._hide_images(kv, o_start, torch.ones(len(obs.state), dtype=torch.bool, device=kv.valid.device))
         return kv, self.cues(out[:, 0])
 
