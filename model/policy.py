@@ -174,6 +174,7 @@ class ContextFlowPolicy(nn.Module):
 
     def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None) -> torch.Tensor:
         kv, cues = prefix
+        bias = self._cue_bias(cues)  # once per call, not per Euler step
         valid = torch.ones(noise.shape[:2], dtype=torch.bool, device=noise.device)
         # once per call, not per step: room for A's keys after the prefix, and A's additive mask (A sees every
         # valid prefix token and all of A)
@@ -183,7 +184,7 @@ class ContextFlowPolicy(nn.Module):
         mask = mask.masked_fill(~buf.valid, float("-inf"))[:, None, None]  # [B, 1, 1, Tk]
 
         def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # one Euler step's network call
-            a = self._action_tokens(x, s, cues)
+            a = self._action_tokens(x, s, bias)
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=buf, want_kv=False,
                                        write_at=start, mask=mask)
             return self._readout(h, cues)
@@ -193,7 +194,7 @@ class ContextFlowPolicy(nn.Module):
             return self.head.sample(predict, noise)  # [B, H, P] normalized
 
         def predict_fresh(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # the same step, for autograd:
-            a = self._action_tokens(x, s, cues)  # A's keys go into a fresh copy of the buffer, not the shared one
+            a = self._action_tokens(x, s, bias)  # A's keys go into a fresh copy of the buffer, not the shared one
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv.with_room(noise.shape[1]),
                                        want_kv=False, write_at=start, mask=mask)
             return self._readout(h, cues)
@@ -201,9 +202,12 @@ class ContextFlowPolicy(nn.Module):
         return guided_euler_sample(predict_fresh, noise, self.config.flow_steps, guide,
                                    self.head.real_dims(noise.device))
 
-    def _action_tokens(self, x: torch.Tensor, s: torch.Tensor, cues: torch.Tensor | None) -> torch.Tensor:
+    def _cue_bias(self, cues: torch.Tensor | None) -> torch.Tensor | None:
+        return None if cues is None else self.cues.action_bias(cues)
+
+    def _action_tokens(self, x: torch.Tensor, s: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
         a = self.head.embed_actions(x, s)
-        return a if cues is None else a + self.cues.action_bias(cues)
+        return a if bias is None else a + bias
 
     def _readout(self, h: torch.Tensor, cues: torch.Tensor | None) -> torch.Tensor:
         out = self.head.readout(h)
@@ -319,9 +323,10 @@ class ContextFlowPolicy(nn.Module):
             fed = torch.where((cues.teacher & cues.valid)[:, None], cues.target.to(fed.dtype), fed)
             if cues.blind is not None:
                 kv = self._hide_images(kv, demo_kv.length, cues.blind)
+        bias = self._cue_bias(fed)
 
         def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-            a = self._action_tokens(x, s, fed)
+            a = self._action_tokens(x, s, bias)
             valid = torch.ones(a.shape[:2], dtype=torch.bool, device=a.device)
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv, want_kv=False)
             return self._readout(h, fed)

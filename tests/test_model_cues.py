@@ -117,7 +117,7 @@ def test_training_forward_equals_the_cached_step_and_teacher_cues_feed_the_label
         db, ob = policy.collator.demos([demo]), policy.collator.observations([obs])
         kv, cues = policy._prefix(ob, policy._encode(db))
         x, s = policy.make_noise([3]), torch.tensor([0.3])
-        (h,), _ = policy.transformer([(policy._action_tokens(x, s, cues), ACTION, policy.blocks[3])],
+        (h,), _ = policy.transformer([(policy._action_tokens(x, s, policy._cue_bias(cues)), ACTION, policy.blocks[3])],
                                      torch.ones(1, cfg.action_horizon, dtype=torch.bool), past=kv, want_kv=False)
         d, dm = policy.embed_demo(db)
         predict, _ = policy._predict_with_cues(policy._demo_kv(d, dm), ob, db.prompt_tokens, db.prompt_mask, None, None)
@@ -148,7 +148,7 @@ def test_blind_action_tokens_train_as_they_sample():
                 kv, cues = policy._prefix(ob, policy._encode(db))
             finally:
                 policy.blind_actions = False
-            (h,), _ = policy.transformer([(policy._action_tokens(x, s, cues), ACTION, policy.blocks[3])],
+            (h,), _ = policy.transformer([(policy._action_tokens(x, s, policy._cue_bias(cues)), ACTION, policy.blocks[3])],
                                          torch.ones(1, cfg.action_horizon, dtype=torch.bool), past=kv, want_kv=False)
             return policy._readout(h, cues)
 
