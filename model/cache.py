@@ -45,6 +45,11 @@ class KVCache:
             count=self.count + valid.sum(1),
         )
 
+    def head(self, n: int) -> "KVCache":
+        """The cache of the first n tokens (a view: no copy)."""
+        return KVCache([k[:, :, :n] for k in self.keys], [v[:, :, :n] for v in self.values], self.valid[:, :n],
+                       self.count - self.valid[:, n:].sum(1))
+
     def with_room(self, n: int) -> "KVCache":
         """A copy with n valid free slots at the end, for JointTransformer(write_at=self.length)."""
         pad = lambda t: torch.cat([t, t.new_zeros(*t.shape[:2], n, t.shape[3])], dim=2)  # noqa: E731

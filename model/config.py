@@ -99,7 +99,7 @@ class ModelConfig:
     plain_tokens_per_frame: int = 4  # `plain`: patch tokens of a demo frame average-pooled to this many
     object_cues: bool = False  # block S estimates where the demo's object is; the action tokens get it (cues.py)
     cue_readout: bool = False  # with object_cues: the cues also enter the readout, bilinearly (cues.py CueReadout)
-    blind_actions: bool = False  # with object_cues: sample with the current images hidden from the action tokens
+    blind_actions: bool = False  # with object_cues: sample with the current scene hidden from the action tokens
     vision: VisionConfig = field(default_factory=VisionConfig)
     context: ExpertConfig = field(default_factory=lambda: ExpertConfig(2048, 18, 4096))
     action: ExpertConfig = field(default_factory=lambda: ExpertConfig(1024, 18, 4096))

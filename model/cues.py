@@ -18,9 +18,12 @@ gain the tokens choose per phase, not a position the transformer must carry from
 proxy by 0.2 cm). It too starts at zero.
 
 Blind action tokens (`CueLabels.blind` in training, `ModelConfig.blind_actions` when sampling): the action
-tokens do not attend to the current images' tokens, so where the object is reaches them only through the cues (and
-block S's one token). Trained on a share of the taught samples, it is what makes the cue necessary: with the images
-in view the action expert learns to ignore it (session 10's run I: true cues moved the proxy by < 0.1 cm).
+tokens see the demo, the robot's state and the cues, not the current scene: block O (the current images and the
+prompt, which attended to them) is hidden from them, and block S's entry in their KV is computed without O too
+(the sighted S still makes the cue estimate). Trained on a share of the taught samples, it is what makes the cue
+necessary: with the images in view the action expert learns to ignore it (session 10's run I: true cues moved the
+proxy by < 0.1 cm), and with only the images hidden (session 10's J) the position still reached the action tokens
+through S, which had read them.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ class CueLabels:
     target: torch.Tensor  # f32 [B, CUE_DIM] in CUE_UNIT_M (the simulator's target_pos, destination_pos)
     valid: torch.Tensor  # bool [B]: the sample's dataset has labels
     teacher: torch.Tensor  # bool [B]: feed the label instead of the estimate (where valid)
-    blind: torch.Tensor | None = None  # bool [B]: the action tokens do not see the current images (see below)
+    blind: torch.Tensor | None = None  # bool [B]: the action tokens do not see the current scene (see below)
 
 
 class CueReadout(nn.Module):

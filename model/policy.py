@@ -155,22 +155,25 @@ class ContextFlowPolicy(nn.Module):
     def _add_state(self, obs: ObsBatch, kv: KVCache) -> Prefix:
         s = self.head.embed_state(obs.state)
         valid = torch.ones(s.shape[:2], dtype=torch.bool, device=s.device)
-        (out,), kv = self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[self.cues is not None])
+        (out,), kv_s = self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[self.cues is not None])
         if self.cues is None:
-            return kv, None
-        if self.blind_actions:  # the KV is D, then O (images, then prompt), then S
-            n_img = obs.image_mask.shape[1] * self.config.vision.num_patches
-            o_start = kv.length - 1 - obs.prompt_tokens.shape[1] - n_img
-            kv = self._hide_images(kv, o_start, torch.ones(len(obs.state), dtype=torch.bool, device=kv.valid.device))
-        return kv, self.cues(out[:, 0])
+            return kv_s, None
+        if self.blind_actions:  # kv is D, then O (images, then prompt)
+            o_start = kv.length - obs.prompt_tokens.shape[1] - obs.image_mask.shape[1] * self.config.vision.num_patches
+            kv_s = self._blind_scene(kv, s, o_start, torch.ones(len(s), dtype=torch.bool, device=s.device))
+        return kv_s, self.cues(out[:, 0])
 
-    def _hide_images(self, kv: KVCache, o_start: int, rows: torch.Tensor) -> KVCache:
-        """The prefix KV with the current images' tokens (from o_start) invalid in `rows` (bool [B]): for the action
-        tokens only, which attend to it after S has read them (blind action tokens, cues.py)."""
-        n = len(self.config.cameras) * self.config.vision.num_patches
+    def _blind_scene(self, kv: KVCache, state: torch.Tensor, o_start: int, rows: torch.Tensor) -> KVCache:
+        """What blind action tokens attend to (cues.py): D+O's KV `kv` with block O (from o_start: the current
+        images and prompt) hidden in `rows` (bool [B]), then S's entry computed from the embedded `state` [B, 1, C2]
+        over that, so in those rows S has not read the scene either. Other rows get S's usual entry; the cue
+        estimate comes from the sighted S (the caller's)."""
         valid = kv.valid.clone()
-        valid[rows, o_start:o_start + n] = False
-        return KVCache(kv.keys, kv.values, valid, kv.count)
+        valid[rows, o_start:] = False
+        # positions as if O were absent: otherwise its prompt's length would reach them through RoPE
+        hidden = KVCache(kv.keys, kv.values, valid, kv.count - (kv.valid & ~valid).sum(1))
+        one = torch.ones(state.shape[:2], dtype=torch.bool, device=state.device)
+        return self.transformer([(state, ACTION, self.blocks[2])], one, past=hidden, want_out=[False])[1]
 
     def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None) -> torch.Tensor:
         kv, cues = prefix
@@ -309,7 +312,7 @@ class ContextFlowPolicy(nn.Module):
         """Block-causal with object cues: one pass over O+S attending to block D's KV gives S's output, hence the
         cue estimate; the action tokens, biased by it (or, where `cues.teacher`, by the label), then attend to
         D+O+S's KV (and with `cue_readout` the same cues enter their readout); `cues.blind` rows' action tokens do
-        not see the current images. -> (predict(x, s) -> head output [B, H, P], the estimate [B, CUE_DIM])."""
+        not see the current scene (`_blind_scene`). -> (predict(x, s) -> head output [B, H, P], the estimate [B, CUE_DIM])."""
         o, o_mask = self.embed_observation(obs, prompt, prompt_mask)
         st = self.head.embed_state(obs.state)
         one = torch.ones(st.shape[0], 1, dtype=torch.bool, device=st.device)
@@ -321,8 +324,8 @@ class ContextFlowPolicy(nn.Module):
         fed = estimate.detach()  # the action loss does not train the estimate: its own loss does (cues.py)
         if cues is not None:
             fed = torch.where((cues.teacher & cues.valid)[:, None], cues.target.to(fed.dtype), fed)
-            if cues.blind is not None:
-                kv = self._hide_images(kv, demo_kv.length, cues.blind)
+            if cues.blind is not None and bool(cues.blind.any()):
+                kv = self._blind_scene(kv.head(kv.length - 1), st, demo_kv.length, cues.blind)
         bias = self._cue_bias(fed)
 
         def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:

@@ -125,8 +125,8 @@ def test_training_forward_equals_the_cached_step_and_teacher_cues_feed_the_label
 
 
 def test_blind_action_tokens_train_as_they_sample():
-    """A `blind` row's training prediction is the cached sampler's step with `blind_actions` (the current images'
-    tokens hidden from the action tokens, after S has read them), and differs from the sighted one."""
+    """A `blind` row's training prediction is the cached sampler's step with `blind_actions` (the current scene
+    hidden from the action tokens, S's entry recomputed without it), and differs from the sighted one."""
     policy = with_live_cues(build_policy(cued_config(True), seed=2))
     cfg, rng = policy.config, np.random.default_rng(6)
     demo, obs = make_demo(cfg, rng), make_obs(cfg, rng)
@@ -155,6 +155,31 @@ def test_blind_action_tokens_train_as_they_sample():
         torch.testing.assert_close(trained(True), sampled(True), atol=1e-5, rtol=0)
         torch.testing.assert_close(trained(False), sampled(False), atol=1e-5, rtol=0)
         assert (trained(True) - trained(False)).abs().max() > 1e-3
+
+
+def test_blind_rows_know_the_scene_only_from_the_cues():
+    """With the label fed, a blind row's prediction is the same for any current images and prompt (its state, demo
+    and cues fixed): the cue is its one view of where things are. A sighted row of the same batch still sees them,
+    and its prediction is the one it gets with no row blind."""
+    policy = with_live_cues(build_policy(cued_config(True), seed=2))
+    cfg, rng = policy.config, np.random.default_rng(8)
+    demo, obs = make_demo(cfg, rng), make_obs(cfg, rng)
+    other = {**make_obs(cfg, rng, prompt="put the plate away"), "state": obs["state"]}
+    x, s = policy.make_noise([3, 4]), torch.tensor([0.3, 0.6])
+    target = torch.randn(2, CUE_DIM)
+    with torch.no_grad():
+        db = policy.collator.demos([demo, demo])
+        d, dm = policy.embed_demo(db)
+
+        def predict(o: dict, blind: list[bool]) -> torch.Tensor:
+            cues = CueLabels(target, torch.tensor([True, True]), torch.tensor([True, True]), torch.tensor(blind))
+            ob = policy.collator.observations([o, o])
+            fn, _ = policy._predict_with_cues(policy._demo_kv(d, dm), ob, db.prompt_tokens, db.prompt_mask, cues, None)
+            return fn(x, s)
+
+        torch.testing.assert_close(predict(obs, [True, False])[0], predict(other, [True, False])[0], atol=1e-5, rtol=0)
+        assert (predict(obs, [True, False])[1] - predict(other, [True, False])[1]).abs().max() > 1e-3
+        torch.testing.assert_close(predict(obs, [True, False])[1], predict(obs, [False, False])[1], atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("readout", [False, True])

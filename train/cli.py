@@ -93,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cue-lr-scale", type=float, metavar="X", help="with --object-cues: the cue embedding (which "
                    "starts at zero) learns at X times the learning rate, so the channel can open within a short run")
     g.add_argument("--cue-blind", type=float, metavar="P", help="with --object-cues: the share of the taught "
-                   "samples whose action tokens do not see the current images, so the cue is what tells them where "
+                   "samples whose action tokens do not see the current scene (images, prompt), so the cue is what tells them where "
                    "the object is (model/cues.py)")
     g.add_argument("--hold-last", action="store_true", default=None,
                    help="supervise chunk rows past an episode's end with the held last action (unset: masked)")

@@ -46,7 +46,7 @@ class TrainConfig:
     aux_objectness: float = 0.0
     cue_teacher: float = 0.5  # object-cue models (model/cues.py): share of labelled samples fed the label, not the estimate
     cue_lr_scale: float = 1.0  # object-cue models: the cue embedding's (zero-started) learning rate over the rest's
-    cue_blind: float = 0.0  # object-cue models: share of taught samples whose action tokens do not see the images
+    cue_blind: float = 0.0  # object-cue models: share of taught samples whose action tokens do not see the scene
     precision: str = "auto"  # "auto" (bf16 autocast on CUDA, fp32 on CPU) | "fp32" | "bf16"
     fsdp: bool = False  # shard params, grads and AdamW state over processes (train/fsdp.py) instead of DDP
     save_every: int = 500  # steps between checkpoints (and at the end)

@@ -248,7 +248,7 @@ def main() -> None:
     ap.add_argument("--oracle-cues", action="store_true", help="object-cue models: feed the scene's true cues instead "
                     "of the model's estimate (does the action expert follow them?); held_out and seen conditions")
     ap.add_argument("--blind-actions", action="store_true", help="object-cue models: the action tokens sample "
-                    "without the current images (model/cues.py), so the cues alone tell them where the object is")
+                    "without the current scene (model/cues.py), so the cues alone tell them where the object is")
     args = ap.parse_args()
     if args.tables:
         result = json.loads(args.tables.read_text())
