@@ -103,8 +103,12 @@ def test_oracle_cues_are_the_labels_and_replace_the_estimate_for_one_call(proxy,
                             rng.normal(size=(frames, 7)).astype(np.float32), env.prompt))
     obs = env.observation(render=True)
     estimated = policy.infer(obs, 3)
+    own = policy.estimate
     oracle = policy.infer(obs, 3, cues)
     assert not np.allclose(estimated, oracle)
+    np.testing.assert_array_equal(policy.estimate, own)  # the model's own estimate is recorded under the oracle too
+    shifted = cues + np.array([0.3, 0, 0.4, 0, 0, 0]) / (CUE_UNIT_M * 100)  # the object 0.5 cm off, destination exact
+    assert proxy.cue_errors_cm(shifted, cues) == pytest.approx({"cue_object_cm": 0.5, "cue_destination_cm": 0.0})
     np.testing.assert_array_equal(policy.infer(obs, 3), estimated)  # the estimate is back
     given = torch.as_tensor(cues, dtype=torch.float32)[None]
     model.cues.forward = lambda state_out: given  # what "the estimate were the true cues" means

@@ -116,7 +116,9 @@ def summarize(rows: list[dict]) -> dict:
     closed = [r["dist_cm"] for r in rows if r["closes"]]
     every = [r["dist_cm"] for r in rows]
     offsets = sorted({r["offset"] for r in rows}, reverse=True)
-    return {"probes": len(rows), "close_rate": len(closed) / max(len(rows), 1),
+    cue = {f"{k}_median": float(np.median([r[k] for r in rows])) for k in ("cue_object_cm", "cue_destination_cm")
+           if rows and all(k in r for r in rows)}
+    return {"probes": len(rows), "close_rate": len(closed) / max(len(rows), 1), **cue,
             "median_cm": float(np.median(closed)) if closed else None,
             "mean_cm": float(np.mean(closed)) if closed else None,
             "combined_median_cm": float(np.median(every)) if every else None,
@@ -147,6 +149,7 @@ class InProcessPolicy:
         self.policy = policy
         self.meta = metadata_for(LoadedPolicy(policy, "trained", "grasp proxy", "fp32"), ServerConfig())
         self.cache, self.prompt = None, ""
+        self.estimate: np.ndarray | None = None  # object-cue models: the last infer's own cue estimate [CUE_DIM]
 
     def set_demo(self, demo: Episode) -> None:
         from contextflow.protocol.messages import parse_episode
@@ -160,12 +163,17 @@ class InProcessPolicy:
         from contextflow.protocol.messages import parse_observation
 
         o = parse_observation({**obs, "prompt": self.prompt}, self.meta)  # the demo's task string (swap: its own)
-        estimate = self.policy.cues.forward if cues is not None else None
-        if cues is not None:
+        estimate = self.policy.cues.forward if self.policy.cues is not None else None
+        if estimate is not None:
             import torch
 
-            given = torch.as_tensor(cues, dtype=torch.float32)[None]
-            self.policy.cues.forward = lambda state_out: given.expand(len(state_out), -1)
+            given = None if cues is None else torch.as_tensor(cues, dtype=torch.float32)[None]
+
+            def recorded(state_out):  # keeps the model's own estimate, also when the given cues replace it
+                own = estimate(state_out)
+                self.estimate = own[0].detach().numpy().copy()
+                return own if given is None else given.expand(len(state_out), -1)
+            self.policy.cues.forward = recorded
         try:
             return self.policy.sample_actions([o.to_model(self.prompt)], [self.cache],
                                               noise=self.policy.make_noise([seed]))[0]
@@ -181,6 +189,15 @@ def true_cues(env) -> np.ndarray:
     obj, dest = env.target_and_destination()
     hand = env.eef_pos()
     return np.concatenate([env.body_pose(obj)[0] - hand, env.body_pose(dest)[0] - hand]) / CUE_UNIT_M
+
+
+def cue_errors_cm(estimate: np.ndarray, truth: np.ndarray) -> dict:
+    """How far the model's cue estimate puts the task's object and its destination from where they are (cm)."""
+    from contextflow.model.cues import CUE_UNIT_M
+
+    err = (estimate - truth).reshape(2, 3)
+    return {"cue_object_cm": float(np.linalg.norm(err[0]) * CUE_UNIT_M * 100),
+            "cue_destination_cm": float(np.linalg.norm(err[1]) * CUE_UNIT_M * 100)}
 
 
 def load_policy(ckpt: Path, random: bool):
@@ -209,12 +226,16 @@ def table(name: str, rows: list[dict]) -> str:
         return "-" if x is None else f"{x:.1f}"
 
     offsets = list(rows[-1]["combined_median_cm_by_offset"])
+    cues = "cue_object_cm_median" in rows[-1]  # object-cue models: the estimate's error, median cm
     lines = [f"{name}:", "| task | demo | probes | close rate | median cm | mean cm | combined median cm | "
-             f"combined median cm at t_c - {' / '.join(offsets)} |", "|---|---|---|---|---|---|---|---|"]
+             f"combined median cm at t_c - {' / '.join(offsets)} |" + (" cue error cm, object / destination |"
+                                                                       if cues else ""),
+             "|---|---|---|---|---|---|---|---|" + ("---|" if cues else "")]
     for s in rows:
         by = " / ".join(cm(s["combined_median_cm_by_offset"].get(o)) for o in offsets)
+        cue = f" {cm(s.get('cue_object_cm_median'))} / {cm(s.get('cue_destination_cm_median'))} |" if cues else ""
         lines.append(f"| {short(s['task'])} | {short(s['demo'])} | {s['probes']} | {s['close_rate']:.0%} | "
-                     f"{cm(s['median_cm'])} | {cm(s['mean_cm'])} | {cm(s['combined_median_cm'])} | {by} |")
+                     f"{cm(s['median_cm'])} | {cm(s['mean_cm'])} | {cm(s['combined_median_cm'])} | {by} |{cue}")
     return "\n".join(lines)
 
 
@@ -268,6 +289,7 @@ def main() -> None:
         if asked and policy.policy.cues is None:
             ap.error(f"{flag}: {args.ckpt} has no object cues (trained without --object-cues)")
     policy.policy.blind_actions = args.blind_actions or policy.policy.config.blind_actions
+    has_cues = policy.policy.cues is not None
     meta, spec = policy.meta, get_sim("libero")
     image_size = (args.image_size,) * 2 if args.image_size else tuple(meta.image_size)
     scenes = []  # (suite, task, [(condition, the task whose demo it is shown)])
@@ -295,10 +317,17 @@ def main() -> None:
             for run in runs:
                 for t in probe_frames(run.close_step, args.offsets):
                     seed = noise_seed(args.noise_seed, f"{suite}/{task}", run.index, t)
-                    row = probe(env, run, t, lambda obs, _s=seed: policy.infer(
-                        obs, _s, true_cues(env) if args.oracle_cues else None))
+                    cue_row = {}
+
+                    def chunk_for(obs, _s=seed):  # called at frame t, before the chunk moves the hand
+                        truth = true_cues(env) if has_cues else None
+                        chunk = policy.infer(obs, _s, truth if args.oracle_cues else None)
+                        if has_cues and condition != "wrong_demo":  # there the demo's object is another one
+                            cue_row.update(cue_errors_cm(policy.estimate, truth))
+                        return chunk
+                    row = probe(env, run, t, chunk_for)
                     rows.append({"condition": condition, "suite": suite, "task": env.prompt, "demo": demo.prompt,
-                                 "expert_close_step": run.close_step, **row})
+                                 "expert_close_step": run.close_step, **row, **cue_row})
                     bar.update(1)
         env.close()
     bar.close()
