@@ -100,6 +100,7 @@ class ModelConfig:
     object_cues: bool = False  # block S estimates where the demo's object is; the action tokens get it (cues.py)
     cue_readout: bool = False  # with object_cues: the cues also enter the readout, bilinearly (cues.py CueReadout)
     blind_actions: bool = False  # with object_cues: sample with the current scene hidden from the action tokens
+    cue_source: str = "estimate"  # with object_cues: what the action tokens get, block S's estimate or "demo" (cues.py)
     vision: VisionConfig = field(default_factory=VisionConfig)
     context: ExpertConfig = field(default_factory=lambda: ExpertConfig(2048, 18, 4096))
     action: ExpertConfig = field(default_factory=lambda: ExpertConfig(1024, 18, 4096))
@@ -122,6 +123,8 @@ class ModelConfig:
              "object_cues needs attention='block_causal' (the cues are read from block S, computed after O)")
         need(not (self.cue_readout or self.blind_actions) or self.object_cues,
              "cue_readout and blind_actions need object_cues (they read the cues)")
+        need(self.cue_source in ("estimate", "demo"), f"cue_source must be 'estimate' or 'demo', got {self.cue_source!r}")
+        need(self.cue_source == "estimate" or self.object_cues, "cue_source='demo' needs object_cues")
         need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras), "cameras must be unique, >= 1")
         need(0 < self.state_dim <= self.pad_dim, f"state_dim must be in 1..{self.pad_dim}")

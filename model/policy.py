@@ -21,7 +21,7 @@ from torch import nn
 from .batch import Collator, DemoBatch, ObsBatch, TrainBatch
 from .cache import DemoCache, KVCache
 from .config import ModelConfig, get_config
-from .cues import CueLabels, ObjectCues
+from .cues import CueLabels, ObjectCues, anchor_cues, demo_anchor
 from .demo import encode_frames
 from .experts import ACTION, CONTEXT, JointTransformer
 from .flow import Predict
@@ -123,12 +123,19 @@ class ContextFlowPolicy(nn.Module):
 
     def _encode(self, demo: DemoBatch) -> DemoCache:
         tokens, mask = self.embed_demo(demo)
-        cache = DemoCache(self.config.attention, demo.prompt_tokens, demo.prompt_mask)
+        cache = DemoCache(self.config.attention, demo.prompt_tokens, demo.prompt_mask, anchor=self._anchor(demo))
         if self.config.attention == "demo_obs_joint":
             cache.tokens, cache.token_mask = tokens, mask
         else:
             cache.kv = self._demo_kv(tokens, mask)
         return cache
+
+    def _anchor(self, demo: DemoBatch) -> torch.Tensor | None:
+        """cue_source="demo": the demos' grasp and release points [B, 6] (cues.py); None otherwise."""
+        if self.config.cue_source != "demo":
+            return None
+        return demo_anchor(demo.state, demo.state_mask, demo.actions, demo.action_mask, self.norm_stats,
+                           self.config.action_dim)
 
     def _demo_kv(self, tokens: torch.Tensor, mask: torch.Tensor) -> KVCache:
         """Block-causal: block D's per-layer KV, a function of the demo alone (D attends only to itself)."""
@@ -150,9 +157,9 @@ class ContextFlowPolicy(nn.Module):
             kv = self.transformer([(o, CONTEXT, self.blocks[1])], o_mask, past=cache.kv, want_out=[False])[1]
         else:
             kv = self._prefix_from_tokens(cache.tokens, cache.token_mask, o, o_mask)
-        return self._add_state(obs, kv)
+        return self._add_state(obs, kv, cache.anchor)
 
-    def _add_state(self, obs: ObsBatch, kv: KVCache) -> Prefix:
+    def _add_state(self, obs: ObsBatch, kv: KVCache, anchor: torch.Tensor | None = None) -> Prefix:
         s = self.head.embed_state(obs.state)
         valid = torch.ones(s.shape[:2], dtype=torch.bool, device=s.device)
         (out,), kv_s = self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[self.cues is not None])
@@ -161,7 +168,8 @@ class ContextFlowPolicy(nn.Module):
         if self.blind_actions:  # kv is D, then O (images, then prompt)
             o_start = kv.length - obs.prompt_tokens.shape[1] - obs.image_mask.shape[1] * self.config.vision.num_patches
             kv_s = self._blind_scene(kv, s, o_start, torch.ones(len(s), dtype=torch.bool, device=s.device))
-        return kv_s, self.cues(out[:, 0])
+        estimate = self.cues(out[:, 0])
+        return kv_s, estimate if anchor is None else anchor_cues(anchor, obs.state, self.norm_stats)
 
     def _blind_scene(self, kv: KVCache, state: torch.Tensor, o_start: int, rows: torch.Tensor) -> KVCache:
         """What blind action tokens attend to (cues.py): D+O's KV `kv` with block O (from o_start: the current
@@ -272,7 +280,7 @@ class ContextFlowPolicy(nn.Module):
         obs = self.collator.observations(observations).to(self.device)
         d, d_mask = self.embed_demo(db)
         o, o_mask = self.embed_observation(obs, db.prompt_tokens, db.prompt_mask)
-        prefix = self._add_state(obs, self._prefix_from_tokens(d, d_mask, o, o_mask))
+        prefix = self._add_state(obs, self._prefix_from_tokens(d, d_mask, o, o_mask), self._anchor(db))
         return self._finish(self._sample(prefix, self._noise(noise, len(observations)), rtc))
 
     # ---- training -------------------------------------------------------------------------------------------
@@ -308,7 +316,8 @@ class ContextFlowPolicy(nn.Module):
         return self.head.readout(outs[2])
 
     def _predict_with_cues(self, demo_kv: KVCache, obs: ObsBatch, prompt: torch.Tensor, prompt_mask: torch.Tensor,
-                           cues: CueLabels | None, features: dict | None) -> tuple[Predict, torch.Tensor]:
+                           cues: CueLabels | None, features: dict | None,
+                           anchor: torch.Tensor | None = None) -> tuple[Predict, torch.Tensor]:
         """Block-causal with object cues: one pass over O+S attending to block D's KV gives S's output, hence the
         cue estimate; the action tokens, biased by it (or, where `cues.teacher`, by the label), then attend to
         D+O+S's KV (and with `cue_readout` the same cues enter their readout); `cues.blind` rows' action tokens do
@@ -321,7 +330,8 @@ class ContextFlowPolicy(nn.Module):
                                               want_out=[features is not None, True])
         self._keep_features(features, o, o_out, s_out)
         estimate = self.cues(s_out[:, 0])
-        fed = estimate.detach()  # the action loss does not train the estimate: its own loss does (cues.py)
+        # the action loss does not train the estimate: its own loss does (cues.py); cue_source="demo": the anchors
+        fed = estimate.detach() if anchor is None else anchor_cues(anchor, obs.state, self.norm_stats)
         if cues is not None:
             fed = torch.where((cues.teacher & cues.valid)[:, None], cues.target.to(fed.dtype), fed)
             if cues.blind is not None and bool(cues.blind.any()):
@@ -370,7 +380,9 @@ class ContextFlowPolicy(nn.Module):
         if self.config.attention == "block_causal":
             kv = self._demo_kv(d, d_mask).rows(idx)
             if self.cues is not None:  # (config.py allows cues with block_causal only)
-                predict, estimate = self._predict_with_cues(kv, batch.obs, prompt, prompt_mask, cues, feats)
+                anchor = self._anchor(batch.demos)
+                predict, estimate = self._predict_with_cues(kv, batch.obs, prompt, prompt_mask, cues, feats,
+                                                            None if anchor is None else anchor[idx])
             else:
                 predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask,  # noqa: E731
                                                                x, s, feats)

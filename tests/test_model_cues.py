@@ -12,7 +12,8 @@ from test_model_common import make_demo, make_obs
 
 from contextflow.model import build_policy, get_config, load_checkpoint, save_checkpoint
 from contextflow.model.checkpoint import extend_policy
-from contextflow.model.cues import CUE_DIM, CueLabels
+from contextflow.model.cues import CUE_DIM, CUE_UNIT_M, CueLabels, demo_anchor
+from contextflow.model.normalize import NormStats
 from contextflow.model.experts import ACTION
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -180,6 +181,53 @@ def test_blind_rows_know_the_scene_only_from_the_cues():
         torch.testing.assert_close(predict(obs, [True, False])[0], predict(other, [True, False])[0], atol=1e-5, rtol=0)
         assert (predict(obs, [True, False])[1] - predict(other, [True, False])[1]).abs().max() > 1e-3
         torch.testing.assert_close(predict(obs, [True, False])[1], predict(obs, [False, False])[1], atol=1e-5, rtol=0)
+
+
+def test_demo_anchor_is_the_hand_at_the_first_close_and_the_next_open():
+    stats = NormStats(np.full(4, 0.5, np.float32), np.full(4, 2.0, np.float32), np.zeros(2, np.float32),
+                      np.full(2, 3.0, np.float32))
+    state = np.zeros((6, 4), np.float32)
+    state[:, :3] = np.arange(18).reshape(6, 3)
+    grip = np.array([-1, -1, 1, 1, -1, -1], np.float32)  # closes at step 2, opens at step 4
+    actions = np.stack([np.zeros(6, np.float32), grip], 1)
+    never = np.stack([np.zeros(6, np.float32), -np.ones(6, np.float32)], 1)
+
+    def anchor(a: np.ndarray) -> np.ndarray:
+        norm = lambda x, m, sd: torch.from_numpy((x - m) / (sd + 1e-6))[None]  # noqa: E731  DemoBatch's rows
+        return demo_anchor(norm(state, stats.state_mean, stats.state_std), torch.ones(1, 6, dtype=torch.bool),
+                           norm(a, stats.action_mean, stats.action_std), torch.ones(1, 6, dtype=torch.bool),
+                           stats, 2)[0].numpy()
+    np.testing.assert_allclose(anchor(actions), np.r_[state[2, :3], state[4, :3]], atol=1e-4)
+    np.testing.assert_allclose(anchor(never), np.r_[state[5, :3], state[5, :3]], atol=1e-4)  # no close: the end
+
+
+def test_demo_cues_are_the_anchor_relative_to_the_hand_in_serving_and_training():
+    """cue_source="demo": what the action tokens get is (grasp, release) - hand in CUE_UNIT_M, the same through the
+    session cache, the uncached path and the training forward; moving the demo's grasp moves the answers."""
+    cfg = get_config("tiny", object_cues=True, cue_readout=True, cue_source="demo")
+    policy = with_live_cues(build_policy(cfg, seed=2))
+    rng = np.random.default_rng(9)
+    demo, obs = make_demo(cfg, rng), make_obs(cfg, rng)
+    demo["actions"][:, -1] = -1.0
+    demo["actions"][40:80, -1] = 1.0  # grasp at step 40, release at 80
+    with torch.no_grad():
+        db, ob = policy.collator.demos([demo]), policy.collator.observations([obs])
+        kv, cues = policy._prefix(ob, policy._encode(db))
+        want = np.r_[demo["state"][40, :3], demo["state"][80, :3]] - np.tile(obs["state"][:3], 2)
+        np.testing.assert_allclose(cues[0].numpy(), want / CUE_UNIT_M, atol=1e-3)
+        x, s = policy.make_noise([3]), torch.tensor([0.3])
+        (h,), _ = policy.transformer([(policy._action_tokens(x, s, policy._cue_bias(cues)), ACTION, policy.blocks[3])],
+                                     torch.ones(1, cfg.action_horizon, dtype=torch.bool), past=kv, want_kv=False)
+        d, dm = policy.embed_demo(db)
+        predict, _ = policy._predict_with_cues(policy._demo_kv(d, dm), ob, db.prompt_tokens, db.prompt_mask, None,
+                                               None, policy._anchor(db))
+        torch.testing.assert_close(policy._readout(h, cues), predict(x, s), atol=1e-5, rtol=0)
+    noise = policy.make_noise([0])
+    cached = policy.sample_actions([obs], [policy.encode_demo(demo)], noise=noise)
+    np.testing.assert_allclose(policy.sample_actions_uncached([obs], [demo], noise=noise), cached, atol=1e-5)
+    moved = {**demo, "state": demo["state"].copy()}
+    moved["state"][40, :3] += 0.3
+    assert not np.allclose(policy.sample_actions([obs], [policy.encode_demo(moved)], noise=noise), cached, atol=1e-4)
 
 
 @pytest.mark.parametrize("readout", [False, True])

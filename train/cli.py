@@ -132,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--cue-readout", action="store_true", default=None,
                    help="with --object-cues: the cues also enter the action readout, through a gain per action dim "
                         "that the action tokens set (model/cues.py CueReadout); with --init, added at zero")
+    m.add_argument("--cue-source", choices=("estimate", "demo"),
+                   help="with --object-cues: what the action tokens get, block S's estimate or the demo's own grasp "
+                        "and release points relative to the hand (model/cues.py demo anchors); with --init, applied")
     m.add_argument("--vision-stem", choices=VISION_STEMS,
                    help="how image tokens are made (model/vision.py); with --init, a 'patch' checkpoint is extended "
                         "to 'patch_conv' (a conv stem beside its patch map, answers unchanged until it trains)")
@@ -147,7 +150,7 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
 
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
     model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer",
-                                                     "object_cues", "cue_readout", "vision_stem")
+                                                     "object_cues", "cue_readout", "cue_source", "vision_stem")
                        if getattr(args, k) is not None}
     out = Path(args.out)
     if args.resume:

@@ -146,12 +146,14 @@ def hold_out_validation(reader: EpisodeReader, episodes: list[int], per_task: in
 
 def _extensions(config: ModelConfig, overrides: dict) -> dict:
     """The changes by which model overrides extend an --init checkpoint of `config` (`extend_policy`): object cues,
-    a conv stem beside a patch map. Other overrides of a trained model's shape are not applied to it."""
+    the cues' source, a conv stem beside a patch map. Other overrides of a trained model's shape are not applied to it."""
     changes: dict = {}
     if overrides.get("object_cues") and not config.object_cues:
         changes["object_cues"] = True
     if overrides.get("cue_readout") and not config.cue_readout:
         changes["cue_readout"] = True
+    if overrides.get("cue_source", config.cue_source) != config.cue_source:  # what is fed, not a layer
+        changes["cue_source"] = overrides["cue_source"]
     stem = overrides.get("vision_stem")
     if stem is not None and stem != config.vision.stem:
         if (config.vision.stem, stem) != ("patch", "patch_conv"):
