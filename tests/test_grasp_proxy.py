@@ -113,3 +113,14 @@ def test_oracle_cues_are_the_labels_and_replace_the_estimate_for_one_call(proxy,
     given = torch.as_tensor(cues, dtype=torch.float32)[None]
     model.cues.forward = lambda state_out: given  # what "the estimate were the true cues" means
     np.testing.assert_array_equal(policy.infer(obs, 3), oracle)
+
+
+def test_the_demo_grasp_point_of_the_experts_own_run_is_its_close(proxy, scene):
+    """The reference column: an expert episode shown as the demo has its grasp point where that expert closed."""
+    from contextflow.protocol import Episode
+
+    _env, run = scene
+    state = np.zeros((len(run.hand), 8), np.float32)
+    state[:, :3] = run.hand
+    demo = Episode({"image": np.zeros((len(run.hand), 8, 8, 3), np.uint8)}, state, run.actions, "demo")
+    np.testing.assert_allclose(proxy.demo_grasp_point(demo), run.close_pos, atol=1e-5)

@@ -10,7 +10,8 @@ path of the expert's run), that one frame is rendered as evaluation renders it, 
 the demo, and the chunk runs open loop until its first close command (or its end). Per task: the close rate (probes
 whose chunk closes at all), the distance (cm) between the hand at the predicted close and at the expert's close
 (median and mean over closing probes), and a combined median that counts a chunk that never closes by the hand's
-distance at its end (so never closing cannot game it).
+distance at its end (so never closing cannot game it). For reference, how far the demo's own grasp point (the hand at
+its first close) is from the expert's close: what copying the demo would score (model/cues.py, demo anchors).
 
 Three conditions: held-out tasks with their own demo, held-out tasks with the other held-out task of the suite's
 demo and prompt (diagnose.py --swap), seen tasks with their own demo. Demos are bench/incontext/run.sh's `demos`.
@@ -116,8 +117,8 @@ def summarize(rows: list[dict]) -> dict:
     closed = [r["dist_cm"] for r in rows if r["closes"]]
     every = [r["dist_cm"] for r in rows]
     offsets = sorted({r["offset"] for r in rows}, reverse=True)
-    cue = {f"{k}_median": float(np.median([r[k] for r in rows])) for k in ("cue_object_cm", "cue_destination_cm")
-           if rows and all(k in r for r in rows)}
+    cue = {f"{k}_median": float(np.median([r[k] for r in rows]))
+           for k in ("cue_object_cm", "cue_destination_cm", "demo_grasp_cm") if rows and all(k in r for r in rows)}
     return {"probes": len(rows), "close_rate": len(closed) / max(len(rows), 1), **cue,
             "median_cm": float(np.median(closed)) if closed else None,
             "mean_cm": float(np.mean(closed)) if closed else None,
@@ -156,6 +157,7 @@ class InProcessPolicy:
 
         episode = parse_episode(demo.to_wire(), self.meta)
         self.cache, self.prompt = self.policy.encode_demo(episode.to_wire()), episode.prompt
+        self.demo_grasp = demo_grasp_point(episode)
 
     def infer(self, obs: dict, seed: int, cues: np.ndarray | None = None) -> np.ndarray:
         """`cues` (object-cue models, --oracle-cues): the model's cue estimate replaced by these values, an
@@ -189,6 +191,20 @@ def true_cues(env) -> np.ndarray:
     obj, dest = env.target_and_destination()
     hand = env.eef_pos()
     return np.concatenate([env.body_pose(obj)[0] - hand, env.body_pose(dest)[0] - hand]) / CUE_UNIT_M
+
+
+def demo_grasp_point(episode: Episode) -> np.ndarray:
+    """Where the demo (as the model sees it: subsampled) has the hand when it first closes the gripper, world xyz:
+    model/cues.py's demo anchor, the reference "copy the demo's grasp point" is measured by."""
+    import torch
+
+    from contextflow.model.cues import demo_anchor
+    from contextflow.model.normalize import NormStats
+
+    s, a = (torch.as_tensor(x, dtype=torch.float32)[None] for x in (episode.state, episode.actions))
+    stats = NormStats.identity(s.shape[-1], a.shape[-1])
+    mask = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
+    return demo_anchor(s, mask(s), a, mask(a), stats, a.shape[-1])[0, :3].numpy()
 
 
 def cue_errors_cm(estimate: np.ndarray, truth: np.ndarray) -> dict:
@@ -228,14 +244,15 @@ def table(name: str, rows: list[dict]) -> str:
     offsets = list(rows[-1]["combined_median_cm_by_offset"])
     cues = "cue_object_cm_median" in rows[-1]  # object-cue models: the estimate's error, median cm
     lines = [f"{name}:", "| task | demo | probes | close rate | median cm | mean cm | combined median cm | "
-             f"combined median cm at t_c - {' / '.join(offsets)} |" + (" cue error cm, object / destination |"
-                                                                       if cues else ""),
-             "|---|---|---|---|---|---|---|---|" + ("---|" if cues else "")]
+             f"combined median cm at t_c - {' / '.join(offsets)} | demo's grasp point, cm |"
+             + (" cue error cm, object / destination |" if cues else ""),
+             "|---|---|---|---|---|---|---|---|---|" + ("---|" if cues else "")]
     for s in rows:
         by = " / ".join(cm(s["combined_median_cm_by_offset"].get(o)) for o in offsets)
         cue = f" {cm(s.get('cue_object_cm_median'))} / {cm(s.get('cue_destination_cm_median'))} |" if cues else ""
         lines.append(f"| {short(s['task'])} | {short(s['demo'])} | {s['probes']} | {s['close_rate']:.0%} | "
-                     f"{cm(s['median_cm'])} | {cm(s['mean_cm'])} | {cm(s['combined_median_cm'])} | {by} |{cue}")
+                     f"{cm(s['median_cm'])} | {cm(s['mean_cm'])} | {cm(s['combined_median_cm'])} | {by} | "
+                     f"{cm(s.get('demo_grasp_cm_median'))} |{cue}")
     return "\n".join(lines)
 
 
@@ -327,7 +344,8 @@ def main() -> None:
                         return chunk
                     row = probe(env, run, t, chunk_for)
                     rows.append({"condition": condition, "suite": suite, "task": env.prompt, "demo": demo.prompt,
-                                 "expert_close_step": run.close_step, **row, **cue_row})
+                                 "expert_close_step": run.close_step, **row, **cue_row,
+                                 "demo_grasp_cm": float(np.linalg.norm(policy.demo_grasp - run.close_pos) * 100)})
                     bar.update(1)
         env.close()
     bar.close()
