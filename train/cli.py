@@ -27,7 +27,8 @@ _OVERRIDES = {
     "steps": "steps", "batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "min_lr": "min_lr",
     "warmup_steps": "warmup_steps", "weight_decay": "weight_decay", "grad_clip": "grad_clip",
     "lora_rank": "lora_rank", "lora_alpha": "lora_alpha", "ema": "ema_decay", "samples_per_demo": "samples_per_demo",
-    "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "shift": "shift", "val_episodes": "val_episodes",
+    "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "shift": "shift", "frame_shift": "frame_shift",
+    "val_episodes": "val_episodes",
     "val_every": "val_every", "val_samples": "val_samples",
     "aux_pos": "aux_pos", "aux_role": "aux_role", "aux_objectness": "aux_objectness", "cue_teacher": "cue_teacher",
     "cue_lr_scale": "cue_lr_scale", "cue_blind": "cue_blind",
@@ -81,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--prompt-dropout", type=float, help="fraction of demo groups trained without the prompt")
     g.add_argument("--shift", type=int, metavar="PX", help="image augmentation: observations and each demo shifted by "
                    "up to +-PX pixels (edge-padded random crop); 0: off")
+    g.add_argument("--frame-shift", type=float, metavar="M", help="state augmentation: each demo and its samples "
+                   "see the hand's xyz moved by one random offset up to +-M metres per axis, so absolute positions "
+                   "stop naming a task's grasp point and positions relative to the demo (--cue-source demo) do; 0: off")
     g.add_argument("--aux-pos", type=float, metavar="W", help="loss weight of the training-only head that predicts "
                    "where the demo's object is now and where it goes, relative to the hand (train/aux.py; needs "
                    "datasets collected with --labels); 0: off")

@@ -40,6 +40,7 @@ class TrainConfig:
     samples_per_demo: int = 1  # consecutive samples sharing one demo (encoded once per batch)
     prompt_dropout: float = 0.0  # fraction of demo groups trained with an empty prompt (the demo must tell the task)
     shift: int = 0  # image augmentation: random crop offset up to +-shift pixels (train/sampler.py); 0: off
+    frame_shift: float = 0.0  # metres: each demo group's hand xyz moved by one random offset (train/sampler.py); 0: off
     hold_last: bool = False  # supervise chunk rows past an episode's end with its held last action (else masked)
     aux_pos: float = 0.0  # loss weights of the training-only heads on simulator labels (train/aux.py); 0: off
     aux_role: float = 0.0
@@ -72,6 +73,7 @@ class TrainConfig:
         need(self.samples_per_demo >= 1 and self.workers >= 0, "samples_per_demo >= 1 and workers >= 0")
         need(0.0 <= self.prompt_dropout <= 1.0, f"prompt_dropout must be in [0, 1], got {self.prompt_dropout}")
         need(self.shift >= 0, f"shift must be >= 0 pixels, got {self.shift}")
+        need(self.frame_shift >= 0, f"frame_shift must be >= 0 metres, got {self.frame_shift}")
         need(0.0 <= self.cue_teacher <= 1.0, f"cue_teacher must be in [0, 1], got {self.cue_teacher}")
         need(self.cue_lr_scale > 0, f"cue_lr_scale must be > 0, got {self.cue_lr_scale}")
         need(0.0 <= self.cue_blind <= 1.0, f"cue_blind must be in [0, 1], got {self.cue_blind}")

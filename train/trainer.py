@@ -33,7 +33,7 @@ from ..datasets import EpisodeReader, EpisodeStore, open_dataset
 from ..model import ContextFlowPolicy, build_policy, get_config, load_checkpoint, save_checkpoint
 from ..model.checkpoint import TOKENIZER, extend_policy
 from ..model.config import ModelConfig
-from ..model.cues import CueLabels
+from ..model.cues import ANCHOR_XYZ, CueLabels
 from ..model.text import SentencePieceTokenizer
 from ..protocol import DemoSpec
 from . import curve, distributed
@@ -264,7 +264,8 @@ class Trainer:
         self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
                                         seed=config.seed, samples_per_demo=config.samples_per_demo,
                                         prompt_dropout=config.prompt_dropout, hold_last=config.hold_last,
-                                        shift=config.shift, labels=labels)
+                                        shift=config.shift, labels=labels, frame_shift=config.frame_shift,
+                                        state_xyz=ANCHOR_XYZ)
         self.val_sampler = InContextSampler(self.store, self.val_episodes, mcfg.action_horizon, spec,
                                             seed=config.seed + 1, samples_per_demo=config.samples_per_demo,
                                             demo_episodes=self.train_episodes, labels=labels) \
