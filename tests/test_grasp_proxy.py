@@ -124,3 +124,24 @@ def test_the_demo_grasp_point_of_the_experts_own_run_is_its_close(proxy, scene):
     state[:, :3] = run.hand
     demo = Episode({"image": np.zeros((len(run.hand), 8, 8, 3), np.uint8)}, state, run.actions, "demo")
     np.testing.assert_allclose(proxy.demo_grasp_point(demo), run.close_pos, atol=1e-5)
+
+
+def test_move_anchor_moves_the_cached_anchors_alone(proxy):
+    """--move-anchor: the session's anchors move along world x by the asked cm; the demo's KV stays as it was."""
+    import torch
+
+    from contextflow.model import build_policy, get_config
+    from contextflow.protocol import Episode
+
+    model = build_policy(get_config("tiny", object_cues=True, cue_source="demo"), seed=0)
+    policy = proxy.InProcessPolicy(model)
+    rng = np.random.default_rng(1)
+    actions = rng.normal(size=(8, 7)).astype(np.float32)
+    demo = Episode({c: rng.integers(0, 256, (8, 64, 64, 3), dtype=np.uint8) for c in model.config.cameras},
+                   rng.normal(size=(8, 8)).astype(np.float32), actions, "pick it up")
+    policy.set_demo(demo)
+    plain = policy.cache
+    policy.move_anchor = 5.0
+    policy.set_demo(demo)
+    np.testing.assert_allclose((policy.cache.anchor - plain.anchor).numpy(), [[0.05, 0, 0, 0.05, 0, 0]], atol=1e-6)
+    assert all(torch.equal(a, b) for a, b in zip(policy.cache.kv.keys, plain.kv.keys))

@@ -151,6 +151,7 @@ class InProcessPolicy:
         self.meta = metadata_for(LoadedPolicy(policy, "trained", "grasp proxy", "fp32"), ServerConfig())
         self.cache, self.prompt = None, ""
         self.estimate: np.ndarray | None = None  # object-cue models: the last infer's own cue estimate [CUE_DIM]
+        self.move_anchor = 0.0  # cm along world x (cue_source="demo" models; --move-anchor)
 
     def set_demo(self, demo: Episode) -> None:
         from contextflow.protocol.messages import parse_episode
@@ -158,6 +159,11 @@ class InProcessPolicy:
         episode = parse_episode(demo.to_wire(), self.meta)
         self.cache, self.prompt = self.policy.encode_demo(episode.to_wire()), episode.prompt
         self.demo_grasp = demo_grasp_point(episode)
+        if self.move_anchor and self.cache.anchor is not None:  # --move-anchor: the anchors alone, not the demo
+            import torch
+
+            along_x = torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0, 0.0])  # the grasp and the release alike
+            self.cache.anchor = self.cache.anchor + self.move_anchor / 100 * along_x
 
     def infer(self, obs: dict, seed: int, cues: np.ndarray | None = None) -> np.ndarray:
         """`cues` (object-cue models, --oracle-cues): the model's cue estimate replaced by these values, an
@@ -285,6 +291,9 @@ def main() -> None:
     ap.add_argument("--no-fast-render", dest="fast_render", action="store_false")
     ap.add_argument("--oracle-cues", action="store_true", help="object-cue models: feed the scene's true cues instead "
                     "of the model's estimate (does the action expert follow them?); held_out and seen conditions")
+    ap.add_argument("--move-anchor", type=float, default=0.0, metavar="CM",
+                    help="cue_source='demo' models: move the demo's grasp and release anchors by CM along world x "
+                         "(the demo itself unchanged): if the actions follow the anchors, the proxy grows by ~CM")
     ap.add_argument("--blind-actions", action="store_true", help="object-cue models: the action tokens sample "
                     "without the current scene (model/cues.py), so the cues alone tell them where the object is")
     args = ap.parse_args()
@@ -306,6 +315,9 @@ def main() -> None:
         if asked and policy.policy.cues is None:
             ap.error(f"{flag}: {args.ckpt} has no object cues (trained without --object-cues)")
     policy.policy.blind_actions = args.blind_actions or policy.policy.config.blind_actions
+    if args.move_anchor and policy.policy.config.cue_source != "demo":
+        ap.error(f"--move-anchor: {args.ckpt} does not take its cues from the demo (cue_source 'demo')")
+    policy.move_anchor = args.move_anchor
     has_cues = policy.policy.cues is not None
     meta, spec = policy.meta, get_sim("libero")
     image_size = (args.image_size,) * 2 if args.image_size else tuple(meta.image_size)
@@ -352,7 +364,7 @@ def main() -> None:
     seconds = time.perf_counter() - started
     result = {"ckpt": str(args.ckpt), "weights": "random" if args.random else "trained", "episodes": args.episodes,
               "first_episode": args.first_episode, "offsets": args.offsets, "seed": args.seed,
-              "noise_seed": args.noise_seed, "oracle_cues": args.oracle_cues,
+              "noise_seed": args.noise_seed, "oracle_cues": args.oracle_cues, "move_anchor_cm": args.move_anchor,
               "blind_actions": args.blind_actions, "render_size": args.render_size, "fast_render": args.fast_render,
               "image_size": list(image_size), "seconds": round(seconds, 1),
               "summaries": summaries(rows, args.conditions), "probes": rows}
