@@ -96,11 +96,17 @@ def test_conv_stem_learns_where_a_bright_square_is():
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
 
 
-def _cpu_model() -> str:
+def _machine() -> dict:
+    """What decides the golden's last bits: the CPU (its model name alone, e.g. "AMD EPYC", spans generations whose
+    kernels round differently: seen on 2026-12-21), the vector kernels torch picks on it, and the torch build."""
+    info = {}
     for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
+        key, _, value = line.partition(":")
+        if key.strip() in ("model name", "cpu family", "model", "stepping") and key.strip() not in info:
+            info[key.strip()] = value.strip()
+    cpu = " / ".join(info.get(k, "?") for k in ("model name", "cpu family", "model", "stepping"))
+    return {"cpu": cpu if info else platform.processor(), "kernels": torch.backends.cpu.get_cpu_capability(),
+            "torch": torch.__version__}
 
 
 def test_bundled_checkpoint_loads_with_the_patch_stem_and_answers_as_before():
@@ -113,7 +119,7 @@ def test_bundled_checkpoint_loads_with_the_patch_stem_and_answers_as_before():
     assert policy.config.vision.stem == "patch" and hasattr(policy.vision, "patch_embed")
     actions, golden = bundle_actions(policy), np.load(GOLDEN)
     machine = json.loads(GOLDEN_MACHINE.read_text())
-    if machine == {"cpu": _cpu_model(), "torch": torch.__version__}:
+    if machine == _machine():
         np.testing.assert_array_equal(actions, golden)
     else:
         np.testing.assert_allclose(actions, golden, atol=1e-5, rtol=0,
