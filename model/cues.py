@@ -30,7 +30,7 @@ where the demo's hand was when it first commanded the gripper closed (its grasp)
 open (its release), relative to the hand now. No label and no vision is involved, so it is the same at training and
 serving. Why it helps: LIBERO's initial states move the objects by little, and the demo's grasp point lies 1.0-2.4 cm
 (median per task) from the test episode's expert grasp on all eight evaluated tasks, held-out ones included, while
-the policy's own chunks close 2.3-9.4 cm off it on the held-out tasks (docs/RESULTS.md, session 11). The layout is
+the policy's own chunks close 2.1-9.4 cm off it on the held-out tasks (docs/RESULTS.md, session 11). The layout is
 LIBERO's: the hand's xyz is state[ANCHOR_XYZ], the gripper is the last action dim, closing when > 0.
 """
 
@@ -42,19 +42,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .normalize import EPS
-
 CUE_UNIT_M = 0.1  # cues are in 10 cm units (the scene spans about +-0.5 m around the hand)
 CUE_DIM = 6  # (target xyz, destination xyz) relative to the hand
 
 
 ANCHOR_XYZ = (0, 1, 2)  # the hand's position in the state vector (LIBERO: eef_x, eef_y, eef_z)
-
-
-def _unnormalize(x: torch.Tensor, mean, std) -> torch.Tensor:
-    """Normalized rows (normalize.py) back to robot units, on x's device."""
-    m, s = (torch.as_tensor(v, dtype=torch.float32, device=x.device) for v in (mean, std))
-    return x.float() * (s + EPS) + m
 
 
 def demo_anchor(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tensor, action_mask: torch.Tensor,
@@ -63,10 +55,8 @@ def demo_anchor(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Te
     first action that closes the gripper and at the next one that opens it (the demo's last state where there is
     none). States and actions are the subsampled, normalized rows of DemoBatch (their indices map proportionally;
     they coincide when there are as many of each)."""
-    xyz = list(ANCHOR_XYZ)
-    hand = _unnormalize(state[..., xyz], stats.state_mean[xyz], stats.state_std[xyz])  # [B, N2, 3]
-    g = action_dim - 1
-    grip = _unnormalize(actions[..., g], stats.action_mean[g], stats.action_std[g])  # [B, N3]
+    hand = stats.unnormalize_dims(state, "state", list(ANCHOR_XYZ))  # [B, N2, 3]
+    grip = stats.unnormalize_dims(actions, "actions", action_dim - 1)  # [B, N3]
     steps = torch.arange(grip.shape[1], device=grip.device)
     last = action_mask.long().sum(1).clamp(min=1) - 1  # [B]
     closes = (grip > 0) & action_mask
@@ -84,8 +74,7 @@ def demo_anchor(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Te
 def anchor_cues(anchor: torch.Tensor, state: torch.Tensor, stats) -> torch.Tensor:
     """Demo anchors [B, 6] and the normalized current state [B, pad_dim] -> cues [B, CUE_DIM]: the grasp and release
     points relative to the hand now, in CUE_UNIT_M (the labels' frame and units)."""
-    xyz = list(ANCHOR_XYZ)
-    hand = _unnormalize(state[:, xyz], stats.state_mean[xyz], stats.state_std[xyz])
+    hand = stats.unnormalize_dims(state, "state", list(ANCHOR_XYZ))
     return (anchor - hand.repeat(1, 2)) / CUE_UNIT_M
 
 

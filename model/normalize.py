@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 EPS = 1e-6
 
@@ -61,6 +65,15 @@ class NormStats:
         """x: [..., >= Da] normalized (possibly padded) -> [..., Da] robot units."""
         x = np.asarray(x, np.float32)[..., : self.action_dim]
         return (x * (self.action_std + EPS) + self.action_mean).astype(np.float32)
+
+    def unnormalize_dims(self, x: torch.Tensor, kind: str, dims: list[int] | int) -> torch.Tensor:
+        """Normalized model rows x[..., dims] (a tensor, on any device) -> those dims in robot units (float32);
+        kind "state" or "actions". For the model's own geometry (model/cues.py demo anchors)."""
+        import torch
+
+        mean, std = (self.state_mean, self.state_std) if kind == "state" else (self.action_mean, self.action_std)
+        m, s = (torch.as_tensor(v[dims], dtype=torch.float32, device=x.device) for v in (mean, std))
+        return x[..., dims].float() * (s + EPS) + m
 
     def to_dict(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in ("state_mean", "state_std", "action_mean", "action_std")}
