@@ -89,6 +89,7 @@ class DemoCache:
     tokens: torch.Tensor | None = None  # demo_obs_joint: compressed demo tokens [B, N_D, C1]
     token_mask: torch.Tensor | None = None  # demo_obs_joint: bool [B, N_D]
     anchor: torch.Tensor | None = None  # cue_source="demo": the demo's grasp and release points f32 [B, 6] (cues.py)
+    path: torch.Tensor | None = None  # action_prior="demo_path": the demo's aligned rows f32 [B, N3, K + P] (prior.py)
 
     @property
     def batch_size(self) -> int:
@@ -101,7 +102,7 @@ class DemoCache:
     def tensors(self) -> list[torch.Tensor]:
         """Every tensor this cache holds (what `map_tensors` visits, in the same order)."""
         out = [self.prompt_tokens, self.prompt_mask]
-        out += [t for t in (self.tokens, self.token_mask, self.anchor) if t is not None]
+        out += [t for t in (self.tokens, self.token_mask, self.anchor, self.path) if t is not None]
         if self.kv is not None:
             out += [*self.kv.keys, *self.kv.values, self.kv.valid, self.kv.count]
         return out
@@ -113,13 +114,14 @@ class DemoCache:
             kv = KVCache([fn(k) for k in kv.keys], [fn(v) for v in kv.values], fn(kv.valid), fn(kv.count))
         maybe = lambda t: None if t is None else fn(t)  # noqa: E731
         return DemoCache(self.attention, fn(self.prompt_tokens), fn(self.prompt_mask), kv, maybe(self.tokens),
-                         maybe(self.token_mask), maybe(self.anchor))
+                         maybe(self.token_mask), maybe(self.anchor),
+                         maybe(self.path))
 
     @property
     def nbytes(self) -> int:
         """Bytes held on the device (what a server's cache budget counts)."""
         tensors = [self.prompt_tokens, self.prompt_mask]
-        tensors += [t for t in (self.tokens, self.token_mask, self.anchor) if t is not None]
+        tensors += [t for t in (self.tokens, self.token_mask, self.anchor, self.path) if t is not None]
         n = sum(t.numel() * t.element_size() for t in tensors)
         return n + (self.kv.nbytes if self.kv is not None else 0)
 
@@ -143,4 +145,5 @@ class DemoCache:
             tokens=cat("tokens") if first.tokens is not None else None,
             token_mask=cat("token_mask") if first.token_mask is not None else None,
             anchor=cat("anchor") if first.anchor is not None else None,
+            path=cat("path") if first.path is not None else None,
         )

@@ -27,6 +27,7 @@ from .experts import ACTION, CONTEXT, JointTransformer
 from .flow import Predict
 from .layers import ScaledEmbedding
 from .normalize import NormStats
+from .prior import demo_path, prior_chunk
 from .registry import ACTION_HEADS, DEMO_ENCODERS
 from .rtc import Guidance, RTCConfig, guided_euler_sample
 from .text import make_tokenizer
@@ -123,7 +124,8 @@ class ContextFlowPolicy(nn.Module):
 
     def _encode(self, demo: DemoBatch) -> DemoCache:
         tokens, mask = self.embed_demo(demo)
-        cache = DemoCache(self.config.attention, demo.prompt_tokens, demo.prompt_mask, anchor=self._anchor(demo))
+        cache = DemoCache(self.config.attention, demo.prompt_tokens, demo.prompt_mask, anchor=self._anchor(demo),
+                          path=self._path(demo))
         if self.config.attention == "demo_obs_joint":
             cache.tokens, cache.token_mask = tokens, mask
         else:
@@ -136,6 +138,18 @@ class ContextFlowPolicy(nn.Module):
             return None
         return demo_anchor(demo.state, demo.state_mask, demo.actions, demo.action_mask, self.norm_stats,
                            self.config.action_dim)
+
+    def _path(self, demo: DemoBatch) -> torch.Tensor | None:
+        """action_prior="demo_path": the demos' aligned rows [B, N3, K + P] (prior.py); None otherwise."""
+        if self.config.action_prior != "demo_path":
+            return None
+        return demo_path(demo.state, demo.state_mask, demo.actions, demo.action_mask, self.norm_stats)
+
+    def _prior(self, path: torch.Tensor | None, obs: ObsBatch) -> torch.Tensor | None:
+        """The prior chunk [B, H, P] the head's output is relative to (prior.py), or None."""
+        if path is None:
+            return None
+        return prior_chunk(path, obs.state, self.norm_stats, self.config.action_horizon).to(self.dtype)
 
     def _demo_kv(self, tokens: torch.Tensor, mask: torch.Tensor) -> KVCache:
         """Block-causal: block D's per-layer KV, a function of the demo alone (D attends only to itself)."""
@@ -183,7 +197,14 @@ class ContextFlowPolicy(nn.Module):
         one = torch.ones(state.shape[:2], dtype=torch.bool, device=state.device)
         return self.transformer([(state, ACTION, self.blocks[2])], one, past=hidden, want_out=[False])[1]
 
-    def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None) -> torch.Tensor:
+    def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None,
+                prior: torch.Tensor | None = None) -> torch.Tensor:
+        """-> [B, H, P] normalized actions; with a `prior` the head samples the chunk minus it (prior.py)."""
+        x = self._sample_head(prefix, noise, rtc, prior)
+        return x if prior is None else x + prior
+
+    def _sample_head(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None,
+                     prior: torch.Tensor | None) -> torch.Tensor:
         kv, cues = prefix
         bias = self._cue_bias(cues)  # once per call, not per Euler step
         valid = torch.ones(noise.shape[:2], dtype=torch.bool, device=noise.device)
@@ -200,7 +221,7 @@ class ContextFlowPolicy(nn.Module):
                                        write_at=start, mask=mask)
             return self._readout(h, cues)
 
-        guide = self._guidance(rtc, noise.shape[0])
+        guide = self._guidance(rtc, noise.shape[0], prior)
         if guide is None:
             return self.head.sample(predict, noise)  # [B, H, P] normalized
 
@@ -226,8 +247,9 @@ class ContextFlowPolicy(nn.Module):
             return out
         return out + self.cues.readout(h, cues) * self.head.real_dims(h.device)
 
-    def _guidance(self, rtc: list[dict | None] | None, b: int) -> Guidance | None:
-        """RTC targets and weights of a batch; None when no sample asks for RTC (the plain sampler runs)."""
+    def _guidance(self, rtc: list[dict | None] | None, b: int, prior: torch.Tensor | None = None) -> Guidance | None:
+        """RTC targets and weights of a batch (relative to the `prior` the head samples around, if any); None when
+        no sample asks for RTC (the plain sampler runs)."""
         if rtc is None or all(r is None for r in rtc):
             return None
         if len(rtc) != b:
@@ -235,7 +257,10 @@ class ContextFlowPolicy(nn.Module):
         if not self.supports_rtc:
             raise ValueError(f"rtc: real-time chunking needs the flow head; this model's head is {self.config.head!r}")
         target, rows = self.collator.prev_chunks(rtc)
-        return Guidance.build(rtc, target.to(self.device), rows, self.head.real_dims(self.device), self.rtc_config)
+        target = target.to(self.device)
+        if prior is not None:
+            target = target - prior.float()
+        return Guidance.build(rtc, target, rows, self.head.real_dims(self.device), self.rtc_config)
 
     def _finish(self, x: torch.Tensor) -> np.ndarray:
         actions = self.norm_stats.unnormalize_actions(x.float().cpu().numpy())  # [B, H, Da] robot units
@@ -267,8 +292,10 @@ class ContextFlowPolicy(nn.Module):
         if len(observations) != len(caches) or not observations:
             raise ValueError(f"sample_actions: {len(observations)} observations but {len(caches)} caches")
         obs = self.collator.observations(observations).to(self.device)
-        prefix = self._prefix(obs, DemoCache.stack(caches))
-        return self._finish(self._sample(prefix, self._noise(noise, len(observations)), rtc))
+        cache = DemoCache.stack(caches)
+        prefix = self._prefix(obs, cache)
+        return self._finish(self._sample(prefix, self._noise(noise, len(observations)), rtc,
+                                         self._prior(cache.path, obs)))
 
     @torch.no_grad()
     def sample_actions_uncached(self, observations: list[dict], demos: list[dict],
@@ -281,7 +308,8 @@ class ContextFlowPolicy(nn.Module):
         d, d_mask = self.embed_demo(db)
         o, o_mask = self.embed_observation(obs, db.prompt_tokens, db.prompt_mask)
         prefix = self._add_state(obs, self._prefix_from_tokens(d, d_mask, o, o_mask), self._anchor(db))
-        return self._finish(self._sample(prefix, self._noise(noise, len(observations)), rtc))
+        return self._finish(self._sample(prefix, self._noise(noise, len(observations)), rtc,
+                                         self._prior(self._path(db), obs)))
 
     # ---- training -------------------------------------------------------------------------------------------
     def predict_full(self, d: torch.Tensor, d_mask: torch.Tensor, obs: ObsBatch, prompt: torch.Tensor,
@@ -390,7 +418,10 @@ class ContextFlowPolicy(nn.Module):
             d, d_mask = d[idx], d_mask[idx]
             predict = lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
                                                      feats)
-        out = self.head.loss(predict, batch.actions, weight)
+        path = self._path(batch.demos)
+        prior = self._prior(None if path is None else path[idx], batch.obs)
+        target = batch.actions if prior is None else batch.actions - prior.to(batch.actions.dtype)
+        out = self.head.loss(predict, target, weight)
         if estimate is not None:
             out["cue_loss"] = estimate.sum() * 0 if cues is None else ObjectCues.loss(estimate, cues.target, cues.valid)
         return out if feats is None else {**out, "features": feats}

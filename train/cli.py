@@ -136,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--cue-readout", action="store_true", default=None,
                    help="with --object-cues: the cues also enter the action readout, through a gain per action dim "
                         "that the action tokens set (model/cues.py CueReadout); with --init, added at zero")
+    m.add_argument("--action-prior", choices=("none", "demo_path"),
+                   help="demo_path: the head models the chunk minus the demo's own actions from the demo step nearest "
+                        "the robot's state (model/prior.py), so copying the demo is the untrained default")
     m.add_argument("--cue-source", choices=("estimate", "demo"),
                    help="with --object-cues: what the action tokens get, block S's estimate or the demo's own grasp "
                         "and release points relative to the hand (model/cues.py demo anchors); with --init, applied")
@@ -154,7 +157,8 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
 
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
     model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer",
-                                                     "object_cues", "cue_readout", "cue_source", "vision_stem")
+                                                     "object_cues", "cue_readout", "cue_source", "action_prior",
+                                                     "vision_stem")
                        if getattr(args, k) is not None}
     out = Path(args.out)
     if args.resume:

@@ -146,7 +146,7 @@ def hold_out_validation(reader: EpisodeReader, episodes: list[int], per_task: in
 
 def _extensions(config: ModelConfig, overrides: dict) -> dict:
     """The changes by which model overrides extend an --init checkpoint of `config` (`extend_policy`): object cues,
-    the cues' source, a conv stem beside a patch map. Other overrides of a trained model's shape are not applied to it."""
+    the cues' source, the action prior, a conv stem beside a patch map. Other overrides of a trained model's shape are not applied to it."""
     changes: dict = {}
     if overrides.get("object_cues") and not config.object_cues:
         changes["object_cues"] = True
@@ -154,6 +154,8 @@ def _extensions(config: ModelConfig, overrides: dict) -> dict:
         changes["cue_readout"] = True
     if overrides.get("cue_source", config.cue_source) != config.cue_source:  # what is fed, not a layer
         changes["cue_source"] = overrides["cue_source"]
+    if overrides.get("action_prior", config.action_prior) != config.action_prior:  # what the head is relative to
+        changes["action_prior"] = overrides["action_prior"]
     stem = overrides.get("vision_stem")
     if stem is not None and stem != config.vision.stem:
         if (config.vision.stem, stem) != ("patch", "patch_conv"):

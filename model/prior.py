@@ -1,0 +1,61 @@
+"""The demo's path as the action prior (`ModelConfig.action_prior="demo_path"`): the model predicts a correction.
+
+Why (docs/RESULTS.md, session 12): LIBERO's initial states move the objects by 1-2 cm, and replaying the demo's own
+actions in the evaluation trials succeeds far more often on the held-out tasks than any trained checkpoint, which
+close 2-9 cm off the object there. Cue channels fed to the action tokens were ignored (sessions 8-11), because on
+the training data the task and the images already tell the model where to go. So the demo enters the output
+instead: for each observation the demo row whose state is nearest (`align`: the hand's xyz and the fingers,
+robot units, so metres) is found, and the prior chunk is the demo's normalized actions from that row on. The flow
+head models the chunk minus the prior; sampling adds it back. Copying the demo from where the robot is now is then
+what an untrained correction does, and training only has to learn the difference.
+
+The same function serves training and sampling (the demo batch's subsampled, normalized rows, as `DemoCache`
+keeps them for a session), so the cached, uncached and training paths agree. The alignment is stateless: the
+gripper's fingers tell the approach from the carry, the hand's position the rest.
+"""
+
+from __future__ import annotations
+
+import torch
+
+ALIGN_DIMS = (0, 1, 2, 6, 7)  # LIBERO's state: the hand's xyz, then (after the axis-angle) the two fingers
+FINGER_WEIGHT = 2.0  # a finger's travel (~4 cm) outweighs a few cm of hand position: the phase decides first
+
+
+def align(rows: torch.Tensor, now: torch.Tensor) -> torch.Tensor:
+    """The demo row nearest the robot now: rows [B, N, K] and now [B, K] in robot units (ALIGN_DIMS: metres; rows
+    past the demo's end are +inf) -> long [B] (the first of ties)."""
+    w = torch.ones(now.shape[-1], dtype=torch.float32, device=now.device)
+    w[3:] = FINGER_WEIGHT
+    return (((rows.float() - now.float()[:, None]) * w) ** 2).sum(-1).argmin(1)
+
+
+def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tensor, action_mask: torch.Tensor,
+              stats) -> torch.Tensor:
+    """A demo batch's rows (normalized, [B, N, P], with masks) -> its path f32 [B, N3, K + P]: per action row the
+    state at the same moment in robot units (ALIGN_DIMS; +inf past the demo's end, so `align` never picks it),
+    then the normalized action (past the end: the last valid one, so a chunk running off the demo holds it). State
+    rows map to action rows in proportion: both are uniform subsamplings of one episode. Computed once per demo
+    (a session's DemoCache keeps it)."""
+    n3 = actions.shape[1]
+    steps = torch.arange(n3, device=actions.device)
+    last = action_mask.long().sum(1).clamp(min=1) - 1  # [B]
+    n_states = state_mask.long().sum(1).clamp(min=1)
+    at = torch.round(torch.minimum(steps[None], last[:, None]).float() * (n_states - 1)[:, None].float()
+                     / last[:, None].clamp(min=1).float()).long()  # [B, N3] state row of each action row
+    rows = stats.unnormalize_dims(torch.gather(state, 1, at[..., None].expand(-1, -1, state.shape[-1])), "state",
+                                  list(ALIGN_DIMS))
+    rows = rows.masked_fill((steps[None] > last[:, None])[..., None], float("inf"))
+    idx = torch.minimum(steps[None], last[:, None])
+    acts = torch.gather(actions.float(), 1, idx[..., None].expand(-1, -1, actions.shape[-1]))
+    return torch.cat([rows, acts], -1)
+
+
+def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int) -> torch.Tensor:
+    """The prior [B, H, P] (normalized, the head's units): the demo's actions from the path row aligned to the
+    normalized state `now` [B, P] on. path: `demo_path`'s, one row per observation."""
+    k = len(ALIGN_DIMS)
+    j = align(path[..., :k], stats.unnormalize_dims(now, "state", list(ALIGN_DIMS)))
+    steps = torch.arange(horizon, device=path.device)
+    idx = (j[:, None] + steps[None]).clamp(max=path.shape[1] - 1)  # the path's padded rows repeat the last action
+    return torch.gather(path[..., k:], 1, idx[..., None].expand(-1, -1, path.shape[-1] - k))

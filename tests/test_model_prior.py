@@ -1,0 +1,172 @@
+"""The demo-path action prior (model/prior.py, `ModelConfig.action_prior="demo_path"`): the prior is the demo's own
+actions from the demo row nearest the robot (the fingers tell the phases apart), the served chunk is the head's
+sample plus it, training targets the chunk minus it, the cached, uncached and guided (RTC) samplers agree on it, and
+an --init checkpoint extends to it without new weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import ServerProcess, expected_actions
+from test_model_common import make_demo, make_obs
+
+from contextflow.model import build_policy, get_config, load_checkpoint, save_checkpoint
+from contextflow.model.checkpoint import extend_policy
+from contextflow.model.normalize import NormStats
+from contextflow.model.prior import demo_path, prior_chunk
+from contextflow.protocol import Episode
+from contextflow.train.trainer import _extensions
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+H = get_config("tiny").action_horizon
+
+
+def libero_like_demo(cfg, rng, n: int = 40) -> dict:
+    """A hand that descends with open fingers, closes, and rises back along the same line: the descent and the
+    rise pass the same positions, told apart only by the fingers (state: xyz, axis-angle, two fingers)."""
+    z = np.concatenate([np.linspace(0.3, 0.1, n // 2), np.linspace(0.1, 0.3, n - n // 2)])
+    fingers = np.where(np.arange(n) < n // 2, 0.04, 0.0)
+    state = np.zeros((n, cfg.state_dim), np.float32)
+    state[:, 2], state[:, 6], state[:, 7] = z, fingers, -fingers
+    demo = make_demo(cfg, rng)
+    demo["state"], demo["actions"] = state, rng.normal(size=(n, cfg.action_dim)).astype(np.float32)
+    return demo
+
+
+def stats_for(cfg) -> NormStats:
+    rng = np.random.default_rng(0)
+    return NormStats.from_data(rng.normal(0, 0.1, (200, cfg.state_dim)).astype(np.float32),
+                               rng.normal(size=(200, cfg.action_dim)).astype(np.float32))
+
+
+def prior_of(policy, demo: dict, state: np.ndarray) -> np.ndarray:
+    db = policy.collator.demos([demo])
+    path = demo_path(db.state, db.state_mask, db.actions, db.action_mask, policy.norm_stats)
+    now = policy.collator.observations([{**make_obs(policy.config, np.random.default_rng(1)), "state": state}]).state
+    return prior_chunk(path, now, policy.norm_stats, H)[0, :, : policy.config.action_dim].numpy()
+
+
+def test_prior_is_the_demos_actions_from_the_nearest_row_and_the_fingers_pick_the_phase():
+    cfg = get_config("tiny", action_prior="demo_path")
+    policy = build_policy(cfg, stats_for(cfg))
+    demo = libero_like_demo(cfg, np.random.default_rng(2))
+    acts = policy.norm_stats.normalize_actions(demo["actions"])
+    n = len(acts)
+    for row in (3, 14, 27):  # going down (open), coming up (closed)
+        state = demo["state"][row] + np.float32(0.001)  # a mm off the demo's path
+        want = acts[np.minimum(row + np.arange(H), n - 1)]  # past the demo's end: its last action held
+        np.testing.assert_allclose(prior_of(policy, demo, state), want, atol=1e-6)
+    up = demo["state"][12].copy()  # on the way down at z(12), but with closed fingers: the rise's row at that z
+    up[6:8] = 0.0
+    np.testing.assert_allclose(prior_of(policy, demo, up)[0], acts[n - 1 - 12], atol=1e-6)
+
+
+def test_state_rows_map_to_action_rows_in_proportion():
+    cfg = get_config("tiny", action_prior="demo_path", demo_states=20, demo_actions=40)
+    policy = build_policy(cfg, stats_for(cfg))
+    demo = libero_like_demo(cfg, np.random.default_rng(3), n=40)
+    demo["state"] = demo["state"][np.linspace(0, 39, 20).astype(int)]  # subsampled as DemoSpec would
+    acts = policy.norm_stats.normalize_actions(demo["actions"])
+    start = round(5 * 39 / 19)
+    np.testing.assert_allclose(prior_of(policy, demo, demo["state"][5])[0], acts[start], atol=1e-6)
+
+
+def pair(seed: int = 4):
+    """The same weights without and with the prior (it adds no layer)."""
+    plain = build_policy(get_config("tiny"), stats_for(get_config("tiny")), seed=seed)
+    return plain, extend_policy(plain, action_prior="demo_path")
+
+
+def test_served_chunk_is_the_heads_sample_plus_the_prior_cached_or_not():
+    plain, prior = pair()
+    cfg, rng = prior.config, np.random.default_rng(5)
+    demo = libero_like_demo(cfg, rng)
+    obs = {**make_obs(cfg, rng), "state": demo["state"][9]}
+    noise = plain.make_noise([7])
+    base = plain.sample_actions([obs], [plain.encode_demo(demo)], noise=noise)[0]
+    cached = prior.sample_actions([obs], [prior.encode_demo(demo)], noise=noise)[0]
+    fresh = prior.sample_actions_uncached([obs], [demo], noise=noise)[0]
+    np.testing.assert_allclose(cached, fresh, atol=1e-5, rtol=0)
+    shift = prior_of(prior, demo, demo["state"][9]) * (prior.norm_stats.action_std + 1e-6)
+    np.testing.assert_allclose(cached - base, shift, atol=1e-4, rtol=0)
+    assert prior.encode_demo(demo).nbytes > plain.encode_demo(demo).nbytes  # the session keeps the path
+
+
+def test_training_targets_the_chunk_minus_the_prior():
+    plain, prior = pair()
+    cfg, rng = prior.config, np.random.default_rng(6)
+    demo = libero_like_demo(cfg, rng)
+    obs = {**make_obs(cfg, rng), "state": demo["state"][4]}
+    chunk = rng.normal(size=(H, cfg.action_dim)).astype(np.float32)
+    stats = prior.norm_stats
+    residual = stats.unnormalize_actions(stats.normalize_actions(chunk) - prior_of(prior, demo, obs["state"]))
+    torch.manual_seed(0)
+    with_prior = prior.compute_loss(prior.collator.training([obs], [chunk], [demo]))
+    torch.manual_seed(0)
+    without = plain.compute_loss(plain.collator.training([obs], [residual], [demo]))
+    torch.testing.assert_close(with_prior["loss"], without["loss"], atol=1e-5, rtol=1e-5)
+
+
+def test_guided_sampling_follows_the_previous_chunk_in_robot_units():
+    """RTC's target is the previous chunk in robot units, so with a prior the guidance runs relative to it."""
+    _, prior = pair()
+    cfg, rng = prior.config, np.random.default_rng(8)
+    demo = libero_like_demo(cfg, rng)
+    obs = {**make_obs(cfg, rng), "state": demo["state"][2]}
+    cache = prior.encode_demo(demo)
+    sample = lambda seed, rtc=None: prior.sample_actions([obs], [cache], noise=prior.make_noise([seed]),  # noqa: E731
+                                                         rtc=rtc)[0]
+    prev, plain = sample(11), sample(12)
+    guided = sample(12, [{"prev_actions": prev, "delay": 25, "horizon": 25}])
+    assert np.abs(guided[:25] - prev[:25]).mean() < 0.25 * np.abs(plain[:25] - prev[:25]).mean()
+
+
+def test_the_prior_round_trips_and_extends_an_init_checkpoint(tmp_path):
+    plain, prior = pair()
+    assert _extensions(plain.config, {"action_prior": "demo_path"}) == {"action_prior": "demo_path"}
+    save_checkpoint(prior, tmp_path / "ckpt")
+    loaded = load_checkpoint(tmp_path / "ckpt")
+    assert loaded.config.action_prior == "demo_path"
+    rng = np.random.default_rng(9)
+    demo, obs = libero_like_demo(prior.config, rng), make_obs(prior.config, rng)
+    noise = prior.make_noise([1])
+    np.testing.assert_array_equal(loaded.sample_actions([obs], [loaded.encode_demo(demo)], noise=noise),
+                                  prior.sample_actions([obs], [prior.encode_demo(demo)], noise=noise))
+
+
+def test_a_served_prior_model_answers_each_session_from_its_own_demo(tmp_path):
+    """A real contextflow-serve with a demo_path checkpoint: each session's cached path gives the in-process answer,
+    and two sessions at the same state but with different demos get different priors."""
+    from contextflow.client import ContextFlowClient
+    from contextflow.server.app import metadata_for
+    from contextflow.server.config import ServerConfig
+    from contextflow.server.loading import LoadedPolicy
+
+    _, prior = pair()
+    save_checkpoint(prior, tmp_path / "ckpt")
+    meta = metadata_for(LoadedPolicy(prior, "trained", "prior test checkpoint", "fp32"), ServerConfig())
+    rng = np.random.default_rng(10)
+    demos = [libero_like_demo(prior.config, rng) for _ in range(2)]
+    episodes = [Episode(images={c: np.repeat(d["images"][c][:1], len(d["state"]), 0) for c in d["images"]},
+                        state=d["state"], actions=d["actions"], prompt=d["prompt"]) for d in demos]
+    obs = {**make_obs(prior.config, rng), "state": demos[0]["state"][6]}
+    srv = ServerProcess(["--ckpt", str(tmp_path / "ckpt")])
+    try:
+        got = []
+        for ep in episodes:
+            with ContextFlowClient(srv.url) as client:
+                client.set_demo(ep)
+                got.append(client.infer(obs, seed=3))
+    finally:
+        srv.stop()
+    for ep, answer in zip(episodes, got):
+        np.testing.assert_allclose(answer, expected_actions(prior, meta, ep, obs, 3), atol=1e-5)
+    assert np.abs(got[0] - got[1]).max() > 0.1  # same weights, state and noise: the demos' actions differ
+
+
+def test_the_config_refuses_an_unknown_prior_and_a_state_without_the_aligned_dims():
+    with pytest.raises(ValueError, match="action_prior must be"):
+        get_config("tiny", action_prior="replay")
+    with pytest.raises(ValueError, match="needs state_dim > 7"):
+        get_config("tiny", action_prior="demo_path", state_dim=6)
