@@ -129,6 +129,8 @@ class ModelConfig:
         need(self.cue_source == "estimate" or self.object_cues, "cue_source='demo' needs object_cues")
         need(self.action_prior in ("none", "demo_path"),
              f"action_prior must be 'none' or 'demo_path', got {self.action_prior!r}")
+        need(self.action_prior == "none" or self.variant != "text_only",
+             "action_prior='demo_path' reads the demo's actions; variant='text_only' sees no demo")
         need(self.action_prior == "none" or self.state_dim > max(ALIGN_DIMS),
              f"action_prior='demo_path' aligns on state dims {ALIGN_DIMS}: needs state_dim > {max(ALIGN_DIMS)}")
         need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")

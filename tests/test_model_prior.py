@@ -170,3 +170,5 @@ def test_the_config_refuses_an_unknown_prior_and_a_state_without_the_aligned_dim
         get_config("tiny", action_prior="replay")
     with pytest.raises(ValueError, match="needs state_dim > 7"):
         get_config("tiny", action_prior="demo_path", state_dim=6)
+    with pytest.raises(ValueError, match="text_only' sees no demo"):  # the ablation without a demo stays without it
+        get_config("tiny", action_prior="demo_path", variant="text_only")
