@@ -101,7 +101,8 @@ class ModelConfig:
     cue_readout: bool = False  # with object_cues: the cues also enter the readout, bilinearly (cues.py CueReadout)
     blind_actions: bool = False  # with object_cues: sample with the current scene hidden from the action tokens
     cue_source: str = "estimate"  # with object_cues: what the action tokens get, block S's estimate or "demo" (cues.py)
-    action_prior: str = "none"  # "demo_path": the head models the chunk minus the demo's actions from here (prior.py)
+    action_prior: str = "none"  # "demo_path": the head models the chunk minus the demo's actions from here (prior.py);
+    #   "demo_track": the same prior, plus a correction back onto the demo's path (LIBERO's hand-delta actions)
     vision: VisionConfig = field(default_factory=VisionConfig)
     context: ExpertConfig = field(default_factory=lambda: ExpertConfig(2048, 18, 4096))
     action: ExpertConfig = field(default_factory=lambda: ExpertConfig(1024, 18, 4096))
@@ -114,7 +115,7 @@ class ModelConfig:
             if not ok:
                 raise ValueError(f"ModelConfig: {what}")
 
-        from .prior import ALIGN_DIMS
+        from .prior import ACTION_PRIORS, ALIGN_DIMS
         from .registry import ACTION_HEADS, DEMO_ENCODERS  # here: the registered classes import this module
 
         object.__setattr__(self, "attention", canonical_attention(self.attention))  # frozen: set once, here
@@ -127,12 +128,12 @@ class ModelConfig:
              "cue_readout and blind_actions need object_cues (they read the cues)")
         need(self.cue_source in ("estimate", "demo"), f"cue_source must be 'estimate' or 'demo', got {self.cue_source!r}")
         need(self.cue_source == "estimate" or self.object_cues, "cue_source='demo' needs object_cues")
-        need(self.action_prior in ("none", "demo_path"),
-             f"action_prior must be 'none' or 'demo_path', got {self.action_prior!r}")
+        need(self.action_prior in ACTION_PRIORS,
+             f"action_prior must be one of {ACTION_PRIORS}, got {self.action_prior!r}")
         need(self.action_prior == "none" or self.variant != "text_only",
-             "action_prior='demo_path' reads the demo's actions; variant='text_only' sees no demo")
+             "action_prior reads the demo's actions; variant='text_only' sees no demo")
         need(self.action_prior == "none" or self.state_dim > max(ALIGN_DIMS),
-             f"action_prior='demo_path' aligns on state dims {ALIGN_DIMS}: needs state_dim > {max(ALIGN_DIMS)}")
+             f"action_prior aligns on state dims {ALIGN_DIMS}: needs state_dim > {max(ALIGN_DIMS)}")
         need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras), "cameras must be unique, >= 1")
         need(0 < self.state_dim <= self.pad_dim, f"state_dim must be in 1..{self.pad_dim}")

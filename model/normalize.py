@@ -75,6 +75,14 @@ class NormStats:
         m, s = (torch.as_tensor(v[dims], dtype=torch.float32, device=x.device) for v in (mean, std))
         return x[..., dims].float() * (s + EPS) + m
 
+    def scale_dims(self, kind: str, dims: list[int], device=None) -> "torch.Tensor":
+        """What one normalized unit of those dims is in robot units (std + EPS), a float32 tensor: for moving
+        normalized rows by a robot-unit delta (model/prior.py)."""
+        import torch
+
+        std = self.state_std if kind == "state" else self.action_std
+        return torch.as_tensor(std[dims], dtype=torch.float32, device=device) + EPS
+
     def to_dict(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in ("state_mean", "state_std", "action_mean", "action_std")}
 

@@ -140,8 +140,8 @@ class ContextFlowPolicy(nn.Module):
                            self.config.action_dim)
 
     def _path(self, demo: DemoBatch) -> torch.Tensor | None:
-        """action_prior="demo_path": the demos' aligned rows [B, N3, K + P] (prior.py); None otherwise."""
-        if self.config.action_prior != "demo_path":
+        """With an action prior: the demos' aligned rows [B, N3, K + P] (prior.py); None otherwise."""
+        if self.config.action_prior == "none":
             return None
         return demo_path(demo.state, demo.state_mask, demo.actions, demo.action_mask, self.norm_stats)
 
@@ -149,7 +149,8 @@ class ContextFlowPolicy(nn.Module):
         """The prior chunk [B, H, P] the head's output is relative to (prior.py), or None."""
         if path is None:
             return None
-        return prior_chunk(path, obs.state, self.norm_stats, self.config.action_horizon).to(self.dtype)
+        track = self.config.action_prior == "demo_track"
+        return prior_chunk(path, obs.state, self.norm_stats, self.config.action_horizon, track).to(self.dtype)
 
     def _demo_kv(self, tokens: torch.Tensor, mask: torch.Tensor) -> KVCache:
         """Block-causal: block D's per-layer KV, a function of the demo alone (D attends only to itself)."""

@@ -18,8 +18,12 @@ from __future__ import annotations
 
 import torch
 
+ACTION_PRIORS = ("none", "demo_path", "demo_track")  # ModelConfig.action_prior
 ALIGN_DIMS = (0, 1, 2, 6, 7)  # LIBERO's state: the hand's xyz, then (after the axis-angle) the two fingers
 FINGER_WEIGHT = 2.0  # a finger's travel (~4 cm) outweighs a few cm of hand position: the phase decides first
+# "demo_track": LIBERO's OSC_POSE actions: dims 0-2 ask the hand to move by 5 cm per unit (robosuite's output_max)
+HAND_ACTION_DIMS, HAND_ACTION_M = (0, 1, 2), 0.05
+TRACK_ROWS = 5  # the correction back onto the demo's path is spread over the first rows (eval replans every 5)
 
 
 def align(rows: torch.Tensor, now: torch.Tensor) -> torch.Tensor:
@@ -51,11 +55,23 @@ def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tens
     return torch.cat([rows, acts], -1)
 
 
-def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int) -> torch.Tensor:
+def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int, track: bool = False) -> torch.Tensor:
     """The prior [B, H, P] (normalized, the head's units): the demo's actions from the path row aligned to the
-    normalized state `now` [B, P] on. path: `demo_path`'s, one row per observation."""
+    normalized state `now` [B, P] on. path: `demo_path`'s, one row per observation. With `track` ("demo_track")
+    the first TRACK_ROWS rows also carry the hand back by its offset from the aligned row (HAND_ACTION_DIMS), so
+    the prior follows the demo's path instead of drifting beside it."""
     k = len(ALIGN_DIMS)
-    j = align(path[..., :k], stats.unnormalize_dims(now, "state", list(ALIGN_DIMS)))
+    hand = stats.unnormalize_dims(now, "state", list(ALIGN_DIMS))
+    j = align(path[..., :k], hand)
     steps = torch.arange(horizon, device=path.device)
     idx = (j[:, None] + steps[None]).clamp(max=path.shape[1] - 1)  # the path's padded rows repeat the last action
-    return torch.gather(path[..., k:], 1, idx[..., None].expand(-1, -1, path.shape[-1] - k))
+    prior = torch.gather(path[..., k:], 1, idx[..., None].expand(-1, -1, path.shape[-1] - k))
+    if not track:
+        return prior
+    rows = torch.arange(len(j), device=path.device)
+    offset = path[rows, j, :3] - hand[:, :3]  # metres, ALIGN_DIMS[:3] = the hand's xyz
+    dims = list(HAND_ACTION_DIMS)
+    step = offset / HAND_ACTION_M / TRACK_ROWS / stats.scale_dims("actions", dims, path.device)  # normalized
+    prior = prior.clone()
+    prior[:, :TRACK_ROWS, dims] += step[:, None]
+    return prior

@@ -14,7 +14,7 @@ from test_model_common import make_demo, make_obs
 from contextflow.model import build_policy, get_config, load_checkpoint, save_checkpoint
 from contextflow.model.checkpoint import extend_policy
 from contextflow.model.normalize import NormStats
-from contextflow.model.prior import demo_path, prior_chunk
+from contextflow.model.prior import HAND_ACTION_M, TRACK_ROWS, demo_path, prior_chunk
 from contextflow.protocol import Episode
 from contextflow.train.trainer import _extensions
 
@@ -40,11 +40,11 @@ def stats_for(cfg) -> NormStats:
                                rng.normal(size=(200, cfg.action_dim)).astype(np.float32))
 
 
-def prior_of(policy, demo: dict, state: np.ndarray) -> np.ndarray:
+def prior_of(policy, demo: dict, state: np.ndarray, track: bool = False) -> np.ndarray:
     db = policy.collator.demos([demo])
     path = demo_path(db.state, db.state_mask, db.actions, db.action_mask, policy.norm_stats)
     now = policy.collator.observations([{**make_obs(policy.config, np.random.default_rng(1)), "state": state}]).state
-    return prior_chunk(path, now, policy.norm_stats, H)[0, :, : policy.config.action_dim].numpy()
+    return prior_chunk(path, now, policy.norm_stats, H, track)[0, :, : policy.config.action_dim].numpy()
 
 
 def test_prior_is_the_demos_actions_from_the_nearest_row_and_the_fingers_pick_the_phase():
@@ -60,6 +60,18 @@ def test_prior_is_the_demos_actions_from_the_nearest_row_and_the_fingers_pick_th
     up = demo["state"][12].copy()  # on the way down at z(12), but with closed fingers: the rise's row at that z
     up[6:8] = 0.0
     np.testing.assert_allclose(prior_of(policy, demo, up)[0], acts[n - 1 - 12], atol=1e-6)
+
+
+def test_demo_track_adds_the_way_back_to_the_aligned_row_over_the_first_rows():
+    cfg = get_config("tiny", action_prior="demo_track")
+    policy = build_policy(cfg, stats_for(cfg))
+    demo = libero_like_demo(cfg, np.random.default_rng(2))
+    state = demo["state"][8].copy()
+    state[0] += 0.02  # 2 cm beside the path: row 8 is still the nearest
+    diff = prior_of(policy, demo, state, track=True) - prior_of(policy, demo, state)
+    want = np.zeros_like(diff)
+    want[:TRACK_ROWS, 0] = -0.02 / HAND_ACTION_M / TRACK_ROWS / (policy.norm_stats.action_std[0] + 1e-6)
+    np.testing.assert_allclose(diff, want, atol=1e-5)
 
 
 def test_state_rows_map_to_action_rows_in_proportion():

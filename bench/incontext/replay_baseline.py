@@ -10,7 +10,8 @@ same trials contextflow-eval runs (the suite's init states 0..N-1, the same demo
   robot frame, whatever the start;
 - `align`: what `--action-prior demo_path` adds to the model's output, alone (a model whose correction is zero):
   every --replan steps the demo row nearest the robot's state is found (model/prior.py, on the demo subsampled as
-  the server sees it) and the demo's actions from that row on run open loop. Stateless, like the model.
+  the server sees it) and the demo's actions from that row on run open loop. Stateless, like the model;
+- `align_track`: the same with `--action-prior demo_track`'s correction back onto the demo's path.
 
 After the demo's last step both hold the hand still with the demo's last gripper command.
 
@@ -36,7 +37,7 @@ from contextflow.sim_clients.sims import get_sim
 
 HELD_OUT = (("libero_object", "5"), ("libero_object", "7"), ("libero_spatial", "3"), ("libero_spatial", "8"))
 SEEN = (("libero_object", "0"), ("libero_object", "4"), ("libero_spatial", "0"), ("libero_spatial", "5"))
-MODES = ("replay", "track", "align")
+MODES = ("replay", "track", "align", "align_track")
 
 
 class DemoAgent:
@@ -66,17 +67,22 @@ class DemoAgent:
 
 
 class AlignAgent:
-    """The demo_path prior as a policy: re-aligned to the nearest demo row every `replan` steps (model/prior.py)."""
+    """The demo_path (or with `track`, demo_track) prior as a policy, as model/prior.py computes it on the demo the
+    server sees (subsampled; robot units: identity stats): re-aligned every `replan` steps, run open loop between."""
 
-    def __init__(self, demo: Episode, replan: int) -> None:
+    def __init__(self, demo: Episode, replan: int, track: bool) -> None:
         import torch
 
-        from contextflow.model.prior import ALIGN_DIMS
+        from contextflow.model.normalize import NormStats
+        from contextflow.model.prior import demo_path
         from contextflow.protocol.subsample import DemoSpec, subsample_episode
 
-        sub = subsample_episode(demo, DemoSpec())  # the model config's N2 = N3 rows
-        self.rows = torch.from_numpy(np.asarray(sub.state, np.float32)[:, list(ALIGN_DIMS)])[None]
-        self.actions, self.replan, self.dims, self.queue = np.asarray(sub.actions, np.float32), replan, ALIGN_DIMS, []
+        sub = subsample_episode(demo, DemoSpec())
+        self.stats = NormStats.identity(sub.state.shape[1], sub.actions.shape[1])
+        state, actions = (torch.from_numpy(np.asarray(x, np.float32))[None] for x in (sub.state, sub.actions))
+        ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
+        self.path = demo_path(state, ones(state), actions, ones(actions), self.stats)
+        self.replan, self.track, self.queue = replan, track, []
 
     def reset(self, env) -> None:
         self.queue = []
@@ -84,12 +90,12 @@ class AlignAgent:
     def act(self, obs: dict) -> np.ndarray:
         import torch
 
-        from contextflow.model.prior import align
+        from contextflow.model.prior import prior_chunk
 
         if not self.queue:
-            now = torch.from_numpy(np.asarray(obs["state"], np.float32)[list(self.dims)])[None]
-            j = int(align(self.rows, now)[0])
-            self.queue = [self.actions[min(j + k, len(self.actions) - 1)] for k in range(self.replan)]
+            now = torch.from_numpy(np.asarray(obs["state"], np.float32))[None]
+            chunk = prior_chunk(self.path, now, self.stats, self.replan, self.track)[0].numpy()
+            self.queue = list(np.clip(chunk, -1.0, 1.0))
         return self.queue.pop(0)
 
 
@@ -102,7 +108,10 @@ def run(demos_root: Path, tasks, trials: int, seed: int, gain: float, modes, rep
         env = spec.make_env(suite, task, (64, 64), render=False, seed=seed)
         demo = demos[task_key(env.prompt)][0]
         for mode in modes:
-            agent = AlignAgent(demo, replan) if mode == "align" else DemoAgent(demo, gain if mode == "track" else 0.0)
+            if mode.startswith("align"):
+                agent = AlignAgent(demo, replan, track=mode == "align_track")
+            else:
+                agent = DemoAgent(demo, gain if mode == "track" else 0.0)
             wins = []
             for trial in range(trials):
                 rec = run_episode(env, trial, agent, render_every=0, keep_images=False)
