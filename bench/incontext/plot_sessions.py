@@ -2,7 +2,8 @@
 checkpoint each session): docs/curve_sessions.csv -> docs/curve.png, with 95% Wilson intervals, since 40-80
 trials per point leave a wide band.
 
-    python bench/incontext/plot_sessions.py docs/curve_sessions.csv docs/curve.png
+    python bench/incontext/plot_sessions.py docs/curve_sessions.csv docs/curve.png \
+        --reference "no model: demo tracked, held-out (85%)=85"     # replay_baseline.py's figure, as a line
 
 CSV columns: session, step (within the session's run), samples (cumulative over all sessions), heldout_wins,
 heldout_trials, seen_wins, seen_trials (from `bench/incontext/report.py`'s curve table of each session's run; 0
@@ -29,6 +30,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("csv", type=Path)
     p.add_argument("png", type=Path)
+    p.add_argument("--reference", action="append", default=[], metavar="LABEL=PCT",
+                   help="a no-model reference drawn as a line (e.g. replay_baseline.py's tracking), repeatable")
     args = p.parse_args()
     rows = list(csv.DictReader(args.csv.open()))
     import matplotlib
@@ -58,6 +61,9 @@ def main() -> None:
                 fontsize=7, va="top", ha="right", rotation=90, color="grey")
     ax.axhline(75, color="tab:green", lw=0.8, ls=":", label="goal, seen (75%, issue 23)")
     ax.axhline(40, color="tab:red", lw=0.8, ls=":", label="goal, held-out (40%)")
+    for ref in args.reference:
+        label, _, pct = ref.rpartition("=")
+        ax.axhline(float(pct), color="black", lw=0.8, ls="-.", alpha=0.6, label=label)
     ax.set_xlabel("training samples, cumulative over sessions")
     ax.set_ylabel("success (%), 95% Wilson interval")
     ax.set_ylim(0, 100)
