@@ -19,19 +19,40 @@ from __future__ import annotations
 import torch
 
 ACTION_PRIORS = ("none", "demo_path", "demo_track")  # ModelConfig.action_prior
-ALIGN_DIMS = (0, 1, 2, 6, 7)  # LIBERO's state: the hand's xyz, then (after the axis-angle) the two fingers
+ALIGN_DIMS = (0, 1, 2, 3, 4, 5, 6, 7)  # LIBERO's state: the hand's xyz, its axis-angle, the two fingers
 FINGER_WEIGHT = 2.0  # a finger's travel (~4 cm) outweighs a few cm of hand position: the phase decides first
+ROT_WEIGHT_M = 0.1  # metres per radian of the hand's rotation: a demo that turns the hand in place is not skipped
 # "demo_track": LIBERO's OSC_POSE actions: dims 0-2 ask the hand to move by 5 cm per unit (robosuite's output_max)
 HAND_ACTION_DIMS, HAND_ACTION_M = (0, 1, 2), 0.05
 TRACK_ROWS = 5  # the correction back onto the demo's path is spread over the first rows (eval replans every 5)
 
 
+def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
+    """[..., 3] axis-angle -> [..., 3, 3] rotation matrices (Rodrigues)."""
+    theta = axis_angle.norm(dim=-1, keepdim=True)
+    k = axis_angle / theta.clamp(min=1e-8)
+    zero = torch.zeros_like(k[..., 0])
+    cross = torch.stack([zero, -k[..., 2], k[..., 1], k[..., 2], zero, -k[..., 0], -k[..., 1], k[..., 0], zero],
+                        -1).unflatten(-1, (3, 3))
+    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    return eye + s * cross + (1 - c) * cross @ cross
+
+
 def align(rows: torch.Tensor, now: torch.Tensor) -> torch.Tensor:
-    """The demo row nearest the robot now: rows [B, N, K] and now [B, K] in robot units (ALIGN_DIMS: metres; rows
-    past the demo's end are +inf) -> long [B] (the first of ties)."""
-    w = torch.ones(now.shape[-1], dtype=torch.float32, device=now.device)
-    w[3:] = FINGER_WEIGHT
-    return (((rows.float() - now.float()[:, None]) * w) ** 2).sum(-1).argmin(1)
+    """The demo row nearest the robot now: rows [B, N, 8] and now [B, 8] in robot units (ALIGN_DIMS; rows past the
+    demo's end are +inf) -> long [B] (the first of ties). Distance: the hand's position (metres), its rotation
+    (the angle between the two, ROT_WEIGHT_M metres per radian, so the axis-angle's wrap at pi does not matter)
+    and the fingers (FINGER_WEIGHT)."""
+    rows, now = rows.float(), now.float()
+    past = torch.isinf(rows[..., 0])
+    rows = rows.masked_fill(past[..., None], 0.0)
+    pos = ((rows[..., :3] - now[:, None, :3]) ** 2).sum(-1)
+    fingers = (((rows[..., 6:8] - now[:, None, 6:8]) * FINGER_WEIGHT) ** 2).sum(-1)
+    relative = _rotation(rows[..., 3:6]).transpose(-1, -2) @ _rotation(now[:, 3:6])[:, None]
+    cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+    rot = 2 * (1 - cos) * ROT_WEIGHT_M ** 2  # ~ (angle * ROT_WEIGHT_M)^2 for small angles
+    return (pos + fingers + rot).masked_fill(past, float("inf")).argmin(1)
 
 
 def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tensor, action_mask: torch.Tensor,

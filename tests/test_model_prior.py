@@ -62,6 +62,23 @@ def test_prior_is_the_demos_actions_from_the_nearest_row_and_the_fingers_pick_th
     np.testing.assert_allclose(prior_of(policy, demo, up)[0], acts[n - 1 - 12], atol=1e-6)
 
 
+def test_a_demo_that_first_turns_the_hand_in_place_is_aligned_from_its_start():
+    """LIBERO's expert first turns the hand about its own axis without moving it (session 12: skipping that turn
+    cost the bowl tasks): the rotation, not just the position, decides the row, across the axis-angle's wrap at pi."""
+    cfg = get_config("tiny", action_prior="demo_path")
+    policy = build_policy(cfg, stats_for(cfg))
+    demo = libero_like_demo(cfg, np.random.default_rng(2))
+    turn = np.linspace(np.pi, np.pi - 0.5, 10)  # about x, from the wrap at pi
+    demo["state"][:10, 3] = turn
+    demo["state"][:10, 2] = demo["state"][10, 2] + np.linspace(0.002, 0.0, 10)  # (almost) in place
+    demo["state"][10:, 3] = turn[-1]
+    acts = policy.norm_stats.normalize_actions(demo["actions"])
+    start = demo["state"][9].copy()  # where the turn ends, 2 mm from where it starts: position alone says row 9
+    start[3] = -np.pi + 0.01  # but turned as at row 0, written on the other side of the wrap
+    np.testing.assert_allclose(prior_of(policy, demo, start)[0], acts[0], atol=1e-6)
+    np.testing.assert_allclose(prior_of(policy, demo, demo["state"][6])[0], acts[6], atol=1e-6)
+
+
 def test_demo_track_adds_the_way_back_to_the_aligned_row_over_the_first_rows():
     cfg = get_config("tiny", action_prior="demo_track")
     policy = build_policy(cfg, stats_for(cfg))
