@@ -71,11 +71,11 @@ class NormStats:
         kind "state" or "actions". For the model's own geometry (model/cues.py demo anchors)."""
         import torch
 
-        mean, std = (self.state_mean, self.state_std) if kind == "state" else (self.action_mean, self.action_std)
-        m, s = (torch.as_tensor(v[dims], dtype=torch.float32, device=x.device) for v in (mean, std))
-        return x[..., dims].float() * (s + EPS) + m
+        mean = self.state_mean if kind == "state" else self.action_mean
+        m = torch.as_tensor(mean[dims], dtype=torch.float32, device=x.device)
+        return x[..., dims].float() * self.scale_dims(kind, dims, x.device) + m
 
-    def scale_dims(self, kind: str, dims: list[int], device=None) -> "torch.Tensor":
+    def scale_dims(self, kind: str, dims: list[int] | int, device=None) -> "torch.Tensor":
         """What one normalized unit of those dims is in robot units (std + EPS), a float32 tensor: for moving
         normalized rows by a robot-unit delta (model/prior.py)."""
         import torch
