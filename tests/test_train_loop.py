@@ -173,6 +173,21 @@ def test_cli_init_extends_a_patch_checkpoint_with_a_conv_stem(data, tmp_path, ca
     assert load_checkpoint(tmp_path / "conv").config.vision.stem == "conv"  # a new run takes any stem
 
 
+def test_cli_init_to_text_only_drops_the_demo_encoder_only(data, tmp_path):
+    """--init with --variant text_only (the ablation from the same weights): the demo encoder is left behind, every
+    other weight starts from the checkpoint, and the result trains and loads as a text_only policy."""
+    args = ["--data", str(data), "--recipe", "tiny", "--split", "none", "--batch-size", "2", "--threads", "1",
+            "--no-progress"]
+    assert cli.main([*args, "--out", str(tmp_path / "base"), "--steps", "2"]) == 0
+    assert cli.main([*args, "--out", str(tmp_path / "text"), "--steps", "1", "--init", str(tmp_path / "base"),
+                     "--variant", "text_only"]) == 0
+    base, text = load_checkpoint(tmp_path / "base"), load_checkpoint(tmp_path / "text")
+    assert base.config.variant == "contextflow" and text.config.variant == "text_only"
+    left = set(base.state_dict()) - set(text.state_dict())
+    assert left and all(k.startswith("demo_encoder.") for k in left)
+    assert set(text.state_dict()) <= set(base.state_dict())
+
+
 def test_cli_preset_is_the_old_name_of_recipe(data, tmp_path):
     """contextflow-train's --recipe was --preset (and --attention demo_obs_joint was paper): the old flags still
     train, with the recipe and mode they name."""

@@ -146,8 +146,12 @@ def hold_out_validation(reader: EpisodeReader, episodes: list[int], per_task: in
 
 def _extensions(config: ModelConfig, overrides: dict) -> dict:
     """The changes by which model overrides extend an --init checkpoint of `config` (`extend_policy`): object cues,
-    the cues' source, the action prior, a conv stem beside a patch map. Other overrides of a trained model's shape are not applied to it."""
+    the cues' source, the action prior, a conv stem beside a patch map; and text_only, which drops the demo encoder
+    (the ablation from the same weights: `TEXT_ONLY_DROPS`). Other overrides of a trained model's shape are not
+    applied to it."""
     changes: dict = {}
+    if overrides.get("variant") == "text_only" != config.variant:
+        changes["variant"] = "text_only"
     if overrides.get("object_cues") and not config.object_cues:
         changes["object_cues"] = True
     if overrides.get("cue_readout") and not config.cue_readout:
@@ -165,6 +169,7 @@ def _extensions(config: ModelConfig, overrides: dict) -> dict:
     return changes
 
 
+TEXT_ONLY_DROPS = ("demo_encoder.",)  # the weights a text_only change leaves behind: it encodes no demo
 CUE_CHANNEL = ("cues.embed.", "cues.readout.")  # where the object cues enter the action side (model/cues.py)
 
 
@@ -250,7 +255,8 @@ class Trainer:
                                  f"({state.shape[1]}, {actions.shape[1]})")
             changes = _extensions(mcfg, self.model_overrides)
             if changes:  # new layers join the trained weights
-                self._init_policy = extend_policy(self._init_policy, **changes)
+                drop = TEXT_ONLY_DROPS if changes.get("variant") == "text_only" else ()
+                self._init_policy = extend_policy(self._init_policy, drop=drop, **changes)
                 mcfg = self._init_policy.config
         else:
             fields = {k: v for k, v in self.model_overrides.items() if k != "vision_stem"}
