@@ -103,6 +103,8 @@ class ModelConfig:
     cue_source: str = "estimate"  # with object_cues: what the action tokens get, block S's estimate or "demo" (cues.py)
     action_prior: str = "none"  # "demo_path": the head models the chunk minus the demo's actions from here (prior.py);
     #   "demo_track": the same prior, plus a correction back onto the demo's path (LIBERO's hand-delta actions)
+    correction_scale: float = 1.0  # with an action prior: the learned correction's weight when sampling (1: as
+    #   trained, 0: the prior alone); training ignores it
     vision: VisionConfig = field(default_factory=VisionConfig)
     context: ExpertConfig = field(default_factory=lambda: ExpertConfig(2048, 18, 4096))
     action: ExpertConfig = field(default_factory=lambda: ExpertConfig(1024, 18, 4096))
@@ -134,6 +136,8 @@ class ModelConfig:
              "action_prior reads the demo's actions; variant='text_only' sees no demo")
         need(self.action_prior == "none" or self.state_dim > max(ALIGN_DIMS),
              f"action_prior aligns on state dims {ALIGN_DIMS}: needs state_dim > {max(ALIGN_DIMS)}")
+        need(0.0 <= self.correction_scale <= 1.0 and (self.action_prior != "none" or self.correction_scale == 1.0),
+             f"correction_scale must be in [0, 1], and 1 without an action_prior; got {self.correction_scale!r}")
         need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras), "cameras must be unique, >= 1")
         need(0 < self.state_dim <= self.pad_dim, f"state_dim must be in 1..{self.pad_dim}")

@@ -200,9 +200,12 @@ class ContextFlowPolicy(nn.Module):
 
     def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None,
                 prior: torch.Tensor | None = None) -> torch.Tensor:
-        """-> [B, H, P] normalized actions; with a `prior` the head samples the chunk minus it (prior.py)."""
-        x = self._sample_head(prefix, noise, rtc, prior)
-        return x if prior is None else x + prior
+        """-> [B, H, P] normalized actions; with a `prior` the head samples the chunk minus it (prior.py), weighted
+        by `correction_scale` (at 0 the head is not run)."""
+        if prior is None:
+            return self._sample_head(prefix, noise, rtc, None)
+        scale = self.config.correction_scale
+        return prior if scale == 0 else prior + scale * self._sample_head(prefix, noise, rtc, prior)
 
     def _sample_head(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None,
                      prior: torch.Tensor | None) -> torch.Tensor:
@@ -259,8 +262,8 @@ class ContextFlowPolicy(nn.Module):
             raise ValueError(f"rtc: real-time chunking needs the flow head; this model's head is {self.config.head!r}")
         target, rows = self.collator.prev_chunks(rtc)
         target = target.to(self.device)
-        if prior is not None:
-            target = target - prior.float()
+        if prior is not None:  # the head's own units: what the correction must be, before its scale
+            target = (target - prior.float()) / self.config.correction_scale
         return Guidance.build(rtc, target, rows, self.head.real_dims(self.device), self.rtc_config)
 
     def _finish(self, x: torch.Tensor) -> np.ndarray:

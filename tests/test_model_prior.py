@@ -201,3 +201,31 @@ def test_the_config_refuses_an_unknown_prior_and_a_state_without_the_aligned_dim
         get_config("tiny", action_prior="demo_path", state_dim=6)
     with pytest.raises(ValueError, match="text_only' sees no demo"):  # the ablation without a demo stays without it
         get_config("tiny", action_prior="demo_path", variant="text_only")
+
+
+def test_correction_scale_weights_the_heads_sample_and_rtc_still_follows_the_previous_chunk():
+    """correction_scale s serves prior + s * correction (0: the prior alone, the head not run); RTC's target is
+    still the previous chunk in robot units, so the guidance asks the head for it divided by s."""
+    _, prior = pair()
+    cfg, rng = prior.config, np.random.default_rng(10)
+    demo = libero_like_demo(cfg, rng)
+    obs = {**make_obs(cfg, rng), "state": demo["state"][3]}
+    served = {}
+    for s in (1.0, 0.5, 0.0):
+        p = extend_policy(prior, correction_scale=s)
+        served[s] = p.sample_actions([obs], [p.encode_demo(demo)], noise=p.make_noise([3]))[0]
+    stats = prior.norm_stats
+    np.testing.assert_allclose(served[0.0], stats.unnormalize_actions(prior_of(prior, demo, obs["state"])),
+                               atol=1e-5, rtol=0)
+    np.testing.assert_allclose(served[0.5], (served[0.0] + served[1.0]) / 2, atol=1e-5, rtol=0)
+    half = extend_policy(prior, correction_scale=0.5)
+    cache = half.encode_demo(demo)
+    sample = lambda seed, rtc=None: half.sample_actions([obs], [cache], noise=half.make_noise([seed]),  # noqa: E731
+                                                        rtc=rtc)[0]
+    prev, plain = served[1.0], sample(12)
+    guided = sample(12, [{"prev_actions": prev, "delay": 25, "horizon": 25}])
+    assert np.abs(guided[:25] - prev[:25]).mean() < 0.25 * np.abs(plain[:25] - prev[:25]).mean()
+    with pytest.raises(ValueError, match="correction_scale must be in"):
+        get_config("tiny", correction_scale=0.5)  # no prior: nothing to weigh
+    with pytest.raises(ValueError, match="correction_scale must be in"):
+        get_config("tiny", action_prior="demo_path", correction_scale=1.5)
