@@ -173,19 +173,25 @@ def test_cli_init_extends_a_patch_checkpoint_with_a_conv_stem(data, tmp_path, ca
     assert load_checkpoint(tmp_path / "conv").config.vision.stem == "conv"  # a new run takes any stem
 
 
-def test_cli_init_to_text_only_drops_the_demo_encoder_only(data, tmp_path):
-    """--init with --variant text_only (the ablation from the same weights): the demo encoder is left behind, every
-    other weight starts from the checkpoint, and the result trains and loads as a text_only policy."""
+def test_cli_init_to_an_ablation_variant_replaces_the_demo_encoder_only(data, tmp_path):
+    """--init with --variant text_only or plain (the ablations from the same weights): the trained demo encoder is
+    left behind (plain's own projections start fresh), every other weight starts from the checkpoint unchanged, and
+    the result trains and loads as that variant."""
     args = ["--data", str(data), "--recipe", "tiny", "--split", "none", "--batch-size", "2", "--threads", "1",
             "--no-progress"]
     assert cli.main([*args, "--out", str(tmp_path / "base"), "--steps", "2"]) == 0
-    assert cli.main([*args, "--out", str(tmp_path / "text"), "--steps", "1", "--init", str(tmp_path / "base"),
-                     "--variant", "text_only"]) == 0
-    base, text = load_checkpoint(tmp_path / "base"), load_checkpoint(tmp_path / "text")
-    assert base.config.variant == "contextflow" and text.config.variant == "text_only"
-    left = set(base.state_dict()) - set(text.state_dict())
-    assert left and all(k.startswith("demo_encoder.") for k in left)
-    assert set(text.state_dict()) <= set(base.state_dict())
+    args += ["--lr", "1e-9", "--min-lr", "1e-9"]  # the carried weights stay where --init left them (to 1e-6)
+    base = load_checkpoint(tmp_path / "base")
+    for variant in ("text_only", "plain"):
+        assert cli.main([*args, "--out", str(tmp_path / variant), "--steps", "1", "--init", str(tmp_path / "base"),
+                         "--variant", variant]) == 0
+        new = load_checkpoint(tmp_path / variant)
+        assert base.config.variant == "contextflow" and new.config.variant == variant
+        old_sd, new_sd = base.state_dict(), new.state_dict()
+        left, added = set(old_sd) - set(new_sd), set(new_sd) - set(old_sd)
+        assert left and all(k.startswith("demo_encoder.") for k in left | added)
+        assert bool(added) == (variant == "plain")
+        assert all(torch.allclose(old_sd[k].float(), new_sd[k].float(), atol=1e-6) for k in set(old_sd) & set(new_sd))
 
 
 def test_cli_preset_is_the_old_name_of_recipe(data, tmp_path):

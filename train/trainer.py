@@ -146,12 +146,12 @@ def hold_out_validation(reader: EpisodeReader, episodes: list[int], per_task: in
 
 def _extensions(config: ModelConfig, overrides: dict) -> dict:
     """The changes by which model overrides extend an --init checkpoint of `config` (`extend_policy`): object cues,
-    the cues' source, the action prior, a conv stem beside a patch map; and text_only, which drops the demo encoder
-    (the ablation from the same weights: `TEXT_ONLY_DROPS`). Other overrides of a trained model's shape are not
-    applied to it."""
+    the cues' source, the action prior, a conv stem beside a patch map; and the ablations' demo encoders (text_only,
+    plain), which replace the trained one (the ablations from the same weights: `DEMO_ENCODER_DROPS`). Other overrides
+    of a trained model's shape are not applied to it."""
     changes: dict = {}
-    if overrides.get("variant") == "text_only" != config.variant:
-        changes["variant"] = "text_only"
+    if overrides.get("variant") in ABLATION_VARIANTS and overrides["variant"] != config.variant:
+        changes["variant"] = overrides["variant"]
     if overrides.get("object_cues") and not config.object_cues:
         changes["object_cues"] = True
     if overrides.get("cue_readout") and not config.cue_readout:
@@ -169,7 +169,8 @@ def _extensions(config: ModelConfig, overrides: dict) -> dict:
     return changes
 
 
-TEXT_ONLY_DROPS = ("demo_encoder.",)  # the weights a text_only change leaves behind: it encodes no demo
+ABLATION_VARIANTS = ("text_only", "plain")  # demo encoders an --init checkpoint may be switched to
+DEMO_ENCODER_DROPS = ("demo_encoder.",)  # the weights such a switch leaves behind (plain's start at their init)
 CUE_CHANNEL = ("cues.embed.", "cues.readout.")  # where the object cues enter the action side (model/cues.py)
 
 
@@ -255,7 +256,7 @@ class Trainer:
                                  f"({state.shape[1]}, {actions.shape[1]})")
             changes = _extensions(mcfg, self.model_overrides)
             if changes:  # new layers join the trained weights
-                drop = TEXT_ONLY_DROPS if changes.get("variant") == "text_only" else ()
+                drop = DEMO_ENCODER_DROPS if "variant" in changes else ()
                 self._init_policy = extend_policy(self._init_policy, drop=drop, **changes)
                 mcfg = self._init_policy.config
         else:
