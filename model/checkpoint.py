@@ -114,11 +114,11 @@ def extend_policy(policy: ContextFlowPolicy, seed: int = 0, drop: tuple[str, ...
                   **changes: Any) -> ContextFlowPolicy:
     """The policy under a config with `changes` that add layers (e.g. object_cues=True): its weights carried over,
     the new layers at their initialization (seeded). Refused when a change would drop or reshape a weight, except
-    weights under the `drop` prefixes (the demo encoder, for a text-only ablation started from trained weights)."""
+    weights under the `drop` prefixes (the demo encoder, for an ablation's encoder started beside trained weights)."""
     config = policy.config.replace(**changes)
     new = build_policy(config, policy.norm_stats, device=policy.device, seed=seed)
     old, want = policy.state_dict(), new.state_dict()
-    old = {k: v for k, v in old.items() if k in want or not k.startswith(drop)} if drop else old
+    old = {k: v for k, v in old.items() if k in want or not k.startswith(drop)}  # drop=(): every weight stays
     problems = [f"drops {k}" for k in sorted(set(old) - set(want))][:5]
     problems += [f"reshapes {k}" for k in sorted(set(old) & set(want)) if old[k].shape != want[k].shape][:5]
     if problems:
