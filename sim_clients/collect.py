@@ -11,6 +11,9 @@ Images are rendered every step at --render-size and resized to --image-size (the
 them as H.264 video instead of PNG. --labels also records what the simulator knows and the cameras do not, for
 training-only supervision (LIBERO: the target object's and the destination's positions relative to the hand, and
 per camera the role of every pixel: background, robot, target, destination, other object) as `label.*` columns.
+--move-target LO:HI / --move-destination LO:HI move the task's object / destination by a distance drawn per episode
+from that range (cm), in a seeded direction (sim_clients/displace.py), so a demo and a training episode of one task
+differ by more than LIBERO's 1-2 cm.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import numpy as np
 
 from ..datasets import LABEL_PREFIX, LAYOUTS, LeRobotWriter
 from ..protocol.cli_help import HelpFormatter
+from .displace import Move, add_move_args, describe_move, move_from_args, use_move
 from .rollout import ExpertAgent, run_episode
 from .sims import SIMS, get_sim, select_tasks, suite_help
 
@@ -43,8 +47,8 @@ def episode_rng(seed: int, task: str, episode_index: int) -> np.random.Generator
 def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int, out: str | Path | None,
             image_size: tuple[int, int] = (224, 224), render_size: int = 256, seed: int = 0,
             npz_dir: str | Path | None = None, start_index: int = 0, fill: bool = False, overwrite: bool = False,
-            fast_render: bool = False, video: bool = False, labels: bool = False, progress: bool = True,
-            log=print) -> dict:
+            fast_render: bool = False, video: bool = False, labels: bool = False, move: Move | None = None,
+            progress: bool = True, log=print) -> dict:
     """Collect; returns a summary dict (also written as `meta/collect.json` beside the dataset)."""
     from tqdm import tqdm
 
@@ -58,7 +62,8 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
     if npz_path:
         npz_path.mkdir(parents=True, exist_ok=True)
     summary: dict = {"sim": sim, "suite": suite, "seed": seed, "image_size": list(image_size),
-                     "render_size": render_size, "fast_render": fast_render, "labels": labels, "tasks": []}
+                     "render_size": render_size, "fast_render": fast_render, "labels": labels,
+                     "move": describe_move(move), "tasks": []}
     total_steps, t0 = 0, time.perf_counter()
     bar = tqdm(total=episodes * len(task_ids), desc=f"collect {suite}", unit="ep", disable=not progress,
                dynamic_ncols=True)
@@ -73,14 +78,22 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
                 env.close()
                 raise ValueError(f"--tasks: {suite} tasks {clash} and {task} share the prompt {env.prompt!r}; a "
                                  "dataset keys tasks by prompt, so collect them into different datasets")
+            use_move(env, move, sim)
             expert = spec.make_expert(env)
             kept = failed = 0
             lengths = []
             index = start_index
             limit = start_index + (2 * episodes if fill else episodes)
             while index < limit and kept < episodes:
-                rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)), render_every=1,
-                                  labels=labels)
+                try:
+                    rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)),
+                                      render_every=1, labels=labels)
+                except RuntimeError as exc:  # --move-*: no placement fits this layout; counts as a failed episode
+                    log(f"episode {index}: {exc}")
+                    failed += 1
+                    index += 1
+                    bar.update(1)
+                    continue
                 total_steps += rec.steps
                 if rec.success:
                     ep = rec.to_episode()
@@ -151,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.add_argument("--video", action="store_true", help="cameras as H.264 video (~20x smaller than PNG in parquet)")
     p.add_argument("--labels", action="store_true", help="also record simulator labels (label.* columns; LIBERO)")
+    add_move_args(p, "every episode")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -165,8 +179,8 @@ def main(argv: list[str] | None = None) -> int:
                           render_size=args.render_size, seed=args.seed, npz_dir=args.npz,
                           start_index=args.start_index, fill=args.fill, overwrite=args.overwrite,
                           fast_render=args.fast_render, video=args.video, labels=args.labels,
-                          progress=not args.no_progress)
-    except (ValueError, FileExistsError, NotImplementedError) as exc:
+                          move=move_from_args(args, args.seed), progress=not args.no_progress)
+    except (ValueError, FileExistsError, NotImplementedError, RuntimeError) as exc:
         print(f"contextflow-collect: {exc}", file=sys.stderr)
         return 2
     return 0 if summary["kept"] > 0 else 1

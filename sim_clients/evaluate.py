@@ -14,6 +14,11 @@ per trial shows the demo (left) and the rollout (right) at the replan frames. --
 with the demo and every observation (`--prompt ""`: none, so the task can come from the demo alone, as in training
 with --prompt-dropout); demos are still matched by the task's own string.
 
+--move-target CM / --move-destination CM move the task's object / its destination that far from where each trial's
+layout puts it, in a direction seeded per (--move-seed, task, trial), collision-free and settled (LIBERO;
+sim_clients/displace.py); the demo still comes from an unmoved layout, so a policy that replays the demo's path
+fails and one that looks at where things are does not. results.json reports each trial's move.
+
 --executor picks how chunks are executed (contextflow.client.ChunkExecutor): `sync` (default: replan every
 --replan actions and wait for the answer), `async` (the next chunk is requested in the background every --replan
 steps and spliced in when it arrives) or `rtc` (async with real-time chunking: the server guides the new chunk to
@@ -41,6 +46,7 @@ from ..datasets import read_episodes, task_key
 from ..protocol import Episode
 from ..protocol.cli_help import HelpFormatter
 from .collect import episode_rng, slug
+from .displace import Move, add_move_args, describe_move, move_from_args, use_move
 from .rollout import ExpertAgent, PolicyAgent, run_episode
 from .sims import SIMS, SimSpec, get_sim, select_tasks, suite_help
 
@@ -112,6 +118,7 @@ def markdown_table(results: dict) -> str:
              f"seed {results['seed']}, replan every {results['replan']}, {results['trials']} trials per task"
              + ("" if results.get("prompt_override") is None else f", prompt sent: {results['prompt_override']!r}")
              + f", executor {results.get('executor', 'sync')}"
+             + (f", {results['move']}" if results.get("move") else "")
              + (f", {results.get('latency_ms', 0):g} ms injected latency, real time at {pacing:g} Hz"
                 if pacing else ""),
              ""]
@@ -139,7 +146,8 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
              out: str | Path | None = "eval_results", render_size: int = 256, fast_render: bool = False,
              api_key: str | None = None, max_steps: int | None = None, first_trial: int = 0, progress: bool = True,
              prompt: str | None = None, executor: str = "sync", latency_ms: float = 0.0,
-             control_hz: float | None = None, rtc_jacobian: bool | None = None, log=print) -> dict:
+             control_hz: float | None = None, rtc_jacobian: bool | None = None, move: Move | None = None,
+             log=print) -> dict:
     from tqdm import tqdm
 
     from ..client import ContextFlowClient
@@ -159,7 +167,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
     image_size, cameras = tuple(meta.image_size), tuple(meta.cameras)
     results = {"server": server, "sim": sim, "suite": suite, "seed": seed, "replan": replan, "trials": trials,
                "prompt_override": prompt, "executor": executor, "latency_ms": latency_ms, "control_hz": control_hz,
-               "rtc_jacobian": rtc_jacobian,
+               "rtc_jacobian": rtc_jacobian, "move": describe_move(move),
                "rtc": "rtc" in (client.metadata.get("features") or []),
                "metadata": {k: v for k, v in client.metadata.items() if k in ("preset", "cameras", "image_size",
                                                                             "state_dim", "action_dim",
@@ -186,6 +194,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
             if prompt is not None:
                 demo = replace(demo, prompt=prompt, _hash=None)
             client.set_demo(demo)
+            use_move(env, move, sim)  # the trials' layouts only: the demo above came from an unmoved one
             if max_steps:  # caps the trials only: a demo the expert collects above ran to the suite's limit
                 env.max_steps = int(max_steps)
             current = {"trial": 0}
@@ -201,7 +210,8 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
                 current["trial"] = trial
                 rec = run_episode(env, trial, agent, render_every=replan, keep_images=video_dir is not None)
                 trial_rows.append({"episode": trial, "success": rec.success, "steps": rec.steps,
-                                   "seconds": round(rec.seconds, 2), **agent.episode_stats()})
+                                   "seconds": round(rec.seconds, 2), **agent.episode_stats(),
+                                   **({"moved": env.moved.as_dict()} if getattr(env, "moved", None) else {})})
                 if video_dir is not None:
                     from .video import side_by_side, write_mp4
 
@@ -269,6 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fast-render", action="store_true", help="LIBERO: no table reflection (faster; docs/EXPERTS.md)")
     p.add_argument("--prompt", help="task string sent with the demo and every observation instead of the task's own "
                    "('' = none: the demo alone tells the task); default: the task's")
+    add_move_args(p, "the trials' layouts (the demo's stays unmoved)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -284,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
                  fast_render=args.fast_render, api_key=args.api_key, max_steps=args.max_steps,
                  first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress,
                  executor=args.executor, latency_ms=args.latency_ms, control_hz=args.control_hz,
-                 rtc_jacobian=args.rtc_jacobian)
+                 rtc_jacobian=args.rtc_jacobian, move=move_from_args(args, args.seed))
     except (ValueError, FileNotFoundError) as exc:
         print(f"contextflow-eval: {exc}", file=sys.stderr)
         return 2

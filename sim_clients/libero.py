@@ -11,6 +11,8 @@ OSC_POSE controller at 20 Hz. Conventions follow the LIBERO evaluation of openpi
   axis-angle of the eef quaternion (3) + gripper finger positions (2).
 - Action (7): OSC delta position (3) and delta axis-angle (3), each in [-1, 1], and gripper (-1 open, +1 close).
 - Success: LIBERO's own predicate over the task's bddl goal. Max steps per suite below.
+- `env.move = Move(target_cm=(10, 10))` moves the task's objects after every reset (sim_clients/displace.py: seeded,
+  collision-free, settled); `env.moved` says what the last reset moved.
 
 Rendering dominates CPU time, so nothing is rendered unless `observation(render=True)` asks for it; an env built
 with `render=False` has no renderer at all (experts measuring success). `fast_render=True` turns off the table's
@@ -31,11 +33,13 @@ import numpy as np
 from ..datasets import SEG_ROLES, task_key
 from ..protocol import resize_with_pad, rotate_180
 from .base import SimEnv
+from .displace import Move, Moved, place, settled
 
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
 SUITES = tuple(MAX_STEPS)
 CAMERAS = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}  # protocol name -> LIBERO camera
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
+MOVE_SETTLE_STEPS = 20  # after objects were moved (displace.py): a lifted bowl drops its last mm and stops
 # Simulator labels (`labels()`, training-only supervision): each pixel's role, datasets' SEG_ROLES.
 SEG_BACKGROUND, SEG_ROBOT, SEG_TARGET, SEG_DESTINATION, SEG_OTHER = range(len(SEG_ROLES))
 _MJOBJ_GEOM = 5  # mujoco.mjtObj.mjOBJ_GEOM: the object type of a segmentation pixel that shows a geom
@@ -170,6 +174,9 @@ class LiberoEnv(SimEnv):
         self._steps = 0
         self._success = False
         self._geom_roles: np.ndarray | None = None  # geom id -> SEG_* (labels(); the scene's geoms never change)
+        # Objects moved away from the layout after each reset (sim_clients/displace.py; None: as the layout has them)
+        self.move: Move | None = None
+        self.moved: Moved | None = None  # what the last reset's move did
 
     # --- SimEnv -----------------------------------------------------------------------------------------------
     @property
@@ -196,10 +203,18 @@ class LiberoEnv(SimEnv):
             # Also forget the solver's warm start and everything else of the last episode.
             self.raw.sim.reset()
             self._raw_obs = self._env.set_init_state(self.init_states[episode_index])
-        for _ in range(self.settle_steps):
-            self._raw_obs, _, _, _ = self._env.step(SETTLE_ACTION)
+        self._settle(self.settle_steps)
+        self.moved = None
+        if self.move is not None and self.move.active:
+            self.moved = place(self, self.move, f"{self.suite}/{self.task.index}", episode_index)
+            self._settle(max(self.settle_steps, MOVE_SETTLE_STEPS))
+            settled(self, self.moved)
         self._steps = 0
         self._success = bool(self._env.check_success())
+
+    def _settle(self, steps: int) -> None:
+        for _ in range(steps):
+            self._raw_obs, _, _, _ = self._env.step(SETTLE_ACTION)
 
     def observation(self, render: bool = True) -> dict[str, Any]:
         obs: dict[str, Any] = {"state": self.state(), "prompt": self.prompt}

@@ -97,6 +97,23 @@ def test_max_steps_caps_trials_not_the_experts_demo_and_prompt_override(tiny_ser
     assert results["prompt_override"] == "" and "prompt sent: ''" in (tmp_path / "results/results.md").read_text()
 
 
+@needs_libero
+@pytest.mark.slow
+def test_eval_moves_the_trials_objects_not_the_demos_and_reports_each_move(tiny_server, tmp_path):
+    rc = eval_mod.main(["--server", tiny_server.url, "--sim", "libero", "--suite", "libero_object",
+                        "--tasks", "7", "--trials", "2", "--max-steps", "5", "--out", str(tmp_path / "results"),
+                        "--render-size", "64", "--fast-render", "--no-progress", "--move-target", "10",
+                        "--move-seed", "4"])
+    assert rc == 0
+    results = json.loads((tmp_path / "results/results.json").read_text())
+    (task,) = results["tasks"]
+    assert task["demo"].startswith("expert")  # recorded before the move applies: a solved, unmoved layout
+    moves = [e["moved"]["target"] for e in task["episodes"]]
+    assert all(m["distance_cm"] == pytest.approx(10.0) and m["bodies"] == ["milk_1"] for m in moves)
+    assert moves[0]["direction_deg"] != moves[1]["direction_deg"]  # a direction per trial
+    assert "target moved 10 cm (move seed 4)" in (tmp_path / "results/results.md").read_text()
+
+
 class Endless(FakeEnv):
     """FakeEnv that runs to max_steps whatever the actions."""
 
