@@ -26,6 +26,9 @@ FINGER_WEIGHT = 2.0  # a finger's travel (~4 cm) outweighs a few cm of hand posi
 ROT_WEIGHT_M = 0.1  # metres per radian of the hand's rotation: a demo that turns the hand in place is not skipped
 # "demo_track": LIBERO's OSC_POSE actions: dims 0-2 ask the hand to move by 5 cm per unit (robosuite's output_max)
 HAND_ACTION_DIMS, HAND_ACTION_M = (0, 1, 2), 0.05
+# What one unit of those actions moves the hand in one control step at the OSC's pace (least squares of the hand's
+# per-step displacement on the action over the expert's demos of the four held-out tasks: 1.0-1.2 cm)
+HAND_STEP_M = 0.011
 TRACK_ROWS = 5  # the correction back onto the demo's path is spread over the first rows (eval replans every 5)
 
 
@@ -41,11 +44,13 @@ def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
     return eye + s * cross + (1 - c) * cross @ cross
 
 
-def align(rows: torch.Tensor, now: torch.Tensor) -> torch.Tensor:
+def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0) -> torch.Tensor:
     """The demo row nearest the robot now: rows [B, N, 8] and now [B, 8] in robot units (ALIGN_DIMS; rows past the
     demo's end are +inf) -> long [B] (the first of ties). Distance: the hand's position (metres), its rotation
     (the angle between the two, ROT_WEIGHT_M metres per radian, so the axis-angle's wrap at pi does not matter)
-    and the fingers (FINGER_WEIGHT)."""
+    and the fingers (FINGER_WEIGHT). With `dwell_m` > 0 the answer moves on from the nearest row through the run
+    of rows that follow it within dwell_m of the same distance: where the demo held still (the fingers closing on an
+    object) every such row fits the robot equally, and the first of them would replay the wait for ever."""
     rows, now = rows.float(), now.float()
     past = torch.isinf(rows[..., 0])
     rows = rows.masked_fill(past[..., None], 0.0)
@@ -54,7 +59,15 @@ def align(rows: torch.Tensor, now: torch.Tensor) -> torch.Tensor:
     relative = _rotation(rows[..., 3:6]).transpose(-1, -2) @ _rotation(now[:, 3:6])[:, None]
     cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
     rot = 2 * (1 - cos) * ROT_WEIGHT_M ** 2  # ~ (angle * ROT_WEIGHT_M)^2 for small angles
-    return (pos + fingers + rot).masked_fill(past, float("inf")).argmin(1)
+    dist = (pos + fingers + rot).masked_fill(past, float("inf"))
+    j = dist.argmin(1)
+    if dwell_m <= 0:
+        return j
+    d = dist.clamp(min=0).sqrt()
+    near = d <= d.gather(1, j[:, None]) + dwell_m  # [B, N]
+    after = torch.arange(rows.shape[1], device=rows.device)[None] >= j[:, None]
+    run = torch.cumprod((near | ~after).long(), 1) * after  # 1 on j and the unbroken run of near rows after it
+    return j + run.sum(1) - 1
 
 
 def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tensor, action_mask: torch.Tensor,
@@ -78,14 +91,15 @@ def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tens
     return torch.cat([rows, acts], -1)
 
 
-def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int, track: bool = False) -> torch.Tensor:
+def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int, track: bool = False,
+                dwell_m: float = 0.0, hand_m: float = HAND_ACTION_M) -> torch.Tensor:
     """The prior [B, H, P] (normalized, the head's units): the demo's actions from the path row aligned to the
     normalized state `now` [B, P] on. path: `demo_path`'s, one row per observation. With `track` ("demo_track")
     the first TRACK_ROWS rows also carry the hand back by its offset from the aligned row (HAND_ACTION_DIMS), so
     the prior follows the demo's path instead of drifting beside it."""
     k = len(ALIGN_DIMS)
     hand = stats.unnormalize_dims(now, "state", list(ALIGN_DIMS))
-    j = align(path[..., :k], hand)
+    j = align(path[..., :k], hand, dwell_m)
     steps = torch.arange(horizon, device=path.device)
     idx = (j[:, None] + steps[None]).clamp(max=path.shape[1] - 1)  # the path's padded rows repeat the last action
     prior = torch.gather(path[..., k:], 1, idx[..., None].expand(-1, -1, path.shape[-1] - k))
@@ -94,7 +108,7 @@ def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int, trac
     rows = torch.arange(len(j), device=path.device)
     offset = path[rows, j, :3] - hand[:, :3]  # metres, ALIGN_DIMS[:3] = the hand's xyz
     dims = list(HAND_ACTION_DIMS)
-    step = offset / HAND_ACTION_M / TRACK_ROWS / stats.scale_dims("actions", dims, path.device)  # normalized
+    step = offset / hand_m / TRACK_ROWS / stats.scale_dims("actions", dims, path.device)  # normalized
     prior = prior.clone()
     prior[:, :TRACK_ROWS, dims] += step[:, None]
     return prior

@@ -70,7 +70,7 @@ class AlignAgent:
     """The demo_path (or with `track`, demo_track) prior as a policy, as model/prior.py computes it on the demo the
     server sees (subsampled; robot units: identity stats): re-aligned every `replan` steps, run open loop between."""
 
-    def __init__(self, demo: Episode, replan: int, track: bool) -> None:
+    def __init__(self, demo: Episode, replan: int, track: bool, dwell_m: float = 0.0, hand_m: float | None = None) -> None:
         import torch
 
         from contextflow.model.normalize import NormStats
@@ -82,7 +82,7 @@ class AlignAgent:
         state, actions = (torch.from_numpy(np.asarray(x, np.float32))[None] for x in (sub.state, sub.actions))
         ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
         self.path = demo_path(state, ones(state), actions, ones(actions), self.stats)
-        self.replan, self.track, self.queue = replan, track, []
+        self.replan, self.track, self.dwell_m, self.hand_m, self.queue = replan, track, dwell_m, hand_m, []
 
     def reset(self, env) -> None:
         self.queue = []
@@ -94,7 +94,8 @@ class AlignAgent:
 
         if not self.queue:
             now = torch.from_numpy(np.asarray(obs["state"], np.float32))[None]
-            chunk = prior_chunk(self.path, now, self.stats, self.replan, self.track)[0].numpy()
+            extra = {} if self.hand_m is None else {"hand_m": self.hand_m}
+            chunk = prior_chunk(self.path, now, self.stats, self.replan, self.track, self.dwell_m, **extra)[0].numpy()
             self.queue = list(np.clip(chunk, -1.0, 1.0))
         return self.queue.pop(0)
 

@@ -1,0 +1,233 @@
+"""Success against how far the task's object moved from where the demo had it: the benchmark that separates a policy
+that looks from one that replays (LIBERO's own layouts move objects 1-2 cm).
+
+    python bench/incontext/displacement.py --out runs/disp --distances 0 5 10 15 --trials 20 \\
+        --methods expert prior oracle model --ckpt checkpoints/default
+    python bench/incontext/displacement.py --out runs/disp --move destination --distances 10 --methods prior oracle
+
+Per held-out task one demo is recorded by the scripted expert from init state 45 (unmoved; kept under OUT/demos and
+reused), then each method runs trials from init states 0..N-1 with the object (`--move target`), the destination or
+both moved by each distance (contextflow-eval's move: seeded direction per trial, collision-free, settled):
+
+- `expert`: the scripted expert, reading the sim's state (the ceiling);
+- `prior`: the `demo_track` action prior alone, no model (what `correction_scale` 0 serves; model/prior.py);
+- `oracle`: the same prior on the demo's path retargeted by the sim's true displacement of the object and of the
+  destination since the demo (model/retarget.py), aligned with a dwell (--dwell-cm) and tracked at the OSC's pace
+  (model/prior.py HAND_STEP_M): the ceiling of retargeting with a perfect localizer;
+- `model`: the checkpoint through contextflow-serve and contextflow-eval (--ckpt).
+
+Writes OUT/displacement.json (every trial, with its move) and OUT/displacement.md; `--plot PNG` draws success
+against distance with Wilson intervals, one line per method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from contextflow.datasets import task_key
+from contextflow.protocol import Episode
+from contextflow.sim_clients.collect import episode_rng
+from contextflow.sim_clients.displace import Move
+from contextflow.sim_clients.evaluate import evaluate
+from contextflow.sim_clients.rollout import ExpertAgent, run_episode
+from contextflow.sim_clients.sims import get_sim
+
+HERE = Path(__file__).resolve().parent
+sys.path[:0] = [str(HERE), str(HERE.parent)]
+from plot_sessions import wilson  # noqa: E402
+from replay_baseline import HELD_OUT, AlignAgent  # noqa: E402
+
+METHODS = ("expert", "prior", "oracle", "model")
+DEMO_INDEX = 45  # the demos' init state: no trial (0-19) uses it
+IMAGE_SIZE, RENDER_SIZE = 64, 128  # bench/incontext/run.sh's collection and evaluation
+
+
+def object_positions(env) -> dict[str, list[float]]:
+    """Where the task's object and destination are now (the sim's truth: what the oracle reads)."""
+    target, destination = env.target_and_destination()
+    return {"target": env.body_pose(target)[0].tolist(), "destination": env.body_pose(destination)[0].tolist()}
+
+
+def record_demos(folder: Path, tasks, seed: int) -> dict[str, tuple[Episode, dict]]:
+    """task key -> (the expert's demo from init state DEMO_INDEX, its objects' positions at the start); saved as
+    SUITE/TASK.npz + .json and reused, so every method and run sees the same demo."""
+    spec, out = get_sim("libero"), {}
+    for suite, task in tasks:
+        env = spec.make_env(suite, task, (IMAGE_SIZE, IMAGE_SIZE), render=True, render_size=RENDER_SIZE,
+                            fast_render=True)
+        npz = folder / suite / f"{task_key(env.prompt).replace(' ', '_')}.npz"
+        if not npz.exists():
+            npz.parent.mkdir(parents=True, exist_ok=True)
+            rec = run_episode(env, DEMO_INDEX, ExpertAgent(spec.make_expert(env), episode_rng(seed, task, DEMO_INDEX)),
+                              render_every=1)
+            if not rec.success:
+                raise RuntimeError(f"the expert failed the demo of {env.prompt!r} (init state {DEMO_INDEX})")
+            env.reset(DEMO_INDEX)
+            rec.to_episode().save(npz)
+            npz.with_suffix(".json").write_text(json.dumps(object_positions(env)))
+        out[task_key(env.prompt)] = (Episode.load(npz), json.loads(npz.with_suffix(".json").read_text()))
+        env.close()
+    return out
+
+
+class OracleAgent(AlignAgent):
+    """The demo_track prior on the demo's path retargeted by the sim's true displacement of the object and the
+    destination since the demo (read at every reset)."""
+
+    def __init__(self, demo: Episode, demo_positions: dict, replan: int, dwell_m: float) -> None:
+        from contextflow.model.prior import HAND_STEP_M
+
+        # tracked at the OSC's real pace: the way back onto a path 10 cm away is not the 1-2 cm the served prior
+        # (HAND_ACTION_M) was tuned on
+        super().__init__(demo, replan, track=True, dwell_m=dwell_m, hand_m=HAND_STEP_M)
+        self.demo_path, self.demo_positions = self.path, demo_positions
+
+    def reset(self, env) -> None:
+        import torch
+
+        from contextflow.model.retarget import retarget
+
+        super().reset(env)
+        now = object_positions(env)
+        d = {role: torch.tensor(now[role], dtype=torch.float32)[None]
+             - torch.tensor(self.demo_positions[role], dtype=torch.float32)[None] for role in now}
+        self.path = retarget(self.demo_path, d["target"], d["destination"], self.stats)
+
+
+def run_local(method: str, demos, tasks, move: Move | None, trials: int, replan: int, dwell_m: float,
+              bar) -> list[dict]:
+    spec, rows = get_sim("libero"), []
+    for suite, task in tasks:
+        env = spec.make_env(suite, task, (IMAGE_SIZE, IMAGE_SIZE), render=False)
+        demo, positions = demos[task_key(env.prompt)]
+        env.move = move
+        if method == "expert":
+            expert = spec.make_expert(env)
+        agent = (OracleAgent(demo, positions, replan, dwell_m) if method == "oracle"
+                 else AlignAgent(demo, replan, track=True) if method == "prior" else None)
+        episodes = []
+        for trial in range(trials):
+            if method == "expert":
+                agent = ExpertAgent(expert, episode_rng(0, task, trial))
+            rec = run_episode(env, trial, agent, render_every=0, keep_images=False)
+            episodes.append({"episode": trial, "success": bool(rec.success), "steps": rec.steps,
+                             **({"moved": env.moved.as_dict()} if env.moved else {})})
+            bar.update(1)
+        rows.append({"suite": suite, "task": task, "prompt": env.prompt, "episodes": episodes})
+        env.close()
+    return rows
+
+
+def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: int, seed: int, replan: int,
+              bar) -> list[dict]:
+    from rtc_bench import serve
+
+    proc, url = serve(ckpt)
+    rows = []
+    try:
+        for suite in dict.fromkeys(s for s, _ in tasks):
+            ids = [t for s, t in tasks if s == suite]
+            res = evaluate(url, "libero", suite, ids, trials, seed=seed, replan=replan, demo_from=demos_dir / suite,
+                           out=None, render_size=RENDER_SIZE, fast_render=True, progress=False, move=move,
+                           log=lambda *_: None)
+            for r in res["tasks"]:
+                rows.append({"suite": suite, "task": r["id"], "prompt": r["task"], "episodes": r["episodes"]})
+            bar.update(trials * len(ids))
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    return rows
+
+
+def table(points: list[dict]) -> str:
+    lines = ["| moved | distance (cm) | method | success | rate (95% Wilson) | per task |", "|---|---|---|---|---|---|"]
+    for p in points:
+        wins = [sum(e["success"] for e in r["episodes"]) for r in p["rows"]]
+        n = sum(len(r["episodes"]) for r in p["rows"])
+        rate, lo, hi = wilson(sum(wins), n)
+        per = ", ".join(f"{r['prompt'].split(' and ')[0].removeprefix('pick up the ')} {w}" for r, w in
+                        zip(p["rows"], wins))
+        lines.append(f"| {p['moved']} | {p['distance_cm']:g} | {p['method']} | {sum(wins)}/{n} | "
+                     f"{rate:.1f}% ({lo:.1f}-{hi:.1f}) | {per} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(points: list[dict], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=150)
+    for method in dict.fromkeys(p["method"] for p in points):
+        sel = sorted((p for p in points if p["method"] == method), key=lambda p: p["distance_cm"])
+        xs, ys, los, his = [], [], [], []
+        for p in sel:
+            eps = [e for r in p["rows"] for e in r["episodes"]]
+            rate, lo, hi = wilson(sum(e["success"] for e in eps), len(eps))
+            xs.append(p["distance_cm"]), ys.append(rate), los.append(rate - lo), his.append(hi - rate)
+        ax.errorbar(xs, ys, yerr=[los, his], marker="o", capsize=3, label=method)
+    moved = sorted({p["moved"] for p in points})
+    ax.set(xlabel=f"{' + '.join(moved)} moved from where the demo had it (cm)", ylabel="success (%)",
+           ylim=(-3, 103), title="Held-out LIBERO tasks: success against displacement")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__)
+    p.add_argument("--out", type=Path, required=True, help="folder: demos/, displacement.json, displacement.md")
+    p.add_argument("--distances", type=float, nargs="+", default=[0, 5, 10, 15], help="cm")
+    p.add_argument("--move", choices=("target", "destination", "both"), default="target")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    p.add_argument("--ckpt", default="checkpoints/default", help="the model method's checkpoint")
+    p.add_argument("--trials", type=int, default=20, help="per task: init states 0..N-1")
+    p.add_argument("--seed", type=int, default=7, help="seeds the demos' expert, the moves and the flow noise")
+    p.add_argument("--replan", type=int, default=5)
+    p.add_argument("--tasks", nargs="+", help="SUITE:TASK pairs (default: the paper's four held-out tasks)")
+    p.add_argument("--dwell-cm", type=float, default=0.5, help="oracle: model/prior.py align's dwell_m, in cm")
+    p.add_argument("--plot", type=Path, help="also draw the curve here")
+    args = p.parse_args(argv)
+    tasks = [tuple(t.split(":")) for t in args.tasks] if args.tasks else list(HELD_OUT)
+    demos = record_demos(args.out / "demos", tasks, args.seed)
+    result_path = args.out / "displacement.json"
+    points = json.loads(result_path.read_text())["points"] if result_path.exists() else []
+    todo = [(d, m) for d in args.distances for m in args.methods]
+    bar = tqdm(total=len(todo) * len(tasks) * args.trials, desc="displacement", unit="trial", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    for dist, method in todo:
+        cm = (dist, dist)
+        move = None if dist == 0 else Move(target_cm=cm if args.move in ("target", "both") else (0.0, 0.0),
+                                           destination_cm=cm if args.move in ("destination", "both") else (0.0, 0.0),
+                                           seed=args.seed)
+        bar.set_postfix(distance=dist, method=method)
+        if method == "model":
+            rows = run_model(args.ckpt, args.out / "demos", tasks, move, args.trials, args.seed, args.replan, bar)
+        else:
+            rows = run_local(method, demos, tasks, move, args.trials, args.replan, args.dwell_cm / 100, bar)
+        key = (args.move, dist, method)
+        points = [q for q in points if (q["moved"], q["distance_cm"], q["method"]) != key]
+        points.append({"moved": args.move, "distance_cm": dist, "method": method, "trials": args.trials,
+                       "seed": args.seed, **({"ckpt": args.ckpt} if method == "model" else {}), "rows": rows})
+        result_path.write_text(json.dumps({"points": points}, indent=1))
+    bar.close()
+    points.sort(key=lambda q: (q["moved"], q["distance_cm"], METHODS.index(q["method"])))
+    (args.out / "displacement.md").write_text(table(points))
+    print(table(points))
+    print(f"{time.perf_counter() - t0:.0f} s")
+    if args.plot:
+        plot(points, args.plot)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""The demo's path moved to where the objects are now (the retargeting of docs/RESULTS.md "Objects moved").
+
+A pick-and-place demo is grasp *that* object, put it *there*: its approach and grasp are relative to the object, its
+carry and place relative to the destination. Given how far each moved since the demo (`d_obj`, `d_dest`, metres,
+robot frame), the path that `model/prior.py` aligns to and tracks is shifted per row, the way MimicGen maps
+object-centric segments (rigidly, translation only: LIBERO's moves keep the objects' yaw):
+
+    rows:   start ... descent | grasp, close, lift | carry ... | place descent, release ... end
+    shift:  0 -> d_obj (ramp) |       d_obj        | d_obj -> d_dest (ramp) |      d_dest
+
+The phases come from the demo itself: the first gripper close and the next open (the gripper command), and the
+hand's height around them (a descent starts where the hand leaves its hover height, a lift ends where it is back
+up: DESCENT_FRACTION of the way). Shifting the path's states moves what the prior aligns to and tracks; the ramps'
+per-row steps are added to the hand's actions too, so the open-loop rows between replans already head there.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .prior import ALIGN_DIMS, HAND_ACTION_DIMS, HAND_STEP_M
+
+GRIPPER_ACTION_DIM = -1  # LIBERO: -1 open, +1 close
+DESCENT_FRACTION = 0.6  # of the height between hover and grasp (or carry and place): where a descent starts
+
+
+def _phase_rows(z: torch.Tensor, grip: torch.Tensor, valid: torch.Tensor) -> tuple[int, int, int, int]:
+    """One demo's (descent start, first close, lift end, place-descent start) rows: z [N] the hand's height, grip [N]
+    the gripper command, valid [N] rows inside the demo. A demo that never closes is all approach: the shift ramps
+    in over the whole demo."""
+    n = int(valid.sum())
+    closed = (grip[:n] > 0).nonzero()
+    if len(closed) == 0:
+        return n - 1, n, n, n
+    close = int(closed[0])
+    opened = (grip[close:n] <= 0).nonzero()
+    release = close + int(opened[0]) if len(opened) else n
+    hover = float(z[:close + 1].max())
+    zc = float(z[close])
+    above = (z[:close + 1] >= zc + DESCENT_FRACTION * (hover - zc)).nonzero()
+    descent = int(above[-1]) if len(above) else 0
+    carry = z[close:release]
+    top = float(carry.max()) if len(carry) else zc
+    up = (carry >= zc + DESCENT_FRACTION * (top - zc)).nonzero()
+    lift = close + int(up[0]) if len(up) else release
+    zr = float(z[min(release, n - 1)])
+    high = (z[lift:release + 1] >= zr + DESCENT_FRACTION * (top - zr)).nonzero()
+    place = lift + int(high[-1]) if len(high) else release
+    return descent, close, lift, max(place, lift)
+
+
+def shift_schedule(n_rows: int, phases: tuple[int, int, int, int], d_obj: torch.Tensor,
+                   d_dest: torch.Tensor) -> torch.Tensor:
+    """[n_rows, 3] the shift of every path row (see the module docstring)."""
+    descent, _, lift, place = phases
+    k = torch.arange(n_rows, dtype=torch.float32, device=d_obj.device)[:, None]
+    ramp_in = (k / max(descent, 1)).clamp(0, 1)
+    blend = ((k - lift) / max(place - lift, 1)).clamp(0, 1)
+    return torch.where(k <= lift, ramp_in * d_obj, d_obj + blend * (d_dest - d_obj))
+
+
+def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats) -> torch.Tensor:
+    """A `prior.demo_path` path [B, N, K + P] moved by what moved: d_obj, d_dest [B, 3] (metres). Rows past the
+    demo's end (+inf states) stay as they are."""
+    k = len(ALIGN_DIMS)
+    out = path.clone()
+    hand_dims = [k + d for d in HAND_ACTION_DIMS]
+    grip = stats.unnormalize_dims(path[..., k:], "actions", [path.shape[-1] - k + GRIPPER_ACTION_DIM])[..., 0]
+    scale = stats.scale_dims("actions", list(HAND_ACTION_DIMS), path.device)
+    for b in range(path.shape[0]):
+        valid = torch.isfinite(path[b, :, 0])
+        phases = _phase_rows(path[b, :, 2], grip[b], valid)
+        shift = shift_schedule(path.shape[1], phases, d_obj[b].float(), d_dest[b].float())
+        n = int(valid.sum())
+        out[b, :n, :3] += shift[:n]
+        step = torch.diff(shift[:n], dim=0, append=shift[n - 1:n])  # what each row's action must add
+        out[b, :n, hand_dims] += step / HAND_STEP_M / scale
+    return out
