@@ -34,7 +34,8 @@ class ServerTimeoutError(ServerError):
 
 
 class OverloadedError(ServerError):
-    """The server is full or shutting down; retry later or elsewhere."""
+    """The server is full or shutting down, or this client sent faster than its budget (`rate_limited`); retry
+    later or elsewhere."""
 
 
 class UnauthorizedError(ServerError):
@@ -72,6 +73,7 @@ _BY_CODE: dict[str, type[ServerError]] = {
     "demo_evicted": DemoEvictedError,
     "timeout": ServerTimeoutError,
     "overloaded": OverloadedError,
+    "rate_limited": OverloadedError,  # over the server's request budget: slow down, then retry
     "unauthorized": UnauthorizedError,
     "incompatible_protocol": IncompatibleProtocolError,
     "internal": InternalServerError,

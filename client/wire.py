@@ -14,7 +14,7 @@ from ..protocol import (
 from .errors import BadFrameError, FrameTooLargeError, OverloadedError, ServerError, error_for, server_error
 
 # Error codes after which the server closes the connection.
-CLOSING_CODES = ("bad_frame", "frame_too_large")
+CLOSING_CODES = ("bad_frame", "frame_too_large", "rate_limited")
 # Close codes after which sending the same frame again cannot help (our frame was the problem).
 _FINAL_CLOSES = {1003: "bad_frame", 1007: "bad_frame", 1008: "bad_frame", 1009: "frame_too_large"}
 
@@ -109,7 +109,7 @@ def handshake_error(status: int, body: bytes | None) -> ServerError:
     text = (body or b"").decode(errors="replace").strip() or f"HTTP {status}"
     if status in (401, 403):
         return error_for("unauthorized", text)
-    if status == 503:
+    if status in (429, 503):  # 429: over the server's --handshake-rate or --probe-rate
         return OverloadedError(text, code="overloaded")
     return ServerError(f"handshake refused with HTTP {status}: {text}", code="internal")
 

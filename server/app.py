@@ -1,7 +1,8 @@
 """The websocket application: one connection is one session; frames in, replies or error text frames out.
 
 Refusals are values: a ValidationError becomes the pinned error text frame and the session goes on; a
-ProtocolError (the frame itself is broken) gets the error frame and then a close with the reason."""
+ProtocolError (the frame itself is broken) gets the error frame and then a close with the reason, as does a
+session that stays over its request budget (`rate_limited`, server/budget.py)."""
 
 from __future__ import annotations
 
@@ -40,6 +41,7 @@ from ..protocol import (
 from ..protocol.codec import FrameBudgetError
 from ..protocol.messages import Request
 from .batcher import Batcher, ModelWorker
+from .budget import RATE_LIMITED, SessionBudget, SharedBudget
 from .config import ServerConfig
 from .demo_pool import DemoPool
 from .demo_store import DemoStore
@@ -53,6 +55,7 @@ from .watchdog import connection_class, watch
 
 log = logging.getLogger("contextflow.server")
 
+_MODEL_OPS = ("infer", "set_demo")  # what a session that uses the model sends (and is answered)
 _CLOSE_REASON_BYTES = 120  # a close reason must fit a 125-byte control frame
 # A frame is first decoded on the event loop within this many elements (an observation holds a few dozen; what the
 # loop may stall for: docs/SERVING.md), and only frames of at most _INLINE_DECODE_BYTES; anything bigger is decoded
@@ -106,6 +109,9 @@ class App:
         self.store = DemoStore(config.cache_bytes)
         self.pool = DemoPool(config.cache_bytes)
         self.sessions = SessionRegistry(config.max_sessions)
+        # server-wide budgets for what has no session to charge (server/budget.py); None: unlimited
+        self.probe_budget = _shared(config.probe_rate, config.probe_rate, config.budget_max_wait_s)
+        self.handshake_budget = _shared(config.handshake_rate, config.max_sessions, config.budget_max_wait_s)
         self.worker = ModelWorker(loaded.compute)
         self.batcher = Batcher(
             self.policy, self.worker, self.metrics, window_ms=config.batch_window_ms, max_batch=config.max_batch,
@@ -237,6 +243,9 @@ class App:
         return None
 
     def open_session(self, session: Session) -> None:
+        cfg = self.config
+        if cfg.session_rate:
+            session.budget = SessionBudget(cfg.session_rate, cfg.session_burst, cfg.rate_close_after_s)
         self.sessions.add(session)
         self._count_sessions(session.transport)
 
@@ -253,12 +262,17 @@ class App:
         """Answer one request of a session, whatever its transport: `decode()` gives the request's map (a frame's,
         or a gRPC Request's), `deliver(outcome)` sends the reply or error and says whether the session goes on.
         The request counts as in flight (the drain waits for it) until its reply is delivered."""
+        if not await self._within_budget(session, deliver):
+            return False
+        if not session.uses_model:  # its last request did not reach the model: the model's calls go first
+            await self.worker.yield_to_model()
         started = time.perf_counter()
         self.in_flight += 1
         session.busy += 1
         outcome = Outcome("unknown")
         try:
             outcome = await self._outcome(session, decode, started)
+            session.uses_model = outcome.error is None and outcome.op in _MODEL_OPS
             if outcome.error is not None:
                 self.metrics.count_error(outcome.error.code, session.transport)
             return await deliver(outcome)
@@ -267,6 +281,28 @@ class App:
             session.busy -= 1
             session.last_frame = time.monotonic()
             self.metrics.observe_latency(time.perf_counter() - started, outcome.op, session.transport)
+
+    async def _within_budget(self, session: Session, deliver: Callable[[Outcome], Awaitable[bool]]) -> bool:
+        """Hold the session's request back until its budget has a token for it; meanwhile its transport reads
+        nothing more from the peer (back-pressure). False once it closed a session that stayed over its budget."""
+        budget = session.budget
+        wait = budget.wait_s() if budget is not None else 0.0
+        if not wait:
+            return True
+        transport = session.transport
+        self.metrics.throttled_requests.inc(transport)
+        if budget.throttled == 1:
+            self.metrics.throttled_sessions.inc(transport)
+        if budget.sustained():
+            cfg = self.config
+            self.metrics.rate_closed_sessions.inc(transport)
+            self.metrics.count_error(RATE_LIMITED, transport)
+            err = ValidationError(f"over {cfg.session_rate:g} requests/s (--session-rate) for "
+                                  f"{cfg.rate_close_after_s:g} s (--rate-close-after)", code=RATE_LIMITED)
+            await deliver(Outcome("unknown", error=err, close=True))
+            return False
+        await asyncio.sleep(wait)
+        return True
 
     async def _outcome(self, session: Session, decode: Callable[[], Awaitable[Any]], started: float) -> Outcome:
         op = "unknown"
@@ -443,6 +479,10 @@ def _parse_off_loop(message: dict, meta: Metadata) -> Request:
     if isinstance(request, SetDemo):
         request.episode.content_hash()  # computed here, in the thread, and remembered by the Episode
     return request
+
+
+def _shared(rate: float, burst: float, max_wait_s: float) -> SharedBudget | None:
+    return SharedBudget(rate, max(1.0, burst), max_wait_s) if rate else None
 
 
 def _close_reason(text: str) -> str:

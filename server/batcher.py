@@ -35,6 +35,10 @@ from .metrics import Metrics
 
 log = logging.getLogger("contextflow.server")
 
+# After a model call, work that yielded to it resumes this much later: the replies of the call (a few loop steps:
+# deliver, encode, write) go out first, instead of queueing behind every session that was held back.
+_REPLIES_FIRST_S = 0.002
+
 
 class RateLimitedLog:
     """At most one log record per `every_s` for a kind of failure, with how many were left out since the last:
@@ -57,19 +61,48 @@ class RateLimitedLog:
 
 class ModelWorker:
     """The one thread that touches the model (encode_demo, sample_actions); every call runs inside `context()`
-    (the served precision: bf16 autocast or nothing)."""
+    (the served precision: bf16 autocast or nothing).
+
+    The model's Python shares the interpreter lock with the event loop: every torch op releases it and must take
+    it back, and a busy loop holds it for up to the switch interval (5 ms) each time, so a call of ~2,800 ops
+    slowed from 24 ms to 3 s beside a loop answering 4,500 cheap requests a second (docs/SERVING.md, issue 37).
+    `yield_to_model()` lets work that does not need the model wait until no call runs: the call keeps the lock."""
 
     def __init__(self, context: Callable[[], ContextManager] = contextlib.nullcontext) -> None:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="contextflow-model")
         self._context = context
         self._busy = threading.Lock()  # held by whoever calls the model: one caller at a time (INTERFACES.md)
+        self._running = 0  # calls handed to the thread and not yet back
+        self._idle = asyncio.Event()
+        self._idle.set()
+        self._last_call_s = 0.0
 
     def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
         with self._busy, self._context():
             return fn(*args)
 
     async def run(self, fn: Callable[..., Any], *args: Any) -> Any:
-        return await asyncio.get_running_loop().run_in_executor(self._executor, self._call, fn, *args)
+        self._running += 1
+        self._idle.clear()
+        started = time.perf_counter()
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self._executor, self._call, fn, *args)
+        finally:
+            self._last_call_s = time.perf_counter() - started
+            self._running -= 1
+            if not self._running:  # a moment later, so the call's replies go out before the work that yielded
+                asyncio.get_running_loop().call_later(_REPLIES_FIRST_S, self._wake)
+
+    def _wake(self) -> None:
+        if not self._running:
+            self._idle.set()
+
+    async def yield_to_model(self, longest_s: float = 1.0) -> None:
+        """Wait until no call runs on the thread, for at most about one call (the last one's length, within
+        `longest_s`): work that yields is never held back longer than that, however busy the model."""
+        if self._running:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._idle.wait(), min(longest_s, max(0.001, 1.5 * self._last_call_s)))
 
     def run_here(self, fn: Callable[..., Any], *args: Any) -> tuple[bool, Any]:
         """Call fn on this thread if the model is free: (True, result); (False, None) while the worker is busy
@@ -108,7 +141,10 @@ class Batcher:
         self.policy, self.worker, self.metrics = policy, worker, metrics
         self.window_s, self.max_batch = window_ms / 1000.0, max_batch
         self.inline_max_ms = inline_max_ms
-        self._last_model_ms = math.inf  # the first call goes to the worker and tells how long calls take
+        # The model's ms in the last calls; the first call goes to the worker and tells how long calls take. The
+        # shortest is what a call costs: a busy loop slows calls on the worker (they wait for the interpreter lock),
+        # and judging by those would keep calls off the loop, where they would be faster, for good.
+        self._recent_ms: deque[float] = deque([math.inf], maxlen=8)
         self._idle = True  # the batcher task waits on an empty queue: no batch is being gathered or run
         self._could_join = could_join  # sessions that hold a demo: an upper bound on who could join
         self._recent_sizes: deque[int] = deque([1], maxlen=8)  # batch sizes of the last calls: do requests coincide?
@@ -143,7 +179,7 @@ class Batcher:
     def _run_inline(self, batch: list[_Pending]) -> _Outcome | None:
         """The model call on the loop thread when inline calls are due (one short request, batches of one lately)
         and the model is free; None when the call must go to the worker."""
-        if len(batch) != 1 or max(self._recent_sizes) != 1 or self._last_model_ms >= self.inline_max_ms:
+        if len(batch) != 1 or max(self._recent_sizes) != 1 or min(self._recent_ms) >= self.inline_max_ms:
             return None
         ran, out = self.worker.run_here(self._sample, batch)
         return (*out, "loop") if ran else None
@@ -200,7 +236,7 @@ class Batcher:
 
     def _deliver(self, batch: list[_Pending], outcome: _Outcome) -> None:
         results, started, model_ms, thread = outcome
-        self._last_model_ms = model_ms
+        self._recent_ms.append(model_ms)
         for p, result in zip(batch, results):
             if p.future.done():
                 continue

@@ -62,6 +62,20 @@ def build_parser() -> argparse.ArgumentParser:
                                      "error", dest="request_timeout_s")
     knob("--max-sessions-per-address", int, "sessions one client IP address may hold (0: no cap; behind a proxy every "
                                             "robot shares one)")
+    knob("--session-rate", float, "requests per second a session (a connection) may send on average; past it the "
+                                  "server reads it no faster (back-pressure); 0: no budget. Per session, never per "
+                                  "address (behind a balancer every robot shares one)")
+    knob("--session-burst", float, "requests a session may send at once within --session-rate")
+    knob("--rate-close-after", float, "close a session (rate_limited: websocket 1008, gRPC RESOURCE_EXHAUSTED) that "
+                                      "stays over --session-rate this many seconds", dest="rate_close_after_s")
+    knob("--probe-rate", float, "server-wide requests per second for GET /healthz and /metrics and gRPC Health and "
+                                "Metadata (each probe is a connection of its own); over it they wait their turn; 0: "
+                                "no budget")
+    knob("--handshake-rate", float, "server-wide sessions opened per second (websocket handshakes, gRPC Session "
+                                    "streams), in bursts of --max-sessions; over it they wait their turn; 0: no budget")
+    knob("--budget-max-wait", float, "longest wait for a turn within --probe-rate or --handshake-rate; a request that "
+                                     "would wait longer is refused after it (HTTP 429, gRPC RESOURCE_EXHAUSTED)",
+         dest="budget_max_wait_s")
     knob("--max-write-buffer", int, "bytes queued for a peer that does not read (pongs included) before its "
                                     "connection is cut", dest="max_write_buffer_bytes")
     knob("--ping-interval", float, "seconds between keepalive pings", dest="ping_interval_s")
@@ -93,12 +107,15 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
                  "max_batch", "max_write_buffer_bytes"):
         if args[name] < 1:
             p.error(f"--{_flag(name)} must be >= 1")
-    for name in ("max_sessions_per_address", "idle_timeout_s", "max_normalized_abs"):
+    for name in ("max_sessions_per_address", "idle_timeout_s", "max_normalized_abs", "session_rate", "probe_rate",
+                 "handshake_rate", "budget_max_wait_s"):
         if args[name] < 0:
             p.error(f"--{_flag(name)} must be >= 0")
-    for name in ("ping_interval_s", "ping_timeout_s"):
+    for name in ("ping_interval_s", "ping_timeout_s", "rate_close_after_s"):
         if args[name] <= 0:
             p.error(f"--{_flag(name)} must be > 0")
+    if args["session_burst"] < 1:
+        p.error("--session-burst must be >= 1")
     if (args["tls_cert"] is None) != (args["tls_key"] is None):
         p.error("--tls-cert and --tls-key go together")
     if args["grpc_port"] is not None and not 0 <= args["grpc_port"] <= 65535:

@@ -46,6 +46,19 @@ class ServerConfig:
     request_timeout_s: float = 30.0  # an infer/set_demo not answered by then (decoding included): `timeout`
     max_sessions_per_address: int = 0  # sessions from one client IP address; 0: no cap (behind a proxy all share one)
 
+    # fair share (server/budget.py): requests a session may send per second on average, in bursts of up to
+    # `session_burst`; past it the session is read no faster (back-pressure), and one that stays over it for
+    # `rate_close_after_s` is closed (`rate_limited`). 100/s is twice RTC at 50 Hz. 0: no budget
+    session_rate: float = 100.0
+    session_burst: float = 50.0
+    rate_close_after_s: float = 5.0
+    # server-wide, for what has no session to charge: GET /healthz and /metrics (and gRPC Health, Metadata), and
+    # opening sessions (websocket handshakes, gRPC Session streams). Over it a request waits its turn, at most
+    # `budget_max_wait_s`, then is refused (HTTP 429 / RESOURCE_EXHAUSTED). 0: no budget
+    probe_rate: float = 50.0  # a balancer probes each replica about once a second, a scraper every 15 s
+    handshake_rate: float = 50.0  # and `max_sessions` at once (a fleet reconnecting after a restart)
+    budget_max_wait_s: float = 1.0
+
     # connections: what a peer may hold without using it (server/watchdog.py)
     max_write_buffer_bytes: int = 2**20  # bytes queued for a peer that does not read (pongs included): then cut
     ping_interval_s: float = 20.0  # keepalive ping every this many seconds

@@ -9,12 +9,15 @@ in the trailing metadata `contextflow-error-code` (contextflow.proto, message Er
 Limits: a message over --max-frame-bytes is refused by grpc itself (RESOURCE_EXHAUSTED); a stream's unread
 requests and unsent replies are bounded by HTTP/2 flow control (a reply the peer does not take within
 --ping-timeout ends the stream: not_reading); keepalive pings every --ping-interval, --ping-timeout to answer;
---idle-timeout, --max-sessions, --max-sessions-per-address, --request-timeout and the drain as for websockets."""
+--idle-timeout, --max-sessions, --max-sessions-per-address, --request-timeout, the budgets (server/budget.py: a
+stream over --session-rate is not read; Health and Metadata share --probe-rate, Session opens --handshake-rate)
+and the drain as for websockets."""
 
 from __future__ import annotations
 
 import asyncio
 import logging
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import grpc
@@ -22,6 +25,7 @@ import grpc
 from ..protocol import contextflow_pb2 as pb
 from ..protocol import contextflow_pb2_grpc as pb_grpc
 from ..protocol.grpc_wire import ERROR_CODE_KEY, error_proto, metadata_proto, reply_proto, request_message
+from .budget import RATE_LIMITED, SharedBudget, take_turn
 from .http import authorized
 from .sessions import Session
 
@@ -90,6 +94,7 @@ class GrpcTransport(pb_grpc.ContextFlowServicer):
 
     async def Health(self, request: pb.HealthRequest, context: grpc.aio.ServicerContext) -> pb.HealthReply:
         app = self.app
+        await self._take_turn(context, app.probe_budget, "probes", "--probe-rate")
         if not app.ready or app.draining:
             return pb.HealthReply(serving=False, status="draining" if app.draining else "loading")
         if app.loaded.weights == "random":
@@ -97,6 +102,7 @@ class GrpcTransport(pb_grpc.ContextFlowServicer):
         return pb.HealthReply(serving=True, status="ok")
 
     async def Metadata(self, request: pb.MetadataRequest, context: grpc.aio.ServicerContext) -> pb.ServerMetadata:
+        await self._take_turn(context, self.app.probe_budget, "probes", "--probe-rate")
         await self._authorize(context)
         return self.app_metadata
 
@@ -108,6 +114,7 @@ class GrpcTransport(pb_grpc.ContextFlowServicer):
 
     async def Session(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> None:
         app = self.app
+        await self._take_turn(context, app.handshake_budget, "sessions opened", "--handshake-rate")
         await self._authorize(context)
         stream = GrpcStream(context)
         if not app.ready or app.draining:
@@ -149,6 +156,15 @@ class GrpcTransport(pb_grpc.ContextFlowServicer):
         if not (len(values) == 1 and authorized(values[0], token)):
             await self._abort(context, grpc.StatusCode.UNAUTHENTICATED, "unauthorized", _UNAUTHORIZED)
 
+    async def _take_turn(self, context: grpc.aio.ServicerContext, budget: SharedBudget | None, what: str,
+                         flag: str) -> None:
+        """Wait for this call's turn in a server-wide budget (server/budget.py), or end it RESOURCE_EXHAUSTED. It
+        does not need the model: the model's calls go first."""
+        await self.app.worker.yield_to_model()
+        if not await take_turn(budget, partial(self.app.metrics.throttled_requests.inc, "grpc")):
+            await self._abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, RATE_LIMITED,
+                              f"rate_limited: too many {what} at once ({flag}); retry later")
+
     async def _abort(self, context: grpc.aio.ServicerContext, status: grpc.StatusCode, code: str,
                      message: str, count: bool = True) -> None:
         """End the RPC with `status`, our `code` in the trailing metadata (counted as the websocket's refusals,
@@ -175,9 +191,10 @@ class _Deliver:
         except asyncio.TimeoutError:
             await t._abort(context, grpc.StatusCode.UNAVAILABLE, "not_reading",
                            f"peer does not read: reply unread for {timeout:g} s")
-        if outcome.close:  # bad_frame: the error reply, then the stream ends
-            await t._abort(context, grpc.StatusCode.INVALID_ARGUMENT, outcome.error.code,
-                           f"{outcome.error.code}: {outcome.error}")
+        if outcome.close:  # bad_frame or rate_limited: the error reply (counted already), then the stream ends
+            code = outcome.error.code
+            status = grpc.StatusCode.RESOURCE_EXHAUSTED if code == RATE_LIMITED else grpc.StatusCode.INVALID_ARGUMENT
+            await t._abort(context, status, code, f"{code}: {outcome.error}", count=False)
         return True
 
 

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import hmac
+from functools import partial
 from http import HTTPStatus
 from typing import TYPE_CHECKING
 
 from websockets.asyncio.server import ServerConnection
 from websockets.http11 import Request, Response
 
+from .budget import RATE_LIMITED, take_turn
 from .limits import refuse_connection
 
 if TYPE_CHECKING:
@@ -27,8 +29,19 @@ def authorized(header: str | None, token: str) -> bool:
 
 
 def make_process_request(app: "App"):
-    def process_request(connection: ServerConnection, request: Request) -> Response | None:
+    throttled = partial(app.metrics.throttled_requests.inc, "http")
+
+    async def process_request(connection: ServerConnection, request: Request) -> Response | None:
         path = request.path.split("?", 1)[0]
+        probe = path in ("/healthz", "/metrics")
+        # Each probe and each handshake is a connection of its own: their budgets are the server's, one for each
+        # (a flood of either waits in line and delays the other kind not at all; server/budget.py).
+        await app.worker.yield_to_model()  # a probe or a handshake does not need the model: its calls go first
+        if not await take_turn(app.probe_budget if probe else app.handshake_budget, throttled):
+            app.metrics.count_error(RATE_LIMITED, "websocket")
+            what, flag = ("probes", "--probe-rate") if probe else ("handshakes", "--handshake-rate")
+            return connection.respond(HTTPStatus.TOO_MANY_REQUESTS,
+                                      f"rate_limited: too many {what} at once ({flag}); retry later\n")
         # Probes and scrapers carry no token: /healthz and /metrics stay open (they reveal no session data).
         if path == "/healthz":
             if app.ready and not app.draining:

@@ -25,6 +25,11 @@ def published_limits(config: ServerConfig) -> dict[str, Any]:
         "max_batch": config.max_batch,
         "idle_timeout_s": config.idle_timeout_s,
         "max_sessions_per_address": config.max_sessions_per_address,
+        "session_rate": config.session_rate,
+        "session_burst": config.session_burst,
+        "rate_close_after_s": config.rate_close_after_s,
+        "probe_rate": config.probe_rate,
+        "handshake_rate": config.handshake_rate,
     }
 
 

@@ -118,6 +118,14 @@ class Metrics:
                                            "reply sent, by transport and op.", LATENCY_BUCKETS_S, ("transport", "op"))
         self.transport_sessions = Gauge("contextflow_transport_sessions", "Open sessions, by transport.",
                                         ("transport",))
+        # fair share (server/budget.py); transport: websocket, grpc, or http (probes, by the HTTP port's handshakes)
+        self.throttled_requests = Counter("contextflow_throttled_requests_total", "Requests held back by a budget "
+                                          "(a session's, or the server's for probes and handshakes), by transport.",
+                                          ("transport",))
+        self.throttled_sessions = Counter("contextflow_throttled_sessions_total", "Sessions that went over their "
+                                          "request budget at least once, by transport.", ("transport",))
+        self.rate_closed_sessions = Counter("contextflow_rate_closed_sessions_total", "Sessions closed for staying "
+                                            "over their request budget (rate_limited), by transport.", ("transport",))
         self.sessions.set(0)
         self.cache_bytes.set(0)
         self.cache_pool_bytes.set(0)

@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from .budget import SessionBudget
 from .demo_store import DemoStore
 
 _ids = itertools.count(1)
@@ -33,6 +34,8 @@ class Session:
         self.last_frame = time.monotonic()  # when the last frame arrived or was answered (--idle-timeout)
         self.busy = 0  # frames being answered now: a session with a request in flight is not idle
         self.unread_since: float | None = None  # since when its write buffer has not drained (server/watchdog.py)
+        self.budget: SessionBudget | None = None  # its request budget (server/budget.py); None: unlimited
+        self.uses_model = True  # its last request was answered by the model: else its next yields to model calls
         self.use(default_demo)
 
     def use(self, demo: Demo | None) -> None:
