@@ -30,7 +30,7 @@ import numpy as np
 
 from ..datasets import LABEL_PREFIX, LAYOUTS, LeRobotWriter
 from ..protocol.cli_help import HelpFormatter
-from .displace import Move, add_move_args, describe_move, move_from_args, use_move
+from .displace import Move, Unplaceable, add_move_args, describe_move, move_from_args, use_move
 from .rollout import ExpertAgent, run_episode
 from .sims import SIMS, get_sim, select_tasks, suite_help
 
@@ -88,7 +88,7 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
                 try:
                     rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)),
                                       render_every=1, labels=labels)
-                except RuntimeError as exc:  # --move-*: no placement fits this layout; counts as a failed episode
+                except Unplaceable as exc:  # --move-*: no placement fits this layout; counts as a failed episode
                     log(f"episode {index}: {exc}")
                     failed += 1
                     index += 1
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
                           start_index=args.start_index, fill=args.fill, overwrite=args.overwrite,
                           fast_render=args.fast_render, video=args.video, labels=args.labels,
                           move=move_from_args(args, args.seed), progress=not args.no_progress)
-    except (ValueError, FileExistsError, NotImplementedError, RuntimeError) as exc:
+    except (ValueError, FileExistsError, NotImplementedError) as exc:
         print(f"contextflow-collect: {exc}", file=sys.stderr)
         return 2
     return 0 if summary["kept"] > 0 else 1

@@ -8,12 +8,16 @@ sets `env.move` only for the trials.
 
 A move is seeded per (seed, task, episode): the direction is uniform on the circle (the distance uniform in the
 given range); a placement is kept when, for every moved body,
-- its footprint (the xy box of its collision geometry) stays inside the placement region: the box around every movable
+- its xy box stays inside the placement region: the box around every movable
   object's footprint in this layout widened by MARGIN_M (where LIBERO itself places things), inside the table's top
   where the scene has a table, and within the arm's horizontal reach from the robot's base (REACH_M);
-- its centre is at least CLEARANCE_M from every other object's and its footprint GAP_M clear of every other object's
-  and fixture's footprint.
-Otherwise another direction (and distance) is drawn, up to ATTEMPTS times. An object resting on another (the bowl
+- its centre is at least CLEARANCE_M from every other object's and its footprint (the convex hull of its collision
+  geometry seen from above) GAP_M clear of every other object's and fixture's;
+- it stays inside the first camera's view (LIBERO's agentview; VIEW_MARGIN): a policy sees the scene through its
+  cameras only, and an object moved out of the picture cannot be found.
+Otherwise another direction (and distance) is drawn, up to ATTEMPTS times; a layout where none fits raises
+`Unplaceable`, and the evaluation reports that trial as not run (LIBERO-Spatial's bowl next to the plate sits at the
+view's edge between the plate and the other bowl: 8 of its first 20 init states take no 10 cm move). An object resting on another (the bowl
 "on the cookie box") moves with what it rests on, so the prompt's description of the scene stays true. Then the
 scene settles (the caller steps the do-nothing action) and `Moved` reports what moved where.
 """
@@ -32,7 +36,12 @@ MARGIN_M = 0.08  # the placement region: movable objects' footprints in this lay
 TABLE_EDGE_M = 0.03  # footprints stay this far inside the table's top
 REACH_M = (0.30, 0.85)  # horizontal distance from the robot's base to an object the expert still grasps
 ATTEMPTS = 64
+VIEW_MARGIN = 0.0  # of the first camera's image: a moved object stays this far inside its borders
 _MJJNT_FREE = 0  # mujoco.mjtJoint.mjJNT_FREE
+
+
+class Unplaceable(RuntimeError):
+    """No placement of the asked distance fits this layout (the episode is reported and not run)."""
 
 
 def parse_range(text: str | float | None) -> tuple[float, float]:
@@ -101,9 +110,35 @@ def _xy_box(env, name: str) -> np.ndarray:
     return np.stack([xy.min(0), xy.max(0)])
 
 
+def _hull(points: np.ndarray) -> np.ndarray:
+    """The convex hull [K, 2] of xy points, counter-clockwise (Andrew's monotone chain)."""
+    pts = sorted(set(map(tuple, np.round(points, 6))))
+    if len(pts) < 3:
+        return np.array(pts)
+
+    def half(seq):
+        out: list = []
+        for p in seq:
+            while len(out) >= 2 and np.cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 0:
+                out.pop()
+            out.append(p)
+        return out[:-1]
+
+    return np.array(half(pts) + half(pts[::-1]))
+
+
 def _gap(a: np.ndarray, b: np.ndarray) -> float:
-    """Horizontal clearance between two xy boxes (negative: they overlap)."""
-    return float(np.max(np.maximum(a[0] - b[1], b[0] - a[1])))
+    """Horizontal clearance between two convex footprints [K, 2] (negative: they overlap): the widest separation
+    along the edge normals of either (separating axes; for round things a near-exact distance)."""
+    best = -np.inf
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.stack([edges[:, 1], -edges[:, 0]], 1)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+        pa, pb = a @ normals.T, b @ normals.T  # [Ka, E], [Kb, E]
+        sep = np.maximum(pb.min(0) - pa.max(0), pa.min(0) - pb.max(0))
+        best = max(best, float(sep.max()))
+    return best
 
 
 class Placer:
@@ -115,6 +150,7 @@ class Placer:
         self.objects = list(raw.objects_dict)
         self.fixtures = [f for f in raw.fixtures_dict if f in raw.obj_body_id]
         self.box = {n: _xy_box(env, n) for n in self.objects + self.fixtures}
+        self.hull = {n: _hull(env.collision_points(n)[:, :2]) for n in self.objects + self.fixtures}
         self.center = {n: env.body_pose(n)[0] for n in self.objects + self.fixtures}
         boxes = np.stack([self.box[n] for n in self.objects])
         self.region = np.stack([boxes[:, 0].min(0) - MARGIN_M, boxes[:, 1].max(0) + MARGIN_M])
@@ -124,6 +160,10 @@ class Placer:
             self.region = np.stack([np.maximum(self.region[0], offset[:2] - half),
                                     np.minimum(self.region[1], offset[:2] + half)])
         self.base = env.robot_base()[:2]
+        # the first camera (LIBERO's agentview) must still see what moved: a policy has nothing else to find it by
+        self.view = env.camera_projection(env.cameras[0]) if hasattr(env, "camera_projection") else None
+        self.view_size = tuple(getattr(env, "image_size", (0, 0)))
+        self.z_range = {n: (lambda p: (p[:, 2].min(), p[:, 2].max()))(env.collision_points(n)) for n in self.objects}
 
     def group(self, name: str) -> list[str]:
         """The body and every object it rests on (its xy centre over their box, its bottom near their top)."""
@@ -144,21 +184,33 @@ class Placer:
             if np.any(box[0] < self.region[0]) or np.any(box[1] > self.region[1]):
                 return False
             reach = np.linalg.norm(self.center[n][:2] + shift - self.base)
-            if not REACH_M[0] <= reach <= REACH_M[1]:
+            if not REACH_M[0] <= reach <= REACH_M[1] or not self.in_view(n, box):
                 return False
             for other in self.objects + self.fixtures:
                 if other in bodies:
                     continue
                 near = other in self.objects and np.linalg.norm(self.center[n][:2] + shift
                                                                 - self.center[other][:2]) < CLEARANCE_M
-                if near or _gap(box, self.box[other]) < GAP_M:
+                if near or _gap(self.hull[n] + shift, self.hull[other]) < GAP_M:
                     return False
         return True
+
+    def in_view(self, name: str, box: np.ndarray) -> bool:
+        """Every corner of the body's box (its xy box over its height) inside the first camera's image, with a
+        margin of VIEW_MARGIN of the image."""
+        if self.view is None:
+            return True
+        corners = np.array([[x, y, z] for x in box[:, 0] for y in box[:, 1] for z in self.z_range[name]])
+        h = corners @ self.view[:, :3].T + self.view[:, 3]
+        uv = h[:, :2] / h[:, 2:3]
+        size = np.array(self.view_size[::-1], dtype=float)  # (W, H)
+        return bool(np.all(uv >= VIEW_MARGIN * size) and np.all(uv <= (1 - VIEW_MARGIN) * size))
 
     def commit(self, bodies: list[str], shift: np.ndarray) -> None:
         """Record the bodies' new boxes, so a second role's placement keeps clear of them."""
         for n in bodies:
             self.box[n] = self.box[n] + shift
+            self.hull[n] = self.hull[n] + shift
             self.center[n] = self.center[n] + np.array([*shift, 0.0])
 
 
@@ -174,7 +226,7 @@ def _free_joint(env, name: str) -> tuple[int, int]:
 
 def place(env, move: Move, task: str, episode_index: int) -> Moved:
     """Move the target and/or destination of `env`'s current layout (positions only; the caller settles and then
-    calls `settled`). Raises RuntimeError when no placement fits in ATTEMPTS draws."""
+    calls `settled`). Raises Unplaceable when no placement fits in ATTEMPTS draws."""
     rng = np.random.default_rng([int(move.seed), zlib.crc32(task.encode()), int(episode_index), 0x6D6F7665])
     target, destination = env.target_and_destination()
     placer = Placer(env)
@@ -191,7 +243,7 @@ def place(env, move: Move, task: str, episode_index: int) -> Moved:
             if placer.fits(bodies, shift):
                 break
         else:
-            raise RuntimeError(f"could not move the {role} {name} by {lo:g}-{hi:g} cm in {ATTEMPTS} directions "
+            raise Unplaceable(f"could not move the {role} {name} by {lo:g}-{hi:g} cm in {ATTEMPTS} directions "
                                f"(episode {episode_index}): no collision-free placement in reach")
         for n in bodies:
             qpos, dof = _free_joint(env, n)

@@ -17,7 +17,8 @@ with --prompt-dropout); demos are still matched by the task's own string.
 --move-target CM / --move-destination CM move the task's object / its destination that far from where each trial's
 layout puts it, in a direction seeded per (--move-seed, task, trial), collision-free and settled (LIBERO;
 sim_clients/displace.py); the demo still comes from an unmoved layout, so a policy that replays the demo's path
-fails and one that looks at where things are does not. results.json reports each trial's move.
+fails and one that looks at where things are does not. results.json reports each trial's move; a trial whose layout
+takes no such move is reported as unplaceable and not run (nor counted).
 
 --executor picks how chunks are executed (contextflow.client.ChunkExecutor): `sync` (default: replan every
 --replan actions and wait for the answer), `async` (the next chunk is requested in the background every --replan
@@ -46,7 +47,7 @@ from ..datasets import read_episodes, task_key
 from ..protocol import Episode
 from ..protocol.cli_help import HelpFormatter
 from .collect import episode_rng, slug
-from .displace import Move, add_move_args, describe_move, move_from_args, use_move
+from .displace import Move, Unplaceable, add_move_args, describe_move, move_from_args, use_move
 from .rollout import ExpertAgent, PolicyAgent, run_episode
 from .sims import SIMS, SimSpec, get_sim, select_tasks, suite_help
 
@@ -129,7 +130,8 @@ def markdown_table(results: dict) -> str:
         rule += "---|---|---|---|"
     lines += [head, rule]
     for r in results["tasks"]:
-        line = (f"| {r['id']} | {r['task']} | {r['successes']}/{r['trials']} | {r['success_rate']:.0%} | "
+        skipped = f" ({len(r['unplaceable'])} unplaceable)" if r.get("unplaceable") else ""
+        line = (f"| {r['id']} | {r['task']} | {r['successes']}/{r['trials']}{skipped} | {r['success_rate']:.0%} | "
                 f"{r['mean_steps']:.0f} | {r['demo']} |")
         if pacing:
             x = r["execution"]
@@ -205,10 +207,15 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
 
             agent = PolicyAgent(EvalPolicy(client, prompt, latency_ms), replan_every=replan, mode=executor,
                                 realtime_hz=control_hz, seed_for=seed_for, rtc_jacobian=rtc_jacobian)
-            trial_rows = []
+            trial_rows, unplaced = [], []
             for trial in range(first_trial, first_trial + trials):
                 current["trial"] = trial
-                rec = run_episode(env, trial, agent, render_every=replan, keep_images=video_dir is not None)
+                try:
+                    rec = run_episode(env, trial, agent, render_every=replan, keep_images=video_dir is not None)
+                except Unplaceable as exc:  # --move-*: this layout takes no such move; reported, not run
+                    unplaced.append({"episode": trial, "unplaceable": str(exc)})
+                    bar.update(1)
+                    continue
                 trial_rows.append({"episode": trial, "success": rec.success, "steps": rec.steps,
                                    "seconds": round(rec.seconds, 2), **agent.episode_stats(),
                                    **({"moved": env.moved.as_dict()} if getattr(env, "moved", None) else {})})
@@ -222,12 +229,12 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
                 bar.update(1)
                 wins = sum(r["success"] for r in trial_rows)
                 bar.set_postfix(task=number, success=f"{wins}/{len(trial_rows)}")
-            wins = sum(r["success"] for r in trial_rows)
-            results["tasks"].append({"id": task, "task": env.prompt, "trials": trials, "successes": wins,
-                                     "success_rate": wins / trials,
-                                     "mean_steps": float(np.mean([r["steps"] for r in trial_rows])),
+            wins, run = sum(r["success"] for r in trial_rows), len(trial_rows)
+            results["tasks"].append({"id": task, "task": env.prompt, "trials": run, "successes": wins,
+                                     "success_rate": wins / max(run, 1),
+                                     "mean_steps": float(np.mean([r["steps"] for r in trial_rows])) if run else 0.0,
                                      "demo": demo_source, "execution": execution_summary(trial_rows),
-                                     "episodes": trial_rows})
+                                     "episodes": trial_rows, "unplaceable": unplaced})
             agent.close()
             env.close()
     finally:

@@ -269,6 +269,18 @@ class LiberoEnv(SimEnv):
         return {cam: np.ascontiguousarray(resize_with_pad(rotate_180(self.render_raw(cam)), h, w))
                 for cam in self.cameras}
 
+    def camera_projection(self, camera: str) -> np.ndarray:
+        """[3, 4] the camera's calibration: world point (homogeneous) -> pixel (u right, v down) of the upright
+        image at image_size, as a calibrated real camera declares it (MuJoCo's pinhole: fovy, pose; its camera looks
+        along -z with y up, and the upright image is the render mirrored left-right)."""
+        m, d = self.raw.sim.model, self.raw.sim.data
+        cid = m.camera_name2id(CAMERAS[camera])
+        h, w = self.image_size
+        f = 0.5 * h / np.tan(np.radians(m.cam_fovy[cid]) / 2)
+        rot = d.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])  # to a camera looking along +z, y down
+        k = np.array([[-f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])  # -f: mirrored
+        return k @ np.hstack([rot.T, -rot.T @ d.cam_xpos[cid][:, None]])
+
     # --- privileged state for experts ---------------------------------------------------------------------------
     @property
     def raw(self):

@@ -89,3 +89,21 @@ def test_aloha_cannot_move_objects_and_refuses_a_move_naming_the_flag():
             use_move(env, Move(target_cm=(5, 5)), "aloha")
     finally:
         env.close()
+
+
+def test_the_cameras_calibration_puts_an_object_where_the_image_shows_it():
+    """LiberoEnv.camera_projection (what the localizer is given, as a robot's calibration) against the pixels the
+    segmentation says show the object: the target's centre projects inside its own silhouette."""
+    from contextflow.sim_clients.libero import SEG_TARGET, LiberoEnv
+
+    env = LiberoEnv("libero_object", 7, image_size=(64, 64), render_size=64)
+    try:
+        env.reset(0)
+        seg = env.labels()["seg.image"]
+        h = env.camera_projection("image") @ np.append(env.body_pose(env.target_and_destination()[0])[0], 1)
+        u, v = h[:2] / h[2]
+        ys, xs = np.nonzero(seg == SEG_TARGET)
+        assert abs(u - xs.mean()) < 1.5 and abs(v - ys.mean()) < 1.5
+        assert seg[int(round(v)), int(round(u))] == SEG_TARGET
+    finally:
+        env.close()

@@ -14,6 +14,8 @@ both moved by each distance (contextflow-eval's move: seeded direction per trial
 - `oracle`: the same prior on the demo's path retargeted by the sim's true displacement of the object and of the
   destination since the demo (model/retarget.py), aligned with a dwell (--dwell-cm) and tracked at the OSC's pace
   (model/prior.py HAND_STEP_M): the ceiling of retargeting with a perfect localizer;
+- `localized`: the same retargeting with the displacement model/localize.py reads off the first observation's
+  first camera (the demo's first frame matched against it through the camera's calibration): no sim state;
 - `model`: the checkpoint through contextflow-serve and contextflow-eval (--ckpt).
 
 Writes OUT/displacement.json (every trial, with its move) and OUT/displacement.md; `--plot PNG` draws success
@@ -34,7 +36,8 @@ from tqdm import tqdm
 from contextflow.datasets import task_key
 from contextflow.protocol import Episode
 from contextflow.sim_clients.collect import episode_rng
-from contextflow.sim_clients.displace import Move
+from contextflow.model.localize import Camera, demo_points, displacement
+from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.evaluate import evaluate
 from contextflow.sim_clients.rollout import ExpertAgent, run_episode
 from contextflow.sim_clients.sims import get_sim
@@ -44,7 +47,7 @@ sys.path[:0] = [str(HERE), str(HERE.parent)]
 from plot_sessions import wilson  # noqa: E402
 from replay_baseline import HELD_OUT, AlignAgent  # noqa: E402
 
-METHODS = ("expert", "prior", "oracle", "model")
+METHODS = ("expert", "prior", "oracle", "localized", "model")
 DEMO_INDEX = 45  # the demos' init state: no trial (0-19) uses it
 IMAGE_SIZE, RENDER_SIZE = 64, 128  # bench/incontext/run.sh's collection and evaluation
 
@@ -87,7 +90,7 @@ class OracleAgent(AlignAgent):
         # tracked at the OSC's real pace: the way back onto a path 10 cm away is not the 1-2 cm the served prior
         # (HAND_ACTION_M) was tuned on
         super().__init__(demo, replan, track=True, dwell_m=dwell_m, hand_m=HAND_STEP_M)
-        self.demo_path, self.demo_positions = self.path, demo_positions
+        self.demo, self.demo_path, self.demo_positions = demo, self.path, demo_positions
 
     def reset(self, env) -> None:
         import torch
@@ -101,26 +104,63 @@ class OracleAgent(AlignAgent):
         self.path = retarget(self.demo_path, d["target"], d["destination"], self.stats)
 
 
+class LocalizedAgent(OracleAgent):
+    """The retargeting with the displacement the localizer (model/localize.py) reads off the first observation's
+    first camera against the demo's first frame, through the camera's calibration: what a robot has."""
+
+    def reset(self, env) -> None:
+        AlignAgent.reset(self, env)
+        self.camera = Camera(env.camera_projection(env.cameras[0]), tuple(env.image_size))
+        self.estimate: dict | None = None
+
+    def needs_images(self) -> bool:
+        return self.estimate is None
+
+    def act(self, obs: dict) -> np.ndarray:
+        import torch
+
+        from contextflow.model.retarget import retarget
+
+        if self.estimate is None:
+            cam = next(iter(obs["images"]))
+            points = demo_points(self.demo.state, self.demo.actions)
+            d_obj, d_dest = (np.zeros(3), np.zeros(3)) if points is None else displacement(
+                self.demo.images[cam][0], obs["images"][cam], self.camera, *points)
+            self.estimate = {"d_obj": d_obj.tolist(), "d_dest": d_dest.tolist()}
+            self.path = retarget(self.demo_path, torch.tensor(d_obj, dtype=torch.float32)[None],
+                                 torch.tensor(d_dest, dtype=torch.float32)[None], self.stats)
+        return super().act(obs)
+
+
 def run_local(method: str, demos, tasks, move: Move | None, trials: int, replan: int, dwell_m: float,
               bar) -> list[dict]:
     spec, rows = get_sim("libero"), []
     for suite, task in tasks:
-        env = spec.make_env(suite, task, (IMAGE_SIZE, IMAGE_SIZE), render=False)
+        env = spec.make_env(suite, task, (IMAGE_SIZE, IMAGE_SIZE), render=method == "localized",
+                            render_size=RENDER_SIZE, fast_render=True)
         demo, positions = demos[task_key(env.prompt)]
         env.move = move
         if method == "expert":
             expert = spec.make_expert(env)
-        agent = (OracleAgent(demo, positions, replan, dwell_m) if method == "oracle"
+        agents = {"oracle": OracleAgent, "localized": LocalizedAgent}
+        agent = (agents[method](demo, positions, replan, dwell_m) if method in agents
                  else AlignAgent(demo, replan, track=True) if method == "prior" else None)
-        episodes = []
+        episodes, unplaced = [], []
         for trial in range(trials):
             if method == "expert":
                 agent = ExpertAgent(expert, episode_rng(0, task, trial))
-            rec = run_episode(env, trial, agent, render_every=0, keep_images=False)
+            try:
+                rec = run_episode(env, trial, agent, render_every=0, keep_images=False)
+            except Unplaceable as exc:
+                unplaced.append({"episode": trial, "unplaceable": str(exc)})
+                bar.update(1)
+                continue
             episodes.append({"episode": trial, "success": bool(rec.success), "steps": rec.steps,
-                             **({"moved": env.moved.as_dict()} if env.moved else {})})
+                             **({"moved": env.moved.as_dict()} if env.moved else {}),
+                             **({"estimate": agent.estimate} if method == "localized" else {})})
             bar.update(1)
-        rows.append({"suite": suite, "task": task, "prompt": env.prompt, "episodes": episodes})
+        rows.append({"suite": suite, "task": task, "prompt": env.prompt, "episodes": episodes,
+                     "unplaceable": unplaced})
         env.close()
     return rows
 
@@ -138,7 +178,8 @@ def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: int,
                            out=None, render_size=RENDER_SIZE, fast_render=True, progress=False, move=move,
                            log=lambda *_: None)
             for r in res["tasks"]:
-                rows.append({"suite": suite, "task": r["id"], "prompt": r["task"], "episodes": r["episodes"]})
+                rows.append({"suite": suite, "task": r["id"], "prompt": r["task"], "episodes": r["episodes"],
+                             "unplaceable": r["unplaceable"]})
             bar.update(trials * len(ids))
     finally:
         proc.terminate()
@@ -152,19 +193,21 @@ def table(points: list[dict]) -> str:
         wins = [sum(e["success"] for e in r["episodes"]) for r in p["rows"]]
         n = sum(len(r["episodes"]) for r in p["rows"])
         rate, lo, hi = wilson(sum(wins), n)
-        per = ", ".join(f"{r['prompt'].split(' and ')[0].removeprefix('pick up the ')} {w}" for r, w in
-                        zip(p["rows"], wins))
+        per = ", ".join(f"{r['prompt'].split(' and ')[0].removeprefix('pick up the ')} {w}/{len(r['episodes'])}"
+                        for r, w in zip(p["rows"], wins))
         lines.append(f"| {p['moved']} | {p['distance_cm']:g} | {p['method']} | {sum(wins)}/{n} | "
                      f"{rate:.1f}% ({lo:.1f}-{hi:.1f}) | {per} |")
     return "\n".join(lines) + "\n"
 
 
-def plot(points: list[dict], png: Path) -> None:
+def plot(points: list[dict], png: Path, moved: str) -> None:
+    """Success against distance for the points where `moved` moved, one line per method."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    points = [p for p in points if p["moved"] == moved]
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=150)
     for method in dict.fromkeys(p["method"] for p in points):
         sel = sorted((p for p in points if p["method"] == method), key=lambda p: p["distance_cm"])
@@ -174,8 +217,7 @@ def plot(points: list[dict], png: Path) -> None:
             rate, lo, hi = wilson(sum(e["success"] for e in eps), len(eps))
             xs.append(p["distance_cm"]), ys.append(rate), los.append(rate - lo), his.append(hi - rate)
         ax.errorbar(xs, ys, yerr=[los, his], marker="o", capsize=3, label=method)
-    moved = sorted({p["moved"] for p in points})
-    ax.set(xlabel=f"{' + '.join(moved)} moved from where the demo had it (cm)", ylabel="success (%)",
+    ax.set(xlabel=f"{moved} moved from where the demo had it (cm)", ylabel="success (%)",
            ylim=(-3, 103), title="Held-out LIBERO tasks: success against displacement")
     ax.grid(alpha=0.3)
     ax.legend()
@@ -226,7 +268,7 @@ def main(argv: list[str] | None = None) -> None:
     print(table(points))
     print(f"{time.perf_counter() - t0:.0f} s")
     if args.plot:
-        plot(points, args.plot)
+        plot(points, args.plot, args.move)
 
 
 if __name__ == "__main__":

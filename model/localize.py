@@ -1,0 +1,173 @@
+"""Where the demo's object and destination are now, from the camera's images (what retargeting needs at inference).
+
+No learning and no object model: the demo says where its hand closed (the grasp point G) and where it opened again
+(the release point R), in the robot's frame. The camera's calibration (a [3, 4] projection, what a robot declares
+for each camera) puts G in the demo's first frame, where the object still stood; the patch around it is the object's
+appearance. Normalized cross-correlation finds that patch in the current frame; the best match, back-projected onto
+the horizontal plane through G, is where the object is now. The destination likewise, with a larger patch around R's
+foot. So it works for objects no training saw, as long as the object looks the same and is visible from the start.
+
+Limits, measured in docs/RESULTS.md "Objects moved": a pixel of a 64 px LIBERO agentview is 1.3-2 cm on the table;
+two identical objects (LIBERO-Spatial's two black bowls) are told apart only by a mild preference for the match
+nearest the demo's position (NEAR_WEIGHT).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+GRIPPER_ACTION_DIM = -1  # LIBERO: -1 open, +1 close
+OBJECT_RADIUS_M = 0.035  # the patch around the grasp point: a LIBERO object's half width
+DESTINATION_RADIUS_M = 0.07  # around the release point's foot: a basket's or a plate's inner part
+SEARCH_RADIUS_M = 0.30  # how far from the demo's position the object is looked for
+NEAR_WEIGHT = 0.5  # correlation given up per metre from the demo's position (identical objects: the nearer)
+STILL_M = 0.025  # LIBERO's layouts move every object this much: within it, a patch "stood still" since the demo
+STATIC_NCC = 0.85  # a patch this like the demo's around the same place stood still
+STATIC_PENALTY = 0.5  # correlation given up by a look-alike that stood still away from the demo's object
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera: `projection` [3, 4] maps robot-frame points (homogeneous) to pixels (u right, v down) of the
+    image as sent, `size` (H, W)."""
+
+    projection: np.ndarray
+    size: tuple[int, int]
+
+    def scaled(self, size: tuple[int, int]) -> "Camera":
+        """The same camera for the image resized to `size` (a square image resized to a square scales alike)."""
+        s = np.diag([size[1] / self.size[1], size[0] / self.size[0], 1.0])
+        return Camera(s @ self.projection, size)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """[..., 3] -> [..., 2] pixels."""
+        h = np.asarray(points, np.float64) @ self.projection[:, :3].T + self.projection[:, 3]
+        return h[..., :2] / h[..., 2:3]
+
+    def on_plane(self, uv: np.ndarray, z: float) -> np.ndarray:
+        """The point [3] on the horizontal plane at height z that pixel uv [2] sees."""
+        m, t = self.projection[:, :3], self.projection[:, 3]
+        # u (row 2 . X) = row 0 . X and v likewise, with X = (x, y, z): two equations in x, y
+        a = np.stack([m[0] - uv[0] * m[2], m[1] - uv[1] * m[2]])
+        b = -(t[:2] - uv * t[2]) - a[:, 2] * z
+        xy = np.linalg.solve(a[:, :2], b)
+        return np.array([xy[0], xy[1], z])
+
+    def pixels_per_m(self, point: np.ndarray) -> float:
+        """How many pixels a metre sideways spans at `point` (for patch sizes)."""
+        p = np.asarray(point, np.float64)
+        return float(np.linalg.norm(self.project(p + [0.0, 0.01, 0.0]) - self.project(p)) * 100)
+
+
+def demo_points(state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(grasp point, release point) [3] each: the hand (state[:, :3]) where the demo first closed the gripper and
+    where it next opened it (the demo's end if never); None for a demo that never closes."""
+    grip = np.asarray(actions)[:, GRIPPER_ACTION_DIM]
+    closed = np.flatnonzero(grip > 0)
+    if len(closed) == 0:
+        return None
+    c = int(closed[0])
+    opened = np.flatnonzero(grip[c:] <= 0)
+    r = c + int(opened[0]) if len(opened) else len(grip) - 1
+    hand = np.asarray(state, np.float64)[:, :3]
+    return hand[min(c, len(hand) - 1)], hand[min(r, len(hand) - 1)]
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    return np.asarray(image, np.float64) @ np.array([0.299, 0.587, 0.114]) if image.ndim == 3 else image.astype(float)
+
+
+def _weights(h: int, w: int) -> np.ndarray:
+    """[h, w] Gaussian weights (sigma: a third of the patch), summing to 1: the middle of a patch, where the object
+    is, counts more than its border, where the background or a neighbour is."""
+    y, x = np.mgrid[:h, :w]
+    g = np.exp(-(((y - (h - 1) / 2) / (h / 3)) ** 2 + ((x - (w - 1) / 2) / (w / 3)) ** 2) / 2)
+    return g / g.sum()
+
+
+def _ncc_map(template: np.ndarray, image: np.ndarray) -> np.ndarray:
+    """Weighted normalized cross-correlation (`_weights`) of template [h, w, C] at every valid offset of image
+    [H, W, C] -> [H-h+1, W-w+1], colour channels pooled (objects differ by colour more than by shape at this size)."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    h, w = template.shape[:2]
+    wt = _weights(h, w)
+    t = np.moveaxis(template, -1, 0)  # [C, h, w]
+    t = (t - (t * wt).sum((-2, -1), keepdims=True)) * np.sqrt(wt)
+    windows = sliding_window_view(image, (h, w), axis=(0, 1))  # [H', W', C, h, w]
+    windows = (windows - (windows * wt).sum((-2, -1), keepdims=True)) * np.sqrt(wt)
+    num = (windows * t).sum((-3, -2, -1))
+    den = np.sqrt((windows ** 2).sum((-3, -2, -1)) * (t ** 2).sum()) + 1e-9
+    return num / den
+
+
+def _windows(image: np.ndarray, h: int, w: int) -> np.ndarray:
+    """[H-h+1, W-w+1, h*w*C] every h x w window of image [H, W, C], centred (mean removed per channel) and scaled
+    to unit norm: dot products of two such are normalized cross-correlations."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    win = sliding_window_view(image, (h, w), axis=(0, 1))  # [H', W', C, h, w]
+    win = win - win.mean((-2, -1), keepdims=True)
+    win = win.reshape(*win.shape[:2], -1)
+    return win / (np.linalg.norm(win, axis=-1, keepdims=True) + 1e-9)
+
+
+def _static(demo: np.ndarray, now: np.ndarray, h: int, w: int, reach: int) -> np.ndarray:
+    """[H', W'] how well each window of `now` matches the demo's image within `reach` pixels of the same place: high
+    where something stood still (an identical object that did not move is not the one that did)."""
+    a, b = _windows(now, h, w), _windows(demo, h, w)
+    best = np.full(a.shape[:2], -1.0)
+    for di in range(-reach, reach + 1):
+        for dj in range(-reach, reach + 1):
+            shifted = np.roll(b, (di, dj), axis=(0, 1))
+            best = np.maximum(best, (a * shifted).sum(-1))
+    return best
+
+
+def _subpixel(score: np.ndarray, i: int, j: int) -> tuple[float, float]:
+    """The peak at (i, j) refined by a parabola through its neighbours along each axis."""
+    def refine(a: float, b: float, c: float) -> float:
+        d = a - 2 * b + c
+        return 0.0 if d >= 0 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
+
+    di = refine(score[i - 1, j], score[i, j], score[i + 1, j]) if 0 < i < score.shape[0] - 1 else 0.0
+    dj = refine(score[i, j - 1], score[i, j], score[i, j + 1]) if 0 < j < score.shape[1] - 1 else 0.0
+    return i + di, j + dj
+
+
+def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.ndarray, radius_m: float) -> np.ndarray:
+    """Where the thing at `point` (robot frame) in demo_image is in image: the robot-frame point [3] on the
+    horizontal plane through `point` (the demo's position itself if the patch leaves the image)."""
+    demo, now = np.asarray(demo_image, np.float64), np.asarray(image, np.float64)
+    ppm = camera.pixels_per_m(point)
+    r = max(2, int(round(radius_m * ppm)))
+    u, v = camera.project(point)
+    cu, cv = int(round(u)), int(round(v))
+    H, W = demo.shape[:2]
+    if not (r <= cv < H - r and r <= cu < W - r):
+        return np.asarray(point, np.float64).copy()
+    template = demo[cv - r:cv + r + 1, cu - r:cu + r + 1]
+    score = _ncc_map(template, now)  # score[i, j]: the patch centred at (v, u) = (i + r, j + r)
+    ii, jj = np.mgrid[:score.shape[0], :score.shape[1]]
+    dist_m = np.hypot(ii + r - v, jj + r - u) / ppm
+    # a look-alike that stood still since the demo (the second bowl) is not the one that moved; where the demo's
+    # own object stood (within STILL_M) standing still is the answer
+    still = (_static(demo, now, 2 * r + 1, 2 * r + 1, max(1, int(round(STILL_M * ppm)))) > STATIC_NCC) \
+        & (dist_m > STILL_M)
+    score = np.where(dist_m <= SEARCH_RADIUS_M, score - NEAR_WEIGHT * dist_m - STATIC_PENALTY * still, -np.inf)
+    i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+    fi, fj = _subpixel(score, int(i), int(j))
+    return camera.on_plane(np.array([fj + r, fi + r]), float(point[2]))
+
+
+def displacement(demo_image: np.ndarray, image: np.ndarray, camera: Camera, grasp: np.ndarray,
+                 release: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(d_obj, d_dest) [3] each, metres: how far the demo's object and destination moved between the demo's first
+    frame and `image` (the current frame of the same camera), horizontally."""
+    d_obj = find(demo_image, image, camera, grasp, OBJECT_RADIUS_M) - grasp
+    foot = np.array([release[0], release[1], grasp[2]])  # the destination under the release, at the object's height
+    d_dest = find(demo_image, image, camera, foot, DESTINATION_RADIUS_M) - foot
+    d_obj[2] = d_dest[2] = 0.0
+    return d_obj, d_dest

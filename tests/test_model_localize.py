@@ -1,0 +1,88 @@
+"""Where the demo's object and destination are now, from a calibrated camera's images (model/localize.py): the
+camera's geometry, the match of the demo's patch in the current frame, and a look-alike that stood still."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from contextflow.model.localize import Camera, demo_points, displacement, find
+
+
+def camera(size: int = 64) -> Camera:
+    """A pinhole 0.8 m above and 0.6 m behind the table's centre (0, 0, 0.9), looking at it; y to the right."""
+    f = 0.5 * size / np.tan(np.radians(22.5))
+    centre = np.array([-0.6, 0.0, 0.9 + 0.8])
+    z = (np.array([0.0, 0.0, 0.9]) - centre) / np.linalg.norm(np.array([0.0, 0.0, 0.9]) - centre)
+    x = np.array([0.0, 1.0, 0.0])
+    rot = np.stack([x, np.cross(z, x), z], 1)  # camera axes as columns: x right, y down, z forward
+    k = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]])
+    return Camera(k @ np.hstack([rot.T, -rot.T @ centre[:, None]]), (size, size))
+
+
+def scene(cam: Camera, objects: list[tuple[np.ndarray, tuple[int, int, int]]], seed: int = 0) -> np.ndarray:
+    """A table (smooth random texture) with coloured discs of 4 cm radius at the given robot-frame points."""
+    rng = np.random.default_rng(seed)
+    size = cam.size[0]
+    base = rng.uniform(150, 190, (size // 8 + 1, size // 8 + 1, 3)).repeat(8, 0).repeat(8, 1)[:size, :size]
+    img = base.copy()
+    v, u = np.mgrid[:size, :size]
+    for point, colour in objects:
+        cu, cv = cam.project(point)
+        r = 0.04 * cam.pixels_per_m(point)
+        disc = (u - cu) ** 2 + (v - cv) ** 2 <= r * r
+        ring = ((u - cu) ** 2 + (v - cv) ** 2 <= (0.5 * r) ** 2)
+        img[disc] = colour
+        img[ring] = np.array(colour) * 0.5
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_a_pixel_back_projects_onto_the_plane_it_came_from():
+    cam = camera()
+    for point in ([0.0, 0.0, 0.9], [0.1, -0.2, 0.95], [-0.15, 0.12, 0.9]):
+        point = np.array(point)
+        np.testing.assert_allclose(cam.on_plane(cam.project(point), point[2]), point, atol=1e-9)
+    half = cam.scaled((32, 32))
+    np.testing.assert_allclose(half.project(np.array([0.1, 0.1, 0.9])), cam.project(np.array([0.1, 0.1, 0.9])) / 2)
+
+
+def test_the_demos_grasp_and_release_points_come_from_the_gripper_command():
+    state = np.zeros((10, 8))
+    state[:, 0] = np.arange(10)
+    actions = -np.ones((10, 7))
+    actions[3:7, -1] = 1.0
+    grasp, release = demo_points(state, actions)
+    assert grasp[0] == 3 and release[0] == 7
+    assert demo_points(state, -np.ones((10, 7))) is None
+
+
+def test_the_object_is_found_where_it_moved_and_the_destination_where_it_stayed():
+    cam = camera()
+    red, blue, green = (200, 40, 40), (40, 60, 200), (40, 160, 60)
+    obj, dest, other = np.array([0.0, -0.1, 0.92]), np.array([0.05, 0.15, 0.92]), np.array([-0.12, 0.05, 0.92])
+    moved = obj + [0.06, -0.08, 0.0]
+    demo = scene(cam, [(obj, red), (dest, blue), (other, green)])
+    now = scene(cam, [(moved, red), (dest, blue), (other, green)])
+    d_obj, d_dest = displacement(demo, now, cam, obj, dest + [0, 0, 0.1])
+    assert np.linalg.norm(d_obj[:2] - [0.06, -0.08]) < 0.01  # within a cm
+    assert np.linalg.norm(d_dest[:2]) < 0.01
+    assert d_obj[2] == d_dest[2] == 0.0
+
+
+def test_a_look_alike_that_stood_still_is_not_taken_for_the_object_that_moved():
+    cam = camera()
+    red = (200, 40, 40)
+    obj, twin = np.array([0.0, -0.05, 0.92]), np.array([0.0, 0.05, 0.92])  # the twin is nearer than where obj went
+    moved = obj + [0.0, -0.2, 0.0]
+    demo = scene(cam, [(obj, red), (twin, red)])
+    now = scene(cam, [(moved, red), (twin, red)])
+    found = find(demo, now, cam, obj, 0.035)
+    assert np.linalg.norm(found[:2] - moved[:2]) < 0.015
+    still = find(demo, demo, cam, obj, 0.035)  # nothing moved: the object is where the demo had it
+    assert np.linalg.norm(still[:2] - obj[:2]) < 0.01
+
+
+def test_a_point_outside_the_picture_is_left_where_it_was():
+    cam = camera()
+    far = np.array([0.0, 3.0, 0.9])
+    img = scene(cam, [])
+    np.testing.assert_array_equal(find(img, img, cam, far, 0.035), far)
