@@ -88,7 +88,9 @@ def fill(url: str, pid: int, meta: Metadata, n: int) -> tuple[int, float]:
 
 
 def cache_section(args: argparse.Namespace, meta: Metadata) -> None:
-    proc, url = start_server(["--preset", args.preset, "--torch-threads", "1", "--cache-bytes", str(2**40)])
+    # no request budget: one session sends its demos as fast as the server takes them (memory, not rate)
+    proc, url = start_server(["--preset", args.preset, "--torch-threads", "1", "--cache-bytes", str(2**40),
+                              "--session-rate", "0"])
     try:
         n = args.demos // 3
         grown, counted = fill(url, proc.pid, meta, n)
@@ -99,7 +101,8 @@ def cache_section(args: argparse.Namespace, meta: Metadata) -> None:
         proc.terminate()
         proc.wait()
     budget = args.budget_mib * 2**20
-    proc, url = start_server(["--preset", args.preset, "--torch-threads", "1", "--cache-bytes", str(budget)])
+    proc, url = start_server(["--preset", args.preset, "--torch-threads", "1", "--cache-bytes", str(budget),
+                              "--session-rate", "0"])
     try:
         grown, counted = fill(url, proc.pid, meta, args.demos)
         print(f"(a) budget {args.budget_mib} MiB, {args.demos} demos ({metric(url, 'contextflow_demo_cache_evictions_total'):.0f}"

@@ -264,8 +264,13 @@ class App:
         The request counts as in flight (the drain waits for it) until its reply is delivered."""
         if not await self._within_budget(session, deliver):
             return False
-        if not session.uses_model:  # its last request did not reach the model: the model's calls go first
-            await self.worker.yield_to_model()
+        if session.uses_model:
+            return await self._serve(session, decode, deliver)
+        async with self.worker.between_calls():  # its last request did not reach the model: the model goes first
+            return await self._serve(session, decode, deliver)
+
+    async def _serve(self, session: Session, decode: Callable[[], Awaitable[Any]],
+                     deliver: Callable[[Outcome], Awaitable[bool]]) -> bool:
         started = time.perf_counter()
         self.in_flight += 1
         session.busy += 1

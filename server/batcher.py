@@ -25,7 +25,7 @@ import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable, ContextManager
+from typing import Any, AsyncIterator, Callable, ContextManager
 
 import numpy as np
 
@@ -66,7 +66,8 @@ class ModelWorker:
     The model's Python shares the interpreter lock with the event loop: every torch op releases it and must take
     it back, and a busy loop holds it for up to the switch interval (5 ms) each time, so a call of ~2,800 ops
     slowed from 24 ms to 3 s beside a loop answering 4,500 cheap requests a second (docs/SERVING.md, issue 37).
-    `yield_to_model()` lets work that does not need the model wait until no call runs: the call keeps the lock."""
+    Work that does not need the model runs `between_calls()`: one at a time, when no call runs, so the call keeps
+    the lock and a robot's next request waits behind one cheap request, not one per chatty session."""
 
     def __init__(self, context: Callable[[], ContextManager] = contextlib.nullcontext) -> None:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="contextflow-model")
@@ -76,6 +77,7 @@ class ModelWorker:
         self._idle = asyncio.Event()
         self._idle.set()
         self._last_call_s = 0.0
+        self._single_file = asyncio.Lock()  # work between calls goes one at a time
 
     def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
         with self._busy, self._context():
@@ -97,12 +99,28 @@ class ModelWorker:
         if not self._running:
             self._idle.set()
 
-    async def yield_to_model(self, longest_s: float = 1.0) -> None:
-        """Wait until no call runs on the thread, for at most about one call (the last one's length, within
-        `longest_s`): work that yields is never held back longer than that, however busy the model."""
-        if self._running:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._idle.wait(), min(longest_s, max(0.001, 1.5 * self._last_call_s)))
+    @contextlib.asynccontextmanager
+    async def between_calls(self, longest_s: float = 1.0) -> AsyncIterator[None]:
+        """Run the body after the other work between calls, and once no call runs on the thread. Each wait is
+        bounded: for its turn `longest_s` (a body whose peer does not read holds no one back longer), for the call
+        about one call's length (the last one's, within `longest_s`), however busy the model."""
+        turn = False
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(longest_s):
+                turn = await self._single_file.acquire()
+        try:
+            if self._running:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._idle.wait(), min(longest_s, max(0.001, 1.5 * self._last_call_s)))
+            yield
+        finally:
+            if turn:
+                self._single_file.release()
+
+    async def yield_to_model(self) -> None:
+        """Wait as `between_calls()` does, for work that follows elsewhere (a gRPC call's answer)."""
+        async with self.between_calls():
+            pass
 
     def run_here(self, fn: Callable[..., Any], *args: Any) -> tuple[bool, Any]:
         """Call fn on this thread if the model is free: (True, result); (False, None) while the worker is busy

@@ -160,10 +160,10 @@ class GrpcTransport(pb_grpc.ContextFlowServicer):
                          flag: str) -> None:
         """Wait for this call's turn in a server-wide budget (server/budget.py), or end it RESOURCE_EXHAUSTED. It
         does not need the model: the model's calls go first."""
-        await self.app.worker.yield_to_model()
         if not await take_turn(budget, partial(self.app.metrics.throttled_requests.inc, "grpc")):
             await self._abort(context, grpc.StatusCode.RESOURCE_EXHAUSTED, RATE_LIMITED,
                               f"rate_limited: too many {what} at once ({flag}); retry later")
+        await self.app.worker.yield_to_model()
 
     async def _abort(self, context: grpc.aio.ServicerContext, status: grpc.StatusCode, code: str,
                      message: str, count: bool = True) -> None:

@@ -36,12 +36,15 @@ def make_process_request(app: "App"):
         probe = path in ("/healthz", "/metrics")
         # Each probe and each handshake is a connection of its own: their budgets are the server's, one for each
         # (a flood of either waits in line and delays the other kind not at all; server/budget.py).
-        await app.worker.yield_to_model()  # a probe or a handshake does not need the model: its calls go first
         if not await take_turn(app.probe_budget if probe else app.handshake_budget, throttled):
             app.metrics.count_error(RATE_LIMITED, "websocket")
             what, flag = ("probes", "--probe-rate") if probe else ("handshakes", "--handshake-rate")
             return connection.respond(HTTPStatus.TOO_MANY_REQUESTS,
                                       f"rate_limited: too many {what} at once ({flag}); retry later\n")
+        async with app.worker.between_calls():  # a probe or a handshake does not need the model: its calls go first
+            return answer(connection, request, path)
+
+    def answer(connection: ServerConnection, request: Request, path: str) -> Response | None:
         # Probes and scrapers carry no token: /healthz and /metrics stay open (they reveal no session data).
         if path == "/healthz":
             if app.ready and not app.draining:

@@ -366,7 +366,8 @@ def test_many_distinct_demos_keep_rss_within_the_budget(tiny_ckpt, meta):
     # 16 MiB of budget, ~3000 distinct demos (about 3x what fits). Before: ~150 KiB of RSS per demo against 8.5 KiB
     # counted, so RSS grew ~30x the budget; now RSS grows at most 1.5x the budget, and /metrics shows both figures.
     budget = 16 * 2**20
-    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--cache-bytes", str(budget)])
+    # no request budget: this one session sends 3000 demos as fast as the server takes them (memory, not rate)
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--cache-bytes", str(budget), "--session-rate", "0"])
     ws = raw_session(srv.url)
     try:
         frames = distinct_demo_frames(meta, 3000)
