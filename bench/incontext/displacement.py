@@ -18,7 +18,8 @@ both moved by each distance (contextflow-eval's move: seeded direction per trial
   first camera (the demo's first frame matched against it through the camera's calibration): no sim state;
 - `model`: the checkpoint through contextflow-serve and contextflow-eval (--ckpt).
 
-Writes OUT/displacement.json (every trial, with its move) and OUT/displacement.md; `--plot PNG` draws success
+`--swap-demos` is the control: each task is shown the other held-out task's demo of its suite, so a method that
+goes to the demo's object fails it. Writes OUT/displacement.json (every trial, with its move) and OUT/displacement.md; `--plot PNG` draws success
 against distance with Wilson intervals, one line per method.
 """
 
@@ -46,6 +47,7 @@ HERE = Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE), str(HERE.parent)]
 from plot_sessions import wilson  # noqa: E402
 from replay_baseline import HELD_OUT, AlignAgent  # noqa: E402
+from swap_demos import PAIRS  # noqa: E402
 
 METHODS = ("expert", "prior", "oracle", "localized", "model")
 DEMO_INDEX = 45  # the demos' init state: no trial (0-19) uses it
@@ -238,10 +240,16 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--replan", type=int, default=5)
     p.add_argument("--tasks", nargs="+", help="SUITE:TASK pairs (default: the paper's four held-out tasks)")
     p.add_argument("--dwell-cm", type=float, default=0.5, help="oracle: model/prior.py align's dwell_m, in cm")
+    p.add_argument("--swap-demos", action="store_true", help="the control: each held-out task shown its suite's "
+                   "other held-out task's demo (swap_demos.py's pairs); success must fall (points '+swapped demo')")
     p.add_argument("--plot", type=Path, help="also draw the curve here")
     args = p.parse_args(argv)
     tasks = [tuple(t.split(":")) for t in args.tasks] if args.tasks else list(HELD_OUT)
     demos = record_demos(args.out / "demos", tasks, args.seed)
+    if args.swap_demos:  # each held-out task gets its suite's other held-out task's demo (its own prompt kept)
+        for a, b in PAIRS.values():
+            if task_key(a) in demos and task_key(b) in demos:
+                demos[task_key(a)], demos[task_key(b)] = demos[task_key(b)], demos[task_key(a)]
     result_path = args.out / "displacement.json"
     points = json.loads(result_path.read_text())["points"] if result_path.exists() else []
     todo = [(d, m) for d in args.distances for m in args.methods]
@@ -253,17 +261,21 @@ def main(argv: list[str] | None = None) -> None:
                                            destination_cm=cm if args.move in ("destination", "both") else (0.0, 0.0),
                                            seed=args.seed)
         bar.set_postfix(distance=dist, method=method)
+        if method == "model" and args.swap_demos:
+            raise SystemExit("--swap-demos: the model method reads demos from OUT/demos (write swapped ones with "
+                             "bench/incontext/swap_demos.py and evaluate with contextflow-eval --demo-from)")
         if method == "model":
             rows = run_model(args.ckpt, args.out / "demos", tasks, move, args.trials, args.seed, args.replan, bar)
         else:
             rows = run_local(method, demos, tasks, move, args.trials, args.replan, args.dwell_cm / 100, bar)
+        method = method + "+swapped demo" if args.swap_demos else method
         key = (args.move, dist, method)
         points = [q for q in points if (q["moved"], q["distance_cm"], q["method"]) != key]
         points.append({"moved": args.move, "distance_cm": dist, "method": method, "trials": args.trials,
                        "seed": args.seed, **({"ckpt": args.ckpt} if method == "model" else {}), "rows": rows})
         result_path.write_text(json.dumps({"points": points}, indent=1))
     bar.close()
-    points.sort(key=lambda q: (q["moved"], q["distance_cm"], METHODS.index(q["method"])))
+    points.sort(key=lambda q: (q["moved"], q["distance_cm"], METHODS.index(q["method"].split("+")[0]), q["method"]))
     (args.out / "displacement.md").write_text(table(points))
     print(table(points))
     print(f"{time.perf_counter() - t0:.0f} s")
