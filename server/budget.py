@@ -71,7 +71,7 @@ class SessionBudget:
 class SharedBudget:
     """A server-wide budget for one kind of request that has no session to charge: HTTP probes, handshakes.
     Callers wait in arrival order (each reserves the next token), so a probe behind N flooding ones waits about
-    N / rate; one that would wait over `max_wait_s` is refused after that wait instead (`admit()` -> False)."""
+    N / rate; one that would wait over `max_wait_s` is refused after that wait instead."""
 
     def __init__(self, rate: float, burst: float, max_wait_s: float) -> None:
         self._bucket = TokenBucket(rate, burst)
