@@ -130,7 +130,9 @@ def _subpixel(score: np.ndarray, i: int, j: int) -> tuple[float, float]:
     """The peak at (i, j) refined by a parabola through its neighbours along each axis."""
     def refine(a: float, b: float, c: float) -> float:
         d = a - 2 * b + c
-        return 0.0 if d >= 0 else float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
+        if not np.isfinite(d) or d >= 0:  # a neighbour outside the search: no parabola
+            return 0.0
+        return float(np.clip(0.5 * (a - c) / d, -0.5, 0.5))
 
     di = refine(score[i - 1, j], score[i, j], score[i + 1, j]) if 0 < i < score.shape[0] - 1 else 0.0
     dj = refine(score[i, j - 1], score[i, j], score[i, j + 1]) if 0 < j < score.shape[1] - 1 else 0.0

@@ -67,7 +67,7 @@ def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0) -> torch.
     near = d <= d.gather(1, j[:, None]) + dwell_m  # [B, N]
     after = torch.arange(rows.shape[1], device=rows.device)[None] >= j[:, None]
     run = torch.cumprod((near | ~after).long(), 1) * after  # 1 on j and the unbroken run of near rows after it
-    return j + run.sum(1) - 1
+    return j + run.sum(1).clamp(min=1) - 1  # a row at +inf distance (nothing near) keeps the nearest
 
 
 def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tensor, action_mask: torch.Tensor,

@@ -86,3 +86,17 @@ def test_a_point_outside_the_picture_is_left_where_it_was():
     far = np.array([0.0, 3.0, 0.9])
     img = scene(cam, [])
     np.testing.assert_array_equal(find(img, img, cam, far, 0.035), far)
+
+
+def test_a_match_at_the_edge_of_the_search_is_still_a_finite_point():
+    """The best match next to the search radius's border has a neighbour outside it (-inf): no sub-pixel
+    parabola through it (before: NaN, and the prior then aligned to row -1)."""
+    from contextflow.model import localize
+
+    cam = camera()
+    red = (200, 40, 40)
+    obj = np.array([0.0, -0.1, 0.92])
+    far = obj + [0.0, localize.SEARCH_RADIUS_M - 0.005, 0.0]
+    demo = scene(cam, [(obj, red)])
+    found = find(demo, scene(cam, [(far, red)]), cam, obj, 0.035)
+    assert np.all(np.isfinite(found))

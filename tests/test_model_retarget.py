@@ -78,3 +78,10 @@ def test_align_moves_on_through_a_dwell_only_when_asked():
     assert 48 <= j <= 50  # the end of the wait, not the lift's top
     moving = torch.from_numpy(state[30])[None]
     assert int(align(rows, moving, dwell_m=0.005)) in (30, 31)  # a moving stretch is not skipped
+
+
+def test_align_with_a_dwell_never_answers_a_row_before_the_first():
+    state, actions = pick_place_demo()
+    path, _ = path_of(state, actions)
+    lost = torch.full((1, 8), float("nan"))  # a state nothing is near (a NaN estimate upstream)
+    assert int(align(path[..., :8], lost, dwell_m=0.005)) >= 0

@@ -189,6 +189,10 @@ def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: int,
     return rows
 
 
+def load_points(path: Path) -> list[dict]:
+    return json.loads(path.read_text())["points"] if path.exists() else []
+
+
 def table(points: list[dict]) -> str:
     lines = ["| moved | distance (cm) | method | success | rate (95% Wilson) | per task |", "|---|---|---|---|---|---|"]
     for p in points:
@@ -222,7 +226,7 @@ def plot(points: list[dict], png: Path, moved: str) -> None:
     ax.set(xlabel=f"{moved} moved from where the demo had it (cm)", ylabel="success (%)",
            ylim=(-3, 103), title="Held-out LIBERO tasks: success against displacement")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="lower left", fontsize=8)
     fig.tight_layout()
     fig.savefig(png)
 
@@ -242,18 +246,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dwell-cm", type=float, default=0.5, help="oracle: model/prior.py align's dwell_m, in cm")
     p.add_argument("--swap-demos", action="store_true", help="the control: each held-out task shown its suite's "
                    "other held-out task's demo (swap_demos.py's pairs); success must fall (points '+swapped demo')")
+    p.add_argument("--report", action="store_true", help="run nothing: the table (and --plot) from OUT's results")
     p.add_argument("--plot", type=Path, help="also draw the curve here")
     args = p.parse_args(argv)
     tasks = [tuple(t.split(":")) for t in args.tasks] if args.tasks else list(HELD_OUT)
-    demos = record_demos(args.out / "demos", tasks, args.seed)
+    demos = {} if args.report else record_demos(args.out / "demos", tasks, args.seed)
     if args.swap_demos:  # each held-out task gets its suite's other held-out task's demo (its own prompt kept)
         for a, b in PAIRS.values():
             if task_key(a) in demos and task_key(b) in demos:
                 demos[task_key(a)], demos[task_key(b)] = demos[task_key(b)], demos[task_key(a)]
     result_path = args.out / "displacement.json"
-    points = json.loads(result_path.read_text())["points"] if result_path.exists() else []
-    todo = [(d, m) for d in args.distances for m in args.methods]
-    bar = tqdm(total=len(todo) * len(tasks) * args.trials, desc="displacement", unit="trial", dynamic_ncols=True)
+    todo = [] if args.report else [(d, m) for d in args.distances for m in args.methods]
+    bar = tqdm(total=len(todo) * len(tasks) * args.trials, desc="displacement", unit="trial", dynamic_ncols=True,
+               disable=args.report)
     t0 = time.perf_counter()
     for dist, method in todo:
         cm = (dist, dist)
@@ -270,11 +275,12 @@ def main(argv: list[str] | None = None) -> None:
             rows = run_local(method, demos, tasks, move, args.trials, args.replan, args.dwell_cm / 100, bar)
         method = method + "+swapped demo" if args.swap_demos else method
         key = (args.move, dist, method)
-        points = [q for q in points if (q["moved"], q["distance_cm"], q["method"]) != key]
+        points = [q for q in load_points(result_path) if (q["moved"], q["distance_cm"], q["method"]) != key]
         points.append({"moved": args.move, "distance_cm": dist, "method": method, "trials": args.trials,
                        "seed": args.seed, **({"ckpt": args.ckpt} if method == "model" else {}), "rows": rows})
-        result_path.write_text(json.dumps({"points": points}, indent=1))
+        result_path.write_text(json.dumps({"points": points}, indent=1))  # re-read first: runs may share OUT
     bar.close()
+    points = load_points(result_path)
     points.sort(key=lambda q: (q["moved"], q["distance_cm"], METHODS.index(q["method"].split("+")[0]), q["method"]))
     (args.out / "displacement.md").write_text(table(points))
     print(table(points))
