@@ -104,12 +104,6 @@ class Moved:
                 for role in self.shifts}
 
 
-def _xy_box(env, name: str) -> np.ndarray:
-    """[2, 2] (min xy, max xy) of a body's collision geometry."""
-    xy = env.collision_points(name)[:, :2]
-    return np.stack([xy.min(0), xy.max(0)])
-
-
 def _hull(points: np.ndarray) -> np.ndarray:
     """The convex hull [K, 2] of xy points, counter-clockwise (Andrew's monotone chain)."""
     pts = sorted(set(map(tuple, np.round(points, 6))))
@@ -145,12 +139,13 @@ class Placer:
     """The geometry of one reset layout: boxes of every body, the placement region, the robot's base."""
 
     def __init__(self, env) -> None:
-        self.env = env
         raw = env.raw
         self.objects = list(raw.objects_dict)
         self.fixtures = [f for f in raw.fixtures_dict if f in raw.obj_body_id]
-        self.box = {n: _xy_box(env, n) for n in self.objects + self.fixtures}
-        self.hull = {n: _hull(env.collision_points(n)[:, :2]) for n in self.objects + self.fixtures}
+        points = {n: env.collision_points(n) for n in self.objects + self.fixtures}  # [N, 3] each, once
+        self.hull = {n: _hull(p[:, :2]) for n, p in points.items()}
+        self.box = {n: np.stack([h.min(0), h.max(0)]) for n, h in self.hull.items()}  # (min xy, max xy)
+        self.z_range = {n: (p[:, 2].min(), p[:, 2].max()) for n, p in points.items()}
         self.center = {n: env.body_pose(n)[0] for n in self.objects + self.fixtures}
         boxes = np.stack([self.box[n] for n in self.objects])
         self.region = np.stack([boxes[:, 0].min(0) - MARGIN_M, boxes[:, 1].max(0) + MARGIN_M])
@@ -163,16 +158,15 @@ class Placer:
         # the first camera (LIBERO's agentview) must still see what moved: a policy has nothing else to find it by
         self.view = env.camera_projection(env.cameras[0]) if hasattr(env, "camera_projection") else None
         self.view_size = tuple(getattr(env, "image_size", (0, 0)))
-        self.z_range = {n: (lambda p: (p[:, 2].min(), p[:, 2].max()))(env.collision_points(n)) for n in self.objects}
 
     def group(self, name: str) -> list[str]:
         """The body and every object it rests on (its xy centre over their box, its bottom near their top)."""
-        bottom = self.env.collision_points(name)[:, 2].min()
+        bottom = self.z_range[name][0]
         out = [name]
         for other in self.objects:
             if other == name:
                 continue
-            box, top = self.box[other], self.env.collision_points(other)[:, 2].max()
+            box, top = self.box[other], self.z_range[other][1]
             inside = np.all(self.center[name][:2] >= box[0]) and np.all(self.center[name][:2] <= box[1])
             if inside and abs(bottom - top) < 0.02:
                 out.append(other)
