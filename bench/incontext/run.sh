@@ -7,6 +7,8 @@
 #   STAGES="eval report" bench/incontext/run.sh   # some stages again (collect demos train eval variants offline report)
 #   STAGES=bundle [BUNDLE=contextflow_long] bench/incontext/run.sh   # OUT's checkpoint -> the bundled default
 #   STAGES=curve [CURVE_STEPS="step_001000 step_002000"] bench/incontext/run.sh   # success vs training samples
+#   STAGES=ckpt CKPT=checkpoints/default OUT=runs/x TRIALS=10 SEEN_TRIALS=0 [DEMOS=folder] \
+#       [EVAL_FLAGS="--first-trial 20"] bench/incontext/run.sh   # one checkpoint: held-out (+ seen) into OUT/eval_ckpt
 #
 # Knobs (environment): OUT, PRESET, IMAGE, RENDER, EPISODES (per seen task), STEPS (per variant), TRIALS (per held-out
 # task), SEEN_TRIALS (per seen task, ContextFlow only), JOBS (variants trained / evaluated side by side, one torch
@@ -24,6 +26,7 @@ JOBS=${JOBS:-3}
 SEED=${SEED:-7}
 VARIANTS=${VARIANTS:-"contextflow paper_attention plain mlp_l1 text_only"}
 STAGES=${STAGES:-"collect demos variants offline report"}
+DEMOS=${DEMOS:-$OUT/demos}  # the eval demos, one folder per suite (the demos stage writes here)
 DATA=${DATA:-$OUT/data}    # the training datasets (collect writes here); data/incontext holds a committed copy
 EXTRA_DATA=${EXTRA_DATA:-}    # more training datasets beside DATA's two (e.g. a LIBERO-90 collection); space-separated
 TRAIN_FLAGS=${TRAIN_FLAGS:-}  # more contextflow-train flags for every variant (e.g. --init checkpoints/default)
@@ -71,7 +74,7 @@ collect_suite() {
 demos_suite() {  # one demo per evaluated task from an init state past the trials' (20..): shared by all variants;
   # and two more episodes of each held-out task for offline.py's action error
   timed "demos_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${UNSEEN[$1]} ${SEEN_EVAL[$1]} --episodes 1 \
-    --fill --start-index 45 --npz "$OUT/demos/$1" "${IMG[@]}" --seed 1 > "$OUT/logs/demos_$1.log" 2>&1
+    --fill --start-index 45 --npz "$DEMOS/$1" "${IMG[@]}" --seed 1 > "$OUT/logs/demos_$1.log" 2>&1
   [[ $DEMOS_ONLY == 1 ]] && return
   timed "heldout_$1" "$BIN/contextflow-collect" --suite "$1" --tasks ${UNSEEN[$1]} --episodes 2 --fill \
     --start-index 30 --npz "$OUT/heldout/$1" "${IMG[@]}" --seed 2 > "$OUT/logs/heldout_$1.log" 2>&1
@@ -95,11 +98,11 @@ eval_ckpt() {  # eval_ckpt CKPT EVAL_OUT TRIALS SEEN_TRIALS: a server on CKPT (p
   [[ -n $url ]] || { echo "server for $ckpt did not start: $log" >&2; kill $pid; return 1; }
   for suite in libero_object libero_spatial; do
     timed "${name}_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" --tasks ${UNSEEN[$suite]} \
-      --trials "$trials" --seed "$SEED" --demo-from "$OUT/demos/$suite" --out "$dest/unseen_$suite" \
+      --trials "$trials" --seed "$SEED" --demo-from "$DEMOS/$suite" --out "$dest/unseen_$suite" \
       --render-size "$RENDER" --fast-render --no-progress $EVAL_FLAGS > "$OUT/logs/${name}_$suite.log" 2>&1
     if [[ $seen_trials -gt 0 ]]; then
       timed "${name}_seen_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" \
-        --tasks ${SEEN_EVAL[$suite]} --trials "$seen_trials" --seed "$SEED" --demo-from "$OUT/demos/$suite" \
+        --tasks ${SEEN_EVAL[$suite]} --trials "$seen_trials" --seed "$SEED" --demo-from "$DEMOS/$suite" \
         --out "$dest/seen_$suite" --render-size "$RENDER" --fast-render --no-progress $EVAL_FLAGS \
         > "$OUT/logs/${name}_seen_$suite.log" 2>&1
     fi
@@ -129,10 +132,11 @@ for stage in $STAGES; do
     train) parallel train_variant $VARIANTS ;;
     eval) parallel eval_variant $VARIANTS ;;
     variants) parallel variant $VARIANTS ;;  # train then evaluate each: the first results come early
+    ckpt) eval_ckpt "$CKPT" "$OUT/eval_ckpt" "$TRIALS" "$SEEN_TRIALS" ;;
     curve) parallel curve_step ${CURVE_STEPS:-$(cd "$OUT/ckpt/$CURVE_VARIANT/checkpoints" && ls -d step_*)} ;;
     offline) timed offline "$BIN/python" bench/incontext/offline.py "$OUT" > "$OUT/logs/offline.log" 2>&1 ;;
     report) "$BIN/python" bench/incontext/report.py "$OUT" ;;
     bundle) bundle ;;
-    *) echo "unknown stage $stage (collect demos train eval variants curve offline report bundle)" >&2; exit 2 ;;
+    *) echo "unknown stage $stage (collect demos train eval variants ckpt curve offline report bundle)" >&2; exit 2 ;;
   esac
 done
