@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 TORCH ?= torch==2.13.0
 PINS := constraints.txt
 
-.PHONY: install demo test bench pins
+.PHONY: install demo test bench pins checkpoint
 
 # $(call install_into,VENV,PIP_FLAGS): a new venv with torch, the project and all extras, and LIBERO's code.
 define install_into
@@ -37,6 +37,12 @@ test: install
 bench: install
 	$(PY) bench/model_latency.py
 	$(PY) bench/serve_bench.py
+
+# A checkpoint of checkpoints/ rebuilt from its committed recipe (recipes/checkpoints.toml) into runs/recipes/:
+# make checkpoint RECIPE=default [EVAL=1: evaluate it as docs/RESULTS.md did] [SMOKE=1: 2 steps per run, CI]
+RECIPE ?= default
+checkpoint: install
+	$(PY) recipes/run.py $(RECIPE) $(if $(EVAL),--eval) $(if $(SMOKE),--smoke --out runs/recipes_smoke)
 
 # New pins: install from pyproject.toml's ranges alone into a scratch venv, write what resolved to constraints.txt.
 # Then run `make test` (it reinstalls .venv at the new pins) and commit constraints.txt when it is green.

@@ -1,0 +1,186 @@
+"""Rebuild a checkpoint of checkpoints/ from its committed recipe (recipes/checkpoints.toml).
+
+    python recipes/run.py default [cues_s8 ...] [--eval] [--smoke] [--print] [--out runs/recipes] [--extra FLAGS]
+
+Runs each checkpoint's chain of contextflow-train runs, oldest first, each into OUT/RUN (a run already done with
+the same command is kept), writes the checkpoint's serving settings into a copy of the last run, OUT/NAME, says
+whether its config.json is checkpoints/NAME's, and with --eval evaluates that copy as docs/RESULTS.md did
+(bench/incontext/run.sh STAGES="demos ckpt"). --smoke trains 2 optimizer steps per run on small fp32 batches (CI:
+the chain's flags, extensions and config, not its quality).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RECIPES = ROOT / "recipes" / "checkpoints.toml"
+SMOKE_STEPS = 2
+SMOKE_FLAGS = ["--batch-size", "4", "--samples-per-demo", "2", "--precision", "fp32", "--log-every", "1"]
+DONE = "recipe.json"  # written into a run's folder when it finished: the command that made it
+
+
+def load(path: Path = RECIPES) -> dict:
+    return tomllib.loads(path.read_text())
+
+
+def chain(recipes: dict, name: str) -> list[str]:
+    """The runs that make checkpoint `name`, oldest first."""
+    if name not in recipes["checkpoints"]:
+        raise SystemExit(f"recipes/run.py: no recipe {name!r}; known: {sorted(recipes['checkpoints'])}")
+    runs, run = [], recipes["checkpoints"][name]["run"]
+    while run:
+        runs.append(run)
+        spec = recipes["runs"][run]
+        run = spec.get("parent") or spec.get("resume")
+    return runs[::-1]
+
+
+def smoke_steps(recipes: dict, run: str) -> int:
+    """--smoke's steps: a resumed run must go past the run it resumes."""
+    resumed = recipes["runs"][run].get("resume")
+    return SMOKE_STEPS + (smoke_steps(recipes, resumed) if resumed else 0)
+
+
+def train_argv(recipes: dict, run: str, out: Path, smoke: bool = False, extra: list[str] = ()) -> list[str]:
+    """contextflow-train's arguments for `run`, its outputs under `out` (later flags win, as argparse reads them)."""
+    spec = recipes["runs"][run]
+    data = [folder for key in spec["data"] for folder in recipes["data"][key]]
+    parent = str(out / spec["parent"]) if "parent" in spec else ""
+    flags = [flag.replace("{parent}", parent) for flag in spec["flags"]]
+    argv = ["--data", *data, "--out", str(out / run), *recipes["common"], *flags, "--no-progress", *extra]
+    if smoke:
+        argv += [*SMOKE_FLAGS, "--steps", str(smoke_steps(recipes, run))]
+    return argv
+
+
+def contextflow_train(argv: list[str], numerics: str | None = None) -> int:
+    """contextflow-train ARGV in this process; `numerics` (a recipe's older run) joins the new model's overrides,
+    as contextflow-train has no flag for it."""
+    from contextflow.train import cli
+
+    if numerics is None:
+        return cli.main(argv)
+    resolve = cli.resolve_run
+
+    def with_numerics(args: argparse.Namespace):
+        cfg, split, features, overrides = resolve(args)
+        return cfg, split, features, overrides if args.resume else {**overrides, "numerics": numerics}
+
+    cli.resolve_run = with_numerics
+    try:
+        return cli.main(argv)
+    finally:
+        cli.resolve_run = resolve
+
+
+def run_chain(recipes: dict, name: str, out: Path, smoke: bool, extra: list[str], trained: set[str]) -> Path:
+    """Train every run of `name`'s chain not yet done (a smoke run: not yet `trained` by this call), adding it to
+    `trained`; -> the servable checkpoint folder out/name."""
+    from contextflow.train.trainer import SERVABLE
+
+    for run in chain(recipes, name):
+        spec, folder = recipes["runs"][run], out / run
+        argv = train_argv(recipes, run, out, smoke, extra)
+        done = folder / DONE
+        if run in trained or not smoke and done.is_file() and json.loads(done.read_text())["argv"] == argv:
+            print(f"recipes: {run} done ({folder})", flush=True)
+            continue
+        shutil.rmtree(folder, ignore_errors=True)
+        if "resume" in spec:  # a copy of the run it continues, optimizer and schedule included
+            shutil.copytree(out / spec["resume"], folder)
+            (folder / DONE).unlink()
+        print(f"recipes: {run}: contextflow-train {shlex.join(argv)}", flush=True)
+        if contextflow_train(argv, spec.get("numerics")) != 0:
+            raise SystemExit(f"recipes/run.py: run {run} failed")
+        done.write_text(json.dumps({"argv": argv}, indent=1))
+        trained.add(run)
+    final, ckpt = out / name, recipes["checkpoints"][name]
+    shutil.rmtree(final, ignore_errors=True)
+    final.mkdir(parents=True)
+    for f in (*SERVABLE, "loss.csv"):
+        shutil.copy2(out / ckpt["run"] / f, final / f)
+    config = {**json.loads((final / "config.json").read_text()), **ckpt.get("config", {})}
+    (final / "config.json").write_text(json.dumps(config, indent=2))
+    return final
+
+
+def config_differences(final: Path, name: str) -> dict:
+    """{field: (rebuilt, committed)} where the rebuilt model config differs from checkpoints/NAME's (as loaded: a
+    field the committed config.json predates reads as its default)."""
+    from contextflow.model.config import ModelConfig
+
+    rebuilt, committed = (ModelConfig.from_dict(json.loads((d / "config.json").read_text())).to_dict()
+                          for d in (final, ROOT / "checkpoints" / name))
+    return {k: (rebuilt.get(k), committed.get(k)) for k in rebuilt.keys() | committed.keys()
+            if rebuilt.get(k) != committed.get(k)}
+
+
+def eval_env(recipes: dict, name: str, ckpt: Path, out: Path) -> dict[str, str]:
+    """bench/incontext/run.sh's environment for the checkpoint's evaluation."""
+    return {"STAGES": "demos ckpt", "DEMOS_ONLY": "1", "CKPT": str(ckpt), "OUT": str(out / f"{name}_eval"),
+            **recipes["checkpoints"][name]["eval"]}
+
+
+def print_commands(recipes: dict, name: str, out: Path, smoke: bool, extra: list[str]) -> None:
+    for run in chain(recipes, name):
+        spec = recipes["runs"][run]
+        print(f"# {run} ({spec['date']}): {spec['what']}; {spec['wall_s']} s when it ran")
+        if "resume" in spec:
+            print(f"cp -r {out / spec['resume']} {out / run}")
+        if "numerics" in spec:
+            print(f"# with the model override numerics={spec['numerics']} (recipes/run.py passes it)")
+        if "deviation" in spec:
+            print(f"# differs from the original: {spec['deviation']}")
+        print("contextflow-train " + shlex.join(train_argv(recipes, run, out, smoke, extra)))
+    ckpt = recipes["checkpoints"][name]
+    print(f"# {out / name}: {out / ckpt['run']}'s servable files, config.json += {ckpt.get('config', {})}")
+    env = eval_env(recipes, name, out / name, out)
+    print(" ".join(f"{k}={shlex.quote(v)}" for k, v in env.items()) + " bench/incontext/run.sh"
+          f"   # {ckpt['figures']}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("names", nargs="+", metavar="name", help="the checkpoints to rebuild (folders of checkpoints/)")
+    p.add_argument("--out", type=Path, default=ROOT / "runs" / "recipes", help="where the runs go")
+    p.add_argument("--smoke", action="store_true", help=f"{SMOKE_STEPS} steps per run, small fp32 batches")
+    p.add_argument("--eval", action="store_true", help="evaluate the rebuilt checkpoint as RESULTS did")
+    p.add_argument("--print", action="store_true", help="print the commands, run nothing")
+    p.add_argument("--extra", default="", help="flags appended to every run (e.g. '--precision fp32' on a CPU "
+                                               "without AMX, where bf16 is 7x slower)")
+    args = p.parse_args(argv)
+    recipes, extra = load(), shlex.split(args.extra)
+    out = args.out.resolve()
+    if out.is_relative_to(ROOT):  # commands a reader can paste from the repository root
+        out = out.relative_to(ROOT)
+    if args.print:
+        for name in args.names:
+            print_commands(recipes, name, out, args.smoke, extra)
+        return 0
+    os.chdir(ROOT)  # the recipes name data folders from the repository root
+    trained: set[str] = set()
+    for name in args.names:
+        final = run_chain(recipes, name, out, args.smoke, extra, trained)
+        differences = config_differences(final, name)
+        print(f"recipes: {name} -> {final}; config.json "
+              + (f"differs from checkpoints/{name}'s: {differences}" if differences else "as committed"), flush=True)
+        if differences and args.smoke:
+            return 1
+        if args.eval:
+            env = {**os.environ, **eval_env(recipes, name, final, out)}
+            if subprocess.run(["bench/incontext/run.sh"], env=env, check=False).returncode:
+                return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

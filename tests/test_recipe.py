@@ -1,0 +1,89 @@
+"""The committed recipes (recipes/checkpoints.toml) say what made each checkpoint: every checkpoint has one, every
+run's flags resolve to the train config its checkpoint recorded, and its wall time is its loss.csv's. No training
+here: CI's smoke run (`make checkpoint SMOKE=1`) trains each chain for a few steps."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import io
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+spec = importlib.util.spec_from_file_location("recipe_run", ROOT / "recipes" / "run.py")
+recipe_run = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(recipe_run)
+RECIPES = recipe_run.load()
+RUNS = sorted(RECIPES["runs"])
+
+
+def record_file(run: str, name: str) -> str | None:
+    """A file of the folder `run` wrote: from the working tree, or from the commit that bundled it (None when this
+    is not a git checkout holding that commit)."""
+    commit, _, folder = RECIPES["runs"][run]["record"].rpartition(":")
+    if not commit:
+        return (ROOT / folder / name).read_text()
+    got = subprocess.run(["git", "show", f"{commit}:{folder}/{name}"], cwd=ROOT, capture_output=True, text=True)
+    return got.stdout if got.returncode == 0 else None
+
+
+def resolved(run: str) -> tuple[dict, dict]:
+    """(train config, model overrides) that contextflow-train makes of the run's flags (a resumed run: the flags
+    of the run it continues, then its own)."""
+    from contextflow.train import cli
+
+    spec = RECIPES["runs"][run]
+    argv = recipe_run.train_argv(RECIPES, run, Path("runs/recipes"))
+    if "resume" in spec:
+        argv = recipe_run.train_argv(RECIPES, spec["resume"], Path("runs/recipes")) + argv
+        argv = [a for a in argv if a != "--resume"]
+    cfg, _, _, overrides = cli.resolve_run(cli.build_parser().parse_args(argv))
+    return cfg.to_dict(), overrides
+
+
+def test_every_checkpoint_has_a_recipe():
+    folders = {p.parent.name for p in (ROOT / "checkpoints").glob("*/model.safetensors")}
+    assert folders == set(RECIPES["checkpoints"])
+    for name in RECIPES["checkpoints"]:
+        runs = recipe_run.chain(RECIPES, name)
+        assert runs[0] == "scratch" and RECIPES["runs"][runs[-1]]["record"] == f"checkpoints/{name}"
+
+
+@pytest.mark.parametrize("run", RUNS)
+def test_run_flags_are_what_its_checkpoint_recorded(run):
+    text = record_file(run, "train_config.json")
+    if text is None:
+        pytest.skip(f"{RECIPES['runs'][run]['record']}: not in this checkout's history")
+    recorded = json.loads(text)
+    cfg, overrides = resolved(run)
+    train = recorded["train"]  # older runs recorded fewer fields: compare the ones they did
+    assert {k: cfg[k] for k in train} == {k: tuple(v) if k == "betas" else v for k, v in train.items()}
+    numerics = overrides.pop("numerics", None) or RECIPES["runs"][run].get("numerics")
+    assert overrides == recorded["model_overrides"]
+    if numerics is not None:  # a config.json written before ModelConfig.numerics existed loads as "legacy"
+        assert json.loads(record_file(run, "config.json")).get("numerics", "legacy") == numerics
+
+
+@pytest.mark.parametrize("run", RUNS)
+def test_wall_time_is_its_loss_csv(run):
+    def elapsed(r: str) -> float | None:
+        text = record_file(r, "loss.csv")
+        return None if text is None else float(list(csv.DictReader(io.StringIO(text)))[-1]["elapsed_s"])
+
+    spec = RECIPES["runs"][run]
+    total = elapsed(run)
+    before = elapsed(spec["resume"]) if "resume" in spec else 0.0
+    if total is None or before is None:
+        pytest.skip(f"{spec['record']}: not in this checkout's history")
+    assert spec["wall_s"] == round(total - before)
+
+
+def test_smoke_flags_come_last_and_resumed_runs_go_further(tmp_path):
+    argv = recipe_run.train_argv(RECIPES, "scratch_2000", tmp_path, smoke=True)
+    assert argv[-2:] == ["--steps", str(2 * recipe_run.SMOKE_STEPS)] and "--resume" in argv
+    argv = recipe_run.train_argv(RECIPES, "demo_track_prior", tmp_path)
+    assert argv[argv.index("--init") + 1] == str(tmp_path / "object_variety")
