@@ -32,11 +32,17 @@ def load(path: Path = RECIPES) -> dict:
     return tomllib.loads(path.read_text())
 
 
+def target(recipes: dict, name: str) -> dict:
+    """A checkpoint's recipe (checkpoints/NAME), or an ablation's (measured in docs/RESULTS.md, not kept)."""
+    targets = {**recipes["ablations"], **recipes["checkpoints"]}
+    if name not in targets:
+        raise SystemExit(f"recipes/run.py: no recipe {name!r}; known: {sorted(targets)}")
+    return targets[name]
+
+
 def chain(recipes: dict, name: str) -> list[str]:
-    """The runs that make checkpoint `name`, oldest first."""
-    if name not in recipes["checkpoints"]:
-        raise SystemExit(f"recipes/run.py: no recipe {name!r}; known: {sorted(recipes['checkpoints'])}")
-    runs, run = [], recipes["checkpoints"][name]["run"]
+    """The runs that make checkpoint (or ablation) `name`, oldest first."""
+    runs, run = [], target(recipes, name)["run"]
     while run:
         runs.append(run)
         spec = recipes["runs"][run]
@@ -103,7 +109,7 @@ def run_chain(recipes: dict, name: str, out: Path, smoke: bool, extra: list[str]
             raise SystemExit(f"recipes/run.py: run {run} failed")
         done.write_text(json.dumps({"argv": argv}, indent=1))
         trained.add(run)
-    final, ckpt = out / name, recipes["checkpoints"][name]
+    final, ckpt = out / name, target(recipes, name)
     shutil.rmtree(final, ignore_errors=True)
     final.mkdir(parents=True)
     for f in (*SERVABLE, "loss.csv"):
@@ -127,7 +133,7 @@ def config_differences(final: Path, name: str) -> dict:
 def eval_env(recipes: dict, name: str, ckpt: Path, out: Path) -> dict[str, str]:
     """bench/incontext/run.sh's environment for the checkpoint's evaluation."""
     return {"STAGES": "demos ckpt", "DEMOS_ONLY": "1", "CKPT": str(ckpt), "OUT": str(out / f"{name}_eval"),
-            **recipes["checkpoints"][name]["eval"]}
+            **target(recipes, name)["eval"]}
 
 
 def print_commands(recipes: dict, name: str, out: Path, smoke: bool, extra: list[str]) -> None:
@@ -141,7 +147,7 @@ def print_commands(recipes: dict, name: str, out: Path, smoke: bool, extra: list
         if "deviation" in spec:
             print(f"# differs from the original: {spec['deviation']}")
         print("contextflow-train " + shlex.join(train_argv(recipes, run, out, smoke, extra)))
-    ckpt = recipes["checkpoints"][name]
+    ckpt = target(recipes, name)
     print(f"# {out / name}: {out / ckpt['run']}'s servable files, config.json += {ckpt.get('config', {})}")
     env = eval_env(recipes, name, out / name, out)
     print(" ".join(f"{k}={shlex.quote(v)}" for k, v in env.items()) + " bench/incontext/run.sh"
@@ -170,9 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     trained: set[str] = set()
     for name in args.names:
         final = run_chain(recipes, name, out, args.smoke, extra, trained)
-        differences = config_differences(final, name)
-        print(f"recipes: {name} -> {final}; config.json "
-              + (f"differs from checkpoints/{name}'s: {differences}" if differences else "as committed"), flush=True)
+        differences = config_differences(final, name) if name in recipes["checkpoints"] else {}
+        print(f"recipes: {name} -> {final}" + ("" if name not in recipes["checkpoints"] else "; config.json " + (
+            f"differs from checkpoints/{name}'s: {differences}" if differences else "as committed")), flush=True)
         if differences and args.smoke:
             return 1
         if args.eval:

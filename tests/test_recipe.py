@@ -53,7 +53,10 @@ def test_every_checkpoint_has_a_recipe():
         assert runs[0] == "scratch" and RECIPES["runs"][runs[-1]]["record"] == f"checkpoints/{name}"
 
 
-@pytest.mark.parametrize("run", RUNS)
+RECORDED = [run for run in RUNS if "record" in RECIPES["runs"][run]]  # the ablations' runs were lost
+
+
+@pytest.mark.parametrize("run", RECORDED)
 def test_run_flags_are_what_its_checkpoint_recorded(run):
     text = record_file(run, "train_config.json")
     if text is None:
@@ -68,7 +71,7 @@ def test_run_flags_are_what_its_checkpoint_recorded(run):
         assert json.loads(record_file(run, "config.json")).get("numerics", "legacy") == numerics
 
 
-@pytest.mark.parametrize("run", RUNS)
+@pytest.mark.parametrize("run", RECORDED)
 def test_wall_time_is_its_loss_csv(run):
     def elapsed(r: str) -> float | None:
         text = record_file(r, "loss.csv")
@@ -87,3 +90,10 @@ def test_smoke_flags_come_last_and_resumed_runs_go_further(tmp_path):
     assert argv[-2:] == ["--steps", str(2 * recipe_run.SMOKE_STEPS)] and "--resume" in argv
     argv = recipe_run.train_argv(RECIPES, "demo_track_prior", tmp_path)
     assert argv[argv.index("--init") + 1] == str(tmp_path / "object_variety")
+
+
+def test_ablations_start_from_the_defaults_parent_and_resolve():
+    for name, spec in RECIPES["ablations"].items():
+        assert recipe_run.chain(RECIPES, name)[:-1] == recipe_run.chain(RECIPES, "default")[:-1]
+        cfg, overrides = resolved(spec["run"])
+        assert cfg["steps"] == 500 and overrides["variant"] == name
