@@ -35,10 +35,10 @@ ROOT = Path(__file__).resolve().parents[1]
 EXECUTORS = {"sync": ("sync", None), "async": ("async", None), "rtc": ("rtc", None), "rtc-nojac": ("rtc", False)}
 
 
-def serve(ckpt: str) -> tuple[subprocess.Popen, str]:
-    """contextflow-serve on a free port with one torch thread; -> (process, ws url)."""
+def serve(ckpt: str, *flags: str) -> tuple[subprocess.Popen, str]:
+    """contextflow-serve on a free port with one torch thread (and `flags`); -> (process, ws url)."""
     proc = subprocess.Popen([sys.executable, "-m", "contextflow.server.cli", "--ckpt", str(ckpt), "--port", "0",
-                             "--torch-threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             "--torch-threads", "1", *flags], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     found: dict[str, str] = {}
     ready = threading.Event()

@@ -20,6 +20,8 @@ in `rtc` mode it is called as `infer(obs, rtc={...})`), or `await astep(obs)` wi
 from any asyncio loop). `needs_observation()` says whether this step's call will send its observation, so a loop
 can render images only then. The queue runs dry only when the round trip outlasts it; the step then waits, and
 `waits` records how long. `trace` says where every executed action came from, `switches` every chunk change.
+The first observation after `reset()` goes out with `episode_start: true` (docs/PROTOCOL.md §5.1): a server that
+retargets the demo localizes its objects in that scene.
 """
 
 from __future__ import annotations
@@ -142,6 +144,9 @@ class ChunkExecutor:
         """The delay the next request will carry: the max over the window of measured delays (0 before any)."""
         return max(self.delays) if self.delays else 0
 
+    def _mark_start(self, obs: dict[str, Any]) -> dict[str, Any]:
+        return {**obs, "episode_start": True} if self.t == 0 else obs
+
     def needs_observation(self) -> bool:
         """Whether the coming step() / astep() sends its observation (render images only then)."""
         if self.mode == "sync":
@@ -154,6 +159,7 @@ class ChunkExecutor:
         """The action [Da] for this control step (blocking policies)."""
         if self._is_async:
             raise TypeError("this policy's infer is a coroutine function: call `await executor.astep(obs)`")
+        obs = self._mark_start(obs)
         if self.mode == "sync":
             if self._replan_due():
                 started = time.perf_counter()
@@ -170,6 +176,7 @@ class ChunkExecutor:
 
     async def astep(self, obs: dict[str, Any]) -> np.ndarray:
         """step() for asyncio loops; a blocking policy then runs in a worker thread."""
+        obs = self._mark_start(obs)
         if self.mode == "sync":
             if self._replan_due():
                 started = time.perf_counter()

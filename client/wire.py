@@ -52,6 +52,8 @@ def infer_frame(obs: dict[str, Any], meta: Metadata, seed: int | None = None,
             out[key] = getattr(parsed, key)
     if parsed.rtc is not None:
         out["rtc"] = parsed.rtc.to_wire()
+    if parsed.episode_start:
+        out["episode_start"] = True
     return packb(out)
 
 

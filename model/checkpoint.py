@@ -1,5 +1,6 @@
-"""Checkpoints: a folder with model.safetensors (weights), config.json (ModelConfig), norm_stats.json, and
-tokenizer.model when the model uses a SentencePiece tokenizer (config.json then names it relative to the folder).
+"""Checkpoints: a folder with model.safetensors (weights), config.json (ModelConfig), norm_stats.json,
+tokenizer.model when the model uses a SentencePiece tokenizer (config.json then names it relative to the folder), and
+optionally sampling.json (how it samples, model/sampling.py; absent: as config.json says).
 
 Never pickle: weights go through safetensors, the rest is JSON. Loading builds the model on the meta device
 and assigns the stored tensors, so a paper-size checkpoint is never initialized twice. Each stored tensor is first
@@ -23,6 +24,7 @@ from safetensors.torch import save_file
 from .config import ModelConfig
 from .normalize import NormStats
 from .policy import ContextFlowPolicy, build_policy
+from .sampling import SamplingConfig, load_sampling, save_sampling
 
 WEIGHTS, CONFIG, NORM_STATS, TOKENIZER = "model.safetensors", "config.json", "norm_stats.json", "tokenizer.model"
 
@@ -52,6 +54,8 @@ def save_checkpoint(policy: ContextFlowPolicy, path: str | os.PathLike) -> None:
     policy.norm_stats.save(tmp[NORM_STATS])
     for name, t in tmp.items():
         os.replace(t, os.path.join(path, name))
+    if policy.sampling != SamplingConfig.of_model(policy.config):  # settings its config.json does not hold
+        save_sampling(policy.sampling, path)
 
 
 def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
@@ -70,6 +74,10 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
             raise MissingCheckpointFile(f"checkpoint {path}: missing the tokenizer {tok} that {CONFIG} names")
         config = config.replace(tokenizer=os.path.abspath(tok))
     stats = _read(path, NORM_STATS, lambda f: NormStats.from_dict(json.load(f)))
+    try:
+        sampling = load_sampling(path, config)
+    except ValueError as e:
+        raise CheckpointError(f"checkpoint: {e}") from e
     weights_path = os.path.join(path, WEIGHTS)
     try:
         tensors = _read_weights(weights_path, device)
@@ -91,6 +99,10 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
         raise CheckpointError(f"checkpoint {path}: {WEIGHTS} does not match {CONFIG} (preset "
                               f"{config.preset!r}): " + "; ".join(problems))
     policy.load_state_dict(tensors, strict=True, assign=True)
+    try:
+        policy.set_sampling(sampling)
+    except ValueError as e:
+        raise CheckpointError(f"checkpoint {path}: {e}") from e
     policy = policy.to(device=device, dtype=dtype) if dtype is not None else policy.to(device)
     return policy.eval()
 

@@ -98,8 +98,8 @@ class ActionHead(nn.Module):
         """Per-element training error [B, H, P] of one batch (noise: standard normal on the real dims)."""
         raise NotImplementedError
 
-    def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
-        """noise [B, H, P] -> normalized, padded actions [B, H, P]."""
+    def sample(self, predict: Predict, noise: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+        """noise [B, H, P] -> normalized, padded actions [B, H, P], in `steps` (unset: the config's flow_steps)."""
         raise NotImplementedError
 
     @property
@@ -118,8 +118,8 @@ class FlowHead(ActionHead):
         x, target = flow_targets(actions, noise, s)
         return (predict(x, s) - target) ** 2
 
-    def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
-        return euler_sample(predict, noise, self.cfg.flow_steps)
+    def sample(self, predict: Predict, noise: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+        return euler_sample(predict, noise, steps or self.cfg.flow_steps)
 
 
 class L1Head(ActionHead):
@@ -134,7 +134,7 @@ class L1Head(ActionHead):
     def error(self, predict: Predict, actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         return (self._regress(predict, actions) - actions).abs()
 
-    def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
+    def sample(self, predict: Predict, noise: torch.Tensor, steps: int | None = None) -> torch.Tensor:
         return self._regress(predict, noise)
 
     @property
@@ -149,5 +149,5 @@ class DiffusionHead(ActionHead):
         x, tau = diffusion_inputs(actions, noise, self.cfg.diffusion_train_steps)
         return (predict(x, tau) - noise) ** 2
 
-    def sample(self, predict: Predict, noise: torch.Tensor) -> torch.Tensor:
-        return ddim_sample(predict, noise, self.cfg.flow_steps, self.cfg.diffusion_train_steps)
+    def sample(self, predict: Predict, noise: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+        return ddim_sample(predict, noise, steps or self.cfg.flow_steps, self.cfg.diffusion_train_steps)

@@ -30,8 +30,8 @@ STATIC_PENALTY = 0.5  # correlation given up by a look-alike that stood still aw
 
 @dataclass(frozen=True)
 class Camera:
-    """A pinhole camera: `projection` [3, 4] maps robot-frame points (homogeneous) to pixels (u right, v down) of the
-    image as sent, `size` (H, W)."""
+    """A pinhole camera: `projection` [3, 4] maps robot-frame points (homogeneous) to pixels (u right, v down; pixel
+    i spans [i, i + 1), so the image's centre is (W/2, H/2)) of the image as sent, `size` (H, W)."""
 
     projection: np.ndarray
     size: tuple[int, int]
@@ -146,14 +146,14 @@ def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.nd
     ppm = camera.pixels_per_m(point)
     r = max(2, int(round(radius_m * ppm)))
     u, v = camera.project(point)
-    cu, cv = int(round(u)), int(round(v))
+    cu, cv = int(np.floor(u)), int(np.floor(v))  # the pixel the point falls in (pixel i spans [i, i + 1))
     H, W = demo.shape[:2]
     if not (r <= cv < H - r and r <= cu < W - r):
         return np.asarray(point, np.float64).copy()
     template = demo[cv - r:cv + r + 1, cu - r:cu + r + 1]
     score = _ncc_map(template, now)  # score[i, j]: the patch centred at (v, u) = (i + r, j + r)
     ii, jj = np.mgrid[:score.shape[0], :score.shape[1]]
-    dist_m = np.hypot(ii + r - v, jj + r - u) / ppm
+    dist_m = np.hypot(ii + r - cv, jj + r - cu) / ppm  # how far each candidate is shifted from the demo's patch
     # a look-alike that stood still since the demo (the second bowl) is not the one that moved; where the demo's
     # own object stood (within STILL_M) standing still is the answer
     still = (_static(demo, now, 2 * r + 1, 2 * r + 1, max(1, int(round(STILL_M * ppm)))) > STATIC_NCC) \
@@ -161,7 +161,8 @@ def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.nd
     score = np.where(dist_m <= SEARCH_RADIUS_M, score - NEAR_WEIGHT * dist_m - STATIC_PENALTY * still, -np.inf)
     i, j = np.unravel_index(int(np.argmax(score)), score.shape)
     fi, fj = _subpixel(score, int(i), int(j))
-    return camera.on_plane(np.array([fj + r, fi + r]), float(point[2]))
+    # the patch's shift applied to the point's own projection: no rounding of where the demo's patch was cut
+    return camera.on_plane(np.array([u + fj + r - cu, v + fi + r - cv]), float(point[2]))
 
 
 def displacement(demo_image: np.ndarray, image: np.ndarray, camera: Camera, grasp: np.ndarray,
@@ -173,3 +174,32 @@ def displacement(demo_image: np.ndarray, image: np.ndarray, camera: Camera, gras
     d_dest = find(demo_image, image, camera, foot, DESTINATION_RADIUS_M) - foot
     d_obj[2] = d_dest[2] = 0.0
     return d_obj, d_dest
+
+
+@dataclass(frozen=True)
+class DemoView:
+    """What localizing needs from one demo, kept beside its encoding: its first calibrated camera, that camera's
+    first frame (the scene before the hand touched anything) and where the demo's hand closed and opened."""
+
+    camera: str
+    calibration: Camera
+    first_frame: np.ndarray
+    grasp: np.ndarray
+    release: np.ndarray
+
+    @classmethod
+    def of(cls, demo: dict, cameras: tuple[str, ...] | list[str]) -> "DemoView | None":
+        """From a demo dict (images, state, actions in robot units, calibration {camera: [3, 4]} for its images);
+        None when no camera is calibrated or the demo never closes the gripper."""
+        calibrated = [c for c in cameras if c in (demo.get("calibration") or {})]
+        points = demo_points(demo["state"], demo["actions"])
+        if not calibrated or points is None:
+            return None
+        cam = calibrated[0]
+        first = np.asarray(demo["images"][cam][0])
+        return cls(cam, Camera(np.asarray(demo["calibration"][cam], np.float64), first.shape[:2]), first, *points)
+
+    def locate(self, images: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(d_obj, d_dest) [3] each, metres: how far the demo's object and destination moved, seen in `images` (an
+        observation's, the same camera at the same size as the demo's frames)."""
+        return displacement(self.first_frame, images[self.camera], self.calibration, self.grasp, self.release)

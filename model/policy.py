@@ -14,6 +14,8 @@ with any RTC request runs the guided sampler, whose zero-weight rows equal plain
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 from torch import nn
@@ -29,7 +31,9 @@ from .layers import ScaledEmbedding
 from .normalize import NormStats
 from .prior import demo_path, prior_chunk
 from .registry import ACTION_HEADS, DEMO_ENCODERS
+from .retarget import retarget
 from .rtc import Guidance, RTCConfig, guided_euler_sample
+from .sampling import SamplingConfig
 from .text import make_tokenizer
 from .vision import VisionEncoder
 
@@ -65,7 +69,15 @@ class ContextFlowPolicy(nn.Module):
         self.blind_actions = config.blind_actions  # the action tokens sample without the current images (cues.py)
         # block ids of D, O, S, A
         self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)
-        self.rtc_config = RTCConfig()
+        self.set_sampling(SamplingConfig.of_model(config))
+
+    def set_sampling(self, sampling: SamplingConfig) -> None:
+        """How sample_actions samples from now on (model/sampling.py; training ignores it)."""
+        if self.config.action_prior == "none" and (sampling.correction_scale != 1.0 or sampling.retarget != "off"):
+            raise ValueError(f"sampling: correction_scale {sampling.correction_scale} and retarget "
+                             f"{sampling.retarget!r} need a model with an action_prior; this one has none")
+        self.sampling = sampling
+        self.rtc_config = RTCConfig(sampling.rtc_beta, sampling.rtc_jacobian)
 
     # ---- plumbing -------------------------------------------------------------------------------------------
     @property
@@ -145,12 +157,14 @@ class ContextFlowPolicy(nn.Module):
             return None
         return demo_path(demo.state, demo.state_mask, demo.actions, demo.action_mask, self.norm_stats)
 
-    def _prior(self, path: torch.Tensor | None, obs: ObsBatch) -> torch.Tensor | None:
-        """The prior chunk [B, H, P] the head's output is relative to (prior.py), or None."""
+    def _prior(self, path: torch.Tensor | None, obs: ObsBatch, sampling: bool = True) -> torch.Tensor | None:
+        """The prior chunk [B, H, P] the head's output is relative to (prior.py), or None; training's (`sampling`
+        False) aligns and tracks as the prior's defaults do, whatever the sampling settings say."""
         if path is None:
             return None
         track = self.config.action_prior == "demo_track"
-        return prior_chunk(path, obs.state, self.norm_stats, self.config.action_horizon, track).to(self.dtype)
+        how = {"dwell_m": self.sampling.dwell_m, "hand_m": self.sampling.track_m} if sampling else {}
+        return prior_chunk(path, obs.state, self.norm_stats, self.config.action_horizon, track, **how).to(self.dtype)
 
     def _demo_kv(self, tokens: torch.Tensor, mask: torch.Tensor) -> KVCache:
         """Block-causal: block D's per-layer KV, a function of the demo alone (D attends only to itself)."""
@@ -204,7 +218,7 @@ class ContextFlowPolicy(nn.Module):
         by `correction_scale` (at 0 the head is not run)."""
         if prior is None:
             return self._sample_head(prefix, noise, rtc, None)
-        scale = self.config.correction_scale
+        scale = self.sampling.correction_scale
         return prior if scale == 0 else prior + scale * self._sample_head(prefix, noise, rtc, prior)
 
     def _sample_head(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None,
@@ -227,7 +241,7 @@ class ContextFlowPolicy(nn.Module):
 
         guide = self._guidance(rtc, noise.shape[0], prior)
         if guide is None:
-            return self.head.sample(predict, noise)  # [B, H, P] normalized
+            return self.head.sample(predict, noise, self.sampling.flow_steps)  # [B, H, P] normalized
 
         def predict_fresh(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # the same step, for autograd:
             a = self._action_tokens(x, s, bias)  # A's keys go into a fresh copy of the buffer, not the shared one
@@ -235,7 +249,7 @@ class ContextFlowPolicy(nn.Module):
                                        want_kv=False, write_at=start, mask=mask)
             return self._readout(h, cues)
 
-        return guided_euler_sample(predict_fresh, noise, self.config.flow_steps, guide,
+        return guided_euler_sample(predict_fresh, noise, self.sampling.flow_steps, guide,
                                    self.head.real_dims(noise.device))
 
     def _cue_bias(self, cues: torch.Tensor | None) -> torch.Tensor | None:
@@ -263,7 +277,7 @@ class ContextFlowPolicy(nn.Module):
         target, rows = self.collator.prev_chunks(rtc)
         target = target.to(self.device)
         if prior is not None:  # the head's own units: what the correction must be, before its scale
-            target = (target - prior.float()) / self.config.correction_scale
+            target = (target - prior.float()) / self.sampling.correction_scale
         return Guidance.build(rtc, target, rows, self.head.real_dims(self.device), self.rtc_config)
 
     def _finish(self, x: torch.Tensor) -> np.ndarray:
@@ -286,6 +300,14 @@ class ContextFlowPolicy(nn.Module):
     def encode_demo(self, demo: dict) -> DemoCache:
         """A demo dict (robot units, subsampled) -> the session's DemoCache on self.device."""
         return self._encode(self.collator.demos([demo]).to(self.device))
+
+    def retargeted(self, cache: DemoCache, d_obj: np.ndarray, d_dest: np.ndarray) -> DemoCache:
+        """The session's cache with its demo's path moved by how far the object (d_obj) and the destination (d_dest,
+        metres [3]) moved since the demo (retarget.py); the encoded demo itself is shared, not copied."""
+        if cache.path is None:
+            raise ValueError("retargeted: this model has no action prior, so no demo path to move")
+        move = lambda d: torch.as_tensor(np.asarray(d, np.float32), device=cache.path.device)[None]  # noqa: E731
+        return dataclasses.replace(cache, path=retarget(cache.path, move(d_obj), move(d_dest), self.norm_stats))
 
     @torch.no_grad()  # not inference_mode: RTC guidance takes a VJP through the Euler steps (rtc.py)
     def sample_actions(self, observations: list[dict], caches: list[DemoCache],
@@ -423,7 +445,7 @@ class ContextFlowPolicy(nn.Module):
             predict = lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
                                                      feats)
         path = self._path(batch.demos)
-        prior = self._prior(None if path is None else path[idx], batch.obs)
+        prior = self._prior(None if path is None else path[idx], batch.obs, sampling=False)
         target = batch.actions if prior is None else batch.actions - prior.to(batch.actions.dtype)
         out = self.head.loss(predict, target, weight)
         if estimate is not None:

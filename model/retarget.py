@@ -65,7 +65,8 @@ def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stat
     k = len(ALIGN_DIMS)
     out = path.clone()
     hand_dims = [k + d for d in HAND_ACTION_DIMS]
-    grip = stats.unnormalize_dims(path[..., k:], "actions", [path.shape[-1] - k + GRIPPER_ACTION_DIM])[..., 0]
+    # the gripper's dim among the real ones (a model's path pads its actions to pad_dim)
+    grip = stats.unnormalize_dims(path[..., k:], "actions", [stats.action_dim + GRIPPER_ACTION_DIM])[..., 0]
     scale = stats.scale_dims("actions", list(HAND_ACTION_DIMS), path.device)
     for b in range(path.shape[0]):
         valid = torch.isfinite(path[b, :, 0])

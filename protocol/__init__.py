@@ -6,6 +6,7 @@ from .episode import Episode
 from .errors import ContextFlowError, ProtocolError, ValidationError
 from .images import resize_with_pad, rotate_180, to_channels_last
 from .messages import (
+    FEATURE_RETARGET,
     FEATURE_RTC,
     OP_KEY,
     OPS,
@@ -32,7 +33,7 @@ from .messages import (
 from .subsample import DemoSpec, frame_indices, sequence_indices, subsample_episode
 
 __all__ = [
-    "DEFAULT_MAX_FRAME_BYTES", "DEFAULT_MAX_FRAME_ELEMENTS", "FEATURE_RTC", "OPS", "OP_KEY", "PLAIN_OP", "PROTOCOL",
+    "DEFAULT_MAX_FRAME_BYTES", "DEFAULT_MAX_FRAME_ELEMENTS", "FEATURE_RETARGET", "FEATURE_RTC", "OPS", "OP_KEY", "PLAIN_OP", "PROTOCOL",
     "ContextFlowError", "DemoSpec", "Episode", "Infer", "Limits", "Metadata", "Observation", "Op", "ProtocolError",
     "RealTimeChunking", "Reset", "SetDemo", "ValidationError", "check_protocol", "error_text", "frame_indices",
     "make_set_demo", "op_named", "packb", "parse_episode",

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n&contextflow/protocol/contextflow.proto\x12\x0e\x63ontextflow.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\x8c\x01\n\x07Request\x12+\n\x08set_demo\x18\x01 \x01(\x0b\x32\x17.contextflow.v1.SetDemoH\x00\x12&\n\x05infer\x18\x02 \x01(\x0b\x32\x15.contextflow.v1.InferH\x00\x12&\n\x05reset\x18\x03 \x01(\x0b\x32\x15.contextflow.v1.ResetH\x00\x42\x04\n\x02op\"0\n\x07SetDemo\x12%\n\x04\x64\x65mo\x18\x01 \x01(\x0b\x32\x17.contextflow.v1.Episode\"1\n\x05Infer\x12(\n\x03obs\x18\x01 \x01(\x0b\x32\x1b.contextflow.v1.Observation\"\x07\n\x05Reset\"\xf5\x01\n\x07\x45pisode\x12\x33\n\x06images\x18\x01 \x03(\x0b\x32#.contextflow.v1.Episode.ImagesEntry\x12%\n\x05state\x18\x02 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\'\n\x07\x61\x63tions\x18\x03 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\x13\n\x06prompt\x18\x04 \x01(\tH\x00\x88\x01\x01\x1a\x45\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12%\n\x05value\x18\x02 \x01(\x0b\x32\x16.contextflow.v1.Tensor:\x02\x38\x01\x42\t\n\x07_prompt\"\xc1\x02\n\x0bObservation\x12\x37\n\x06images\x18\x01 \x03(\x0b\x32\'.contextflow.v1.Observation.ImagesEntry\x12%\n\x05state\x18\x02 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\x13\n\x06prompt\x18\x03 \x01(\tH\x00\x88\x01\x01\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x01\x88\x01\x01\x12\x14\n\x07\x64\x65mo_id\x18\x05 \x01(\tH\x02\x88\x01\x01\x12-\n\x03rtc\x18\x06 \x01(\x0b\x32 .contextflow.v1.RealTimeChunking\x1a\x45\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12%\n\x05value\x18\x02 \x01(\x0b\x32\x16.contextflow.v1.Tensor:\x02\x38\x01\x42\t\n\x07_promptB\x07\n\x05_seedB\n\n\x08_demo_id\"\xc0\x01\n\x10RealTimeChunking\x12,\n\x0cprev_actions\x18\x01 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\x12\n\x05\x64\x65lay\x18\x02 \x01(\x03H\x00\x88\x01\x01\x12\x14\n\x07horizon\x18\x03 \x01(\x03H\x01\x88\x01\x01\x12\x11\n\x04\x62\x65ta\x18\x04 \x01(\x01H\x02\x88\x01\x01\x12\x15\n\x08jacobian\x18\x05 \x01(\x08H\x03\x88\x01\x01\x42\x08\n\x06_delayB\n\n\x08_horizonB\x07\n\x05_betaB\x0b\n\t_jacobian\"\xf4\x01\n\x05Reply\x12\x32\n\x08metadata\x18\x01 \x01(\x0b\x32\x1e.contextflow.v1.ServerMetadataH\x00\x12-\n\x08set_demo\x18\x02 \x01(\x0b\x32\x19.contextflow.v1.DemoReplyH\x00\x12+\n\x05infer\x18\x03 \x01(\x0b\x32\x1a.contextflow.v1.InferReplyH\x00\x12+\n\x05reset\x18\x04 \x01(\x0b\x32\x1a.contextflow.v1.ResetReplyH\x00\x12&\n\x05\x65rror\x18\x05 \x01(\x0b\x32\x15.contextflow.v1.ErrorH\x00\x42\x06\n\x04kind\"K\n\tDemoReply\x12\n\n\x02ok\x18\x01 \x01(\x08\x12\x0f\n\x07\x64\x65mo_id\x18\x02 \x01(\t\x12\x0e\n\x06\x63\x61\x63hed\x18\x03 \x01(\x08\x12\x11\n\tencode_ms\x18\x04 \x01(\x01\"j\n\nInferReply\x12\'\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\x33\n\rserver_timing\x18\x02 \x01(\x0b\x32\x1c.contextflow.v1.ServerTiming\"j\n\x0cServerTiming\x12\x10\n\x08infer_ms\x18\x01 \x01(\x01\x12\x10\n\x08queue_ms\x18\x02 \x01(\x01\x12\x12\n\nbatch_size\x18\x03 \x01(\x03\x12\x10\n\x08parse_ms\x18\x04 \x01(\x01\x12\x10\n\x08total_ms\x18\x05 \x01(\x01\"\x18\n\nResetReply\x12\n\n\x02ok\x18\x01 \x01(\x08\"D\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\x12\n\x05\x66ield\x18\x03 \x01(\tH\x00\x88\x01\x01\x42\x08\n\x06_field\"\x11\n\x0fMetadataRequest\"\x88\x02\n\x0eServerMetadata\x12\x0c\n\x04json\x18\x01 \x01(\t\x12\x10\n\x08protocol\x18\x02 \x01(\t\x12\x0e\n\x06preset\x18\x03 \x01(\t\x12\x0f\n\x07\x63\x61meras\x18\x04 \x03(\t\x12\x12\n\nimage_size\x18\x05 \x03(\x03\x12\x11\n\tstate_dim\x18\x06 \x01(\x03\x12\x12\n\naction_dim\x18\x07 \x01(\x03\x12\x16\n\x0e\x61\x63tion_horizon\x18\x08 \x01(\x03\x12\x12\n\nflow_steps\x18\t \x01(\x03\x12+\n\tdemo_spec\x18\n \x01(\x0b\x32\x18.contextflow.v1.DemoSpec\x12\x10\n\x08\x66\x65\x61tures\x18\x0b \x03(\t\x12\x0f\n\x07weights\x18\x0c \x01(\t\";\n\x08\x44\x65moSpec\x12\x0e\n\x06\x66rames\x18\x01 \x01(\x03\x12\x0e\n\x06states\x18\x02 \x01(\x03\x12\x0f\n\x07\x61\x63tions\x18\x03 \x01(\x03\"\x0f\n\rHealthRequest\".\n\x0bHealthReply\x12\x0f\n\x07serving\x18\x01 \x01(\x08\x12\x0e\n\x06status\x18\x02 \x01(\t2\xdf\x01\n\x0b\x43ontextFlow\x12=\n\x07Session\x12\x17.contextflow.v1.Request\x1a\x15.contextflow.v1.Reply(\x01\x30\x01\x12K\n\x08Metadata\x12\x1f.contextflow.v1.MetadataRequest\x1a\x1e.contextflow.v1.ServerMetadata\x12\x44\n\x06Health\x12\x1d.contextflow.v1.HealthRequest\x1a\x1b.contextflow.v1.HealthReplyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n&contextflow/protocol/contextflow.proto\x12\x0e\x63ontextflow.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\x8c\x01\n\x07Request\x12+\n\x08set_demo\x18\x01 \x01(\x0b\x32\x17.contextflow.v1.SetDemoH\x00\x12&\n\x05infer\x18\x02 \x01(\x0b\x32\x15.contextflow.v1.InferH\x00\x12&\n\x05reset\x18\x03 \x01(\x0b\x32\x15.contextflow.v1.ResetH\x00\x42\x04\n\x02op\"0\n\x07SetDemo\x12%\n\x04\x64\x65mo\x18\x01 \x01(\x0b\x32\x17.contextflow.v1.Episode\"1\n\x05Infer\x12(\n\x03obs\x18\x01 \x01(\x0b\x32\x1b.contextflow.v1.Observation\"\x07\n\x05Reset\"\x80\x03\n\x07\x45pisode\x12\x33\n\x06images\x18\x01 \x03(\x0b\x32#.contextflow.v1.Episode.ImagesEntry\x12%\n\x05state\x18\x02 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\'\n\x07\x61\x63tions\x18\x03 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\x13\n\x06prompt\x18\x04 \x01(\tH\x00\x88\x01\x01\x12=\n\x0b\x63\x61libration\x18\x05 \x03(\x0b\x32(.contextflow.v1.Episode.CalibrationEntry\x1a\x45\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12%\n\x05value\x18\x02 \x01(\x0b\x32\x16.contextflow.v1.Tensor:\x02\x38\x01\x1aJ\n\x10\x43\x61librationEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12%\n\x05value\x18\x02 \x01(\x0b\x32\x16.contextflow.v1.Tensor:\x02\x38\x01\x42\t\n\x07_prompt\"\xef\x02\n\x0bObservation\x12\x37\n\x06images\x18\x01 \x03(\x0b\x32\'.contextflow.v1.Observation.ImagesEntry\x12%\n\x05state\x18\x02 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\x13\n\x06prompt\x18\x03 \x01(\tH\x00\x88\x01\x01\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x01\x88\x01\x01\x12\x14\n\x07\x64\x65mo_id\x18\x05 \x01(\tH\x02\x88\x01\x01\x12-\n\x03rtc\x18\x06 \x01(\x0b\x32 .contextflow.v1.RealTimeChunking\x12\x1a\n\repisode_start\x18\x07 \x01(\x08H\x03\x88\x01\x01\x1a\x45\n\x0bImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12%\n\x05value\x18\x02 \x01(\x0b\x32\x16.contextflow.v1.Tensor:\x02\x38\x01\x42\t\n\x07_promptB\x07\n\x05_seedB\n\n\x08_demo_idB\x10\n\x0e_episode_start\"\xc0\x01\n\x10RealTimeChunking\x12,\n\x0cprev_actions\x18\x01 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\x12\n\x05\x64\x65lay\x18\x02 \x01(\x03H\x00\x88\x01\x01\x12\x14\n\x07horizon\x18\x03 \x01(\x03H\x01\x88\x01\x01\x12\x11\n\x04\x62\x65ta\x18\x04 \x01(\x01H\x02\x88\x01\x01\x12\x15\n\x08jacobian\x18\x05 \x01(\x08H\x03\x88\x01\x01\x42\x08\n\x06_delayB\n\n\x08_horizonB\x07\n\x05_betaB\x0b\n\t_jacobian\"\xf4\x01\n\x05Reply\x12\x32\n\x08metadata\x18\x01 \x01(\x0b\x32\x1e.contextflow.v1.ServerMetadataH\x00\x12-\n\x08set_demo\x18\x02 \x01(\x0b\x32\x19.contextflow.v1.DemoReplyH\x00\x12+\n\x05infer\x18\x03 \x01(\x0b\x32\x1a.contextflow.v1.InferReplyH\x00\x12+\n\x05reset\x18\x04 \x01(\x0b\x32\x1a.contextflow.v1.ResetReplyH\x00\x12&\n\x05\x65rror\x18\x05 \x01(\x0b\x32\x15.contextflow.v1.ErrorH\x00\x42\x06\n\x04kind\"K\n\tDemoReply\x12\n\n\x02ok\x18\x01 \x01(\x08\x12\x0f\n\x07\x64\x65mo_id\x18\x02 \x01(\t\x12\x0e\n\x06\x63\x61\x63hed\x18\x03 \x01(\x08\x12\x11\n\tencode_ms\x18\x04 \x01(\x01\"\x96\x01\n\nInferReply\x12\'\n\x07\x61\x63tions\x18\x01 \x01(\x0b\x32\x16.contextflow.v1.Tensor\x12\x33\n\rserver_timing\x18\x02 \x01(\x0b\x32\x1c.contextflow.v1.ServerTiming\x12*\n\x08retarget\x18\x03 \x01(\x0b\x32\x18.contextflow.v1.Retarget\"3\n\x08Retarget\x12\x10\n\x08object_m\x18\x01 \x03(\x01\x12\x15\n\rdestination_m\x18\x02 \x03(\x01\"j\n\x0cServerTiming\x12\x10\n\x08infer_ms\x18\x01 \x01(\x01\x12\x10\n\x08queue_ms\x18\x02 \x01(\x01\x12\x12\n\nbatch_size\x18\x03 \x01(\x03\x12\x10\n\x08parse_ms\x18\x04 \x01(\x01\x12\x10\n\x08total_ms\x18\x05 \x01(\x01\"\x18\n\nResetReply\x12\n\n\x02ok\x18\x01 \x01(\x08\"D\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\x12\n\x05\x66ield\x18\x03 \x01(\tH\x00\x88\x01\x01\x42\x08\n\x06_field\"\x11\n\x0fMetadataRequest\"\x88\x02\n\x0eServerMetadata\x12\x0c\n\x04json\x18\x01 \x01(\t\x12\x10\n\x08protocol\x18\x02 \x01(\t\x12\x0e\n\x06preset\x18\x03 \x01(\t\x12\x0f\n\x07\x63\x61meras\x18\x04 \x03(\t\x12\x12\n\nimage_size\x18\x05 \x03(\x03\x12\x11\n\tstate_dim\x18\x06 \x01(\x03\x12\x12\n\naction_dim\x18\x07 \x01(\x03\x12\x16\n\x0e\x61\x63tion_horizon\x18\x08 \x01(\x03\x12\x12\n\nflow_steps\x18\t \x01(\x03\x12+\n\tdemo_spec\x18\n \x01(\x0b\x32\x18.contextflow.v1.DemoSpec\x12\x10\n\x08\x66\x65\x61tures\x18\x0b \x03(\t\x12\x0f\n\x07weights\x18\x0c \x01(\t\";\n\x08\x44\x65moSpec\x12\x0e\n\x06\x66rames\x18\x01 \x01(\x03\x12\x0e\n\x06states\x18\x02 \x01(\x03\x12\x0f\n\x07\x61\x63tions\x18\x03 \x01(\x03\"\x0f\n\rHealthRequest\".\n\x0bHealthReply\x12\x0f\n\x07serving\x18\x01 \x01(\x08\x12\x0e\n\x06status\x18\x02 \x01(\t2\xdf\x01\n\x0b\x43ontextFlow\x12=\n\x07Session\x12\x17.contextflow.v1.Request\x1a\x15.contextflow.v1.Reply(\x01\x30\x01\x12K\n\x08Metadata\x12\x1f.contextflow.v1.MetadataRequest\x1a\x1e.contextflow.v1.ServerMetadata\x12\x44\n\x06Health\x12\x1d.contextflow.v1.HealthRequest\x1a\x1b.contextflow.v1.HealthReplyb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,6 +33,8 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_EPISODE_IMAGESENTRY']._loaded_options = None
   _globals['_EPISODE_IMAGESENTRY']._serialized_options = b'8\001'
+  _globals['_EPISODE_CALIBRATIONENTRY']._loaded_options = None
+  _globals['_EPISODE_CALIBRATIONENTRY']._serialized_options = b'8\001'
   _globals['_OBSERVATION_IMAGESENTRY']._loaded_options = None
   _globals['_OBSERVATION_IMAGESENTRY']._serialized_options = b'8\001'
   _globals['_TENSOR']._serialized_start=58
@@ -46,37 +48,41 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_RESET']._serialized_start=356
   _globals['_RESET']._serialized_end=363
   _globals['_EPISODE']._serialized_start=366
-  _globals['_EPISODE']._serialized_end=611
-  _globals['_EPISODE_IMAGESENTRY']._serialized_start=531
-  _globals['_EPISODE_IMAGESENTRY']._serialized_end=600
-  _globals['_OBSERVATION']._serialized_start=614
-  _globals['_OBSERVATION']._serialized_end=935
-  _globals['_OBSERVATION_IMAGESENTRY']._serialized_start=531
-  _globals['_OBSERVATION_IMAGESENTRY']._serialized_end=600
-  _globals['_REALTIMECHUNKING']._serialized_start=938
-  _globals['_REALTIMECHUNKING']._serialized_end=1130
-  _globals['_REPLY']._serialized_start=1133
-  _globals['_REPLY']._serialized_end=1377
-  _globals['_DEMOREPLY']._serialized_start=1379
-  _globals['_DEMOREPLY']._serialized_end=1454
-  _globals['_INFERREPLY']._serialized_start=1456
-  _globals['_INFERREPLY']._serialized_end=1562
-  _globals['_SERVERTIMING']._serialized_start=1564
-  _globals['_SERVERTIMING']._serialized_end=1670
-  _globals['_RESETREPLY']._serialized_start=1672
-  _globals['_RESETREPLY']._serialized_end=1696
-  _globals['_ERROR']._serialized_start=1698
-  _globals['_ERROR']._serialized_end=1766
-  _globals['_METADATAREQUEST']._serialized_start=1768
-  _globals['_METADATAREQUEST']._serialized_end=1785
-  _globals['_SERVERMETADATA']._serialized_start=1788
-  _globals['_SERVERMETADATA']._serialized_end=2052
-  _globals['_DEMOSPEC']._serialized_start=2054
-  _globals['_DEMOSPEC']._serialized_end=2113
-  _globals['_HEALTHREQUEST']._serialized_start=2115
-  _globals['_HEALTHREQUEST']._serialized_end=2130
-  _globals['_HEALTHREPLY']._serialized_start=2132
-  _globals['_HEALTHREPLY']._serialized_end=2178
-  _globals['_CONTEXTFLOW']._serialized_start=2181
-  _globals['_CONTEXTFLOW']._serialized_end=2404
+  _globals['_EPISODE']._serialized_end=750
+  _globals['_EPISODE_IMAGESENTRY']._serialized_start=594
+  _globals['_EPISODE_IMAGESENTRY']._serialized_end=663
+  _globals['_EPISODE_CALIBRATIONENTRY']._serialized_start=665
+  _globals['_EPISODE_CALIBRATIONENTRY']._serialized_end=739
+  _globals['_OBSERVATION']._serialized_start=753
+  _globals['_OBSERVATION']._serialized_end=1120
+  _globals['_OBSERVATION_IMAGESENTRY']._serialized_start=594
+  _globals['_OBSERVATION_IMAGESENTRY']._serialized_end=663
+  _globals['_REALTIMECHUNKING']._serialized_start=1123
+  _globals['_REALTIMECHUNKING']._serialized_end=1315
+  _globals['_REPLY']._serialized_start=1318
+  _globals['_REPLY']._serialized_end=1562
+  _globals['_DEMOREPLY']._serialized_start=1564
+  _globals['_DEMOREPLY']._serialized_end=1639
+  _globals['_INFERREPLY']._serialized_start=1642
+  _globals['_INFERREPLY']._serialized_end=1792
+  _globals['_RETARGET']._serialized_start=1794
+  _globals['_RETARGET']._serialized_end=1845
+  _globals['_SERVERTIMING']._serialized_start=1847
+  _globals['_SERVERTIMING']._serialized_end=1953
+  _globals['_RESETREPLY']._serialized_start=1955
+  _globals['_RESETREPLY']._serialized_end=1979
+  _globals['_ERROR']._serialized_start=1981
+  _globals['_ERROR']._serialized_end=2049
+  _globals['_METADATAREQUEST']._serialized_start=2051
+  _globals['_METADATAREQUEST']._serialized_end=2068
+  _globals['_SERVERMETADATA']._serialized_start=2071
+  _globals['_SERVERMETADATA']._serialized_end=2335
+  _globals['_DEMOSPEC']._serialized_start=2337
+  _globals['_DEMOSPEC']._serialized_end=2396
+  _globals['_HEALTHREQUEST']._serialized_start=2398
+  _globals['_HEALTHREQUEST']._serialized_end=2413
+  _globals['_HEALTHREPLY']._serialized_start=2415
+  _globals['_HEALTHREPLY']._serialized_end=2461
+  _globals['_CONTEXTFLOW']._serialized_start=2464
+  _globals['_CONTEXTFLOW']._serialized_end=2687
 # @@protoc_insertion_point(module_scope)

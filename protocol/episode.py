@@ -1,4 +1,5 @@
-"""`Episode`: one demonstration (images per camera, proprio states, actions, the task's prompt)."""
+"""`Episode`: one demonstration (images per camera, proprio states, actions, the task's prompt, and optionally the
+fixed cameras' calibration)."""
 
 from __future__ import annotations
 
@@ -9,12 +10,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-_PREFIX = "images/"
+_PREFIX, _CALIBRATION = "images/", "calibration/"
 
 
 @dataclass
 class Episode:
-    """images: {camera: uint8 [T, H, W, 3]}; state: float32 [T, Ds]; actions: float32 [T, Da]; prompt: str.
+    """images: {camera: uint8 [T, H, W, 3]}; state: float32 [T, Ds]; actions: float32 [T, Da]; prompt: str;
+    calibration: {camera: float64 [3, 4]} for cameras that stay put (docs/PROTOCOL.md §5.2): the projection of a
+    point in the frame of the state's hand position (metres, homogeneous) to a pixel (u right, v down; pixel i spans
+    [i, i + 1)) of that camera's images as they are here.
 
     A subsampled demo keeps this shape with fewer rows; its frame count may then differ from its state count.
     """
@@ -23,11 +27,13 @@ class Episode:
     state: np.ndarray
     actions: np.ndarray
     prompt: str = ""
+    calibration: dict[str, np.ndarray] = field(default_factory=dict)
     _hash: str | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.state = np.asarray(self.state, dtype=np.float32)
         self.actions = np.asarray(self.actions, dtype=np.float32)
+        self.calibration = {cam: np.asarray(p, dtype=np.float64) for cam, p in self.calibration.items()}
         counts = {cam: len(frames) for cam, frames in self.images.items()}
         if len(set(counts.values())) > 1:
             raise ValueError(f"every camera needs the same number of frames, got {counts}")
@@ -41,7 +47,10 @@ class Episode:
         return len(self.state)
 
     def to_wire(self) -> dict:
-        return {"images": dict(self.images), "state": self.state, "actions": self.actions, "prompt": self.prompt}
+        out = {"images": dict(self.images), "state": self.state, "actions": self.actions, "prompt": self.prompt}
+        if self.calibration:  # absent, not empty: a demo without it is the frame it always was
+            out["calibration"] = dict(self.calibration)
+        return out
 
     def content_hash(self) -> str:
         """sha256 over everything the model sees: equal demos share one encoded cache on the server."""
@@ -56,12 +65,17 @@ class Episode:
                 h.update(f"{arr.dtype.str}|{arr.shape}|".encode())
                 h.update(memoryview(arr).cast("B"))
             h.update(self.prompt.encode("utf-8"))
+            for cam in sorted(self.calibration):  # none: the hash a demo had before calibrations existed
+                arr = np.ascontiguousarray(self.calibration[cam])
+                h.update(f"{_CALIBRATION}{cam}|{arr.dtype.str}|{arr.shape}|".encode())
+                h.update(memoryview(arr).cast("B"))
             self._hash = h.hexdigest()
         return self._hash
 
     def save(self, path: str | os.PathLike) -> None:
         """Write a .npz holding only plain arrays (no pickled objects), readable with allow_pickle=False."""
         arrays = {_PREFIX + cam: frames for cam, frames in self.images.items()}
+        arrays.update({_CALIBRATION + cam: p for cam, p in self.calibration.items()})
         np.savez(path, state=self.state, actions=self.actions, prompt=np.array(self.prompt), **arrays)
 
     @classmethod
@@ -83,7 +97,13 @@ class Episode:
         if bad:
             raise ValueError(f"{path}: {_PREFIX}{bad[0]} must be frames [T,H,W,3], got a 0-d array")
         prompt = str(data["prompt"]) if "prompt" in data else ""
+        calibration = {k[len(_CALIBRATION):]: v for k, v in data.items() if k.startswith(_CALIBRATION)}
+        bad = [k for k, v in calibration.items() if v.shape != (3, 4)]
+        if bad:
+            raise ValueError(f"{path}: {_CALIBRATION}{bad[0]} must be a [3, 4] projection, got shape "
+                             f"{list(calibration[bad[0]].shape)}")
         try:
-            return cls(images=images, state=data["state"], actions=data["actions"], prompt=prompt)
+            return cls(images=images, state=data["state"], actions=data["actions"], prompt=prompt,
+                       calibration=calibration)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{path}: not a valid episode ({exc})") from exc

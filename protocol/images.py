@@ -57,15 +57,28 @@ def _resize_bilinear(img: np.ndarray, height: int, width: int) -> np.ndarray:
     return np.clip(out, 0, 255, out=out).astype(np.uint8)
 
 
+def pad_geometry(h: int, w: int, height: int, width: int) -> tuple[float, float, int, int]:
+    """resize_with_pad's map from an h x w image into height x width: (scale, scale, top, left)."""
+    scale = min(height / h, width / w)
+    new_h, new_w = max(1, round(h * scale)), max(1, round(w * scale))
+    return new_h / h, new_w / w, (height - new_h) // 2, (width - new_w) // 2
+
+
+def pad_pixels(h: int, w: int, height: int, width: int) -> np.ndarray:
+    """[3, 3] the pixel map (u right, v down, homogeneous; pixel i spans [i, i + 1)) of resize_with_pad from h x w to
+    height x width: what a camera's calibration for the original image becomes for the resized one."""
+    sy, sx, top, left = pad_geometry(h, w, height, width)
+    return np.array([[sx, 0.0, left], [0.0, sy, top], [0.0, 0.0, 1.0]])
+
+
 def resize_with_pad(img: np.ndarray, height: int, width: int) -> np.ndarray:
     """Fit [..., H, W, 3] uint8 into [..., height, width, 3] keeping the aspect ratio; pad with black, centered."""
     h, w = img.shape[-3], img.shape[-2]
     if (h, w) == (height, width):
         return img
-    scale = min(height / h, width / w)
-    new_h, new_w = max(1, round(h * scale)), max(1, round(w * scale))
+    sy, sx, top, left = pad_geometry(h, w, height, width)
+    new_h, new_w = round(h * sy), round(w * sx)
     resized = _resize_bilinear(img, new_h, new_w)
     out = np.zeros(img.shape[:-3] + (height, width, img.shape[-1]), dtype=np.uint8)
-    top, left = (height - new_h) // 2, (width - new_w) // 2
     out[..., top : top + new_h, left : left + new_w, :] = resized
     return out

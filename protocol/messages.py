@@ -20,7 +20,7 @@ import numpy as np
 from .codec import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_FRAME_ELEMENTS
 from .episode import Episode
 from .errors import ContextFlowError, ProtocolError, ValidationError, expected
-from .images import resize_with_pad, to_channels_last
+from .images import pad_pixels, resize_with_pad, to_channels_last
 from .subsample import DemoSpec, subsample_episode
 
 PROTOCOL = "contextflow/1"
@@ -28,6 +28,7 @@ OP_KEY = "op"
 OPENPI_LIBERO_IMAGES = ("observation/image", "observation/wrist_image")
 OPENPI_LIBERO_STATE = "observation/state"
 FEATURE_RTC = "rtc"  # metadata "features" entry: the server takes the "rtc" key of infer requests
+FEATURE_RETARGET = "retarget"  # the server moves the demo's path to where its objects are (a demo's `calibration`)
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,7 @@ class Observation:
     seed: int | None = None  # makes the flow noise reproducible (tests, debugging)
     demo_id: str | None = None  # content hash of a demo the server already holds
     rtc: RealTimeChunking | None = None  # absent: plain sampling
+    episode_start: bool = False  # a new episode starts here: a retargeting server localizes the demo's objects anew
 
     def to_model(self, prompt: str) -> dict[str, Any]:
         """The plain dict model.sample_actions takes (INTERFACES.md)."""
@@ -328,9 +330,12 @@ def parse_observation(d: Any, meta: Metadata, field: str = "") -> Observation:
     if demo_id is not None and not isinstance(demo_id, str):
         raise expected(prefix + "demo_id", "a string (a demo's content hash)", demo_id)
     rtc = d.get("rtc")
+    start = d.get("episode_start", False)
+    if not isinstance(start, (bool, np.bool_)):
+        raise expected(prefix + "episode_start", "true or false", start)
     return Observation(images=images, state=state, prompt=_prompt(d.get("prompt"), prefix + "prompt", meta.limits),
                        seed=None if seed is None else int(seed), demo_id=demo_id,
-                       rtc=None if rtc is None else parse_rtc(rtc, meta, prefix + "rtc"))
+                       rtc=None if rtc is None else parse_rtc(rtc, meta, prefix + "rtc"), episode_start=bool(start))
 
 
 def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
@@ -373,6 +378,7 @@ def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
             raise ValidationError(f"expected {lim.min_demo_steps} to {lim.max_demo_steps} steps, got {n_steps}",
                                   f"{field}.state")
     prompt = _prompt(d.get("prompt", ""), f"{field}.prompt", meta.limits) or ""
+    calibration = _calibration(d.get("calibration"), f"{field}.calibration", meta)
     # Subsample first, so only the kept frames are converted and resized.
     demo = subsample_episode(Episode(images=dict(raw_images), state=arrays["state"], actions=arrays["actions"], prompt=prompt), meta.demo_spec)
     images = {}
@@ -385,8 +391,28 @@ def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
             raise expected(f, "3 color channels, first or last", frames)
         if max(frames.shape[1:3]) > meta.limits.max_image_side or min(frames.shape[1:3]) < 1:
             raise expected(f, f"image sides between 1 and {meta.limits.max_image_side}", frames)
+        if cam in calibration:  # for the images as sent: now for them resized
+            calibration[cam] = pad_pixels(*frames.shape[1:3], *meta.image_size) @ calibration[cam]
         images[cam] = np.ascontiguousarray(resize_with_pad(frames, *meta.image_size))
-    return Episode(images=images, state=demo.state, actions=demo.actions, prompt=prompt)
+    return Episode(images=images, state=demo.state, actions=demo.actions, prompt=prompt, calibration=calibration)
+
+
+def _calibration(d: Any, field: str, meta: Metadata) -> dict[str, np.ndarray]:
+    """A demo's optional {camera: [3, 4] projection} (§5.2), as float64."""
+    if d is None:
+        return {}
+    if not isinstance(d, dict):
+        raise expected(field, f"a map of camera name to a [3, 4] projection, cameras {list(meta.cameras)}", d)
+    out = {}
+    for cam, value in d.items():
+        if cam not in meta.cameras:
+            raise ValidationError(f"unknown camera {cam!r}; this model's cameras are {list(meta.cameras)}",
+                                  f"{field}.{cam}", code="unknown_camera")
+        p = _numeric(value, f"{field}.{cam}", 2, "a [3, 4] projection matrix")
+        if p.shape != (3, 4):
+            raise expected(f"{field}.{cam}", "a [3, 4] projection matrix", p)
+        out[cam] = np.asarray(value, dtype=np.float64)
+    return out
 
 
 def parse_request(d: Any, meta: Metadata) -> Request:

@@ -52,4 +52,5 @@ def subsample_episode(episode: "Episode", spec: DemoSpec = DemoSpec()) -> "Episo
         state=np.ascontiguousarray(episode.state[sequence_indices(len(episode.state), spec.states)]),
         actions=np.ascontiguousarray(episode.actions[sequence_indices(len(episode.actions), spec.actions)]),
         prompt=episode.prompt,
+        calibration=episode.calibration,
     )

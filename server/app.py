@@ -19,6 +19,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from ..protocol import (
+    FEATURE_RETARGET,
     FEATURE_RTC,
     OP_KEY,
     OPS,
@@ -50,6 +51,7 @@ from .http import make_process_request
 from .limits import protocol_limits, published_limits
 from .loading import LoadedPolicy
 from .metrics import Metrics
+from .retargeting import demo_view, localize
 from .sessions import Demo, Session, SessionRegistry
 from .watchdog import connection_class, watch
 
@@ -80,6 +82,7 @@ class Outcome:
 class _Stored:
     cache: Any  # model DemoCache
     prompt: str
+    view: Any = None  # model DemoView when the server retargets and the demo came calibrated (retargeting.py)
 
 
 def metadata_for(loaded: LoadedPolicy, config: ServerConfig) -> Metadata:
@@ -88,12 +91,16 @@ def metadata_for(loaded: LoadedPolicy, config: ServerConfig) -> Metadata:
     request features the model supports ("features": "rtc" for real-time chunking, flow head only)."""
     c = loaded.policy.config
     features = [FEATURE_RTC] if getattr(loaded.policy, "supports_rtc", False) else []
+    sampling = loaded.policy.sampling
+    if sampling.retarget != "off":
+        features.append(FEATURE_RETARGET)
     return Metadata(
         preset=c.preset, cameras=tuple(c.cameras), image_size=tuple(c.image_size), state_dim=c.state_dim,
-        action_dim=c.action_dim, action_horizon=c.action_horizon, flow_steps=c.flow_steps,
+        action_dim=c.action_dim, action_horizon=c.action_horizon, flow_steps=sampling.flow_steps,
         demo_spec=DemoSpec(c.demo_frames, c.demo_states, c.demo_actions), limits=protocol_limits(config),
         extra={"attention": getattr(c, "attention", None), "weights": loaded.weights,
-               "precision": loaded.precision, "semantics": loaded.semantics, "features": features},
+               "precision": loaded.precision, "semantics": loaded.semantics, "features": features,
+               "sampling": sampling.to_dict()},
     )
 
 
@@ -418,8 +425,19 @@ class App:
                 "(or start the server with --default-demo)", "demo", code="no_demo",
             )
         rtc = obs.rtc.to_model() if obs.rtc is not None else None
-        actions, timing = await self.batcher.infer(obs.to_model(stored.prompt), stored.cache, obs.seed, rtc)
-        return {"actions": actions, "server_timing": timing}
+        cache, moved = stored.cache, None
+        if stored.view is not None:  # retargeting.py: localize on the episode's first observation, then keep it
+            key = session.demo.key
+            if obs.episode_start or session.localized is None or session.localized.key != key:
+                session.localized = await asyncio.to_thread(localize, self.policy, key, stored.cache, stored.view,
+                                                            obs.images)
+                moved = session.localized.estimate
+            cache = session.localized.cache
+        actions, timing = await self.batcher.infer(obs.to_model(stored.prompt), cache, obs.seed, rtc)
+        reply = {"actions": actions, "server_timing": timing}
+        if moved is not None:
+            reply["retarget"] = moved
+        return reply
 
     async def _store_demo(self, episode: Episode, pinned: bool = False) -> tuple[Demo, bool, float]:
         """Encode a demo once per content hash; (demo, whether it was already cached, encode ms)."""
@@ -445,7 +463,8 @@ class App:
                     f"the encoded demo needs {nbytes} bytes but the cache budget is {self.store.budget_bytes} "
                     "(--cache-bytes)", "demo", code="overloaded",
                 )
-            evicted = self.store.put(key, _Stored(cache, episode.prompt), nbytes, pinned=pinned)
+            evicted = self.store.put(key, _Stored(cache, episode.prompt, demo_view(self.policy, episode)), nbytes,
+                                     pinned=pinned)
             self._detach(evicted)
             self.metrics.cache_bytes.set(self.store.nbytes)
             self.metrics.cache_pool_bytes.set(self.pool.allocated_bytes)

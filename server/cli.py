@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
 from ..protocol.cli_help import HelpFormatter
-from .config import DTYPES, EVENT_LOOPS, ServerConfig
+from .config import DTYPES, EVENT_LOOPS, RETARGETS, ServerConfig
 
 log = logging.getLogger("contextflow.server")
 
@@ -44,6 +44,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=d.device, help="auto | cpu | cuda[:N]")
     p.add_argument("--dtype", default=d.dtype, choices=DTYPES,
                    help="compute precision: auto = bf16 autocast on a bf16-capable GPU, fp32 elsewhere")
+    p.add_argument("--flow-steps", type=int, help="Euler steps per chunk (unset: the checkpoint's sampling.json, "
+                                                  "else its config.json)")
+    p.add_argument("--correction-scale", type=float, help="with an action prior: the learned correction's weight, "
+                                                          "0 (the prior alone) to 1 (as trained); unset: the "
+                                                          "checkpoint's")
+    p.add_argument("--retarget", choices=RETARGETS, help="localize: move the demo's path to where its object and "
+                                                         "destination are now, read off each episode's first image "
+                                                         "through the demo's camera calibration (docs/SERVING.md); "
+                                                         "unset: the checkpoint's")
     p.add_argument("--default-demo", type=Path, help="Episode .npz every session starts with (openpi clients)")
     p.add_argument("--torch-threads", type=int, help="torch intra-op threads for CPU serving (unset: torch's)")
     knob("--max-sessions", int, "connections served at once")
@@ -114,6 +123,10 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
     for name in ("ping_interval_s", "ping_timeout_s", "rate_close_after_s"):
         if args[name] <= 0:
             p.error(f"--{_flag(name)} must be > 0")
+    if args["flow_steps"] is not None and args["flow_steps"] < 1:
+        p.error("--flow-steps must be >= 1")
+    if args["correction_scale"] is not None and not 0 <= args["correction_scale"] <= 1:
+        p.error("--correction-scale must be in [0, 1]")
     if args["session_burst"] < 1:
         p.error("--session-burst must be >= 1")
     if (args["tls_cert"] is None) != (args["tls_key"] is None):
@@ -184,7 +197,7 @@ async def _serve(config: ServerConfig, default_demo: "Episode | None") -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     loaded = await asyncio.to_thread(load_policy, config.ckpt, config.preset, config.device, config.torch_threads,
-                                   config.dtype)
+                                   config.dtype, config.sampling_overrides())
     app = App(loaded, config, default_demo=default_demo)
 
     def announce(scheme: str, host: str, port: int) -> None:

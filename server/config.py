@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 from pathlib import Path
 
 from ..protocol.codec import DEFAULT_MAX_FRAME_BYTES, DEFAULT_MAX_FRAME_ELEMENTS
 
 DTYPES = ("auto", "fp32", "bf16")
+RETARGETS = ("off", "localize")  # model/sampling.py's (the CLI must not import torch to print --help)
 EVENT_LOOPS = ("auto", "asyncio", "uvloop")
 
 
@@ -20,6 +22,10 @@ class ServerConfig:
     default_demo: Path | None = None  # Episode .npz every session starts with (for unmodified openpi clients)
     torch_threads: int | None = None  # CPU serving: intra-op threads; 1 avoids spin-wait collapse on a shared box
     dtype: str = "auto"  # compute precision: auto (bf16 autocast on a bf16-capable GPU, else fp32) | fp32 | bf16
+    # sampling (model/sampling.py): None keeps the checkpoint's sampling.json (or its config.json's) setting
+    flow_steps: int | None = None  # Euler steps per chunk
+    correction_scale: float | None = None  # with an action prior: the learned correction's weight (0: the prior)
+    retarget: str | None = None  # off | localize: the demo's path moved to where its objects are now
 
     # network
     host: str = "127.0.0.1"  # loopback only; 0.0.0.0 serves other machines (robots): then set auth_token
@@ -82,3 +88,7 @@ class ServerConfig:
 
     # shutdown
     drain_timeout_s: float = 30.0  # SIGTERM: how long in-flight requests may take before sessions are closed
+
+    def sampling_overrides(self) -> dict[str, Any]:
+        """The sampling settings the flags set (model/sampling.py names), for load_policy."""
+        return {k: v for k in ("flow_steps", "correction_scale", "retarget") if (v := getattr(self, k)) is not None}

@@ -87,7 +87,20 @@ def checkpoint_semantics(path: Path) -> dict[str, Any]:
 
 
 def load_policy(ckpt: Path | None, preset: str | None, device: str, torch_threads: int | None = None,
-                dtype: str = "auto") -> LoadedPolicy:
+                dtype: str = "auto", sampling: dict[str, Any] | None = None) -> LoadedPolicy:
+    """The policy to serve, its sampling settings overridden by `sampling` (ServerConfig.sampling_overrides)."""
+    loaded = _load(ckpt, preset, device, torch_threads, dtype)
+    if sampling:
+        policy = loaded.policy
+        try:
+            policy.set_sampling(policy.sampling.replace(**sampling))
+        except ValueError as exc:
+            raise NoModelError(f"{loaded.source}: {exc}") from exc
+    return loaded
+
+
+def _load(ckpt: Path | None, preset: str | None, device: str, torch_threads: int | None,
+          dtype: str) -> LoadedPolicy:
     import torch
 
     from ..model import CheckpointError, build_policy, load_checkpoint

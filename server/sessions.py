@@ -36,18 +36,21 @@ class Session:
         self.unread_since: float | None = None  # since when its write buffer has not drained (server/watchdog.py)
         self.budget: SessionBudget | None = None  # its request budget (server/budget.py); None: unlimited
         self.uses_model = True  # its last request was answered by the model: else its next yields to model calls
+        self.localized: Any = None  # its demo's path moved to this episode's scene (server/retargeting.py)
         self.use(default_demo)
 
     def use(self, demo: Demo | None) -> None:
         """Point this session at a stored demo (None: none); the store counts who references what."""
         if self.demo is not None:
             self._store.release(self.demo.key)
-        self.demo, self.evicted = demo, False
+        same = demo is not None and self.demo is not None and demo.key == self.demo.key
+        # the same demo again (an openpi client carries it in every frame) keeps the episode's retargeting
+        self.demo, self.evicted, self.localized = demo, False, self.localized if same else None
         if demo is not None:
             self._store.acquire(demo.key)
 
     def mark_evicted(self) -> None:
-        self.demo, self.evicted = None, True  # the store dropped the entry (and its reference count)
+        self.demo, self.evicted, self.localized = None, True, None  # the store dropped the entry (and its count)
 
     def reset(self) -> None:
         """Forget the session's demo; back to the server's default demo, if it has one."""

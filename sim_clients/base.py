@@ -54,6 +54,11 @@ class SimEnv(ABC):
     def close(self) -> None:
         """Free the renderer and the sim."""
 
+    def calibration(self) -> dict[str, np.ndarray]:
+        """{camera: [3, 4]} for the cameras that stay put: the projection of a point in the frame of the state's hand
+        position to a pixel of that camera's images at image_size (docs/PROTOCOL.md §5.2); {} when none is known."""
+        return {}
+
     def labels(self) -> dict[str, np.ndarray]:
         """Privileged per-frame labels for training-only supervision (object positions, segmentation); a driver
         that has none says so."""

@@ -80,6 +80,14 @@ def expert_demo(spec: SimSpec, env, after: int, seed: int, task: str) -> tuple[E
     raise RuntimeError(f"the expert failed {DEMO_ATTEMPTS} demo attempts for {env.prompt!r}")
 
 
+def calibrated(demo: Episode, env) -> Episode:
+    """The demo with the scene's fixed-camera calibration when it has none (a demo file recorded before episodes
+    carried it, in the same scene and at the same image size); unchanged otherwise."""
+    missing = {cam: p for cam, p in env.calibration().items()
+               if cam not in demo.calibration and demo.images[cam].shape[1:3] == tuple(env.image_size)}
+    return replace(demo, calibration={**demo.calibration, **missing}, _hash=None) if missing else demo
+
+
 class EvalPolicy:
     """What the executor calls: the client, with the --prompt override and the injected --latency-ms per request."""
 
@@ -195,6 +203,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
                 demo_source = f"expert, episode {index}"
             if prompt is not None:
                 demo = replace(demo, prompt=prompt, _hash=None)
+            demo = calibrated(demo, env)
             client.set_demo(demo)
             use_move(env, move, sim)  # the trials' layouts only: the demo above came from an unmoved one
             if max_steps:  # caps the trials only: a demo the expert collects above ran to the suite's limit

@@ -281,6 +281,10 @@ class LiberoEnv(SimEnv):
         k = np.array([[-f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])  # -f: mirrored
         return k @ np.hstack([rot.T, -rot.T @ d.cam_xpos[cid][:, None]])
 
+    def calibration(self) -> dict[str, np.ndarray]:
+        """The first camera (agentview) stays put; the wrist camera moves with the hand."""
+        return {"image": self.camera_projection("image")} if "image" in self.cameras else {}
+
     # --- privileged state for experts ---------------------------------------------------------------------------
     @property
     def raw(self):

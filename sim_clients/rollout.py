@@ -149,13 +149,15 @@ class EpisodeRecord:
     image_steps: list[int] = field(default_factory=list)  # the steps that were rendered
     images: dict[str, list[np.ndarray]] = field(default_factory=dict)  # camera -> frames at image_steps
     labels: dict[str, list[np.ndarray]] = field(default_factory=dict)  # env.labels() per step (labels=True)
+    calibration: dict[str, np.ndarray] = field(default_factory=dict)  # env.calibration() (fixed cameras)
 
     def to_episode(self) -> Episode:
         """The episode as a protocol `Episode` (needs a frame at every step: render_every=1)."""
         if len(self.image_steps) != self.steps:
             raise ValueError(f"an Episode needs a frame per step: {len(self.image_steps)} frames, {self.steps} steps")
         return Episode(images={cam: np.stack(frames) for cam, frames in self.images.items()},
-                       state=np.stack(self.states), actions=np.stack(self.actions), prompt=self.prompt)
+                       state=np.stack(self.states), actions=np.stack(self.actions), prompt=self.prompt,
+                       calibration=self.calibration)
 
 
 def run_episode(env: SimEnv, episode_index: int, agent: Agent, render_every: int = 1,
@@ -165,7 +167,7 @@ def run_episode(env: SimEnv, episode_index: int, agent: Agent, render_every: int
     start = time.perf_counter()
     env.reset(episode_index)
     agent.reset(env)
-    rec = EpisodeRecord(prompt=env.prompt, episode_index=episode_index)
+    rec = EpisodeRecord(prompt=env.prompt, episode_index=episode_index, calibration=env.calibration())
     while not env.done():
         if hasattr(agent, "needs_images"):
             render = agent.needs_images()

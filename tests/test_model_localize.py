@@ -25,7 +25,7 @@ def scene(cam: Camera, objects: list[tuple[np.ndarray, tuple[int, int, int]]], s
     size = cam.size[0]
     base = rng.uniform(150, 190, (size // 8 + 1, size // 8 + 1, 3)).repeat(8, 0).repeat(8, 1)[:size, :size]
     img = base.copy()
-    v, u = np.mgrid[:size, :size]
+    v, u = np.mgrid[:size, :size] + 0.5  # pixel centres
     for point, colour in objects:
         cu, cv = cam.project(point)
         r = 0.04 * cam.pixels_per_m(point)

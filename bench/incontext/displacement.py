@@ -16,7 +16,8 @@ both moved by each distance (contextflow-eval's move: seeded direction per trial
   (model/prior.py HAND_STEP_M): the ceiling of retargeting with a perfect localizer;
 - `localized`: the same retargeting with the displacement model/localize.py reads off the first observation's
   first camera (the demo's first frame matched against it through the camera's calibration): no sim state;
-- `model`: the checkpoint through contextflow-serve and contextflow-eval (--ckpt).
+- `model`: the checkpoint through contextflow-serve and contextflow-eval (--ckpt), served with --serve-flags
+  (`--retarget localize`: the server retargets the demo by what it localizes, the `localized` method served).
 
 `--swap-demos` is the control: each task is shown the other held-out task's demo of its suite, so a method that
 goes to the demo's object fails it. Writes OUT/displacement.json (every trial, with its move) and OUT/displacement.md; `--plot PNG` draws success
@@ -29,6 +30,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -167,11 +169,24 @@ def run_local(method: str, demos, tasks, move: Move | None, trials: int, replan:
     return rows
 
 
+def write_demos(folder: Path, demos: dict[str, tuple[Episode, dict]], tasks) -> Path:
+    """The demos as contextflow-eval --demo-from reads them (SUITE/*.npz, keyed by prompt): each under the prompt of
+    the task it is shown to, so a swapped demo reaches the other task."""
+    spec = get_sim("libero")
+    for suite, task in tasks:
+        env = spec.make_env(suite, task, (IMAGE_SIZE, IMAGE_SIZE), render=False)
+        demo = replace(demos[task_key(env.prompt)][0], prompt=env.prompt, _hash=None)
+        env.close()
+        (folder / suite).mkdir(parents=True, exist_ok=True)
+        demo.save(folder / suite / f"{task_key(env.prompt).replace(' ', '_')}.npz")
+    return folder
+
+
 def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: int, seed: int, replan: int,
-              bar) -> list[dict]:
+              bar, serve_flags: tuple[str, ...] = ()) -> list[dict]:
     from rtc_bench import serve
 
-    proc, url = serve(ckpt)
+    proc, url = serve(ckpt, *serve_flags)
     rows = []
     try:
         for suite in dict.fromkeys(s for s, _ in tasks):
@@ -246,6 +261,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dwell-cm", type=float, default=0.5, help="oracle: model/prior.py align's dwell_m, in cm")
     p.add_argument("--swap-demos", action="store_true", help="the control: each held-out task shown its suite's "
                    "other held-out task's demo (swap_demos.py's pairs); success must fall (points '+swapped demo')")
+    p.add_argument("--serve-flags", default="", help="model: contextflow-serve flags, e.g. '--retarget localize "
+                   "--correction-scale 0' (the point is named 'model' plus them)")
     p.add_argument("--report", action="store_true", help="run nothing: the table (and --plot) from OUT's results")
     p.add_argument("--plot", type=Path, help="also draw the curve here")
     args = p.parse_args(argv)
@@ -266,22 +283,23 @@ def main(argv: list[str] | None = None) -> None:
                                            destination_cm=cm if args.move in ("destination", "both") else (0.0, 0.0),
                                            seed=args.seed)
         bar.set_postfix(distance=dist, method=method)
-        if method == "model" and args.swap_demos:
-            raise SystemExit("--swap-demos: the model method reads demos from OUT/demos (write swapped ones with "
-                             "bench/incontext/swap_demos.py and evaluate with contextflow-eval --demo-from)")
         if method == "model":
-            rows = run_model(args.ckpt, args.out / "demos", tasks, move, args.trials, args.seed, args.replan, bar)
+            folder = write_demos(args.out / "demos_swapped", demos, tasks) if args.swap_demos else args.out / "demos"
+            rows = run_model(args.ckpt, folder, tasks, move, args.trials, args.seed, args.replan, bar,
+                             tuple(args.serve_flags.split()))
+            method = " ".join(["model", *args.serve_flags.split()])
         else:
             rows = run_local(method, demos, tasks, move, args.trials, args.replan, args.dwell_cm / 100, bar)
         method = method + "+swapped demo" if args.swap_demos else method
         key = (args.move, dist, method)
         points = [q for q in load_points(result_path) if (q["moved"], q["distance_cm"], q["method"]) != key]
         points.append({"moved": args.move, "distance_cm": dist, "method": method, "trials": args.trials,
-                       "seed": args.seed, **({"ckpt": args.ckpt} if method == "model" else {}), "rows": rows})
+                       "seed": args.seed, **({"ckpt": args.ckpt} if method.startswith("model") else {}),
+                       "rows": rows})
         result_path.write_text(json.dumps({"points": points}, indent=1))  # re-read first: runs may share OUT
     bar.close()
     points = load_points(result_path)
-    points.sort(key=lambda q: (q["moved"], q["distance_cm"], METHODS.index(q["method"].split("+")[0]), q["method"]))
+    points.sort(key=lambda q: (q["moved"], q["distance_cm"], METHODS.index(q["method"].split("+")[0].split()[0]), q["method"]))
     (args.out / "displacement.md").write_text(table(points))
     print(table(points))
     print(f"{time.perf_counter() - t0:.0f} s")

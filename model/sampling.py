@@ -1,0 +1,121 @@
+"""How a checkpoint samples: `SamplingConfig`, kept beside the weights as sampling.json (contextflow-serve's flags
+override it; the server's metadata reports it as "sampling").
+
+Training never reads these, so they are not the model's config: a checkpoint trained once serves with fewer flow
+steps, another correction weight or the demo retargeted to where the objects are now without new weights. A
+checkpoint without sampling.json samples as its config.json says (flow_steps, correction_scale), with the RTC
+defaults of model/rtc.py and no retargeting, exactly as before the file existed.
+
+- flow_steps: Euler (or DDIM) steps per chunk.
+- correction_scale: with an action prior, the learned correction's weight (0: the prior alone, 1: as trained).
+- rtc_beta, rtc_jacobian: real-time chunking's defaults when a request leaves them unset (model/rtc.py).
+- retarget: "off", or "localize": the demo's path is moved by how far its object and its destination moved since the
+  demo, read off the first observation of each episode through the camera's calibration (model/localize.py,
+  model/retarget.py; needs a demo sent with `calibration`, docs/PROTOCOL.md §5.2).
+- prior_dwell_m, prior_track_m: the action prior's alignment dwell and the hand's metres per unit action when it
+  tracks the path back (model/prior.py `prior_chunk`). Unset (null), they follow `retarget`: off, as the prior was
+  trained (no dwell, HAND_ACTION_M); localize, RETARGET_DWELL_M and the OSC's real pace (HAND_STEP_M), since a path
+  moved up to 15 cm is a long way back onto, and the demo's waits must not be replayed (docs/RESULTS.md "Objects
+  moved").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from typing import Any
+
+from .prior import HAND_ACTION_M, HAND_STEP_M
+from .rtc import RTCConfig
+
+SAMPLING = "sampling.json"  # beside config.json in a checkpoint folder
+RETARGETS = ("off", "localize")
+RETARGET_DWELL_M = 0.005  # the oracle's setting (bench/incontext/displacement.py --dwell-cm 0.5)
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    flow_steps: int = 10
+    correction_scale: float = 1.0
+    rtc_beta: float = RTCConfig.beta
+    rtc_jacobian: bool = RTCConfig.jacobian
+    retarget: str = "off"
+    prior_dwell_m: float | None = None
+    prior_track_m: float | None = None
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, field: str, what: str) -> None:
+            if not ok:
+                raise ValueError(f"sampling {field}: expected {what}, got {getattr(self, field)!r}")
+
+        need(isinstance(self.flow_steps, int) and not isinstance(self.flow_steps, bool) and 1 <= self.flow_steps
+             <= 1000, "flow_steps", "an integer in [1, 1000]")
+        for name, low, high in (("correction_scale", 0.0, 1.0), ("rtc_beta", 1e-6, 1e6), ("prior_dwell_m", 0.0, 0.1),
+                                ("prior_track_m", 1e-4, 1.0)):
+            value = getattr(self, name)
+            if name.startswith("prior_") and value is None:
+                continue
+            need(isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high, name,
+                 f"a number in [{low:g}, {high:g}]")
+        need(isinstance(self.rtc_jacobian, bool), "rtc_jacobian", "true or false")
+        need(self.retarget in RETARGETS, "retarget", f"one of {', '.join(RETARGETS)}")
+
+    @classmethod
+    def of_model(cls, config: Any) -> "SamplingConfig":
+        """A checkpoint's settings before sampling.json existed: its ModelConfig's flow_steps and correction_scale."""
+        return cls(flow_steps=config.flow_steps, correction_scale=config.correction_scale)
+
+    @property
+    def dwell_m(self) -> float:
+        if self.prior_dwell_m is not None:
+            return self.prior_dwell_m
+        return RETARGET_DWELL_M if self.retarget != "off" else 0.0
+
+    @property
+    def track_m(self) -> float:
+        if self.prior_track_m is not None:
+            return self.prior_track_m
+        return HAND_STEP_M if self.retarget != "off" else HAND_ACTION_M
+
+    def replace(self, **changes: Any) -> "SamplingConfig":
+        """These settings with `changes` (None values are left out: an unset command-line flag)."""
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def updated(self, d: dict[str, Any], source: str = SAMPLING) -> "SamplingConfig":
+        """These settings updated from a sampling.json map; an unknown key is refused, naming it."""
+        if not isinstance(d, dict):
+            raise ValueError(f"{source}: expected a JSON object, got {type(d).__name__}")
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown key {unknown[0]!r}; expected keys among {sorted(known)}")
+        if isinstance(d.get("correction_scale"), int) and not isinstance(d["correction_scale"], bool):
+            d = {**d, "correction_scale": float(d["correction_scale"])}
+        try:
+            return dataclasses.replace(self, **d)
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from exc
+
+
+def load_sampling(folder: str | os.PathLike, config: Any) -> SamplingConfig:
+    """A checkpoint folder's sampling settings: sampling.json over the ModelConfig's (SamplingConfig.of_model)."""
+    base = SamplingConfig.of_model(config)
+    path = os.path.join(os.fspath(folder), SAMPLING)
+    if not os.path.isfile(path):
+        return base
+    try:
+        with open(path) as f:
+            return base.updated(json.load(f), path)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+
+
+def save_sampling(sampling: SamplingConfig, folder: str | os.PathLike) -> None:
+    with open(os.path.join(os.fspath(folder), SAMPLING), "w") as f:
+        json.dump(sampling.to_dict(), f, indent=2)
+        f.write("\n")

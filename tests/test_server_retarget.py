@@ -1,0 +1,132 @@
+"""A server that retargets (`--retarget localize`, server/retargeting.py): a demo sent with its camera's calibration
+is moved to where its object is in each episode's first observation, per session, through the real client."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_grpc import BothPorts
+from test_model_localize import camera, scene
+
+from contextflow.client import ChunkExecutor, ContextFlowClient
+from contextflow.protocol import FEATURE_RETARGET, Episode, parse_episode, parse_observation
+
+RED, BLUE = (200, 40, 40), (40, 60, 200)
+OBJ, DEST = np.array([0.0, -0.1, 0.92]), np.array([0.05, 0.15, 0.92])
+MOVE = np.array([0.06, -0.08, 0.0])
+SIDE = 64  # the client's images; the tiny model sees 32 px, so the calibration is resized with them
+
+
+@pytest.fixture(scope="module")
+def prior_ckpt(tmp_path_factory):
+    """A tiny model with the demo_track prior, served as the prior alone (correction_scale 0: the answer is the
+    moved path's, whatever the random weights say) and retargeting."""
+    from contextflow.model import build_policy, save_checkpoint
+    from contextflow.model.config import get_config
+
+    policy = build_policy(get_config("tiny", action_prior="demo_track"), seed=5)
+    policy.set_sampling(policy.sampling.replace(correction_scale=0.0, retarget="localize"))
+    path = tmp_path_factory.mktemp("ckpt") / "retarget"
+    save_checkpoint(policy, path)
+    return path, policy
+
+
+@pytest.fixture(scope="module")
+def server(prior_ckpt):
+    pytest.importorskip("grpc")
+    srv = BothPorts(["--ckpt", str(prior_ckpt[0])])
+    yield srv
+    srv.stop()
+
+
+def demo(calibrated: bool = True) -> Episode:
+    """Reach the object, close, carry to the destination, open: 40 steps in front of a fixed camera."""
+    n, k = 40, np.arange(40)
+    hand = np.where((k < 15)[:, None], OBJ + [0, 0, 0.1] * (1 - k[:, None] / 15),
+                    np.where((k < 22)[:, None], OBJ, DEST + [0, 0, 0.1]))  # grasp at row 15, carry from 22
+    state = np.zeros((n, 8), np.float32)
+    state[:, :3] = hand
+    state[:, 6] = np.where((k >= 15) & (k < 30), 0.01, 0.04)
+    actions = np.zeros((n, 7), np.float32)
+    actions[:, -1] = np.where((k >= 15) & (k < 30), 1.0, -1.0)
+    cam = camera(SIDE)
+    frame = scene(cam, [(OBJ, RED), (DEST, BLUE)])
+    images = {"image": np.repeat(frame[None], n, 0), "wrist_image": np.zeros((n, SIDE, SIDE, 3), np.uint8)}
+    return Episode(images, state, actions, "put the red thing on the blue one",
+                   calibration={"image": cam.projection} if calibrated else {})
+
+
+def observation(moved: np.ndarray) -> dict:
+    cam = camera(SIDE)
+    return {"images": {"image": scene(cam, [(OBJ + moved, RED), (DEST, BLUE)]),
+                       "wrist_image": np.zeros((SIDE, SIDE, 3), np.uint8)},
+            "state": np.array([0.0, -0.1, 1.0, 0, 0, 0, 0.04, -0.04], np.float32)}
+
+
+def test_the_first_observation_of_an_episode_is_localized_and_answered_with_the_moved_path(server, prior_ckpt):
+    _, policy = prior_ckpt
+    with ContextFlowClient(server.url) as client:
+        assert FEATURE_RETARGET in client.metadata["features"]
+        assert client.metadata["sampling"]["retarget"] == "localize"
+        client.set_demo(demo())
+        obs = observation(MOVE)
+        actions = client.infer({**obs, "episode_start": True})
+        found = client.last_reply["retarget"]
+        assert np.linalg.norm(np.array(found["object_m"])[:2] - MOVE[:2]) < 0.02  # the tiny model's 32 px
+        assert np.linalg.norm(found["destination_m"]) < 0.02
+        # what the in-process model answers with that displacement, on the demo and image the server saw
+        meta = client.meta
+        wire = parse_episode(demo().to_wire(), meta)
+        from contextflow.model.localize import DemoView
+
+        d_obj, d_dest = DemoView.of(wire.to_wire(), meta.cameras).locate(parse_observation(obs, meta).images)
+        np.testing.assert_allclose(found["object_m"], d_obj, atol=1e-9)
+        cache = policy.retargeted(policy.encode_demo(wire.to_wire()), d_obj, d_dest)
+        want = policy.sample_actions([parse_observation(obs, meta).to_model(wire.prompt)], [cache])[0]
+        np.testing.assert_allclose(actions, want, atol=1e-5)
+        unmoved = policy.sample_actions([parse_observation(obs, meta).to_model(wire.prompt)],
+                                        [policy.encode_demo(wire.to_wire())])[0]
+        assert np.abs(actions - unmoved).max() > 1e-3  # the move changed the answer
+
+        # later observations of the episode keep that path, with no new estimate, even if the scene changes
+        again = client.infer(observation(np.zeros(3)))
+        assert "retarget" not in client.last_reply
+        np.testing.assert_allclose(again, want, atol=1e-5)
+        # the next episode (the executor marks its first observation) is localized anew
+        executor = ChunkExecutor(client, replan_every=5)
+        executor.reset()
+        executor.step(observation(np.zeros(3)))
+        assert np.linalg.norm(client.last_reply["retarget"]["object_m"]) < 0.02
+
+
+def test_a_demo_without_calibration_is_served_as_shown(server):
+    with ContextFlowClient(server.url) as client:
+        client.set_demo(demo(calibrated=False))
+        client.infer({**observation(MOVE), "episode_start": True})
+        assert "retarget" not in client.last_reply
+
+
+def test_a_bad_calibration_is_refused_naming_the_field(server):
+    with ContextFlowClient(server.url) as client:
+        bad = demo()
+        bad.calibration = {"image": np.zeros((3, 3))}
+        with pytest.raises(Exception, match=r"demo\.calibration\.image") as err:
+            client.set_demo(bad)
+        assert "[3, 4]" in str(err.value)
+        with pytest.raises(Exception, match=r"unknown camera 'side'"):
+            client.set_demo(Episode(bad.images, bad.state, bad.actions, calibration={"side": np.eye(3, 4)}))
+        with pytest.raises(Exception, match="episode_start"):
+            client.infer({**observation(MOVE), "episode_start": "yes"})
+        client.set_demo(demo())  # the session goes on
+        assert client.infer(observation(MOVE)).shape == (50, 7)
+
+
+def test_grpc_carries_the_calibration_the_start_and_the_estimate(server):
+    """The same exchange over grpc:// (Episode.calibration, Observation.episode_start, InferReply.retarget)."""
+    with ContextFlowClient(server.url) as ws, ContextFlowClient(server.grpc_url) as rpc:
+        for client in (ws, rpc):
+            client.set_demo(demo())
+            client.infer({**observation(MOVE), "episode_start": True}, seed=3)
+        for key in ("object_m", "destination_m"):
+            assert len(rpc.last_reply["retarget"][key]) == 3
+            np.testing.assert_allclose(rpc.last_reply["retarget"][key], ws.last_reply["retarget"][key], atol=1e-12)
