@@ -126,6 +126,16 @@ def _static(demo: np.ndarray, now: np.ndarray, h: int, w: int, reach: int) -> np
     return best
 
 
+def _twins(template: np.ndarray, demo: np.ndarray, away: np.ndarray, reach: int) -> np.ndarray:
+    """[H', W'] True within `reach` pixels of where the demo's own first frame already showed a look-alike of the
+    template (the second black bowl) at a window of `away`: a match there now is that look-alike, even when the
+    moved object landed next to it and its surroundings no longer look as in the demo (what `_static` needs)."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    like = np.pad((_ncc_map(template, demo) > STATIC_NCC) & away, reach)
+    return sliding_window_view(like, (2 * reach + 1, 2 * reach + 1)).any((-2, -1))
+
+
 def _subpixel(score: np.ndarray, i: int, j: int) -> tuple[float, float]:
     """The peak at (i, j) refined by a parabola through its neighbours along each axis."""
     def refine(a: float, b: float, c: float) -> float:
@@ -156,8 +166,10 @@ def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.nd
     dist_m = np.hypot(ii + r - cv, jj + r - cu) / ppm  # how far each candidate is shifted from the demo's patch
     # a look-alike that stood still since the demo (the second bowl) is not the one that moved; where the demo's
     # own object stood (within STILL_M) standing still is the answer
-    still = (_static(demo, now, 2 * r + 1, 2 * r + 1, max(1, int(round(STILL_M * ppm)))) > STATIC_NCC) \
-        & (dist_m > STILL_M)
+    reach = max(1, int(round(STILL_M * ppm)))
+    twins = _twins(template, demo, dist_m > 2 * radius_m, reach)  # a look-alike cannot overlap the object itself
+    still = (_static(demo, now, 2 * r + 1, 2 * r + 1, reach) > STATIC_NCC) | twins
+    still &= dist_m > STILL_M
     score = np.where(dist_m <= SEARCH_RADIUS_M, score - NEAR_WEIGHT * dist_m - STATIC_PENALTY * still, -np.inf)
     i, j = np.unravel_index(int(np.argmax(score)), score.shape)
     fi, fj = _subpixel(score, int(i), int(j))

@@ -1,19 +1,21 @@
 """The demo's path as the action prior (`ModelConfig.action_prior="demo_path"`): the model predicts a correction.
 
-Why (docs/RESULTS.md, session 12): LIBERO's initial states move the objects by 1-2 cm, and replaying the demo's own
-actions in the evaluation trials succeeds far more often on the held-out tasks than any trained checkpoint, which
-close 2-9 cm off the object there. Cue channels fed to the action tokens were ignored (sessions 8-11), because on
-the training data the task and the images already tell the model where to go. So the demo enters the output
-instead: for each observation the demo row whose state is nearest (`align`: the hand's position, its rotation
-and the fingers, in robot units) is found, and the prior chunk is the demo's normalized actions from that row on.
-The flow head models the chunk minus the prior; sampling adds it back. Copying the demo from where the robot is now is then
-what an untrained correction does, and training only has to learn the difference.
+Why (docs/RESULTS.md, 2026-12-22, "the demo's path as the action prior"): LIBERO's initial states move the objects
+by 1-2 cm, and replaying the demo's own actions in the evaluation trials succeeds far more often on the held-out
+tasks than any trained checkpoint, which close 2-9 cm off the object there. Cue channels fed to the action tokens
+were ignored (RESULTS 2026-12-17 to 2026-12-21), because on the training data the task and the images already tell
+the model where to go. So the demo enters the output instead: for each observation the demo row whose state is
+nearest (`align`: the hand's position, its rotation and the fingers, in robot units) is found, and the prior chunk
+is the demo's normalized actions from that row on. The flow head models the chunk minus the prior; sampling adds it
+back. Copying the demo from where the robot is now is then what an untrained correction does, and training only
+has to learn the difference.
 
 The same function serves training and sampling (the demo batch's subsampled, normalized rows, as `DemoCache`
 keeps them for a session), so the cached, uncached and training paths agree. The alignment is stateless: the
 gripper's fingers tell the approach from the carry, the rotation a turn in place (LIBERO's expert turns the hand
-first), the hand's position the rest. With no model at all this prior (`demo_track`) succeeds on 92.5% of the
-held-out trials at 10 per task (bench/incontext/replay_baseline.py, mode align_track).
+first), the hand's position the rest. With no model at all this prior (`demo_track`) succeeds on 67/80 = 83.8% of
+the held-out trials at 20 per task (docs/RESULTS.md). Serving can move the path to where the demo's objects are now
+(model/retarget.py, model/sampling.py `retarget`) and align and track it differently (`dwell_m`, `hand_m`).
 """
 
 from __future__ import annotations

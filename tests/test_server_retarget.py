@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import ServerProcess
 from test_grpc import BothPorts
 from test_model_localize import camera, scene
 
@@ -130,3 +131,26 @@ def test_grpc_carries_the_calibration_the_start_and_the_estimate(server):
         for key in ("object_m", "destination_m"):
             assert len(rpc.last_reply["retarget"][key]) == 3
             np.testing.assert_allclose(rpc.last_reply["retarget"][key], ws.last_reply["retarget"][key], atol=1e-12)
+
+
+def test_serve_flags_override_the_checkpoints_sampling_and_the_metadata_says_so(prior_ckpt):
+    srv = ServerProcess(["--ckpt", str(prior_ckpt[0]), "--retarget", "off", "--correction-scale", "0.25",
+                         "--flow-steps", "3"])
+    try:
+        with ContextFlowClient(srv.url) as client:
+            md = client.metadata
+        assert md["sampling"]["retarget"] == "off" and md["sampling"]["correction_scale"] == 0.25
+        assert md["flow_steps"] == md["sampling"]["flow_steps"] == 3
+        assert FEATURE_RETARGET not in md["features"]
+    finally:
+        srv.stop()
+
+
+def test_retargeting_a_model_without_a_prior_is_refused_at_start(tiny_ckpt):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "contextflow.server.cli", "--ckpt", str(tiny_ckpt), "--port", "0",
+                          "--retarget", "localize"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    assert "need a model with an action_prior" in out.stderr

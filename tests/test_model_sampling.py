@@ -1,0 +1,75 @@
+"""How a checkpoint samples (model/sampling.py): its config.json's settings unless sampling.json says otherwise, a
+bad file refused naming the key, and the settings really steer sampling."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from contextflow.model import build_policy, load_checkpoint, save_checkpoint
+from contextflow.model.checkpoint import CheckpointError
+from contextflow.model.config import get_config
+from contextflow.model.prior import HAND_ACTION_M, HAND_STEP_M
+from contextflow.model.sampling import SAMPLING, SamplingConfig
+
+
+def sample(policy, demo_seed: int = 1) -> np.ndarray:
+    rng = np.random.default_rng(demo_seed)
+    c = policy.config
+    demo = {"images": {cam: rng.integers(0, 256, (8, *c.image_size, 3), dtype=np.uint8) for cam in c.cameras},
+            "state": rng.normal(size=(128, c.state_dim)).astype(np.float32),
+            "actions": rng.normal(size=(128, c.action_dim)).astype(np.float32), "prompt": "x"}
+    obs = {"images": {cam: rng.integers(0, 256, (*c.image_size, 3), dtype=np.uint8) for cam in c.cameras},
+           "state": rng.normal(size=c.state_dim).astype(np.float32), "prompt": "x"}
+    return policy.sample_actions([obs], [policy.encode_demo(demo)], noise=policy.make_noise([3]))[0]
+
+
+def test_a_checkpoint_without_sampling_json_samples_as_its_config_says(tmp_path):
+    policy = build_policy(get_config("tiny", action_prior="demo_track", correction_scale=0.5), seed=2)
+    save_checkpoint(policy, tmp_path / "ckpt")
+    assert not (tmp_path / "ckpt" / SAMPLING).exists()
+    loaded = load_checkpoint(tmp_path / "ckpt")
+    assert loaded.sampling == SamplingConfig(flow_steps=10, correction_scale=0.5)
+    assert (loaded.sampling.dwell_m, loaded.sampling.track_m) == (0.0, HAND_ACTION_M)  # the prior as trained
+    np.testing.assert_array_equal(sample(loaded), sample(policy))
+
+
+def test_sampling_json_round_trips_and_steers_the_steps_and_the_correction(tmp_path):
+    policy = build_policy(get_config("tiny", action_prior="demo_track"), seed=2)
+    before = sample(policy)
+    policy.set_sampling(policy.sampling.replace(flow_steps=2, retarget="localize"))
+    save_checkpoint(policy, tmp_path / "ckpt")
+    stored = json.loads((tmp_path / "ckpt" / SAMPLING).read_text())
+    assert stored["flow_steps"] == 2 and stored["retarget"] == "localize" and stored["prior_dwell_m"] is None
+    loaded = load_checkpoint(tmp_path / "ckpt")
+    assert loaded.sampling == policy.sampling and loaded.sampling.track_m == HAND_STEP_M
+    two = build_policy(get_config("tiny", action_prior="demo_track", flow_steps=2), seed=2)
+    two.set_sampling(two.sampling.replace(retarget="localize"))
+    np.testing.assert_array_equal(sample(loaded), sample(two))  # the same as a model configured with 2 steps
+    assert np.abs(sample(loaded) - before).max() > 1e-4
+    loaded.set_sampling(loaded.sampling.replace(correction_scale=0.0))
+    alone = sample(loaded)
+    loaded.set_sampling(loaded.sampling.replace(flow_steps=7))
+    np.testing.assert_array_equal(sample(loaded), alone)  # the prior alone: the head (and its steps) not run
+
+
+@pytest.mark.parametrize("content, match", [
+    ({"flow_stepz": 3}, r"unknown key 'flow_stepz'"),
+    ({"correction_scale": 2}, r"correction_scale: expected a number in \[0, 1\]"),
+    ({"retarget": "teleport"}, r"retarget: expected one of off, localize"),
+    ([1, 2], r"expected a JSON object"),
+])
+def test_a_bad_sampling_json_is_refused_naming_the_file_and_the_key(tmp_path, content, match):
+    save_checkpoint(build_policy(get_config("tiny", action_prior="demo_track"), seed=2), tmp_path / "ckpt")
+    (tmp_path / "ckpt" / SAMPLING).write_text(json.dumps(content))
+    with pytest.raises(CheckpointError, match=match) as err:
+        load_checkpoint(tmp_path / "ckpt")
+    assert SAMPLING in str(err.value)
+
+
+def test_retargeting_or_a_correction_scale_needs_an_action_prior():
+    policy = build_policy("tiny", seed=2)
+    with pytest.raises(ValueError, match="need a model with an action_prior"):
+        policy.set_sampling(policy.sampling.replace(retarget="localize"))
