@@ -54,6 +54,13 @@ class SimEnv(ABC):
     def close(self) -> None:
         """Free the renderer and the sim."""
 
+    def view(self, size: int) -> dict[str, np.ndarray]:
+        """{camera: uint8 [size, size, 3]} for people (videos), upright, rendered at `size` rather than scaled up from
+        the model's images where the simulator can; this default scales the model's images."""
+        from ..protocol import resize_with_pad
+
+        return {cam: resize_with_pad(img, size, size) for cam, img in self.observation(render=True)["images"].items()}
+
     def calibration(self) -> dict[str, np.ndarray]:
         """{camera: [3, 4]} for the cameras that stay put: the projection of a point in the frame of the state's hand
         position to a pixel of that camera's images at image_size (docs/PROTOCOL.md §5.2); {} when none is known."""

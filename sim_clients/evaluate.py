@@ -53,6 +53,7 @@ from .sims import SIMS, SimSpec, get_sim, select_tasks, suite_help
 
 DEMO_LAYOUT_OFFSET = 100_000  # first episode index of the fresh layouts demos come from when none is left
 DEMO_ATTEMPTS = 8
+VIDEO_SIZE = 256  # videos are for people: each camera rendered at this size, every control step
 
 
 def load_demos(source: str | Path) -> dict[str, Sequence[Episode]]:
@@ -93,6 +94,7 @@ class EvalPolicy:
 
     def __init__(self, client: Any, prompt: str | None, latency_ms: float) -> None:
         self.client, self.prompt, self.latency_s = client, prompt, latency_ms / 1000.0
+        self.retarget: dict | None = None  # what the server localized at this episode's start (PROTOCOL §5.1.2)
 
     @property
     def metadata(self) -> dict:
@@ -103,7 +105,12 @@ class EvalPolicy:
             obs = {**obs, "prompt": self.prompt}
         if self.latency_s > 0:
             time.sleep(self.latency_s)
-        return self.client.infer(obs, rtc=rtc)
+        if obs.get("episode_start"):
+            self.retarget = None
+        actions = self.client.infer(obs, rtc=rtc)
+        found = self.client.last_reply.get("retarget")  # a retargeting server's estimate for this episode
+        self.retarget = found if found is not None else self.retarget
+        return actions
 
 
 def execution_summary(rows: list[dict]) -> dict:
@@ -157,7 +164,7 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
              api_key: str | None = None, max_steps: int | None = None, first_trial: int = 0, progress: bool = True,
              prompt: str | None = None, executor: str = "sync", latency_ms: float = 0.0,
              control_hz: float | None = None, rtc_jacobian: bool | None = None, move: Move | None = None,
-             log=print) -> dict:
+             video_size: int = VIDEO_SIZE, log=print) -> dict:
     from tqdm import tqdm
 
     from ..client import ContextFlowClient
@@ -214,27 +221,30 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
                 key = np.random.SeedSequence([seed, _task, current["trial"], t])
                 return int(key.generate_state(1)[0] % 2**31)
 
-            agent = PolicyAgent(EvalPolicy(client, prompt, latency_ms), replan_every=replan, mode=executor,
+            policy = EvalPolicy(client, prompt, latency_ms)
+            agent = PolicyAgent(policy, replan_every=replan, mode=executor,
                                 realtime_hz=control_hz, seed_for=seed_for, rtc_jacobian=rtc_jacobian)
             trial_rows, unplaced = [], []
             for trial in range(first_trial, first_trial + trials):
                 current["trial"] = trial
                 try:
-                    rec = run_episode(env, trial, agent, render_every=replan, keep_images=video_dir is not None)
+                    rec = run_episode(env, trial, agent, render_every=replan, keep_images=False,
+                                      film=video_size if video_dir is not None else 0)
                 except Unplaceable as exc:  # --move-*: this layout takes no such move; reported, not run
                     unplaced.append({"episode": trial, "unplaceable": str(exc)})
                     bar.update(1)
                     continue
                 trial_rows.append({"episode": trial, "success": rec.success, "steps": rec.steps,
                                    "seconds": round(rec.seconds, 2), **agent.episode_stats(),
-                                   **({"moved": env.moved.as_dict()} if getattr(env, "moved", None) else {})})
+                                   **({"moved": env.moved.as_dict()} if getattr(env, "moved", None) else {}),
+                                   **({"retarget": policy.retarget} if policy.retarget else {})})
                 if video_dir is not None:
                     from .video import side_by_side, write_mp4
 
-                    frames = side_by_side(demo, rec.images, rec.image_steps, tuple(env.cameras), image_size,
-                                          rec.success)
+                    frames = side_by_side(demo, rec.film, list(range(rec.steps)), tuple(env.cameras),
+                                          (video_size, video_size), rec.success)
                     write_mp4(Path(video_dir) / f"{suite}_{slug(task, 20)}_{slug(env.prompt, 60)}_trial{trial:03d}.mp4",
-                              frames, fps=spec.control_hz / replan)
+                              frames, fps=spec.control_hz)
                 bar.update(1)
                 wins = sum(r["success"] for r in trial_rows)
                 bar.set_postfix(task=number, success=f"{wins}/{len(trial_rows)}")
@@ -276,7 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--first-trial", type=int, default=0, help="initial configuration of the first trial")
     p.add_argument("--demo-from", help="demos to take, matched by task string: a folder of Episode .npz files or a "
                    "dataset contextflow-train reads (LeRobot v2.x/v3.0, LIBERO hdf5); unset: the expert records one")
-    p.add_argument("--video", help="write one side-by-side mp4 per trial here")
+    p.add_argument("--video", help="write one side-by-side mp4 per trial here: the demo left, the trial right, "
+                   "every control step, rendered at --video-size")
+    p.add_argument("--video-size", type=int, default=VIDEO_SIZE, help="the videos' camera tiles, in pixels")
     p.add_argument("--out", default="eval_results", help="folder for results.md and results.json")
     p.add_argument("--seed", type=int, default=7, help="seeds the sim layouts and the flow noise per trial step")
     p.add_argument("--replan", type=int, default=5, help="actions executed per inference (async/rtc: steps between "
@@ -307,7 +319,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         evaluate(args.server, args.sim, args.suite, args.tasks, args.trials, seed=args.seed, replan=args.replan,
-                 demo_from=args.demo_from, video_dir=args.video, out=args.out, render_size=args.render_size,
+                 demo_from=args.demo_from, video_dir=args.video, video_size=args.video_size, out=args.out,
+                 render_size=args.render_size,
                  fast_render=args.fast_render, api_key=args.api_key, max_steps=args.max_steps,
                  first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress,
                  executor=args.executor, latency_ms=args.latency_ms, control_hz=args.control_hz,

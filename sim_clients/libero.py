@@ -281,6 +281,9 @@ class LiberoEnv(SimEnv):
         k = np.array([[-f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])  # -f: mirrored
         return k @ np.hstack([rot.T, -rot.T @ d.cam_xpos[cid][:, None]])
 
+    def view(self, size: int) -> dict[str, np.ndarray]:
+        return {cam: np.ascontiguousarray(rotate_180(self.render_raw(cam, size))) for cam in self.cameras}
+
     def calibration(self) -> dict[str, np.ndarray]:
         """The first camera (agentview) stays put; the wrist camera moves with the hand."""
         return {"image": self.camera_projection("image")} if "image" in self.cameras else {}

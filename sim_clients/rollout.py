@@ -150,6 +150,7 @@ class EpisodeRecord:
     images: dict[str, list[np.ndarray]] = field(default_factory=dict)  # camera -> frames at image_steps
     labels: dict[str, list[np.ndarray]] = field(default_factory=dict)  # env.labels() per step (labels=True)
     calibration: dict[str, np.ndarray] = field(default_factory=dict)  # env.calibration() (fixed cameras)
+    film: dict[str, list[np.ndarray]] = field(default_factory=dict)  # env.view(film) every step (film > 0)
 
     def to_episode(self) -> Episode:
         """The episode as a protocol `Episode` (needs a frame at every step: render_every=1)."""
@@ -161,9 +162,10 @@ class EpisodeRecord:
 
 
 def run_episode(env: SimEnv, episode_index: int, agent: Agent, render_every: int = 1,
-                keep_images: bool = True, labels: bool = False) -> EpisodeRecord:
+                keep_images: bool = True, labels: bool = False, film: int = 0) -> EpisodeRecord:
     """Reset env to episode_index and run agent until env.done(); see the module docstring. With `labels`, the
-    sim's privileged labels (`env.labels()`: object positions, segmentation) are recorded at every step."""
+    sim's privileged labels (`env.labels()`: object positions, segmentation) are recorded at every step; with
+    `film` > 0, every step is also rendered for people at that size (`env.view`, rec.film: videos)."""
     start = time.perf_counter()
     env.reset(episode_index)
     agent.reset(env)
@@ -179,6 +181,8 @@ def run_episode(env: SimEnv, episode_index: int, agent: Agent, render_every: int
             rec.image_steps.append(rec.steps)
             for cam, img in obs["images"].items():
                 rec.images.setdefault(cam, []).append(img)
+        for cam, frame in (env.view(film).items() if film else ()):  # before the action, as the observation
+            rec.film.setdefault(cam, []).append(frame)
         for key, value in (env.labels().items() if labels else ()):  # every step, rendered or not
             rec.labels.setdefault(key, []).append(value)
         rec.states.append(np.asarray(obs["state"], dtype=np.float32))

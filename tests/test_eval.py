@@ -80,8 +80,9 @@ def test_eval_runs_a_trial_against_a_real_server(tiny_server, tmp_path):
     import imageio.v2 as imageio
 
     frames = [f for f in imageio.get_reader(str(video), format="FFMPEG")]  # (its len() is inf)
-    assert len(frames) == 2  # rendered at steps 0 and 5 only
-    assert frames[0].shape[1] > frames[0].shape[0]  # demo and rollout side by side
+    assert len(frames) == 10  # every control step, not only the 2 the model saw
+    # rendered for people: two cameras of 256 px stacked, demo and rollout side by side (the model saw 32 px)
+    assert frames[0].shape[0] == 2 * 256 and frames[0].shape[1] > 2 * 256
 
 
 @needs_libero
