@@ -116,6 +116,9 @@ def test_bundled_checkpoint_loads_with_the_patch_stem_and_answers_as_before():
     CPU's vector units may round the last bits differently, so there it is a float tolerance. Regenerate only for
     a deliberate change of the bundle, and then rewrite GOLDEN_MACHINE too."""
     policy = load_checkpoint(BUNDLE)
+    # at the sampling settings the golden was made with: the bundle now retargets (its sampling.json), which also
+    # aligns and tracks the prior at the retargeting pace (model/sampling.py)
+    policy.set_sampling(policy.sampling.replace(retarget="off"))
     assert policy.config.vision.stem == "patch" and hasattr(policy.vision, "patch_embed")
     actions, golden = bundle_actions(policy), np.load(GOLDEN)
     machine = json.loads(GOLDEN_MACHINE.read_text())

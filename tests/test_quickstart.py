@@ -1,5 +1,5 @@
-"""README command (a), end to end: the bundled checkpoint served with no --ckpt, one held-out LIBERO episode run
-through the client, the outcome printed and the video written."""
+"""README command (a), end to end: the bundled checkpoint served with no --ckpt, one held-out LIBERO episode with
+its object moved run through the client, the outcome printed and the video written."""
 
 from __future__ import annotations
 
@@ -25,6 +25,8 @@ def test_quickstart_runs_a_held_out_episode_on_the_bundled_checkpoint(tmp_path):
     assert "RANDOM WEIGHTS" not in run.stdout
     assert "task: 'pick up the milk and place it in the basket' (held out" in run.stdout
     assert "outcome: SUCCESS" in run.stdout or "outcome: failure" in run.stdout
+    # the object moved 10 cm from the layout, and the bundle (sampling.json: retarget) localized it
+    assert "moved: the object [" in run.stdout and "the server found it moved [" in run.stdout
     (video,) = (out / "videos").glob("*.mp4")
     assert video.stat().st_size > 10_000 and f"video: {video}" in run.stdout
     results = json.loads((out / "results.json").read_text())

@@ -53,6 +53,13 @@ def test_every_checkpoint_has_a_recipe():
         assert runs[0] == "scratch" and RECIPES["runs"][runs[-1]]["record"] == f"checkpoints/{name}"
 
 
+def test_a_checkpoints_sampling_json_is_its_recipes():
+    """sampling.json (how a checkpoint is served) is part of what the recipe rebuilds."""
+    for name, ckpt in RECIPES["checkpoints"].items():
+        path = ROOT / "checkpoints" / name / "sampling.json"
+        assert (json.loads(path.read_text()) if path.exists() else None) == ckpt.get("sampling"), name
+
+
 RECORDED = [run for run in RUNS if "record" in RECIPES["runs"][run]]  # the ablations' runs were lost
 
 
