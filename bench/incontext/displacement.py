@@ -52,6 +52,10 @@ from replay_baseline import HELD_OUT, AlignAgent  # noqa: E402
 from swap_demos import PAIRS  # noqa: E402
 
 METHODS = ("expert", "prior", "oracle", "localized", "model")
+LABELS = {"expert": "scripted expert", "prior": "the demo replayed (the prior alone)",
+          "oracle": "retargeted by the true displacement", "localized": "retargeted by the localizer, in-process",
+          "model": "checkpoint served, replaying", "model --retarget localize": "checkpoint served, retargeting",
+          "model --retarget localize --correction-scale 0": "served, retargeting, no correction"}
 DEMO_INDEX = 45  # the demos' init state: no trial (0-19) uses it
 IMAGE_SIZE, RENDER_SIZE = 64, 128  # bench/incontext/run.sh's collection and evaluation
 
@@ -229,7 +233,7 @@ def plot(points: list[dict], png: Path, moved: str) -> None:
     import matplotlib.pyplot as plt
 
     points = [p for p in points if p["moved"] == moved]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=150)
+    fig, ax = plt.subplots(figsize=(10, 4.2), dpi=150)
     for method in dict.fromkeys(p["method"] for p in points):
         sel = sorted((p for p in points if p["method"] == method), key=lambda p: p["distance_cm"])
         xs, ys, los, his = [], [], [], []
@@ -237,11 +241,12 @@ def plot(points: list[dict], png: Path, moved: str) -> None:
             eps = [e for r in p["rows"] for e in r["episodes"]]
             rate, lo, hi = wilson(sum(e["success"] for e in eps), len(eps))
             xs.append(p["distance_cm"]), ys.append(rate), los.append(rate - lo), his.append(hi - rate)
-        ax.errorbar(xs, ys, yerr=[los, his], marker="o", capsize=3, label=method)
+        label = LABELS.get(method.split("+")[0], method) + (" + swapped demo" if "+swapped" in method else "")
+        ax.errorbar(xs, ys, yerr=[los, his], marker="o", capsize=3, label=f"{label} ({sel[-1]['trials']}/task)")
     ax.set(xlabel=f"{moved} moved from where the demo had it (cm)", ylabel="success (%)",
            ylim=(-3, 103), title="Held-out LIBERO tasks: success against displacement")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower left", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8)
     fig.tight_layout()
     fig.savefig(png)
 
