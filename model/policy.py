@@ -14,8 +14,6 @@ with any RTC request runs the guided sampler, whose zero-weight rows equal plain
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import torch
 from torch import nn
@@ -31,7 +29,6 @@ from .layers import ScaledEmbedding
 from .normalize import NormStats
 from .prior import demo_path, prior_chunk
 from .registry import ACTION_HEADS, DEMO_ENCODERS
-from .retarget import retarget
 from .rtc import Guidance, RTCConfig, guided_euler_sample
 from .sampling import SamplingConfig
 from .text import make_tokenizer
@@ -67,17 +64,12 @@ class ContextFlowPolicy(nn.Module):
         self.cues = (ObjectCues(config.action.width, config.pad_dim if config.cue_readout else None)
                      if config.object_cues else None)
         self.blind_actions = config.blind_actions  # the action tokens sample without the current images (cues.py)
-        # block ids of D, O, S, A
-        self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)
+        self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)  # of D, O, S, A
         self.set_sampling(SamplingConfig.of_model(config))
 
     def set_sampling(self, sampling: SamplingConfig) -> None:
         """How sample_actions samples from now on (model/sampling.py; training ignores it)."""
-        if self.config.action_prior == "none" and (sampling.correction_scale != 1.0 or sampling.retarget != "off"):
-            raise ValueError(f"sampling: correction_scale {sampling.correction_scale} and retarget "
-                             f"{sampling.retarget!r} need a model with an action_prior; this one has none")
-        self.sampling = sampling
-        self.rtc_config = RTCConfig(sampling.rtc_beta, sampling.rtc_jacobian)
+        self.sampling = sampling.check(self.config)
 
     # ---- plumbing -------------------------------------------------------------------------------------------
     @property
@@ -158,13 +150,12 @@ class ContextFlowPolicy(nn.Module):
         return demo_path(demo.state, demo.state_mask, demo.actions, demo.action_mask, self.norm_stats)
 
     def _prior(self, path: torch.Tensor | None, obs: ObsBatch, sampling: bool = True) -> torch.Tensor | None:
-        """The prior chunk [B, H, P] the head's output is relative to (prior.py), or None; training's (`sampling`
-        False) aligns and tracks as the prior's defaults do, whatever the sampling settings say."""
+        """The prior chunk [B, H, P] the head samples around (prior.py), or None; training's: the defaults'."""
         if path is None:
             return None
-        track = self.config.action_prior == "demo_track"
         how = {"dwell_m": self.sampling.dwell_m, "hand_m": self.sampling.track_m} if sampling else {}
-        return prior_chunk(path, obs.state, self.norm_stats, self.config.action_horizon, track, **how).to(self.dtype)
+        return prior_chunk(path, obs.state, self.norm_stats, self.config.action_horizon,
+                           self.config.action_prior == "demo_track", **how).to(self.dtype)
 
     def _demo_kv(self, tokens: torch.Tensor, mask: torch.Tensor) -> KVCache:
         """Block-causal: block D's per-layer KV, a function of the demo alone (D attends only to itself)."""
@@ -278,7 +269,8 @@ class ContextFlowPolicy(nn.Module):
         target = target.to(self.device)
         if prior is not None:  # the head's own units: what the correction must be, before its scale
             target = (target - prior.float()) / self.sampling.correction_scale
-        return Guidance.build(rtc, target, rows, self.head.real_dims(self.device), self.rtc_config)
+        defaults = RTCConfig(self.sampling.rtc_beta, self.sampling.rtc_jacobian)
+        return Guidance.build(rtc, target, rows, self.head.real_dims(self.device), defaults)
 
     def _finish(self, x: torch.Tensor) -> np.ndarray:
         actions = self.norm_stats.unnormalize_actions(x.float().cpu().numpy())  # [B, H, Da] robot units
@@ -300,14 +292,6 @@ class ContextFlowPolicy(nn.Module):
     def encode_demo(self, demo: dict) -> DemoCache:
         """A demo dict (robot units, subsampled) -> the session's DemoCache on self.device."""
         return self._encode(self.collator.demos([demo]).to(self.device))
-
-    def retargeted(self, cache: DemoCache, d_obj: np.ndarray, d_dest: np.ndarray) -> DemoCache:
-        """The session's cache with its demo's path moved by how far the object (d_obj) and the destination (d_dest,
-        metres [3]) moved since the demo (retarget.py); the encoded demo itself is shared, not copied."""
-        if cache.path is None:
-            raise ValueError("retargeted: this model has no action prior, so no demo path to move")
-        move = lambda d: torch.as_tensor(np.asarray(d, np.float32), device=cache.path.device)[None]  # noqa: E731
-        return dataclasses.replace(cache, path=retarget(cache.path, move(d_obj), move(d_dest), self.norm_stats))
 
     @torch.no_grad()  # not inference_mode: RTC guidance takes a VJP through the Euler steps (rtc.py)
     def sample_actions(self, observations: list[dict], caches: list[DemoCache],

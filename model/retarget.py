@@ -16,6 +16,9 @@ per-row steps are added to the hand's actions too, so the open-loop rows between
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import torch
 
 from .prior import ALIGN_DIMS, HAND_ACTION_DIMS, HAND_STEP_M
@@ -77,3 +80,12 @@ def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stat
         step = torch.diff(shift[:n], dim=0, append=shift[n - 1:n])  # what each row's action must add
         out[b, :n, hand_dims] += step / HAND_STEP_M / scale
     return out
+
+
+def retargeted(cache, d_obj: np.ndarray, d_dest: np.ndarray, stats):  # noqa: ANN001, ANN201 (a DemoCache)
+    """A session's DemoCache with its demo's path moved by how far the object (d_obj) and the destination (d_dest,
+    metres [3]) moved since the demo; the encoded demo itself is shared, not copied."""
+    if cache.path is None:
+        raise ValueError("retargeted: this model has no action prior, so no demo path to move")
+    move = lambda d: torch.as_tensor(np.asarray(d, np.float32), device=cache.path.device)[None]  # noqa: E731
+    return dataclasses.replace(cache, path=retarget(cache.path, move(d_obj), move(d_dest), stats))

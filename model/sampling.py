@@ -67,6 +67,13 @@ class SamplingConfig:
         """A checkpoint's settings before sampling.json existed: its ModelConfig's flow_steps and correction_scale."""
         return cls(flow_steps=config.flow_steps, correction_scale=config.correction_scale)
 
+    def check(self, config: Any) -> "SamplingConfig":
+        """These settings, if a model of `config` (ModelConfig) can sample with them."""
+        if config.action_prior == "none" and (self.correction_scale != 1.0 or self.retarget != "off"):
+            raise ValueError(f"sampling: correction_scale {self.correction_scale} and retarget {self.retarget!r} "
+                             "need a model with an action_prior; this one has none")
+        return self
+
     @property
     def dwell_m(self) -> float:
         if self.prior_dwell_m is not None:

@@ -51,7 +51,7 @@ from .http import make_process_request
 from .limits import protocol_limits, published_limits
 from .loading import LoadedPolicy
 from .metrics import Metrics
-from .retargeting import demo_view, localize
+from .retargeting import demo_view, session_cache
 from .sessions import Demo, Session, SessionRegistry
 from .watchdog import connection_class, watch
 
@@ -425,14 +425,7 @@ class App:
                 "(or start the server with --default-demo)", "demo", code="no_demo",
             )
         rtc = obs.rtc.to_model() if obs.rtc is not None else None
-        cache, moved = stored.cache, None
-        if stored.view is not None:  # retargeting.py: localize on the episode's first observation, then keep it
-            key = session.demo.key
-            if obs.episode_start or session.localized is None or session.localized.key != key:
-                session.localized = await asyncio.to_thread(localize, self.policy, key, stored.cache, stored.view,
-                                                            obs.images)
-                moved = session.localized.estimate
-            cache = session.localized.cache
+        cache, moved = await session_cache(self.policy, session, stored.cache, stored.view, obs)
         actions, timing = await self.batcher.infer(obs.to_model(stored.prompt), cache, obs.seed, rtc)
         reply = {"actions": actions, "server_timing": timing}
         if moved is not None:

@@ -9,6 +9,7 @@ observation says what was found (`retarget`, docs/PROTOCOL.md §5.1.2)."""
 
 from __future__ import annotations
 
+import asyncio
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,6 +34,21 @@ def demo_view(policy: Any, episode: Any) -> Any:
 
 def localize(policy: Any, key: str, cache: Any, view: Any, images: dict[str, np.ndarray]) -> Localized:
     """On a worker thread (numpy and a few small torch ops): the moved path for the scene in `images`."""
+    from ..model.retarget import retargeted
+
     d_obj, d_dest = view.locate(images)
-    return Localized(key, policy.retargeted(cache, d_obj, d_dest),
+    return Localized(key, retargeted(cache, d_obj, d_dest, policy.norm_stats),
                      {"object_m": [float(x) for x in d_obj], "destination_m": [float(x) for x in d_dest]})
+
+
+async def session_cache(policy: Any, session: Any, cache: Any, view: Any,
+                        obs: Any) -> tuple[Any, dict[str, list[float]] | None]:
+    """The cache this session's observation `obs` samples with, and the estimate when it localized on it (the
+    episode's first observation: `episode_start`, or the first with this demo); the demo's own cache without a view."""
+    if view is None:
+        return cache, None
+    key, done = session.demo.key, session.localized
+    if obs.episode_start or done is None or done.key != key:
+        session.localized = await asyncio.to_thread(localize, policy, key, cache, view, obs.images)
+        return session.localized.cache, session.localized.estimate
+    return done.cache, None

@@ -82,7 +82,9 @@ def test_the_first_observation_of_an_episode_is_localized_and_answered_with_the_
 
         d_obj, d_dest = DemoView.of(wire.to_wire(), meta.cameras).locate(parse_observation(obs, meta).images)
         np.testing.assert_allclose(found["object_m"], d_obj, atol=1e-9)
-        cache = policy.retargeted(policy.encode_demo(wire.to_wire()), d_obj, d_dest)
+        from contextflow.model.retarget import retargeted
+
+        cache = retargeted(policy.encode_demo(wire.to_wire()), d_obj, d_dest, policy.norm_stats)
         want = policy.sample_actions([parse_observation(obs, meta).to_model(wire.prompt)], [cache])[0]
         np.testing.assert_allclose(actions, want, atol=1e-5)
         unmoved = policy.sample_actions([parse_observation(obs, meta).to_model(wire.prompt)],
