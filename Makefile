@@ -39,7 +39,7 @@ bench: install
 	$(PY) bench/serve_bench.py
 
 # A checkpoint of checkpoints/ rebuilt from its committed recipe (recipes/checkpoints.toml) into runs/recipes/:
-# make checkpoint RECIPE=default [EVAL=1: evaluate it as docs/RESULTS.md did] [SMOKE=1: 2 steps per run, CI]
+# make checkpoint RECIPE=default [EVAL=1: evaluate it as docs/RESULTS.md did] [SMOKE=1: 2 steps per run, as tests/test_recipe.py does]
 RECIPE ?= default
 checkpoint: install
 	$(PY) recipes/run.py $(RECIPE) $(if $(EVAL),--eval) $(if $(SMOKE),--smoke --out runs/recipes_smoke)

@@ -104,3 +104,20 @@ def test_ablations_start_from_the_defaults_parent_and_resolve():
         assert recipe_run.chain(RECIPES, name)[:-1] == recipe_run.chain(RECIPES, "default")[:-1]
         cfg, overrides = resolved(spec["run"])
         assert cfg["steps"] == 500 and overrides["variant"] == name
+
+
+@pytest.mark.timeout(600)
+def test_every_chain_runs_two_steps_a_run_and_rebuilds_the_committed_config(tmp_path):
+    """The recipes' smoke run (what `make checkpoint SMOKE=1 RECIPE=...` does): every checkpoint's and ablation's
+    chain, 2 steps a run, real contextflow-train on the committed data; each rebuilt config.json as committed."""
+    import sys
+
+    names = [*RECIPES["checkpoints"], *RECIPES["ablations"]]
+    run = subprocess.run([sys.executable, str(ROOT / "recipes" / "run.py"), *names, "--smoke", "--out",
+                          str(tmp_path)], capture_output=True, text=True, timeout=580, cwd=ROOT)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    for name in RECIPES["checkpoints"]:
+        assert f"recipes: {name} -> " in run.stdout and (tmp_path / name / "model.safetensors").exists()
+    assert run.stdout.count("config.json as committed") == len(RECIPES["checkpoints"])
+    assert json.loads((tmp_path / "default" / "sampling.json").read_text()) == RECIPES["checkpoints"]["default"][
+        "sampling"]
