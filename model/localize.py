@@ -36,11 +36,6 @@ class Camera:
     projection: np.ndarray
     size: tuple[int, int]
 
-    def scaled(self, size: tuple[int, int]) -> "Camera":
-        """The same camera for the image resized to `size` (a square image resized to a square scales alike)."""
-        s = np.diag([size[1] / self.size[1], size[0] / self.size[0], 1.0])
-        return Camera(s @ self.projection, size)
-
     def project(self, points: np.ndarray) -> np.ndarray:
         """[..., 3] -> [..., 2] pixels."""
         h = np.asarray(points, np.float64) @ self.projection[:, :3].T + self.projection[:, 3]
@@ -73,10 +68,6 @@ def demo_points(state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.
     r = c + int(opened[0]) if len(opened) else len(grip) - 1
     hand = np.asarray(state, np.float64)[:, :3]
     return hand[min(c, len(hand) - 1)], hand[min(r, len(hand) - 1)]
-
-
-def _gray(image: np.ndarray) -> np.ndarray:
-    return np.asarray(image, np.float64) @ np.array([0.299, 0.587, 0.114]) if image.ndim == 3 else image.astype(float)
 
 
 def _weights(h: int, w: int) -> np.ndarray:

@@ -21,9 +21,9 @@ import dataclasses
 import numpy as np
 import torch
 
+from .localize import GRIPPER_ACTION_DIM
 from .prior import ALIGN_DIMS, HAND_ACTION_DIMS, HAND_STEP_M
 
-GRIPPER_ACTION_DIM = -1  # LIBERO: -1 open, +1 close
 DESCENT_FRACTION = 0.6  # of the height between hover and grasp (or carry and place): where a descent starts
 
 

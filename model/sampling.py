@@ -101,8 +101,6 @@ class SamplingConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"{source}: unknown key {unknown[0]!r}; expected keys among {sorted(known)}")
-        if isinstance(d.get("correction_scale"), int) and not isinstance(d["correction_scale"], bool):
-            d = {**d, "correction_scale": float(d["correction_scale"])}
         try:
             return dataclasses.replace(self, **d)
         except ValueError as exc:

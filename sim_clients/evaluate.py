@@ -105,11 +105,10 @@ class EvalPolicy:
             obs = {**obs, "prompt": self.prompt}
         if self.latency_s > 0:
             time.sleep(self.latency_s)
-        if obs.get("episode_start"):
-            self.retarget = None
         actions = self.client.infer(obs, rtc=rtc)
-        found = self.client.last_reply.get("retarget")  # a retargeting server's estimate for this episode
-        self.retarget = found if found is not None else self.retarget
+        found = self.client.last_reply.get("retarget")  # a retargeting server's estimate, when it localized
+        if found is not None or obs.get("episode_start"):
+            self.retarget = found
         return actions
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from contextflow.model.localize import Camera, demo_points, displacement, find
+from contextflow.protocol.images import pad_pixels
 
 
 def camera(size: int = 64) -> Camera:
@@ -41,7 +42,7 @@ def test_a_pixel_back_projects_onto_the_plane_it_came_from():
     for point in ([0.0, 0.0, 0.9], [0.1, -0.2, 0.95], [-0.15, 0.12, 0.9]):
         point = np.array(point)
         np.testing.assert_allclose(cam.on_plane(cam.project(point), point[2]), point, atol=1e-9)
-    half = cam.scaled((32, 32))
+    half = Camera(pad_pixels(64, 64, 32, 32) @ cam.projection, (32, 32))  # the server's resize of a calibration
     np.testing.assert_allclose(half.project(np.array([0.1, 0.1, 0.9])), cam.project(np.array([0.1, 0.1, 0.9])) / 2)
 
 

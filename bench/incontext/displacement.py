@@ -39,7 +39,7 @@ from tqdm import tqdm
 from contextflow.datasets import task_key
 from contextflow.protocol import Episode
 from contextflow.sim_clients.collect import episode_rng
-from contextflow.model.localize import Camera, demo_points, displacement
+from contextflow.model.localize import DemoView
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.evaluate import evaluate
 from contextflow.sim_clients.rollout import ExpertAgent, run_episode
@@ -118,7 +118,8 @@ class LocalizedAgent(OracleAgent):
 
     def reset(self, env) -> None:
         AlignAgent.reset(self, env)
-        self.camera = Camera(env.camera_projection(env.cameras[0]), tuple(env.image_size))
+        # what a retargeting server keeps for a calibrated demo (server/retargeting.py)
+        self.view = DemoView.of({**self.demo.to_wire(), "calibration": env.calibration()}, env.cameras)
         self.estimate: dict | None = None
 
     def needs_images(self) -> bool:
@@ -130,13 +131,10 @@ class LocalizedAgent(OracleAgent):
         from contextflow.model.retarget import retarget
 
         if self.estimate is None:
-            cam = next(iter(obs["images"]))
-            points = demo_points(self.demo.state, self.demo.actions)
-            d_obj, d_dest = (np.zeros(3), np.zeros(3)) if points is None else displacement(
-                self.demo.images[cam][0], obs["images"][cam], self.camera, *points)
+            d_obj, d_dest = (np.zeros(3), np.zeros(3)) if self.view is None else self.view.locate(obs["images"])
             self.estimate = {"d_obj": d_obj.tolist(), "d_dest": d_dest.tolist()}
-            self.path = retarget(self.demo_path, torch.tensor(d_obj, dtype=torch.float32)[None],
-                                 torch.tensor(d_dest, dtype=torch.float32)[None], self.stats)
+            move = lambda d: torch.tensor(d, dtype=torch.float32)[None]  # noqa: E731
+            self.path = retarget(self.demo_path, move(d_obj), move(d_dest), self.stats)
         return super().act(obs)
 
 
