@@ -337,6 +337,7 @@ def fair_section(args: argparse.Namespace, meta: Metadata) -> float:
     proc, urls = start_server_urls(["--preset", args.preset, "--torch-threads", "1", "--grpc-port", "0",
                                     *shlex.split(args.serve_flags)])
     robots: dict[str, Robot] = {}
+    errors: dict[str, int] = {}
     worst, seconds, rounds = float("inf"), args.fair_seconds, args.fair_rounds
     try:
         print(f"(c) one robot (the loops' transport), alone and beside {LOOP_CLIENTS} clients looping in a process "
@@ -346,6 +347,9 @@ def fair_section(args: argparse.Namespace, meta: Metadata) -> float:
         for kind in [k for k in args.loops.split(",") if k]:
             transport = "grpc" if kind.startswith("grpc-") else "ws"
             if transport not in robots:
+                for other in list(robots):  # one robot at a time: the other's loop would share the model
+                    errors[other] = robots[other].errors
+                    robots.pop(other).close()
                 robots[transport] = Robot(urls[transport], meta)
                 robots[transport].phase(1.0)  # warm
             robot = robots[transport]
@@ -379,7 +383,7 @@ def fair_section(args: argparse.Namespace, meta: Metadata) -> float:
             print(f"    {kind:<13} {counts['replies'] / (rounds * (seconds + 0.3)):>14.0f} {counts['closed']:>6} "
                   f"{loop_cpu:>10.2f} {server_cpu:>6.2f} {a:>8.1f} {b:>8.1f} {a_ms:>6.1f} -> {b_ms:<5.1f} "
                   f"{ratio:>6.2f}", flush=True)
-        errors = {t: r.errors for t, r in robots.items()}
+        errors.update({t: r.errors for t, r in robots.items()})
         print(f"    robot errors: {errors}; server: {metric(urls['ws'], 'contextflow_throttled_requests_total'):.0f} "
               f"requests throttled, {metric(urls['ws'], 'contextflow_throttled_sessions_total'):.0f} sessions "
               f"throttled, {metric(urls['ws'], 'contextflow_rate_closed_sessions_total'):.0f} closed")
