@@ -72,7 +72,7 @@ class ContextFlowServicer:
         raise NotImplementedError('Method not implemented!')
 
     def Health(self, request, context):
-        """Like GET /healthz: no token needed.
+        """Like GET /healthz: no token needed. The port also serves grpc.health.v1.Health and server reflection.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -186,8 +186,8 @@ class App:
             await stop.wait()
             self.draining = True
             server.server.close()  # stop accepting; open sessions finish what they sent
-            if grpc_transport is not None:
-                grpc_transport.stop_accepting(self.config.drain_timeout_s + 5.0)
+            if grpc_transport is not None:  # its port stays open: health says NOT_SERVING, new sessions are refused
+                await grpc_transport.begin_drain()
             deadline = time.monotonic() + self.config.drain_timeout_s
             while self.in_flight and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)

@@ -223,9 +223,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if config.grpc_port is not None:
         try:
-            import grpc  # noqa: F401  (imported where it is used; asked here to fail before loading the model)
+            # imported where they are used; asked here to fail before loading the model
+            import grpc  # noqa: F401
+            import grpc_health.v1.health  # noqa: F401
+            import grpc_reflection.v1alpha.reflection  # noqa: F401
         except ImportError as exc:
-            print(f"contextflow-serve: --grpc-port: {exc} (pip install grpcio, or the [server] extra)", file=sys.stderr)
+            print(f"contextflow-serve: --grpc-port: {exc} (pip install grpcio grpcio-health-checking "
+                  "grpcio-reflection, or the [server] extra)", file=sys.stderr)
             return 2
     try:
         loop_factory = event_loop_factory(config.event_loop)

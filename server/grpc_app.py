@@ -11,20 +11,29 @@ requests and unsent replies are bounded by HTTP/2 flow control (a reply the peer
 --ping-timeout ends the stream: not_reading); keepalive pings every --ping-interval, --ping-timeout to answer;
 --idle-timeout, --max-sessions, --max-sessions-per-address, --request-timeout, the budgets (server/budget.py: a
 stream over --session-rate is not read; Health and Metadata share --probe-rate, Session opens --handshake-rate)
-and the drain as for websockets."""
+and the drain as for websockets.
+
+Beside ContextFlow it serves gRPC's standard services: `grpc.health.v1.Health` (SERVING; NOT_SERVING from the start
+of a drain, which keeps the port open so probes see it) and server reflection, so grpc_health_probe, Kubernetes'
+gRPC probes and grpcurl work without our .proto. Our RPCs take their requests as raw bytes and parse them here, so
+a message that is not protobuf (or holds a string that is not UTF-8) is bad_frame like a broken websocket frame,
+never grpc's UNKNOWN with a Python exception in its details."""
 
 from __future__ import annotations
 
 import asyncio
 import logging
-from functools import partial
-from typing import TYPE_CHECKING, Any
+from functools import partial, wraps
+from typing import TYPE_CHECKING, Any, Awaitable, Callable
 
 import grpc
+from google.protobuf.message import DecodeError
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
 
+from ..protocol import ProtocolError
 from ..protocol import contextflow_pb2 as pb
-from ..protocol import contextflow_pb2_grpc as pb_grpc
-from ..protocol.grpc_wire import ERROR_CODE_KEY, error_proto, metadata_proto, reply_proto, request_message
+from ..protocol.grpc_wire import ERROR_CODE_KEY, SERVICE, error_proto, metadata_proto, reply_proto, request_message
 from .budget import RATE_LIMITED, SharedBudget, take_turn
 from .http import authorized
 from .sessions import Session
@@ -51,7 +60,7 @@ class GrpcStream:
             self.ending.set_result((code, message))
 
 
-class GrpcTransport(pb_grpc.ContextFlowServicer):
+class GrpcTransport:
     def __init__(self, app: "App") -> None:
         self.app = app
         self.streams: set[GrpcStream] = set()
@@ -65,8 +74,22 @@ class GrpcTransport(pb_grpc.ContextFlowServicer):
             ("grpc.http2.min_ping_interval_without_data_ms", 5000),  # clients may ping every 5 s, not faster
             ("grpc.so_reuseport", 0),  # port 0 must be a port of our own
         ])
-        pb_grpc.add_ContextFlowServicer_to_server(self, self.server)
+        self.server.add_generic_rpc_handlers((self._handlers(),))
+        self.health = _BudgetedHealth(self)
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
+        reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
         self._stopping: asyncio.Task | None = None
+
+    def _handlers(self) -> grpc.GenericRpcHandler:
+        """ContextFlow's RPCs with no request deserializer: each parses its bytes itself (see _parse)."""
+        return grpc.method_handlers_generic_handler(SERVICE, {
+            "Session": grpc.stream_stream_rpc_method_handler(
+                _no_internals(self.Session), response_serializer=pb.Reply.SerializeToString),
+            "Metadata": grpc.unary_unary_rpc_method_handler(
+                _no_internals(self.Metadata), response_serializer=pb.ServerMetadata.SerializeToString),
+            "Health": grpc.unary_unary_rpc_method_handler(
+                _no_internals(self.Health), response_serializer=pb.HealthReply.SerializeToString),
+        })
 
     async def start(self, host: str, port: int, tls: tuple[bytes, bytes] | None) -> int:
         """Listen on host:port (0: a free port); the port."""
@@ -76,24 +99,27 @@ class GrpcTransport(pb_grpc.ContextFlowServicer):
         else:
             bound = self.server.add_insecure_port(address)
         await self.server.start()
+        for service in ("", SERVICE):  # "": the server as a whole, what probes ask by default
+            await self.health.set(service, health_pb2.HealthCheckResponse.SERVING)
         return bound
 
-    def stop_accepting(self, grace_s: float) -> None:
-        """The drain begins: no new RPCs; open streams go on (their requests get UNAVAILABLE)."""
-        self._stopping = asyncio.get_running_loop().create_task(self.server.stop(grace_s))
+    async def begin_drain(self) -> None:
+        """The drain begins: the port stays open so that both Health RPCs say so (NOT_SERVING, "draining"); a new
+        Session gets UNAVAILABLE, open streams go on (their requests get UNAVAILABLE)."""
+        await self.health.enter_graceful_shutdown()
 
-    async def close(self) -> None:
-        """The drain ends: every open stream ends with UNAVAILABLE 'server shutting down'."""
+    async def close(self, grace_s: float = 1.0) -> None:
+        """The drain ends: every open stream ends with UNAVAILABLE 'server shutting down', then the port closes
+        (Watch streams end with it)."""
         for stream in list(self.streams):
             stream.end("overloaded", "server shutting down")
-        if self._stopping is None:
-            self.stop_accepting(1.0)
-        await self._stopping
+        await self.server.stop(grace_s)
 
     # ------------------------------------------------------------ RPCs
 
-    async def Health(self, request: pb.HealthRequest, context: grpc.aio.ServicerContext) -> pb.HealthReply:
+    async def Health(self, request: bytes, context: grpc.aio.ServicerContext) -> pb.HealthReply:
         app = self.app
+        await self._parse_unary(pb.HealthRequest, request, context)
         await self._take_turn(context, app.probe_budget, "probes", "--probe-rate")
         if not app.ready or app.draining:
             return pb.HealthReply(serving=False, status="draining" if app.draining else "loading")
@@ -101,7 +127,8 @@ class GrpcTransport(pb_grpc.ContextFlowServicer):
             return pb.HealthReply(serving=True, status=f"ok: RANDOM WEIGHTS ({app.loaded.source}), not a trained policy")
         return pb.HealthReply(serving=True, status="ok")
 
-    async def Metadata(self, request: pb.MetadataRequest, context: grpc.aio.ServicerContext) -> pb.ServerMetadata:
+    async def Metadata(self, request: bytes, context: grpc.aio.ServicerContext) -> pb.ServerMetadata:
+        await self._parse_unary(pb.MetadataRequest, request, context)
         await self._take_turn(context, self.app.probe_budget, "probes", "--probe-rate")
         await self._authorize(context)
         return self.app_metadata
@@ -147,6 +174,13 @@ class GrpcTransport(pb_grpc.ContextFlowServicer):
             app.close_session(session)
 
     # ------------------------------------------------------------ helpers
+
+    async def _parse_unary(self, cls: Any, raw: bytes, context: grpc.aio.ServicerContext) -> Any:
+        """A unary RPC's request, or the call ends INVALID_ARGUMENT bad_frame."""
+        try:
+            return _parse(cls, raw)
+        except ProtocolError as err:
+            await self._abort(context, grpc.StatusCode.INVALID_ARGUMENT, err.code, f"{err.code}: {err.message}")
 
     async def _authorize(self, context: grpc.aio.ServicerContext) -> None:
         token = self.app.config.auth_token
@@ -198,9 +232,53 @@ class _Deliver:
         return True
 
 
-def _decoder(request: pb.Request):
+class _BudgetedHealth(health.aio.HealthServicer):
+    """grpc.health.v1.Health within --probe-rate, as GET /healthz and our Health RPC are."""
+
+    def __init__(self, transport: GrpcTransport) -> None:
+        super().__init__()
+        self.transport = transport
+
+    async def Check(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        await self.transport._take_turn(context, self.transport.app.probe_budget, "probes", "--probe-rate")
+        return await super().Check(request, context)
+
+    async def Watch(self, request: Any, context: grpc.aio.ServicerContext) -> None:
+        await self.transport._take_turn(context, self.transport.app.probe_budget, "probes", "--probe-rate")
+        await super().Watch(request, context)
+
+
+def _no_internals(rpc: Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]) -> Callable[..., Awaitable[Any]]:
+    """An RPC whose unexpected exception (a bug of ours) ends the call INTERNAL with our code and a plain message,
+    not grpc's UNKNOWN "Unexpected <class ...>" that names our internals; the log has the traceback."""
+
+    @wraps(rpc)
+    async def guarded(request: Any, context: grpc.aio.ServicerContext) -> Any:
+        try:
+            return await rpc(request, context)
+        except (grpc.aio.AbortError, asyncio.CancelledError):
+            raise
+        except Exception:
+            log.exception("gRPC %s failed", rpc.__name__)
+            await context.abort(grpc.StatusCode.INTERNAL, "internal server error; see the server log",
+                                trailing_metadata=((ERROR_CODE_KEY, "internal"),))
+
+    return guarded
+
+
+def _parse(cls: Any, raw: bytes) -> Any:
+    """The message `cls` from a request's bytes; ProtocolError (bad_frame) when they are not one."""
+    try:
+        return cls.FromString(raw)
+    except DecodeError as exc:  # e.g. "... 'contextflow.v1.Request': String field had bad UTF-8"
+        reason = str(exc).rpartition(": ")[2] or "not protobuf"
+        raise ProtocolError(f"expected a serialized {cls.DESCRIPTOR.full_name} (protocol/contextflow.proto), got "
+                            f"{len(raw)} bytes that do not parse as one: {reason}") from None
+
+
+def _decoder(raw: bytes):
     async def decode() -> dict:
-        return request_message(request)
+        return request_message(_parse(pb.Request, raw))
     return decode
 
 

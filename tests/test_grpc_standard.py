@@ -1,0 +1,148 @@
+"""gRPC's standard services on the gRPC port, used as gRPC tools use them: grpc.health.v1.Health through the
+standard stub (what grpc_health_probe and Kubernetes' gRPC probes call), server reflection through a reflection
+client that knows no .proto of ours, and both health RPCs truthful through a drain."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from conftest import make_episode, make_obs, wait_until
+
+grpc = pytest.importorskip("grpc")
+health_pb2 = pytest.importorskip("grpc_health.v1.health_pb2")
+from grpc_health.v1 import health_pb2_grpc  # noqa: E402
+from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (  # noqa: E402
+    ProtoReflectionDescriptorDatabase,
+)
+from google.protobuf import descriptor_pool, message_factory  # noqa: E402
+
+from contextflow.client import ContextFlowClient  # noqa: E402
+from test_grpc import BothPorts  # noqa: E402
+
+SERVING, NOT_SERVING = health_pb2.HealthCheckResponse.SERVING, health_pb2.HealthCheckResponse.NOT_SERVING
+SERVICE = "contextflow.v1.ContextFlow"
+
+
+@pytest.fixture(scope="module")
+def server(tiny_ckpt):
+    srv = BothPorts(["--ckpt", str(tiny_ckpt)])
+    yield srv
+    srv.stop()
+
+
+def test_standard_health_check_says_serving(server):
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        for service in ("", SERVICE):  # the server as a whole (the probes' default), and our service by name
+            assert stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=10).status == SERVING
+        with pytest.raises(grpc.RpcError) as unknown:
+            stub.Check(health_pb2.HealthCheckRequest(service="no.such.Service"), timeout=10)
+        assert unknown.value.code() is grpc.StatusCode.NOT_FOUND
+        watch = stub.Watch(health_pb2.HealthCheckRequest(service=""), timeout=10)
+        assert next(watch).status == SERVING
+        watch.cancel()
+
+
+class Reflected:
+    """A client built from server reflection alone: the service's descriptors and message classes as served."""
+
+    def __init__(self, channel: grpc.Channel) -> None:
+        self.channel = channel
+        self.pool = descriptor_pool.DescriptorPool(ProtoReflectionDescriptorDatabase(channel))
+
+    def services(self) -> list[str]:
+        return sorted(ProtoReflectionDescriptorDatabase(self.channel).get_services())
+
+    def call(self, method: str, **fields) -> object:
+        """Call a unary `package.Service.Method` with a request built from its reflected type."""
+        service, _, name = method.rpartition(".")
+        m = self.pool.FindServiceByName(service).FindMethodByName(name)
+        request_cls = message_factory.GetMessageClass(m.input_type)
+        reply_cls = message_factory.GetMessageClass(m.output_type)
+        rpc = self.channel.unary_unary(f"/{service}/{name}", request_serializer=request_cls.SerializeToString,
+                                       response_deserializer=reply_cls.FromString)
+        return rpc(request_cls(**fields), timeout=10)
+
+
+def test_reflection_serves_our_schema_to_a_client_without_it(server, meta):
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        reflected = Reflected(channel)
+        services = reflected.services()
+        assert SERVICE in services and "grpc.health.v1.Health" in services, services
+        session = reflected.pool.FindServiceByName(SERVICE).FindMethodByName("Session")
+        assert session.client_streaming and session.server_streaming
+        assert session.input_type.full_name == "contextflow.v1.Request"
+        metadata = reflected.call(f"{SERVICE}.Metadata")
+        assert (metadata.protocol, list(metadata.cameras), metadata.state_dim) == (
+            "contextflow/1", list(meta.cameras), meta.state_dim)
+        assert reflected.call(f"{SERVICE}.Health").status == "ok"
+        assert reflected.call("grpc.health.v1.Health.Check").status == SERVING
+
+
+def test_health_stays_truthful_through_a_drain(tiny_ckpt, meta):
+    # Many flow steps: one infer holds the drain open while the probes ask (the drain waits for it).
+    srv = BothPorts(["--ckpt", str(tiny_ckpt), "--flow-steps", "1000", "--no-warmup"])
+    channel = grpc.insecure_channel(srv.grpc_target)
+    try:
+        health = health_pb2_grpc.HealthStub(channel)
+        watch = health.Watch(health_pb2.HealthCheckRequest(service=""))
+        assert next(watch).status == SERVING
+        answered: list = []
+        with ContextFlowClient(srv.grpc_url) as client:
+            client.set_demo(make_episode(meta, seed=1))
+            slow = threading.Thread(target=lambda: answered.append(client.infer(make_obs(meta, 0), seed=1)))
+            slow.start()
+            assert wait_until(lambda: srv.metric('contextflow_requests_total{op="infer"}') == 1, timeout=30)
+            srv.proc.send_signal(15)
+            assert next(watch).status == NOT_SERVING  # Watch is told at once
+            check = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=10)
+            legacy = Reflected(channel).call(f"{SERVICE}.Health")
+            with pytest.raises(grpc.RpcError) as refused:  # a new session is refused: go to another replica
+                next(Reflected(channel).channel.stream_stream(f"/{SERVICE}/Session")(iter(()), timeout=10))
+            slow.join(120)
+        assert check.status == NOT_SERVING
+        assert (legacy.serving, legacy.status) == (False, "draining")
+        assert refused.value.code() is grpc.StatusCode.UNAVAILABLE
+        assert dict(refused.value.trailing_metadata())["contextflow-error-code"] == "overloaded"
+        assert answered and answered[0].shape == (meta.action_horizon, meta.action_dim)  # in flight: answered
+        assert np.isfinite(answered[0]).all()
+        assert srv.proc.wait(60) == 0
+    finally:
+        channel.close()
+        srv.stop()
+
+
+def _raw_session(channel: grpc.Channel, frames: list[bytes]):
+    """A Session stream that sends these bytes as its messages, whatever they are, and yields the replies' bytes."""
+    call = channel.stream_stream(f"/{SERVICE}/Session")  # no serializers: bytes in, bytes out
+    return call(iter(frames), timeout=30)
+
+
+@pytest.mark.parametrize("what", ["not protobuf", "bad UTF-8 in a string"])
+def test_undecodable_request_is_bad_frame_with_no_internals(server, meta, what):
+    from contextflow.protocol import contextflow_pb2 as pb
+
+    if what == "not protobuf":
+        frame = b"\xff\xff\xff\xff"
+    else:
+        frame = pb.Request(infer=pb.Infer(obs=pb.Observation(prompt="ok"))).SerializeToString().replace(
+            b"ok", b"\xff\xfe")
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        replies = _raw_session(channel, [frame])
+        assert pb.Reply.FromString(next(replies)).WhichOneof("kind") == "metadata"
+        error = pb.Reply.FromString(next(replies)).error  # the error reply, as the websocket's error frame
+        assert error.code == "bad_frame" and "contextflow.v1.Request" in error.message, error
+        with pytest.raises(grpc.RpcError) as ended:
+            next(replies)
+        failures = [ended.value]
+        if what == "not protobuf":  # (the other parses as MetadataRequest: an unknown field, which proto3 skips)
+            with pytest.raises(grpc.RpcError) as refused:
+                channel.unary_unary(f"/{SERVICE}/Metadata")(frame, timeout=10)
+            failures.append(refused.value)
+    for failure in failures:
+        assert failure.code() is grpc.StatusCode.INVALID_ARGUMENT
+        assert dict(failure.trailing_metadata())["contextflow-error-code"] == "bad_frame"
+        details = failure.details()
+        assert "bad_frame" in details and "<class" not in details and "DecodeError" not in details, details
