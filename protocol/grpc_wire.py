@@ -127,15 +127,27 @@ def error_proto(err: ContextFlowError) -> pb.Reply:
 
 
 def metadata_proto(meta: Dict[str, Any]) -> pb.ServerMetadata:
-    """The metadata map (the websocket metadata frame's) as ServerMetadata: all of it in `json`, pinned keys typed."""
-    spec = meta["demo_spec"]
-    return pb.ServerMetadata(
-        json=json.dumps(meta), protocol=meta["protocol"], preset=meta["preset"], cameras=meta["cameras"],
-        image_size=meta["image_size"], state_dim=meta["state_dim"], action_dim=meta["action_dim"],
-        action_horizon=meta["action_horizon"], flow_steps=meta["flow_steps"],
-        demo_spec=pb.DemoSpec(frames=spec["frames"], states=spec["states"], actions=spec["actions"]),
-        features=meta.get("features") or [], weights=meta.get("weights") or "",
-    )
+    """The metadata map (the websocket metadata frame's) as ServerMetadata: all of it in `json`, and every key the
+    message has a field for typed, by name (a null is an unset field; a key it has no field for is in `json` only)."""
+    return pb.ServerMetadata(json=json.dumps(meta), **_typed(pb.ServerMetadata.DESCRIPTOR, meta))
+
+
+def _typed(descriptor: Any, d: Dict[str, Any]) -> Dict[str, Any]:
+    """The keyword arguments that build `descriptor`'s message from the map `d`: its fields' keys, nulls dropped."""
+    out: Dict[str, Any] = {}
+    for name, value in d.items():
+        f = descriptor.fields_by_name.get(name)
+        if f is None or value is None:
+            continue
+        sub = f.message_type
+        if sub is not None and not sub.GetOptions().map_entry:
+            if not value:  # {}: unknown (semantics of a checkpoint without a training record), an unset field
+                continue
+            value = _typed(sub, value)
+        elif f.is_repeated and not isinstance(value, dict):
+            value = [v for v in value if v is not None]
+        out[name] = value
+    return out
 
 
 # ---------------------------------------------------------------- client side: the frame's map -> Request

@@ -146,3 +146,53 @@ def test_undecodable_request_is_bad_frame_with_no_internals(server, meta, what):
         assert dict(failure.trailing_metadata())["contextflow-error-code"] == "bad_frame"
         details = failure.details()
         assert "bad_frame" in details and "<class" not in details and "DecodeError" not in details, details
+
+
+def _typed_equals_json(message, value, path: str) -> list[str]:
+    """Where the typed ServerMetadata differs from its JSON map (a key with no field counts as a difference)."""
+    from google.protobuf.message import Message
+
+    if isinstance(value, dict) and isinstance(message, Message):
+        wrong = []
+        for key, v in value.items():
+            field = message.DESCRIPTOR.fields_by_name.get(key)
+            if field is None:
+                wrong.append(f"{path}{key}: no typed field")
+            elif v is None or v == {}:
+                if field.has_presence and message.HasField(key):
+                    wrong.append(f"{path}{key}: null in the JSON, set in the message")
+            else:
+                wrong += _typed_equals_json(getattr(message, key), v, f"{path}{key}.")
+        return wrong
+    if isinstance(value, dict):  # a map field
+        return [] if dict(message) == value else [f"{path[:-1]}: {dict(message)} != {value}"]
+    if isinstance(value, list):
+        return [] if list(message) == value else [f"{path[:-1]}: {list(message)} != {value}"]
+    return [] if message == value else [f"{path[:-1]}: {message!r} != {value!r}"]
+
+
+def test_server_metadata_types_every_key_of_its_json(server):
+    from contextflow.protocol import contextflow_pb2 as pb
+    from contextflow.protocol import contextflow_pb2_grpc as pb_grpc
+
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        typed = pb_grpc.ContextFlowStub(channel).Metadata(pb.MetadataRequest(), timeout=10)
+    import json
+
+    meta = json.loads(typed.json)
+    assert _typed_equals_json(typed, meta, "") == []
+    assert typed.limits.max_frame_bytes == meta["limits"]["max_frame_bytes"] == 64 << 20  # the default
+    assert typed.sampling.flow_steps == typed.flow_steps and not typed.sampling.HasField("prior_dwell_m")
+    assert typed.precision == "fp32" and typed.attention == meta["attention"]
+    assert typed.HasField("semantics") == bool(meta["semantics"])
+
+
+def test_null_and_empty_metadata_values_are_unset_fields():
+    from contextflow.protocol.grpc_wire import metadata_proto
+
+    typed = metadata_proto({"protocol": "contextflow/1", "semantics": {}, "weights": "random",
+                            "sampling": {"flow_steps": 10, "prior_dwell_m": None, "prior_track_m": 0.01},
+                            "limits": {"max_frame_bytes": 1024, "a_later_limit": 3}, "a_later_key": [1]})
+    assert not typed.HasField("semantics") and typed.limits.max_frame_bytes == 1024
+    assert not typed.sampling.HasField("prior_dwell_m") and typed.sampling.prior_track_m == 0.01
+    assert "a_later_key" in typed.json  # what the message has no field for stays in the JSON
