@@ -12,6 +12,7 @@ from .messages import (
     OPS,
     PLAIN_OP,
     PROTOCOL,
+    REQUEST_ID_KEY,
     Infer,
     Limits,
     Metadata,
@@ -29,14 +30,15 @@ from .messages import (
     parse_observation,
     parse_request,
     parse_rtc,
+    request_id_of,
 )
 from .subsample import DemoSpec, frame_indices, sequence_indices, subsample_episode
 
 __all__ = [
-    "DEFAULT_MAX_FRAME_BYTES", "DEFAULT_MAX_FRAME_ELEMENTS", "FEATURE_RETARGET", "FEATURE_RTC", "OPS", "OP_KEY", "PLAIN_OP", "PROTOCOL",
+    "DEFAULT_MAX_FRAME_BYTES", "DEFAULT_MAX_FRAME_ELEMENTS", "FEATURE_RETARGET", "FEATURE_RTC", "OPS", "OP_KEY", "PLAIN_OP", "PROTOCOL", "REQUEST_ID_KEY",
     "ContextFlowError", "DemoSpec", "Episode", "Infer", "Limits", "Metadata", "Observation", "Op", "ProtocolError",
     "RealTimeChunking", "Reset", "SetDemo", "ValidationError", "check_protocol", "error_text", "frame_indices",
     "make_set_demo", "op_named", "packb", "parse_episode",
-    "parse_error_text", "parse_observation", "parse_request", "parse_rtc", "resize_with_pad", "rotate_180",
+    "parse_error_text", "parse_observation", "parse_request", "parse_rtc", "request_id_of", "resize_with_pad", "rotate_180",
     "sequence_indices", "subsample_episode", "to_channels_last", "unpackb",
 ]

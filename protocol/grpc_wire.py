@@ -16,7 +16,7 @@ import numpy as np
 from . import contextflow_pb2 as pb
 from .codec import array_from_parts
 from .errors import ContextFlowError, ValidationError
-from .messages import OP_KEY, OPS, PLAIN_OP
+from .messages import OP_KEY, OPS, PLAIN_OP, REQUEST_ID_KEY
 
 ERROR_CODE_KEY = "contextflow-error-code"  # trailing metadata of a stream ended with a status (contextflow.proto)
 SERVICE = "contextflow.v1.ContextFlow"
@@ -70,7 +70,8 @@ def _to_map(message: Any) -> Dict[str, Any]:
         elif kind == _LIST:
             out[name] = list(value)
         elif kind == _TENSORS:
-            out[name] = {key: from_tensor(t) for key, t in value.items()}
+            if value:  # proto3 cannot tell an empty map from none: both are absent (PROTOCOL.md §18.2)
+                out[name] = {key: from_tensor(t) for key, t in value.items()}
         elif message.HasField(name):
             out[name] = from_tensor(value) if kind == _TENSOR else _to_map(value) if kind == _MESSAGE else value
     return out
@@ -105,25 +106,29 @@ def _op_class(container: Any, op: str) -> Any:
 def request_message(request: pb.Request) -> Dict[str, Any]:
     """The map a websocket frame with this request decodes to: infer as a plain observation frame (so refusals name
     the same fields: "state", "images.<cam>", "rtc.delay"), the other ops under "op"."""
+    rid = {REQUEST_ID_KEY: request.request_id} if request.HasField(REQUEST_ID_KEY) else {}
     op = request.WhichOneof("op")
     if op is None:
         raise ValidationError(f"expected one of {', '.join(OPS)} in Request.op, got none (an op this server does "
                               "not know?)", OP_KEY, code="unknown_op")
     if op == PLAIN_OP:  # Infer's one field, the observation
-        return _to_map(getattr(request, op).obs)
-    return {OP_KEY: op, **_to_map(getattr(request, op))}
+        infer = getattr(request, op)
+        if not infer.HasField("obs"):
+            raise ValidationError("required field unset: Infer.obs, the observation", "obs", code="missing_field")
+        return {**_to_map(infer.obs), **rid}
+    return {OP_KEY: op, **_to_map(getattr(request, op)), **rid}
 
 
 def reply_proto(op: str, reply: Dict[str, Any]) -> pb.Reply:
     """The Reply for the reply map of a request with this op (infer, set_demo, reset)."""
-    return pb.Reply(**{op: _from_map(_op_class(pb.Reply, op), reply)})
+    return pb.Reply(**{op: _from_map(_op_class(pb.Reply, op), reply)}, request_id=reply.get(REQUEST_ID_KEY))
 
 
-def error_proto(err: ContextFlowError) -> pb.Reply:
+def error_proto(err: ContextFlowError, request_id: Optional[str] = None) -> pb.Reply:
     error = pb.Error(code=err.code, message=err.message)
     if err.field is not None:
         error.field = err.field
-    return pb.Reply(error=error)
+    return pb.Reply(error=error, request_id=request_id)
 
 
 def metadata_proto(meta: Dict[str, Any]) -> pb.ServerMetadata:
@@ -156,9 +161,10 @@ def _typed(descriptor: Any, d: Dict[str, Any]) -> Dict[str, Any]:
 def request_proto(message: Dict[str, Any]) -> pb.Request:
     """The Request for a map the clients send as a frame (client/wire.py): a plain one is an infer request."""
     op = message.get(OP_KEY)
+    rid = message.get(REQUEST_ID_KEY)
     if op is None:  # infer, the frame its observation: as the frame {"op": "infer", "obs": frame}
         op, message = PLAIN_OP, {"obs": message}
-    return pb.Request(**{op: _from_map(_op_class(pb.Request, op), message)})
+    return pb.Request(**{op: _from_map(_op_class(pb.Request, op), message)}, request_id=rid)
 
 
 def reply_message(reply: pb.Reply) -> Union[Dict[str, Any], ContextFlowError]:
@@ -172,7 +178,10 @@ def reply_message(reply: pb.Reply) -> Union[Dict[str, Any], ContextFlowError]:
         return metadata_message(reply.metadata)
     if kind is None:
         return ContextFlowError(f"expected a reply, got an empty Reply (kind {kind!r})", code="internal")
-    return _to_map(getattr(reply, kind))
+    out = _to_map(getattr(reply, kind))
+    if reply.HasField(REQUEST_ID_KEY):
+        out[REQUEST_ID_KEY] = reply.request_id
+    return out
 
 
 def metadata_message(meta: pb.ServerMetadata) -> Dict[str, Any]:

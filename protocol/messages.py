@@ -12,6 +12,7 @@ list "rtc".
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from typing import Any, Dict, Union
 
@@ -25,6 +26,9 @@ from .subsample import DemoSpec, subsample_episode
 
 PROTOCOL = "contextflow/1"
 OP_KEY = "op"
+REQUEST_ID_KEY = "request_id"  # optional in every request, echoed in its reply (docs/PROTOCOL.md §6.1)
+MAX_REQUEST_ID_CHARS = 128
+_DEMO_ID = re.compile(r"[0-9a-f]{64}")
 OPENPI_LIBERO_IMAGES = ("observation/image", "observation/wrist_image")
 OPENPI_LIBERO_STATE = "observation/state"
 FEATURE_RTC = "rtc"  # metadata "features" entry: the server takes the "rtc" key of infer requests
@@ -327,8 +331,9 @@ def parse_observation(d: Any, meta: Metadata, field: str = "") -> Observation:
     if seed is not None and (not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not 0 <= seed < 2**63):
         raise expected(prefix + "seed", "a non-negative integer", seed)
     demo_id = d.get("demo_id")
-    if demo_id is not None and not isinstance(demo_id, str):
-        raise expected(prefix + "demo_id", "a string (a demo's content hash)", demo_id)
+    if demo_id is not None and not (isinstance(demo_id, str) and _DEMO_ID.fullmatch(demo_id)):
+        raise expected(prefix + "demo_id", "a demo's id: the 64 lowercase hex characters of a set_demo reply",
+                       demo_id)
     rtc = d.get("rtc")
     start = d.get("episode_start", False)
     if not isinstance(start, (bool, np.bool_)):
@@ -429,13 +434,26 @@ def parse_request(d: Any, meta: Metadata) -> Request:
     return spec.request.from_frame(d, meta)
 
 
+def request_id_of(d: Any) -> str | None:
+    """A request's optional "request_id" (§6.1), echoed in its reply or error; None when it has none."""
+    rid = d.get(REQUEST_ID_KEY) if isinstance(d, dict) else None
+    if rid is None:
+        return None
+    if not isinstance(rid, str) or not 1 <= len(rid) <= MAX_REQUEST_ID_CHARS:
+        raise expected(REQUEST_ID_KEY, f"a string of 1 to {MAX_REQUEST_ID_CHARS} characters", rid)
+    return rid
+
+
 def make_set_demo(episode: Episode) -> dict[str, Any]:
     return {OP_KEY: "set_demo", "demo": episode.to_wire()}
 
 
-def error_text(err: ContextFlowError) -> str:
-    """The error text frame: JSON, so an openpi client shows it and ours parses it."""
-    return json.dumps(err.to_dict())
+def error_text(err: ContextFlowError, request_id: str | None = None) -> str:
+    """The error text frame: JSON, so an openpi client shows it and ours parses it; with the request's id, if any."""
+    body = err.to_dict()
+    if request_id is not None:
+        body[REQUEST_ID_KEY] = request_id
+    return json.dumps(body)
 
 
 def parse_error_text(text: str) -> ContextFlowError:

@@ -24,6 +24,7 @@ from ..protocol import (
     OP_KEY,
     OPS,
     PLAIN_OP,
+    REQUEST_ID_KEY,
     ContextFlowError,
     DemoSpec,
     Episode,
@@ -37,6 +38,7 @@ from ..protocol import (
     packb,
     parse_episode,
     parse_request,
+    request_id_of,
     unpackb,
 )
 from ..protocol.codec import FrameBudgetError
@@ -76,6 +78,7 @@ class Outcome:
     error: ContextFlowError | None = None
     close: bool = False
     draining: bool = False
+    request_id: str | None = None  # the request's "request_id", echoed in its reply or error
 
 
 @dataclass
@@ -232,7 +235,7 @@ class App:
         if outcome.error is None:
             await ws.send(packb(outcome.reply))
             return True
-        await ws.send(error_text(outcome.error))
+        await ws.send(error_text(outcome.error, outcome.request_id))
         if outcome.close:  # a protocol violation: the error frame, then the close
             await ws.close(1008, _close_reason(f"{outcome.error.code}: {outcome.error}"))
             return False
@@ -317,29 +320,33 @@ class App:
         return True
 
     async def _outcome(self, session: Session, decode: Callable[[], Awaitable[Any]], started: float) -> Outcome:
-        op = "unknown"
+        outcome = Outcome("unknown")
         try:
             async with asyncio.timeout(self.config.request_timeout_s):  # decoding included; no extra task
                 message = await decode()
-                op = _op_name(message)
-                self.metrics.count_request(op, session.transport)
+                outcome.op = _op_name(message)
+                self.metrics.count_request(outcome.op, session.transport)
                 if self.draining:
-                    return Outcome(op, draining=True)
-                reply = await self._answer(session, message, op, started)
+                    outcome.draining = True
+                    return outcome
+                outcome.request_id = request_id_of(message)
+                reply = await self._answer(session, message, outcome.op, started)
             if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it (the
                 # stages: parse_ms decode + validation, queue_ms -> model call, infer_ms the call; docs/SERVING.md)
                 reply["server_timing"]["total_ms"] = (time.perf_counter() - started) * 1e3
-            return Outcome(op, reply=reply)
+            if outcome.request_id is not None:
+                reply[REQUEST_ID_KEY] = outcome.request_id
+            outcome.reply = reply
         except ProtocolError as err:
-            return Outcome(op, error=err, close=True)
+            outcome.error, outcome.close = err, True
         except ContextFlowError as err:
-            return Outcome(op, error=err)
+            outcome.error = err
         except TimeoutError:
-            return Outcome(op, error=ValidationError(f"no answer within {self.config.request_timeout_s:g} s",
-                                                     code="timeout"))
+            outcome.error = ValidationError(f"no answer within {self.config.request_timeout_s:g} s", code="timeout")
         except Exception:  # a bug of ours: answer, log, keep the session and the server alive
-            log.exception("session %d: %s failed", session.id, op)
-            return Outcome(op, error=ContextFlowError("internal server error; see the server log", code="internal"))
+            log.exception("session %d: %s failed", session.id, outcome.op)
+            outcome.error = ContextFlowError("internal server error; see the server log", code="internal")
+        return outcome
 
     async def _decode(self, frame: bytes | str) -> Any:
         """unpackb within the frame limits: on the loop when the frame is small and holds few elements (every

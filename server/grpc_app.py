@@ -218,7 +218,8 @@ class _Deliver:
         t, context = self.transport, self.context
         if outcome.draining:  # not answered: the client reconnects (another replica) and sends it again
             await t._abort(context, grpc.StatusCode.UNAVAILABLE, "overloaded", "server shutting down")
-        reply = error_proto(outcome.error) if outcome.error is not None else reply_proto(outcome.op, outcome.reply)
+        reply = (error_proto(outcome.error, outcome.request_id) if outcome.error is not None
+                 else reply_proto(outcome.op, outcome.reply))
         timeout = t.app.config.ping_timeout_s
         try:
             await asyncio.wait_for(context.write(reply), timeout)

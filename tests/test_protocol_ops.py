@@ -38,10 +38,11 @@ def test_every_op_is_served():
 def test_every_op_has_its_grpc_request_and_reply_field():
     pytest.importorskip("grpc")
     from contextflow.protocol import contextflow_pb2 as pb
+    from contextflow.protocol import REQUEST_ID_KEY
     from contextflow.protocol.grpc_wire import request_message
 
     requests, replies = pb.Request.DESCRIPTOR.fields_by_name, pb.Reply.DESCRIPTOR.fields_by_name
-    assert set(requests) == set(OPS) and set(OPS) <= set(replies)
+    assert set(requests) == {*OPS, REQUEST_ID_KEY} and set(OPS) <= set(replies)  # the op, and its optional id
     assert all(requests[name].containing_oneof.name == "op" for name in OPS)
     assert request_message(pb.Request(reset=pb.Reset())) == {OP_KEY: "reset"}
     with pytest.raises(ValidationError) as err:
