@@ -1,7 +1,7 @@
-"""The gRPC transport (protocol/contextflow.proto) beside the websocket one, on the same event loop and App.
+"""The gRPC transport (protocol/contextflow.proto) beside the websocket one, on the same event loop and core.
 
-Thin: a Session stream is one Session of the App's registry; each Request becomes the map a websocket frame would
-decode to (protocol/grpc_wire.py) and goes through the same `App.serve_request` (validation, demo store, batcher,
+Thin: a Session stream is one Session of the core's registry (server/core.py); each Request becomes the map a
+websocket frame would decode to (protocol/grpc_wire.py) and goes through the same `Core.serve_request` (validation, demo store, batcher,
 limits, metrics with transport="grpc"), and its outcome goes back as a Reply. Refusals of a request are error
 replies; where a websocket connection would be refused or closed, the stream ends with a gRPC status and the code
 in the trailing metadata `contextflow-error-code` (contextflow.proto, message Error).
@@ -39,7 +39,7 @@ from .http import authorized
 from .sessions import Session
 
 if TYPE_CHECKING:
-    from .app import App, Outcome
+    from .core import Core, Outcome
 
 log = logging.getLogger("contextflow.server")
 
@@ -61,7 +61,7 @@ class GrpcStream:
 
 
 class GrpcTransport:
-    def __init__(self, app: "App") -> None:
+    def __init__(self, app: "Core") -> None:
         self.app = app
         self.streams: set[GrpcStream] = set()
         cfg = app.config
@@ -209,7 +209,7 @@ class GrpcTransport:
 
 
 class _Deliver:
-    """App.serve_request's `deliver` for one stream: the Reply, or the end of the stream."""
+    """Core.serve_request's `deliver` for one stream: the Reply, or the end of the stream."""
 
     def __init__(self, transport: GrpcTransport, context: grpc.aio.ServicerContext) -> None:
         self.transport, self.context = transport, context

@@ -14,7 +14,7 @@ from .budget import RATE_LIMITED, take_turn
 from .limits import refuse_connection
 
 if TYPE_CHECKING:
-    from .app import App
+    from .core import Core
 
 PROMETHEUS_CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 _SCHEMES = ("api-key", "bearer")
@@ -28,7 +28,7 @@ def authorized(header: str | None, token: str) -> bool:
     return scheme.lower() in _SCHEMES and hmac.compare_digest(value.strip().encode(), token.encode())
 
 
-def make_process_request(app: "App"):
+def make_process_request(app: "Core"):
     throttled = partial(app.metrics.throttled_requests.inc, "http")
 
     async def process_request(connection: ServerConnection, request: Request) -> Response | None:

@@ -28,7 +28,8 @@ def test_an_op_value_that_is_no_name_is_unknown_not_a_crash():
 
 def test_every_op_is_served():
     pytest.importorskip("torch")
-    from contextflow.server.app import App, _op_name
+    from contextflow.server.app import App
+    from contextflow.server.core import _op_name
 
     assert set(App.HANDLERS) == {op.request for op in OPS.values()}
     assert [_op_name({OP_KEY: name}) for name in OPS] == list(OPS)
