@@ -4,9 +4,9 @@
     a websocket and a gRPC ContextFlowClient alternating request by request (A B, B A, ...: drift hits both alike),
     everything pinned to one CPU (as serve_ab.py); median and p90 of each, and the paired difference gRPC - websocket,
     split into the server's side (total_ms - infer_ms) and the rest (client + network: round trip - total_ms).
-    Goal (issue 25): the difference within 0.5 ms. Then the gRPC client's stages, timed one by one on the same
-    request, so a gap can be read: msgpack frame -> protobuf Request, its serialization (and the server's parse),
-    the hops to and from the client's event loop thread (client/grpc_transport.py), the Reply -> map decode.
+    Goal (issues 25, 36): the difference within 0.5 ms. Then the gRPC client's stages, timed one by one on the same
+    request, so a gap can be read: the validated map -> protobuf Request, its serialization (and the server's
+    parse), the stream round trip on the caller's thread (client/grpc_transport.py), the Reply -> map decode.
 (2) throughput: 8 concurrent sessions (threads, each its own sync client and demo): 8 websocket, 8 gRPC, and 4 + 4
     mixed; rounds of the three alternate (order flipped each round), requests/s per configuration and the ratio
     gRPC / websocket.
@@ -44,7 +44,7 @@ def overhead(urls: dict[str, str], obs: dict, requests: int, cpu: set[int], serv
     for c in clients.values():
         c.set_demo(episode(c.meta, seed=0, steps=40))
     everywhere = os.sched_getaffinity(0)
-    pin(server_pid, cpu)  # after connecting: the gRPC client's event loop thread and grpc's own threads exist now
+    pin(server_pid, cpu)  # after connecting: grpc's own threads exist now
     try:
         runs = alternate(clients, obs, requests)
         stages = grpc_stages(clients["grpc"], obs, requests)
@@ -71,96 +71,54 @@ def grpc_stages(client: ContextFlowClient, obs: dict, requests: int) -> dict[str
     """The gRPC client's path of one infer, stage by stage (medians, ms), on the live stream of `client`: what
     ContextFlowClient.infer -> GrpcConnection.send/recv do, taken apart."""
     from contextflow.protocol import contextflow_pb2 as pb
-    from contextflow.protocol import unpackb
     from contextflow.protocol.grpc_wire import reply_message, request_proto
 
-    conn = client._ws  # GrpcConnection
-    loop_conn = conn._conn  # AsyncGrpcConnection
-
-    async def nothing() -> None:
-        return None
-
-    async def write(request: pb.Request) -> None:
-        await loop_conn._call.write(request)
-
-    async def read() -> pb.Reply:
-        return await loop_conn._call.read()
-
-    t: dict[str, list[float]] = {k: [] for k in ("frame", "to_proto", "serialize", "server_parse", "hop", "write",
-                                                 "read", "decode", "whole", "server_total", "model")}
+    conn = client._ws  # GrpcConnection: a sync stream, the caller's thread waits on it (client/grpc_transport.py)
+    t: dict[str, list[float]] = {k: [] for k in ("message", "frame", "to_proto", "serialize", "server_parse",
+                                                 "stream", "decode", "whole", "server_total", "model")}
     for i in range(requests):
         t0 = time.perf_counter()
-        frame = wire.infer_frame(obs, client.meta, i)  # the msgpack frame (both transports build it)
+        message = wire.infer_message(obs, client.meta, i)  # validated and resized (both transports do this)
         t1 = time.perf_counter()
-        request = request_proto(unpackb(frame, max_bytes=None))  # GrpcConnection.send: frame -> Request
+        request = request_proto(message)  # the Request, built from the map directly
         t2 = time.perf_counter()
-        data = request.SerializeToString()  # what grpc does to it on the loop thread
+        data = request.SerializeToString()  # what grpc does to it
         t3 = time.perf_counter()
-        pb.Request.FromString(data)  # what the server's grpc does before the handler (not in server_timing)
+        pb.Request.FromString(data)  # what the server's handler does first (not in server_timing)
         t4 = time.perf_counter()
-        conn._run(nothing()).result()  # one hop to the event loop thread and back: a thread wake-up each way
+        conn._requests.put(request)  # onto the stream (grpc's thread writes it) ...
+        reply = next(conn._call)  # ... and the reply, on this thread
         t5 = time.perf_counter()
-        conn._run(write(request)).result()  # grpc send (serialization included), waited for
+        reply_map = reply_message(reply)  # Reply -> the reply map
+        wire.actions_of(reply_map)
         t6 = time.perf_counter()
-        reply = conn._run(read()).result()  # the server's work + grpc recv (parse of the Reply included)
+        wire.packb(message)  # what the websocket client sends instead of to_proto (not part of "whole")
         t7 = time.perf_counter()
-        message = reply_message(reply)  # Reply -> the reply map
-        wire.actions_of(message)
-        t8 = time.perf_counter()
-        for key, value in (("frame", t1 - t0), ("to_proto", t2 - t1), ("serialize", t3 - t2),
-                           ("server_parse", t4 - t3), ("hop", t5 - t4), ("write", t6 - t5), ("read", t7 - t6),
-                           ("decode", t8 - t7), ("whole", t8 - t0)):
+        for key, value in (("message", t1 - t0), ("to_proto", t2 - t1), ("serialize", t3 - t2),
+                           ("server_parse", t4 - t3), ("stream", t5 - t4), ("decode", t6 - t5),
+                           ("whole", t6 - t0 - (t4 - t2)), ("frame", t7 - t6)):
             t[key].append(value * 1e3)
-        t["server_total"].append(message["server_timing"]["total_ms"])
-        t["model"].append(message["server_timing"]["infer_ms"])
-    # The same request as client.infer does it (send: one hop, recv: another, then the wake-up back), against one
-    # coroutine that writes and reads (one hop there and one back), paired, each minus its server model time.
-    async def write_read(request: pb.Request) -> pb.Reply:
-        await loop_conn._call.write(request)
-        return await loop_conn._call.read()
-
-    for i in range(requests):
-        for order in ((0, 1) if i % 2 else (1, 0)):
-            t0 = time.perf_counter()
-            if order == 0:
-                client.infer(obs, seed=i)
-                st = client.server_timing
-            else:
-                request = request_proto(unpackb(wire.infer_frame(obs, client.meta, i), max_bytes=None))
-                message = reply_message(conn._run(write_read(request)).result())
-                wire.actions_of(message)
-                st = message["server_timing"]
-            t.setdefault(("client", "one_hop")[order], []).append((time.perf_counter() - t0) * 1e3 - st["infer_ms"])
-    t["one_hop_saves"] = [c - o for c, o in zip(t["client"], t["one_hop"])]
+        t["server_total"].append(reply_map["server_timing"]["total_ms"])
+        t["model"].append(reply_map["server_timing"]["infer_ms"])
     med = {k: statistics.median(v) for k, v in t.items()}
-    med["wire"] = statistics.median(w + r - s for w, r, s in zip(t["write"], t["read"], t["server_total"]))
+    med["wire"] = statistics.median(s - st for s, st in zip(t["stream"], t["server_total"]))
     return med
 
 
 def profile_grpc_client(client: ContextFlowClient, obs: dict, requests: int, top: int = 10) -> str:
-    """cProfile of `requests` gRPC infers, in the calling thread and in the client's event loop thread (grpc's aio
-    layer is Cython: its calls show as the asyncio callbacks and awaits that run them)."""
+    """cProfile of `requests` gRPC infers in the calling thread (grpc's own threads and C-core do not show)."""
     import cProfile
     import io
     import pstats
 
-    conn = client._ws
-    loop_prof, main_prof = cProfile.Profile(), cProfile.Profile()
-
-    async def switch(on: bool) -> None:
-        loop_prof.enable() if on else loop_prof.disable()
-
-    conn._run(switch(True)).result()
-    main_prof.enable()
+    prof = cProfile.Profile()
+    prof.enable()
     for i in range(requests):
         client.infer(obs, seed=i)
-    main_prof.disable()
-    conn._run(switch(False)).result()
+    prof.disable()
     out = io.StringIO()
-    for name, prof in (("calling thread", main_prof), ("event loop thread (contextflow-grpc)", loop_prof)):
-        out.write(f"    --- {name}, {requests} infers, by own time\n")
-        stats = pstats.Stats(prof, stream=out).sort_stats("tottime")
-        stats.print_stats(top)
+    out.write(f"    --- calling thread, {requests} infers, by own time\n")
+    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(top)
     return "\n".join("    " + line for line in out.getvalue().splitlines()
                       if line.strip() and not line.lstrip().startswith(("Ordered by", "List reduced")))
 
@@ -227,24 +185,20 @@ def main() -> None:
         s = o["stages"]
         print(f"\n    the gRPC client's stages, taken apart (medians of {args.requests}, ms; "
               "client/grpc_transport.py)")
-        for key, name in (("frame", "msgpack frame (wire.infer_frame; ws too)"),
-                          ("to_proto", "frame -> protobuf Request (send)"),
+        for key, name in (("message", "validate + resize (wire.infer_message; ws too)"),
+                          ("to_proto", "map -> protobuf Request (ws: msgpack)"),
+                          ("frame", "  (the websocket's msgpack frame, for scale)"),
                           ("serialize", "  Request.SerializeToString (in grpc)"),
-                          ("server_parse", "  Request.FromString (server's grpc)"),
-                          ("hop", "hop to the event loop thread and back"),
-                          ("write", "call.write (hop + serialize + send)"),
-                          ("read", "call.read (hop + server + recv)"),
+                          ("server_parse", "  Request.FromString (server's handler)"),
+                          ("stream", "queue the Request, wait for the Reply"),
                           ("server_total", "  of which server total_ms"),
-                          ("wire", "write + read - server total_ms"),
+                          ("wire", "  the rest: grpc, HTTP/2, loopback"),
                           ("decode", "Reply -> map (reply_message)"),
                           ("whole", "all of it, stage by stage")):
             print(f"    {name:44s} {s[key]:7.3f}")
-        print(f"    client.infer, round trip - model                 {s['client']:7.3f}")
-        print(f"    the same with write + read in one coroutine      {s['one_hop']:7.3f}   (one hop each way; paired "
-              f"saving {s['one_hop_saves']:+.3f})")
-        print(f"    extra work gRPC does that ws does not, at least: to_proto {s['to_proto']:.3f} + server parse "
-              f"{s['server_parse']:.3f} + decode {s['decode']:.3f} + 2 extra hops "
-              f"{2 * s['hop']:.3f} = {s['to_proto'] + s['server_parse'] + s['decode'] + 2 * s['hop']:.3f} ms")
+        print(f"    extra work gRPC does that ws does not, at least: to_proto {s['to_proto']:.3f} - msgpack "
+              f"{s['frame']:.3f} + server parse {s['server_parse']:.3f} + decode {s['decode']:.3f} = "
+              f"{s['to_proto'] - s['frame'] + s['server_parse'] + s['decode']:.3f} ms")
 
         if s["profile"] and (args.profile == "yes" or abs(gap) > 0.5):
             print(f"\n    cProfile of the gRPC client (gap {gap:+.3f} ms > 0.5 ms)\n{s['profile']}")

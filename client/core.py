@@ -66,7 +66,8 @@ class ClientCore:
 
     def _infer(self, obs: dict[str, Any], seed: int | None, rtc: dict[str, Any] | None) -> Steps:
         yield from self._ensure_connected()
-        frame = wire.infer_frame(obs, self.meta, seed, rtc)
+        message = wire.infer_message(obs, self.meta, seed, rtc)
+        frame = wire.encode(message, self.url)
         wire.check_size(frame, self.meta)
         try:
             reply = yield from self._request(frame)

@@ -1,7 +1,8 @@
 """A gRPC Session stream (protocol/contextflow.proto) with the websocket connection's interface, for `grpc://` and
 `grpcs://` URLs: the clients keep their one request loop, reconnect and demo re-send for both transports.
 
-`send(frame)` takes the msgpack frame the clients build (client/wire.py) and sends it as a Request; `recv()` gives
+`send(frame)` takes a Request (infer: wire.encode builds it from the validated map) or a msgpack frame the clients
+build (client/wire.py: set_demo, reset) and sends it as a Request; `recv()` gives
 the reply's map (or an error text frame, which wire.decode_reply raises as the typed error), the first being the
 metadata. Failures come as the clients already know them: a refused session as wire.Refused with the HTTP status
 the websocket handshake would have given (401, 503), a broken stream as wire.Dropped's ConnectionError (reconnect,
@@ -10,12 +11,15 @@ resend), a timeout as TimeoutError. Imported only for a grpc URL: it needs grpci
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
+import queue
 import threading
+import time
+import weakref
 from typing import Any, List, Optional, Tuple, Union
 
 import grpc
 
+from ..protocol import contextflow_pb2 as pb
 from ..protocol import contextflow_pb2_grpc as pb_grpc
 from ..protocol import error_text, unpackb
 from ..protocol.errors import ContextFlowError
@@ -23,8 +27,11 @@ from ..protocol.grpc_wire import ERROR_CODE_KEY, reply_message, request_proto
 from .errors import FrameTooLargeError
 from .wire import Refused
 
+# optimization_target "latency": grpc's C-core favours a reply's latency over throughput (measured: about 0.15 ms
+# less per round trip, bench/grpc_bench.py)
 _OPTIONS = [("grpc.max_receive_message_length", -1), ("grpc.max_send_message_length", -1),
-            ("grpc.keepalive_time_ms", 20000), ("grpc.keepalive_timeout_ms", 20000)]
+            ("grpc.keepalive_time_ms", 20000), ("grpc.keepalive_timeout_ms", 20000),
+            ("grpc.optimization_target", "latency")]
 
 
 class Dropped(ConnectionError):
@@ -38,7 +45,7 @@ def target_of(url: str) -> Tuple[str, bool]:
     return rest.rstrip("/"), scheme == "grpcs"
 
 
-def _failure(exc: grpc.aio.AioRpcError, opening: bool) -> Exception:
+def _failure(exc: grpc.RpcError, opening: bool) -> Exception:
     """The clients' exception for a stream that ended with a status."""
     code = dict(exc.trailing_metadata() or ()).get(ERROR_CODE_KEY)
     status, details = exc.code(), exc.details() or ""
@@ -49,6 +56,11 @@ def _failure(exc: grpc.aio.AioRpcError, opening: bool) -> Exception:
     if status is grpc.StatusCode.RESOURCE_EXHAUSTED:  # grpc's own message size limit (the client checks first)
         return FrameTooLargeError(f"the server refused the message: {details}", code="frame_too_large")
     return Dropped(f"gRPC stream ended: {status.name} {details}".strip())
+
+
+def as_request(frame: Any) -> pb.Request:
+    """What the clients send, as a Request: one already (infer: wire.encode), or a msgpack frame (set_demo, reset)."""
+    return request_proto(unpackb(frame, max_bytes=None)) if isinstance(frame, (bytes, bytearray)) else frame
 
 
 class AsyncGrpcConnection:
@@ -85,8 +97,8 @@ class AsyncGrpcConnection:
     def open(self) -> bool:
         return not self._call.done()
 
-    async def send(self, frame: bytes) -> None:
-        request = request_proto(unpackb(frame, max_bytes=None))
+    async def send(self, frame: Any) -> None:
+        request = as_request(frame)
         try:
             await self._call.write(request)
         except grpc.aio.AioRpcError as exc:
@@ -119,57 +131,127 @@ class AsyncGrpcConnection:
 
 
 class GrpcConnection:
-    """The blocking twin for ContextFlowClient: the stream lives on one event loop thread shared by every blocking
-    gRPC client of the process; send() hands the request over without waiting, recv() waits for the reply."""
+    """The blocking twin for ContextFlowClient, on grpc's sync API: the caller's thread waits for its reply on the
+    stream itself, with no hand-off to an event loop thread (each hop cost a thread wake-up; bench/grpc_bench.py);
+    grpc's own thread takes each request from a queue onto the stream. A recv with a timeout is watched by one
+    shared thread that cancels the stream when the deadline passes (a blocking read of a grpc stream has none)."""
 
-    _loop: Optional[asyncio.AbstractEventLoop] = None
-    _loop_lock = threading.Lock()
-
-    def __init__(self, conn: AsyncGrpcConnection) -> None:
-        self._conn = conn
-        self._sent: Optional[concurrent.futures.Future] = None
-
-    @classmethod
-    def _run(cls, coro: Any) -> concurrent.futures.Future:
-        with cls._loop_lock:
-            if cls._loop is None:
-                loop = asyncio.new_event_loop()
-                threading.Thread(target=loop.run_forever, daemon=True, name="contextflow-grpc").start()
-                cls._loop = loop
-        return asyncio.run_coroutine_threadsafe(coro, cls._loop)
+    def __init__(self, channel: grpc.Channel, call: Any, requests: "queue.SimpleQueue[Any]") -> None:
+        self._channel, self._call, self._requests = channel, call, requests
+        self._pending: List[Any] = []
+        self.deadline: Optional[float] = None  # monotonic time a recv in progress gives up at (_Deadlines)
+        self.timed_out = False
 
     @classmethod
     def connect(cls, url: str, api_key: Optional[str] = None, timeout: float = 10.0) -> "GrpcConnection":
-        future = cls._run(AsyncGrpcConnection.connect(url, api_key, timeout))
+        target, secure = target_of(url)
+        channel = (grpc.secure_channel(target, grpc.ssl_channel_credentials(), options=_OPTIONS) if secure
+                   else grpc.insecure_channel(target, options=_OPTIONS))
+        auth = (("authorization", f"Api-Key {api_key}"),) if api_key else None
+        requests: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
+        call = pb_grpc.ContextFlowStub(channel).Session(iter(requests.get, _END), metadata=auth)
+        conn = cls(channel, call, requests)
         try:
-            return cls(future.result(timeout + 1.0))
-        except concurrent.futures.TimeoutError:
-            future.cancel()
+            first = conn._next(timeout)
+        except grpc.RpcError as exc:
+            conn.close()
+            raise _failure(exc, opening=True) from None
+        except TimeoutError:
+            conn.close()
             raise TimeoutError(f"no metadata from {url} within {timeout:g} s") from None
+        except BaseException:
+            conn.close()
+            raise
+        if first is None or first.WhichOneof("kind") != "metadata":
+            conn.close()
+            raise Dropped(f"{url}: the stream ended before its metadata")
+        conn._pending.append(reply_message(first))
+        return conn
 
     @property
     def open(self) -> bool:
-        return self._conn.open
+        return not self._call.done()
 
-    def send(self, frame: bytes) -> None:
-        self._sent = self._run(self._conn.send(frame))  # its failure surfaces in recv()
+    def send(self, frame: Any) -> None:
+        """Queue the Request for the stream; a failure of the stream surfaces in recv()."""
+        if self._call.done():
+            raise Dropped("gRPC stream closed")
+        self._requests.put(as_request(frame))
 
     def recv(self, timeout: Optional[float] = None) -> Union[dict, str]:
-        future = self._run(self._recv())
+        """The next reply's map, or an error reply as the error text frame the websocket would have sent."""
+        if self._pending:
+            return self._pending.pop(0)
         try:
-            return future.result(timeout)
-        except concurrent.futures.TimeoutError:
-            future.cancel()
-            raise TimeoutError("no reply before the deadline") from None
+            reply = self._next(timeout)
+        except grpc.RpcError as exc:
+            raise _failure(exc, opening=False) from None
+        if reply is None:
+            raise Dropped("the server ended the stream")
+        message = reply_message(reply)
+        return error_text(message) if isinstance(message, ContextFlowError) else message
 
-    async def _recv(self) -> Union[dict, str]:
-        sent, self._sent = self._sent, None
-        if sent is not None:
-            await asyncio.wrap_future(sent)
-        return await self._conn.recv()
+    def _next(self, timeout: Optional[float]) -> Any:
+        """The stream's next Reply (None at its end) on this thread; TimeoutError after `timeout` seconds."""
+        if timeout is not None:
+            self.deadline = time.monotonic() + timeout
+            _Deadlines.watch(self)
+        try:
+            return next(self._call, None)
+        except grpc.RpcError:
+            if self.timed_out:
+                raise TimeoutError("no reply before the deadline") from None
+            raise
+        finally:
+            self.deadline = None
 
     def close(self) -> None:
-        try:
-            self._run(self._conn.close()).result(5.0)
-        except Exception:
-            pass
+        """End our side (the server's session ends normally), wait briefly for the server's, close the channel."""
+        ended = threading.Event()
+        self._call.add_done_callback(lambda _: ended.set())
+        self._requests.put(_END)
+        ended.wait(1.0)
+        self._channel.close()
+
+
+_END = object()  # the end of a stream's requests: the client half-closes
+
+
+class _Deadlines:
+    """One thread for every GrpcConnection: cancels the stream of a recv whose deadline passed. It looks every
+    `EVERY_S` while some connection waits with a deadline, and sleeps otherwise."""
+
+    EVERY_S = 0.02
+    _lock = threading.Lock()
+    _waiting: "weakref.WeakSet[GrpcConnection]" = weakref.WeakSet()
+    _wake = threading.Event()
+    _thread: Optional[threading.Thread] = None
+
+    @classmethod
+    def watch(cls, conn: GrpcConnection) -> None:
+        with cls._lock:
+            cls._waiting.add(conn)
+            if cls._thread is None:
+                cls._thread = threading.Thread(target=cls._run, daemon=True, name="contextflow-grpc-deadlines")
+                cls._thread.start()
+        if not cls._wake.is_set():
+            cls._wake.set()
+
+    @classmethod
+    def _run(cls) -> None:
+        while True:
+            cls._wake.wait()
+            time.sleep(cls.EVERY_S)
+            now = time.monotonic()
+            with cls._lock:
+                waiting = [c for c in cls._waiting if c.deadline is not None]
+                for conn in list(cls._waiting):
+                    if conn.deadline is None:
+                        cls._waiting.discard(conn)
+                if not waiting:
+                    cls._wake.clear()
+            for conn in waiting:
+                deadline = conn.deadline
+                if deadline is not None and now >= deadline:
+                    conn.timed_out = True
+                    conn._call.cancel()

@@ -42,6 +42,12 @@ def infer_frame(obs: dict[str, Any], meta: Metadata, seed: int | None = None,
     """Observation frame, validated and resized to the model's image size here (protocol.parse_observation): any
     accepted layout goes out in ours, and a 224x224 camera frame for a 32x32 model travels as 3 KB, not 150 KB.
     `rtc`: the request's real-time chunking map (prev_actions, delay, horizon[, beta, jacobian]), checked here too."""
+    return packb(infer_message(obs, meta, seed, rtc))
+
+
+def infer_message(obs: dict[str, Any], meta: Metadata, seed: int | None = None,
+                  rtc: dict[str, Any] | None = None) -> dict[str, Any]:
+    """infer_frame's map before msgpack: what a gRPC connection turns into its Request directly."""
     if OP_KEY in obs:
         raise ValueError(f"an observation may not carry the reserved key {OP_KEY!r}")
     extra = {k: v for k, v in (("seed", seed), ("rtc", rtc)) if v is not None}
@@ -54,7 +60,17 @@ def infer_frame(obs: dict[str, Any], meta: Metadata, seed: int | None = None,
         out["rtc"] = parsed.rtc.to_wire()
     if parsed.episode_start:
         out["episode_start"] = True
-    return packb(out)
+    return out
+
+
+def encode(message: dict[str, Any], url: str) -> Any:
+    """A request's map as the URL's transport sends it: msgpack bytes, or for grpc:// the protobuf Request built
+    from the map directly (no msgpack round trip; grpcio is imported only then)."""
+    if is_grpc(url):
+        from ..protocol.grpc_wire import request_proto
+
+        return request_proto(message)
+    return packb(message)
 
 
 def _checked(parse: Any, value: Any, meta: Metadata) -> Any:
@@ -68,10 +84,12 @@ def _checked(parse: Any, value: Any, meta: Metadata) -> Any:
 RESET_FRAME = packb({OP_KEY: "reset"})
 
 
-def check_size(frame: bytes, meta: Metadata) -> None:
+def check_size(frame: Any, meta: Metadata) -> None:
+    """A frame's bytes, or a gRPC Request's serialized size, within the server's max_frame_bytes."""
     limit = meta.limits.max_frame_bytes
-    if len(frame) > limit:
-        raise FrameTooLargeError(f"frame of {len(frame)} bytes exceeds the server's limit of {limit}",
+    size = len(frame) if isinstance(frame, (bytes, bytearray)) else frame.ByteSize()
+    if size > limit:
+        raise FrameTooLargeError(f"frame of {size} bytes exceeds the server's limit of {limit}",
                                  code="frame_too_large")
 
 

@@ -178,9 +178,20 @@ def reply_message(reply: pb.Reply) -> Union[Dict[str, Any], ContextFlowError]:
         return metadata_message(reply.metadata)
     if kind is None:
         return ContextFlowError(f"expected a reply, got an empty Reply (kind {kind!r})", code="internal")
-    out = _to_map(getattr(reply, kind))
+    out = _infer_map(reply.infer) if kind == PLAIN_OP else _to_map(getattr(reply, kind))
     if reply.HasField(REQUEST_ID_KEY):
         out[REQUEST_ID_KEY] = reply.request_id
+    return out
+
+
+def _infer_map(infer: pb.InferReply) -> Dict[str, Any]:
+    """_to_map(InferReply), written out: every robot reads one per control step (bench/grpc_bench.py)."""
+    t = infer.server_timing
+    out: Dict[str, Any] = {"actions": from_tensor(infer.actions), "server_timing": {
+        "infer_ms": t.infer_ms, "queue_ms": t.queue_ms, "batch_size": t.batch_size, "parse_ms": t.parse_ms,
+        "total_ms": t.total_ms}}
+    if infer.HasField("retarget"):
+        out["retarget"] = _to_map(infer.retarget)
     return out
 
 

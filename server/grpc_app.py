@@ -48,16 +48,35 @@ _UNAUTHORIZED = "unauthorized: send metadata 'authorization: Api-Key <token>' or
 
 class GrpcStream:
     """What a Session holds of its gRPC stream: the peer's address, and a way to end the stream from outside (idle
-    timeout, drain) that the stream's handler takes up between requests."""
+    timeout, drain) that the stream's handler takes up between requests: a read in progress is cancelled (one read
+    per request, no task or wait of its own: the cheap path on every request)."""
 
     def __init__(self, context: grpc.aio.ServicerContext) -> None:
         self.context = context
         self.remote_address = (_peer_address(context.peer()), 0)
-        self.ending: asyncio.Future = asyncio.get_running_loop().create_future()  # -> (code, message)
+        self.ending: tuple[str, str] | None = None  # (code, message) once ended
+        self._reader: asyncio.Task | None = None  # the handler, while it waits for the next request
 
     def end(self, code: str, message: str) -> None:
-        if not self.ending.done():
-            self.ending.set_result((code, message))
+        if self.ending is None:
+            self.ending = (code, message)
+            if self._reader is not None:
+                self._reader.cancel()
+
+    async def read(self) -> Any:
+        """The next request's bytes, grpc.aio.EOF when the client closed its side, None once ended."""
+        if self.ending is not None:
+            return None
+        self._reader = asyncio.current_task()
+        try:
+            return await self.context.read()
+        except asyncio.CancelledError:
+            if self.ending is None:  # cancelled from elsewhere: not ours to swallow
+                raise
+            self._reader.uncancel()
+            return None
+        finally:
+            self._reader = None
 
 
 class GrpcTransport:
@@ -73,6 +92,7 @@ class GrpcTransport:
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.min_ping_interval_without_data_ms", 5000),  # clients may ping every 5 s, not faster
             ("grpc.so_reuseport", 0),  # port 0 must be a port of our own
+            ("grpc.optimization_target", "latency"),  # a reply's latency before throughput (bench/grpc_bench.py)
         ])
         self.server.add_generic_rpc_handlers((self._handlers(),))
         self.health = _BudgetedHealth(self)
@@ -158,13 +178,10 @@ class GrpcTransport:
         try:
             await context.write(pb.Reply(metadata=self.app_metadata))
             while True:
-                read = asyncio.ensure_future(context.read())
-                await asyncio.wait((read, stream.ending), return_when=asyncio.FIRST_COMPLETED)
-                if stream.ending.done():
-                    read.cancel()
-                    code, message = stream.ending.result()
+                request = await stream.read()
+                if request is None:  # ended from outside (idle timeout, drain)
+                    code, message = stream.ending
                     await self._abort(context, grpc.StatusCode.UNAVAILABLE, code, message, count=False)
-                request = read.result()
                 if request is grpc.aio.EOF:  # the client closed its side: the session ends
                     return
                 if not await app.serve_request(session, _decoder(request), _Deliver(self, context)):
@@ -222,8 +239,9 @@ class _Deliver:
                  else reply_proto(outcome.op, outcome.reply))
         timeout = t.app.config.ping_timeout_s
         try:
-            await asyncio.wait_for(context.write(reply), timeout)
-        except asyncio.TimeoutError:
+            async with asyncio.timeout(timeout):  # no task per reply, as wait_for would make
+                await context.write(reply)
+        except TimeoutError:
             await t._abort(context, grpc.StatusCode.UNAVAILABLE, "not_reading",
                            f"peer does not read: reply unread for {timeout:g} s")
         if outcome.close:  # bad_frame or rate_limited: the error reply (counted already), then the stream ends
