@@ -60,6 +60,8 @@ def test_the_deployment_runs_flags_the_server_accepts_and_drains_within_its_grac
     config = parse_args([*IMAGE_ENTRYPOINT, *container["args"]])  # argparse exits on an unknown flag
     assert config.auth_token == "from-the-secret"
     assert str(config.ckpt) == container["volumeMounts"][0]["mountPath"]
+    ports = {port["name"]: port["containerPort"] for port in container["ports"]}
+    assert (config.port, config.grpc_port) == (ports["ws"], ports["grpc"])
     pause = container["lifecycle"]["preStop"]["exec"]["command"]
     assert pause[0] == "sleep"
     assert template["spec"]["terminationGracePeriodSeconds"] >= float(pause[1]) + config.drain_timeout_s
@@ -69,8 +71,10 @@ def test_probes_scrapes_gpu_and_token_point_at_the_server(manifests):
     template, container = pod(manifests)
     port = container["ports"][0]
     assert port["containerPort"] == 8000
-    for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
+    for probe in ("startupProbe", "livenessProbe"):
         assert container[probe]["httpGet"] == {"path": "/healthz", "port": port["name"]}, probe
+    grpc_port = next(p for p in container["ports"] if p["name"] == "grpc")
+    assert container["readinessProbe"]["grpc"] == {"port": grpc_port["containerPort"]}  # grpc.health.v1, service ""
     notes = template["metadata"]["annotations"]
     assert notes["prometheus.io/path"] == "/metrics" and notes["prometheus.io/port"] == str(port["containerPort"])
     assert container["resources"]["limits"]["nvidia.com/gpu"] == 1
@@ -85,7 +89,8 @@ def test_the_service_reaches_the_pods_without_affinity(manifests):
     assert service["selector"].items() <= labels.items()
     assert manifests["PodDisruptionBudget"]["spec"]["selector"]["matchLabels"].items() <= labels.items()
     assert service["sessionAffinity"] == "None"
-    assert service["ports"][0]["targetPort"] == container["ports"][0]["name"]
+    assert [p["targetPort"] for p in service["ports"]] == [p["name"] for p in container["ports"]]
+    assert service["ports"][1]["appProtocol"] == "kubernetes.io/h2c"  # gRPC without TLS: HTTP/2 by prior knowledge
 
 
 def doc_blocks() -> list[str]:

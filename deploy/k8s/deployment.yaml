@@ -27,13 +27,15 @@ spec:
         - name: contextflow-serve
           image: contextflow-serve:0.1.0  # docker build -t contextflow-serve:0.1.0 . (push to your registry)
           # The image's entrypoint is `contextflow-serve --host 0.0.0.0 --port 8000 --device auto`.
-          args: ["--ckpt", "/ckpt", "--max-sessions", "64", "--drain-timeout", "30", "--log-level", "INFO"]
+          args: ["--ckpt", "/ckpt", "--grpc-port", "50051", "--max-sessions", "64", "--drain-timeout", "30",
+                 "--log-level", "INFO"]
           env:
             - name: CONTEXTFLOW_AUTH_TOKEN  # read by contextflow-serve; kept out of the process list
               valueFrom:
                 secretKeyRef: {name: contextflow-auth, key: token}
           ports:
             - {name: ws, containerPort: 8000, protocol: TCP}
+            - {name: grpc, containerPort: 50051, protocol: TCP}  # gRPC (h2c), the same sessions and limits
           resources:
             requests: {cpu: "4", memory: 16Gi, nvidia.com/gpu: 1}
             limits: {memory: 32Gi, nvidia.com/gpu: 1}
@@ -42,8 +44,11 @@ spec:
             httpGet: {path: /healthz, port: ws}
             periodSeconds: 5
             failureThreshold: 60
-          readinessProbe:  # 503 while loading or draining: no new sessions are sent here
-            httpGet: {path: /healthz, port: ws}
+          # Kubernetes' native gRPC probe (grpc.health.v1.Health, service ""): NOT_SERVING from the first moment
+          # of a drain, and no answer while loading (the port opens once the model is warm): no new sessions of
+          # either transport are sent here then. (A grpc probe's port is a number: 50051, the `grpc` port.)
+          readinessProbe:
+            grpc: {port: 50051}
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 2
