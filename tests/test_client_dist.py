@@ -154,7 +154,8 @@ def test_wheel_holds_protocol_and_client_only(client_wheel):
         wheel_meta = zf.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
     code = sorted(n for n in names if ".dist-info/" not in n)
     rels = [p.relative_to(ROOT).parts for p in robot_sources()]  # ("protocol", "codec.py"), ...
-    want = sorted("/".join([ROBOT_FOLDERS[parts[0]], *parts[1:]]) for parts in rels)
+    want = sorted(["/".join([ROBOT_FOLDERS[parts[0]], *parts[1:]]) for parts in rels]
+                  + ["contextflow/protocol/contextflow.proto"])  # the gRPC spec, beside its stubs
     assert code == want
     assert "Requires-Python: >=3.8" in wheel_meta
     requires = [line.split(": ", 1)[1] for line in wheel_meta.splitlines() if line.startswith("Requires-Dist:")]

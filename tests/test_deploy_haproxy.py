@@ -19,7 +19,7 @@ from conftest import ServerProcess, make_episode, make_obs, wait_until
 from contextflow.client import ContextFlowClient
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "deploy"))
-from local_haproxy import CONFIG, Balancer, find_haproxy  # noqa: E402
+from local_haproxy import CONFIG, Balancer, find_haproxy, free_port  # noqa: E402
 
 pytestmark = pytest.mark.skipif(
     find_haproxy() is None,
@@ -33,18 +33,22 @@ SETTLE_CALLS = 5  # successful calls each robot must make after an event before 
 
 
 class Fleet:
-    """REPLICAS `contextflow-serve` processes (started side by side) behind one HAProxy."""
+    """REPLICAS `contextflow-serve` processes (started side by side, both ports) behind one HAProxy."""
 
     def __init__(self, ckpt: Path) -> None:
         self.args = ["--ckpt", str(ckpt), "--auth-token", TOKEN]
+        self.grpc_ports = [free_port() for _ in range(REPLICAS)]  # fixed: a restarted replica keeps its address
         self.replicas: list[ServerProcess] = [None] * REPLICAS  # type: ignore[list-item]
         self.clients: list[ContextFlowClient] = []  # the current test's, closed after it
         self._start_all()
-        self.lb = Balancer([r.port for r in self.replicas])
+        self.lb = Balancer([r.port for r in self.replicas], grpc_replica_ports=self.grpc_ports)
+
+    def _args(self, i: int) -> list[str]:
+        return [*self.args, "--grpc-port", str(self.grpc_ports[i])]
 
     def _start_all(self) -> None:
         def start(i: int) -> None:
-            self.replicas[i] = ServerProcess(self.args)
+            self.replicas[i] = ServerProcess(self._args(i))
 
         threads = [threading.Thread(target=start, args=(i,)) for i in range(REPLICAS)]
         for t in threads:
@@ -56,14 +60,14 @@ class Fleet:
             raise RuntimeError("a replica did not start")
 
     def restart(self, i: int) -> None:
-        self.replicas[i] = ServerProcess(self.args, port=self.replicas[i].port)
+        self.replicas[i] = ServerProcess(self._args(i), port=self.replicas[i].port)
 
     def sessions(self) -> list[int]:
         """Open sessions per replica (each replica's own /metrics, not the balancer's view); 0 for a dead one."""
         return [int(r.metric("contextflow_sessions")) if r.proc.poll() is None else 0 for r in self.replicas]
 
-    def client(self) -> ContextFlowClient:
-        self.clients.append(ContextFlowClient(self.lb.url, api_key=TOKEN))
+    def client(self, grpc: bool = False) -> ContextFlowClient:
+        self.clients.append(ContextFlowClient(self.lb.grpc_url if grpc else self.lb.url, api_key=TOKEN))
         return self.clients[-1]
 
     def close_clients(self) -> None:
@@ -143,10 +147,10 @@ class Robot:
         self._thread.join(60)
 
 
-def start_robots(fleet: Fleet, meta, n: int) -> list[Robot]:
+def start_robots(fleet: Fleet, meta, n: int, grpc: bool = False) -> list[Robot]:
     robots = []
     for i in range(n):
-        client = fleet.client()
+        client = fleet.client(grpc)
         client.set_demo(make_episode(meta, seed=i))
         robots.append(Robot(client, make_obs(meta, i), seed=i))
     return robots
@@ -169,21 +173,23 @@ def set_demos(fleet: Fleet, replicas: list[int]) -> int:
 
 def test_shipped_config_is_valid_and_pins_the_tested_settings():
     text = CONFIG.read_text()
-    for line in ("balance leastconn", "option httpchk GET /healthz", "timeout tunnel 1h"):
+    for line in ("balance leastconn", "option httpchk GET /healthz", "timeout tunnel 1h",
+                 "bind :50051 proto h2", "server replica1 10.0.0.11:50051 proto h2 port 8000 check-proto h1"):  # h2 end to end
         assert line in text, line
     result = subprocess.run([find_haproxy(), "-c", "-f", str(CONFIG)], capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
 
 
-def test_sigkill_mid_loop_every_robot_carries_on_with_its_demo_resent(fleet, meta):
+@pytest.mark.parametrize("transport", ["websocket", "grpc"])
+def test_sigkill_mid_loop_every_robot_carries_on_with_its_demo_resent(fleet, meta, transport):
     demos_before = set_demos(fleet, [1, 2])
-    robots = start_robots(fleet, meta, ROBOTS)
+    robots = start_robots(fleet, meta, ROBOTS, grpc=transport == "grpc")
     try:
         settle(robots, 0.0)
         before = fleet.sessions()
         assert sum(before) == ROBOTS and before[0] >= 1, before
         fleet.replicas[0].proc.kill()
-        assert fleet.lb.wait_status({"r1": "DOWN"}, timeout=30), fleet.lb.status()
+        assert fleet.lb.wait_status({"r1": "DOWN", "g1": "DOWN"}, timeout=30), fleet.lb.status()
         outage_over = time.monotonic()  # the balancer knows: from here on no call may fail
         settle(robots, outage_over)
     finally:
@@ -199,10 +205,22 @@ def test_sigkill_mid_loop_every_robot_carries_on_with_its_demo_resent(fleet, met
 
     # A replica that comes back on its address is probed up again, and leastconn gives it the new sessions.
     fleet.restart(0)
-    assert fleet.lb.wait_status({"r1": "UP"}, timeout=30), fleet.lb.status()
+    assert fleet.lb.wait_status({"r1": "UP", "g1": "UP"}, timeout=30), fleet.lb.status()
     for _ in range(3):
-        fleet.client()
+        fleet.client(grpc=transport == "grpc")
     assert fleet.sessions()[0] == 3, fleet.sessions()
+
+
+def test_grpc_standard_health_answers_through_the_balancer(fleet):
+    """HTTP/2 end to end: grpc.health.v1 (a unary call) and the ContextFlow Session stream pass HAProxy."""
+    grpc = pytest.importorskip("grpc")
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    with grpc.insecure_channel(fleet.lb.grpc_url.removeprefix("grpc://")) as channel:
+        reply = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
+    assert reply.status == health_pb2.HealthCheckResponse.SERVING
+    with fleet.client(grpc=True) as client:
+        assert client.metadata["protocol"] == "contextflow/1"
 
 
 def test_sigterm_drains_a_replica_and_new_sessions_land_on_the_others(fleet, meta):
