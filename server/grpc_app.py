@@ -92,13 +92,11 @@ class GrpcTransport:
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.min_ping_interval_without_data_ms", 5000),  # clients may ping every 5 s, not faster
             ("grpc.so_reuseport", 0),  # port 0 must be a port of our own
-            ("grpc.optimization_target", "latency"),  # a reply's latency before throughput (bench/grpc_bench.py)
         ])
         self.server.add_generic_rpc_handlers((self._handlers(),))
         self.health = _BudgetedHealth(self)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
-        self._stopping: asyncio.Task | None = None
 
     def _handlers(self) -> grpc.GenericRpcHandler:
         """ContextFlow's RPCs with no request deserializer: each parses its bytes itself (see _parse)."""
