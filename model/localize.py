@@ -8,8 +8,8 @@ the horizontal plane through G, is where the object is now. The destination like
 foot. So it works for objects no training saw, as long as the object looks the same and is visible from the start.
 
 Limits, measured in docs/RESULTS.md "Objects moved": a pixel of a 64 px LIBERO agentview is 1.3-2 cm on the table;
-two identical objects (LIBERO-Spatial's two black bowls) are told apart only by a mild preference for the match
-nearest the demo's position (NEAR_WEIGHT).
+two identical objects (LIBERO-Spatial's two black bowls) are told apart by how much each match looks as if it stood
+still since the demo (STATIC_*) and a mild preference for the one nearest the demo's position (NEAR_WEIGHT).
 """
 
 from __future__ import annotations
@@ -19,13 +19,19 @@ from dataclasses import dataclass
 import numpy as np
 
 GRIPPER_ACTION_DIM = -1  # LIBERO: -1 open, +1 close
-OBJECT_RADIUS_M = 0.035  # the patch around the grasp point: a LIBERO object's half width
+# the patch around the grasp point: 5 px across at LIBERO's 64 px (0.035 m made it 7, more of the neighbours and
+# the table that stay put): objects moved 5 cm found within 2 cm in 69/79 of held-out first frames against 65/79
+# (init 20-39, move seed 11, none tuned on), and 10 cm 62/77 against 61/77 (docs/RESULTS.md "Objects moved")
+OBJECT_RADIUS_M = 0.03
 DESTINATION_RADIUS_M = 0.07  # around the release point's foot: a basket's or a plate's inner part
 SEARCH_RADIUS_M = 0.30  # how far from the demo's position the object is looked for
 NEAR_WEIGHT = 0.5  # correlation given up per metre from the demo's position (identical objects: the nearer)
 STILL_M = 0.025  # LIBERO's layouts move every object this much: within it, a patch "stood still" since the demo
-STATIC_NCC = 0.85  # a patch this like the demo's around the same place stood still
-STATIC_PENALTY = 0.5  # correlation given up by a look-alike that stood still away from the demo's object
+STATIC_NCC = 0.5  # a window more like the demo's around the same place than this may have stood still ...
+STATIC_WEIGHT = 0.5  # ... and gives up this much correlation per unit of likeness above it, away from the demo's
+# object (a hard rule, 0.5 off above 0.85, missed LIBERO's second black bowl, whose window also shows its moved
+# twin and the plate: 0.59-0.85 alike): 5 cm 74/79 within 2 cm against 69/79, 10 cm 65/77 against 62/77, 15 cm
+# 60/77 against 56/77 (held-out first frames, init 20-39, move seed 11, none tuned on)
 
 
 @dataclass(frozen=True)
@@ -150,9 +156,9 @@ def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.nd
     dist_m = np.hypot(ii + r - v, jj + r - u) / ppm
     # a look-alike that stood still since the demo (the second bowl) is not the one that moved; where the demo's
     # own object stood (within STILL_M) standing still is the answer
-    still = (_static(demo, now, 2 * r + 1, 2 * r + 1, max(1, int(round(STILL_M * ppm)))) > STATIC_NCC) \
-        & (dist_m > STILL_M)
-    score = np.where(dist_m <= SEARCH_RADIUS_M, score - NEAR_WEIGHT * dist_m - STATIC_PENALTY * still, -np.inf)
+    alike = _static(demo, now, 2 * r + 1, 2 * r + 1, max(1, int(round(STILL_M * ppm))))
+    still = STATIC_WEIGHT * np.clip(alike - STATIC_NCC, 0.0, None) * (dist_m > STILL_M)
+    score = np.where(dist_m <= SEARCH_RADIUS_M, score - NEAR_WEIGHT * dist_m - still, -np.inf)
     i, j = np.unravel_index(int(np.argmax(score)), score.shape)
     fi, fj = _subpixel(score, int(i), int(j))
     # the patch's shift applied to the point's own projection: the estimate keeps the projection's sub-pixel part

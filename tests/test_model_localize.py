@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from contextflow.model.localize import Camera, demo_points, displacement, find
+from contextflow.model.localize import OBJECT_RADIUS_M, Camera, demo_points, displacement, find
 from contextflow.protocol.images import pad_pixels
 
 
@@ -80,6 +80,19 @@ def test_a_look_alike_that_stood_still_is_not_taken_for_the_object_that_moved():
     assert np.linalg.norm(found[:2] - moved[:2]) < 0.015
     still = find(demo, demo, cam, obj, 0.035)  # nothing moved: the object is where the demo had it
     assert np.linalg.norm(still[:2] - obj[:2]) < 0.01
+
+
+def test_a_look_alike_is_passed_over_though_a_neighbour_came_to_stand_beside_it():
+    """The object left the plate its patch shows; its twin stood still, but something new beside it makes its window
+    only partly like the demo's. The hard still-standing rule (0.5 off above 0.85 alike) took the twin here."""
+    cam = camera()
+    red, green, blue = (200, 40, 40), (40, 160, 60), (40, 60, 200)
+    obj, twin, moved, plate, newcomer = (np.array([x, y, 0.92]) for x, y in
+                                         ((0.035, -0.096), (0.018, 0.08), (-0.029, -0.1), (0.025, -0.026), (-0.029, 0.134)))
+    demo = scene(cam, [(obj, red), (twin, red), (plate, blue)])
+    now = scene(cam, [(moved, red), (twin, red), (plate, blue), (newcomer, green)])
+    found = find(demo, now, cam, obj, OBJECT_RADIUS_M)
+    assert np.linalg.norm(found[:2] - moved[:2]) < 0.015
 
 
 def test_a_point_outside_the_picture_is_left_where_it_was():
