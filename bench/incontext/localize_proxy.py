@@ -1,0 +1,111 @@
+"""The localizer's proxy: how often model/localize.py finds the moved object (or destination) within 2 cm of where
+the simulator put it, on the held-out tasks' first frames. No rollouts: a reset per trial, so a lever of the
+localizer is measured in minutes before the served benchmark (displacement.py) spends an hour on it.
+
+    python bench/incontext/localize_proxy.py --distances 5 10 15 --first-init 20 --seed 11 \\
+        --variant "7 px: OBJECT_RADIUS_M=0.035" --variant "no twin rule: STATIC_WEIGHT=0"
+
+Each trial moves the task's object (`--move target`) or destination by the distance in a seeded direction, as
+displacement.py does, and matches the demo's first frame (displacement.py's demos, OUT/demos) against the trial's
+first frame through the camera's calibration. `--variant "NAME: KEY=VALUE ..."` sets model/localize.py's constants for
+one more column (the current code is always the first); every variant sees the same frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from contextflow.datasets import task_key
+from contextflow.model import localize
+from contextflow.protocol import Episode
+from contextflow.sim_clients.displace import Move, Unplaceable
+from contextflow.sim_clients.sims import get_sim
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from displacement import IMAGE_SIZE, RENDER_SIZE  # noqa: E402
+from replay_baseline import HELD_OUT  # noqa: E402
+
+WITHIN_M = 0.02
+
+
+def parse_variant(text: str) -> tuple[str, dict[str, float]]:
+    """'NAME: KEY=VALUE ...' -> (NAME, {KEY: VALUE}); each KEY must be one of model/localize.py's constants."""
+    name, _, sets = text.partition(":")
+    values = {}
+    for item in sets.split():
+        key, _, value = item.partition("=")
+        if not key.isupper() or not hasattr(localize, key):
+            raise SystemExit(f"--variant {name!r}: {key!r} is not a constant of model/localize.py")
+        values[key] = float(value)
+    return name.strip(), values
+
+
+def load_demos(folder: Path) -> dict[str, tuple[Episode, dict]]:
+    """displacement.py's demos: {task key: (episode, the sim's object positions when it was recorded)}."""
+    demos = {}
+    for npz in sorted(folder.glob("*/*.npz")):
+        episode = Episode.load(npz)
+        demos[task_key(episode.prompt)] = (episode, json.loads(npz.with_suffix(".json").read_text()))
+    return demos
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__)
+    p.add_argument("--demos", type=Path, default=Path("docs/displacement/demos"), help="displacement.py's OUT/demos")
+    p.add_argument("--distances", type=float, nargs="+", default=[5, 10], help="cm")
+    p.add_argument("--move", choices=("target", "destination"), default="target")
+    p.add_argument("--first-init", type=int, default=0, help="trials use init states FIRST..FIRST+N-1")
+    p.add_argument("--trials", type=int, default=20, help="per task and distance")
+    p.add_argument("--seed", type=int, default=7, help="the moves' seed")
+    p.add_argument("--variant", action="append", default=[], help="'NAME: KEY=VALUE ...' (repeatable)")
+    args = p.parse_args(argv)
+    variants = [("current", {}), *map(parse_variant, args.variant)]
+    current = {k: getattr(localize, k) for _, v in variants for k in v}
+    demos, spec = load_demos(args.demos), get_sim("libero")
+    counts = {(d, name): [0, 0] for d in args.distances for name, _ in variants}
+    bar = tqdm(total=len(args.distances) * len(HELD_OUT) * args.trials, desc="localize", unit="frame",
+               dynamic_ncols=True)
+    for suite, task in HELD_OUT:
+        env = spec.make_env(suite, task, (IMAGE_SIZE, IMAGE_SIZE), render=True, render_size=RENDER_SIZE, fast_render=True)
+        demo, positions = demos[task_key(env.prompt)]
+        grasp, release = localize.demo_points(demo.state, demo.actions)
+        point = grasp if args.move == "target" else np.array([release[0], release[1], grasp[2]])
+        # the camera stays put, so the demo's calibration is the env's (contextflow-eval sends it with the demo)
+        camera = localize.Camera(env.calibration()["image"], demo.images["image"].shape[1:3])
+        for dist in args.distances:
+            env.move = Move(**{f"{args.move}_cm": (dist, dist)}, seed=args.seed)
+            for trial in range(args.first_init, args.first_init + args.trials):
+                bar.update(1)
+                try:
+                    env.reset(trial)
+                except Unplaceable:
+                    continue
+                body = env.target_and_destination()[args.move == "destination"]
+                truth = env.body_pose(body)[0] - np.array(positions[args.move])
+                image = env.observation()["images"]["image"]
+                for name, values in variants:
+                    for key, value in {**current, **values}.items():
+                        setattr(localize, key, value)
+                    radius = localize.OBJECT_RADIUS_M if args.move == "target" else localize.DESTINATION_RADIUS_M
+                    found = localize.find(demo.images["image"][0], image, camera, point, radius) - point
+                    counts[dist, name][0] += bool(np.linalg.norm(found[:2] - truth[:2]) < WITHIN_M)
+                    counts[dist, name][1] += 1
+        env.close()
+    bar.close()
+    print(f"{args.move} found within {WITHIN_M * 100:.0f} cm, init {args.first_init}-{args.first_init + args.trials - 1}, "
+          f"move seed {args.seed}")
+    print("| distance | " + " | ".join(name for name, _ in variants) + " |")
+    print("|---|" + "---|" * len(variants))
+    for dist in args.distances:
+        print(f"| {dist:g} cm | " + " | ".join(f"{counts[dist, n][0]}/{counts[dist, n][1]}" for n, _ in variants) + " |")
+
+
+if __name__ == "__main__":
+    main()
