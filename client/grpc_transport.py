@@ -219,9 +219,11 @@ _END = object()  # the end of a stream's requests: the client half-closes
 
 class _Deadlines:
     """One thread for every GrpcConnection: cancels the stream of a recv whose deadline passed. It looks every
-    `EVERY_S` while some connection waits with a deadline, and sleeps otherwise."""
+    `EVERY_S` while connections wait with deadlines, and sleeps once none has for `IDLE_S` (so a robot's loop,
+    a request every few tens of ms, never has to wake it)."""
 
     EVERY_S = 0.02
+    IDLE_S = 2.0
     _lock = threading.Lock()
     _waiting: "weakref.WeakSet[GrpcConnection]" = weakref.WeakSet()
     _wake = threading.Event()
@@ -239,6 +241,7 @@ class _Deadlines:
 
     @classmethod
     def _run(cls) -> None:
+        last_waiter = time.monotonic()
         while True:
             cls._wake.wait()
             time.sleep(cls.EVERY_S)
@@ -248,7 +251,9 @@ class _Deadlines:
                 for conn in list(cls._waiting):
                     if conn.deadline is None:
                         cls._waiting.discard(conn)
-                if not waiting:
+                if waiting:
+                    last_waiter = now
+                elif now - last_waiter > cls.IDLE_S:
                     cls._wake.clear()
             for conn in waiting:
                 deadline = conn.deadline
