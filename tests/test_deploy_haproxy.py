@@ -223,8 +223,10 @@ def test_grpc_standard_health_answers_through_the_balancer(fleet):
         assert client.metadata["protocol"] == "contextflow/1"
 
 
-def test_sigterm_drains_a_replica_and_new_sessions_land_on_the_others(fleet, meta):
-    robots = start_robots(fleet, meta, ROBOTS)
+@pytest.mark.parametrize("transport", ["websocket", "grpc"])
+def test_sigterm_drains_a_replica_and_new_sessions_land_on_the_others(fleet, meta, transport):
+    grpc = transport == "grpc"
+    robots = start_robots(fleet, meta, ROBOTS, grpc=grpc)
     newcomers: list[ContextFlowClient] = []
     try:
         settle(robots, 0.0)
@@ -236,9 +238,9 @@ def test_sigterm_drains_a_replica_and_new_sessions_land_on_the_others(fleet, met
         assert "server stopped" in drained.log()
         exited = time.monotonic()
         for i in range(4):
-            newcomers.append(fleet.client())
+            newcomers.append(fleet.client(grpc))
             newcomers[-1].set_demo(make_episode(meta, seed=100 + i))
-        assert fleet.lb.wait_status({"r1": "DOWN"}, timeout=30), fleet.lb.status()
+        assert fleet.lb.wait_status({"r1": "DOWN", "g1": "DOWN"}, timeout=30), fleet.lb.status()
         settle(robots, exited)
     finally:
         stop_robots(robots)
