@@ -16,7 +16,7 @@ from contextflow.model.checkpoint import extend_policy
 from contextflow.model.normalize import NormStats
 from contextflow.model.prior import HAND_ACTION_M, TRACK_ROWS, demo_path, prior_chunk
 from contextflow.protocol import Episode
-from contextflow.train.trainer import _extensions
+from contextflow.train.extend import extensions
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 H = get_config("tiny").action_horizon
@@ -153,7 +153,7 @@ def test_guided_sampling_follows_the_previous_chunk_in_robot_units():
 
 def test_the_prior_round_trips_and_extends_an_init_checkpoint(tmp_path):
     plain, prior = pair()
-    assert _extensions(plain.config, {"action_prior": "demo_path"}) == {"action_prior": "demo_path"}
+    assert extensions(plain.config, {"action_prior": "demo_path"}) == {"action_prior": "demo_path"}
     save_checkpoint(prior, tmp_path / "ckpt")
     loaded = load_checkpoint(tmp_path / "ckpt")
     assert loaded.config.action_prior == "demo_path"

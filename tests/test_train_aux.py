@@ -13,9 +13,10 @@ from contextflow.datasets import LABEL_PREFIX, SEG_ROLES, LeRobotWriter, open_da
 from contextflow.model import build_policy, get_config, load_checkpoint
 from contextflow.protocol import Episode
 from contextflow.train.aux import patch_histograms
+from contextflow.train.extend import extensions
 from contextflow.train.recipes import get_recipe
 from contextflow.train.sampler import collate
-from contextflow.train.trainer import Trainer, _extensions
+from contextflow.train.trainer import Trainer
 
 pytest.importorskip("pyarrow")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -189,8 +190,8 @@ def test_init_checkpoints_are_extended_by_the_cue_readout():
     """--init CKPT --object-cues --cue-readout adds both (model/checkpoint.py extend_policy starts them at zero);
     on a checkpoint that has cues, the readout alone."""
     plain = get_config("tiny")
-    assert _extensions(plain, {"object_cues": True, "cue_readout": True}) == {"object_cues": True, "cue_readout": True}
-    assert _extensions(plain.replace(object_cues=True), {"object_cues": True, "cue_readout": True}) == {
+    assert extensions(plain, {"object_cues": True, "cue_readout": True}) == {"object_cues": True, "cue_readout": True}
+    assert extensions(plain.replace(object_cues=True), {"object_cues": True, "cue_readout": True}) == {
         "cue_readout": True}
 
 

@@ -12,10 +12,10 @@ from contextflow.datasets import DatasetError, EpisodeStore, open_dataset
 from contextflow.model import NormStats, get_config
 from contextflow.model.policy import ContextFlowPolicy
 from contextflow.protocol import DemoSpec, subsample_episode
+from contextflow.train.data import select_episodes
 from contextflow.train.sampler import InContextSampler, collate
 from contextflow.train.split import PAPER_UNSEEN, load_split
 from contextflow.train.stats import compute_norm_stats
-from contextflow.train.trainer import select_episodes
 from train_fixtures import make_episode, write_lerobot
 
 pytest.importorskip("pyarrow")

@@ -8,10 +8,9 @@ Output folder `out/`:
   latest.json                                       which step folder `--resume` continues from
   tokenizer.model                                   with a SentencePiece tokenizer (--tokenizer), beside the weights
 
-Starting points: random (the model preset), `init` (a ContextFlow checkpoint's weights) or `init_pi0` (a pi0
-checkpoint: SigLIP, the action expert and pi0's projections, model/pi0.py; the context expert and compressors stay
-random, as in the paper). `config.fsdp` shards parameters, gradients and optimizer state over the processes
-(train/fsdp.py) instead of replicating them (DDP).
+Starting points: random (the model preset), `init` (a ContextFlow checkpoint, extended by the run's model overrides:
+train/extend.py) or `init_pi0` (pi0's SigLIP, action expert and projections: model/pi0.py). The data is train/data.py's,
+the objective train/losses.py's; `config.fsdp` shards over the processes (train/fsdp.py) instead of DDP.
 """
 
 from __future__ import annotations
@@ -23,30 +22,27 @@ import math
 import os
 import shutil
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from ..datasets import EpisodeReader, EpisodeStore, open_dataset
-from ..model import ContextFlowPolicy, build_policy, get_config, load_checkpoint, save_checkpoint
-from ..model.checkpoint import TOKENIZER, extend_policy
-from ..model.config import ModelConfig
-from ..model.cues import ANCHOR_XYZ, CueLabels
+from ..model import ContextFlowPolicy, build_policy, save_checkpoint
+from ..model.checkpoint import TOKENIZER
 from ..model.text import SentencePieceTokenizer
-from ..protocol import DemoSpec
 from . import curve, distributed
-from .aux import AuxHeads, LabeledBatch, collate_labels
+from .aux import AuxHeads, LabeledBatch
+from .batches import MicroBatches
+from .data import dataset_record, load_training_data
 from .ema import EMA
+from .losses import LossModule
 from .lora import apply_lora, merged_state_dict
 from .recipes import TrainConfig
-from .sampler import InContextSampler, collate
 from .schedule import cosine_lr
-from .split import SPLIT_FILE, TaskSplit, load_split
+from .split import SPLIT_FILE
 from .state import (latest_step_folder, load_train_state, read_state_info, rng_state, save_train_state,
                     write_latest)
-from .stats import compute_norm_stats
 
 log = logging.getLogger("contextflow.train")
 SERVABLE = ("model.safetensors", "config.json", "norm_stats.json", SPLIT_FILE, "train_config.json")
@@ -57,62 +53,6 @@ def action_expert(policy: ContextFlowPolicy) -> nn.Module:
     return policy.action_expert
 
 
-class LossModule(nn.Module):
-    """forward(batch) -> scalar loss, so DDP sees a forward call; `last_dims` keeps the per-dim loss and
-    `last_aux` the training-only heads' losses (unweighted) when `aux` trains beside the policy: the objective is
-    then the action loss plus their weighted sum, and the loss curve's "loss" stays the action loss alone."""
-
-    def __init__(self, policy: ContextFlowPolicy, aux: AuxHeads | None = None,
-                 aux_weights: dict[str, float] | None = None, cue_teacher: float = 0.0, cue_blind: float = 0.0) -> None:
-        super().__init__()
-        self.policy, self.aux, self.cue_teacher, self.cue_blind = policy, aux, cue_teacher, cue_blind
-        self.aux_weights = {**(aux_weights or {}), "cue": 1.0}  # the cue estimate's loss: weight 1, its only teacher
-        self.last_dims: torch.Tensor | None = None
-        self.last_aux: dict[str, torch.Tensor] = {}
-
-    def forward(self, batch) -> torch.Tensor:  # noqa: ANN001 - model.batch.TrainBatch, or LabeledBatch with labels
-        if not isinstance(batch, LabeledBatch):
-            out = self.policy.compute_loss(batch)
-            self.last_dims = out["loss_dims"]
-            return out["loss"]
-        cues = None
-        if self.policy.cues is not None:  # a share of the labelled samples feed the label (model/cues.py)
-            pos, valid = batch.labels.pos, batch.labels.pos_valid
-            cues = CueLabels(pos, valid, torch.rand(len(valid), device=pos.device) < self.cue_teacher)
-            if self.cue_blind:  # drawn only when asked, so runs without it keep their random stream
-                cues.blind = cues.teacher & valid & (torch.rand(len(valid), device=pos.device) < self.cue_blind)
-        out = self.policy.compute_loss(batch.train, features=self.aux is not None, cues=cues)
-        self.last_dims = out["loss_dims"]
-        aux = self.aux(out["features"], batch.labels) if self.aux is not None else {}
-        if cues is not None:
-            aux["cue"] = out["cue_loss"]
-        self.last_aux = {"action": out["loss"].detach(), **{k: v.detach() for k, v in aux.items()}}
-        return out["loss"] + sum(self.aux_weights[k] * v for k, v in aux.items() if self.aux_weights[k])
-
-
-class MicroBatches(torch.utils.data.Dataset):
-    """Item n = this process's n-th micro-batch: samples ((n * world + rank) * B + b) for b < B, collated (with
-    their simulator labels when the sampler reads them)."""
-
-    def __init__(self, sampler: InContextSampler, collator, batch_size: int, rank: int, world: int) -> None:
-        self.sampler, self.collator, self.b, self.rank, self.world = sampler, collator, batch_size, rank, world
-
-    def __len__(self) -> int:
-        return 1 << 62
-
-    def sample_ids(self, n: int) -> range:
-        start = (n * self.world + self.rank) * self.b
-        return range(start, start + self.b)
-
-    def __getitem__(self, n: int):
-        samples = [self.sampler.sample(k) for k in self.sample_ids(n)]
-        batch = collate(samples, self.collator)
-        if not self.sampler.labels:
-            return batch
-        cfg = self.collator.config
-        return LabeledBatch(batch, collate_labels([s.labels for s in samples], cfg.cameras, cfg.image_size))
-
-
 @dataclass
 class RunResult:
     out: Path
@@ -121,56 +61,6 @@ class RunResult:
     step_losses: list[float] = field(default_factory=list)  # every optimizer step run in this call
 
 
-def select_episodes(reader: EpisodeReader, split: TaskSplit) -> list[int]:
-    return [e.index for e in reader.episodes if split.is_seen(e.task)]
-
-
-def dataset_record(reader: EpisodeReader) -> dict:
-    """What the training data's vectors mean, as the checkpoint records it (train_config.json "dataset") and
-    contextflow-serve publishes it (metadata "semantics"): per-dim names where the dataset gives them, its fps label
-    and robot type."""
-    f = reader.features
-    return {"fps": reader.fps, "robot_type": reader.robot_type, "state_names": reader.vector_names(f.state),
-            "action_names": reader.vector_names(f.actions)}
-
-
-def hold_out_validation(reader: EpisodeReader, episodes: list[int], per_task: int) -> tuple[list[int], list[int]]:
-    """-> (train, validation): each task's last `per_task` episodes validate, when it keeps two to train on (a
-    training frame's demo comes from another episode of its task)."""
-    by_task: dict[str, list[int]] = {}
-    for i in episodes:
-        by_task.setdefault(reader.episodes[i].task, []).append(i)
-    val = {i for eps in by_task.values() if per_task and len(eps) - per_task >= 2 for i in eps[-per_task:]}
-    return [i for i in episodes if i not in val], [i for i in episodes if i in val]
-
-
-def _extensions(config: ModelConfig, overrides: dict) -> dict:
-    """The changes by which model overrides extend an --init checkpoint of `config` (`extend_policy`): object cues,
-    the cues' source, the action prior, a conv stem beside a patch map; and the ablations' demo encoders (text_only,
-    plain), which replace the trained one (the ablations from the same weights: `DEMO_ENCODER_DROPS`). Other overrides
-    of a trained model's shape are not applied to it."""
-    changes: dict = {}
-    if overrides.get("variant") in ABLATION_VARIANTS and overrides["variant"] != config.variant:
-        changes["variant"] = overrides["variant"]
-    if overrides.get("object_cues") and not config.object_cues:
-        changes["object_cues"] = True
-    if overrides.get("cue_readout") and not config.cue_readout:
-        changes["cue_readout"] = True
-    if overrides.get("cue_source", config.cue_source) != config.cue_source:  # what is fed, not a layer
-        changes["cue_source"] = overrides["cue_source"]
-    if overrides.get("action_prior", config.action_prior) != config.action_prior:  # what the head is relative to
-        changes["action_prior"] = overrides["action_prior"]
-    stem = overrides.get("vision_stem")
-    if stem is not None and stem != config.vision.stem:
-        if (config.vision.stem, stem) != ("patch", "patch_conv"):
-            raise ValueError(f"--vision-stem {stem}: --init's checkpoint has the {config.vision.stem!r} stem; a "
-                             f"trained stem can only be extended, 'patch' to 'patch_conv'")
-        changes["vision"] = replace(config.vision, stem=stem)
-    return changes
-
-
-ABLATION_VARIANTS = ("text_only", "plain")  # demo encoders an --init checkpoint may be switched to
-DEMO_ENCODER_DROPS = ("demo_encoder.",)  # the weights such a switch leaves behind (plain's start at their init)
 CUE_CHANNEL = ("cues.embed.", "cues.readout.")  # where the object cues enter the action side (model/cues.py)
 
 
@@ -232,53 +122,12 @@ class Trainer:
 
     # ---- building ------------------------------------------------------------------------------------------
     def build_data(self, data: "str | os.PathLike | list", split: str, features: str, init: str | None) -> None:
-        """The dataset and its task split; the model config they fix (the recipe's model preset at the dataset's
-        cameras and dims, or --init's checkpoint, checked against them; build_policy starts from its weights);
-        normalization stats over the training episodes; the in-context samplers (training, validation)."""
-        config = self.cfg
-        self.reader = open_dataset(data, features)
-        self.split = load_split(split)
-        self.split.check(self.reader.tasks)  # on every rank: a rank that raised alone would leave the rest waiting
-        self.train_episodes, self.val_episodes = hold_out_validation(
-            self.reader, select_episodes(self.reader, self.split), config.val_episodes)
-        if not self.train_episodes:
-            raise ValueError(f"split {split!r} holds out every task of {data}: nothing to train on "
-                             f"(tasks: {self.reader.tasks[:5]}...)")
-        state, actions = self.reader.low_dim(self.train_episodes[0])
-        self._init_policy = None
-        if init:
-            self._init_policy = load_checkpoint(init, device="cpu")
-            mcfg = self._init_policy.config
-            if tuple(mcfg.cameras) != self.reader.cameras or (mcfg.state_dim, mcfg.action_dim) != (
-                    state.shape[1], actions.shape[1]):
-                raise ValueError(f"--init {init}: cameras {mcfg.cameras}, dims ({mcfg.state_dim}, {mcfg.action_dim})"
-                                 f" do not match the dataset's {self.reader.cameras}, "
-                                 f"({state.shape[1]}, {actions.shape[1]})")
-            changes = _extensions(mcfg, self.model_overrides)
-            if changes:  # new layers join the trained weights
-                drop = DEMO_ENCODER_DROPS if "variant" in changes else ()
-                self._init_policy = extend_policy(self._init_policy, drop=drop, **changes)
-                mcfg = self._init_policy.config
-        else:
-            fields = {k: v for k, v in self.model_overrides.items() if k != "vision_stem"}
-            mcfg = get_config(config.model, cameras=self.reader.cameras, state_dim=int(state.shape[1]),
-                              action_dim=int(actions.shape[1]), **fields)
-            if "vision_stem" in self.model_overrides:
-                mcfg = mcfg.replace(vision=replace(mcfg.vision, stem=self.model_overrides["vision_stem"]))
-        self.model_config = mcfg
-        self.store = EpisodeStore(self.reader, mcfg.image_size, int(config.cache_gb * (1 << 30)))
-        self.stats = compute_norm_stats(self.store, self.train_episodes)
-        labels = any(config.aux_weights.values()) or mcfg.object_cues  # heads and cues read simulator labels
-        spec = DemoSpec(mcfg.demo_frames, mcfg.demo_states, mcfg.demo_actions)
-        self.sampler = InContextSampler(self.store, self.train_episodes, mcfg.action_horizon, spec,
-                                        seed=config.seed, samples_per_demo=config.samples_per_demo,
-                                        prompt_dropout=config.prompt_dropout, hold_last=config.hold_last,
-                                        shift=config.shift, labels=labels, frame_shift=config.frame_shift,
-                                        state_xyz=ANCHOR_XYZ)
-        self.val_sampler = InContextSampler(self.store, self.val_episodes, mcfg.action_horizon, spec,
-                                            seed=config.seed + 1, samples_per_demo=config.samples_per_demo,
-                                            demo_episodes=self.train_episodes, labels=labels) \
-            if self.val_episodes else None
+        """train/data.py's dataset, split, model config, stats and samplers (and --init's weights for build_policy)."""
+        d = load_training_data(data, split, features, self.cfg, self.model_overrides, init)
+        self.reader, self.split, self.train_episodes, self.val_episodes = (d.reader, d.split, d.train_episodes,
+                                                                           d.val_episodes)
+        self.model_config, self._init_policy, self.store, self.stats = d.model_config, d.init_policy, d.store, d.stats
+        self.sampler, self.val_sampler = d.sampler, d.val_sampler
         self._val_batches: list | None = None  # validate()'s collated samples, built at its first call
 
     def build_policy(self, init_pi0: str | None) -> None:
