@@ -83,7 +83,7 @@ def record_demo(url: str, sim: str, suite: str | None, task: str, args: argparse
 def run(args: argparse.Namespace) -> list[dict]:
     import tempfile
 
-    from contextflow.sim_clients.evaluate import evaluate
+    from contextflow.sim_clients.evaluate import EvalConfig, evaluate
 
     sims = []
     if args.aloha_ckpt:
@@ -101,10 +101,11 @@ def run(args: argparse.Namespace) -> list[dict]:
                 for executor in args.executors:
                     mode, jacobian = EXECUTORS[executor]
                     started = time.perf_counter()
-                    res = evaluate(url, sim, suite, [task], trials=args.trials, seed=args.seed, replan=args.replan,
-                                   demo_from=demos, out=None, render_size=args.render_size, fast_render=True,
-                                   max_steps=max_steps, progress=False, executor=mode, rtc_jacobian=jacobian,
-                                   latency_ms=float(latency), control_hz=args.control_hz, log=lambda *a: None)
+                    config = EvalConfig(url, sim, suite, [task], trials=args.trials, seed=args.seed,
+                                        replan=args.replan, demo_from=demos, out=None, render_size=args.render_size,
+                                        fast_render=True, max_steps=max_steps, progress=False, executor=mode,
+                                        rtc_jacobian=jacobian, latency_ms=float(latency), control_hz=args.control_hz)
+                    res = evaluate(config, log=lambda *a: None)
                     (t,) = res["tasks"]
                     x = t["execution"]
                     row = {"sim": sim, "task": t["task"], "latency_ms": latency, "executor": executor,

@@ -31,7 +31,7 @@ def main() -> int:
     from contextflow.server.launch import start_server, stop_server
     from contextflow.server.loading import bundled_checkpoint
     from contextflow.sim_clients.displace import Move
-    from contextflow.sim_clients.evaluate import evaluate
+    from contextflow.sim_clients.evaluate import EvalConfig, evaluate
 
     if bundled_checkpoint() is None:
         print("no bundled checkpoint (checkpoints/default): train one with bench/incontext/run.sh", file=sys.stderr)
@@ -40,9 +40,9 @@ def main() -> int:
     try:
         # The checkpoint saw 64x64 images rendered at 128 without the table's reflection: render the same way.
         move = Move(target_cm=(args.move_cm, args.move_cm), seed=7) if args.move_cm > 0 else None
-        res = evaluate(url, "libero", args.suite, [args.task], trials=1, seed=7, out=args.out,
-                       video_dir=args.out / "videos", render_size=128, fast_render=True, first_trial=args.episode,
-                       progress=False, move=move)
+        res = evaluate(EvalConfig(url, "libero", args.suite, [args.task], trials=1, seed=7, out=args.out,
+                                  video_dir=args.out / "videos", render_size=128, fast_render=True,
+                                  first_trial=args.episode, progress=False, move=move))
     finally:
         stop_server(proc)
     task = res["tasks"][0]

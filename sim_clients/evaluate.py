@@ -35,8 +35,8 @@ import json
 import sys
 import time
 import zlib
-from collections.abc import Sequence
-from dataclasses import replace
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -157,78 +157,106 @@ def markdown_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, trials: int, seed: int = 7,
-             replan: int = 5, demo_from: str | Path | None = None, video_dir: str | Path | None = None,
-             out: str | Path | None = "eval_results", render_size: int = 256, fast_render: bool = False,
-             api_key: str | None = None, max_steps: int | None = None, first_trial: int = 0, progress: bool = True,
-             prompt: str | None = None, executor: str = "sync", latency_ms: float = 0.0,
-             control_hz: float | None = None, rtc_jacobian: bool | None = None, move: Move | None = None,
-             video_size: int = VIDEO_SIZE, log=print) -> dict:
+@dataclass
+class EvalConfig:
+    """One evaluation: contextflow-eval's flags, a field each (`video_dir` is --video; the defaults are the CLI's)."""
+    server: str  # ws:// or grpc:// address of a contextflow-serve
+    sim: str = "libero"
+    suite: str | None = None  # unset: the sim's default suite
+    tasks: list[str] | None = None  # indices, ids or language; unset: every task of the suite
+    trials: int = 50  # per task
+    seed: int = 7  # the sim layouts and the flow noise per trial step
+    replan: int = 5
+    demo_from: str | Path | None = None  # unset: the scripted expert records each task's demo
+    video_dir: str | Path | None = None
+    video_size: int = VIDEO_SIZE
+    out: str | Path | None = "eval_results"  # None: results are returned, not written
+    render_size: int = 256
+    fast_render: bool = False
+    api_key: str | None = None
+    max_steps: int | None = None  # caps the trials only
+    first_trial: int = 0
+    progress: bool = True
+    prompt: str | None = None  # sent instead of the task's own; "": none
+    executor: str = "sync"
+    latency_ms: float = 0.0
+    control_hz: float | None = None  # unset: the sim's rate when execution is async or delayed
+    rtc_jacobian: bool | None = None
+    move: Move | None = None
+
+    def __post_init__(self) -> None:
+        if self.executor not in EXECUTORS:
+            raise ValueError(f"--executor: expected one of {', '.join(EXECUTORS)}, got {self.executor!r}")
+        if self.latency_ms < 0 or (self.control_hz is not None and self.control_hz <= 0):
+            raise ValueError("--latency-ms must be >= 0 and --control-hz > 0")
+
+
+def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
+    """Run `config`'s trials; -> the results (as results.json holds them), also written under config.out."""
     from tqdm import tqdm
 
     from ..client import ContextFlowClient
 
-    if executor not in EXECUTORS:
-        raise ValueError(f"--executor: expected one of {', '.join(EXECUTORS)}, got {executor!r}")
-    if latency_ms < 0 or (control_hz is not None and control_hz <= 0):
-        raise ValueError("--latency-ms must be >= 0 and --control-hz > 0")
-    spec = get_sim(sim)
-    suite = spec.check_suite(suite)
-    if control_hz is None and (executor != "sync" or latency_ms > 0):
+    c = config
+    spec = get_sim(c.sim)
+    suite = spec.check_suite(c.suite)
+    control_hz = c.control_hz
+    if control_hz is None and (c.executor != "sync" or c.latency_ms > 0):
         control_hz = float(spec.control_hz)  # async execution only means something in real time
-    task_ids = select_tasks(spec, suite, tasks)
-    demos = load_demos(demo_from) if demo_from else {}
-    client = ContextFlowClient(server, api_key=api_key)
+    task_ids = select_tasks(spec, suite, c.tasks)
+    demos = load_demos(c.demo_from) if c.demo_from else {}
+    client = ContextFlowClient(c.server, api_key=c.api_key)
     meta = client.meta
     image_size, cameras = tuple(meta.image_size), tuple(meta.cameras)
-    results = {"server": server, "sim": sim, "suite": suite, "seed": seed, "replan": replan, "trials": trials,
-               "prompt_override": prompt, "executor": executor, "latency_ms": latency_ms, "control_hz": control_hz,
-               "rtc_jacobian": rtc_jacobian, "move": describe_move(move),
+    results = {"server": c.server, "sim": c.sim, "suite": suite, "seed": c.seed, "replan": c.replan,
+               "trials": c.trials, "prompt_override": c.prompt, "executor": c.executor, "latency_ms": c.latency_ms,
+               "control_hz": control_hz,
+               "rtc_jacobian": c.rtc_jacobian, "move": describe_move(c.move),
                "rtc": "rtc" in (client.metadata.get("features") or []),
                "metadata": {k: v for k, v in client.metadata.items() if k in ("preset", "cameras", "image_size",
                                                                             "state_dim", "action_dim",
                                                                             "action_horizon")},
                "tasks": []}
-    bar = tqdm(total=trials * len(task_ids), desc=f"eval {suite}", unit="trial", disable=not progress,
+    bar = tqdm(total=c.trials * len(task_ids), desc=f"eval {suite}", unit="trial", disable=not c.progress,
                dynamic_ncols=True)
     t0 = time.perf_counter()
     try:
         for number, task in enumerate(task_ids):
-            env = spec.make_env(suite, task, image_size, render=True, cameras=cameras, seed=seed,
-                                render_size=render_size, fast_render=fast_render)
+            env = spec.make_env(suite, task, image_size, render=True, cameras=cameras, seed=c.seed,
+                                render_size=c.render_size, fast_render=c.fast_render)
             if (env.state_dim, env.action_dim) != (meta.state_dim, meta.action_dim):
                 raise ValueError(f"the served model has state/action dims {meta.state_dim}/{meta.action_dim}; "
-                                 f"{sim} has {env.state_dim}/{env.action_dim}")
+                                 f"{c.sim} has {env.state_dim}/{env.action_dim}")
             matches = demos.get(task_key(env.prompt), [])
             if matches:
-                demo, demo_source = matches[0], f"from {Path(demo_from).name}"
+                demo, demo_source = matches[0], f"from {Path(c.demo_from).name}"
             else:
-                if demo_from:
-                    log(f"no demo for {env.prompt!r} in {demo_from}: collecting one with the expert")
-                demo, index = expert_demo(spec, env, first_trial + trials, seed, task)
+                if c.demo_from:
+                    log(f"no demo for {env.prompt!r} in {c.demo_from}: collecting one with the expert")
+                demo, index = expert_demo(spec, env, c.first_trial + c.trials, c.seed, task)
                 demo_source = f"expert, episode {index}"
-            if prompt is not None:
-                demo = replace(demo, prompt=prompt, _hash=None)
+            if c.prompt is not None:
+                demo = replace(demo, prompt=c.prompt, _hash=None)
             demo = calibrated(demo, env)
             client.set_demo(demo)
-            use_move(env, move, sim)  # the trials' layouts only: the demo above came from an unmoved one
-            if max_steps:  # caps the trials only: a demo the expert collects above ran to the suite's limit
-                env.max_steps = int(max_steps)
+            use_move(env, c.move, c.sim)  # the trials' layouts only: the demo above came from an unmoved one
+            if c.max_steps:  # caps the trials only: a demo the expert collects above ran to the suite's limit
+                env.max_steps = int(c.max_steps)
             current = {"trial": 0}
 
             def seed_for(t, _task=zlib.crc32(task.encode())):  # reproducible flow noise per (seed, task, trial, step)
-                key = np.random.SeedSequence([seed, _task, current["trial"], t])
+                key = np.random.SeedSequence([c.seed, _task, current["trial"], t])
                 return int(key.generate_state(1)[0] % 2**31)
 
-            policy = EvalPolicy(client, prompt, latency_ms)
-            agent = PolicyAgent(policy, replan_every=replan, mode=executor,
-                                realtime_hz=control_hz, seed_for=seed_for, rtc_jacobian=rtc_jacobian)
+            policy = EvalPolicy(client, c.prompt, c.latency_ms)
+            agent = PolicyAgent(policy, replan_every=c.replan, mode=c.executor,
+                                realtime_hz=control_hz, seed_for=seed_for, rtc_jacobian=c.rtc_jacobian)
             trial_rows, unplaced = [], []
-            for trial in range(first_trial, first_trial + trials):
+            for trial in range(c.first_trial, c.first_trial + c.trials):
                 current["trial"] = trial
                 try:
-                    rec = run_episode(env, trial, agent, render_every=replan, keep_images=False,
-                                      film=video_size if video_dir is not None else 0)
+                    rec = run_episode(env, trial, agent, render_every=c.replan, keep_images=False,
+                                      film=c.video_size if c.video_dir is not None else 0)
                 except Unplaceable as exc:  # --move-*: this layout takes no such move; reported, not run
                     unplaced.append({"episode": trial, "unplaceable": str(exc)})
                     bar.update(1)
@@ -237,13 +265,13 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
                                    "seconds": round(rec.seconds, 2), **agent.episode_stats(),
                                    **({"moved": env.moved.as_dict()} if getattr(env, "moved", None) else {}),
                                    **({"retarget": policy.retarget} if policy.retarget else {})})
-                if video_dir is not None:
+                if c.video_dir is not None:
                     from .video import side_by_side, write_mp4
 
                     frames = side_by_side(demo, rec.film, list(range(rec.steps)), tuple(env.cameras),
-                                          (video_size, video_size), rec.success)
-                    write_mp4(Path(video_dir) / f"{suite}_{slug(task, 20)}_{slug(env.prompt, 60)}_trial{trial:03d}.mp4",
-                              frames, fps=spec.control_hz)
+                                          (c.video_size, c.video_size), rec.success)
+                    name = f"{suite}_{slug(task, 20)}_{slug(env.prompt, 60)}_trial{trial:03d}.mp4"
+                    write_mp4(Path(c.video_dir) / name, frames, fps=spec.control_hz)
                 bar.update(1)
                 wins = sum(r["success"] for r in trial_rows)
                 bar.set_postfix(task=number, success=f"{wins}/{len(trial_rows)}")
@@ -264,8 +292,8 @@ def evaluate(server: str, sim: str, suite: str | None, tasks: list[str] | None, 
                    seconds=round(time.perf_counter() - t0, 1))
     table = markdown_table(results)
     log(table)
-    if out is not None:
-        out = Path(out)
+    if c.out is not None:
+        out = Path(c.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "results.md").write_text(table)
         (out / "results.json").write_text(json.dumps(results, indent=2))
@@ -317,13 +345,13 @@ def main(argv: list[str] | None = None) -> int:
         print("contextflow-eval: --trials and --replan must be >= 1, --first-trial >= 0", file=sys.stderr)
         return 2
     try:
-        evaluate(args.server, args.sim, args.suite, args.tasks, args.trials, seed=args.seed, replan=args.replan,
-                 demo_from=args.demo_from, video_dir=args.video, video_size=args.video_size, out=args.out,
-                 render_size=args.render_size,
-                 fast_render=args.fast_render, api_key=args.api_key, max_steps=args.max_steps,
-                 first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress,
-                 executor=args.executor, latency_ms=args.latency_ms, control_hz=args.control_hz,
-                 rtc_jacobian=args.rtc_jacobian, move=move_from_args(args, args.seed))
+        evaluate(EvalConfig(args.server, args.sim, args.suite, args.tasks, args.trials, seed=args.seed,
+                            replan=args.replan, demo_from=args.demo_from, video_dir=args.video,
+                            video_size=args.video_size, out=args.out, render_size=args.render_size,
+                            fast_render=args.fast_render, api_key=args.api_key, max_steps=args.max_steps,
+                            first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress,
+                            executor=args.executor, latency_ms=args.latency_ms, control_hz=args.control_hz,
+                            rtc_jacobian=args.rtc_jacobian, move=move_from_args(args, args.seed)))
     except (ValueError, FileNotFoundError) as exc:
         print(f"contextflow-eval: {exc}", file=sys.stderr)
         return 2

@@ -154,6 +154,24 @@ def test_execution_summary_pools_trials():
     assert got["lost_waiting_per_trial"] == 2.0 and got["lost_other_per_trial"] == 1.0 and got["mean_delay_steps"] == 4
 
 
+def test_eval_config_refuses_an_unknown_executor_or_a_negative_latency():
+    assert eval_mod.EvalConfig("ws://x").trials == 50  # the CLI's defaults
+    with pytest.raises(ValueError, match="--executor"):
+        eval_mod.EvalConfig("ws://x", executor="later")
+    with pytest.raises(ValueError, match="--latency-ms"):
+        eval_mod.EvalConfig("ws://x", latency_ms=-1.0)
+
+
+def test_cli_builds_the_eval_config_from_its_flags(monkeypatch):
+    got = []
+    monkeypatch.setattr(eval_mod, "evaluate", lambda config: got.append(config))
+    assert eval_mod.main(["--server", "ws://x", "--suite", "libero_object", "--tasks", "0", "--trials", "2",
+                          "--video", "v", "--executor", "rtc", "--rtc-no-jacobian", "--no-progress"]) == 0
+    (c,) = got
+    assert (c.server, c.suite, c.tasks, c.trials, c.video_dir, c.executor, c.rtc_jacobian, c.progress) == (
+        "ws://x", "libero_object", ["0"], 2, "v", "rtc", False, False)
+
+
 @needs_libero
 @pytest.mark.slow
 def test_eval_with_the_rtc_executor_and_injected_latency(tiny_server, tmp_path):

@@ -41,7 +41,7 @@ from contextflow.protocol import Episode
 from contextflow.sim_clients.collect import episode_rng
 from contextflow.model.localize import DemoView
 from contextflow.sim_clients.displace import Move, Unplaceable
-from contextflow.sim_clients.evaluate import evaluate
+from contextflow.sim_clients.evaluate import EvalConfig, evaluate
 from contextflow.sim_clients.rollout import ExpertAgent, run_episode
 from contextflow.sim_clients.sims import get_sim
 
@@ -193,9 +193,10 @@ def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: int,
     try:
         for suite in dict.fromkeys(s for s, _ in tasks):
             ids = [t for s, t in tasks if s == suite]
-            res = evaluate(url, "libero", suite, ids, trials, seed=seed, replan=replan, demo_from=demos_dir / suite,
-                           out=None, render_size=RENDER_SIZE, fast_render=True, progress=False, move=move,
-                           log=lambda *_: None)
+            config = EvalConfig(url, "libero", suite, ids, trials, seed=seed, replan=replan,
+                                demo_from=demos_dir / suite, out=None, render_size=RENDER_SIZE, fast_render=True,
+                                progress=False, move=move)
+            res = evaluate(config, log=lambda *_: None)
             for r in res["tasks"]:
                 rows.append({"suite": suite, "task": r["id"], "prompt": r["task"], "episodes": r["episodes"],
                              "unplaceable": r["unplaceable"]})
