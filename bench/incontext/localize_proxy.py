@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     variants = [("current", {}), *map(parse_variant, args.variant)]
     current = {k: getattr(localize, k) for _, v in variants for k in v}
     demos, spec = load_demos(args.demos), get_sim("libero")
-    counts = {(d, name): [0, 0] for d in args.distances for name, _ in variants}
+    errors = {(d, name, task): [] for d in args.distances for name, _ in variants for _, task in HELD_OUT}
     bar = tqdm(total=len(args.distances) * len(HELD_OUT) * args.trials, desc="localize", unit="frame",
                dynamic_ncols=True)
     for suite, task in HELD_OUT:
@@ -95,17 +95,21 @@ def main(argv: list[str] | None = None) -> None:
                         setattr(localize, key, value)
                     radius = localize.OBJECT_RADIUS_M if args.move == "target" else localize.DESTINATION_RADIUS_M
                     found = localize.find(demo.images["image"][0], image, camera, point, radius) - point
-                    counts[dist, name][0] += bool(np.linalg.norm(found[:2] - truth[:2]) < WITHIN_M)
-                    counts[dist, name][1] += 1
+                    errors[dist, name, task].append(float(np.linalg.norm(found[:2] - truth[:2])))
         env.close()
     bar.close()
-    print(f"{args.move} found within {WITHIN_M * 100:.0f} cm, init {args.first_init}-{args.first_init + args.trials - 1}, "
-          f"move seed {args.seed}")
+    print(f"{args.move} found within {WITHIN_M * 100:.0f} cm (median error, cm), init {args.first_init}-"
+          f"{args.first_init + args.trials - 1}, move seed {args.seed}; per task: {', '.join(t for _, t in HELD_OUT)}")
     print("| distance | " + " | ".join(name for name, _ in variants) + " |")
     print("|---|" + "---|" * len(variants))
     for dist in args.distances:
-        print(f"| {dist:g} cm | " + " | ".join(f"{counts[dist, n][0]}/{counts[dist, n][1]}" for n, _ in variants) + " |")
-
+        cells = []
+        for name, _ in variants:
+            per = [np.array(errors[dist, name, t]) for _, t in HELD_OUT]
+            both = np.concatenate(per)
+            cells.append(f"{(both < WITHIN_M).sum()}/{len(both)} ({np.median(both) * 100:.1f}): "
+                         + " ".join(f"{(e < WITHIN_M).sum()} ({np.median(e) * 100:.1f})" for e in per))
+        print(f"| {dist:g} cm | " + " | ".join(cells) + " |")
 
 if __name__ == "__main__":
     main()
