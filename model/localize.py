@@ -48,13 +48,14 @@ class Camera:
         return h[..., :2] / h[..., 2:3]
 
     def on_plane(self, uv: np.ndarray, z: float) -> np.ndarray:
-        """The point [3] on the horizontal plane at height z that pixel uv [2] sees."""
+        """The points [..., 3] on the horizontal plane at height z that pixels uv [..., 2] see."""
+        uv = np.asarray(uv, np.float64)
         m, t = self.projection[:, :3], self.projection[:, 3]
         # u (row 2 . X) = row 0 . X and v likewise, with X = (x, y, z): two equations in x, y
-        a = np.stack([m[0] - uv[0] * m[2], m[1] - uv[1] * m[2]])
-        b = -(t[:2] - uv * t[2]) - a[:, 2] * z
-        xy = np.linalg.solve(a[:, :2], b)
-        return np.array([xy[0], xy[1], z])
+        a = np.stack([m[0] - uv[..., :1] * m[2], m[1] - uv[..., 1:] * m[2]], axis=-2)  # [..., 2, 3]
+        b = -(t[:2] - uv * t[2]) - a[..., 2] * z
+        xy = np.linalg.solve(a[..., :2], b[..., None])[..., 0]
+        return np.concatenate([xy, np.full(xy.shape[:-1] + (1,), float(z))], axis=-1)
 
     def pixels_per_m(self, point: np.ndarray) -> float:
         """How many pixels a metre sideways spans at `point` (for patch sizes)."""
@@ -153,7 +154,10 @@ def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.nd
     template = demo[cv - r:cv + r + 1, cu - r:cu + r + 1]
     score = _ncc_map(template, now)  # score[i, j]: the patch centred at (v, u) = (i + r, j + r)
     ii, jj = np.mgrid[:score.shape[0], :score.shape[1]]
-    dist_m = np.hypot(ii + r - v, jj + r - u) / ppm
+    # each window's estimate on the table, and how far it is from the demo's position there: in metres on the
+    # plane, not pixels over the point's scale, which near the horizon let a match 0.9 m away pass for one 0.3 m away
+    seen = camera.on_plane(np.stack([u + jj + r - cu, v + ii + r - cv], -1), float(point[2]))
+    dist_m = np.linalg.norm(seen[..., :2] - np.asarray(point, np.float64)[:2], axis=-1)
     # a look-alike that stood still since the demo (the second bowl) is not the one that moved; where the demo's
     # own object stood (within STILL_M) standing still is the answer
     alike = _static(demo, now, 2 * r + 1, 2 * r + 1, max(1, int(round(STILL_M * ppm))))

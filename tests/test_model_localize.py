@@ -95,6 +95,21 @@ def test_a_look_alike_is_passed_over_though_a_neighbour_came_to_stand_beside_it(
     assert np.linalg.norm(found[:2] - moved[:2]) < 0.015
 
 
+def test_the_search_radius_is_metres_on_the_table_not_pixels_over_the_points_scale():
+    """Moved 0.45 m away along the view, the object is 0.27 m off in pixels over the pixels per metre at the demo's
+    position (perspective shrinks the far table): beyond SEARCH_RADIUS_M, so it is not taken (once it was: a match
+    near the horizon sent the hand 0.9 m away)."""
+    from contextflow.model.localize import SEARCH_RADIUS_M
+
+    cam = camera()
+    red = (200, 40, 40)
+    obj = np.array([0.1, 0.0, 0.92])
+    far = obj + [0.45, 0.0, 0.0]
+    assert np.linalg.norm(cam.project(far) - cam.project(obj)) / cam.pixels_per_m(obj) < SEARCH_RADIUS_M
+    found = find(scene(cam, [(obj, red)]), scene(cam, [(far, red)]), cam, obj, OBJECT_RADIUS_M)
+    assert np.linalg.norm(found[:2] - obj[:2]) <= SEARCH_RADIUS_M
+
+
 def test_a_point_outside_the_picture_is_left_where_it_was():
     cam = camera()
     far = np.array([0.0, 3.0, 0.9])
