@@ -14,7 +14,6 @@ one more column (the current code is always the first); every variant sees the s
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -23,12 +22,11 @@ from tqdm import tqdm
 
 from contextflow.datasets import task_key
 from contextflow.model import localize
-from contextflow.protocol import Episode
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.sims import get_sim
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from displacement import IMAGE_SIZE, RENDER_SIZE  # noqa: E402
+from displacement import IMAGE_SIZE, RENDER_SIZE, record_demos  # noqa: E402
 from replay_baseline import HELD_OUT  # noqa: E402
 
 WITHIN_M = 0.02
@@ -46,15 +44,6 @@ def parse_variant(text: str) -> tuple[str, dict[str, float]]:
     return name.strip(), values
 
 
-def load_demos(folder: Path) -> dict[str, tuple[Episode, dict]]:
-    """displacement.py's demos: {task key: (episode, the sim's object positions when it was recorded)}."""
-    demos = {}
-    for npz in sorted(folder.glob("*/*.npz")):
-        episode = Episode.load(npz)
-        demos[task_key(episode.prompt)] = (episode, json.loads(npz.with_suffix(".json").read_text()))
-    return demos
-
-
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__)
@@ -68,7 +57,8 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     variants = [("current", {}), *map(parse_variant, args.variant)]
     current = {k: getattr(localize, k) for _, v in variants for k in v}
-    demos, spec = load_demos(args.demos), get_sim("libero")
+    # displacement.py's demos, recorded (expert seed 7, its default) only where missing
+    demos, spec = record_demos(args.demos, HELD_OUT, seed=7), get_sim("libero")
     errors = {(d, name, task): [] for d in args.distances for name, _ in variants for _, task in HELD_OUT}
     bar = tqdm(total=len(args.distances) * len(HELD_OUT) * args.trials, desc="localize", unit="frame",
                dynamic_ncols=True)
