@@ -6,7 +6,7 @@ that looks from one that replays (LIBERO's own layouts move objects 1-2 cm).
     python bench/incontext/displacement.py --out runs/disp --move destination --distances 10 --methods prior oracle
 
 Per held-out task one demo is recorded by the scripted expert from init state 45 (unmoved; kept under OUT/demos and
-reused), then each method runs trials from init states 0..N-1 with the object (`--move target`), the destination or
+reused), then each method runs trials from init states 0..N-1 (`--first-trial F`: F..F+N-1) with the object (`--move target`), the destination or
 both moved by each distance (contextflow-eval's move: seeded direction per trial, collision-free, settled):
 
 - `expert`: the scripted expert, reading the sim's state (the ceiling);
@@ -138,7 +138,7 @@ class LocalizedAgent(OracleAgent):
         return super().act(obs)
 
 
-def run_local(method: str, demos, tasks, move: Move | None, trials: int, replan: int, dwell_m: float,
+def run_local(method: str, demos, tasks, move: Move | None, trials: range, replan: int, dwell_m: float,
               bar) -> list[dict]:
     spec, rows = get_sim("libero"), []
     for suite, task in tasks:
@@ -152,7 +152,7 @@ def run_local(method: str, demos, tasks, move: Move | None, trials: int, replan:
         agent = (agents[method](demo, positions, replan, dwell_m) if method in agents
                  else AlignAgent(demo, replan, track=True) if method == "prior" else None)
         episodes, unplaced = [], []
-        for trial in range(trials):
+        for trial in trials:
             if method == "expert":
                 agent = ExpertAgent(expert, episode_rng(0, task, trial))
             try:
@@ -184,7 +184,7 @@ def write_demos(folder: Path, demos: dict[str, tuple[Episode, dict]], tasks) -> 
     return folder
 
 
-def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: int, seed: int, replan: int,
+def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: range, seed: int, replan: int,
               bar, serve_flags: tuple[str, ...] = ()) -> list[dict]:
     from rtc_bench import serve
 
@@ -193,14 +193,15 @@ def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: int,
     try:
         for suite in dict.fromkeys(s for s, _ in tasks):
             ids = [t for s, t in tasks if s == suite]
-            config = EvalConfig(url, "libero", suite, ids, trials, seed=seed, replan=replan,
+            config = EvalConfig(url, "libero", suite, ids, len(trials), seed=seed, replan=replan,
+                                first_trial=trials.start,
                                 demo_from=demos_dir / suite, out=None, render_size=RENDER_SIZE, fast_render=True,
                                 progress=False, move=move)
             res = evaluate(config, log=lambda *_: None)
             for r in res["tasks"]:
                 rows.append({"suite": suite, "task": r["id"], "prompt": r["task"], "episodes": r["episodes"],
                              "unplaceable": r["unplaceable"]})
-            bar.update(trials * len(ids))
+            bar.update(len(trials) * len(ids))
     finally:
         proc.terminate()
         proc.wait(30)
@@ -258,7 +259,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--move", choices=("target", "destination", "both"), default="target")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--ckpt", default="checkpoints/default", help="the model method's checkpoint")
-    p.add_argument("--trials", type=int, default=20, help="per task: init states 0..N-1")
+    p.add_argument("--trials", type=int, default=20, help="per task: init states F..F+N-1")
+    p.add_argument("--first-trial", type=int, default=0, help="F: the first init state (20: states nobody tuned on)")
     p.add_argument("--seed", type=int, default=7, help="seeds the demos' expert, the moves and the flow noise")
     p.add_argument("--replan", type=int, default=5)
     p.add_argument("--tasks", nargs="+", help="SUITE:TASK pairs (default: the paper's four held-out tasks)")
@@ -276,6 +278,7 @@ def main(argv: list[str] | None = None) -> None:
         for a, b in PAIRS.values():
             if task_key(a) in demos and task_key(b) in demos:
                 demos[task_key(a)], demos[task_key(b)] = demos[task_key(b)], demos[task_key(a)]
+    trials = range(args.first_trial, args.first_trial + args.trials)
     result_path = args.out / "displacement.json"
     todo = [] if args.report else [(d, m) for d in args.distances for m in args.methods]
     bar = tqdm(total=len(todo) * len(tasks) * args.trials, desc="displacement", unit="trial", dynamic_ncols=True,
@@ -289,15 +292,16 @@ def main(argv: list[str] | None = None) -> None:
         bar.set_postfix(distance=dist, method=method)
         if method == "model":
             folder = write_demos(args.out / "demos_swapped", demos, tasks) if args.swap_demos else args.out / "demos"
-            rows = run_model(args.ckpt, folder, tasks, move, args.trials, args.seed, args.replan, bar,
+            rows = run_model(args.ckpt, folder, tasks, move, trials, args.seed, args.replan, bar,
                              tuple(args.serve_flags.split()))
             method = " ".join(["model", *args.serve_flags.split()])
         else:
-            rows = run_local(method, demos, tasks, move, args.trials, args.replan, args.dwell_cm / 100, bar)
+            rows = run_local(method, demos, tasks, move, trials, args.replan, args.dwell_cm / 100, bar)
         method = method + "+swapped demo" if args.swap_demos else method
         key = (args.move, dist, method)
         points = [q for q in load_points(result_path) if (q["moved"], q["distance_cm"], q["method"]) != key]
         points.append({"moved": args.move, "distance_cm": dist, "method": method, "trials": args.trials,
+                       **({"first_trial": args.first_trial} if args.first_trial else {}),
                        "seed": args.seed, **({"ckpt": args.ckpt} if method.startswith("model") else {}),
                        "rows": rows})
         result_path.write_text(json.dumps({"points": points}, indent=1))  # re-read first: runs may share OUT
