@@ -5,7 +5,7 @@ that looks from one that replays (LIBERO's own layouts move objects 1-2 cm).
         --methods expert prior oracle model --ckpt checkpoints/default
     python bench/incontext/displacement.py --out runs/disp --move destination --distances 10 --methods prior oracle
 
-Per held-out task one demo is recorded by the scripted expert from init state 45 (unmoved; kept under OUT/demos and
+Per task one demo is recorded by the scripted expert from init state 45 or the next it solves (unmoved; kept under OUT/demos and
 reused), then each method runs trials from init states 0..N-1 (`--first-trial F`: F..F+N-1) with the object (`--move target`), the destination or
 both moved by each distance (contextflow-eval's move: seeded direction per trial, collision-free, settled):
 
@@ -57,6 +57,7 @@ LABELS = {"expert": "scripted expert", "prior": "the demo replayed (the prior al
           "model": "checkpoint served, replaying", "model --retarget localize": "checkpoint served, retargeting",
           "model --retarget localize --correction-scale 0": "served, retargeting, no correction"}
 DEMO_INDEX = 45  # the demos' init state: no trial (0-19) uses it
+DEMO_ATTEMPTS = 5
 IMAGE_SIZE, RENDER_SIZE = 64, 128  # bench/incontext/run.sh's collection and evaluation
 
 
@@ -76,13 +77,18 @@ def record_demos(folder: Path, tasks, seed: int) -> dict[str, tuple[Episode, dic
         npz = folder / suite / f"{task_key(env.prompt).replace(' ', '_')}.npz"
         if not npz.exists():
             npz.parent.mkdir(parents=True, exist_ok=True)
-            rec = run_episode(env, DEMO_INDEX, ExpertAgent(spec.make_expert(env), episode_rng(seed, task, DEMO_INDEX)),
-                              render_every=1)
-            if not rec.success:
-                raise RuntimeError(f"the expert failed the demo of {env.prompt!r} (init state {DEMO_INDEX})")
-            env.reset(DEMO_INDEX)
+            # the first init state from DEMO_INDEX on that the expert solves (LIBERO-10's weaker experts miss some)
+            for index in range(DEMO_INDEX, DEMO_INDEX + DEMO_ATTEMPTS):
+                rec = run_episode(env, index, ExpertAgent(spec.make_expert(env), episode_rng(seed, task, index)),
+                                  render_every=1)
+                if rec.success:
+                    break
+            else:
+                raise RuntimeError(f"the expert failed the demo of {env.prompt!r} (init states {DEMO_INDEX}-"
+                                   f"{DEMO_INDEX + DEMO_ATTEMPTS - 1})")
+            env.reset(index)
             rec.to_episode().save(npz)
-            npz.with_suffix(".json").write_text(json.dumps(object_positions(env)))
+            npz.with_suffix(".json").write_text(json.dumps({**object_positions(env), "init_state": index}))
         out[task_key(env.prompt)] = (Episode.load(npz), json.loads(npz.with_suffix(".json").read_text()))
         env.close()
     return out
