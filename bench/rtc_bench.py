@@ -14,6 +14,17 @@ in at the measured delay), `rtc` (async with real-time chunking guidance through
 - the switch ratio: mean |a_t - a_(t-1)| at chunk switches over the mean at the other steps (1 = no jump),
 - the measured delay (control steps between a request and its chunk) and the mean round trip.
 The last line is the ratio that matters: RTC's switch ratio against naive async's.
+
+`--continuity` measures instead, through the wire and without a sim, how closely a new chunk's first `--delay` rows
+follow the previous chunk's rest, guided against unguided with the same seeds, at each `--scales` correction scale
+(one server per scale, `--correction-scale`):
+
+    python bench/rtc_bench.py --continuity --scales 0 0.5 1
+
+It replays one recorded episode of --data as the robot (its frames and states) with another episode of the same task
+as the demo: at each start t, chunk k at frame t, then chunk k+1 at frame t + --replan with `rtc` = chunk k's rest
+(delay --delay, horizon --replan) and without it; beside the first rows' distance it prints the step at the
+executor's splice. Its last line is guided / unguided per scale (goal <= 0.5; docs/RTC.md "With the action prior").
 """
 
 from __future__ import annotations
@@ -123,6 +134,60 @@ def run(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def continuity(url: str, demo, run, starts: list[int], replan: int = 5, delay: int = 4,
+               seed: int = 0, jacobian: bool | None = None) -> dict[str, float]:
+    """Through the real client at `url`, means over `starts` with the same noise seed guided and unguided:
+    "guided"/"unguided" |chunk[:delay] - prev[:delay]| of a new chunk against the previous chunk's rest `prev`,
+    "guided_jump"/"unguided_jump" |chunk[delay] - prev[delay - 1]| (the step at the executor's splice) and "step"
+    |prev[delay] - prev[delay - 1]| (that step without a switch). `demo` and `run` are Episodes: the demo sent, and
+    the recorded episode whose frames t and t + replan are the two observations; `jacobian`: the request's (None:
+    the server's default)."""
+    from contextflow.client import ContextFlowClient
+
+    def obs(t: int) -> dict:
+        return {"images": {c: run.images[c][t] for c in run.images}, "state": run.state[t], "prompt": run.prompt}
+
+    out: dict[str, list[float]] = {k: [] for k in ("guided", "unguided", "guided_jump", "unguided_jump", "step")}
+    with ContextFlowClient(url) as client:
+        client.set_demo(demo)
+        for k, t in enumerate(starts):
+            prev = client.infer(obs(t), seed=seed + 2 * k)[replan:]
+            rtc = {"prev_actions": prev, "delay": delay, "horizon": replan,
+                   **({} if jacobian is None else {"jacobian": jacobian})}
+            for name, chunk in (("guided", client.infer(obs(t + replan), seed=seed + 2 * k + 1, rtc=rtc)),
+                                ("unguided", client.infer(obs(t + replan), seed=seed + 2 * k + 1))):
+                out[name].append(np.abs(chunk[:delay] - prev[:delay]).mean())
+                out[name + "_jump"].append(np.abs(chunk[delay] - prev[delay - 1]).mean())
+            out["step"].append(np.abs(prev[delay] - prev[delay - 1]).mean())
+    return {k: float(np.mean(v)) for k, v in out.items()}
+
+
+def run_continuity(args: argparse.Namespace) -> dict[float, dict[str, float]]:
+    from contextflow.datasets import read_episodes
+
+    episodes = read_episodes(args.data)
+    demo, run = episodes[args.demo_episode], episodes[args.run_episode]
+    starts = list(range(0, len(run.state) - args.replan, args.every))
+    print(f"demo: {args.data} episode {args.demo_episode}; robot: episode {args.run_episode} ({run.prompt!r}), "
+          f"{len(starts)} starts every {args.every} frames, replan {args.replan}, delay {args.delay}, guidance "
+          f"{'Jacobian-free' if args.rtc_no_jacobian else 'the server default (through the Jacobian)'}", flush=True)
+    out = {}
+    for scale in args.scales:
+        proc, url = serve(args.libero_ckpt, "--correction-scale", str(scale))
+        try:
+            out[scale] = m = continuity(url, demo, run, starts, args.replan, args.delay, args.seed,
+                                        False if args.rtc_no_jacobian else None)
+        finally:
+            proc.terminate()
+            proc.wait(30)
+        print(f"correction scale {scale:g}: first {args.delay} rows vs the previous chunk's rest: guided "
+              f"{m['guided']:.4f}, unguided {m['unguided']:.4f}, ratio {m['guided'] / m['unguided']:.2f}; jump at "
+              f"the splice: guided {m['guided_jump']:.4f}, unguided {m['unguided_jump']:.4f} (a step without a "
+              f"switch: {m['step']:.4f})", flush=True)
+    print("guided / unguided: " + ", ".join(f"scale {s:g} {m['guided'] / m['unguided']:.2f}x" for s, m in out.items()))
+    return out
+
+
 def markdown(rows: list[dict], args: argparse.Namespace) -> str:
     lines = [f"{args.control_hz:g} Hz control in wall-clock time, replan/execution horizon {args.replan}, "
              f"{args.trials} trials per row, seed {args.seed}; trial length: ALOHA "
@@ -159,7 +224,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--executors", nargs="+", choices=list(EXECUTORS), default=list(EXECUTORS))
     p.add_argument("--out", help="write rtc_bench.md and rtc_bench.json here")
+    p.add_argument("--continuity", action="store_true", help="only the wire check of the new chunk's first rows "
+                   "against the previous chunk's rest, per --scales (no sim)")
+    p.add_argument("--scales", type=float, nargs="+", default=[0.0, 0.5, 1.0], help="--continuity: correction scales")
+    p.add_argument("--data", default=str(ROOT / "data" / "incontext" / "libero_object"),
+                   help="--continuity: the recorded episodes")
+    p.add_argument("--demo-episode", type=int, default=0, help="--continuity: the demo's episode index")
+    p.add_argument("--run-episode", type=int, default=1, help="--continuity: the robot's episode (same task)")
+    p.add_argument("--every", type=int, default=10, help="--continuity: frames between starts")
+    p.add_argument("--delay", type=int, default=4, help="--continuity: the delay sent (rows compared)")
+    p.add_argument("--rtc-no-jacobian", action="store_true", help="--continuity: Jacobian-free guidance")
     args = p.parse_args(argv)
+    if args.continuity:
+        run_continuity(args)
+        return 0
     os.environ.setdefault("MUJOCO_GL", "egl")
     rows = run(args)
     table = markdown(rows, args)

@@ -206,14 +206,17 @@ class ContextFlowPolicy(nn.Module):
     def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None,
                 prior: torch.Tensor | None = None) -> torch.Tensor:
         """-> [B, H, P] normalized actions; with a `prior` the head samples the chunk minus it (prior.py), weighted
-        by `correction_scale` (at 0 the head is not run)."""
+        by `correction_scale` (at 0 the head is not run). With RTC the prior first follows the frozen prefix
+        (Guidance.inpaint) and the head is guided toward what is left of it (rtc.py)."""
+        guide = self._guidance(rtc, noise.shape[0])
         if prior is None:
-            return self._sample_head(prefix, noise, rtc, None)
+            return self._sample_head(prefix, noise, guide)
         scale = self.sampling.correction_scale
-        return prior if scale == 0 else prior + scale * self._sample_head(prefix, noise, rtc, prior)
+        prior = prior if guide is None else guide.inpaint(prior)
+        return prior if scale == 0 else prior + scale * self._sample_head(
+            prefix, noise, None if guide is None else guide.relative_to(prior, scale))
 
-    def _sample_head(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None,
-                     prior: torch.Tensor | None) -> torch.Tensor:
+    def _sample_head(self, prefix: Prefix, noise: torch.Tensor, guide: Guidance | None) -> torch.Tensor:
         kv, cues = prefix
         bias = self._cue_bias(cues)  # once per call, not per Euler step
         valid = torch.ones(noise.shape[:2], dtype=torch.bool, device=noise.device)
@@ -230,7 +233,6 @@ class ContextFlowPolicy(nn.Module):
                                        write_at=start, mask=mask)
             return self._readout(h, cues)
 
-        guide = self._guidance(rtc, noise.shape[0], prior)
         if guide is None:
             return self.head.sample(predict, noise, self.sampling.flow_steps)  # [B, H, P] normalized
 
@@ -256,9 +258,9 @@ class ContextFlowPolicy(nn.Module):
             return out
         return out + self.cues.readout(h, cues) * self.head.real_dims(h.device)
 
-    def _guidance(self, rtc: list[dict | None] | None, b: int, prior: torch.Tensor | None = None) -> Guidance | None:
-        """RTC targets and weights of a batch (relative to the `prior` the head samples around, if any); None when
-        no sample asks for RTC (the plain sampler runs)."""
+    def _guidance(self, rtc: list[dict | None] | None, b: int) -> Guidance | None:
+        """RTC targets (the executed chunk's, normalized) and weights of a batch; None when no sample asks for RTC
+        (the plain sampler runs)."""
         if rtc is None or all(r is None for r in rtc):
             return None
         if len(rtc) != b:
@@ -267,8 +269,6 @@ class ContextFlowPolicy(nn.Module):
             raise ValueError(f"rtc: real-time chunking needs the flow head; this model's head is {self.config.head!r}")
         target, rows = self.collator.prev_chunks(rtc)
         target = target.to(self.device)
-        if prior is not None:  # the head's own units: what the correction must be, before its scale
-            target = (target - prior.float()) / self.sampling.correction_scale
         defaults = RTCConfig(self.sampling.rtc_beta, self.sampling.rtc_jacobian)
         return Guidance.build(rtc, target, rows, self.head.real_dims(self.device), defaults)
 

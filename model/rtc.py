@@ -17,12 +17,19 @@ Prefix weights over the H rows (kinetix `get_prefix_weights`, schedule "exp") wi
 no row (i >= n). Weights that are all zero give plain sampling bit for bit (w * 0 == 0): requests with and without
 RTC share one batch. Only the flow head samples this way. The client side (queue, delay, splice) is
 contextflow.client.ChunkExecutor.
+
+With an action prior (prior.py) the executed chunk is prior + c * correction (c: correction_scale), and only the
+correction is sampled. The prior re-aligns to the demo and tracks back onto its path at every chunk, so it alone
+jumps at a switch, and guiding the flow cannot move it (at c = 0 the flow is not even run). So the prior first
+follows the frozen prefix, `Guidance.inpaint`: prior' = prior + W * (Y - prior), guidance's limit for what is not
+sampled; then the head is guided toward what prior' leaves, (Y - prior') / c (`Guidance.relative_to`): the executed
+chunk is steered toward Y at every scale. Rows with weights 0 keep the prior as it is, bit for bit.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -89,6 +96,18 @@ class Guidance:
         dev = target.device
         weights = torch.from_numpy(w).to(dev)[:, :, None] * real_dims[None, None]
         return Guidance(target, weights, torch.from_numpy(beta).to(dev), torch.from_numpy(jac).to(dev))
+
+    def inpaint(self, prior: torch.Tensor) -> torch.Tensor:
+        """A deterministic part of the chunk (the action prior [B, H, P]) given the frozen prefix: moved toward the
+        target by the prefix weights, so the previous chunk's rest on the frozen rows, the ramp between, the prior
+        itself where the weights are 0 (rows without RTC: exactly). Guidance of the flow cannot move what the flow
+        does not sample; this is its limit (beta -> inf) for such a part."""
+        moved = prior.float() + self.weights * (self.target - prior.float())
+        return torch.where(self.weights > 0, moved.to(prior.dtype), prior)
+
+    def relative_to(self, base: torch.Tensor, scale: float) -> "Guidance":
+        """The guidance of a head that samples (chunk - base) / scale: the target in its units (scale > 0)."""
+        return replace(self, target=(self.target - base.float()) / scale)
 
 
 def guided_velocity(predict: Predict, x: torch.Tensor, s: torch.Tensor, g: Guidance,

@@ -151,6 +151,33 @@ def test_guided_sampling_follows_the_previous_chunk_in_robot_units():
     assert np.abs(guided[:25] - prev[:25]).mean() < 0.25 * np.abs(plain[:25] - prev[:25]).mean()
 
 
+@pytest.mark.parametrize("scale", [0.0, 0.5, 1.0])
+def test_rtc_follows_the_previous_chunk_at_every_correction_scale(scale):
+    """With demo_track the prior re-aligns and tracks anew at every chunk, so it alone jumps at a switch; guiding
+    the flow cannot move it. The prior follows the frozen prefix instead (rtc.py Guidance.inpaint) and the head is
+    guided toward what is left: the frozen rows follow the previous chunk at every scale (at 0 exactly, and the rows
+    past the overlap are the plain prior's), and zero prefix weights are plain sampling bit for bit."""
+    plain, _ = pair()
+    p = extend_policy(plain, action_prior="demo_track", correction_scale=scale)
+    cfg, rng = p.config, np.random.default_rng(12)
+    demo = libero_like_demo(cfg, rng)
+    cache = p.encode_demo(demo)
+    now = {**make_obs(cfg, rng), "state": demo["state"][3] + 0.01}  # off the path: the prior tracks back
+    later = {**now, "state": demo["state"][6] + 0.01}
+    sample = lambda obs, seed, rtc=None: p.sample_actions([obs], [cache], noise=p.make_noise([seed]),  # noqa: E731
+                                                          rtc=rtc)[0]
+    prev = sample(now, 1)[5:]  # the previous chunk's rest after 5 steps
+    unguided = sample(later, 2)
+    guided = sample(later, 2, [{"prev_actions": prev, "delay": 4, "horizon": 5}])
+    off = lambda chunk: np.abs(chunk[:4] - prev[:4]).mean()  # noqa: E731
+    assert off(guided) <= 0.5 * off(unguided) and off(unguided) > 0.01
+    if scale == 0:
+        np.testing.assert_allclose(guided[:4], prev[:4], atol=1e-6, rtol=0)
+        np.testing.assert_array_equal(guided[H - 5:], unguided[H - 5:])
+    free = [{"prev_actions": prev, "delay": 0, "horizon": H}]  # every weight 0
+    np.testing.assert_array_equal(sample(later, 2, free), unguided)
+
+
 def test_the_prior_round_trips_and_extends_an_init_checkpoint(tmp_path):
     plain, prior = pair()
     assert extensions(plain.config, {"action_prior": "demo_path"}) == {"action_prior": "demo_path"}
@@ -205,7 +232,8 @@ def test_the_config_refuses_an_unknown_prior_and_a_state_without_the_aligned_dim
 
 def test_correction_scale_weights_the_heads_sample_and_rtc_still_follows_the_previous_chunk():
     """correction_scale s serves prior + s * correction (0: the prior alone, the head not run); RTC's target is
-    still the previous chunk in robot units, so the guidance asks the head for it divided by s."""
+    still the previous chunk in robot units, so the guidance asks the head for what the prior (moved onto the frozen
+    prefix) leaves of it, divided by s."""
     _, prior = pair()
     cfg, rng = prior.config, np.random.default_rng(10)
     demo = libero_like_demo(cfg, rng)

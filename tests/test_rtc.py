@@ -1,13 +1,17 @@
 """Real-time chunking: the guided sampler (prefix followed, zero weights = plain sampling bit for bit, batched =
 unbatched, padded dims untouched), the wire fields and their refusals, the metadata feature, and ChunkExecutor's
-async/rtc modes against a real server with injected latency (no gap, no repeated step, splice at the measured delay).
+async/rtc modes against a real server with injected latency (no gap, no repeated step, splice at the measured delay),
+and the bundled checkpoint's action prior followed through the wire at every correction scale.
 """
 
 from __future__ import annotations
 
 import asyncio
+import importlib.util
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +27,7 @@ from contextflow.server.app import metadata_for
 from contextflow.server.config import ServerConfig
 from contextflow.server.loading import LoadedPolicy
 
+ROOT = Path(__file__).resolve().parents[1]
 H = 50
 PREFIX_TOL = 0.05  # mean |guided - prev| over the frozen rows (robot units); plain sampling is several times off
 
@@ -413,3 +418,43 @@ def test_demo_obs_joint_attention_is_guided_too(rtc_meta):
     assert np.array_equal(sample(p, obs, cache, [2], rtc=[{"prev_actions": prev, "delay": 0, "horizon": H}]), plain)
     guided = sample(p, obs, cache, [2], rtc=[{"prev_actions": prev, "delay": 10, "horizon": 10}])[0]
     assert np.abs(guided[:10] - prev[:10]).mean() < np.abs(plain[0][:10] - prev[:10]).mean() / 4
+
+
+# ---------------------------------------------------------------- the bundle, with its action prior
+
+
+@pytest.fixture(scope="module")
+def bench():
+    """bench/rtc_bench.py, whose `continuity` is the measurement (docs/RTC.md cites its command)."""
+    spec = importlib.util.spec_from_file_location("rtc_bench", ROOT / "bench" / "rtc_bench.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def libero_episodes():
+    """Two recorded episodes of one LIBERO-Object task (data/incontext): the demo, and the robot's run."""
+    pytest.importorskip("av")
+    from contextflow.datasets import read_episodes
+
+    episodes = read_episodes(ROOT / "data" / "incontext" / "libero_object")
+    return episodes[0], episodes[1]
+
+
+@pytest.mark.parametrize("scale", [0.0, 0.5, 1.0])
+def test_rtc_holds_with_the_action_prior_on_the_bundle(bench, libero_episodes, scale):
+    """checkpoints/default served at correction scale 0, 0.5 and 1, the real client on 127.0.0.1: a new chunk's
+    first 4 rows (delay 4, replan 5) follow the previous chunk's rest at most half as far off as the same seed
+    unguided, and the step at the splice is smaller than unguided's."""
+    demo, run = libero_episodes
+    srv = ServerProcess(["--ckpt", str(ROOT / "checkpoints" / "default"), "--correction-scale", str(scale)])
+    try:
+        assert srv.url.startswith("ws://127.0.0.1:")
+        m = bench.continuity(srv.url, demo, run, starts=list(range(0, 100, 20)), replan=5, delay=4, seed=0)
+    finally:
+        srv.stop()
+    assert m["unguided"] > 0.02  # the chunks do disagree unguided (measured 0.06-0.07)
+    assert m["guided"] <= 0.5 * m["unguided"], m
+    assert m["guided_jump"] < m["unguided_jump"], m
