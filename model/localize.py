@@ -19,10 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 
 GRIPPER_ACTION_DIM = -1  # LIBERO: -1 open, +1 close
-# the patch around the grasp point: 5 px across at LIBERO's 64 px (0.035 m made it 7, more of the neighbours and
-# the table that stay put): objects moved 5 cm found within 2 cm in 69/79 of held-out first frames against 65/79
-# (init 20-39, move seed 11, none tuned on), and 10 cm 62/77 against 61/77 (docs/RESULTS.md "Objects moved")
-OBJECT_RADIUS_M = 0.03
+# the patch around the grasp point: 7 px across at LIBERO's 64 px. With the soft still-standing rule and the metric
+# search radius below, objects moved 10 cm are found within 2 cm in 71/77 of held-out first frames against 66/77 at
+# 5 px (0.03), 5 cm 73/79 against 74/79 (init 20-39, move seed 11, none tuned on), and the estimates are finer
+# (tomato sauce at 10 cm: median error 0.7 cm against 0.8): docs/RESULTS.md "Objects moved"
+OBJECT_RADIUS_M = 0.035
 DESTINATION_RADIUS_M = 0.07  # around the release point's foot: a basket's or a plate's inner part
 SEARCH_RADIUS_M = 0.30  # how far from the demo's position the object is looked for
 NEAR_WEIGHT = 0.5  # correlation given up per metre from the demo's position (identical objects: the nearer)
