@@ -1,6 +1,7 @@
-"""Checkpoints: a folder with model.safetensors (weights), config.json (ModelConfig), norm_stats.json,
-tokenizer.model when the model uses a SentencePiece tokenizer (config.json then names it relative to the folder), and
-optionally sampling.json (how it samples, model/sampling.py; absent: as config.json says).
+"""Checkpoints: a folder with model.safetensors (weights), config.json (ModelConfig, the robot's layout included:
+model/layout.py; absent from an old one, LIBERO's), norm_stats.json, tokenizer.model when the model uses a
+SentencePiece tokenizer (config.json then names it relative to the folder), and optionally sampling.json (how it
+samples, model/sampling.py; absent: as config.json says).
 
 Never pickle: weights go through safetensors, the rest is JSON. Loading builds the model on the meta device
 and assigns the stored tensors, so a paper-size checkpoint is never initialized twice. Each stored tensor is first

@@ -15,6 +15,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from .layout import LIBERO, RobotLayout, legacy_layout
+
 # "block_causal": D -> O -> S -> A, each block attends to itself and the earlier ones (the demo's KV is cached);
 # "demo_obs_joint": D and O one bidirectional block, then S -> A (as the official code runs it)
 ATTENTION_MODES = ("block_causal", "demo_obs_joint")
@@ -102,9 +104,11 @@ class ModelConfig:
     blind_actions: bool = False  # with object_cues: sample with the current scene hidden from the action tokens
     cue_source: str = "estimate"  # with object_cues: what the action tokens get, block S's estimate or "demo" (cues.py)
     action_prior: str = "none"  # "demo_path": the head models the chunk minus the demo's actions from here (prior.py);
-    #   "demo_track": the same prior, plus a correction back onto the demo's path (LIBERO's hand-delta actions)
+    #   "demo_track": the same prior, plus a correction back onto the demo's path (`robot`'s hand-delta actions)
     correction_scale: float = 1.0  # with an action prior: the learned correction's weight when sampling (1: as
     #   trained, 0: the prior alone); training ignores it
+    robot: RobotLayout | None = None  # the robot's layout (model/layout.py): which state dims are the hand, its
+    #   rotation and fingers, how actions move it; the action prior needs one. None: undeclared (e.g. ALOHA's joints)
     vision: VisionConfig = field(default_factory=VisionConfig)
     context: ExpertConfig = field(default_factory=lambda: ExpertConfig(2048, 18, 4096))
     action: ExpertConfig = field(default_factory=lambda: ExpertConfig(1024, 18, 4096))
@@ -117,7 +121,7 @@ class ModelConfig:
             if not ok:
                 raise ValueError(f"ModelConfig: {what}")
 
-        from .prior import ACTION_PRIORS, ALIGN_DIMS
+        from .prior import ACTION_PRIORS
         from .registry import ACTION_HEADS, DEMO_ENCODERS  # here: the registered classes import this module
 
         object.__setattr__(self, "attention", canonical_attention(self.attention))  # frozen: set once, here
@@ -134,8 +138,16 @@ class ModelConfig:
              f"action_prior must be one of {ACTION_PRIORS}, got {self.action_prior!r}")
         need(self.action_prior == "none" or self.variant != "text_only",
              "action_prior reads the demo's actions; variant='text_only' sees no demo")
-        need(self.action_prior == "none" or self.state_dim > max(ALIGN_DIMS),
-             f"action_prior aligns on state dims {ALIGN_DIMS}: needs state_dim > {max(ALIGN_DIMS)}")
+        need(self.action_prior == "none" or self.robot is not None,
+             f"action_prior {self.action_prior!r} aligns the demo on the robot's hand and fingers: robot expected, a "
+             f"layout declaring which state dims those are (model/layout.py), got none (state_dim {self.state_dim}, "
+             f"action_dim {self.action_dim}; a joint-space robot such as ALOHA declares none)")
+        if self.robot is not None:
+            need(isinstance(self.robot, RobotLayout), f"robot must be a RobotLayout, got {type(self.robot).__name__}")
+            try:
+                self.robot.check(self.state_dim, self.action_dim)
+            except ValueError as e:
+                need(False, f"robot: {e}")
         need(0.0 <= self.correction_scale <= 1.0 and (self.action_prior != "none" or self.correction_scale == 1.0),
              f"correction_scale must be in [0, 1], and 1 without an action_prior; got {self.correction_scale!r}")
         need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")
@@ -203,6 +215,18 @@ class ModelConfig:
         for key in ("cameras", "flow_beta"):
             if key in d:
                 d[key] = tuple(d[key])
+        if "robot" not in d:  # written before layouts were stored, when every checkpoint was LIBERO's (layout.py)
+            dims = d.get("state_dim", cls.state_dim), d.get("action_dim", cls.action_dim)
+            d["robot"] = legacy_layout(*dims)
+            if d["robot"] is None and d.get("action_prior", "none") != "none":
+                raise ValueError(f"ModelConfig robot: a config without one loads as LIBERO's layout, for state_dim "
+                                 f"{LIBERO.state_dim} and action_dim {LIBERO.action_dim}; this one has {dims[0]} and "
+                                 f"{dims[1]}, so its action_prior {d['action_prior']!r} has no layout to align on")
+        elif d["robot"] is not None:
+            try:
+                d["robot"] = RobotLayout.from_dict(d["robot"])
+            except (ValueError, TypeError) as e:
+                raise ValueError(f"ModelConfig robot: {e}") from e
         return cls(**d)
 
 

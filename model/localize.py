@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-GRIPPER_ACTION_DIM = -1  # LIBERO: -1 open, +1 close
+from .layout import LIBERO, RobotLayout
+
 # the patch around the grasp point: 7 px across at LIBERO's 64 px. With the soft still-standing rule and the metric
 # search radius below, objects moved 10 cm are found within 2 cm in 71/77 of held-out first frames against 66/77 at
 # 5 px (0.03), 5 cm 73/79 against 74/79 (init 20-39, move seed 11, none tuned on), and the estimates are finer
@@ -64,17 +65,19 @@ class Camera:
         return float(np.linalg.norm(self.project(p + [0.0, 0.01, 0.0]) - self.project(p)) * 100)
 
 
-def demo_points(state: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """(grasp point, release point) [3] each: the hand (state[:, :3]) where the demo first closed the gripper and
-    where it next opened it (the demo's end if never); None for a demo that never closes."""
-    grip = np.asarray(actions)[:, GRIPPER_ACTION_DIM]
-    closed = np.flatnonzero(grip > 0)
+def demo_points(state: np.ndarray, actions: np.ndarray,
+                layout: RobotLayout = LIBERO) -> tuple[np.ndarray, np.ndarray] | None:
+    """(grasp point, release point) [3] each: the hand (the layout's hand_pos dims) where the demo first closed the
+    gripper (its gripper_action, gripper_closes) and where it next opened it (the demo's end if never); None for a
+    demo that never closes. `layout`: the checkpoint's (ModelConfig.robot); the default serves LIBERO-only scripts."""
+    shut = layout.closed(np.asarray(actions)[:, layout.gripper_action])
+    closed = np.flatnonzero(shut)
     if len(closed) == 0:
         return None
     c = int(closed[0])
-    opened = np.flatnonzero(grip[c:] <= 0)
-    r = c + int(opened[0]) if len(opened) else len(grip) - 1
-    hand = np.asarray(state, np.float64)[:, :3]
+    opened = np.flatnonzero(~shut[c:])
+    r = c + int(opened[0]) if len(opened) else len(shut) - 1
+    hand = np.asarray(state, np.float64)[:, list(layout.hand_pos)]
     return hand[min(c, len(hand) - 1)], hand[min(r, len(hand) - 1)]
 
 
@@ -194,11 +197,12 @@ class DemoView:
     release: np.ndarray
 
     @classmethod
-    def of(cls, demo: dict, cameras: tuple[str, ...] | list[str]) -> "DemoView | None":
-        """From a demo dict (images, state, actions in robot units, calibration {camera: [3, 4]} for its images);
-        None when no camera is calibrated or the demo never closes the gripper."""
+    def of(cls, demo: dict, cameras: tuple[str, ...] | list[str],
+           layout: RobotLayout = LIBERO) -> "DemoView | None":
+        """From a demo dict (images, state, actions in robot units, calibration {camera: [3, 4]} for its images) of
+        a robot of `layout`; None when no camera is calibrated or the demo never closes the gripper."""
         calibrated = [c for c in cameras if c in (demo.get("calibration") or {})]
-        points = demo_points(demo["state"], demo["actions"])
+        points = demo_points(demo["state"], demo["actions"], layout)
         if not calibrated or points is None:
             return None
         cam = calibrated[0]

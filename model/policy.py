@@ -34,7 +34,6 @@ from .sampling import SamplingConfig
 from .text import make_tokenizer
 from .vision import VisionEncoder
 
-
 Prefix = tuple[KVCache, "torch.Tensor | None"]  # D+O+S's KV, and the object cues [B, CUE_DIM] (or None)
 
 
@@ -144,18 +143,19 @@ class ContextFlowPolicy(nn.Module):
                            self.config.action_dim)
 
     def _path(self, demo: DemoBatch) -> torch.Tensor | None:
-        """With an action prior: the demos' aligned rows [B, N3, K + P] (prior.py); None otherwise."""
+        """With an action prior: the demos' aligned rows [B, N3, K + P] on config.robot's dims (prior.py); else None."""
         if self.config.action_prior == "none":
             return None
-        return demo_path(demo.state, demo.state_mask, demo.actions, demo.action_mask, self.norm_stats)
+        return demo_path(demo.state, demo.state_mask, demo.actions, demo.action_mask, self.norm_stats,
+                         self.config.robot)
 
     def _prior(self, path: torch.Tensor | None, obs: ObsBatch, sampling: bool = True) -> torch.Tensor | None:
         """The prior chunk [B, H, P] the head samples around (prior.py), or None; training's: the defaults'."""
         if path is None:
             return None
-        how = {"dwell_m": self.sampling.dwell_m, "hand_m": self.sampling.track_m} if sampling else {}
+        how = {"dwell_m": self.sampling.dwell_m, "hand_m": self.sampling.track_m(self.config.robot)} if sampling else {}
         return prior_chunk(path, obs.state, self.norm_stats, self.config.action_horizon,
-                           self.config.action_prior == "demo_track", **how).to(self.dtype)
+                           self.config.action_prior == "demo_track", layout=self.config.robot, **how).to(self.dtype)
 
     def _demo_kv(self, tokens: torch.Tensor, mask: torch.Tensor) -> KVCache:
         """Block-causal: block D's per-layer KV, a function of the demo alone (D attends only to itself)."""

@@ -16,22 +16,23 @@ gripper's fingers tell the approach from the carry, the rotation a turn in place
 first), the hand's position the rest. With no model at all this prior (`demo_track`) succeeds on 67/80 = 83.8% of
 the held-out trials at 20 per task (docs/RESULTS.md). Serving can move the path to where the demo's objects are now
 (model/retarget.py, model/sampling.py `retarget`) and align and track it differently (`dwell_m`, `hand_m`).
+
+Which state dims are the hand, its rotation and the fingers, which action dims move the hand and by how much, and
+over how many rows the prior tracks back, is the robot's layout (model/layout.py), stored with the checkpoint
+(ModelConfig.robot): a model without one has no action prior.
 """
 
 from __future__ import annotations
 
 import torch
 
+from .layout import LIBERO, RobotLayout
+
 ACTION_PRIORS = ("none", "demo_path", "demo_track")  # ModelConfig.action_prior
-ALIGN_DIMS = (0, 1, 2, 3, 4, 5, 6, 7)  # LIBERO's state: the hand's xyz, its axis-angle, the two fingers
 FINGER_WEIGHT = 2.0  # a finger's travel (~4 cm) outweighs a few cm of hand position: the phase decides first
 ROT_WEIGHT_M = 0.1  # metres per radian of the hand's rotation: a demo that turns the hand in place is not skipped
-# "demo_track": LIBERO's OSC_POSE actions: dims 0-2 ask the hand to move by 5 cm per unit (robosuite's output_max)
-HAND_ACTION_DIMS, HAND_ACTION_M = (0, 1, 2), 0.05
-# What one unit of those actions moves the hand in one control step at the OSC's pace (least squares of the hand's
-# per-step displacement on the action over the expert's demos of the four held-out tasks: 1.0-1.2 cm)
-HAND_STEP_M = 0.011
-TRACK_ROWS = 5  # the correction back onto the demo's path is spread over the first rows (eval replans every 5)
+HAND_STEP_M = LIBERO.step_m  # LIBERO's, under its old name, for bench/incontext's LIBERO agents; the model reads
+#   the checkpoint's layout (ModelConfig.robot)
 
 
 def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
@@ -47,17 +48,18 @@ def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
 
 
 def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0) -> torch.Tensor:
-    """The demo row nearest the robot now: rows [B, N, 8] and now [B, 8] in robot units (ALIGN_DIMS; rows past the
-    demo's end are +inf) -> long [B] (the first of ties). Distance: the hand's position (metres), its rotation
-    (the angle between the two, ROT_WEIGHT_M metres per radian, so the axis-angle's wrap at pi does not matter)
-    and the fingers (FINGER_WEIGHT). With `dwell_m` > 0 the answer moves on from the nearest row through the run
-    of rows that follow it within dwell_m of the same distance: where the demo held still (the fingers closing on an
-    object) every such row fits the robot equally, and the first of them would replay the wait for ever."""
+    """The demo row nearest the robot now: rows [B, N, K] and now [B, K] in robot units, the layout's align dims in
+    path order (columns 0-2 the hand's position, 3-5 its axis-angle, 6 on the fingers: RobotLayout.align_dims; rows
+    past the demo's end are +inf) -> long [B] (the first of ties). Distance: the hand's position (metres), its
+    rotation (the angle between the two, ROT_WEIGHT_M metres per radian, so the axis-angle's wrap at pi does not
+    matter) and the fingers (FINGER_WEIGHT). With `dwell_m` > 0 the answer moves on from the nearest row through the
+    run of rows that follow it within dwell_m of the same distance: where the demo held still (the fingers closing
+    on an object) every such row fits the robot equally, and the first of them would replay the wait for ever."""
     rows, now = rows.float(), now.float()
     past = torch.isinf(rows[..., 0])
     rows = rows.masked_fill(past[..., None], 0.0)
     pos = ((rows[..., :3] - now[:, None, :3]) ** 2).sum(-1)
-    fingers = (((rows[..., 6:8] - now[:, None, 6:8]) * FINGER_WEIGHT) ** 2).sum(-1)
+    fingers = (((rows[..., 6:] - now[:, None, 6:]) * FINGER_WEIGHT) ** 2).sum(-1)
     relative = _rotation(rows[..., 3:6]).transpose(-1, -2) @ _rotation(now[:, 3:6])[:, None]
     cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
     rot = 2 * (1 - cos) * ROT_WEIGHT_M ** 2  # ~ (angle * ROT_WEIGHT_M)^2 for small angles
@@ -73,12 +75,13 @@ def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0) -> torch.
 
 
 def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tensor, action_mask: torch.Tensor,
-              stats) -> torch.Tensor:
+              stats, layout: RobotLayout = LIBERO) -> torch.Tensor:
     """A demo batch's rows (normalized, [B, N, P], with masks) -> its path f32 [B, N3, K + P]: per action row the
-    state at the same moment in robot units (ALIGN_DIMS; +inf past the demo's end, so `align` never picks it),
-    then the normalized action (past the end: the last valid one, so a chunk running off the demo holds it). State
-    rows map to action rows in proportion: both are uniform subsamplings of one episode. Computed once per demo
-    (a session's DemoCache keeps it)."""
+    state at the same moment in robot units (the layout's K align dims, in path order: hand position, rotation,
+    fingers; +inf past the demo's end, so `align` never picks it), then the normalized action (past the end: the
+    last valid one, so a chunk running off the demo holds it). State rows map to action rows in proportion: both
+    are uniform subsamplings of one episode. Computed once per demo (a session's DemoCache keeps it). `layout`: the
+    checkpoint's (ModelConfig.robot); the default serves LIBERO-only scripts without a checkpoint."""
     n3 = actions.shape[1]
     steps = torch.arange(n3, device=actions.device)
     last = action_mask.long().sum(1).clamp(min=1) - 1  # [B]
@@ -86,7 +89,7 @@ def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tens
     at = torch.round(torch.minimum(steps[None], last[:, None]).float() * (n_states - 1)[:, None].float()
                      / last[:, None].clamp(min=1).float()).long()  # [B, N3] state row of each action row
     rows = stats.unnormalize_dims(torch.gather(state, 1, at[..., None].expand(-1, -1, state.shape[-1])), "state",
-                                  list(ALIGN_DIMS))
+                                  list(layout.align_dims))
     rows = rows.masked_fill((steps[None] > last[:, None])[..., None], float("inf"))
     idx = torch.minimum(steps[None], last[:, None])
     acts = torch.gather(actions.float(), 1, idx[..., None].expand(-1, -1, actions.shape[-1]))
@@ -94,13 +97,14 @@ def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tens
 
 
 def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int, track: bool = False,
-                dwell_m: float = 0.0, hand_m: float = HAND_ACTION_M) -> torch.Tensor:
+                dwell_m: float = 0.0, hand_m: float | None = None, layout: RobotLayout = LIBERO) -> torch.Tensor:
     """The prior [B, H, P] (normalized, the head's units): the demo's actions from the path row aligned to the
-    normalized state `now` [B, P] on. path: `demo_path`'s, one row per observation. With `track` ("demo_track")
-    the first TRACK_ROWS rows also carry the hand back by its offset from the aligned row (HAND_ACTION_DIMS), so
-    the prior follows the demo's path instead of drifting beside it."""
-    k = len(ALIGN_DIMS)
-    hand = stats.unnormalize_dims(now, "state", list(ALIGN_DIMS))
+    normalized state `now` [B, P] on. path: `demo_path`'s (of the same layout), one row per observation. With
+    `track` ("demo_track") the first `layout.track_rows` rows also carry the hand back by its offset from the
+    aligned row (on `layout.hand_action`, `hand_m` metres per unit: unset, `layout.action_m`), so the prior follows
+    the demo's path instead of drifting beside it."""
+    k = len(layout.align_dims)
+    hand = stats.unnormalize_dims(now, "state", list(layout.align_dims))
     j = align(path[..., :k], hand, dwell_m)
     steps = torch.arange(horizon, device=path.device)
     idx = (j[:, None] + steps[None]).clamp(max=path.shape[1] - 1)  # the path's padded rows repeat the last action
@@ -108,9 +112,9 @@ def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int, trac
     if not track:
         return prior
     rows = torch.arange(len(j), device=path.device)
-    offset = path[rows, j, :3] - hand[:, :3]  # metres, ALIGN_DIMS[:3] = the hand's xyz
-    dims = list(HAND_ACTION_DIMS)
-    step = offset / hand_m / TRACK_ROWS / stats.scale_dims("actions", dims, path.device)  # normalized
+    offset = path[rows, j, :3] - hand[:, :3]  # metres: path columns 0-2 are the hand's position
+    dims, n = list(layout.hand_action), layout.track_rows
+    step = offset / (layout.action_m if hand_m is None else hand_m) / n / stats.scale_dims("actions", dims, path.device)
     prior = prior.clone()
-    prior[:, :TRACK_ROWS, dims] += step[:, None]
+    prior[:, :n, dims] += step[:, None]
     return prior

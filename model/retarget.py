@@ -21,22 +21,21 @@ import dataclasses
 import numpy as np
 import torch
 
-from .localize import GRIPPER_ACTION_DIM
-from .prior import ALIGN_DIMS, HAND_ACTION_DIMS, HAND_STEP_M
+from .layout import LIBERO, RobotLayout
 
 DESCENT_FRACTION = 0.6  # of the height between hover and grasp (or carry and place): where a descent starts
 
 
-def _phase_rows(z: torch.Tensor, grip: torch.Tensor, valid: torch.Tensor) -> tuple[int, int, int, int]:
-    """One demo's (descent start, first close, lift end, place-descent start) rows: z [N] the hand's height, grip [N]
-    the gripper command, valid [N] rows inside the demo. A demo that never closes is all approach: the shift ramps
-    in over the whole demo."""
+def _phase_rows(z: torch.Tensor, shut: torch.Tensor, valid: torch.Tensor) -> tuple[int, int, int, int]:
+    """One demo's (descent start, first close, lift end, place-descent start) rows: z [N] the hand's height, shut [N]
+    where the gripper command closes the gripper, valid [N] rows inside the demo. A demo that never closes is all
+    approach: the shift ramps in over the whole demo."""
     n = int(valid.sum())
-    closed = (grip[:n] > 0).nonzero()
+    closed = shut[:n].nonzero()
     if len(closed) == 0:
         return n - 1, n, n, n
     close = int(closed[0])
-    opened = (grip[close:n] <= 0).nonzero()
+    opened = (~shut[close:n]).nonzero()
     release = close + int(opened[0]) if len(opened) else n
     hover = float(z[:close + 1].max())
     zc = float(z[close])
@@ -62,30 +61,34 @@ def shift_schedule(n_rows: int, phases: tuple[int, int, int, int], d_obj: torch.
     return torch.where(k <= lift, ramp_in * d_obj, d_obj + blend * (d_dest - d_obj))
 
 
-def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats) -> torch.Tensor:
-    """A `prior.demo_path` path [B, N, K + P] moved by what moved: d_obj, d_dest [B, 3] (metres). Rows past the
-    demo's end (+inf states) stay as they are."""
-    k = len(ALIGN_DIMS)
+def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats,
+             layout: RobotLayout = LIBERO) -> torch.Tensor:
+    """A `prior.demo_path` path [B, N, K + P] of `layout` (the checkpoint's ModelConfig.robot; the default serves
+    LIBERO-only scripts) moved by what moved: d_obj, d_dest [B, 3] (metres, along the hand's position dims). Rows
+    past the demo's end (+inf states) stay as they are."""
+    k = len(layout.align_dims)
     out = path.clone()
-    hand_dims = [k + d for d in HAND_ACTION_DIMS]
+    hand_dims = [k + d for d in layout.hand_action]
     # the gripper's dim among the real ones (a model's path pads its actions to pad_dim)
-    grip = stats.unnormalize_dims(path[..., k:], "actions", [stats.action_dim + GRIPPER_ACTION_DIM])[..., 0]
-    scale = stats.scale_dims("actions", list(HAND_ACTION_DIMS), path.device)
+    grip = stats.unnormalize_dims(path[..., k:], "actions", [layout.gripper_action])[..., 0]
+    shut = layout.closed(grip)
+    scale = stats.scale_dims("actions", list(layout.hand_action), path.device)
     for b in range(path.shape[0]):
         valid = torch.isfinite(path[b, :, 0])
-        phases = _phase_rows(path[b, :, 2], grip[b], valid)
+        phases = _phase_rows(path[b, :, 2], shut[b], valid)  # path column 2: the hand's height
         shift = shift_schedule(path.shape[1], phases, d_obj[b].float(), d_dest[b].float())
         n = int(valid.sum())
         out[b, :n, :3] += shift[:n]
         step = torch.diff(shift[:n], dim=0, append=shift[n - 1:n])  # what each row's action must add
-        out[b, :n, hand_dims] += step / HAND_STEP_M / scale
+        out[b, :n, hand_dims] += step / layout.step_m / scale
     return out
 
 
-def retargeted(cache, d_obj: np.ndarray, d_dest: np.ndarray, stats):  # noqa: ANN001, ANN201 (a DemoCache)
-    """A session's DemoCache with its demo's path moved by how far the object (d_obj) and the destination (d_dest,
-    metres [3]) moved since the demo; the encoded demo itself is shared, not copied."""
+def retargeted(cache, d_obj: np.ndarray, d_dest: np.ndarray, stats,  # noqa: ANN001, ANN201 (a DemoCache)
+               layout: RobotLayout = LIBERO):
+    """A session's DemoCache with its demo's path (of `layout`, the checkpoint's) moved by how far the object (d_obj)
+    and the destination (d_dest, metres [3]) moved since the demo; the encoded demo itself is shared, not copied."""
     if cache.path is None:
         raise ValueError("retargeted: this model has no action prior, so no demo path to move")
     move = lambda d: torch.as_tensor(np.asarray(d, np.float32), device=cache.path.device)[None]  # noqa: E731
-    return dataclasses.replace(cache, path=retarget(cache.path, move(d_obj), move(d_dest), stats))
+    return dataclasses.replace(cache, path=retarget(cache.path, move(d_obj), move(d_dest), stats, layout))

@@ -14,9 +14,9 @@ defaults of model/rtc.py and no retargeting, exactly as before the file existed.
   model/retarget.py; needs a demo sent with `calibration`, docs/PROTOCOL.md §5.2).
 - prior_dwell_m, prior_track_m: the action prior's alignment dwell and the hand's metres per unit action when it
   tracks the path back (model/prior.py `prior_chunk`). Unset (null), they follow `retarget`: off, as the prior was
-  trained (no dwell, HAND_ACTION_M); localize, RETARGET_DWELL_M and the OSC's real pace (HAND_STEP_M), since a path
-  moved up to 15 cm is a long way back onto, and the demo's waits must not be replayed (docs/RESULTS.md "Objects
-  moved").
+  trained (no dwell, the robot layout's action_m); localize, RETARGET_DWELL_M and the controller's real pace (the
+  layout's step_m, model/layout.py), since a path moved up to 15 cm is a long way back onto, and the demo's waits
+  must not be replayed (docs/RESULTS.md "Objects moved").
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from .prior import HAND_ACTION_M, HAND_STEP_M
+from .layout import RobotLayout
 from .rtc import RTCConfig
 
 SAMPLING = "sampling.json"  # beside config.json in a checkpoint folder
@@ -80,11 +80,11 @@ class SamplingConfig:
             return self.prior_dwell_m
         return RETARGET_DWELL_M if self.retarget != "off" else 0.0
 
-    @property
-    def track_m(self) -> float:
+    def track_m(self, layout: RobotLayout) -> float:
+        """The hand's metres per unit action when the prior tracks back, for a robot of `layout` (RobotLayout)."""
         if self.prior_track_m is not None:
             return self.prior_track_m
-        return HAND_STEP_M if self.retarget != "off" else HAND_ACTION_M
+        return layout.step_m if self.retarget != "off" else layout.action_m
 
     def replace(self, **changes: Any) -> "SamplingConfig":
         """These settings with `changes` (None values are left out: an unset command-line flag)."""

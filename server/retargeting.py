@@ -29,7 +29,7 @@ def demo_view(policy: Any, episode: Any) -> Any:
         return None
     from ..model.localize import DemoView
 
-    return DemoView.of(episode.to_wire(), policy.config.cameras)
+    return DemoView.of(episode.to_wire(), policy.config.cameras, policy.config.robot)
 
 
 def localize(policy: Any, key: str, cache: Any, view: Any, images: dict[str, np.ndarray]) -> Localized:
@@ -37,7 +37,7 @@ def localize(policy: Any, key: str, cache: Any, view: Any, images: dict[str, np.
     from ..model.retarget import retargeted
 
     d_obj, d_dest = view.locate(images)
-    return Localized(key, retargeted(cache, d_obj, d_dest, policy.norm_stats),
+    return Localized(key, retargeted(cache, d_obj, d_dest, policy.norm_stats, policy.config.robot),
                      {"object_m": [float(x) for x in d_obj], "destination_m": [float(x) for x in d_dest]})
 
 

@@ -59,6 +59,9 @@ TASKS: dict[str, AlohaTask] = {t.name: t for t in (
 MAX_STEPS = 400  # gym-aloha registers 300; LeRobot and ACT evaluate 400
 SUCCESS_REWARD = 4
 STATE_DIM = ACTION_DIM = 14
+# No robot layout (model/layout.py): the state is joint angles, with no hand position or rotation an action prior
+# could align a demo on, so a model with an action prior is refused for ALOHA's dims; plain models serve it.
+ROBOT_LAYOUT = None
 # per arm: 6 joints and the gripper (LeRobot's ALOHA motor names)
 JOINT_NAMES = tuple(f"{side}_{j}" for side in ("left", "right") for j in (
     "waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper"))

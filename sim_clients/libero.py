@@ -39,6 +39,14 @@ MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "l
 SUITES = tuple(MAX_STEPS)
 CAMERAS = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}  # protocol name -> LIBERO camera
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
+# The robot's layout, as a model's action prior reads it (model/layout.py's RobotLayout fields; plain data, since
+# drivers do not import the model, and equal to its LIBERO): the hand's xyz, axis-angle and fingers in `state()`'s
+# order; OSC deltas of 5 cm per unit (robosuite's output_max), which move the hand 1.1 cm per unit and control step
+# (least squares over the expert's demos of the four held-out tasks); the gripper command last, +1 closing; the
+# prior tracks back over the 5 rows between the evaluation's replans.
+ROBOT_LAYOUT = {"name": "libero", "state_dim": 8, "action_dim": 7, "hand_pos": (0, 1, 2), "hand_rot": (3, 4, 5),
+                "fingers": (6, 7), "hand_action": (0, 1, 2), "action_m": 0.05, "step_m": 0.011, "gripper_action": 6,
+                "gripper_closes": 1, "track_rows": 5}
 MOVE_SETTLE_STEPS = 20  # after objects were moved (displace.py): a lifted bowl drops its last mm and stops
 # Simulator labels (`labels()`, training-only supervision): each pixel's role, datasets' SEG_ROLES.
 SEG_BACKGROUND, SEG_ROBOT, SEG_TARGET, SEG_DESTINATION, SEG_OTHER = range(len(SEG_ROLES))

@@ -14,7 +14,8 @@ from test_model_common import make_demo, make_obs
 from contextflow.model import build_policy, get_config, load_checkpoint, save_checkpoint
 from contextflow.model.checkpoint import extend_policy
 from contextflow.model.normalize import NormStats
-from contextflow.model.prior import HAND_ACTION_M, TRACK_ROWS, demo_path, prior_chunk
+from contextflow.model.layout import LIBERO
+from contextflow.model.prior import demo_path, prior_chunk
 from contextflow.protocol import Episode
 from contextflow.train.extend import extensions
 
@@ -42,13 +43,14 @@ def stats_for(cfg) -> NormStats:
 
 def prior_of(policy, demo: dict, state: np.ndarray, track: bool = False) -> np.ndarray:
     db = policy.collator.demos([demo])
-    path = demo_path(db.state, db.state_mask, db.actions, db.action_mask, policy.norm_stats)
+    path = demo_path(db.state, db.state_mask, db.actions, db.action_mask, policy.norm_stats, policy.config.robot)
     now = policy.collator.observations([{**make_obs(policy.config, np.random.default_rng(1)), "state": state}]).state
-    return prior_chunk(path, now, policy.norm_stats, H, track)[0, :, : policy.config.action_dim].numpy()
+    return prior_chunk(path, now, policy.norm_stats, H, track, layout=policy.config.robot)[
+        0, :, : policy.config.action_dim].numpy()
 
 
 def test_prior_is_the_demos_actions_from_the_nearest_row_and_the_fingers_pick_the_phase():
-    cfg = get_config("tiny", action_prior="demo_path")
+    cfg = get_config("tiny", action_prior="demo_path", robot=LIBERO)
     policy = build_policy(cfg, stats_for(cfg))
     demo = libero_like_demo(cfg, np.random.default_rng(2))
     acts = policy.norm_stats.normalize_actions(demo["actions"])
@@ -65,7 +67,7 @@ def test_prior_is_the_demos_actions_from_the_nearest_row_and_the_fingers_pick_th
 def test_a_demo_that_first_turns_the_hand_in_place_is_aligned_from_its_start():
     """LIBERO's expert first turns the hand about its own axis without moving it (session 12: skipping that turn
     cost the bowl tasks): the rotation, not just the position, decides the row, across the axis-angle's wrap at pi."""
-    cfg = get_config("tiny", action_prior="demo_path")
+    cfg = get_config("tiny", action_prior="demo_path", robot=LIBERO)
     policy = build_policy(cfg, stats_for(cfg))
     demo = libero_like_demo(cfg, np.random.default_rng(2))
     turn = np.linspace(np.pi, np.pi - 0.5, 10)  # about x, from the wrap at pi
@@ -80,19 +82,20 @@ def test_a_demo_that_first_turns_the_hand_in_place_is_aligned_from_its_start():
 
 
 def test_demo_track_adds_the_way_back_to_the_aligned_row_over_the_first_rows():
-    cfg = get_config("tiny", action_prior="demo_track")
+    cfg = get_config("tiny", action_prior="demo_track", robot=LIBERO)
     policy = build_policy(cfg, stats_for(cfg))
     demo = libero_like_demo(cfg, np.random.default_rng(2))
     state = demo["state"][8].copy()
     state[0] += 0.02  # 2 cm beside the path: row 8 is still the nearest
     diff = prior_of(policy, demo, state, track=True) - prior_of(policy, demo, state)
     want = np.zeros_like(diff)
-    want[:TRACK_ROWS, 0] = -0.02 / HAND_ACTION_M / TRACK_ROWS / (policy.norm_stats.action_std[0] + 1e-6)
+    n = LIBERO.track_rows
+    want[:n, 0] = -0.02 / LIBERO.action_m / n / (policy.norm_stats.action_std[0] + 1e-6)
     np.testing.assert_allclose(diff, want, atol=1e-5)
 
 
 def test_state_rows_map_to_action_rows_in_proportion():
-    cfg = get_config("tiny", action_prior="demo_path", demo_states=20, demo_actions=40)
+    cfg = get_config("tiny", action_prior="demo_path", robot=LIBERO, demo_states=20, demo_actions=40)
     policy = build_policy(cfg, stats_for(cfg))
     demo = libero_like_demo(cfg, np.random.default_rng(3), n=40)
     demo["state"] = demo["state"][np.linspace(0, 39, 20).astype(int)]  # subsampled as DemoSpec would
@@ -103,7 +106,7 @@ def test_state_rows_map_to_action_rows_in_proportion():
 
 def pair(seed: int = 4):
     """The same weights without and with the prior (it adds no layer)."""
-    plain = build_policy(get_config("tiny"), stats_for(get_config("tiny")), seed=seed)
+    plain = build_policy(get_config("tiny", robot=LIBERO), stats_for(get_config("tiny")), seed=seed)
     return plain, extend_policy(plain, action_prior="demo_path")
 
 
@@ -224,10 +227,10 @@ def test_a_served_prior_model_answers_each_session_from_its_own_demo(tmp_path):
 def test_the_config_refuses_an_unknown_prior_and_a_state_without_the_aligned_dims():
     with pytest.raises(ValueError, match="action_prior must be"):
         get_config("tiny", action_prior="replay")
-    with pytest.raises(ValueError, match="needs state_dim > 7"):
-        get_config("tiny", action_prior="demo_path", state_dim=6)
+    with pytest.raises(ValueError, match="robot layout 'libero' state_dim: declares 8, but the model's state_dim is 6"):
+        get_config("tiny", action_prior="demo_path", robot=LIBERO, state_dim=6)
     with pytest.raises(ValueError, match="text_only' sees no demo"):  # the ablation without a demo stays without it
-        get_config("tiny", action_prior="demo_path", variant="text_only")
+        get_config("tiny", action_prior="demo_path", robot=LIBERO, variant="text_only")
 
 
 def test_correction_scale_weights_the_heads_sample_and_rtc_still_follows_the_previous_chunk():
@@ -256,4 +259,4 @@ def test_correction_scale_weights_the_heads_sample_and_rtc_still_follows_the_pre
     with pytest.raises(ValueError, match="correction_scale must be in"):
         get_config("tiny", correction_scale=0.5)  # no prior: nothing to weigh
     with pytest.raises(ValueError, match="correction_scale must be in"):
-        get_config("tiny", action_prior="demo_path", correction_scale=1.5)
+        get_config("tiny", action_prior="demo_path", robot=LIBERO, correction_scale=1.5)

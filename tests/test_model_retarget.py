@@ -7,7 +7,8 @@ import numpy as np
 import torch
 
 from contextflow.model.normalize import NormStats
-from contextflow.model.prior import HAND_STEP_M, align, demo_path
+from contextflow.model.layout import LIBERO
+from contextflow.model.prior import align, demo_path
 from contextflow.model.retarget import _phase_rows, retarget
 
 
@@ -36,7 +37,7 @@ def path_of(state: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, NormS
 def test_phases_come_from_the_gripper_and_the_hands_height():
     state, actions = pick_place_demo()
     path, _ = path_of(state, actions)
-    descent, close, lift, place = _phase_rows(path[0, :, 2], path[0, :, 8 + 6], torch.ones(100, dtype=torch.bool))
+    descent, close, lift, place = _phase_rows(path[0, :, 2], path[0, :, 8 + 6] > 0, torch.ones(100, dtype=torch.bool))
     assert close == 40
     assert 20 <= descent < 30  # where the hand leaves its hover height
     assert 50 < lift < 60  # back up (most of the way) after the grasp
@@ -54,9 +55,9 @@ def test_grasp_rows_move_with_the_object_and_place_rows_with_the_destination():
         np.testing.assert_allclose(shift[row], d_obj[0], atol=1e-6)
     for row in (90, 99):  # the place and the release: with the destination
         np.testing.assert_allclose(shift[row], d_dest[0], atol=1e-6)
-    # the ramps' per-row steps are added to the hand's actions, in OSC units of HAND_STEP_M a step
+    # the ramps' per-row steps are added to the hand's actions, in OSC units of LIBERO.step_m a step
     step = (out - path)[0, :, 8:11].numpy()
-    np.testing.assert_allclose(step[:-1] * HAND_STEP_M, np.diff(shift, axis=0), atol=1e-6)
+    np.testing.assert_allclose(step[:-1] * LIBERO.step_m, np.diff(shift, axis=0), atol=1e-6)
     np.testing.assert_array_equal((out - path)[0, :, 11:], 0.0)  # rotation and gripper untouched
 
 

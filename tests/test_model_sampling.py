@@ -11,7 +11,7 @@ import pytest
 from contextflow.model import build_policy, load_checkpoint, save_checkpoint
 from contextflow.model.checkpoint import CheckpointError
 from contextflow.model.config import get_config
-from contextflow.model.prior import HAND_ACTION_M, HAND_STEP_M
+from contextflow.model.layout import LIBERO
 from contextflow.model.sampling import SAMPLING, SamplingConfig
 
 
@@ -27,25 +27,25 @@ def sample(policy, demo_seed: int = 1) -> np.ndarray:
 
 
 def test_a_checkpoint_without_sampling_json_samples_as_its_config_says(tmp_path):
-    policy = build_policy(get_config("tiny", action_prior="demo_track", correction_scale=0.5), seed=2)
+    policy = build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO, correction_scale=0.5), seed=2)
     save_checkpoint(policy, tmp_path / "ckpt")
     assert not (tmp_path / "ckpt" / SAMPLING).exists()
     loaded = load_checkpoint(tmp_path / "ckpt")
     assert loaded.sampling == SamplingConfig(flow_steps=10, correction_scale=0.5)
-    assert (loaded.sampling.dwell_m, loaded.sampling.track_m) == (0.0, HAND_ACTION_M)  # the prior as trained
+    assert (loaded.sampling.dwell_m, loaded.sampling.track_m(LIBERO)) == (0.0, LIBERO.action_m)  # the prior as trained
     np.testing.assert_array_equal(sample(loaded), sample(policy))
 
 
 def test_sampling_json_round_trips_and_steers_the_steps_and_the_correction(tmp_path):
-    policy = build_policy(get_config("tiny", action_prior="demo_track"), seed=2)
+    policy = build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO), seed=2)
     before = sample(policy)
     policy.set_sampling(policy.sampling.replace(flow_steps=2, retarget="localize"))
     save_checkpoint(policy, tmp_path / "ckpt")
     stored = json.loads((tmp_path / "ckpt" / SAMPLING).read_text())
     assert stored["flow_steps"] == 2 and stored["retarget"] == "localize" and stored["prior_dwell_m"] is None
     loaded = load_checkpoint(tmp_path / "ckpt")
-    assert loaded.sampling == policy.sampling and loaded.sampling.track_m == HAND_STEP_M
-    two = build_policy(get_config("tiny", action_prior="demo_track", flow_steps=2), seed=2)
+    assert loaded.sampling == policy.sampling and loaded.sampling.track_m(LIBERO) == LIBERO.step_m
+    two = build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO, flow_steps=2), seed=2)
     two.set_sampling(two.sampling.replace(retarget="localize"))
     np.testing.assert_array_equal(sample(loaded), sample(two))  # the same as a model configured with 2 steps
     assert np.abs(sample(loaded) - before).max() > 1e-4
@@ -62,7 +62,7 @@ def test_sampling_json_round_trips_and_steers_the_steps_and_the_correction(tmp_p
     ([1, 2], r"expected a JSON object"),
 ])
 def test_a_bad_sampling_json_is_refused_naming_the_file_and_the_key(tmp_path, content, match):
-    save_checkpoint(build_policy(get_config("tiny", action_prior="demo_track"), seed=2), tmp_path / "ckpt")
+    save_checkpoint(build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO), seed=2), tmp_path / "ckpt")
     (tmp_path / "ckpt" / SAMPLING).write_text(json.dumps(content))
     with pytest.raises(CheckpointError, match=match) as err:
         load_checkpoint(tmp_path / "ckpt")

@@ -24,8 +24,9 @@ def prior_ckpt(tmp_path_factory):
     moved path's, whatever the random weights say) and retargeting."""
     from contextflow.model import build_policy, save_checkpoint
     from contextflow.model.config import get_config
+    from contextflow.model.layout import LIBERO
 
-    policy = build_policy(get_config("tiny", action_prior="demo_track"), seed=5)
+    policy = build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO), seed=5)
     policy.set_sampling(policy.sampling.replace(correction_scale=0.0, retarget="localize"))
     path = tmp_path_factory.mktemp("ckpt") / "retarget"
     save_checkpoint(policy, path)

@@ -40,6 +40,7 @@ _OVERRIDES = {
 
 def build_parser() -> argparse.ArgumentParser:
     from ..model.config import ATTENTION_MODES, VISION_STEMS, canonical_attention  # (torch: not at import)
+    from ..model.prior import ACTION_PRIORS
     from ..model.registry import ACTION_HEADS, DEMO_ENCODERS
 
     p = argparse.ArgumentParser(prog="contextflow-train", description=__doc__.split("\n\n")[0],
@@ -136,10 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--cue-readout", action="store_true", default=None,
                    help="with --object-cues: the cues also enter the action readout, through a gain per action dim "
                         "that the action tokens set (model/cues.py CueReadout); with --init, added at zero")
-    m.add_argument("--action-prior", choices=("none", "demo_path", "demo_track"),
+    m.add_argument("--action-prior", choices=ACTION_PRIORS,
                    help="demo_path: the head models the chunk minus the demo's own actions from the demo step nearest "
                         "the robot's state (model/prior.py), so copying the demo is the untrained default; demo_track: "
-                        "plus a correction back onto the demo's path (LIBERO's hand-delta actions)")
+                        "plus a correction back onto the demo's path (hand-delta actions); both need data with a robot "
+                        "layout (model/layout.py: LIBERO's), not ALOHA's joints")
     m.add_argument("--cue-source", choices=("estimate", "demo"),
                    help="with --object-cues: what the action tokens get, block S's estimate or the demo's own grasp "
                         "and release points relative to the hand (model/cues.py demo anchors); with --init, applied")

@@ -11,6 +11,7 @@ from ..datasets import EpisodeReader, EpisodeStore, open_dataset
 from ..model import ContextFlowPolicy, get_config
 from ..model.config import ModelConfig
 from ..model.cues import ANCHOR_XYZ
+from ..model.layout import LIBERO, RobotLayout
 from ..model.normalize import NormStats
 from ..protocol import DemoSpec
 from .extend import policy_from_init
@@ -41,6 +42,15 @@ def dataset_record(reader: EpisodeReader) -> dict:
     f = reader.features
     return {"fps": reader.fps, "robot_type": reader.robot_type, "state_names": reader.vector_names(f.state),
             "action_names": reader.vector_names(f.actions)}
+
+
+def dataset_layout(reader: EpisodeReader, state_dim: int, action_dim: int) -> RobotLayout | None:
+    """The robot layout the training data has (model/layout.py; the checkpoint stores it as ModelConfig.robot):
+    LIBERO's where the data is LIBERO's (its Panda, robot type "panda" or unnamed as in LIBERO's hdf5 files, with its
+    8-d state and 7-d actions), else none (ALOHA's joint-space 14/14: a model trained on it has no action prior)."""
+    if reader.robot_type in ("panda", None) and (state_dim, action_dim) == (LIBERO.state_dim, LIBERO.action_dim):
+        return LIBERO
+    return None
 
 
 @dataclass
@@ -76,8 +86,9 @@ def load_training_data(data: str | os.PathLike | list, split: str, features: str
         mcfg = init_policy.config
     else:
         fields = {k: v for k, v in model_overrides.items() if k != "vision_stem"}
-        mcfg = get_config(config.model, cameras=reader.cameras, state_dim=int(state.shape[1]),
-                          action_dim=int(actions.shape[1]), **fields)
+        dims = int(state.shape[1]), int(actions.shape[1])
+        mcfg = get_config(config.model, cameras=reader.cameras, state_dim=dims[0], action_dim=dims[1],
+                          robot=dataset_layout(reader, *dims), **fields)
         if "vision_stem" in model_overrides:
             mcfg = mcfg.replace(vision=replace(mcfg.vision, stem=model_overrides["vision_stem"]))
     store = EpisodeStore(reader, mcfg.image_size, int(config.cache_gb * (1 << 30)))
