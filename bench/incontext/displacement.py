@@ -13,7 +13,7 @@ both moved by each distance (contextflow-eval's move: seeded direction per trial
 - `prior`: the `demo_track` action prior alone, no model (what `correction_scale` 0 serves; model/prior.py);
 - `oracle`: the same prior on the demo's path retargeted by the sim's true displacement of the object and of the
   destination since the demo (model/retarget.py), aligned with a dwell (--dwell-cm) and tracked at the OSC's pace
-  (model/prior.py HAND_STEP_M): the ceiling of retargeting with a perfect localizer;
+  (model/layout.py LIBERO.step_m): the ceiling of retargeting with a perfect localizer;
 - `localized`: the same retargeting with the displacement model/localize.py reads off the first observation's
   first camera (the demo's first frame matched against it through the camera's calibration): no sim state;
 - `model`: the checkpoint through contextflow-serve and contextflow-eval (--ckpt), served with --serve-flags
@@ -99,11 +99,11 @@ class OracleAgent(AlignAgent):
     destination since the demo (read at every reset)."""
 
     def __init__(self, demo: Episode, demo_positions: dict, replan: int, dwell_m: float) -> None:
-        from contextflow.model.prior import HAND_STEP_M
+        from contextflow.model.layout import LIBERO
 
         # tracked at the OSC's real pace: the way back onto a path 10 cm away is not the 1-2 cm the served prior
         # (HAND_ACTION_M) was tuned on
-        super().__init__(demo, replan, track=True, dwell_m=dwell_m, hand_m=HAND_STEP_M)
+        super().__init__(demo, replan, track=True, dwell_m=dwell_m, hand_m=LIBERO.step_m)
         self.demo, self.demo_path, self.demo_positions = demo, self.path, demo_positions
 
     def reset(self, env) -> None:
