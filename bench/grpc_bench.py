@@ -73,7 +73,7 @@ def grpc_stages(client: ContextFlowClient, obs: dict, requests: int) -> dict[str
     from contextflow.protocol import contextflow_pb2 as pb
     from contextflow.protocol.grpc_wire import reply_message, request_proto
 
-    conn = client._ws  # GrpcConnection: a sync stream, the caller's thread waits on it (client/grpc_transport.py)
+    conn = client._ws  # GrpcConnection: the caller's thread sends and waits on the stream (client/grpc_transport.py)
     t: dict[str, list[float]] = {k: [] for k in ("message", "frame", "to_proto", "serialize", "server_parse",
                                                  "stream", "decode", "whole", "server_total", "model")}
     for i in range(requests):
@@ -86,7 +86,7 @@ def grpc_stages(client: ContextFlowClient, obs: dict, requests: int) -> dict[str
         t3 = time.perf_counter()
         pb.Request.FromString(data)  # what the server's handler does first (not in server_timing)
         t4 = time.perf_counter()
-        conn._requests.put(request)  # onto the stream (grpc's thread writes it) ...
+        conn._stream.write(request)  # onto the stream, from this thread ...
         reply = next(conn._call)  # ... and the reply, on this thread
         t5 = time.perf_counter()
         reply_map = reply_message(reply)  # Reply -> the reply map
@@ -190,7 +190,7 @@ def main() -> None:
                           ("frame", "  (the websocket's msgpack frame, for scale)"),
                           ("serialize", "  Request.SerializeToString (in grpc)"),
                           ("server_parse", "  Request.FromString (server's handler)"),
-                          ("stream", "queue the Request, wait for the Reply"),
+                          ("stream", "send the Request, wait for the Reply"),
                           ("server_total", "  of which server total_ms"),
                           ("wire", "  the rest: grpc, HTTP/2, loopback"),
                           ("decode", "Reply -> map (reply_message)"),

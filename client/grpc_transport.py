@@ -11,11 +11,12 @@ resend), a timeout as TimeoutError. Imported only for a grpc URL: it needs grpci
 from __future__ import annotations
 
 import asyncio
+import math
 import queue
 import threading
 import time
 import weakref
-from typing import Any, List, Optional, Tuple, Union
+from typing import Any, Callable, List, NamedTuple, Optional, Tuple, Union
 
 import grpc
 
@@ -23,7 +24,7 @@ from ..protocol import contextflow_pb2 as pb
 from ..protocol import contextflow_pb2_grpc as pb_grpc
 from ..protocol import error_text, unpackb
 from ..protocol.errors import ContextFlowError
-from ..protocol.grpc_wire import ERROR_CODE_KEY, reply_message, request_proto
+from ..protocol.grpc_wire import ERROR_CODE_KEY, SERVICE, reply_message, request_proto
 from .errors import FrameTooLargeError
 from .wire import Refused
 
@@ -131,13 +132,13 @@ class AsyncGrpcConnection:
 
 
 class GrpcConnection:
-    """The blocking twin for ContextFlowClient, on grpc's sync API: the caller's thread waits for its reply on the
-    stream itself, with no hand-off to an event loop thread (each hop cost a thread wake-up; bench/grpc_bench.py);
-    grpc's own thread takes each request from a queue onto the stream. A recv with a timeout is watched by one
-    shared thread that cancels the stream when the deadline passes (a blocking read of a grpc stream has none)."""
+    """The blocking twin for ContextFlowClient: the caller's thread sends each request and waits for its reply on
+    the stream itself (_single_threaded_stream: no thread hand-off on the way). A recv with a timeout is watched by
+    one shared thread that cancels the stream when the deadline passes (a blocking read of a grpc stream has none)."""
 
-    def __init__(self, channel: grpc.Channel, call: Any, requests: "queue.SimpleQueue[Any]") -> None:
-        self._channel, self._call, self._requests = channel, call, requests
+    def __init__(self, channel: grpc.Channel, stream: "_Stream") -> None:
+        self._channel, self._stream = channel, stream
+        self._call = stream.call  # iterating it gives the Replies; an ended stream raises it as grpc.RpcError
         self._pending: List[Any] = []
         self.deadline: Optional[float] = None  # monotonic time a recv in progress gives up at (_Deadlines)
         self.timed_out = False
@@ -148,9 +149,7 @@ class GrpcConnection:
         channel = (grpc.secure_channel(target, grpc.ssl_channel_credentials(), options=_OPTIONS) if secure
                    else grpc.insecure_channel(target, options=_OPTIONS))
         auth = (("authorization", f"Api-Key {api_key}"),) if api_key else None
-        requests: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
-        call = pb_grpc.ContextFlowStub(channel).Session(iter(requests.get, _END), metadata=auth)
-        conn = cls(channel, call, requests)
+        conn = cls(channel, _open_stream(channel, auth))
         try:
             first = conn._next(timeout)
         except grpc.RpcError as exc:
@@ -173,10 +172,10 @@ class GrpcConnection:
         return not self._call.done()
 
     def send(self, frame: Any) -> None:
-        """Queue the Request for the stream; a failure of the stream surfaces in recv()."""
+        """Put the Request on the stream; a failure of the stream surfaces in recv()."""
         if self._call.done():
             raise Dropped("gRPC stream closed")
-        self._requests.put(as_request(frame))
+        self._stream.write(as_request(frame))
 
     def recv(self, timeout: Optional[float] = None) -> Union[dict, str]:
         """The next reply's map, or an error reply as the error text frame the websocket would have sent."""
@@ -194,8 +193,7 @@ class GrpcConnection:
     def _next(self, timeout: Optional[float]) -> Any:
         """The stream's next Reply (None at its end) on this thread; TimeoutError after `timeout` seconds."""
         if timeout is not None:
-            self.deadline = time.monotonic() + timeout
-            _Deadlines.watch(self)
+            _Deadlines.watch(self, time.monotonic() + timeout)
         try:
             return next(self._call, None)
         except grpc.RpcError:
@@ -207,56 +205,120 @@ class GrpcConnection:
 
     def close(self) -> None:
         """End our side (the server's session ends normally), wait briefly for the server's, close the channel."""
-        ended = threading.Event()
-        self._call.add_done_callback(lambda _: ended.set())
-        self._requests.put(_END)
-        ended.wait(1.0)
+        try:
+            if self._stream.half_close():
+                while self._next(1.0) is not None:  # replies nobody asked for, then the server's end
+                    pass
+        except Exception:
+            pass
         self._channel.close()
 
 
+class _Stream(NamedTuple):
+    """A Session stream as GrpcConnection drives it."""
+
+    call: Any  # iterating it gives the Replies; it is a grpc.Call (done, cancel)
+    write: Callable[[Any], Any]  # write(request): onto the stream
+    half_close: Callable[[], bool]  # False when the stream is over already
+
+
+def _open_stream(channel: grpc.Channel, metadata: Any) -> _Stream:
+    return _single_threaded_stream(channel, metadata) if _SINGLE_THREADED else _iterator_stream(channel, metadata)
+
+
+def _single_threaded_stream(channel: grpc.Channel, metadata: Any) -> _Stream:
+    """The Session on grpc's single-threaded call, the machinery behind its SingleThreadedUnaryStream channel option
+    (grpc/_channel.py), here for a bidirectional stream: the caller's thread starts each operation and takes the
+    call's events off the call's own completion queue. No grpc Python thread is involved: the public API's request
+    iterator thread and channel spin thread each took a wake-up per request (measured: about 0.2 ms per round trip
+    on one CPU, bench/grpc_bench.py). grpc internals: used only where present (_SINGLE_THREADED)."""
+    ops = cygrpc.OperationType
+    state = _channel._RPCState(_SESSION_DUE, None, None, None, None)
+    state.rpc_start_time, state.method = time.perf_counter(), _METHOD.decode()  # for grpc's observability hooks
+    call = channel._channel.segregated_call(
+        cygrpc.PropagationConstants.GRPC_PROPAGATE_DEFAULTS, _METHOD, None, None, metadata, None,
+        (((cygrpc.SendInitialMetadataOperation(metadata, 0),), None),
+         ((cygrpc.ReceiveStatusOnClientOperation(0),), None),
+         ((cygrpc.ReceiveInitialMetadataOperation(0),), None)),
+        cygrpc.build_census_context(), None)
+
+    def start(operation: Any, kind: Any) -> bool:
+        # As grpc's own calls do: an operation is in `due` before its event can come (_channel._handle_event)
+        with state.condition:
+            if state.code is not None:
+                return False
+            state.due.add(kind)
+            if call.operate((operation,), None):
+                return True
+            state.due.discard(kind)
+            return False
+
+    return _Stream(
+        _channel._SingleThreadedRendezvous(state, call, pb.Reply.FromString, None),
+        lambda request: start(cygrpc.SendMessageOperation(request.SerializeToString(), 0), ops.send_message),
+        lambda: start(cygrpc.SendCloseFromClientOperation(0), ops.send_close_from_client))
+
+
+def _iterator_stream(channel: grpc.Channel, metadata: Any) -> _Stream:
+    """The Session on grpc's public sync API: grpc's own thread takes each request from a queue onto the stream."""
+    requests: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
+    call = pb_grpc.ContextFlowStub(channel).Session(iter(requests.get, _END), metadata=metadata)
+
+    def half_close() -> bool:
+        requests.put(_END)
+        return not call.done()
+
+    return _Stream(call, requests.put, half_close)
+
+
 _END = object()  # the end of a stream's requests: the client half-closes
+_METHOD = f"/{SERVICE}/Session".encode()
+try:  # grpc internals the single-threaded stream needs (grpcio 1.86's); without them, the public API
+    from grpc import _channel
+    from grpc._cython import cygrpc
+
+    _SESSION_DUE = (cygrpc.OperationType.send_initial_metadata, cygrpc.OperationType.receive_initial_metadata,
+                    cygrpc.OperationType.receive_status_on_client)
+    _SINGLE_THREADED = all(hasattr(_channel, name) for name in ("_RPCState", "_SingleThreadedRendezvous")) and \
+        hasattr(cygrpc.Channel, "segregated_call")
+except (ImportError, AttributeError):
+    _SINGLE_THREADED = False
 
 
 class _Deadlines:
-    """One thread for every GrpcConnection: cancels the stream of a recv whose deadline passed. It looks every
-    `EVERY_S` while connections wait with deadlines, and sleeps once none has for `IDLE_S` (so a robot's loop,
-    a request every few tens of ms, never has to wake it)."""
+    """One thread for every GrpcConnection: cancels the stream of a recv whose deadline passed. It sleeps until the
+    earliest deadline it knows of and is woken only for an earlier one, so a robot's loop (a request every few
+    tens of ms, each with the same timeout) wakes it about once per timeout, not per request."""
 
-    EVERY_S = 0.02
-    IDLE_S = 2.0
-    _lock = threading.Lock()
-    _waiting: "weakref.WeakSet[GrpcConnection]" = weakref.WeakSet()
-    _wake = threading.Event()
+    _cond = threading.Condition()
+    _conns: "weakref.WeakSet[GrpcConnection]" = weakref.WeakSet()
+    _wake_at = math.inf  # when the thread looks next
     _thread: Optional[threading.Thread] = None
 
     @classmethod
-    def watch(cls, conn: GrpcConnection) -> None:
-        with cls._lock:
-            cls._waiting.add(conn)
-            if cls._thread is None:
-                cls._thread = threading.Thread(target=cls._run, daemon=True, name="contextflow-grpc-deadlines")
-                cls._thread.start()
-        if not cls._wake.is_set():
-            cls._wake.set()
+    def watch(cls, conn: GrpcConnection, deadline: float) -> None:
+        with cls._cond:  # uncontended but for the thread's look: a deadline is never missed
+            conn.deadline = deadline
+            cls._conns.add(conn)
+            if deadline < cls._wake_at:
+                cls._wake_at = deadline
+                if cls._thread is None:
+                    cls._thread = threading.Thread(target=cls._run, daemon=True, name="contextflow-grpc-deadlines")
+                    cls._thread.start()
+                cls._cond.notify()
 
     @classmethod
     def _run(cls) -> None:
-        last_waiter = time.monotonic()
-        while True:
-            cls._wake.wait()
-            time.sleep(cls.EVERY_S)
-            now = time.monotonic()
-            with cls._lock:
-                waiting = [c for c in cls._waiting if c.deadline is not None]
-                for conn in list(cls._waiting):
-                    if conn.deadline is None:
-                        cls._waiting.discard(conn)
-                if waiting:
-                    last_waiter = now
-                elif now - last_waiter > cls.IDLE_S:
-                    cls._wake.clear()
-            for conn in waiting:
-                deadline = conn.deadline
-                if deadline is not None and now >= deadline:
+        with cls._cond:
+            while True:
+                now, late, cls._wake_at = time.monotonic(), [], math.inf
+                for conn in list(cls._conns):
+                    deadline = conn.deadline  # None: no recv in progress (cleared without the lock)
+                    if deadline is not None and now >= deadline:
+                        late.append(conn)
+                    elif deadline is not None:
+                        cls._wake_at = min(cls._wake_at, deadline)
+                for conn in late:
                     conn.timed_out = True
                     conn._call.cancel()
+                cls._cond.wait(None if cls._wake_at == math.inf else cls._wake_at - now)

@@ -26,8 +26,15 @@ SERVICE = "contextflow.v1.ContextFlow"
 
 
 def to_tensor(value: Any) -> pb.Tensor:
+    tensor = pb.Tensor()
+    _fill_tensor(tensor, value)
+    return tensor
+
+
+def _fill_tensor(tensor: pb.Tensor, value: Any) -> None:
     arr = np.ascontiguousarray(value)
-    return pb.Tensor(dtype=arr.dtype.str, shape=arr.shape, data=arr.tobytes())
+    tensor.dtype, tensor.data = arr.dtype.str, arr.tobytes()
+    tensor.shape.extend(arr.shape)
 
 
 def from_tensor(tensor: pb.Tensor) -> np.ndarray:
@@ -43,19 +50,19 @@ _SCALAR, _OPTIONAL, _LIST, _TENSOR, _TENSORS, _MESSAGE = range(6)
 
 
 @lru_cache(maxsize=None)
-def _fields(descriptor: Any) -> Tuple[Tuple[str, int, Any], ...]:
-    """(name, kind, message class) of each field of a message type, in the .proto's order (the map's key order)."""
+def _fields(descriptor: Any) -> Tuple[Tuple[str, int], ...]:
+    """(name, kind) of each field of a message type, in the .proto's order (the map's key order)."""
     out = []
     for f in descriptor.fields:
         sub = f.message_type
         if sub is not None and sub.GetOptions().map_entry:
-            out.append((f.name, _TENSORS, None))  # the only maps: camera -> Tensor
+            out.append((f.name, _TENSORS))  # the only maps: camera -> Tensor
         elif sub is not None and f.is_repeated:
             raise TypeError(f"{descriptor.full_name}.{f.name}: repeated messages have no map form here")
         elif sub is not None:
-            out.append((f.name, _TENSOR if sub.name == "Tensor" else _MESSAGE, getattr(pb, sub.name)))
+            out.append((f.name, _TENSOR if sub.name == "Tensor" else _MESSAGE))
         else:
-            out.append((f.name, _LIST if f.is_repeated else _OPTIONAL if f.has_presence else _SCALAR, None))
+            out.append((f.name, _LIST if f.is_repeated else _OPTIONAL if f.has_presence else _SCALAR))
     return tuple(out)
 
 
@@ -63,7 +70,7 @@ def _to_map(message: Any) -> Dict[str, Any]:
     """A message as the msgpack map: Tensors as arrays. A field with presence (a message, an `optional` scalar)
     that is unset is no key, so the validators refuse it as they refuse a websocket frame without it."""
     out: Dict[str, Any] = {}
-    for name, kind, _ in _fields(message.DESCRIPTOR):
+    for name, kind in _fields(message.DESCRIPTOR):
         value = getattr(message, name)
         if kind == _SCALAR:
             out[name] = value
@@ -77,27 +84,28 @@ def _to_map(message: Any) -> Dict[str, Any]:
     return out
 
 
-def _from_map(cls: Any, d: Dict[str, Any]) -> Any:
-    """The message `cls` from a msgpack map: the keys that name its fields; a None or absent one is left unset."""
-    values: Dict[str, Any] = {}
-    for name, kind, sub in _fields(cls.DESCRIPTOR):
+def _fill(message: Any, d: Dict[str, Any]) -> None:
+    """Set the fields of `message` from a msgpack map: the keys that name its fields; a None or absent one is left
+    unset. In place, submessages included (building them apart and passing them in copies each one: the Request of
+    an observation took 21 us that way, 8 in place)."""
+    for name, kind in _fields(message.DESCRIPTOR):
         value = d.get(name)
         if value is None:
             continue
         if kind == _TENSOR:
-            value = to_tensor(value)
+            _fill_tensor(getattr(message, name), value)
         elif kind == _TENSORS:
-            value = {key: to_tensor(v) for key, v in value.items()}
+            tensors = getattr(message, name)
+            for key, v in value.items():
+                _fill_tensor(tensors[key], v)
         elif kind == _MESSAGE:
-            value = _from_map(sub, value)
-        values[name] = value
-    return cls(**values)
-
-
-@lru_cache(maxsize=None)
-def _op_class(container: Any, op: str) -> Any:
-    """The message class of `op`'s field in Request or Reply."""
-    return getattr(pb, container.DESCRIPTOR.fields_by_name[op].message_type.name)
+            sub = getattr(message, name)
+            sub.SetInParent()  # present even when the map is empty
+            _fill(sub, value)
+        elif kind == _LIST:
+            getattr(message, name).extend(value)
+        else:
+            setattr(message, name, value)
 
 
 # ---------------------------------------------------------------- server side: Request -> the frame's map
@@ -121,7 +129,7 @@ def request_message(request: pb.Request) -> Dict[str, Any]:
 
 def reply_proto(op: str, reply: Dict[str, Any]) -> pb.Reply:
     """The Reply for the reply map of a request with this op (infer, set_demo, reset)."""
-    return pb.Reply(**{op: _from_map(_op_class(pb.Reply, op), reply)}, request_id=reply.get(REQUEST_ID_KEY))
+    return _with_op(pb.Reply(), op, reply, reply.get(REQUEST_ID_KEY))
 
 
 def error_proto(err: ContextFlowError, request_id: Optional[str] = None) -> pb.Reply:
@@ -164,7 +172,17 @@ def request_proto(message: Dict[str, Any]) -> pb.Request:
     rid = message.get(REQUEST_ID_KEY)
     if op is None:  # infer, the frame its observation: as the frame {"op": "infer", "obs": frame}
         op, message = PLAIN_OP, {"obs": message}
-    return pb.Request(**{op: _from_map(_op_class(pb.Request, op), message)}, request_id=rid)
+    return _with_op(pb.Request(), op, message, rid)
+
+
+def _with_op(container: Any, op: str, d: Dict[str, Any], request_id: Optional[str]) -> Any:
+    """A Request or Reply with its `op` field (the oneof) set from the map `d`, and the request id."""
+    field = getattr(container, op)
+    field.SetInParent()
+    _fill(field, d)
+    if request_id is not None:
+        container.request_id = request_id
+    return container
 
 
 def reply_message(reply: pb.Reply) -> Union[Dict[str, Any], ContextFlowError]:
