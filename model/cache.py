@@ -88,7 +88,6 @@ class DemoCache:
     kv: KVCache | None = None  # block_causal: block D's per-layer KV
     tokens: torch.Tensor | None = None  # demo_obs_joint: compressed demo tokens [B, N_D, C1]
     token_mask: torch.Tensor | None = None  # demo_obs_joint: bool [B, N_D]
-    anchor: torch.Tensor | None = None  # cue_source="demo": the demo's grasp and release points f32 [B, 6] (cues.py)
     path: torch.Tensor | None = None  # action_prior="demo_path": the demo's aligned rows f32 [B, N3, K + P] (prior.py)
 
     @property
@@ -102,7 +101,7 @@ class DemoCache:
     def tensors(self) -> list[torch.Tensor]:
         """Every tensor this cache holds (what `map_tensors` visits, in the same order)."""
         out = [self.prompt_tokens, self.prompt_mask]
-        out += [t for t in (self.tokens, self.token_mask, self.anchor, self.path) if t is not None]
+        out += [t for t in (self.tokens, self.token_mask, self.path) if t is not None]
         if self.kv is not None:
             out += [*self.kv.keys, *self.kv.values, self.kv.valid, self.kv.count]
         return out
@@ -114,14 +113,13 @@ class DemoCache:
             kv = KVCache([fn(k) for k in kv.keys], [fn(v) for v in kv.values], fn(kv.valid), fn(kv.count))
         maybe = lambda t: None if t is None else fn(t)  # noqa: E731
         return DemoCache(self.attention, fn(self.prompt_tokens), fn(self.prompt_mask), kv, maybe(self.tokens),
-                         maybe(self.token_mask), maybe(self.anchor),
-                         maybe(self.path))
+                         maybe(self.token_mask), maybe(self.path))
 
     @property
     def nbytes(self) -> int:
         """Bytes held on the device (what a server's cache budget counts)."""
         tensors = [self.prompt_tokens, self.prompt_mask]
-        tensors += [t for t in (self.tokens, self.token_mask, self.anchor, self.path) if t is not None]
+        tensors += [t for t in (self.tokens, self.token_mask, self.path) if t is not None]
         n = sum(t.numel() * t.element_size() for t in tensors)
         return n + (self.kv.nbytes if self.kv is not None else 0)
 
@@ -144,6 +142,5 @@ class DemoCache:
             kv=KVCache.cat([c.kv for c in caches]) if first.kv is not None else None,
             tokens=cat("tokens") if first.tokens is not None else None,
             token_mask=cat("token_mask") if first.token_mask is not None else None,
-            anchor=cat("anchor") if first.anchor is not None else None,
             path=cat("path") if first.path is not None else None,
         )

@@ -125,7 +125,7 @@ def _read(folder: str, name: str, parse):  # noqa: ANN001, ANN202 - tiny local h
 
 def extend_policy(policy: ContextFlowPolicy, seed: int = 0, drop: tuple[str, ...] = (),
                   **changes: Any) -> ContextFlowPolicy:
-    """The policy under a config with `changes` that add layers (e.g. object_cues=True): its weights carried over,
+    """The policy under a config with `changes` that add layers (e.g. a conv stem beside the patch map): its weights carried over,
     the new layers at their initialization (seeded). Refused when a change would drop or reshape a weight, except
     weights under the `drop` prefixes (the demo encoder, for an ablation's encoder started beside trained weights)."""
     config = policy.config.replace(**changes)

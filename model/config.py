@@ -25,6 +25,28 @@ NUMERICS = ("pi0", "legacy")
 VISION_STEMS = ("patch", "conv", "patch_conv")
 # the variants (demo encoders) and heads are the keys of model/registry.py's DEMO_ENCODERS and ACTION_HEADS
 
+# Levers that did not pay (docs/RESULTS.md, History), deleted with their code: the last commit that had them.
+RETIRED_AT = "4530671"
+# ModelConfig fields retired so, each with the value at which it did nothing: a config.json carrying that value
+# loads (the field is dropped); any other value asked for the lever, and is refused
+RETIRED_MODEL_FIELDS = {
+    "object_cues": False,  # block S's estimate of where the demo's object is, fed to the action tokens (model/cues.py)
+    "cue_readout": False,  # the cues also into the readout (model/cues.py CueReadout)
+    "blind_actions": False,  # sampling with the current scene hidden from the action tokens
+    "cue_source": "estimate",  # "demo": the cues from the demo's own grasp and release points (demo anchors)
+}
+
+
+def drop_retired(d: dict[str, Any], retired: dict[str, Any], what: str) -> dict[str, Any]:
+    """`d` without the `retired` fields ({field: its no-op value}) where they hold that value; a retired field with
+    any other value asks for a deleted lever: ValueError naming it and the commit that still has it."""
+    asked = {k: d[k] for k in retired if k in d and d[k] != retired[k]}
+    if asked:
+        raise ValueError(f"{what}: {asked} asks for a lever that did not pay and was deleted (docs/RESULTS.md, "
+                         f"History); expected {({k: retired[k] for k in asked})} or the fields absent. The code "
+                         f"that ran it: git checkout {RETIRED_AT}")
+    return {k: v for k, v in d.items() if k not in retired}
+
 
 def canonical_attention(mode: str) -> str:
     """An attention mode's current name (an old one, e.g. "paper", mapped; anything else as it is)."""
@@ -99,10 +121,6 @@ class ModelConfig:
     flow_beta: tuple[float, float] = (1.5, 1.0)  # Beta(a, b) of the noise level t = 1 - s (see flow.py)
     diffusion_train_steps: int = 100  # DDPM steps of the `diffusion` head
     plain_tokens_per_frame: int = 4  # `plain`: patch tokens of a demo frame average-pooled to this many
-    object_cues: bool = False  # block S estimates where the demo's object is; the action tokens get it (cues.py)
-    cue_readout: bool = False  # with object_cues: the cues also enter the readout, bilinearly (cues.py CueReadout)
-    blind_actions: bool = False  # with object_cues: sample with the current scene hidden from the action tokens
-    cue_source: str = "estimate"  # with object_cues: what the action tokens get, block S's estimate or "demo" (cues.py)
     action_prior: str = "none"  # "demo_path": the head models the chunk minus the demo's actions from here (prior.py);
     #   "demo_track": the same prior, plus a correction back onto the demo's path (`robot`'s hand-delta actions)
     correction_scale: float = 1.0  # with an action prior: the learned correction's weight when sampling (1: as
@@ -128,12 +146,6 @@ class ModelConfig:
         need(self.attention in ATTENTION_MODES, f"attention must be one of {ATTENTION_MODES}, got {self.attention!r}")
         need(self.variant in DEMO_ENCODERS, f"variant must be one of {tuple(DEMO_ENCODERS)}, got {self.variant!r}")
         need(self.head in ACTION_HEADS, f"head must be one of {tuple(ACTION_HEADS)}, got {self.head!r}")
-        need(not self.object_cues or self.attention == "block_causal",
-             "object_cues needs attention='block_causal' (the cues are read from block S, computed after O)")
-        need(not (self.cue_readout or self.blind_actions) or self.object_cues,
-             "cue_readout and blind_actions need object_cues (they read the cues)")
-        need(self.cue_source in ("estimate", "demo"), f"cue_source must be 'estimate' or 'demo', got {self.cue_source!r}")
-        need(self.cue_source == "estimate" or self.object_cues, "cue_source='demo' needs object_cues")
         need(self.action_prior in ACTION_PRIORS,
              f"action_prior must be one of {ACTION_PRIORS}, got {self.action_prior!r}")
         need(self.action_prior == "none" or self.variant != "text_only",
@@ -193,11 +205,11 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+        d = drop_retired(d, RETIRED_MODEL_FIELDS, "ModelConfig")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"ModelConfig: unknown keys {unknown}")
-        d = dict(d)
         if "numerics" not in d:  # written before the field existed: the model then computed what "legacy" does
             if d.get("tokenizer", "byte") != "byte":
                 raise ValueError(f"tokenizer {d['tokenizer']!r} with the pre-pi0 prompt format (BOS + pieces, no "

@@ -68,7 +68,7 @@ class NormStats:
 
     def unnormalize_dims(self, x: torch.Tensor, kind: str, dims: list[int] | int) -> torch.Tensor:
         """Normalized model rows x[..., dims] (a tensor, on any device) -> those dims in robot units (float32);
-        kind "state" or "actions". For the model's own geometry (model/cues.py demo anchors)."""
+        kind "state" or "actions". For the model's own geometry (model/prior.py, model/retarget.py)."""
         import torch
 
         mean = self.state_mean if kind == "state" else self.action_mean

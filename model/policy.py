@@ -21,10 +21,8 @@ from torch import nn
 from .batch import Collator, DemoBatch, ObsBatch, TrainBatch
 from .cache import DemoCache, KVCache
 from .config import ModelConfig, get_config
-from .cues import CueLabels, ObjectCues, anchor_cues, demo_anchor
 from .demo import encode_frames
 from .experts import ACTION, CONTEXT, JointTransformer
-from .flow import Predict
 from .layers import ScaledEmbedding
 from .normalize import NormStats
 from .prior import demo_path, prior_chunk
@@ -33,8 +31,6 @@ from .rtc import Guidance, RTCConfig, guided_euler_sample
 from .sampling import SamplingConfig
 from .text import make_tokenizer
 from .vision import VisionEncoder
-
-Prefix = tuple[KVCache, "torch.Tensor | None"]  # D+O+S's KV, and the object cues [B, CUE_DIM] (or None)
 
 
 class NonFiniteActions(FloatingPointError):
@@ -60,9 +56,6 @@ class ContextFlowPolicy(nn.Module):
         self.text_embed = ScaledEmbedding(config.vocab_size, c1, c1 ** 0.5 if pi0 else 1.0)
         self.transformer = JointTransformer(config.context, config.action, config.rope_base, pi0)
         self.head = ACTION_HEADS[config.head](config)
-        self.cues = (ObjectCues(config.action.width, config.pad_dim if config.cue_readout else None)
-                     if config.object_cues else None)
-        self.blind_actions = config.blind_actions  # the action tokens sample without the current images (cues.py)
         self.blocks = (0, 1, 2, 3) if config.attention == "block_causal" else (0, 0, 1, 2)  # of D, O, S, A
         self.set_sampling(SamplingConfig.of_model(config))
 
@@ -127,20 +120,12 @@ class ContextFlowPolicy(nn.Module):
 
     def _encode(self, demo: DemoBatch) -> DemoCache:
         tokens, mask = self.embed_demo(demo)
-        cache = DemoCache(self.config.attention, demo.prompt_tokens, demo.prompt_mask, anchor=self._anchor(demo),
-                          path=self._path(demo))
+        cache = DemoCache(self.config.attention, demo.prompt_tokens, demo.prompt_mask, path=self._path(demo))
         if self.config.attention == "demo_obs_joint":
             cache.tokens, cache.token_mask = tokens, mask
         else:
             cache.kv = self._demo_kv(tokens, mask)
         return cache
-
-    def _anchor(self, demo: DemoBatch) -> torch.Tensor | None:
-        """cue_source="demo": the demos' grasp and release points [B, 6] (cues.py); None otherwise."""
-        if self.config.cue_source != "demo":
-            return None
-        return demo_anchor(demo.state, demo.state_mask, demo.actions, demo.action_mask, self.norm_stats,
-                           self.config.action_dim)
 
     def _path(self, demo: DemoBatch) -> torch.Tensor | None:
         """With an action prior: the demos' aligned rows [B, N3, K + P] on config.robot's dims (prior.py); else None."""
@@ -170,40 +155,21 @@ class ContextFlowPolicy(nn.Module):
         segs = [(d, CONTEXT, self.blocks[0]), (o, CONTEXT, self.blocks[1])]
         return self.transformer(segs, torch.cat([d_mask, o_mask], 1), want_out=[False, False])[1]
 
-    def _prefix(self, obs: ObsBatch, cache: DemoCache) -> Prefix:
-        """KV of D + O + S for one call (and the cue estimate): computed once, reused by every Euler step."""
+    def _prefix(self, obs: ObsBatch, cache: DemoCache) -> KVCache:
+        """KV of D + O + S for one call: computed once, reused by every Euler step."""
         o, o_mask = self.embed_observation(obs, cache.prompt_tokens, cache.prompt_mask)
         if cache.kv is not None:  # block-causal: O attends to the session's cached D
             kv = self.transformer([(o, CONTEXT, self.blocks[1])], o_mask, past=cache.kv, want_out=[False])[1]
         else:
             kv = self._prefix_from_tokens(cache.tokens, cache.token_mask, o, o_mask)
-        return self._add_state(obs, kv, cache.anchor)
+        return self._add_state(obs, kv)
 
-    def _add_state(self, obs: ObsBatch, kv: KVCache, anchor: torch.Tensor | None = None) -> Prefix:
+    def _add_state(self, obs: ObsBatch, kv: KVCache) -> KVCache:
         s = self.head.embed_state(obs.state)
         valid = torch.ones(s.shape[:2], dtype=torch.bool, device=s.device)
-        (out,), kv_s = self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[self.cues is not None])
-        if self.cues is None:
-            return kv_s, None
-        if self.blind_actions:  # kv is D, then O (images, then prompt)
-            o_start = kv.length - obs.prompt_tokens.shape[1] - obs.image_mask.shape[1] * self.config.vision.num_patches
-            kv_s = self._blind_scene(kv, s, o_start, torch.ones(len(s), dtype=torch.bool, device=s.device))
-        estimate = self.cues(out[:, 0])
-        return kv_s, estimate if anchor is None else anchor_cues(anchor, obs.state, self.norm_stats)
+        return self.transformer([(s, ACTION, self.blocks[2])], valid, past=kv, want_out=[False])[1]
 
-    def _blind_scene(self, kv: KVCache, state: torch.Tensor, o_start: int, rows: torch.Tensor) -> KVCache:
-        """What blind action tokens attend to (cues.py): D+O's KV `kv` with block O (from o_start: the current
-        images and prompt) hidden in `rows` (bool [B]), then S's entry computed from the embedded `state` [B, 1, C2]
-        over that, so in those rows S has not read the scene either. Other rows get S's usual entry; the cue
-        estimate comes from the sighted S (the caller's)."""
-        valid = kv.valid.clone()
-        valid[rows, o_start:] = False
-        # positions as if O were absent: otherwise its prompt's length would reach them through RoPE
-        hidden = KVCache(kv.keys, kv.values, valid, kv.count - (kv.valid & ~valid).sum(1))
-        one = torch.ones(state.shape[:2], dtype=torch.bool, device=state.device)
-        return self.transformer([(state, ACTION, self.blocks[2])], one, past=hidden, want_out=[False])[1]
-
-    def _sample(self, prefix: Prefix, noise: torch.Tensor, rtc: list[dict | None] | None = None,
+    def _sample(self, prefix: KVCache, noise: torch.Tensor, rtc: list[dict | None] | None = None,
                 prior: torch.Tensor | None = None) -> torch.Tensor:
         """-> [B, H, P] normalized actions; with a `prior` the head samples the chunk minus it (prior.py), weighted
         by `correction_scale` (at 0 the head is not run). With RTC the prior first follows the frozen prefix
@@ -216,9 +182,7 @@ class ContextFlowPolicy(nn.Module):
         return prior if scale == 0 else prior + scale * self._sample_head(
             prefix, noise, None if guide is None else guide.relative_to(prior, scale))
 
-    def _sample_head(self, prefix: Prefix, noise: torch.Tensor, guide: Guidance | None) -> torch.Tensor:
-        kv, cues = prefix
-        bias = self._cue_bias(cues)  # once per call, not per Euler step
+    def _sample_head(self, kv: KVCache, noise: torch.Tensor, guide: Guidance | None) -> torch.Tensor:
         valid = torch.ones(noise.shape[:2], dtype=torch.bool, device=noise.device)
         # once per call, not per step: room for A's keys after the prefix, and A's additive mask (A sees every
         # valid prefix token and all of A)
@@ -228,35 +192,22 @@ class ContextFlowPolicy(nn.Module):
         mask = mask.masked_fill(~buf.valid, float("-inf"))[:, None, None]  # [B, 1, 1, Tk]
 
         def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # one Euler step's network call
-            a = self._action_tokens(x, s, bias)
+            a = self.head.embed_actions(x, s)
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=buf, want_kv=False,
                                        write_at=start, mask=mask)
-            return self._readout(h, cues)
+            return self.head.readout(h)
 
         if guide is None:
             return self.head.sample(predict, noise, self.sampling.flow_steps)  # [B, H, P] normalized
 
         def predict_fresh(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:  # the same step, for autograd:
-            a = self._action_tokens(x, s, bias)  # A's keys go into a fresh copy of the buffer, not the shared one
+            a = self.head.embed_actions(x, s)  # A's keys go into a fresh copy of the buffer, not the shared one
             (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv.with_room(noise.shape[1]),
                                        want_kv=False, write_at=start, mask=mask)
-            return self._readout(h, cues)
+            return self.head.readout(h)
 
         return guided_euler_sample(predict_fresh, noise, self.sampling.flow_steps, guide,
                                    self.head.real_dims(noise.device))
-
-    def _cue_bias(self, cues: torch.Tensor | None) -> torch.Tensor | None:
-        return None if cues is None else self.cues.action_bias(cues)
-
-    def _action_tokens(self, x: torch.Tensor, s: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-        a = self.head.embed_actions(x, s)
-        return a if bias is None else a + bias
-
-    def _readout(self, h: torch.Tensor, cues: torch.Tensor | None) -> torch.Tensor:
-        out = self.head.readout(h)
-        if cues is None or self.cues.readout is None:
-            return out
-        return out + self.cues.readout(h, cues) * self.head.real_dims(h.device)
 
     def _guidance(self, rtc: list[dict | None] | None, b: int) -> Guidance | None:
         """RTC targets (the executed chunk's, normalized) and weights of a batch; None when no sample asks for RTC
@@ -317,7 +268,7 @@ class ContextFlowPolicy(nn.Module):
         obs = self.collator.observations(observations).to(self.device)
         d, d_mask = self.embed_demo(db)
         o, o_mask = self.embed_observation(obs, db.prompt_tokens, db.prompt_mask)
-        prefix = self._add_state(obs, self._prefix_from_tokens(d, d_mask, o, o_mask), self._anchor(db))
+        prefix = self._add_state(obs, self._prefix_from_tokens(d, d_mask, o, o_mask))
         return self._finish(self._sample(prefix, self._noise(noise, len(observations)), rtc,
                                          self._prior(self._path(db), obs)))
 
@@ -353,37 +304,6 @@ class ContextFlowPolicy(nn.Module):
         self._keep_features(features, o, outs[0], outs[1])
         return self.head.readout(outs[2])
 
-    def _predict_with_cues(self, demo_kv: KVCache, obs: ObsBatch, prompt: torch.Tensor, prompt_mask: torch.Tensor,
-                           cues: CueLabels | None, features: dict | None,
-                           anchor: torch.Tensor | None = None) -> tuple[Predict, torch.Tensor]:
-        """Block-causal with object cues: one pass over O+S attending to block D's KV gives S's output, hence the
-        cue estimate; the action tokens, biased by it (or, where `cues.teacher`, by the label), then attend to
-        D+O+S's KV (and with `cue_readout` the same cues enter their readout); `cues.blind` rows' action tokens do
-        not see the current scene (`_blind_scene`). -> (predict(x, s) -> head output [B, H, P], the estimate [B, CUE_DIM])."""
-        o, o_mask = self.embed_observation(obs, prompt, prompt_mask)
-        st = self.head.embed_state(obs.state)
-        one = torch.ones(st.shape[0], 1, dtype=torch.bool, device=st.device)
-        (o_out, s_out), kv = self.transformer([(o, CONTEXT, self.blocks[1]), (st, ACTION, self.blocks[2])],
-                                              torch.cat([o_mask, one], 1), past=demo_kv,
-                                              want_out=[features is not None, True])
-        self._keep_features(features, o, o_out, s_out)
-        estimate = self.cues(s_out[:, 0])
-        # the action loss does not train the estimate: its own loss does (cues.py); cue_source="demo": the anchors
-        fed = estimate.detach() if anchor is None else anchor_cues(anchor, obs.state, self.norm_stats)
-        if cues is not None:
-            fed = torch.where((cues.teacher & cues.valid)[:, None], cues.target.to(fed.dtype), fed)
-            if cues.blind is not None and bool(cues.blind.any()):
-                kv = self._blind_scene(kv.head(kv.length - 1), st, demo_kv.length, cues.blind)
-        bias = self._cue_bias(fed)
-
-        def predict(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-            a = self._action_tokens(x, s, bias)
-            valid = torch.ones(a.shape[:2], dtype=torch.bool, device=a.device)
-            (h,), _ = self.transformer([(a, ACTION, self.blocks[3])], valid, past=kv, want_kv=False)
-            return self._readout(h, fed)
-
-        return predict, estimate
-
     def _keep_features(self, features: dict | None, o_in: torch.Tensor, o_out: torch.Tensor | None,
                        s_out: torch.Tensor | None) -> None:
         if features is None:
@@ -394,7 +314,7 @@ class ContextFlowPolicy(nn.Module):
         features["obs_patches"] = o_out[:, :ncam * npatch].reshape(b, ncam, npatch, -1)  # after D, O [B, C, P, C1]
         features["state"] = s_out[:, 0]  # S's output: has read D and O [B, C2]
 
-    def compute_loss(self, batch: TrainBatch, features: bool = False, cues: CueLabels | None = None) -> dict:
+    def compute_loss(self, batch: TrainBatch, features: bool = False) -> dict:
         """Training loss of the configured head over a collated batch (see Collator.training):
         {"loss": scalar, "loss_dims": [pad_dim] per action dim, detached}.
 
@@ -405,25 +325,16 @@ class ContextFlowPolicy(nn.Module):
         "patches" the current images' vision tokens [B, C, P, C1] (P patches row-major), "obs_patches" the same
         tokens after the context expert, having attended to the demo [B, C, P, C1], and "state" block S's output,
         having attended to D and O [B, C2]. O and S do not depend on the noisy actions, so they come from the
-        head's one forward pass at no extra cost but the last layer's rows.
-
-        With `config.object_cues` the result also has "cue_loss" (the estimate against `cues`' labels; 0 without
-        labels), which the trainer adds to "loss"."""
+        head's one forward pass at no extra cost but the last layer's rows."""
         d, d_mask = self.embed_demo(batch.demos)
         idx = batch.demo_index
         prompt, prompt_mask = batch.demos.prompt_tokens[idx], batch.demos.prompt_mask[idx]
         weight = batch.action_valid[:, :, None].float() * self.head.real_dims(d.device)  # [B, H, P]
         feats = {} if features else None
-        estimate = None
         if self.config.attention == "block_causal":
             kv = self._demo_kv(d, d_mask).rows(idx)
-            if self.cues is not None:  # (config.py allows cues with block_causal only)
-                anchor = self._anchor(batch.demos)
-                predict, estimate = self._predict_with_cues(kv, batch.obs, prompt, prompt_mask, cues, feats,
-                                                            None if anchor is None else anchor[idx])
-            else:
-                predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask,  # noqa: E731
-                                                               x, s, feats)
+            predict = lambda x, s: self.predict_after_demo(kv, batch.obs, prompt, prompt_mask,  # noqa: E731
+                                                           x, s, feats)
         else:  # demo_obs_joint: D and O are one bidirectional block, so D's KV depends on the observation
             d, d_mask = d[idx], d_mask[idx]
             predict = lambda x, s: self.predict_full(d, d_mask, batch.obs, prompt, prompt_mask, x, s,  # noqa: E731
@@ -432,8 +343,6 @@ class ContextFlowPolicy(nn.Module):
         prior = self._prior(None if path is None else path[idx], batch.obs, sampling=False)
         target = batch.actions if prior is None else batch.actions - prior.to(batch.actions.dtype)
         out = self.head.loss(predict, target, weight)
-        if estimate is not None:
-            out["cue_loss"] = estimate.sum() * 0 if cues is None else ObjectCues.loss(estimate, cues.target, cues.valid)
         return out if feats is None else {**out, "features": feats}
 
 

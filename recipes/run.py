@@ -1,6 +1,6 @@
 """Rebuild a checkpoint of checkpoints/ from its committed recipe (recipes/checkpoints.toml).
 
-    python recipes/run.py default [cues_s8 ...] [--eval] [--smoke] [--print] [--out runs/recipes] [--extra FLAGS]
+    python recipes/run.py default [variety_s8 ...] [--eval] [--smoke] [--print] [--out runs/recipes] [--extra FLAGS]
 
 Runs each checkpoint's chain of contextflow-train runs, oldest first, each into OUT/RUN (a run already done with
 the same command is kept), writes the checkpoint's serving settings into a copy of the last run, OUT/NAME, says

@@ -56,7 +56,7 @@ def test_cached_step_equals_training_forward(policy):
     with torch.inference_mode():
         db = policy.collator.demos([demo])
         ob = policy.collator.observations([obs])
-        kv, _ = policy._prefix(ob, policy._encode(db))  # no object cues: no cues
+        kv = policy._prefix(ob, policy._encode(db))
         x, s = policy.make_noise([3]), torch.tensor([0.3])
         (h,), _ = policy.transformer([(policy.head.embed_actions(x, s), ACTION, policy.blocks[3])],
                                      torch.ones(1, cfg.action_horizon, dtype=torch.bool), past=kv, want_kv=False)

@@ -56,6 +56,36 @@ def test_attention_paper_is_the_old_name_of_demo_obs_joint(tmp_path):
     assert_same_actions(p, q, seed=1, noise_seed=5)
 
 
+def test_retired_levers_load_at_their_no_op_values_and_are_refused_otherwise(saved):
+    """config.json of a checkpoint from before the object cues were deleted (checkpoints/default's carries all four
+    fields at their no-op values) loads and answers as without them; one that asks for a deleted lever (the retired
+    checkpoints/cues_s8's "object_cues": true) is refused, naming the field and the commit that still has it."""
+    from contextflow.model.config import RETIRED_AT, RETIRED_MODEL_FIELDS
+
+    p, path = saved
+    config = json.loads((path / "config.json").read_text())
+    assert not set(RETIRED_MODEL_FIELDS) & set(config)  # new checkpoints do not write them
+    (path / "config.json").write_text(json.dumps({**config, **RETIRED_MODEL_FIELDS}))
+    q = load_checkpoint(path)
+    assert q.config == p.config
+    assert_same_actions(p, q, seed=2, noise_seed=6)
+    for field, asked in (("object_cues", True), ("cue_readout", True), ("blind_actions", True), ("cue_source", "demo")):
+        (path / "config.json").write_text(json.dumps({**config, **RETIRED_MODEL_FIELDS, field: asked}))
+        with pytest.raises(CheckpointError, match=f"{field}.*did not pay and was deleted.*git checkout {RETIRED_AT}"):
+            load_checkpoint(path)
+
+
+def test_retired_training_fields_load_at_their_no_op_values_and_are_refused_otherwise():
+    """A train_config.json (what --resume and the recipes' checks read) with a retired field: as for config.json."""
+    from contextflow.train.recipes import RETIRED_TRAIN_FIELDS, TrainConfig
+
+    base = TrainConfig(recipe="tiny", model="tiny").to_dict()
+    assert TrainConfig.from_dict({**base, **RETIRED_TRAIN_FIELDS}) == TrainConfig.from_dict(base)
+    for field, asked in (("frame_shift", 0.05), ("cue_lr_scale", 20.0), ("cue_blind", 0.5), ("cue_teacher", 1.0)):
+        with pytest.raises(ValueError, match=f"TrainConfig: .*{field}.*did not pay"):
+            TrainConfig.from_dict({**base, field: asked})
+
+
 def test_loaded_weights_sit_in_their_own_aligned_storage(saved):
     """safetensors' views sit at the file's byte offsets (often not 64-byte aligned); loading copies each tensor."""
     _, path = saved

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from contextflow.train.recipes import RETIRED_TRAIN_FIELDS, TrainConfig
+
 ROOT = Path(__file__).resolve().parent.parent
 spec = importlib.util.spec_from_file_location("recipe_run", ROOT / "recipes" / "run.py")
 recipe_run = importlib.util.module_from_spec(spec)
@@ -70,8 +72,11 @@ def test_run_flags_are_what_its_checkpoint_recorded(run):
         pytest.skip(f"{RECIPES['runs'][run]['record']}: not in this checkout's history")
     recorded = json.loads(text)
     cfg, overrides = resolved(run)
-    train = recorded["train"]  # older runs recorded fewer fields: compare the ones they did
-    assert {k: cfg[k] for k in train} == {k: tuple(v) if k == "betas" else v for k, v in train.items()}
+    # older runs recorded fewer fields: compare the ones they did, less the retired ones (which held their no-op
+    # values, or TrainConfig.from_dict would refuse the record)
+    train = TrainConfig.from_dict(recorded["train"]).to_dict()
+    train = {k: train[k] for k in recorded["train"] if k not in RETIRED_TRAIN_FIELDS}
+    assert {k: cfg[k] for k in train} == train
     numerics = overrides.pop("numerics", None) or RECIPES["runs"][run].get("numerics")
     assert overrides == recorded["model_overrides"]
     if numerics is not None:  # a config.json written before ModelConfig.numerics existed loads as "legacy"

@@ -10,10 +10,9 @@ import torch
 from safetensors.torch import load_file
 
 from contextflow.datasets import LABEL_PREFIX, SEG_ROLES, LeRobotWriter, open_dataset
-from contextflow.model import build_policy, get_config, load_checkpoint
+from contextflow.model import load_checkpoint
 from contextflow.protocol import Episode
 from contextflow.train.aux import patch_histograms
-from contextflow.train.extend import extensions
 from contextflow.train.recipes import get_recipe
 from contextflow.train.sampler import collate
 from contextflow.train.trainer import Trainer
@@ -142,69 +141,3 @@ def test_patch_histograms_are_each_patchs_role_shares():
     seg[0, 0, 2, 2] = TARGET  # a quarter of the bottom-right one
     h = patch_histograms(seg, (2, 2), len(SEG_ROLES))[0, 0]
     assert h[:, TARGET].tolist() == [1.0, 0.0, 0.0, 0.25] and torch.allclose(h.sum(-1), torch.ones(4))
-
-
-
-def test_object_cues_learn_the_labels_and_are_served(data, tmp_path):
-    """--object-cues from a checkpoint without them (--init): the cue estimate learns the labels' positions, the
-    curve keeps its loss, and the served checkpoint carries the cue layers (they are part of inference)."""
-    base = Trainer(data, tmp_path / "base", aux_recipe(steps=4, save_every=4, aux_pos=0.0, aux_role=0.0,
-                                                       aux_objectness=0.0), split="none", progress=False)
-    base.train()
-    trainer = Trainer(data, tmp_path / "out", aux_recipe(aux_pos=0.0, aux_role=0.0, aux_objectness=0.0),
-                      split="none", progress=False, init=str(tmp_path / "base"), model_overrides={"object_cues": True})
-    trainer.train()
-    cue = [r["aux_cue"] for r in trainer.history]
-    assert np.mean(cue[-5:]) < 0.8 * np.mean(cue[:5]), cue
-    with open(tmp_path / "out" / "loss.csv") as f:
-        assert "aux_cue" in f.readline().strip().split(",")
-    policy = load_checkpoint(tmp_path / "out")
-    assert policy.config.object_cues and policy.cues is not None
-    assert float(policy.cues.embed.weight.detach().abs().sum()) > 0  # the action loss trained the embedding
-
-
-def test_cue_lr_scale_speeds_only_the_cue_channel(data, tmp_path):
-    """--cue-lr-scale: the zero-started cue embedding and readout gain step X times as far on the same first step (AdamW's first
-    update is lr * sign(grad)) while every other weight takes the very same step; without cues it is refused."""
-    def first_step(scale: float, name: str) -> dict[str, torch.Tensor]:
-        cfg = aux_recipe(steps=4, aux_pos=0.0, aux_role=0.0, aux_objectness=0.0, cue_lr_scale=scale)
-        trainer = Trainer(data, tmp_path / name, cfg, split="none", progress=False,
-                          model_overrides={"object_cues": True, "cue_readout": True})
-        trainer.train(stop_at=1)
-        return {n: p.detach().clone() for n, p in trainer.policy.named_parameters()}
-
-    plain, fast = first_step(1.0, "x1"), first_step(10.0, "x10")
-    for n in plain:
-        if n.startswith(("cues.embed.", "cues.readout.")):
-            ratio = fast[n].abs().max() / plain[n].abs().max()
-            assert 9.9 < float(ratio) < 10.1, (n, float(ratio))
-        else:
-            assert torch.equal(plain[n], fast[n]), n
-    with pytest.raises(ValueError, match="no object cues"):
-        Trainer(data, tmp_path / "none", aux_recipe(cue_lr_scale=10.0), split="none", progress=False)
-    with pytest.raises(ValueError, match="no object cues"):
-        Trainer(data, tmp_path / "none", aux_recipe(cue_blind=0.5), split="none", progress=False)
-
-
-def test_init_checkpoints_are_extended_by_the_cue_readout():
-    """--init CKPT --object-cues --cue-readout adds both (model/checkpoint.py extend_policy starts them at zero);
-    on a checkpoint that has cues, the readout alone."""
-    plain = get_config("tiny")
-    assert extensions(plain, {"object_cues": True, "cue_readout": True}) == {"object_cues": True, "cue_readout": True}
-    assert extensions(plain.replace(object_cues=True), {"object_cues": True, "cue_readout": True}) == {
-        "cue_readout": True}
-
-
-def test_cue_blind_hides_the_images_from_the_taught_samples_action_tokens(data, tmp_path):
-    """--cue-blind 1 --cue-teacher 1: every labelled sample trains blind (model/cues.py), so the very first loss
-    (same samples, same noise, same weights) differs from the sighted run's, and the run trains on."""
-    def first_losses(blind: float, name: str) -> list[float]:
-        cfg = aux_recipe(steps=2, aux_pos=0.0, aux_role=0.0, aux_objectness=0.0, cue_teacher=1.0, cue_blind=blind)
-        trainer = Trainer(data, tmp_path / name, cfg, split="none", progress=False,
-                          model_overrides={"object_cues": True, "cue_readout": True})
-        trainer.train(stop_at=2)
-        return [r["loss"] for r in trainer.history]
-
-    # a share of 1e-9 draws the same random numbers as 1 and hides nothing: the runs differ in blindness alone
-    sighted, blind = first_losses(1e-9, "sighted"), first_losses(1.0, "blind")
-    assert np.isfinite(blind).all() and sighted[0] != blind[0], (sighted, blind)

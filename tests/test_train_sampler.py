@@ -261,33 +261,6 @@ def test_shift_moves_observation_and_demo_frames_and_leaves_plans_alone(store):
         InContextSampler(store, list(range(6)), H, SPEC, shift=-1)
 
 
-def test_frame_shift_moves_the_hand_of_a_group_demo_and_observations_alike(store):
-    plain = InContextSampler(store, list(range(6)), H, SPEC, seed=4, samples_per_demo=2)
-    aug = InContextSampler(store, list(range(6)), H, SPEC, seed=4, samples_per_demo=2, frame_shift=0.05,
-                           state_xyz=(0, 2))
-    assert plain.frame_offset(0) is None
-    offsets = []
-    for k in range(20):
-        assert aug.plan(k) == plain.plan(k)
-        s, ref = aug.sample(k), plain.sample(k)
-        moved = aug.frame_offset(k)
-        np.testing.assert_array_equal(moved, aug.frame_offset(k - k % 2))  # one offset per demo group
-        assert np.all(np.abs(moved) <= 0.05)
-        want = ref.observation["state"].copy()
-        want[[0, 2]] += moved
-        np.testing.assert_allclose(s.observation["state"], want, rtol=0, atol=1e-6)  # other dims untouched
-        want_demo = ref.demo.state.copy()
-        want_demo[:, [0, 2]] += moved
-        np.testing.assert_allclose(s.demo.state, want_demo, rtol=0, atol=1e-6)
-        np.testing.assert_array_equal(s.actions, ref.actions)
-        np.testing.assert_array_equal(s.demo.actions, ref.demo.actions)
-        offsets.append(moved)
-    assert len({tuple(o) for o in offsets}) == 10  # ten groups, ten offsets
-    np.testing.assert_array_equal(store.demo(plain.plan(0)[2], SPEC).state, plain.sample(0).demo.state)  # store kept
-    with pytest.raises(ValueError, match="frame_shift"):
-        InContextSampler(store, list(range(6)), H, SPEC, frame_shift=-0.1)
-
-
 def test_collate_keeps_one_demo_under_two_crops_apart(store):
     policy = tiny_policy(compute_norm_stats(store, list(range(6))))
     sampler = InContextSampler(store, list(range(6)), H, SPEC, seed=0, shift=2)

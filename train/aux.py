@@ -26,10 +26,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..datasets import SEG_ROLES
-from ..model.cues import CUE_DIM, CUE_UNIT_M, ObjectCues
 
-POS_UNIT_M = CUE_UNIT_M  # positions in 10 cm units, as the model's object cues (model/cues.py) take them
+POS_UNIT_M = 0.1  # positions in 10 cm units (the scene spans about +-0.5 m around the hand)
 POS_KEYS = ("target_pos", "destination_pos")
+POS_DIM = 3 * len(POS_KEYS)  # (target xyz, destination xyz) relative to the hand
 # objectness classes: background, robot, any object
 _OBJECTNESS = torch.tensor([0 if r == "background" else 1 if r == "robot" else 2 for r in SEG_ROLES])
 NAMES = ("pos", "role", "objectness")
@@ -60,7 +60,7 @@ class LabeledBatch:
 def collate_labels(labels: list[dict | None], cameras: tuple[str, ...], image_size: tuple[int, int]) -> AuxLabels:
     """Per sample the labels at its frame ({} or None: none) -> AuxLabels."""
     b, (h, w) = len(labels), image_size
-    pos = np.zeros((b, 2 * 3), np.float32)
+    pos = np.zeros((b, POS_DIM), np.float32)
     pos_valid = np.zeros(b, bool)
     seg = np.zeros((b, len(cameras), h, w), np.uint8)
     seg_valid = np.zeros((b, len(cameras)), bool)
@@ -90,6 +90,13 @@ def patch_histograms(seg: torch.Tensor, grid: tuple[int, int], classes: int) -> 
     return pooled.flatten(2).transpose(1, 2).reshape(b, c, grid[0] * grid[1], classes)
 
 
+def _position_loss(estimate: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Smooth L1 (beta 1 cm) of the estimate against the labels, over the samples that have them (0 if none)."""
+    err = F.smooth_l1_loss(estimate, target, beta=0.1, reduction="none").mean(-1)
+    v = valid.float()
+    return (err * v).sum() / v.sum().clamp(min=1)
+
+
 def _soft_cross_entropy(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """logits/target [B, C, P, K], valid [B, C] -> mean over the valid cameras' patches."""
     per_patch = -(target * F.log_softmax(logits.float(), -1)).sum(-1).mean(-1)  # [B, C]
@@ -100,7 +107,7 @@ class AuxHeads(nn.Module):
     def __init__(self, context_width: int, action_width: int, grid: tuple[int, int]) -> None:
         super().__init__()
         self.grid = grid
-        self.pos = nn.Sequential(nn.Linear(action_width, action_width), nn.GELU(), nn.Linear(action_width, CUE_DIM))
+        self.pos = nn.Sequential(nn.Linear(action_width, action_width), nn.GELU(), nn.Linear(action_width, POS_DIM))
         self.role = nn.Linear(context_width, len(SEG_ROLES))
         self.objectness = nn.Linear(context_width, 3)
 
@@ -109,7 +116,7 @@ class AuxHeads(nn.Module):
         roles = patch_histograms(labels.seg, self.grid, len(SEG_ROLES))  # [B, C, P, K]
         objectness = torch.zeros(*roles.shape[:-1], 3, device=roles.device).index_add_(
             -1, _OBJECTNESS.to(roles.device), roles)
-        return {"pos": ObjectCues.loss(self.pos(features["state"].float()), labels.pos, labels.pos_valid),
+        return {"pos": _position_loss(self.pos(features["state"].float()), labels.pos, labels.pos_valid),
                 "role": _soft_cross_entropy(self.role(features["obs_patches"]), roles, labels.seg_valid),
                 "objectness": _soft_cross_entropy(self.objectness(features["patches"]), objectness,
                                                   labels.seg_valid)}

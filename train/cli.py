@@ -27,11 +27,10 @@ _OVERRIDES = {
     "steps": "steps", "batch_size": "batch_size", "grad_accum": "grad_accum", "lr": "lr", "min_lr": "min_lr",
     "warmup_steps": "warmup_steps", "weight_decay": "weight_decay", "grad_clip": "grad_clip",
     "lora_rank": "lora_rank", "lora_alpha": "lora_alpha", "ema": "ema_decay", "samples_per_demo": "samples_per_demo",
-    "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "shift": "shift", "frame_shift": "frame_shift",
+    "prompt_dropout": "prompt_dropout", "hold_last": "hold_last", "shift": "shift",
     "val_episodes": "val_episodes",
     "val_every": "val_every", "val_samples": "val_samples",
-    "aux_pos": "aux_pos", "aux_role": "aux_role", "aux_objectness": "aux_objectness", "cue_teacher": "cue_teacher",
-    "cue_lr_scale": "cue_lr_scale", "cue_blind": "cue_blind",
+    "aux_pos": "aux_pos", "aux_role": "aux_role", "aux_objectness": "aux_objectness",
     "precision": "precision", "fsdp": "fsdp", "save_every": "save_every", "keep": "keep_checkpoints",
     "log_every": "log_every",
     "seed": "seed", "workers": "workers", "cache_gb": "cache_gb",
@@ -83,9 +82,6 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--prompt-dropout", type=float, help="fraction of demo groups trained without the prompt")
     g.add_argument("--shift", type=int, metavar="PX", help="image augmentation: observations and each demo shifted by "
                    "up to +-PX pixels (edge-padded random crop); 0: off")
-    g.add_argument("--frame-shift", type=float, metavar="M", help="state augmentation: each demo and its samples "
-                   "see the hand's xyz moved by one random offset up to +-M metres per axis, so absolute positions "
-                   "stop naming a task's grasp point and positions relative to the demo (--cue-source demo) do; 0: off")
     g.add_argument("--aux-pos", type=float, metavar="W", help="loss weight of the training-only head that predicts "
                    "where the demo's object is now and where it goes, relative to the hand (train/aux.py; needs "
                    "datasets collected with --labels); 0: off")
@@ -93,13 +89,6 @@ def build_parser() -> argparse.ArgumentParser:
                    "target, its destination, other objects, robot, background) on the demo-aware image tokens")
     g.add_argument("--aux-objectness", type=float, metavar="W", help="loss weight of the per-patch objectness head "
                    "(background, robot, object) on the vision tokens")
-    g.add_argument("--cue-teacher", type=float, metavar="P", help="with --object-cues: the share of labelled "
-                   "samples whose action tokens get the label instead of the model's own estimate")
-    g.add_argument("--cue-lr-scale", type=float, metavar="X", help="with --object-cues: the cue embedding (which "
-                   "starts at zero) learns at X times the learning rate, so the channel can open within a short run")
-    g.add_argument("--cue-blind", type=float, metavar="P", help="with --object-cues: the share of the taught "
-                   "samples whose action tokens do not see the current scene (images, prompt), so the cue is what tells them where "
-                   "the object is (model/cues.py)")
     g.add_argument("--hold-last", action="store_true", default=None,
                    help="supervise chunk rows past an episode's end with the held last action (unset: masked)")
     g.add_argument("--precision", choices=("auto", "fp32", "bf16"),
@@ -129,22 +118,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--variant", choices=list(DEMO_ENCODERS),
                    help="demo encoder (model/registry.py); plain: no compressors; text_only: no demo")
     m.add_argument("--action-horizon", type=int, help="actions per chunk")
-    m.add_argument("--object-cues", action="store_true", default=None,
-                   help="block S estimates where the demo's object and its destination are, relative to the hand, "
-                        "and the action tokens get the estimate (model/cues.py; trained on datasets collected with "
-                        "--labels). With --init, the checkpoint is extended by the cue layers (its answers "
-                        "unchanged until they train)")
-    m.add_argument("--cue-readout", action="store_true", default=None,
-                   help="with --object-cues: the cues also enter the action readout, through a gain per action dim "
-                        "that the action tokens set (model/cues.py CueReadout); with --init, added at zero")
     m.add_argument("--action-prior", choices=ACTION_PRIORS,
                    help="demo_path: the head models the chunk minus the demo's own actions from the demo step nearest "
                         "the robot's state (model/prior.py), so copying the demo is the untrained default; demo_track: "
                         "plus a correction back onto the demo's path (hand-delta actions); both need data with a robot "
                         "layout (model/layout.py: LIBERO's), not ALOHA's joints")
-    m.add_argument("--cue-source", choices=("estimate", "demo"),
-                   help="with --object-cues: what the action tokens get, block S's estimate or the demo's own grasp "
-                        "and release points relative to the hand (model/cues.py demo anchors); with --init, applied")
     m.add_argument("--vision-stem", choices=VISION_STEMS,
                    help="how image tokens are made (model/vision.py); with --init, a 'patch' checkpoint is extended "
                         "to 'patch_conv' (a conv stem beside its patch map, answers unchanged until it trains)")
@@ -160,8 +138,7 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
 
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
     model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer",
-                                                     "object_cues", "cue_readout", "cue_source", "action_prior",
-                                                     "vision_stem")
+                                                     "action_prior", "vision_stem")
                        if getattr(args, k) is not None}
     out = Path(args.out)
     if args.resume:

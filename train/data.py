@@ -10,7 +10,6 @@ from dataclasses import dataclass, replace
 from ..datasets import EpisodeReader, EpisodeStore, open_dataset
 from ..model import ContextFlowPolicy, get_config
 from ..model.config import ModelConfig
-from ..model.cues import ANCHOR_XYZ
 from ..model.layout import LIBERO, RobotLayout
 from ..model.normalize import NormStats
 from ..protocol import DemoSpec
@@ -93,12 +92,11 @@ def load_training_data(data: str | os.PathLike | list, split: str, features: str
             mcfg = mcfg.replace(vision=replace(mcfg.vision, stem=model_overrides["vision_stem"]))
     store = EpisodeStore(reader, mcfg.image_size, int(config.cache_gb * (1 << 30)))
     stats = compute_norm_stats(store, train_episodes)
-    labels = any(config.aux_weights.values()) or mcfg.object_cues  # heads and cues read simulator labels
+    labels = any(config.aux_weights.values())  # the training-only heads read simulator labels (train/aux.py)
     spec = DemoSpec(mcfg.demo_frames, mcfg.demo_states, mcfg.demo_actions)
     sampler = InContextSampler(store, train_episodes, mcfg.action_horizon, spec, seed=config.seed,
                                samples_per_demo=config.samples_per_demo, prompt_dropout=config.prompt_dropout,
-                               hold_last=config.hold_last, shift=config.shift, labels=labels,
-                               frame_shift=config.frame_shift, state_xyz=ANCHOR_XYZ)
+                               hold_last=config.hold_last, shift=config.shift, labels=labels)
     val_sampler = InContextSampler(store, val_episodes, mcfg.action_horizon, spec, seed=config.seed + 1,
                                    samples_per_demo=config.samples_per_demo, demo_episodes=train_episodes,
                                    labels=labels) if val_episodes else None

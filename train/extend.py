@@ -1,7 +1,6 @@
 """`--init`: a trained ContextFlow checkpoint as a run's starting point, extended by the run's model overrides.
 
-The overrides that extend a trained model (`extensions`): object cues, the cues' source, the action prior, a conv
-stem beside a patch map; and the ablations' demo encoders (text_only, plain), which replace the trained one (the
+The overrides that extend a trained model (`extensions`): the action prior, a conv stem beside a patch map; and the ablations' demo encoders (text_only, plain), which replace the trained one (the
 ablations from the same weights). New layers join the trained weights at their initialization
 (model/checkpoint.py `extend_policy`); other overrides of a trained model's shape are not applied to it.
 """
@@ -23,12 +22,6 @@ def extensions(config: ModelConfig, overrides: dict) -> dict:
     changes: dict = {}
     if overrides.get("variant") in ABLATION_VARIANTS and overrides["variant"] != config.variant:
         changes["variant"] = overrides["variant"]
-    if overrides.get("object_cues") and not config.object_cues:
-        changes["object_cues"] = True
-    if overrides.get("cue_readout") and not config.cue_readout:
-        changes["cue_readout"] = True
-    if overrides.get("cue_source", config.cue_source) != config.cue_source:  # what is fed, not a layer
-        changes["cue_source"] = overrides["cue_source"]
     if overrides.get("action_prior", config.action_prior) != config.action_prior:  # what the head is relative to
         changes["action_prior"] = overrides["action_prior"]
     stem = overrides.get("vision_stem")

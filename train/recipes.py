@@ -19,6 +19,18 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from ..model.config import drop_retired
+
+# TrainConfig fields of levers that did not pay (model/config.py RETIRED_AT), each with the value at which it did
+# nothing (cue_teacher: its default, which every run without object cues recorded); a train_config.json holding
+# another value is refused.
+RETIRED_TRAIN_FIELDS = {
+    "frame_shift": 0.0,  # metres: each demo group's hand xyz moved by one random offset
+    "cue_teacher": 0.5,  # object cues: share of labelled samples fed the label instead of the estimate
+    "cue_lr_scale": 1.0,  # object cues: the cue channel's learning rate over the rest's
+    "cue_blind": 0.0,  # object cues: share of taught samples whose action tokens do not see the scene
+}
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -40,14 +52,10 @@ class TrainConfig:
     samples_per_demo: int = 1  # consecutive samples sharing one demo (encoded once per batch)
     prompt_dropout: float = 0.0  # fraction of demo groups trained with an empty prompt (the demo must tell the task)
     shift: int = 0  # image augmentation: random crop offset up to +-shift pixels (train/sampler.py); 0: off
-    frame_shift: float = 0.0  # metres: each demo group's hand xyz moved by one random offset (train/sampler.py); 0: off
     hold_last: bool = False  # supervise chunk rows past an episode's end with its held last action (else masked)
     aux_pos: float = 0.0  # loss weights of the training-only heads on simulator labels (train/aux.py); 0: off
     aux_role: float = 0.0
     aux_objectness: float = 0.0
-    cue_teacher: float = 0.5  # object-cue models (model/cues.py): share of labelled samples fed the label, not the estimate
-    cue_lr_scale: float = 1.0  # object-cue models: the cue embedding's (zero-started) learning rate over the rest's
-    cue_blind: float = 0.0  # object-cue models: share of taught samples whose action tokens do not see the scene
     precision: str = "auto"  # "auto" (bf16 autocast on CUDA, fp32 on CPU) | "fp32" | "bf16"
     fsdp: bool = False  # shard params, grads and AdamW state over processes (train/fsdp.py) instead of DDP
     save_every: int = 500  # steps between checkpoints (and at the end)
@@ -73,10 +81,6 @@ class TrainConfig:
         need(self.samples_per_demo >= 1 and self.workers >= 0, "samples_per_demo >= 1 and workers >= 0")
         need(0.0 <= self.prompt_dropout <= 1.0, f"prompt_dropout must be in [0, 1], got {self.prompt_dropout}")
         need(self.shift >= 0, f"shift must be >= 0 pixels, got {self.shift}")
-        need(self.frame_shift >= 0, f"frame_shift must be >= 0 metres, got {self.frame_shift}")
-        need(0.0 <= self.cue_teacher <= 1.0, f"cue_teacher must be in [0, 1], got {self.cue_teacher}")
-        need(self.cue_lr_scale > 0, f"cue_lr_scale must be > 0, got {self.cue_lr_scale}")
-        need(0.0 <= self.cue_blind <= 1.0, f"cue_blind must be in [0, 1], got {self.cue_blind}")
         need(min(self.aux_weights.values()) >= 0, f"aux loss weights must be >= 0, got {self.aux_weights}")
         need(self.val_episodes >= 0 and self.val_every >= 0 and self.val_samples >= 1,
              "val_episodes >= 0, val_every >= 0, val_samples >= 1")
@@ -97,7 +101,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        d = dict(d)
+        d = drop_retired(d, RETIRED_TRAIN_FIELDS, "TrainConfig")
         if "betas" in d:
             d["betas"] = tuple(d["betas"])
         known = {f.name for f in dataclasses.fields(cls)}

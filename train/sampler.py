@@ -17,12 +17,6 @@ cropped back at a random offset, and each group's demo frames share one such off
 demo and the run moves every demo frame alike). The model then cannot key on exact pixels of the few training
 scenes. Offsets are drawn from (seed, k) like everything else, so resuming re-creates them.
 
-`frame_shift` (metres) moves the robot's frame per group: one random offset, up to +-frame_shift per axis, is added
-to the hand's position (`state_xyz` of the state) in the group's demo and in its observations alike. Where the hand
-is in absolute terms then stops telling where a task's object is (the few training layouts would otherwise let the
-model learn each task's grasp point by heart), while everything relative to the demo, such as its grasp point
-relative to the hand now (model/cues.py demo anchors), stays exact.
-
 `labels` adds each sample's simulator labels at its frame (`Sample.labels`, for train/aux.py; segmentation masks
 get the observation's crop offset): {} for an episode from a dataset without them.
 
@@ -63,8 +57,7 @@ class Sample:
 class InContextSampler:
     def __init__(self, store: EpisodeStore, episodes: list[int], horizon: int, spec: DemoSpec, seed: int = 0,
                  samples_per_demo: int = 1, prompt_dropout: float = 0.0, hold_last: bool = False,
-                 demo_episodes: list[int] | None = None, shift: int = 0, labels: bool = False,
-                 frame_shift: float = 0.0, state_xyz: tuple[int, ...] = (0, 1, 2)) -> None:
+                 demo_episodes: list[int] | None = None, shift: int = 0, labels: bool = False) -> None:
         if not episodes:
             raise ValueError("sampler: no training episodes")
         if samples_per_demo < 1:
@@ -73,9 +66,6 @@ class InContextSampler:
             raise ValueError(f"sampler: prompt_dropout must be in [0, 1], got {prompt_dropout}")
         if shift < 0:
             raise ValueError(f"sampler: shift must be >= 0 pixels, got {shift}")
-        if frame_shift < 0:
-            raise ValueError(f"sampler: frame_shift must be >= 0 metres, got {frame_shift}")
-        self.frame_shift, self.state_xyz = frame_shift, list(state_xyz)
         self.store, self.horizon, self.spec, self.seed = store, horizon, spec, seed
         self.samples_per_demo, self.prompt_dropout, self.hold_last = samples_per_demo, prompt_dropout, hold_last
         self.shift, self.labels = shift, labels
@@ -141,13 +131,6 @@ class InContextSampler:
         demo = np.random.default_rng([self.seed, k // self.samples_per_demo, 3]).integers(hi, size=2)
         return (int(obs[0]), int(obs[1])), (int(demo[0]), int(demo[1]))
 
-    def frame_offset(self, k: int) -> np.ndarray | None:
-        """Sample k's group's frame offset f32 [len(state_xyz)] in metres (frame_shift), None when off."""
-        if self.frame_shift <= 0:
-            return None
-        rng = np.random.default_rng([self.seed, k // self.samples_per_demo, 4])
-        return rng.uniform(-self.frame_shift, self.frame_shift, len(self.state_xyz)).astype(np.float32)
-
     def sample(self, k: int) -> Sample:
         ep, t, demo_ep = self.plan(k)
         full = self.store.episode(ep)
@@ -164,15 +147,7 @@ class InContextSampler:
             images = {cam: shift_crop(im, self.shift, offsets[0]) for cam, im in images.items()}
             demo = replace(demo, images={cam: shift_crop(f, self.shift, offsets[1]) for cam, f in demo.images.items()},
                            _hash=None)
-        state = full.state[t]
-        moved = self.frame_offset(k)
-        if moved is not None:
-            state = state.copy()
-            state[self.state_xyz] += moved
-            demo_state = demo.state.copy()
-            demo_state[:, self.state_xyz] += moved
-            demo = replace(demo, state=demo_state, _hash=None)
-        obs = {"images": images, "state": state, "prompt": "" if drop else full.prompt}
+        obs = {"images": images, "state": full.state[t], "prompt": "" if drop else full.prompt}
         labels = None
         if self.labels:
             labels = {k: v[t] for k, v in self.store.labels(ep).items()}

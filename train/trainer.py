@@ -61,23 +61,11 @@ class RunResult:
     step_losses: list[float] = field(default_factory=list)  # every optimizer step run in this call
 
 
-CUE_CHANNEL = ("cues.embed.", "cues.readout.")  # where the object cues enter the action side (model/cues.py)
-
-
-def _param_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float, cue_lr_scale: float = 1.0) -> list[dict]:
-    """AdamW groups: decay on weight matrices only (not biases, norms, embeddings). With cue_lr_scale != 1 the cue
-    channel (its embedding, and the readout gain if any) has a group of its own whose `lr_scale` the loop multiplies
-    the schedule by; at 1 there are the two groups of older runs, so they resume."""
-    own = cue_lr_scale != 1.0
-    in_channel = lambda n: own and any(c in n for c in CUE_CHANNEL)  # noqa: E731
-    cue = [p for n, p in params if in_channel(n)]
-    if own and not cue:
-        raise ValueError(f"cue_lr_scale {cue_lr_scale}: the model has no object cues (train with --object-cues)")
-    params = [(n, p) for n, p in params if not in_channel(n)]
+def _param_groups(params: list[tuple[str, nn.Parameter]], weight_decay: float) -> list[dict]:
+    """AdamW groups: decay on weight matrices only (not biases, norms, embeddings)."""
     decay = [p for n, p in params if p.ndim >= 2 and "embed" not in n]
     rest = [p for n, p in params if not (p.ndim >= 2 and "embed" not in n)]
-    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
-    return groups + ([{"params": cue, "weight_decay": 0.0, "lr_scale": cue_lr_scale}] if cue else [])
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
 
 
 class Trainer:
@@ -116,8 +104,6 @@ class Trainer:
         self._window = [0.0, 0]  # loss sum and count since the last loss row
         self._window_dims = [0.0] * self.model_config.action_dim  # per-action-dim loss sums since the last row
         self._window_aux = {k: 0.0 for k, w in config.aux_weights.items() if w} if self.aux is not None else {}
-        if self.model_config.object_cues:
-            self._window_aux["cue"] = 0.0
         self._elapsed = 0.0
 
     # ---- building ------------------------------------------------------------------------------------------
@@ -158,10 +144,7 @@ class Trainer:
             with torch.random.fork_rng(devices=[]):  # the heads' init must not move the run's RNG streams
                 torch.manual_seed(config.seed + 104729)
                 self.aux = AuxHeads(mcfg.context.width, mcfg.action.width, self.policy.vision.grid).to(dev).train()
-        if config.cue_blind and self.policy.cues is None:
-            raise ValueError(f"cue_blind {config.cue_blind}: the model has no object cues (train with --object-cues)")
-        self._loss_module = LossModule(self.policy, self.aux, config.aux_weights, config.cue_teacher,
-                                       config.cue_blind)
+        self._loss_module = LossModule(self.policy, self.aux, config.aux_weights)
         self.fsdp = config.fsdp and self.dist.enabled
         if config.fsdp and not self.dist.enabled:
             log.warning("--fsdp with one process: nothing to shard, training as usual")
@@ -180,7 +163,7 @@ class Trainer:
         named += [(f"aux.{n}", p) for n, p in (self.aux.named_parameters() if self.aux is not None else ())]
         self.params = [p for _, p in named]
         fused = dev.type == "cuda" and not self.fsdp
-        groups = _param_groups(named, config.weight_decay, config.cue_lr_scale)
+        groups = _param_groups(named, config.weight_decay)
         self.opt = torch.optim.AdamW(groups, lr=config.lr, betas=config.betas, eps=config.eps, fused=fused or None)
         self.ema = EMA(self.policy, config.ema_decay) if config.ema_decay else None
 
@@ -390,7 +373,7 @@ class Trainer:
             t0 = time.perf_counter()
             lr = cosine_lr(self.step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
             for g in self.opt.param_groups:
-                g["lr"] = lr * g.get("lr_scale", 1.0)
+                g["lr"] = lr
             total = torch.zeros((), device=d.device)
             dims = torch.zeros(self.model_config.pad_dim, device=d.device)
             for micro in range(cfg.grad_accum):
