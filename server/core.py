@@ -75,10 +75,18 @@ class _Stored:
     view: Any = None  # model DemoView when the server retargets and the demo came calibrated (retargeting.py)
 
 
+def _layout_map(layout: Any) -> dict | None:
+    """A RobotLayout as the metadata's map (lists, as it reads back from the wire); None: none declared."""
+    if layout is None:
+        return None
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in layout.to_dict().items()}
+
+
 def metadata_for(loaded: LoadedPolicy, config: ServerConfig) -> Metadata:
     """The metadata frame: the pinned keys, plus what was loaded ("weights": trained | random, "precision"), what
-    the checkpoint's state and actions mean ("semantics", from its training record; {} when unknown) and the optional
-    request features the model supports ("features": "rtc" for real-time chunking, flow head only)."""
+    the checkpoint's state and actions mean ("semantics", from its training record; {} when unknown), its robot
+    layout ("robot": model/layout.py's fields, None when it declares none) and the optional request features the
+    model supports ("features": "rtc" for real-time chunking, flow head only)."""
     c = loaded.policy.config
     features = [FEATURE_RTC] if getattr(loaded.policy, "supports_rtc", False) else []
     sampling = loaded.policy.sampling
@@ -90,7 +98,7 @@ def metadata_for(loaded: LoadedPolicy, config: ServerConfig) -> Metadata:
         demo_spec=DemoSpec(c.demo_frames, c.demo_states, c.demo_actions), limits=protocol_limits(config),
         extra={"attention": getattr(c, "attention", None), "weights": loaded.weights,
                "precision": loaded.precision, "semantics": loaded.semantics, "features": features,
-               "sampling": sampling.to_dict()},
+               "sampling": sampling.to_dict(), "robot": _layout_map(c.robot)},
     )
 
 

@@ -149,6 +149,23 @@ def test_a_prior_on_alohas_joint_space_is_refused_and_a_plain_model_serves_it():
     assert chunk.shape == (cfg.action_horizon, 14) and np.isfinite(chunk).all()
 
 
+def test_the_server_metadata_reports_the_checkpoints_layout():
+    """metadata["robot"]: the bundle's layout, as it reads back over the wire (a map of lists), LIBERO's; null for a
+    model that declares none (ALOHA's joints)."""
+    from contextflow.protocol.codec import packb, unpackb
+    from contextflow.server.app import metadata_for
+    from contextflow.server.config import ServerConfig
+    from contextflow.server.loading import LoadedPolicy
+
+    def meta(policy) -> dict:
+        return metadata_for(LoadedPolicy(policy, "trained", "test", "fp32"), ServerConfig()).to_dict()
+
+    robot = meta(load_checkpoint(BUNDLE))["robot"]
+    assert robot == unpackb(packb(robot)) and RobotLayout.from_dict(robot) == LIBERO
+    assert robot["hand_pos"] == [0, 1, 2] and robot["gripper_action"] == 6
+    assert meta(build_policy(get_config("tiny", state_dim=14, action_dim=14), seed=0))["robot"] is None
+
+
 def test_training_data_gets_libero_only_where_it_is_liberos():
     from contextflow.train.data import dataset_layout
 
