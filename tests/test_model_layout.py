@@ -164,6 +164,13 @@ def test_the_server_metadata_reports_the_checkpoints_layout():
     assert robot == unpackb(packb(robot)) and RobotLayout.from_dict(robot) == LIBERO
     assert robot["hand_pos"] == [0, 1, 2] and robot["gripper_action"] == 6
     assert meta(build_policy(get_config("tiny", state_dim=14, action_dim=14), seed=0))["robot"] is None
+    pytest.importorskip("grpc")
+    from contextflow.protocol.grpc_wire import metadata_proto
+
+    typed = metadata_proto({"robot": robot}).robot  # gRPC's ServerMetadata types it field by field
+    got = {f.name: getattr(typed, f.name) for f in typed.DESCRIPTOR.fields}
+    assert {k: list(v) if isinstance(robot[k], list) else v for k, v in got.items()} == robot
+    assert not metadata_proto({"robot": None}).HasField("robot")
 
 
 def test_training_data_gets_libero_only_where_it_is_liberos():
