@@ -76,45 +76,6 @@ def test_a_replay_that_misses_the_experts_run_is_refused(proxy, scene):
         proxy.probe(env, moved, 3, lambda obs: run.actions[3:53])
 
 
-def test_oracle_cues_are_the_labels_and_replace_the_estimate_for_one_call(proxy, scene):
-    """--oracle-cues: the true cues are what training's labels say (relative positions / CUE_UNIT_M); an infer
-    given them answers as a model whose estimate were them, and the next plain infer uses the estimate again."""
-    import torch
-
-    from contextflow.model import build_policy, get_config
-    from contextflow.model.cues import CUE_UNIT_M
-    from contextflow.protocol import Episode
-
-    env, run = scene
-    env.reset(run.index)
-    labels = env.labels()
-    cues = proxy.true_cues(env)
-    np.testing.assert_allclose(cues, np.concatenate([labels["target_pos"], labels["destination_pos"]]) / CUE_UNIT_M,
-                               atol=1e-6)
-    cfg = get_config("tiny", object_cues=True, cameras=tuple(env.cameras))  # the server resizes to its images
-    model = build_policy(cfg, seed=0)
-    with torch.no_grad():
-        model.cues.embed.weight.normal_(0, 0.5)  # a live channel (it starts closed)
-    policy = proxy.InProcessPolicy(model)
-    rng = np.random.default_rng(0)
-    frames = 8
-    policy.set_demo(Episode({c: rng.integers(0, 256, (frames, 64, 64, 3), dtype=np.uint8) for c in env.cameras},
-                            rng.normal(size=(frames, 8)).astype(np.float32),
-                            rng.normal(size=(frames, 7)).astype(np.float32), env.prompt))
-    obs = env.observation(render=True)
-    estimated = policy.infer(obs, 3)
-    own = policy.estimate
-    oracle = policy.infer(obs, 3, cues)
-    assert not np.allclose(estimated, oracle)
-    np.testing.assert_array_equal(policy.estimate, own)  # the model's own estimate is recorded under the oracle too
-    shifted = cues + np.array([0.3, 0, 0.4, 0, 0, 0]) / (CUE_UNIT_M * 100)  # the object 0.5 cm off, destination exact
-    assert proxy.cue_errors_cm(shifted, cues) == pytest.approx({"cue_object_cm": 0.5, "cue_destination_cm": 0.0})
-    np.testing.assert_array_equal(policy.infer(obs, 3), estimated)  # the estimate is back
-    given = torch.as_tensor(cues, dtype=torch.float32)[None]
-    model.cues.forward = lambda state_out: given  # what "the estimate were the true cues" means
-    np.testing.assert_array_equal(policy.infer(obs, 3), oracle)
-
-
 def test_the_demo_grasp_point_of_the_experts_own_run_is_its_close(proxy, scene):
     """The reference column: an expert episode shown as the demo has its grasp point where that expert closed."""
     from contextflow.protocol import Episode
@@ -124,24 +85,3 @@ def test_the_demo_grasp_point_of_the_experts_own_run_is_its_close(proxy, scene):
     state[:, :3] = run.hand
     demo = Episode({"image": np.zeros((len(run.hand), 8, 8, 3), np.uint8)}, state, run.actions, "demo")
     np.testing.assert_allclose(proxy.demo_grasp_point(demo), run.close_pos, atol=1e-5)
-
-
-def test_move_anchor_moves_the_cached_anchors_alone(proxy):
-    """--move-anchor: the session's anchors move along world x by the asked cm; the demo's KV stays as it was."""
-    import torch
-
-    from contextflow.model import build_policy, get_config
-    from contextflow.protocol import Episode
-
-    model = build_policy(get_config("tiny", object_cues=True, cue_source="demo"), seed=0)
-    policy = proxy.InProcessPolicy(model)
-    rng = np.random.default_rng(1)
-    actions = rng.normal(size=(8, 7)).astype(np.float32)
-    demo = Episode({c: rng.integers(0, 256, (8, 64, 64, 3), dtype=np.uint8) for c in model.config.cameras},
-                   rng.normal(size=(8, 8)).astype(np.float32), actions, "pick it up")
-    policy.set_demo(demo)
-    plain = policy.cache
-    policy.move_anchor = 5.0
-    policy.set_demo(demo)
-    np.testing.assert_allclose((policy.cache.anchor - plain.anchor).numpy(), [[0.05, 0, 0, 0.05, 0, 0]], atol=1e-6)
-    assert all(torch.equal(a, b) for a, b in zip(policy.cache.kv.keys, plain.kv.keys))

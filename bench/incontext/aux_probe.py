@@ -1,7 +1,6 @@
-"""Does the policy know where the demo's object is? A run trained with the aux heads (train/aux.py) or with object
-cues (model/cues.py) is asked, on labelled expert episodes of seen and held-out tasks, where the object the demo
-grasps is relative to the hand (block S's features through the cue estimate, or else the trained `pos` head) and,
-with the aux heads, which image patches show it (the `role` head on the demo-aware patches). Each frame's demo is
+"""Does the policy know where the demo's object is? A run trained with the aux heads (train/aux.py) is asked, on
+labelled expert episodes of seen and held-out tasks, where the object the demo grasps is relative to the hand (block
+S's features through the trained `pos` head) and which image patches show it (the `role` head on the demo-aware patches). Each frame's demo is
 another episode of its task, as in training.
 
     python bench/incontext/aux_probe.py --run runs/s16b/ckpt/contextflow \\
@@ -39,16 +38,14 @@ def load_run(run: Path):
     weights = load_file(str(step / "train_state" / "weights.safetensors"))
     aux = {k[len("aux."):]: v for k, v in weights.items() if k.startswith("aux.")}
     if not aux:
-        if policy.cues is None:
-            raise SystemExit(f"{run}: trained with neither --aux-* heads nor --object-cues: nothing to probe")
-        return policy, None, step
+        raise SystemExit(f"{run}: trained without the --aux-* heads: nothing to probe")
     heads = AuxHeads(cfg.context.width, cfg.action.width, policy.vision.grid)
     heads.load_state_dict(aux, strict=True)
     return policy, heads.eval(), step
 
 
 @torch.no_grad()
-def probe(policy, heads: AuxHeads | None, data: list[str], samples: int, seed: int) -> dict[str, dict]:
+def probe(policy, heads: AuxHeads, data: list[str], samples: int, seed: int) -> dict[str, dict]:
     cfg = policy.config
     reader = open_dataset(data)
     store = EpisodeStore(reader, cfg.image_size, 1 << 30)
@@ -61,30 +58,28 @@ def probe(policy, heads: AuxHeads | None, data: list[str], samples: int, seed: i
         tb = collate(batch, policy.collator)
         labels = collate_labels([s.labels for s in batch], cfg.cameras, cfg.image_size)
         feats = policy.compute_loss(tb, features=True)["features"]
-        where = policy.cues if policy.cues is not None else heads.pos  # the served estimate, when there is one
-        pred = where(feats["state"].float())[:, :3] * POS_UNIT_M
+        pred = heads.pos(feats["state"].float())[:, :3] * POS_UNIT_M
         err_cm = (pred - labels.pos[:, :3] * POS_UNIT_M).norm(dim=-1) * 100
         # before the expert's first close the object is still where it was placed: the part that needs finding
         first_close = {e: int(np.argmax(store.low_dim(e)[1][:, -1] > 0)) for e in eps}
         before = torch.tensor([s.frame < first_close[s.episode] for s in batch])
         shares = patch_histograms(labels.seg, policy.vision.grid, len(SEG_ROLES))[..., TARGET]  # [B, C, P]
         mostly = shares > 0.5
-        called = heads.role(feats["obs_patches"]).argmax(-1) == TARGET if heads is not None else None
+        called = heads.role(feats["obs_patches"]).argmax(-1) == TARGET
         out[task] = {"pos_err_cm_median": float(err_cm.median()), "before_close": int(before.sum()),
                      "pos_err_cm_median_before_close": float(err_cm[before].median()) if before.any() else None,
                      "distance_cm_median_before_close": float((labels.pos[before, :3] * POS_UNIT_M).norm(dim=-1)
                                                               .median() * 100) if before.any() else None,
                      "target_patches": int(mostly.sum()),
                      "target_patches_called_target": float(called[mostly].float().mean())
-                     if mostly.any() and called is not None else None,
+                     if mostly.any() else None,
                      "distance_cm_median": float((labels.pos[:, :3] * POS_UNIT_M).norm(dim=-1).median() * 100)}
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", required=True, help="a contextflow-train --out folder trained with --aux-* or "
-                    "--object-cues")
+    ap.add_argument("--run", required=True, help="a contextflow-train --out folder trained with --aux-*")
     ap.add_argument("--data", nargs="+", required=True, help="labelled datasets (contextflow-collect --labels)")
     ap.add_argument("--samples", type=int, default=64, help="frames per task")
     ap.add_argument("--seed", type=int, default=0)

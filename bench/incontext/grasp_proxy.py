@@ -11,7 +11,7 @@ the demo, and the chunk runs open loop until its first close command (or its end
 whose chunk closes at all), the distance (cm) between the hand at the predicted close and at the expert's close
 (median and mean over closing probes), and a combined median that counts a chunk that never closes by the hand's
 distance at its end (so never closing cannot game it). For reference, how far the demo's own grasp point (the hand at
-its first close) is from the expert's close: what copying the demo would score (model/cues.py, demo anchors).
+its first close) is from the expert's close: what copying the demo would score (model/localize.py demo_points).
 
 Three conditions: held-out tasks with their own demo, held-out tasks with the other held-out task of the suite's
 demo and prompt (diagnose.py --swap), seen tasks with their own demo. Demos are bench/incontext/run.sh's `demos`.
@@ -117,9 +117,9 @@ def summarize(rows: list[dict]) -> dict:
     closed = [r["dist_cm"] for r in rows if r["closes"]]
     every = [r["dist_cm"] for r in rows]
     offsets = sorted({r["offset"] for r in rows}, reverse=True)
-    cue = {f"{k}_median": float(np.median([r[k] for r in rows]))
-           for k in ("cue_object_cm", "cue_destination_cm", "demo_grasp_cm") if rows and all(k in r for r in rows)}
-    return {"probes": len(rows), "close_rate": len(closed) / max(len(rows), 1), **cue,
+    ref = {f"{k}_median": float(np.median([r[k] for r in rows]))
+           for k in ("demo_grasp_cm",) if rows and all(k in r for r in rows)}
+    return {"probes": len(rows), "close_rate": len(closed) / max(len(rows), 1), **ref,
             "median_cm": float(np.median(closed)) if closed else None,
             "mean_cm": float(np.mean(closed)) if closed else None,
             "combined_median_cm": float(np.median(every)) if every else None,
@@ -150,8 +150,6 @@ class InProcessPolicy:
         self.policy = policy
         self.meta = metadata_for(LoadedPolicy(policy, "trained", "grasp proxy", "fp32"), ServerConfig())
         self.cache, self.prompt = None, ""
-        self.estimate: np.ndarray | None = None  # object-cue models: the last infer's own cue estimate [CUE_DIM]
-        self.move_anchor = 0.0  # cm along world x (cue_source="demo" models; --move-anchor)
 
     def set_demo(self, demo: Episode) -> None:
         from contextflow.protocol.messages import parse_episode
@@ -159,67 +157,23 @@ class InProcessPolicy:
         episode = parse_episode(demo.to_wire(), self.meta)
         self.cache, self.prompt = self.policy.encode_demo(episode.to_wire()), episode.prompt
         self.demo_grasp = demo_grasp_point(episode)
-        if self.move_anchor and self.cache.anchor is not None:  # --move-anchor: the anchors alone, not the demo
-            import torch
 
-            along_x = torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0, 0.0])  # the grasp and the release alike
-            self.cache.anchor = self.cache.anchor + self.move_anchor / 100 * along_x
-
-    def infer(self, obs: dict, seed: int, cues: np.ndarray | None = None) -> np.ndarray:
-        """`cues` (object-cue models, --oracle-cues): the model's cue estimate replaced by these values, an
-        intervention that asks whether the action expert follows the cue it is given."""
+    def infer(self, obs: dict, seed: int) -> np.ndarray:
         from contextflow.protocol.messages import parse_observation
 
         o = parse_observation({**obs, "prompt": self.prompt}, self.meta)  # the demo's task string (swap: its own)
-        estimate = self.policy.cues.forward if self.policy.cues is not None else None
-        if estimate is not None:
-            import torch
-
-            given = None if cues is None else torch.as_tensor(cues, dtype=torch.float32)[None]
-
-            def recorded(state_out):  # keeps the model's own estimate, also when the given cues replace it
-                own = estimate(state_out)
-                self.estimate = own[0].detach().numpy().copy()
-                return own if given is None else given.expand(len(state_out), -1)
-            self.policy.cues.forward = recorded
-        try:
-            return self.policy.sample_actions([o.to_model(self.prompt)], [self.cache],
-                                              noise=self.policy.make_noise([seed]))[0]
-        finally:
-            if estimate is not None:
-                self.policy.cues.forward = estimate
-
-
-def true_cues(env) -> np.ndarray:
-    """The scene's task object and destination relative to the hand, in the cues' units (what training labels)."""
-    from contextflow.model.cues import CUE_UNIT_M
-
-    obj, dest = env.target_and_destination()
-    hand = env.eef_pos()
-    return np.concatenate([env.body_pose(obj)[0] - hand, env.body_pose(dest)[0] - hand]) / CUE_UNIT_M
+        return self.policy.sample_actions([o.to_model(self.prompt)], [self.cache],
+                                          noise=self.policy.make_noise([seed]))[0]
 
 
 def demo_grasp_point(episode: Episode) -> np.ndarray:
-    """Where the demo (as the model sees it: subsampled) has the hand when it first closes the gripper, world xyz:
-    model/cues.py's demo anchor, the reference "copy the demo's grasp point" is measured by."""
-    import torch
+    """Where the demo (as the model sees it: subsampled) has the hand when it first closes the gripper, world xyz
+    (model/localize.py demo_points, LIBERO's layout; the demo's last position if it never closes): the reference
+    "copy the demo's grasp point" is measured by."""
+    from contextflow.model.localize import demo_points
 
-    from contextflow.model.cues import demo_anchor
-    from contextflow.model.normalize import NormStats
-
-    s, a = (torch.as_tensor(x, dtype=torch.float32)[None] for x in (episode.state, episode.actions))
-    stats = NormStats.identity(s.shape[-1], a.shape[-1])
-    mask = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
-    return demo_anchor(s, mask(s), a, mask(a), stats, a.shape[-1])[0, :3].numpy()
-
-
-def cue_errors_cm(estimate: np.ndarray, truth: np.ndarray) -> dict:
-    """How far the model's cue estimate puts the task's object and its destination from where they are (cm)."""
-    from contextflow.model.cues import CUE_UNIT_M
-
-    err = (estimate - truth).reshape(2, 3)
-    return {"cue_object_cm": float(np.linalg.norm(err[0]) * CUE_UNIT_M * 100),
-            "cue_destination_cm": float(np.linalg.norm(err[1]) * CUE_UNIT_M * 100)}
+    points = demo_points(episode.state, episode.actions)
+    return np.asarray(episode.state[-1, :3] if points is None else points[0], np.float64)
 
 
 def load_policy(ckpt: Path, random: bool):
@@ -248,17 +202,14 @@ def table(name: str, rows: list[dict]) -> str:
         return "-" if x is None else f"{x:.1f}"
 
     offsets = list(rows[-1]["combined_median_cm_by_offset"])
-    cues = "cue_object_cm_median" in rows[-1]  # object-cue models: the estimate's error, median cm
     lines = [f"{name}:", "| task | demo | probes | close rate | median cm | mean cm | combined median cm | "
-             f"combined median cm at t_c - {' / '.join(offsets)} | demo's grasp point, cm |"
-             + (" cue error cm, object / destination |" if cues else ""),
-             "|---|---|---|---|---|---|---|---|---|" + ("---|" if cues else "")]
+             f"combined median cm at t_c - {' / '.join(offsets)} | demo's grasp point, cm |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for s in rows:
         by = " / ".join(cm(s["combined_median_cm_by_offset"].get(o)) for o in offsets)
-        cue = f" {cm(s.get('cue_object_cm_median'))} / {cm(s.get('cue_destination_cm_median'))} |" if cues else ""
         lines.append(f"| {short(s['task'])} | {short(s['demo'])} | {s['probes']} | {s['close_rate']:.0%} | "
                      f"{cm(s['median_cm'])} | {cm(s['mean_cm'])} | {cm(s['combined_median_cm'])} | {by} | "
-                     f"{cm(s.get('demo_grasp_cm_median'))} |{cue}")
+                     f"{cm(s.get('demo_grasp_cm_median'))} |")
     return "\n".join(lines)
 
 
@@ -289,13 +240,6 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, help="default: the model's")
     ap.add_argument("--render-size", type=int, default=128)
     ap.add_argument("--no-fast-render", dest="fast_render", action="store_false")
-    ap.add_argument("--oracle-cues", action="store_true", help="object-cue models: feed the scene's true cues instead "
-                    "of the model's estimate (does the action expert follow them?); held_out and seen conditions")
-    ap.add_argument("--move-anchor", type=float, default=0.0, metavar="CM",
-                    help="cue_source='demo' models: move the demo's grasp and release anchors by CM along world x "
-                         "(the demo itself unchanged): if the actions follow the anchors, the proxy grows by ~CM")
-    ap.add_argument("--blind-actions", action="store_true", help="object-cue models: the action tokens sample "
-                    "without the current scene (model/cues.py), so the cues alone tell them where the object is")
     args = ap.parse_args()
     if args.tables:
         result = json.loads(args.tables.read_text())
@@ -303,22 +247,12 @@ def main() -> None:
         return
     if args.demos is None or args.out is None:
         ap.error("--demos and --out are required (unless --tables)")
-    if args.oracle_cues and "wrong_demo" in args.conditions:
-        ap.error("--oracle-cues: the true cues are the scene's task's; pass --conditions held_out seen")
 
     import torch
 
     torch.set_num_threads(1)
     started = time.perf_counter()
     policy = InProcessPolicy(load_policy(args.ckpt, args.random))
-    for flag, asked in (("--oracle-cues", args.oracle_cues), ("--blind-actions", args.blind_actions)):
-        if asked and policy.policy.cues is None:
-            ap.error(f"{flag}: {args.ckpt} has no object cues (trained without --object-cues)")
-    policy.policy.blind_actions = args.blind_actions or policy.policy.config.blind_actions
-    if args.move_anchor and policy.policy.config.cue_source != "demo":
-        ap.error(f"--move-anchor: {args.ckpt} does not take its cues from the demo (cue_source 'demo')")
-    policy.move_anchor = args.move_anchor
-    has_cues = policy.policy.cues is not None
     meta, spec = policy.meta, get_sim("libero")
     image_size = (args.image_size,) * 2 if args.image_size else tuple(meta.image_size)
     scenes = []  # (suite, task, [(condition, the task whose demo it is shown)])
@@ -346,17 +280,9 @@ def main() -> None:
             for run in runs:
                 for t in probe_frames(run.close_step, args.offsets):
                     seed = noise_seed(args.noise_seed, f"{suite}/{task}", run.index, t)
-                    cue_row = {}
-
-                    def chunk_for(obs, _s=seed):  # called at frame t, before the chunk moves the hand
-                        truth = true_cues(env) if has_cues else None
-                        chunk = policy.infer(obs, _s, truth if args.oracle_cues else None)
-                        if has_cues and condition != "wrong_demo":  # there the demo's object is another one
-                            cue_row.update(cue_errors_cm(policy.estimate, truth))
-                        return chunk
-                    row = probe(env, run, t, chunk_for)
+                    row = probe(env, run, t, lambda obs, _s=seed: policy.infer(obs, _s))
                     rows.append({"condition": condition, "suite": suite, "task": env.prompt, "demo": demo.prompt,
-                                 "expert_close_step": run.close_step, **row, **cue_row,
+                                 "expert_close_step": run.close_step, **row,
                                  "demo_grasp_cm": float(np.linalg.norm(policy.demo_grasp - run.close_pos) * 100)})
                     bar.update(1)
         env.close()
@@ -364,8 +290,7 @@ def main() -> None:
     seconds = time.perf_counter() - started
     result = {"ckpt": str(args.ckpt), "weights": "random" if args.random else "trained", "episodes": args.episodes,
               "first_episode": args.first_episode, "offsets": args.offsets, "seed": args.seed,
-              "noise_seed": args.noise_seed, "oracle_cues": args.oracle_cues, "move_anchor_cm": args.move_anchor,
-              "blind_actions": args.blind_actions, "render_size": args.render_size, "fast_render": args.fast_render,
+              "noise_seed": args.noise_seed, "render_size": args.render_size, "fast_render": args.fast_render,
               "image_size": list(image_size), "seconds": round(seconds, 1),
               "summaries": summaries(rows, args.conditions), "probes": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
