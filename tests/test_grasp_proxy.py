@@ -4,14 +4,13 @@ reproduce the expert's run is refused."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import load_script
 from sim_fixtures import needs_libero
 
 pytestmark = needs_libero
@@ -20,11 +19,7 @@ PROXY = Path(__file__).resolve().parents[1] / "bench" / "incontext" / "grasp_pro
 
 @pytest.fixture(scope="module")
 def proxy():
-    spec = importlib.util.spec_from_file_location("grasp_proxy", PROXY)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    return load_script(PROXY)
 
 
 @pytest.fixture(scope="module")

@@ -3,21 +3,18 @@ replaces an earlier one's, and swapped-demo, destination and other-distance poin
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from conftest import load_script
 
 SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "incontext" / "paper_table.py"
 
 
 @pytest.fixture(scope="module")
 def table():
-    spec = importlib.util.spec_from_file_location("paper_table", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(SCRIPT)
 
 
 def point(method: str, distance: float, wins: list[bool], moved: str = "target", prompt: str = "task a") -> dict:

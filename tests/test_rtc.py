@@ -7,8 +7,6 @@ and the bundled checkpoint's action prior followed through the wire at every cor
 from __future__ import annotations
 
 import asyncio
-import importlib.util
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -16,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ServerProcess, infer_together, make_episode, make_obs
+from conftest import ServerProcess, infer_together, load_script, make_episode, make_obs
 from websockets.sync.client import connect
 
 from contextflow.client import AsyncContextFlowClient, ChunkExecutor, ContextFlowClient, InvalidRequestError
@@ -426,11 +424,7 @@ def test_demo_obs_joint_attention_is_guided_too(rtc_meta):
 @pytest.fixture(scope="module")
 def bench():
     """bench/rtc_bench.py, whose `continuity` is the measurement (docs/RTC.md cites its command)."""
-    spec = importlib.util.spec_from_file_location("rtc_bench", ROOT / "bench" / "rtc_bench.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script(ROOT / "bench" / "rtc_bench.py")
 
 
 @pytest.fixture(scope="module")

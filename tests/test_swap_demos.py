@@ -3,11 +3,11 @@ prompt, and contextflow-eval's demo loader matches it to the task it is evaluate
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_script
 
 from contextflow.protocol import Episode
 from contextflow.sim_clients.evaluate import load_demos
@@ -17,10 +17,7 @@ SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "incontext" / "swap_dem
 
 @pytest.fixture(scope="module")
 def swap():
-    spec = importlib.util.spec_from_file_location("swap_demos", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(SCRIPT)
 
 
 def episode(prompt: str, steps: int, value: int) -> Episode:
