@@ -274,7 +274,9 @@ def test_event_loop_stays_responsive_during_a_long_model_call(episode_file, meta
         busy_s = time.perf_counter() - started
         assert all(r["actions"].shape == (50, 7) for r in replies)
         assert max(r["server_timing"]["infer_ms"] for r in replies) > 200
-        assert responsive_s < 0.25 < busy_s, (responsive_s, busy_s)
+        # relative, not absolute: on a loaded box both stretch (0.43 s against 2.0 s beside two evaluations); a
+        # blocked loop would answer only once the batch is done, responsive_s ~ busy_s
+        assert responsive_s < busy_s / 3, (responsive_s, busy_s)
     finally:
         for ws in sessions:
             ws.close()
