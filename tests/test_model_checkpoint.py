@@ -86,6 +86,14 @@ def test_retired_training_fields_load_at_their_no_op_values_and_are_refused_othe
             TrainConfig.from_dict({**base, field: asked})
 
 
+def test_training_config_refuses_unknown_keys_as_the_model_config_does():
+    from contextflow.train.recipes import TrainConfig
+
+    base = TrainConfig(recipe="tiny", model="tiny").to_dict()
+    with pytest.raises(ValueError, match=r"TrainConfig: unknown keys \['learning_rate'\]"):
+        TrainConfig.from_dict({**base, "learning_rate": 1e-3})
+
+
 def test_loaded_weights_sit_in_their_own_aligned_storage(saved):
     """safetensors' views sit at the file's byte offsets (often not 64-byte aligned); loading copies each tensor."""
     _, path = saved

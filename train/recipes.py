@@ -105,7 +105,10 @@ class TrainConfig:
         if "betas" in d:
             d["betas"] = tuple(d["betas"])
         known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        unknown = sorted(set(d) - known)
+        if unknown:  # as ModelConfig.from_dict: a key this code does not know is a run it cannot reproduce
+            raise ValueError(f"TrainConfig: unknown keys {unknown}")
+        return cls(**d)
 
 
 RECIPES: dict[str, TrainConfig] = {
