@@ -5,9 +5,9 @@ that looks from one that replays (LIBERO's own layouts move objects 1-2 cm).
         --methods expert prior oracle model --ckpt checkpoints/default
     python bench/incontext/displacement.py --out runs/disp --move destination --distances 10 --methods prior oracle
 
-Per task one demo is recorded by the scripted expert from init state 45 or the next it solves (unmoved; kept under OUT/demos and
-reused), then each method runs trials from init states 0..N-1 (`--first-trial F`: F..F+N-1) with the object (`--move target`), the destination or
-both moved by each distance (contextflow-eval's move: seeded direction per trial, collision-free, settled):
+Per task one demo is recorded by the scripted expert from init state 45 or the next it solves (unmoved; kept under
+OUT/demos and reused), then each method runs trials from init states 0..N-1 (`--first-trial F`: F..F+N-1) with the
+object (`--move target`), the destination or both moved by each distance (contextflow-eval's move: seeded direction per trial, collision-free, settled):
 
 - `expert`: the scripted expert, reading the sim's state (the ceiling);
 - `prior`: the `demo_track` action prior alone, no model (what `correction_scale` 0 serves; model/prior.py);
@@ -41,7 +41,7 @@ from contextflow.protocol import Episode
 from contextflow.sim_clients.collect import episode_rng
 from contextflow.model.localize import DemoView
 from contextflow.sim_clients.displace import Move, Unplaceable
-from contextflow.sim_clients.evaluate import EvalConfig, evaluate
+from contextflow.sim_clients.evaluate import EvalConfig, evaluate, expert_demo
 from contextflow.sim_clients.rollout import ExpertAgent, run_episode
 from contextflow.sim_clients.sims import get_sim
 
@@ -57,7 +57,6 @@ LABELS = {"expert": "scripted expert", "prior": "the demo replayed (the prior al
           "model": "checkpoint served, replaying", "model --retarget localize": "checkpoint served, retargeting",
           "model --retarget localize --correction-scale 0": "served, retargeting, no correction"}
 DEMO_INDEX = 45  # the demos' init state: no trial (0-19) uses it
-DEMO_ATTEMPTS = 5
 IMAGE_SIZE, RENDER_SIZE = 64, 128  # bench/incontext/run.sh's collection and evaluation
 
 
@@ -78,16 +77,9 @@ def record_demos(folder: Path, tasks, seed: int) -> dict[str, tuple[Episode, dic
         if not npz.exists():
             npz.parent.mkdir(parents=True, exist_ok=True)
             # the first init state from DEMO_INDEX on that the expert solves (LIBERO-10's weaker experts miss some)
-            for index in range(DEMO_INDEX, DEMO_INDEX + DEMO_ATTEMPTS):
-                rec = run_episode(env, index, ExpertAgent(spec.make_expert(env), episode_rng(seed, task, index)),
-                                  render_every=1)
-                if rec.success:
-                    break
-            else:
-                raise RuntimeError(f"the expert failed the demo of {env.prompt!r} (init states {DEMO_INDEX}-"
-                                   f"{DEMO_INDEX + DEMO_ATTEMPTS - 1})")
+            demo, index = expert_demo(spec, env, DEMO_INDEX, seed, task)
             env.reset(index)
-            rec.to_episode().save(npz)
+            demo.save(npz)
             npz.with_suffix(".json").write_text(json.dumps({**object_positions(env), "init_state": index}))
         out[task_key(env.prompt)] = (Episode.load(npz), json.loads(npz.with_suffix(".json").read_text()))
         env.close()
