@@ -4,8 +4,11 @@ An array travels as a map with *bytes* keys: b"__ndarray__": True, b"data": raw 
 b"dtype": numpy dtype string ("<f4", "|u1"), b"shape": list of ints. A numpy scalar is
 {b"__npgeneric__": True, b"data": value, b"dtype": str}. A map whose keys are *str* "__ndarray__" is a plain map.
 
-Decoding builds read-only arrays on the received bytes (no copy) and never unpickles: object, void and complex
-dtypes, unknown msgpack extension types, and arrays whose shape disagrees with their byte length are refused.
+Decoding copies each array's bytes once (msgpack hands every `bin` over as its own `bytes`, cut from the frame) and
+builds a read-only array on that copy, with no second one; it never unpickles: object, void and complex dtypes,
+unknown msgpack extension types, and arrays whose shape disagrees with their byte length are refused. (The one copy
+costs what it takes to read the frame: 0.03 ms for two 224 px images, 19 ms for 32 MiB, on the 2-core CI box; a
+frame-backed decoder would save that only for demos, which are sent once.)
 Decoding is bounded in work and memory: a frame may hold at most `max_elements` msgpack elements (every array and
 map, plus the items each holds), counted as they are built, so a frame of a million 1-byte empty arrays is refused
 after `max_elements` of them instead of costing ~70x its size in Python objects.
@@ -85,7 +88,7 @@ def _decode(obj: dict) -> Any:
 
 def array_from_parts(dtype_name: Any, shape: Any, data: Any) -> np.ndarray:
     """An array from its dtype string, shape (list of ints) and raw C-order bytes, with the wire's rules (refused:
-    ProtocolError); a read-only view on `data`, no copy. The msgpack decoder and the gRPC Tensor use it."""
+    ProtocolError); a read-only view on `data` itself, no copy. The msgpack decoder and the gRPC Tensor use it."""
     dtype = _parse_dtype(dtype_name)
     if type(shape) is not list or len(shape) > _MAX_NDIM or not all(type(n) is int and n >= 0 for n in shape):
         raise ProtocolError(f"array shape must be a list of at most {_MAX_NDIM} non-negative ints", "shape")

@@ -1,4 +1,4 @@
-"""The codec: openpi's array layout byte for byte, zero-copy decoding, and every refusal."""
+"""The codec: openpi's array layout byte for byte, decoding with one copy (msgpack's), and every refusal."""
 
 import msgpack
 import numpy as np
@@ -61,11 +61,28 @@ def test_str_keyed_map_is_not_an_array():
     assert isinstance(out, dict) and out["__ndarray__"] is True
 
 
-def test_decoding_is_zero_copy_and_read_only():
+def test_decoding_copies_each_array_once_and_is_read_only():
+    """What protocol/codec.py claims: msgpack copies an array's bytes out of the frame (one copy: the array shares no
+    memory with the frame), and the array is a read-only view on that copy (no second one)."""
     frame = packb({"x": np.arange(1000, dtype=np.float32)})
     out = unpackb(frame)["x"]
     assert not out.flags.writeable and not out.flags.owndata
-    assert isinstance(out.base, (bytes, memoryview)) or out.base is not None
+    assert not np.shares_memory(out, np.frombuffer(frame, np.uint8))  # msgpack's copy
+    base = out.base
+    while isinstance(base, np.ndarray):
+        base = base.base
+    assert type(base) is bytes and len(base) == out.nbytes  # on that copy itself, the array's bytes and no more
+    assert np.shares_memory(out, np.frombuffer(base, np.uint8))
+
+
+def test_an_array_from_its_parts_is_a_view_on_the_bytes_given():
+    """array_from_parts (the msgpack decoder's and the gRPC Tensor's) makes no copy of its own."""
+    from contextflow.protocol.codec import array_from_parts
+
+    data = np.arange(24, dtype="<i4").tobytes()
+    out = array_from_parts("<i4", [2, 3, 4], data)
+    assert np.shares_memory(out, np.frombuffer(data, np.uint8)) and not out.flags.writeable
+    np.testing.assert_array_equal(out, np.arange(24).reshape(2, 3, 4))
 
 
 @pytest.mark.parametrize("dtype", ["|O", "|V8", "<c8", "<c16"])
