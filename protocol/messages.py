@@ -416,7 +416,16 @@ def _calibration(d: Any, field: str, meta: Metadata) -> dict[str, np.ndarray]:
         p = _numeric(value, f"{field}.{cam}", 2, "a [3, 4] projection matrix")
         if p.shape != (3, 4):
             raise expected(f"{field}.{cam}", "a [3, 4] projection matrix", p)
-        out[cam] = np.asarray(value, dtype=np.float64)
+        p = np.asarray(value, dtype=np.float64)
+        # finite (_numeric) but degenerate: no pinhole camera; every localization on it would divide by zero
+        if not p.any():
+            raise ValidationError("expected a [3, 4] pinhole projection, got all zeros", f"{field}.{cam}")
+        rank, left = np.linalg.matrix_rank(p), np.linalg.matrix_rank(p[:, :3])
+        if rank < 3 or left < 3:
+            raise ValidationError(
+                f"expected a [3, 4] pinhole projection (rank 3, its left [3, 3] block invertible), got rank {rank} "
+                f"with a left block of rank {left}", f"{field}.{cam}")
+        out[cam] = p
     return out
 
 

@@ -214,3 +214,22 @@ def test_demo_hash_same_for_full_and_presubsampled():
     full = parse_request({"op": "set_demo", "demo": demo(T=300)}, META).episode
     pre = parse_request({"op": "set_demo", "demo": full.to_wire()}, META).episode
     assert isinstance(full, Episode) and full.content_hash() == pre.content_hash()
+
+
+GOOD_PROJECTION = np.array([[40.0, 0, 16, 1], [0, 40, 16, 2], [0, 0, 1, 1.5]])  # a pinhole, rank 3
+
+
+@pytest.mark.parametrize("projection,text", [
+    (np.zeros((3, 4)), "all zeros"),
+    (np.vstack([GOOD_PROJECTION[:2], GOOD_PROJECTION[0] - 2 * GOOD_PROJECTION[1]]), "got rank 2"),
+    (np.outer([1.0, 0.5, 2.0], GOOD_PROJECTION[2]), "got rank 1"),
+    (np.hstack([GOOD_PROJECTION[:, :2], GOOD_PROJECTION[:, :1], GOOD_PROJECTION[:, 3:]]), "left block of rank 2"),
+    (np.full((3, 4), np.nan), "finite"),
+], ids=["zeros", "rank 2", "rank 1", "no camera centre", "nan"])
+def test_a_degenerate_calibration_is_refused_naming_the_camera(projection, text):
+    """Finite but no pinhole camera (every localization on it divides by zero): invalid_field
+    demo.calibration.<camera>, before any model work."""
+    refused({"op": "set_demo", "demo": demo(calibration={"image": projection})}, "invalid_field",
+            "demo.calibration.image", text)
+    ok = parse_request(unpackb(packb({"op": "set_demo", "demo": demo(calibration={"image": GOOD_PROJECTION})})), META)
+    assert ok.episode.calibration["image"].shape == (3, 4)
