@@ -29,7 +29,33 @@ def demo_view(policy: Any, episode: Any) -> Any:
         return None
     from ..model.localize import DemoView
 
-    return DemoView.of(episode.to_wire(), policy.config.cameras, policy.config.robot)
+    view = DemoView.of(episode.to_wire(), policy.config.cameras, policy.config.robot)
+    if view is not None:
+        _refuse_unseen(view)
+    return view
+
+
+def _refuse_unseen(view: Any) -> None:
+    """At set_demo: refused (invalid_field `demo.calibration.<camera>`) when the camera cannot see what localizing
+    looks for, the demo's grasp point and its release point's foot: behind the camera (w, the projection's third
+    row, is the point's depth: at most 0 behind; docs/PROTOCOL.md §5.2), or not back onto its own plane from its
+    pixel (a camera at the table's height sees the plane edge-on)."""
+    from ..protocol import ValidationError
+
+    cam = view.calibration
+    for name, point in (("grasp", view.grasp), ("release", np.array([*view.release[:2], view.grasp[2]]))):
+        depth = float(cam.projection[2, :3] @ point + cam.projection[2, 3])
+        try:
+            back = cam.on_plane(cam.project(point), float(point[2])) if depth > 0 else None
+        except np.linalg.LinAlgError:
+            back = None
+        if back is None or not np.linalg.norm(back - point) < 1e-3:
+            where = (f"behind the camera (w = {depth:.3g}; w is the depth, positive in front)" if not depth > 0
+                     else "on a plane the camera sees edge-on")
+            raise ValidationError(
+                f"expected a calibration of a camera that sees the demo's {name} point {np.round(point, 3).tolist()} "
+                f"(m, where the hand {'closed' if name == 'grasp' else 'opened'}); this one has it {where}",
+                f"demo.calibration.{view.camera}")
 
 
 def localize(policy: Any, key: str, cache: Any, view: Any, images: dict[str, np.ndarray]) -> Localized:

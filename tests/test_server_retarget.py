@@ -24,7 +24,7 @@ def prior_ckpt(tmp_path_factory):
     moved path's, whatever the random weights say) and retargeting."""
     from contextflow.model import build_policy, save_checkpoint
     from contextflow.model.config import get_config
-    from contextflow.model.layout import LIBERO
+    from contextflow.robots.libero import LAYOUT as LIBERO
 
     policy = build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO), seed=5)
     policy.set_sampling(policy.sampling.replace(correction_scale=0.0, retarget="localize"))
@@ -80,12 +80,13 @@ def test_the_first_observation_of_an_episode_is_localized_and_answered_with_the_
         meta = client.meta
         wire = parse_episode(demo().to_wire(), meta)
         from contextflow.model.localize import DemoView
+        from contextflow.robots.libero import LAYOUT as LIBERO
 
-        d_obj, d_dest = DemoView.of(wire.to_wire(), meta.cameras).locate(parse_observation(obs, meta).images)
+        d_obj, d_dest = DemoView.of(wire.to_wire(), meta.cameras, LIBERO).locate(parse_observation(obs, meta).images)
         np.testing.assert_allclose(found["object_m"], d_obj, atol=1e-9)
         from contextflow.model.retarget import retargeted
 
-        cache = retargeted(policy.encode_demo(wire.to_wire()), d_obj, d_dest, policy.norm_stats)
+        cache = retargeted(policy.encode_demo(wire.to_wire()), d_obj, d_dest, policy.norm_stats, LIBERO)
         want = policy.sample_actions([parse_observation(obs, meta).to_model(wire.prompt)], [cache])[0]
         np.testing.assert_allclose(actions, want, atol=1e-5)
         unmoved = policy.sample_actions([parse_observation(obs, meta).to_model(wire.prompt)],
@@ -157,3 +158,45 @@ def test_retargeting_a_model_without_a_prior_is_refused_at_start(tiny_ckpt):
                           "--retarget", "localize"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2
     assert "need a model with an action_prior" in out.stderr
+
+
+def behind(projection: np.ndarray, size: int = SIDE) -> np.ndarray:
+    """The test camera turned half round about its own vertical axis (x and z reversed, K F K^-1 P): still a
+    pinhole, but looking away from the table, so the demo's grasp point is behind it. The point still projects to a
+    pixel in the image (mirrored), so only the depth's sign tells."""
+    f = 0.5 * size / np.tan(np.radians(22.5))  # camera()'s intrinsics
+    k = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1]])
+    return k @ np.diag([-1.0, 1.0, -1.0]) @ np.linalg.inv(k) @ projection
+
+
+@pytest.mark.parametrize("what", ["all zeros", "rank 2", "rank 1", "grasp behind the camera", "negative w"])
+def test_a_degenerate_calibration_is_refused_at_set_demo_and_the_session_goes_on(server, what):
+    """A finite projection that cannot see the demo's grasp point: refused as invalid_field naming the camera's
+    calibration, at set_demo; the session then serves a good demo, and no request ever failed as `internal`."""
+    p = camera(SIDE).projection
+    bad = {"all zeros": np.zeros((3, 4)),
+           "rank 2": np.vstack([p[:2], p[0] + p[1]]),
+           "rank 1": np.outer([1.0, 2.0, 3.0], p[0]),
+           "grasp behind the camera": behind(p),
+           "negative w": -p}[what]  # the same pixels, but w is the depth (docs/PROTOCOL.md §5.2): "behind"
+    internal = server.metric('contextflow_errors_total{code="internal"}')
+    with ContextFlowClient(server.url) as client:
+        episode = demo()
+        episode.calibration = {"image": bad}
+        with pytest.raises(Exception, match=r"demo\.calibration\.image") as err:
+            client.set_demo(episode)
+        assert getattr(err.value, "code", None) == "invalid_field", err.value
+        client.set_demo(demo())  # the session goes on
+        assert client.infer({**observation(MOVE), "episode_start": True}).shape == (50, 7)
+        assert np.linalg.norm(np.array(client.last_reply["retarget"]["object_m"])[:2] - MOVE[:2]) < 0.02
+    assert server.metric('contextflow_errors_total{code="internal"}') == internal == 0, server.log()[-3000:]
+
+
+def test_a_calibration_at_another_positive_scale_is_the_same_camera(server):
+    """2.5 P is the camera P (the same pixels, w still the depth up to scale): accepted and localized alike."""
+    with ContextFlowClient(server.url) as client:
+        episode = demo()
+        episode.calibration = {"image": 2.5 * camera(SIDE).projection}
+        client.set_demo(episode)
+        client.infer({**observation(MOVE), "episode_start": True})
+        assert np.linalg.norm(np.array(client.last_reply["retarget"]["object_m"])[:2] - MOVE[:2]) < 0.02
