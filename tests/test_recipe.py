@@ -23,14 +23,27 @@ RECIPES = recipe_run.load()
 RUNS = sorted(RECIPES["runs"])
 
 
-def record_file(run: str, name: str) -> str | None:
-    """A file of the folder `run` wrote: from the working tree, or from the commit that bundled it (None when this
-    is not a git checkout holding that commit)."""
+# A copy of each bundled-and-replaced record (train_config.json, config.json and loss.csv's header and last row), so
+# a shallow clone (CI's) checks every run as a full one does; where the history holds the commit, the copy is checked
+# against it on every read.
+RECORD_COPIES = ROOT / "tests" / "data" / "recipe_records"
+
+
+def record_file(run: str, name: str) -> str:
+    """A file of the folder `run` wrote: from the working tree, or from the commit that bundled it (its committed
+    copy under tests/data/recipe_records, the same as the commit's where this checkout's history holds it); for
+    loss.csv of an old commit, its header and last row."""
     commit, _, folder = RECIPES["runs"][run]["record"].rpartition(":")
     if not commit:
         return (ROOT / folder / name).read_text()
+    copy = RECORD_COPIES / commit / folder / (name.replace(".csv", "_last_row.csv") if name == "loss.csv" else name)
+    assert copy.exists(), f"{copy.relative_to(ROOT)}: no copy of {commit}:{folder}/{name} (git show writes it)"
+    text = copy.read_text()
     got = subprocess.run(["git", "show", f"{commit}:{folder}/{name}"], cwd=ROOT, capture_output=True, text=True)
-    return got.stdout if got.returncode == 0 else None
+    if got.returncode == 0:  # a full clone: the copy is the commit's (loss.csv: its header and last row)
+        lines = got.stdout.splitlines(keepends=True)
+        assert text == (lines[0] + lines[-1] if name == "loss.csv" else got.stdout), f"{copy} differs from {commit}"
+    return text
 
 
 def resolved(run: str) -> tuple[dict, dict]:
@@ -67,10 +80,7 @@ RECORDED = [run for run in RUNS if "record" in RECIPES["runs"][run]]  # the abla
 
 @pytest.mark.parametrize("run", RECORDED)
 def test_run_flags_are_what_its_checkpoint_recorded(run):
-    text = record_file(run, "train_config.json")
-    if text is None:
-        pytest.skip(f"{RECIPES['runs'][run]['record']}: not in this checkout's history")
-    recorded = json.loads(text)
+    recorded = json.loads(record_file(run, "train_config.json"))
     cfg, overrides = resolved(run)
     # older runs recorded fewer fields: compare the ones they did, less the retired ones (which held their no-op
     # values, or TrainConfig.from_dict would refuse the record)
@@ -85,15 +95,12 @@ def test_run_flags_are_what_its_checkpoint_recorded(run):
 
 @pytest.mark.parametrize("run", RECORDED)
 def test_wall_time_is_its_loss_csv(run):
-    def elapsed(r: str) -> float | None:
-        text = record_file(r, "loss.csv")
-        return None if text is None else float(list(csv.DictReader(io.StringIO(text)))[-1]["elapsed_s"])
+    def elapsed(r: str) -> float:
+        return float(list(csv.DictReader(io.StringIO(record_file(r, "loss.csv"))))[-1]["elapsed_s"])
 
     spec = RECIPES["runs"][run]
     total = elapsed(run)
     before = elapsed(spec["resume"]) if "resume" in spec else 0.0
-    if total is None or before is None:
-        pytest.skip(f"{spec['record']}: not in this checkout's history")
     assert spec["wall_s"] == round(total - before)
 
 
