@@ -132,9 +132,10 @@ class AsyncGrpcConnection:
 
 
 class GrpcConnection:
-    """The blocking twin for ContextFlowClient: the caller's thread sends each request and waits for its reply on
-    the stream itself (_single_threaded_stream: no thread hand-off on the way). A recv with a timeout is watched by
-    one shared thread that cancels the stream when the deadline passes (a blocking read of a grpc stream has none)."""
+    """The blocking twin for ContextFlowClient, on grpc's public sync API: a Session stream whose requests come from a
+    queue the caller's thread fills (grpc's own thread takes each onto the stream) and whose replies the caller's
+    thread reads off the call itself. A recv with a timeout is watched by one shared thread that cancels the stream
+    when the deadline passes (a blocking read of a grpc stream has none)."""
 
     def __init__(self, channel: grpc.Channel, stream: "_Stream") -> None:
         self._channel, self._stream = channel, stream
@@ -223,46 +224,12 @@ class _Stream(NamedTuple):
 
 
 def _open_stream(channel: grpc.Channel, metadata: Any) -> _Stream:
-    return _single_threaded_stream(channel, metadata) if _SINGLE_THREADED else _iterator_stream(channel, metadata)
-
-
-def _single_threaded_stream(channel: grpc.Channel, metadata: Any) -> _Stream:
-    """The Session on grpc's single-threaded call, the machinery behind its SingleThreadedUnaryStream channel option
-    (grpc/_channel.py), here for a bidirectional stream: the caller's thread starts each operation and takes the
-    call's events off the call's own completion queue. No grpc Python thread is involved: the public API's request
-    iterator thread and channel spin thread each took a wake-up per request (measured: about 0.2 ms per round trip
-    on one CPU, bench/grpc_bench.py). grpc internals: used only where present (_SINGLE_THREADED)."""
-    ops = cygrpc.OperationType
-    state = _channel._RPCState(_SESSION_DUE, None, None, None, None)
-    state.rpc_start_time, state.method = time.perf_counter(), _METHOD.decode()  # for grpc's observability hooks
-    call = channel._channel.segregated_call(
-        cygrpc.PropagationConstants.GRPC_PROPAGATE_DEFAULTS, _METHOD, None, None, metadata, None,
-        (((cygrpc.SendInitialMetadataOperation(metadata, 0),), None),
-         ((cygrpc.ReceiveStatusOnClientOperation(0),), None),
-         ((cygrpc.ReceiveInitialMetadataOperation(0),), None)),
-        cygrpc.build_census_context(), None)
-
-    def start(operation: Any, kind: Any) -> bool:
-        # As grpc's own calls do: an operation is in `due` before its event can come (_channel._handle_event)
-        with state.condition:
-            if state.code is not None:
-                return False
-            state.due.add(kind)
-            if call.operate((operation,), None):
-                return True
-            state.due.discard(kind)
-            return False
-
-    return _Stream(
-        _channel._SingleThreadedRendezvous(state, call, pb.Reply.FromString, None),
-        lambda request: start(cygrpc.SendMessageOperation(request.SerializeToString(), 0), ops.send_message),
-        lambda: start(cygrpc.SendCloseFromClientOperation(0), ops.send_close_from_client))
-
-
-def _iterator_stream(channel: grpc.Channel, metadata: Any) -> _Stream:
-    """The Session on grpc's public sync API: grpc's own thread takes each request from a queue onto the stream."""
+    """The Session through `grpc.Channel.stream_stream` with a request iterator: grpc's own thread takes each request
+    from a queue onto the stream, the caller's thread iterates the replies (grpcio's public API only)."""
     requests: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
-    call = pb_grpc.ContextFlowStub(channel).Session(iter(requests.get, _END), metadata=metadata)
+    session = channel.stream_stream(_METHOD, request_serializer=pb.Request.SerializeToString,
+                                    response_deserializer=pb.Reply.FromString)
+    call = session(iter(requests.get, _END), metadata=metadata)
 
     def half_close() -> bool:
         requests.put(_END)
@@ -272,17 +239,7 @@ def _iterator_stream(channel: grpc.Channel, metadata: Any) -> _Stream:
 
 
 _END = object()  # the end of a stream's requests: the client half-closes
-_METHOD = f"/{SERVICE}/Session".encode()
-try:  # grpc internals the single-threaded stream needs (grpcio 1.86's); without them, the public API
-    from grpc import _channel
-    from grpc._cython import cygrpc
-
-    _SESSION_DUE = (cygrpc.OperationType.send_initial_metadata, cygrpc.OperationType.receive_initial_metadata,
-                    cygrpc.OperationType.receive_status_on_client)
-    _SINGLE_THREADED = all(hasattr(_channel, name) for name in ("_RPCState", "_SingleThreadedRendezvous")) and \
-        hasattr(cygrpc.Channel, "segregated_call")
-except (ImportError, AttributeError):
-    _SINGLE_THREADED = False
+_METHOD = f"/{SERVICE}/Session"
 
 
 class _Deadlines:

@@ -13,11 +13,12 @@ requests and unsent replies are bounded by HTTP/2 flow control (a reply the peer
 stream over --session-rate is not read; Health and Metadata share --probe-rate, Session opens --handshake-rate)
 and the drain as for websockets.
 
-Beside ContextFlow it serves gRPC's standard services: `grpc.health.v1.Health` (SERVING; NOT_SERVING from the start
-of a drain, which keeps the port open so probes see it) and server reflection, so grpc_health_probe, Kubernetes'
-gRPC probes and grpcurl work without our .proto. Our RPCs take their requests as raw bytes and parse them here, so
-a message that is not protobuf (or holds a string that is not UTF-8) is bad_frame like a broken websocket frame,
-never grpc's UNKNOWN with a Python exception in its details."""
+Beside ContextFlow it serves gRPC's standard services: `grpc.health.v1.Health` (Check, Watch and List; SERVING,
+NOT_SERVING from the start of a drain, which keeps the port open so probes see it) and server reflection (a method's
+name finds its file too: `grpcurl describe contextflow.v1.ContextFlow.Session`), so grpc_health_probe, Kubernetes'
+gRPC probes and grpcurl work without our .proto. Every RPC, the standard ones included, takes its requests as raw
+bytes and parses them here, so a message that is not protobuf (or holds a string that is not UTF-8) is bad_frame
+(INVALID_ARGUMENT) like a broken websocket frame, never grpc's UNKNOWN with a Python exception in its details."""
 
 from __future__ import annotations
 
@@ -27,9 +28,10 @@ from functools import partial, wraps
 from typing import TYPE_CHECKING, Any, Awaitable, Callable
 
 import grpc
+from google.protobuf import descriptor_pool
 from google.protobuf.message import DecodeError
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
+from grpc_health.v1 import health, health_pb2
+from grpc_reflection.v1alpha import reflection, reflection_pb2
 
 from ..protocol import ProtocolError
 from ..protocol import contextflow_pb2 as pb
@@ -93,10 +95,9 @@ class GrpcTransport:
             ("grpc.http2.min_ping_interval_without_data_ms", 5000),  # clients may ping every 5 s, not faster
             ("grpc.so_reuseport", 0),  # port 0 must be a port of our own
         ])
-        self.server.add_generic_rpc_handlers((self._handlers(),))
         self.health = _BudgetedHealth(self)
-        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
-        reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
+        self.reflection = reflection.aio.ReflectionServicer((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME))
+        self.server.add_generic_rpc_handlers((self._handlers(), *self._standard_handlers()))
 
     def _handlers(self) -> grpc.GenericRpcHandler:
         """ContextFlow's RPCs with no request deserializer: each parses its bytes itself (see _parse)."""
@@ -108,6 +109,39 @@ class GrpcTransport:
             "Health": grpc.unary_unary_rpc_method_handler(
                 _no_internals(self.Health), response_serializer=pb.HealthReply.SerializeToString),
         })
+
+    def _standard_handlers(self) -> tuple[grpc.GenericRpcHandler, ...]:
+        """grpc.health.v1.Health and server reflection, grpcio's own servicers behind handlers that parse the request
+        bytes themselves (grpc's deserializer would end an undecodable request UNKNOWN "Unexpected <class
+        'google.protobuf.message.DecodeError'>"): the registration add_HealthServicer_to_server and
+        enable_server_reflection would make, but for that."""
+        check, listed = health_pb2.HealthCheckRequest, health_pb2.HealthListRequest
+        status = health_pb2.HealthCheckResponse.SerializeToString
+        return (
+            grpc.method_handlers_generic_handler(health.SERVICE_NAME, {
+                "Check": grpc.unary_unary_rpc_method_handler(
+                    _no_internals(self._parsed(check, self.health.Check)), response_serializer=status),
+                "Watch": grpc.unary_stream_rpc_method_handler(
+                    _no_internals(self._parsed(check, self.health.Watch)), response_serializer=status),
+                "List": grpc.unary_unary_rpc_method_handler(
+                    _no_internals(self._parsed(listed, self.health.List)),
+                    response_serializer=health_pb2.HealthListResponse.SerializeToString),
+            }),
+            grpc.method_handlers_generic_handler(reflection.SERVICE_NAME, {
+                "ServerReflectionInfo": grpc.stream_stream_rpc_method_handler(
+                    self.ServerReflectionInfo,
+                    response_serializer=reflection_pb2.ServerReflectionResponse.SerializeToString),
+            }),
+        )
+
+    def _parsed(self, cls: Any, rpc: Callable[[Any, grpc.aio.ServicerContext], Awaitable[Any]]) -> Callable[..., Any]:
+        """`rpc` (a servicer's method) on the request parsed from its bytes; undecodable: INVALID_ARGUMENT bad_frame."""
+
+        @wraps(rpc)
+        async def parsed(raw: bytes, context: grpc.aio.ServicerContext) -> Any:
+            return await rpc(await self._parse_request(cls, raw, context), context)
+
+        return parsed
 
     async def start(self, host: str, port: int, tls: tuple[bytes, bytes] | None) -> int:
         """Listen on host:port (0: a free port); the port."""
@@ -137,7 +171,7 @@ class GrpcTransport:
 
     async def Health(self, request: bytes, context: grpc.aio.ServicerContext) -> pb.HealthReply:
         app = self.app
-        await self._parse_unary(pb.HealthRequest, request, context)
+        await self._parse_request(pb.HealthRequest, request, context)
         await self._take_turn(context, app.probe_budget, "probes", "--probe-rate")
         if not app.ready or app.draining:
             return pb.HealthReply(serving=False, status="draining" if app.draining else "loading")
@@ -146,7 +180,7 @@ class GrpcTransport:
         return pb.HealthReply(serving=True, status="ok")
 
     async def Metadata(self, request: bytes, context: grpc.aio.ServicerContext) -> pb.ServerMetadata:
-        await self._parse_unary(pb.MetadataRequest, request, context)
+        await self._parse_request(pb.MetadataRequest, request, context)
         await self._take_turn(context, self.app.probe_budget, "probes", "--probe-rate")
         await self._authorize(context)
         return self.app_metadata
@@ -188,10 +222,27 @@ class GrpcTransport:
             self.streams.discard(stream)
             app.close_session(session)
 
+    async def ServerReflectionInfo(self, request_iterator: Any, context: grpc.aio.ServicerContext) -> Any:
+        """grpcio-reflection's servicer, one request at a time: each parsed here (undecodable: INVALID_ARGUMENT
+        bad_frame), and a `file_containing_symbol` that names a method (`contextflow.v1.ContextFlow.Session`, what
+        `grpcurl describe` asks) answered with its service's file, which protobuf's pool does not find by a method's
+        name. The reply's original_request is the request as sent."""
+        async for raw in request_iterator:
+            request = await self._parse_request(reflection_pb2.ServerReflectionRequest, raw, context)
+            asked = request
+            service = _service_of_method(request.file_containing_symbol) if request.HasField(
+                "file_containing_symbol") else None
+            if service is not None:
+                asked = reflection_pb2.ServerReflectionRequest(host=request.host, file_containing_symbol=service)
+            async for reply in self.reflection.ServerReflectionInfo(_one(asked), context):
+                if asked is not request:
+                    reply.original_request.CopyFrom(request)
+                yield reply
+
     # ------------------------------------------------------------ helpers
 
-    async def _parse_unary(self, cls: Any, raw: bytes, context: grpc.aio.ServicerContext) -> Any:
-        """A unary RPC's request, or the call ends INVALID_ARGUMENT bad_frame."""
+    async def _parse_request(self, cls: Any, raw: bytes, context: grpc.aio.ServicerContext) -> Any:
+        """A request of `cls` from its bytes, or the call ends INVALID_ARGUMENT bad_frame."""
         try:
             return _parse(cls, raw)
         except ProtocolError as err:
@@ -250,11 +301,31 @@ class _Deliver:
 
 
 class _BudgetedHealth(health.aio.HealthServicer):
-    """grpc.health.v1.Health within --probe-rate, as GET /healthz and our Health RPC are."""
+    """grpc.health.v1.Health within --probe-rate, as GET /healthz and our Health RPC are, with List, which grpcio's
+    servicer leaves to the generated base (UNIMPLEMENTED "Unexpected <class 'NotImplementedError'>"): every service's
+    status, as Check gives it, as grpc's C++ and Go servers answer (RESOURCE_EXHAUSTED over 100 services)."""
+
+    MAX_LISTED = 100  # grpc-go's maxAllowedServices: the health.proto's "too many services"
 
     def __init__(self, transport: GrpcTransport) -> None:
         super().__init__()
         self.transport = transport
+        self._services = {""}  # what set() was told, and "", SERVING from the start in grpcio's servicer
+
+    async def set(self, service: str, status: Any) -> None:
+        self._services.add(service)
+        await super().set(service, status)
+
+    async def List(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
+        await self.transport._take_turn(context, self.transport.app.probe_budget, "probes", "--probe-rate")
+        if len(self._services) > self.MAX_LISTED:
+            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                                f"server health list exceeds maximum capacity: {self.MAX_LISTED}")
+        reply = health_pb2.HealthListResponse()
+        for service in sorted(self._services):
+            reply.statuses[service].CopyFrom(
+                await super().Check(health_pb2.HealthCheckRequest(service=service), context))
+        return reply
 
     async def Check(self, request: Any, context: grpc.aio.ServicerContext) -> Any:
         await self.transport._take_turn(context, self.transport.app.probe_budget, "probes", "--probe-rate")
@@ -289,8 +360,30 @@ def _parse(cls: Any, raw: bytes) -> Any:
         return cls.FromString(raw)
     except DecodeError as exc:  # e.g. "... 'contextflow.v1.Request': String field had bad UTF-8"
         reason = str(exc).rpartition(": ")[2] or "not protobuf"
-        raise ProtocolError(f"expected a serialized {cls.DESCRIPTOR.full_name} (protocol/contextflow.proto), got "
-                            f"{len(raw)} bytes that do not parse as one: {reason}") from None
+        name = cls.DESCRIPTOR.full_name
+        spec = "protocol/contextflow.proto" if name.startswith("contextflow.") else cls.DESCRIPTOR.file.name
+        raise ProtocolError(f"expected a serialized {name} ({spec}), got {len(raw)} bytes that do not parse as "
+                            f"one: {reason}") from None
+
+
+def _service_of_method(symbol: str) -> str | None:
+    """'contextflow.v1.ContextFlow.Session' -> 'contextflow.v1.ContextFlow' where the symbol is a method of a service
+    in the default pool (what reflection serves) that the pool does not find by itself; else None."""
+    pool = descriptor_pool.Default()
+    try:
+        pool.FindFileContainingSymbol(symbol)
+        return None
+    except KeyError:
+        pass
+    service, _, method = symbol.rpartition(".")
+    try:
+        return service if method in pool.FindServiceByName(service).methods_by_name else None
+    except KeyError:
+        return None
+
+
+async def _one(message: Any) -> Any:
+    yield message
 
 
 def _decoder(raw: bytes):

@@ -1,9 +1,13 @@
 """gRPC's standard services on the gRPC port, used as gRPC tools use them: grpc.health.v1.Health through the
-standard stub (what grpc_health_probe and Kubernetes' gRPC probes call), server reflection through a reflection
-client that knows no .proto of ours, and both health RPCs truthful through a drain."""
+standard stub (what grpc_health_probe and Kubernetes' gRPC probes call: Check, Watch, List), server reflection
+through a reflection client that knows no .proto of ours (a method found by its name, as `grpcurl describe` asks;
+grpcurl itself where it is installed), both health RPCs truthful through a drain, and bytes that are no request
+refused INVALID_ARGUMENT by every service, the standard ones too."""
 
 from __future__ import annotations
 
+import shutil
+import subprocess
 import threading
 
 import numpy as np
@@ -13,6 +17,7 @@ from conftest import make_episode, make_obs, wait_until
 grpc = pytest.importorskip("grpc")
 health_pb2 = pytest.importorskip("grpc_health.v1.health_pb2")
 from grpc_health.v1 import health_pb2_grpc  # noqa: E402
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc  # noqa: E402
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (  # noqa: E402
     ProtoReflectionDescriptorDatabase,
 )
@@ -43,6 +48,12 @@ def test_standard_health_check_says_serving(server):
         watch = stub.Watch(health_pb2.HealthCheckRequest(service=""), timeout=10)
         assert next(watch).status == SERVING
         watch.cancel()
+
+
+def test_standard_health_list_gives_every_status(server):
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        listed = health_pb2_grpc.HealthStub(channel).List(health_pb2.HealthListRequest(), timeout=10)
+    assert {name: reply.status for name, reply in listed.statuses.items()} == {"": SERVING, SERVICE: SERVING}
 
 
 class Reflected:
@@ -81,6 +92,71 @@ def test_reflection_serves_our_schema_to_a_client_without_it(server, meta):
         assert reflected.call("grpc.health.v1.Health.Check").status == SERVING
 
 
+def _reflect(channel: grpc.Channel, **request) -> reflection_pb2.ServerReflectionResponse:
+    """One ServerReflectionRequest on a stream of its own: its one response."""
+    stub = reflection_pb2_grpc.ServerReflectionStub(channel)
+    (reply,) = stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(**request)]), timeout=10)
+    return reply
+
+
+@pytest.mark.parametrize("method", [f"{SERVICE}.Session", f"{SERVICE}.Metadata", "grpc.health.v1.Health.List"])
+def test_reflection_finds_a_method_by_its_name(server, method):
+    # what `grpcurl describe contextflow.v1.ContextFlow.Session` asks first: file_containing_symbol of the method
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        reply = _reflect(channel, file_containing_symbol=method)
+        assert reply.WhichOneof("message_response") == "file_descriptor_response", reply.error_response
+        assert reply.original_request.file_containing_symbol == method  # the request as sent
+        pool = descriptor_pool.DescriptorPool(ProtoReflectionDescriptorDatabase(channel))  # a fresh client: no cache
+        found = pool.FindMethodByName(method)
+        assert found.full_name == method
+        unknown = _reflect(channel, file_containing_symbol=f"{SERVICE}.NoSuchMethod")
+        assert unknown.error_response.error_code == grpc.StatusCode.NOT_FOUND.value[0]
+    if method.endswith("Session"):
+        assert found.client_streaming and found.server_streaming
+        assert found.input_type.full_name == "contextflow.v1.Request"
+
+
+@pytest.mark.skipif(shutil.which("grpcurl") is None, reason="grpcurl is not installed")
+def test_grpcurl_describes_the_session_method_and_lists_health(server):
+    def grpcurl(*args: str) -> str:
+        done = subprocess.run(["grpcurl", "-plaintext", *args], capture_output=True, text=True, timeout=30)
+        assert done.returncode == 0, done.stderr
+        return done.stdout
+
+    assert "rpc Session ( stream .contextflow.v1.Request ) returns ( stream .contextflow.v1.Reply );" in grpcurl(
+        server.grpc_target, "describe", f"{SERVICE}.Session")
+    listed = grpcurl(server.grpc_target, "grpc.health.v1.Health/List")
+    assert '"contextflow.v1.ContextFlow"' in listed and "SERVING" in listed
+
+
+STANDARD_RPCS = {  # method: how it is called (raw bytes in)
+    "/grpc.health.v1.Health/Check": "unary_unary",
+    "/grpc.health.v1.Health/List": "unary_unary",
+    "/grpc.health.v1.Health/Watch": "unary_stream",
+    "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo": "stream_stream",
+}
+
+
+@pytest.mark.parametrize("method", list(STANDARD_RPCS))
+def test_undecodable_bytes_to_a_standard_service_are_invalid_argument(server, method):
+    frame = b"\xff\xff\xff\xff"  # not protobuf
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        call = getattr(channel, STANDARD_RPCS[method])(method)  # no serializers: bytes in, bytes out
+        with pytest.raises(grpc.RpcError) as refused:
+            if STANDARD_RPCS[method] == "unary_unary":
+                call(frame, timeout=10)
+            elif STANDARD_RPCS[method] == "unary_stream":
+                next(call(frame, timeout=10))
+            else:
+                next(call(iter([frame]), timeout=10))
+    failure = refused.value
+    assert failure.code() is grpc.StatusCode.INVALID_ARGUMENT, (failure.code(), failure.details())
+    assert dict(failure.trailing_metadata())["contextflow-error-code"] == "bad_frame"
+    details = failure.details()
+    assert details.startswith("bad_frame: expected a serialized grpc.") and "do not parse" in details, details
+    assert "<class" not in details and "DecodeError" not in details, details
+
+
 def test_health_stays_truthful_through_a_drain(tiny_ckpt, meta):
     # Many flow steps: one infer holds the drain open while the probes ask (the drain waits for it).
     srv = BothPorts(["--ckpt", str(tiny_ckpt), "--flow-steps", "1000", "--no-warmup"])
@@ -98,11 +174,13 @@ def test_health_stays_truthful_through_a_drain(tiny_ckpt, meta):
             srv.proc.send_signal(15)
             assert next(watch).status == NOT_SERVING  # Watch is told at once
             check = health.Check(health_pb2.HealthCheckRequest(service=""), timeout=10)
+            listed = health.List(health_pb2.HealthListRequest(), timeout=10)
             legacy = Reflected(channel).call(f"{SERVICE}.Health")
             with pytest.raises(grpc.RpcError) as refused:  # a new session is refused: go to another replica
                 next(Reflected(channel).channel.stream_stream(f"/{SERVICE}/Session")(iter(()), timeout=10))
             slow.join(120)
         assert check.status == NOT_SERVING
+        assert {name: r.status for name, r in listed.statuses.items()} == {"": NOT_SERVING, SERVICE: NOT_SERVING}
         assert (legacy.serving, legacy.status) == (False, "draining")
         assert refused.value.code() is grpc.StatusCode.UNAVAILABLE
         assert dict(refused.value.trailing_metadata())["contextflow-error-code"] == "overloaded"
