@@ -18,11 +18,15 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from contextflow.robots.aloha import ROBOT as ALOHA
 from contextflow.sim_clients.base import SimEnv
+
+if TYPE_CHECKING:
+    from contextflow.sim_clients.aloha_suites import SuiteConfig
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -58,29 +62,29 @@ TASKS: dict[str, AlohaTask] = {t.name: t for t in (
 
 MAX_STEPS = 400  # gym-aloha registers 300; LeRobot and ACT evaluate 400
 SUCCESS_REWARD = 4
-STATE_DIM = ACTION_DIM = 14
-# No robot layout (model/layout.py): the state is joint angles, with no hand position or rotation an action prior
-# could align a demo on, so a model with an action prior is refused for ALOHA's dims; plain models serve it.
-ROBOT_LAYOUT = None
-# per arm: 6 joints and the gripper (LeRobot's ALOHA motor names)
-JOINT_NAMES = tuple(f"{side}_{j}" for side in ("left", "right") for j in (
-    "waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper"))
+# What the 14 state and action dims mean, the cameras, the rate and the kinematics: robots/aloha.py
+STATE_DIM, ACTION_DIM = ALOHA.state_dim, ALOHA.action_dim
+JOINT_NAMES = ALOHA.state_names  # per arm: 6 joints and the gripper (LeRobot's ALOHA motor names)
 
 
-def get_task(task: "str | AlohaTask") -> AlohaTask:
-    """The task named `task` (a name of TASKS or a gym-aloha id); ValueError names the choices."""
-    if isinstance(task, AlohaTask):
+def get_task(task: "str | AlohaTask | SuiteConfig") -> "AlohaTask | SuiteConfig":
+    """The task named `task`: a name of TASKS, a gym-aloha id, or a suite configuration of aloha_suites.CONFIGS
+    (e.g. pick_place/banana/left); ValueError names the choices."""
+    from contextflow.sim_clients.aloha_suites import SuiteConfig, get_config
+
+    if isinstance(task, (AlohaTask, SuiteConfig)):
         return task
-    found = TASKS.get(task) or next((t for t in TASKS.values() if task in t.gym_ids), None)
+    found = TASKS.get(task) or next((t for t in TASKS.values() if task in t.gym_ids), None) or get_config(task)
     if found is None:
         ids = [i for t in TASKS.values() for i in t.gym_ids if "/" in i]
         raise ValueError(f"unknown ALOHA task {task!r}: expected one of {', '.join(TASKS)} "
-                         f"(or a gym-aloha id: {', '.join(ids)})")
+                         f"(or a gym-aloha id: {', '.join(ids)}; or a suite configuration such as "
+                         "pick_place/banana/left: python -m contextflow.sim_clients.aloha_suites lists them)")
     return found
 
 
 def resolve_task(task: str) -> str:
-    """The driver's task name for `task` (a name of TASKS or a gym-aloha id); ValueError names the choices."""
+    """The driver's task name for `task` (a name of TASKS, a gym-aloha id or a suite configuration)."""
     return get_task(task).name
 
 
@@ -100,6 +104,9 @@ def sample_object_poses(task: "str | AlohaTask", seed: int) -> np.ndarray:
 class AlohaEnv(SimEnv):
     """One gym-aloha scene (joint-position controlled), rendering only `cameras` at `image_size` on request.
 
+    `task` is one of gym-aloha's tasks (TASKS) or a suite configuration (aloha_suites.py: gym-aloha's scene with
+    the suite's objects; the same state, actions, cameras and rate; reward 4 is the suite's success predicate).
+
     multisample: MSAA samples of the offscreen buffer (gym-aloha's scene asks for 4; 0 renders faster on a CPU
     and is the default — the policy sees 224x224 images either way).
     end_on_success: `done()` once the reward first reaches 4, as gym-aloha's episodes terminate (default). False
@@ -113,7 +120,7 @@ class AlohaEnv(SimEnv):
 
     def __init__(
         self,
-        task: "str | AlohaTask",
+        task: "str | AlohaTask | SuiteConfig",
         image_size: tuple[int, int] = (224, 224),
         cameras: tuple[str, ...] = ("top",),
         seed: int = 0,
@@ -138,8 +145,15 @@ class AlohaEnv(SimEnv):
         if min(self.image_size) < 1:
             raise ValueError(f"image_size: expected (H, W) >= 1, got {image_size!r}")
 
-        self._physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / self.task.scene_xml))
-        self._sim_task = getattr(sim, self.task.sim_task)()
+        self.layout = None  # a suite episode's Layout (aloha_suites.sample_layout), set at reset
+        if isinstance(self.task, AlohaTask):
+            self._physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / self.task.scene_xml))
+            self._sim_task = getattr(sim, self.task.sim_task)()
+        else:
+            from contextflow.sim_clients import aloha_scenes, aloha_suites
+
+            self._physics = aloha_scenes.make_physics(self.task.suite)
+            self._sim_task = aloha_suites.make_sim_task(self.task)
         self._box_pose = sim.BOX_POSE  # gym-aloha's module-level slot its tasks read at reset
         self._n_sub_steps = control.compute_n_steps(DT, self._physics.timestep())
 
@@ -163,7 +177,13 @@ class AlohaEnv(SimEnv):
     # ---- SimEnv ----
     def reset(self, episode_index: int) -> None:
         self.episode_index = int(episode_index)
-        self._box_pose[0] = sample_object_poses(self.task, layout_seed(self.seed, self.episode_index))
+        seed = layout_seed(self.seed, self.episode_index)
+        if isinstance(self.task, AlohaTask):
+            self._box_pose[0] = sample_object_poses(self.task, seed)
+        else:
+            from contextflow.sim_clients.aloha_suites import sample_layout
+
+            self.layout = self._sim_task.layout = sample_layout(self.task, seed)
         with self._physics.reset_context():
             self._sim_task.initialize_episode(self._physics)
         self.steps = 0
@@ -217,9 +237,20 @@ class AlohaEnv(SimEnv):
         return self._renderer.render().copy()
 
     def object_poses(self) -> dict[str, np.ndarray]:
-        """Privileged object state: {free joint name: [7] xyz + wxyz quaternion} (cube, or peg and socket)."""
+        """Privileged object state: {free joint name: [7] xyz + wxyz quaternion} (cube, or peg and socket; a suite's
+        every object, those the layout leaves out on the hidden shelf)."""
         qpos = self._physics.named.data.qpos
         return {name: np.array(qpos[name], dtype=np.float64) for name in self.task.objects}
+
+    def labels(self) -> dict[str, np.ndarray]:
+        """Suites only: the target object's and the destination's (basket, cap, box) world positions, float32 [3]
+        each (`target_pos`, `destination_pos`), for localizer and retargeting training."""
+        self._require_reset()
+        if self.layout is None:
+            raise NotImplementedError(f"ALOHA {self.task.name} records no simulator labels (the suites do)")
+        from contextflow.sim_clients.aloha_suites import labels
+
+        return labels(self._physics, self.task, self.layout)
 
     @property
     def physics(self):
@@ -238,11 +269,12 @@ class AlohaEnv(SimEnv):
 
 
 def make_aloha_env(
-    task: "str | AlohaTask",
+    task: "str | AlohaTask | SuiteConfig",
     image_size: tuple[int, int] = (224, 224),
     cameras: tuple[str, ...] = ("top",),
     seed: int = 0,
     end_on_success: bool = True,
 ) -> AlohaEnv:
-    """An ALOHA scene for a task of `TASKS` (or its gym-aloha id); episode i's layout is fixed by (seed, i)."""
+    """An ALOHA scene for a task of `TASKS` (or its gym-aloha id, or a suite configuration); episode i's layout is
+    fixed by (seed, i)."""
     return AlohaEnv(task, image_size=image_size, cameras=cameras, seed=seed, end_on_success=end_on_success)

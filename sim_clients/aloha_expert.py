@@ -14,11 +14,15 @@ bodies that start where the welds hold them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from contextflow.sim_clients.aloha import MAX_STEPS, AlohaTask, get_task
 from contextflow.sim_clients.base import Expert, SimEnv
+
+if TYPE_CHECKING:
+    from contextflow.sim_clients.aloha_suites import Layout
 
 
 @dataclass(frozen=True)
@@ -174,7 +178,12 @@ class MocapScene:
         from gym_aloha.tasks.sim_end_effector import BimanualViperXEndEffectorTask
 
         self.task = get_task(task)
-        self._physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / self.task.mocap_xml))
+        if isinstance(self.task, AlohaTask):
+            self._physics = dm_mujoco.Physics.from_xml_path(str(ASSETS_DIR / self.task.mocap_xml))
+        else:  # a suite configuration: the suite's end-effector scene (aloha_scenes.py)
+            from contextflow.sim_clients.aloha_scenes import make_physics
+
+            self._physics = make_physics(self.task.suite, mocap=True)
         # Each weld holds its gripper link 13.5 cm behind the mocap body (MuJoCo's relpose from qpos0): the mocap
         # pose is the fingertip point, which is what the waypoints target. The scene's weld is soft (solimp
         # .25 .25): under MuJoCo 3 the arms' joint friction then leaves the fingertips 5-10 cm behind the mocap
@@ -183,8 +192,9 @@ class MocapScene:
         self._robots = BimanualViperXEndEffectorTask()  # its initialize_robots sets arms, mocaps, grippers
         self._n_sub_steps = control.compute_n_steps(DT, self._physics.timestep())
 
-    def reset(self, object_poses: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Arms at gym-aloha's start pose, objects at `object_poses`; returns the start mocap poses [7] (L, R).
+    def reset(self, object_poses: "dict[str, np.ndarray] | Layout") -> tuple[np.ndarray, np.ndarray]:
+        """Arms at gym-aloha's start pose, objects at `object_poses` (a suite's: its Layout); returns the start
+        mocap poses [7] (L, R).
 
         gym-aloha puts the mocap bodies at the gripper links' start positions, 13.5 cm behind where the welds
         hold them, so its arms jump at the first step; here each mocap starts where its weld already holds.
@@ -194,8 +204,13 @@ class MocapScene:
         physics = self._physics
         with physics.reset_context():
             self._robots.initialize_robots(physics)
-            for name in self.task.objects:
-                physics.named.data.qpos[name] = object_poses[name]
+            if isinstance(self.task, AlohaTask):
+                for name in self.task.objects:
+                    physics.named.data.qpos[name] = object_poses[name]
+            else:
+                from contextflow.sim_clients.aloha_suites import apply_layout
+
+                apply_layout(physics, object_poses)
         model, data = physics.model, physics.data
         for eq in range(model.neq):  # weld: gripper = mocap * relpose  =>  mocap = gripper * relpose^-1
             mocap = model.body_mocapid[model.eq_obj1id[eq]]
@@ -238,7 +253,13 @@ class AlohaExpert(Expert):
 
     def __init__(self, task: "str | AlohaTask", noise: ExpertNoise = ExpertNoise(), n_steps: int = MAX_STEPS):
         self.task = get_task(task)
-        self._plan = globals()[self.task.plan]  # a planner of this module, by the name the task gives
+        if isinstance(self.task, AlohaTask):
+            self._plan = globals()[self.task.plan]  # a planner of this module, by the name the task gives
+        else:  # a suite's planner: (config, layout, start poses, rng, noise) -> waypoints per arm
+            from contextflow.sim_clients import aloha_suite_experts
+
+            plan = getattr(aloha_suite_experts, self.task.plan)
+            self._plan = lambda layout, *rest: plan(self.task, layout, *rest)
         self.noise = noise
         self.n_steps = int(n_steps)
         self._scene = MocapScene(self.task)
@@ -250,7 +271,7 @@ class AlohaExpert(Expert):
         if getattr(env, "task", None) != self.task:
             raise ValueError(f"env: expected an ALOHA {self.task.name} env, got {type(env).__name__} "
                              f"task={getattr(getattr(env, 'task', None), 'name', None)!r}")
-        poses = env.object_poses()
+        poses = env.object_poses() if isinstance(self.task, AlohaTask) else env.layout
         start_left, start_right = self._scene.reset(poses)
         left, right = self._plan(poses, start_left, start_right, rng, self.noise)
         self.waypoints = {"left": left, "right": right}
@@ -273,5 +294,5 @@ class AlohaExpert(Expert):
 
 
 def make_aloha_expert(task: "str | AlohaTask") -> AlohaExpert:
-    """The scripted expert for a task of `aloha.TASKS` (or its gym-aloha id)."""
+    """The scripted expert for a task of `aloha.TASKS` (or its gym-aloha id, or a suite configuration)."""
     return AlohaExpert(task)
