@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from contextflow.model.normalize import NormStats
-from contextflow.model.layout import LIBERO
+from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.model.prior import align, demo_path
 from contextflow.model.retarget import _phase_rows, retarget
 
@@ -31,7 +31,7 @@ def path_of(state: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, NormS
     stats = NormStats.identity(8, 7)
     s, a = torch.from_numpy(state)[None], torch.from_numpy(actions)[None]
     ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
-    return demo_path(s, ones(s), a, ones(a), stats), stats
+    return demo_path(s, ones(s), a, ones(a), stats, LIBERO), stats
 
 
 def test_phases_come_from_the_gripper_and_the_hands_height():
@@ -48,7 +48,7 @@ def test_grasp_rows_move_with_the_object_and_place_rows_with_the_destination():
     state, actions = pick_place_demo()
     path, stats = path_of(state, actions)
     d_obj, d_dest = torch.tensor([[0.1, -0.05, 0.0]]), torch.tensor([[0.0, 0.08, 0.0]])
-    out = retarget(path, d_obj, d_dest, stats)
+    out = retarget(path, d_obj, d_dest, stats, LIBERO)
     shift = (out - path)[0, :, :3].numpy()
     np.testing.assert_allclose(shift[0], 0.0, atol=1e-7)  # the start stays where the robot is
     for row in (30, 40, 45, 52):  # descent, close, wait, lift: with the object
@@ -65,7 +65,7 @@ def test_a_demo_that_never_closes_the_gripper_moves_whole_after_the_ramp():
     state, actions = pick_place_demo()
     actions[:, -1] = -1.0
     path, stats = path_of(state, actions)
-    out = retarget(path, torch.tensor([[0.05, 0.0, 0.0]]), torch.zeros(1, 3), stats)
+    out = retarget(path, torch.tensor([[0.05, 0.0, 0.0]]), torch.zeros(1, 3), stats, LIBERO)
     np.testing.assert_allclose((out - path)[0, -1, :3].numpy(), [0.05, 0.0, 0.0], atol=1e-6)
 
 
@@ -85,4 +85,5 @@ def test_align_with_a_dwell_never_answers_a_row_before_the_first():
     state, actions = pick_place_demo()
     path, _ = path_of(state, actions)
     lost = torch.full((1, 8), float("nan"))  # a state nothing is near (a NaN estimate upstream)
-    assert int(align(path[..., :8], lost, dwell_m=0.005)) >= 0
+    # nothing is near, so nothing is a dwell to move on through: the nearest (the first of all-NaN ties) is kept
+    assert int(align(path[..., :8], lost, dwell_m=0.005)) == 0

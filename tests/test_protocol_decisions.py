@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ grpc = pytest.importorskip("grpc")
 from contextflow.protocol import contextflow_pb2 as pb  # noqa: E402
 from contextflow.protocol.grpc_wire import reply_message, request_proto, to_tensor  # noqa: E402
 from test_grpc import BothPorts, RawSession  # noqa: E402
+from test_model_localize import camera  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -132,13 +134,19 @@ def _documented_demo_id(episode) -> str:
 
 def test_demo_id_is_the_documented_hash_of_the_demo_as_the_server_holds_it(server, meta):
     episode = make_episode(meta, seed=6, steps=300)  # more steps than demo_spec: the server subsamples
+    episode.calibration = {meta.cameras[0]: camera(meta.image_size[0]).projection}  # the recipe's last part too
     ids = []
     for url in (server.url, server.grpc_url):
         with ContextFlowClient(url) as client:
             ids.append(client.set_demo(episode)["demo_id"])
     held = parse_episode(episode.to_wire(), meta)
     assert ids[0] == ids[1] == _documented_demo_id(held)
-    assert held.state.shape == (128, meta.state_dim) and "(8,)" == str((8,))  # the shape text of the recipe
+    uncalibrated = parse_episode(make_episode(meta, seed=6, steps=300).to_wire(), meta)
+    assert _documented_demo_id(uncalibrated) != ids[0]  # the calibration is part of the key
+    # the shape text is Python's tuple, as §10's examples print it (the recipe above writes tuple(shape))
+    text = (Path(__file__).resolve().parents[1] / "docs" / "PROTOCOL.md").read_text()
+    assert held.state.shape == (128, meta.state_dim)
+    assert f'"<f4|{tuple(held.state.shape)}|"' in text and '"calibration/<cam>|<f8|(3, 4)|"' in text
 
 
 def test_an_empty_map_and_an_unset_message_are_absent_over_grpc(ws, rpc, meta):
