@@ -133,6 +133,8 @@ def test_a_robot_sending_at_50_hz_is_never_throttled(tiny_ckpt, episode_file, me
 
 def test_probes_wait_their_turn_and_are_refused_past_the_longest_wait(server):
     statuses: list[int] = []
+    refusals: list[tuple[int, str]] = []  # (status, body) of every refused probe, checked here (a failed assert in
+    failures: list[BaseException] = []  # a thread is only a warning); anything else a probe raised
 
     def probe() -> None:
         for _ in range(6):
@@ -141,7 +143,9 @@ def test_probes_wait_their_turn_and_are_refused_past_the_longest_wait(server):
                     statuses.append(r.status)
             except urllib.error.HTTPError as e:
                 statuses.append(e.code)
-                assert e.read().decode().startswith("rate_limited") and e.code == 429
+                refusals.append((e.code, e.read().decode()))
+            except BaseException as e:  # noqa: BLE001 - reported by the test below
+                failures.append(e)
 
     probers = [threading.Thread(target=probe) for _ in range(6)]
     for t in probers:
@@ -149,9 +153,11 @@ def test_probes_wait_their_turn_and_are_refused_past_the_longest_wait(server):
     with ContextFlowClient(server.url) as robot:  # sessions open beside the probes: their own budget
         robot.reset()
     for t in probers:
-        t.join()
+        t.join(timeout=60)
+    assert not any(t.is_alive() for t in probers) and not failures, failures
     # 36 probes from 6 at a time at 5/s, each waiting at most 0.5 s for its turn: some served, some refused
-    assert 200 in statuses and 429 in statuses
+    assert len(statuses) == 36 and set(statuses) == {200, 429}, statuses
+    assert refusals and all(code == 429 and body.startswith("rate_limited") for code, body in refusals), refusals
     assert metric(server, 'contextflow_throttled_requests_total{transport="http"}') > 0
 
 
@@ -174,11 +180,15 @@ def test_the_budgets_are_in_the_metadata(server):
 # ------------------------------------------------------------------ gRPC: the same budgets
 
 
-grpc = pytest.importorskip("grpc")
+def needs_grpc():
+    """grpcio, skipped per test (a module-level importorskip here once skipped the websocket tests above too)."""
+    return pytest.importorskip("grpc")
 
 
 def test_a_looping_grpc_stream_is_closed_resource_exhausted(server):
     import queue
+
+    grpc = needs_grpc()
 
     from contextflow.protocol import contextflow_pb2 as pb
     from contextflow.protocol import contextflow_pb2_grpc as pb_grpc
@@ -208,6 +218,7 @@ def test_a_looping_grpc_stream_is_closed_resource_exhausted(server):
 
 
 def test_grpc_health_shares_the_probe_budget(server):
+    grpc = needs_grpc()
     from contextflow.protocol import contextflow_pb2 as pb
     from contextflow.protocol import contextflow_pb2_grpc as pb_grpc
 
