@@ -275,7 +275,10 @@ class AlohaExpert(Expert):
         start_left, start_right = self._scene.reset(poses)
         left, right = self._plan(poses, start_left, start_right, rng, self.noise)
         self.waypoints = {"left": left, "right": right}
-        self._actions = self._scene.run(left, right, self.n_steps)
+        n_steps = self.n_steps
+        if not isinstance(self.task, AlohaTask):  # a suite's plan ends at its last waypoint; act() then holds it
+            n_steps = min(n_steps, max(left[-1].t, right[-1].t) + 1)
+        self._actions = self._scene.run(left, right, n_steps)
         self._t = 0
 
     def act(self, env: SimEnv) -> np.ndarray:

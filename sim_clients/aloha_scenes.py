@@ -4,7 +4,8 @@ suites' objects added as MuJoCo primitive geoms, in a joint-controlled and a moc
 Both variants are gym-aloha's own transfer-cube XML files with the cube and the keyframe taken out and a suite's
 bodies put in, compiled from memory against gym-aloha's asset folder (includes and meshes), so the arms, cameras
 and actuators are gym-aloha's byte for byte. Every object that a suite's configurations may use is in the scene;
-those a layout leaves out rest on a hidden shelf under the table (the model stays one per suite).
+those a layout leaves out float weightless under the table, where no camera sees them (the model stays one per
+suite).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 
 TABLE_X = (-0.61, 0.61)  # gym-aloha's tabletop mesh, world frame (m); its top is z = 0
 TABLE_Y = (0.219, 0.981)
-SHELF_Z = -0.25  # the hidden shelf's top, under the table (no camera sees it)
+PARK_Z = -0.25  # where unused objects float, under the table (no camera sees there)
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ CAP_TRAVEL = 0.12  # m the cap slides before it leaves the pen (the joint's rang
 BASKET_HALF = 0.07  # m, outer half-size in x and y
 BASKET_WALL = (0.005, 0.025)  # m, half-thickness and half-height of the walls
 BOX_HALF = (0.06, 0.06)  # m, the box's outer half-size in x and y
-BOX_WALL = (0.005, 0.03)
+BOX_WALL = (0.005, 0.035)
 LID_OPEN = -1.75  # rad, the lid's hinge at rest open (about 100 degrees, leaning toward the left arm)
 
 
@@ -189,11 +190,9 @@ def _lidded_box() -> ET.Element:
 
 
 def suite_bodies(suite: str) -> list[ET.Element]:
-    """The bodies a suite adds to gym-aloha's scene: objects parked on the shelf, fixtures at the origin (a layout
-    moves them)."""
-    shelf = ET.Element("body", name="shelf", pos=_fmt((0, 0.6, SHELF_Z - 0.01)))
-    ET.SubElement(shelf, "geom", name="shelf", type="box", size="0.5 0.3 0.01", rgba="0 0 0 0")
-    bodies = [shelf]
+    """The bodies a suite adds to gym-aloha's scene: objects parked under the table, fixtures at the origin (a
+    layout moves them)."""
+    bodies = []
     if suite == "pick_place":
         bodies.append(_tray("basket", (BASKET_HALF, BASKET_HALF), BASKET_WALL, (0.55, 0.35, 0.2, 1)))
         kinds = list(PICK_OBJECTS.values())
@@ -209,8 +208,8 @@ def suite_bodies(suite: str) -> list[ET.Element]:
 
 
 def parked_position(index: int, half_height: float) -> tuple[float, float, float]:
-    """Where object `index` rests on the hidden shelf while a layout does not use it."""
-    return (-0.4 + 0.12 * index, 0.6, SHELF_Z + half_height + 0.001)
+    """Where object `index` floats, weightless and apart from the others, while a layout does not use it."""
+    return (-0.4 + 0.12 * index, 0.6, PARK_Z + half_height)
 
 
 @functools.lru_cache(maxsize=1)

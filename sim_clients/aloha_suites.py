@@ -183,36 +183,46 @@ def sample_layout(config: SuiteConfig, seed: int) -> Layout:
 
 
 def apply_layout(physics, layout: Layout) -> None:
-    """Put the layout's objects, fixtures and joints in the scene (inside the caller's physics.reset_context())."""
+    """Put the layout's objects, fixtures and joints in the scene (inside the caller's physics.reset_context()).
+    Objects the layout does not use float under the table, weightless (gravity compensated), touching nothing, so
+    they cost the solver no contacts."""
     named = physics.named
     for name, pos in layout.fixtures.items():
         named.model.body_pos[name] = pos
+    used = {layout.target, *layout.distractors}
     for name, pose in layout.objects.items():
         named.data.qpos[name] = pose
+        named.model.body_gravcomp[name.removesuffix("_joint")] = 0.0 if name in used else 1.0
     for name, value in layout.joints.items():
         named.data.qpos[name] = value
 
 
 # ---- what the sim says ------------------------------------------------------------------------------------------
+_GEOM_NAMES: dict[int, list[str]] = {}  # id(model) -> geom names by id (looked up once per scene)
+
+
 def _contacts(physics) -> set[tuple[str, str]]:
     model, data = physics.model, physics.data
+    names = _GEOM_NAMES.get(id(model.ptr))
+    if names is None:
+        names = _GEOM_NAMES[id(model.ptr)] = [model.id2name(i, "geom") or "" for i in range(model.ngeom)]
     pairs = set()
-    for c in data.contact[: data.ncon]:
-        a, b = model.id2name(c.geom1, "geom"), model.id2name(c.geom2, "geom")
-        pairs.add((a, b))
-        pairs.add((b, a))
+    n = data.ncon
+    for g1, g2 in zip(data.contact.geom1[:n].tolist(), data.contact.geom2[:n].tolist()):
+        pairs.add((names[g1], names[g2]))
+        pairs.add((names[g2], names[g1]))
     return pairs
 
 
 def _touches(pairs, geom: str, prefix: str) -> bool:
-    return any(a == geom and (b or "").startswith(prefix) for a, b in pairs)
+    return any(a == geom and b.startswith(prefix) for a, b in pairs)
 
 
 FINGERS = "vx300s_"  # every gripper-finger geom's prefix (both arms); arm links have no contact pairs with objects
 
 
 def _held(pairs, geom: str) -> bool:
-    return any(a == geom and (b or "").startswith(FINGERS) and "finger" in (b or "") for a, b in pairs)
+    return any(a == geom and b.startswith(FINGERS) and "finger" in b for a, b in pairs)
 
 
 def _in_tray(pos: np.ndarray, center: np.ndarray, half: float, top: float) -> bool:
