@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import ServerProcess, expected_actions, make_episode, make_obs
+from conftest import ServerProcess, expected_actions, make_episode, make_obs, wait_until
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -107,21 +107,29 @@ def test_sigterm_with_a_sync_client_attached(tiny_ckpt, meta):
     srv = ServerProcess(["--ckpt", str(tiny_ckpt)])
     with ContextFlowClient(srv.url) as c:
         c.set_demo(make_episode(meta, seed=3))
-        done = threading.Event()
+        ended: list[BaseException] = []  # how the hammering ended: asserted below, not swallowed in the thread
+        answered = [0]
 
-        def hammer() -> None:
+        def hammer() -> None:  # until the server's going away ends it (bounded, so a hang shows as a failure)
             try:
-                while not done.is_set():
+                deadline = time.monotonic() + 120
+                while time.monotonic() < deadline:
                     c.infer(make_obs(meta, 0))
-            except Exception:
-                pass
+                    answered[0] += 1
+            except BaseException as e:  # noqa: BLE001 - the test looks at it
+                ended.append(e)
 
         t = threading.Thread(target=hammer)
         t.start()
-        time.sleep(0.2)
+        assert wait_until(lambda: answered[0] > 0 or ended, timeout=30)
         assert srv.stop() == 0
-        done.set()
-        t.join(10)
+        t.join(60)
+        assert not t.is_alive(), "the client's infer hung after the server stopped"
+    # the server went away while requests were in flight: each in-flight one was answered, then the client saw the
+    # connection close (and could not reconnect to a stopped server), not a timeout nor an `internal` error
+    assert answered[0] > 0
+    assert len(ended) == 1 and type(ended[0]) is ConnectionLostError, ended
+    assert "Traceback" not in srv.log(), srv.log()[-3000:]
 
 
 def _serve(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
