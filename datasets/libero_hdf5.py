@@ -85,6 +85,8 @@ class LiberoHdf5Reader(EpisodeReader):
                     self.episodes.append(EpisodeInfo(len(self.episodes), _demo_number(name), task,
                                                      int(demo["actions"].shape[0])))
         self.fps = 20.0  # LIBERO's control rate
+        # LIBERO's files name no robot; theirs is the Panda (robots/libero.py), whose state is the hand's pose
+        self.robot_type = "panda" if self.features.name == "libero_hdf5" else None
 
     @staticmethod
     def _available(demo, path: Path) -> dict[str, str]:

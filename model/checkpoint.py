@@ -1,5 +1,5 @@
 """Checkpoints: a folder with model.safetensors (weights), config.json (ModelConfig, the robot's layout included:
-model/layout.py; absent from an old one, LIBERO's), norm_stats.json, tokenizer.model when the model uses a
+robots/layout.py; absent from an old one, LIBERO's), norm_stats.json, tokenizer.model when the model uses a
 SentencePiece tokenizer (config.json then names it relative to the folder), and optionally sampling.json (how it
 samples, model/sampling.py; absent: as config.json says).
 

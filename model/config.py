@@ -15,7 +15,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from .layout import LIBERO, RobotLayout, legacy_layout
+from ..robots import Layout, RobotLayout, layout_from_dict, legacy_layout
 
 # "block_causal": D -> O -> S -> A, each block attends to itself and the earlier ones (the demo's KV is cached);
 # "demo_obs_joint": D and O one bidirectional block, then S -> A (as the official code runs it)
@@ -125,8 +125,9 @@ class ModelConfig:
     #   "demo_track": the same prior, plus a correction back onto the demo's path (`robot`'s hand-delta actions)
     correction_scale: float = 1.0  # with an action prior: the learned correction's weight when sampling (1: as
     #   trained, 0: the prior alone); training ignores it
-    robot: RobotLayout | None = None  # the robot's layout (model/layout.py): which state dims are the hand, its
-    #   rotation and fingers, how actions move it; the action prior needs one. None: undeclared (e.g. ALOHA's joints)
+    robot: Layout | None = None  # the robot's layout (robots/layout.py): which state dims are the hand, its
+    #   rotation and fingers, how actions move it (a hand's), or which are each arm's joints (ALOHA's); the action
+    #   prior needs a hand's. None: undeclared
     vision: VisionConfig = field(default_factory=VisionConfig)
     context: ExpertConfig = field(default_factory=lambda: ExpertConfig(2048, 18, 4096))
     action: ExpertConfig = field(default_factory=lambda: ExpertConfig(1024, 18, 4096))
@@ -152,10 +153,15 @@ class ModelConfig:
              "action_prior reads the demo's actions; variant='text_only' sees no demo")
         need(self.action_prior == "none" or self.robot is not None,
              f"action_prior {self.action_prior!r} aligns the demo on the robot's hand and fingers: robot expected, a "
-             f"layout declaring which state dims those are (model/layout.py), got none (state_dim {self.state_dim}, "
-             f"action_dim {self.action_dim}; a joint-space robot such as ALOHA declares none)")
+             f"layout declaring which state dims those are (robots/layout.py), got none (state_dim {self.state_dim}, "
+             f"action_dim {self.action_dim})")
+        need(self.action_prior == "none" or isinstance(self.robot, RobotLayout) or self.robot is None,
+             f"action_prior {self.action_prior!r} aligns the demo on the hand in the robot's state: a hand layout "
+             f"(RobotLayout) expected, got robot {getattr(self.robot, 'name', None)!r} of kind "
+             f"{getattr(self.robot, 'kind', None)!r} (joint angles; its hands come from its kinematics)")
         if self.robot is not None:
-            need(isinstance(self.robot, RobotLayout), f"robot must be a RobotLayout, got {type(self.robot).__name__}")
+            need(isinstance(self.robot, Layout), f"robot must be a RobotLayout or JointLayout, got "
+                                                 f"{type(self.robot).__name__}")
             try:
                 self.robot.check(self.state_dim, self.action_dim)
             except ValueError as e:
@@ -198,7 +204,9 @@ class ModelConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["robot"] = None if self.robot is None else self.robot.to_dict()  # its own map: a joint layout says its kind
+        return d
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2)
@@ -227,16 +235,16 @@ class ModelConfig:
         for key in ("cameras", "flow_beta"):
             if key in d:
                 d[key] = tuple(d[key])
-        if "robot" not in d:  # written before layouts were stored, when every checkpoint was LIBERO's (layout.py)
+        if "robot" not in d:  # written before layouts were stored, when every checkpoint was LIBERO's
             dims = d.get("state_dim", cls.state_dim), d.get("action_dim", cls.action_dim)
             d["robot"] = legacy_layout(*dims)
             if d["robot"] is None and d.get("action_prior", "none") != "none":
                 raise ValueError(f"ModelConfig robot: a config without one loads as LIBERO's layout, for state_dim "
-                                 f"{LIBERO.state_dim} and action_dim {LIBERO.action_dim}; this one has {dims[0]} and "
+                                 f"8 and action_dim 7 (robots.legacy_layout); this one has {dims[0]} and "
                                  f"{dims[1]}, so its action_prior {d['action_prior']!r} has no layout to align on")
         elif d["robot"] is not None:
             try:
-                d["robot"] = RobotLayout.from_dict(d["robot"])
+                d["robot"] = layout_from_dict(d["robot"])
             except (ValueError, TypeError) as e:
                 raise ValueError(f"ModelConfig robot: {e}") from e
         return cls(**d)

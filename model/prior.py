@@ -18,7 +18,7 @@ the held-out trials at 20 per task (docs/RESULTS.md). Serving can move the path 
 (model/retarget.py, model/sampling.py `retarget`) and align and track it differently (`dwell_m`, `hand_m`).
 
 Which state dims are the hand, its rotation and the fingers, which action dims move the hand and by how much, and
-over how many rows the prior tracks back, is the robot's layout (model/layout.py), stored with the checkpoint
+over how many rows the prior tracks back, is the robot's layout (robots/layout.py), stored with the checkpoint
 (ModelConfig.robot): a model without one has no action prior.
 """
 
@@ -26,13 +26,11 @@ from __future__ import annotations
 
 import torch
 
-from .layout import LIBERO, RobotLayout
+from ..robots import RobotLayout
 
 ACTION_PRIORS = ("none", "demo_path", "demo_track")  # ModelConfig.action_prior
 FINGER_WEIGHT = 2.0  # a finger's travel (~4 cm) outweighs a few cm of hand position: the phase decides first
 ROT_WEIGHT_M = 0.1  # metres per radian of the hand's rotation: a demo that turns the hand in place is not skipped
-HAND_STEP_M = LIBERO.step_m  # LIBERO's, under its old name, for bench/incontext's LIBERO agents; the model reads
-#   the checkpoint's layout (ModelConfig.robot)
 
 
 def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
@@ -75,13 +73,13 @@ def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0) -> torch.
 
 
 def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tensor, action_mask: torch.Tensor,
-              stats, layout: RobotLayout = LIBERO) -> torch.Tensor:
+              stats, layout: RobotLayout) -> torch.Tensor:
     """A demo batch's rows (normalized, [B, N, P], with masks) -> its path f32 [B, N3, K + P]: per action row the
     state at the same moment in robot units (the layout's K align dims, in path order: hand position, rotation,
     fingers; +inf past the demo's end, so `align` never picks it), then the normalized action (past the end: the
     last valid one, so a chunk running off the demo holds it). State rows map to action rows in proportion: both
     are uniform subsamplings of one episode. Computed once per demo (a session's DemoCache keeps it). `layout`: the
-    checkpoint's (ModelConfig.robot); the default serves LIBERO-only scripts without a checkpoint."""
+    checkpoint's (ModelConfig.robot)."""
     n3 = actions.shape[1]
     steps = torch.arange(n3, device=actions.device)
     last = action_mask.long().sum(1).clamp(min=1) - 1  # [B]
@@ -97,7 +95,7 @@ def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tens
 
 
 def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int, track: bool = False,
-                dwell_m: float = 0.0, hand_m: float | None = None, layout: RobotLayout = LIBERO) -> torch.Tensor:
+                dwell_m: float = 0.0, hand_m: float | None = None, *, layout: RobotLayout) -> torch.Tensor:
     """The prior [B, H, P] (normalized, the head's units): the demo's actions from the path row aligned to the
     normalized state `now` [B, P] on. path: `demo_path`'s (of the same layout), one row per observation. With
     `track` ("demo_track") the first `layout.track_rows` rows also carry the hand back by its offset from the

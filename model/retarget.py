@@ -21,7 +21,7 @@ import dataclasses
 import numpy as np
 import torch
 
-from .layout import LIBERO, RobotLayout
+from ..robots import RobotLayout
 
 DESCENT_FRACTION = 0.6  # of the height between hover and grasp (or carry and place): where a descent starts
 
@@ -62,9 +62,8 @@ def shift_schedule(n_rows: int, phases: tuple[int, int, int, int], d_obj: torch.
 
 
 def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats,
-             layout: RobotLayout = LIBERO) -> torch.Tensor:
-    """A `prior.demo_path` path [B, N, K + P] of `layout` (the checkpoint's ModelConfig.robot; the default serves
-    LIBERO-only scripts) moved by what moved: d_obj, d_dest [B, 3] (metres, along the hand's position dims). Rows
+             layout: RobotLayout) -> torch.Tensor:
+    """A `prior.demo_path` path [B, N, K + P] of `layout` (the checkpoint's ModelConfig.robot) moved by what moved: d_obj, d_dest [B, 3] (metres, along the hand's position dims). Rows
     past the demo's end (+inf states) stay as they are."""
     k = len(layout.align_dims)
     out = path.clone()
@@ -85,7 +84,7 @@ def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stat
 
 
 def retargeted(cache, d_obj: np.ndarray, d_dest: np.ndarray, stats,  # noqa: ANN001, ANN201 (a DemoCache)
-               layout: RobotLayout = LIBERO):
+               layout: RobotLayout):
     """A session's DemoCache with its demo's path (of `layout`, the checkpoint's) moved by how far the object (d_obj)
     and the destination (d_dest, metres [3]) moved since the demo; the encoded demo itself is shared, not copied."""
     if cache.path is None:

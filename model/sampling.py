@@ -15,7 +15,7 @@ defaults of model/rtc.py and no retargeting, exactly as before the file existed.
 - prior_dwell_m, prior_track_m: the action prior's alignment dwell and the hand's metres per unit action when it
   tracks the path back (model/prior.py `prior_chunk`). Unset (null), they follow `retarget`: off, as the prior was
   trained (no dwell, the robot layout's action_m); localize, RETARGET_DWELL_M and the controller's real pace (the
-  layout's step_m, model/layout.py), since a path moved up to 15 cm is a long way back onto, and the demo's waits
+  layout's step_m, robots/layout.py), since a path moved up to 15 cm is a long way back onto, and the demo's waits
   must not be replayed (docs/RESULTS.md "Objects moved").
 """
 
@@ -27,7 +27,7 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from .layout import RobotLayout
+from ..robots import RobotLayout
 from .rtc import RTCConfig
 
 SAMPLING = "sampling.json"  # beside config.json in a checkpoint folder

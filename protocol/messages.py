@@ -94,6 +94,13 @@ class Metadata:
             raise ProtocolError(f"metadata lacks {exc.args[0]!r}", f"metadata.{exc.args[0]}") from exc
 
 
+def _of_robot(meta: "Metadata", what: str) -> str:
+    """' (robot 'aloha''s state)' where the metadata names the checkpoint's robot: a client of another robot sees why."""
+    robot = meta.extra.get("robot")
+    name = robot.get("name") if isinstance(robot, dict) else None
+    return f" (the {what} of robot {name!r})" if isinstance(name, str) else ""
+
+
 def check_protocol(version: Any) -> None:
     """Same major version or a clear error: a contextflow/2 server may change what a message means."""
     ours = PROTOCOL.split("/")[1].split(".")[0]
@@ -326,7 +333,7 @@ def parse_observation(d: Any, meta: Metadata, field: str = "") -> Observation:
         state_key = "state"
     state = _numeric(_require(d, state_key, prefix + state_key), prefix + state_key, 1, f"a vector [{meta.state_dim}]")
     if state.shape != (meta.state_dim,):
-        raise expected(prefix + state_key, f"a vector of {meta.state_dim} numbers", state)
+        raise expected(prefix + state_key, f"a vector of {meta.state_dim} numbers{_of_robot(meta, 'state')}", state)
     seed = d.get("seed")
     if seed is not None and (not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or not 0 <= seed < 2**63):
         raise expected(prefix + "seed", "a non-negative integer", seed)
@@ -361,7 +368,7 @@ def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
     for key, dim in (("state", meta.state_dim), ("actions", meta.action_dim)):
         arr = _numeric(_require(d, key, f"{field}.{key}"), f"{field}.{key}", 2, f"a matrix [T, {dim}]")
         if arr.shape[1] != dim or arr.shape[0] < 1:
-            raise expected(f"{field}.{key}", f"a matrix [T, {dim}] with T >= 1", arr)
+            raise expected(f"{field}.{key}", f"a matrix [T, {dim}] with T >= 1{_of_robot(meta, key)}", arr)
         arrays[key] = arr
     n_frames, n_steps, n_actions = next(iter(lengths.values())), len(arrays["state"]), len(arrays["actions"])
     spec, lim = meta.demo_spec, meta.limits

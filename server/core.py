@@ -85,7 +85,7 @@ def _layout_map(layout: Any) -> dict | None:
 def metadata_for(loaded: LoadedPolicy, config: ServerConfig) -> Metadata:
     """The metadata frame: the pinned keys, plus what was loaded ("weights": trained | random, "precision"), what
     the checkpoint's state and actions mean ("semantics", from its training record; {} when unknown), its robot
-    layout ("robot": model/layout.py's fields, None when it declares none) and the optional request features the
+    layout ("robot": robots/layout.py's fields, None when it declares none) and the optional request features the
     model supports ("features": "rtc" for real-time chunking, flow head only)."""
     c = loaded.policy.config
     features = [FEATURE_RTC] if getattr(loaded.policy, "supports_rtc", False) else []

@@ -32,21 +32,15 @@ import numpy as np
 
 from ..datasets import SEG_ROLES, task_key
 from ..protocol import resize_with_pad, rotate_180
+from ..robots.libero import ROBOT as PANDA
+from ..robots.libero import quat2axisangle
 from .base import SimEnv
 from .displace import Move, Moved, place, settled
 
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
 SUITES = tuple(MAX_STEPS)
-CAMERAS = {"image": "agentview", "wrist_image": "robot0_eye_in_hand"}  # protocol name -> LIBERO camera
+CAMERAS = PANDA.cameras  # protocol name -> LIBERO camera
 SETTLE_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float32)
-# The robot's layout, as a model's action prior reads it (model/layout.py's RobotLayout fields; plain data, since
-# drivers do not import the model, and equal to its LIBERO): the hand's xyz, axis-angle and fingers in `state()`'s
-# order; OSC deltas of 5 cm per unit (robosuite's output_max), which move the hand 1.1 cm per unit and control step
-# (least squares over the expert's demos of the four held-out tasks); the gripper command last, +1 closing; the
-# prior tracks back over the 5 rows between the evaluation's replans.
-ROBOT_LAYOUT = {"name": "libero", "state_dim": 8, "action_dim": 7, "hand_pos": (0, 1, 2), "hand_rot": (3, 4, 5),
-                "fingers": (6, 7), "hand_action": (0, 1, 2), "action_m": 0.05, "step_m": 0.011, "gripper_action": 6,
-                "gripper_closes": 1, "track_rows": 5}
 MOVE_SETTLE_STEPS = 20  # after objects were moved (displace.py): a lifted bowl drops its last mm and stops
 # Simulator labels (`labels()`, training-only supervision): each pixel's role, datasets' SEG_ROLES.
 SEG_BACKGROUND, SEG_ROBOT, SEG_TARGET, SEG_DESTINATION, SEG_OTHER = range(len(SEG_ROLES))
@@ -136,25 +130,15 @@ def load_init_states(path: str | os.PathLike) -> np.ndarray:
     return states
 
 
-def quat2axisangle(quat: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) quaternion -> axis-angle (3), as robosuite's and openpi's LIBERO code compute it."""
-    quat = np.asarray(quat, dtype=np.float64)
-    w = float(np.clip(quat[3], -1.0, 1.0))
-    den = np.sqrt(1.0 - w * w)
-    if den < 1e-8:
-        return np.zeros(3)
-    return quat[:3] * 2.0 * np.arccos(w) / den
-
-
 class LiberoEnv(SimEnv):
     """One LIBERO task (suite + index or language) as a SimEnv."""
 
+    robot = PANDA  # what the state and action dims mean (robots/libero.py)
     cameras = tuple(CAMERAS)
-    state_dim = 8
-    action_dim = 7
-    state_names = ("eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y", "eef_axis_angle_z",
-                   "gripper_finger_left", "gripper_finger_right")
-    action_names = ("osc_dx", "osc_dy", "osc_dz", "osc_droll", "osc_dpitch", "osc_dyaw", "gripper_close")
+    state_dim = PANDA.state_dim
+    action_dim = PANDA.action_dim
+    state_names = PANDA.state_names
+    action_names = PANDA.action_names
 
     def __init__(self, suite: str, task: int | str, image_size: tuple[int, int] | int = 224,
                  render_size: int = 256, render: bool = True, settle_steps: int = 10,

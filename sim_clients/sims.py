@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 from .base import Expert, SimEnv
+from ..robots.aloha import ROBOT as ALOHA
+from ..robots.libero import ROBOT as PANDA
 from .libero import SUITES as LIBERO_SUITES
 
 
@@ -20,7 +22,7 @@ class SimSpec:
     name: str
     fps: int  # the dataset's fps label
     control_hz: int  # actions per second of the sim (videos play at control_hz / replan)
-    robot_type: str
+    robot_type: str  # written into datasets' info.json: the robot's name there (robots/)
     layout: str  # dataset column names: a contextflow.datasets.LAYOUTS key
     suites: tuple[str, ...]
     default_suite: str
@@ -101,11 +103,11 @@ def _aloha_expert(env: SimEnv) -> Expert:
 
 
 SIMS: dict[str, SimSpec] = {
-    "libero": SimSpec("libero", fps=10, control_hz=20, robot_type="panda", layout="libero",
+    "libero": SimSpec("libero", fps=10, control_hz=int(PANDA.control_hz), robot_type=PANDA.dataset_name, layout="libero",
                       suites=LIBERO_SUITES,
                       default_suite="libero_object", list_tasks=_libero_tasks, resolve_task=_libero_resolve,
                       make_env=_libero_env, make_expert=_libero_expert),
-    "aloha": SimSpec("aloha", fps=50, control_hz=50, robot_type="aloha", layout="lerobot", suites=("aloha",),
+    "aloha": SimSpec("aloha", fps=50, control_hz=int(ALOHA.control_hz), robot_type=ALOHA.dataset_name, layout="lerobot", suites=("aloha",),
                      default_suite="aloha",
                      list_tasks=_aloha_tasks, resolve_task=_aloha_resolve, make_env=_aloha_env,
                      make_expert=_aloha_expert),

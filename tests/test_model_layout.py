@@ -1,4 +1,4 @@
-"""The robot's layout (model/layout.py, `ModelConfig.robot`): stored with the checkpoint, an old checkpoint loads as
+"""The robot's layout (robots/layout.py, `ModelConfig.robot`): stored with the checkpoint, an old checkpoint loads as
 LIBERO, a prior model whose state has no declared hand (ALOHA's joints) is refused naming the field, and the prior,
 the retargeting and the grasp points read the declared dims (a permuted layout gives the permuted answer)."""
 
@@ -17,7 +17,8 @@ from test_model_common import make_demo, make_obs
 from contextflow.model import build_policy, get_config, load_checkpoint, save_checkpoint
 from contextflow.model.checkpoint import CheckpointError
 from contextflow.model.config import ModelConfig
-from contextflow.model.layout import LIBERO, RobotLayout
+from contextflow.robots import RobotLayout
+from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.model.localize import demo_points
 from contextflow.model.normalize import NormStats
 from contextflow.model.prior import demo_path, prior_chunk
@@ -133,25 +134,27 @@ def test_a_checkpoint_without_a_layout_loads_as_libero(tmp_path):
 
 
 def test_a_prior_on_alohas_joint_space_is_refused_and_a_plain_model_serves_it():
-    from contextflow.sim_clients import aloha
+    from contextflow.robots.aloha import LAYOUT as ALOHA
 
-    dims = {"state_dim": aloha.STATE_DIM, "action_dim": aloha.ACTION_DIM}
-    assert aloha.ROBOT_LAYOUT is None  # joints: no hand to align on
+    dims = {"state_dim": ALOHA.state_dim, "action_dim": ALOHA.action_dim}
     with pytest.raises(ValueError, match="action_prior 'demo_track' .* robot expected, a layout declaring which "
                                          r"state dims those are .*got none \(state_dim 14"):
         get_config("tiny", action_prior="demo_track", **dims)
+    with pytest.raises(ValueError, match=r"action_prior 'demo_track' aligns the demo on the hand in the robot's state: "
+                                         r"a hand layout \(RobotLayout\) expected, got robot 'aloha' of kind 'joints'"):
+        get_config("tiny", action_prior="demo_track", robot=ALOHA, **dims)
     with pytest.raises(ValueError, match="robot: robot layout 'libero' state_dim: declares 8, but the model's "
                                          "state_dim is 14"):
         get_config("tiny", action_prior="demo_track", robot=LIBERO, **dims)
-    cfg = get_config("tiny", **dims)
+    cfg = get_config("tiny", robot=ALOHA, **dims)
     policy, rng = build_policy(cfg, seed=1), np.random.default_rng(0)
     chunk = policy.sample_actions([make_obs(cfg, rng)], [policy.encode_demo(make_demo(cfg, rng))])[0]
     assert chunk.shape == (cfg.action_horizon, 14) and np.isfinite(chunk).all()
 
 
 def test_the_server_metadata_reports_the_checkpoints_layout():
-    """metadata["robot"]: the bundle's layout, as it reads back over the wire (a map of lists), LIBERO's; null for a
-    model that declares none (ALOHA's joints)."""
+    """metadata["robot"]: the bundle's layout, as it reads back over the wire (a map of lists), LIBERO's; ALOHA's
+    joint layout for a model trained on ALOHA's data; null for a model that declares none."""
     from contextflow.protocol.codec import packb, unpackb
     from contextflow.server.app import metadata_for
     from contextflow.server.config import ServerConfig
@@ -164,6 +167,11 @@ def test_the_server_metadata_reports_the_checkpoints_layout():
     assert robot == unpackb(packb(robot)) and RobotLayout.from_dict(robot) == LIBERO
     assert robot["hand_pos"] == [0, 1, 2] and robot["gripper_action"] == 6
     assert meta(build_policy(get_config("tiny", state_dim=14, action_dim=14), seed=0))["robot"] is None
+    from contextflow.robots import layout_from_dict
+    from contextflow.robots.aloha import LAYOUT as ALOHA
+
+    joints = meta(build_policy(get_config("tiny", state_dim=14, action_dim=14, robot=ALOHA), seed=0))["robot"]
+    assert layout_from_dict(unpackb(packb(joints))) == ALOHA and joints["kind"] == "joints"
     pytest.importorskip("grpc")
     from contextflow.protocol.grpc_wire import metadata_proto
 
@@ -173,19 +181,29 @@ def test_the_server_metadata_reports_the_checkpoints_layout():
     assert not metadata_proto({"robot": None}).HasField("robot")
 
 
-def test_training_data_gets_libero_only_where_it_is_liberos():
+def test_training_data_gets_the_layout_of_the_robot_it_names():
+    """info.json's robot_type names the robot (robots/); its dims are checked, naming the field, the robot and the
+    dims it has; data that names no robot (or one not described here) trains without a layout, as before."""
+    from contextflow.robots.aloha import LAYOUT as ALOHA
     from contextflow.train.data import dataset_layout
 
     assert dataset_layout(SimpleNamespace(robot_type="panda"), 8, 7) == LIBERO
-    assert dataset_layout(SimpleNamespace(robot_type=None), 8, 7) == LIBERO  # LIBERO's hdf5 files name no robot
-    assert dataset_layout(SimpleNamespace(robot_type="aloha"), 14, 14) is None
-    assert dataset_layout(SimpleNamespace(robot_type="panda"), 9, 7) is None
+    assert dataset_layout(SimpleNamespace(robot_type="aloha"), 14, 14) == ALOHA
+    assert dataset_layout(SimpleNamespace(robot_type=None), 8, 7) is None
+    assert dataset_layout(SimpleNamespace(robot_type="koch"), 6, 6) is None
+    with pytest.raises(ValueError, match=r"dataset robot_type 'panda': robot 'libero' has state_dim 8 and action_dim "
+                                         r"7; got state_dim 9 and action_dim 7"):
+        dataset_layout(SimpleNamespace(robot_type="panda"), 9, 7)
+    with pytest.raises(ValueError, match=r"dataset robot_type 'aloha': robot 'aloha' has state_dim 14"):
+        dataset_layout(SimpleNamespace(robot_type="aloha"), 8, 7)
 
 
-def test_the_libero_driver_declares_the_models_libero_layout():
-    from contextflow.sim_clients import libero
+def test_the_drivers_read_their_robot_from_robots():
+    from contextflow.robots import aloha as aloha_robot
+    from contextflow.sim_clients import aloha, libero
 
-    assert RobotLayout.from_dict(libero.ROBOT_LAYOUT) == LIBERO
+    assert libero.LiberoEnv.robot.layout is LIBERO and libero.LiberoEnv.state_names == libero.PANDA.state_names
+    assert (aloha.STATE_DIM, aloha.JOINT_NAMES) == (14, aloha_robot.NAMES)
     assert len(libero.SETTLE_ACTION) == LIBERO.action_dim and libero.SETTLE_ACTION[LIBERO.gripper_action] == -1
 
 

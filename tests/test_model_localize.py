@@ -7,6 +7,7 @@ import numpy as np
 
 from contextflow.model.localize import OBJECT_RADIUS_M, Camera, demo_points, displacement, find
 from contextflow.protocol.images import pad_pixels
+from contextflow.robots.libero import LAYOUT as LIBERO
 
 
 def camera(size: int = 64) -> Camera:
@@ -51,9 +52,9 @@ def test_the_demos_grasp_and_release_points_come_from_the_gripper_command():
     state[:, 0] = np.arange(10)
     actions = -np.ones((10, 7))
     actions[3:7, -1] = 1.0
-    grasp, release = demo_points(state, actions)
+    grasp, release = demo_points(state, actions, LIBERO)
     assert grasp[0] == 3 and release[0] == 7
-    assert demo_points(state, -np.ones((10, 7))) is None
+    assert demo_points(state, -np.ones((10, 7)), LIBERO) is None
 
 
 def test_the_object_is_found_where_it_moved_and_the_destination_where_it_stayed():

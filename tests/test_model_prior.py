@@ -14,7 +14,7 @@ from test_model_common import make_demo, make_obs
 from contextflow.model import build_policy, get_config, load_checkpoint, save_checkpoint
 from contextflow.model.checkpoint import extend_policy
 from contextflow.model.normalize import NormStats
-from contextflow.model.layout import LIBERO
+from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.model.prior import demo_path, prior_chunk
 from contextflow.protocol import Episode
 from contextflow.train.extend import extensions

@@ -11,7 +11,7 @@ import pytest
 from contextflow.model import build_policy, load_checkpoint, save_checkpoint
 from contextflow.model.checkpoint import CheckpointError
 from contextflow.model.config import get_config
-from contextflow.model.layout import LIBERO
+from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.model.sampling import SAMPLING, SamplingConfig
 
 

@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="demo_path: the head models the chunk minus the demo's own actions from the demo step nearest "
                         "the robot's state (model/prior.py), so copying the demo is the untrained default; demo_track: "
                         "plus a correction back onto the demo's path (hand-delta actions); both need data with a robot "
-                        "layout (model/layout.py: LIBERO's), not ALOHA's joints")
+                        "hand layout (robots/: LIBERO's Panda), not ALOHA's joints")
     m.add_argument("--vision-stem", choices=VISION_STEMS,
                    help="how image tokens are made (model/vision.py); with --init, a 'patch' checkpoint is extended "
                         "to 'patch_conv' (a conv stem beside its patch map, answers unchanged until it trains)")

@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 from ..datasets import EpisodeReader, EpisodeStore, open_dataset
 from ..model import ContextFlowPolicy, get_config
 from ..model.config import ModelConfig
-from ..model.layout import LIBERO, RobotLayout
+from ..robots import Layout, robot_of_dataset
 from ..model.normalize import NormStats
 from ..protocol import DemoSpec
 from .extend import policy_from_init
@@ -43,13 +43,12 @@ def dataset_record(reader: EpisodeReader) -> dict:
             "action_names": reader.vector_names(f.actions)}
 
 
-def dataset_layout(reader: EpisodeReader, state_dim: int, action_dim: int) -> RobotLayout | None:
-    """The robot layout the training data has (model/layout.py; the checkpoint stores it as ModelConfig.robot):
-    LIBERO's where the data is LIBERO's (its Panda, robot type "panda" or unnamed as in LIBERO's hdf5 files, with its
-    8-d state and 7-d actions), else none (ALOHA's joint-space 14/14: a model trained on it has no action prior)."""
-    if reader.robot_type in ("panda", None) and (state_dim, action_dim) == (LIBERO.state_dim, LIBERO.action_dim):
-        return LIBERO
-    return None
+def dataset_layout(reader: EpisodeReader, state_dim: int, action_dim: int) -> Layout | None:
+    """The layout of the robot the training data names (info.json `robot_type`, robots/), which the checkpoint stores
+    as ModelConfig.robot; None where the data names no robot this project describes. Data whose dims are not its
+    robot's is refused (ValueError naming robot_type, the robot and its dims)."""
+    robot = robot_of_dataset(reader.robot_type, state_dim, action_dim)
+    return None if robot is None else robot.layout
 
 
 @dataclass

@@ -13,7 +13,7 @@ object (`--move target`), the destination or both moved by each distance (contex
 - `prior`: the `demo_track` action prior alone, no model (what `correction_scale` 0 serves; model/prior.py);
 - `oracle`: the same prior on the demo's path retargeted by the sim's true displacement of the object and of the
   destination since the demo (model/retarget.py), aligned with a dwell (--dwell-cm) and tracked at the OSC's pace
-  (model/layout.py LIBERO.step_m): the ceiling of retargeting with a perfect localizer;
+  (robots/libero.py LAYOUT.step_m): the ceiling of retargeting with a perfect localizer;
 - `localized`: the same retargeting with the displacement model/localize.py reads off the first observation's
   first camera (the demo's first frame matched against it through the camera's calibration): no sim state;
 - `model`: the checkpoint through contextflow-serve and contextflow-eval (--ckpt), served with --serve-flags
@@ -40,6 +40,7 @@ from contextflow.datasets import task_key
 from contextflow.protocol import Episode
 from contextflow.sim_clients.collect import episode_rng
 from contextflow.model.localize import DemoView
+from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.evaluate import EvalConfig, evaluate, expert_demo
 from contextflow.sim_clients.rollout import ExpertAgent, run_episode
@@ -91,8 +92,6 @@ class OracleAgent(AlignAgent):
     destination since the demo (read at every reset)."""
 
     def __init__(self, demo: Episode, demo_positions: dict, replan: int, dwell_m: float) -> None:
-        from contextflow.model.layout import LIBERO
-
         # tracked at the OSC's real pace: the way back onto a path 10 cm away is not the 1-2 cm the served prior
         # (HAND_ACTION_M) was tuned on
         super().__init__(demo, replan, track=True, dwell_m=dwell_m, hand_m=LIBERO.step_m)
@@ -107,7 +106,7 @@ class OracleAgent(AlignAgent):
         now = object_positions(env)
         d = {role: torch.tensor(now[role], dtype=torch.float32)[None]
              - torch.tensor(self.demo_positions[role], dtype=torch.float32)[None] for role in now}
-        self.path = retarget(self.demo_path, d["target"], d["destination"], self.stats)
+        self.path = retarget(self.demo_path, d["target"], d["destination"], self.stats, LIBERO)
 
 
 class LocalizedAgent(OracleAgent):
@@ -117,7 +116,7 @@ class LocalizedAgent(OracleAgent):
     def reset(self, env) -> None:
         AlignAgent.reset(self, env)
         # what a retargeting server keeps for a calibrated demo (server/retargeting.py)
-        self.view = DemoView.of({**self.demo.to_wire(), "calibration": env.calibration()}, env.cameras)
+        self.view = DemoView.of({**self.demo.to_wire(), "calibration": env.calibration()}, env.cameras, LIBERO)
         self.estimate: dict | None = None
 
     def needs_images(self) -> bool:
@@ -132,7 +131,7 @@ class LocalizedAgent(OracleAgent):
             d_obj, d_dest = (np.zeros(3), np.zeros(3)) if self.view is None else self.view.locate(obs["images"])
             self.estimate = {"d_obj": d_obj.tolist(), "d_dest": d_dest.tolist()}
             move = lambda d: torch.tensor(d, dtype=torch.float32)[None]  # noqa: E731
-            self.path = retarget(self.demo_path, move(d_obj), move(d_dest), self.stats)
+            self.path = retarget(self.demo_path, move(d_obj), move(d_dest), self.stats, LIBERO)
         return super().act(obs)
 
 

@@ -172,7 +172,9 @@ def demo_grasp_point(episode: Episode) -> np.ndarray:
     "copy the demo's grasp point" is measured by."""
     from contextflow.model.localize import demo_points
 
-    points = demo_points(episode.state, episode.actions)
+    from contextflow.robots.libero import LAYOUT
+
+    points = demo_points(episode.state, episode.actions, LAYOUT)
     return np.asarray(episode.state[-1, :3] if points is None else points[0], np.float64)
 
 

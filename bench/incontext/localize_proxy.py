@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from contextflow.datasets import task_key
 from contextflow.model import localize
+from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.sims import get_sim
 
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> None:
     for suite, task in HELD_OUT:
         env = spec.make_env(suite, task, (IMAGE_SIZE, IMAGE_SIZE), render=True, render_size=RENDER_SIZE, fast_render=True)
         demo, positions = demos[task_key(env.prompt)]
-        grasp, release = localize.demo_points(demo.state, demo.actions)
+        grasp, release = localize.demo_points(demo.state, demo.actions, LIBERO)
         point = grasp if args.move == "target" else np.array([release[0], release[1], grasp[2]])
         # the camera stays put, so the demo's calibration is the env's (contextflow-eval sends it with the demo)
         camera = localize.Camera(env.calibration()["image"], demo.images["image"].shape[1:3])

@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from contextflow.datasets import task_key
 from contextflow.protocol import Episode
+from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients.evaluate import load_demos
 from contextflow.sim_clients.libero_expert import POS_SCALE
 from contextflow.sim_clients.rollout import run_episode
@@ -81,7 +82,7 @@ class AlignAgent:
         self.stats = NormStats.identity(sub.state.shape[1], sub.actions.shape[1])
         state, actions = (torch.from_numpy(np.asarray(x, np.float32))[None] for x in (sub.state, sub.actions))
         ones = lambda x: torch.ones(x.shape[:2], dtype=torch.bool)  # noqa: E731
-        self.path = demo_path(state, ones(state), actions, ones(actions), self.stats)
+        self.path = demo_path(state, ones(state), actions, ones(actions), self.stats, LIBERO)
         self.replan, self.track, self.dwell_m, self.hand_m, self.queue = replan, track, dwell_m, hand_m, []
 
     def reset(self, env) -> None:
@@ -95,7 +96,8 @@ class AlignAgent:
         if not self.queue:
             now = torch.from_numpy(np.asarray(obs["state"], np.float32))[None]
             extra = {} if self.hand_m is None else {"hand_m": self.hand_m}
-            chunk = prior_chunk(self.path, now, self.stats, self.replan, self.track, self.dwell_m, **extra)[0].numpy()
+            chunk = prior_chunk(self.path, now, self.stats, self.replan, self.track, self.dwell_m, layout=LIBERO,
+                                **extra)[0].numpy()
             self.queue = list(np.clip(chunk, -1.0, 1.0))
         return self.queue.pop(0)
 
