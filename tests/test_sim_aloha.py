@@ -85,9 +85,17 @@ def test_transfer_cube_expert_succeeds_by_gym_alohas_reward():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task", list(TASKS))
-def test_every_tasks_expert_succeeds_by_gym_alohas_reward(task):
-    env, _ = run_expert(task, episode=0)
-    assert env.success() and env.reward == 4
+def test_every_tasks_expert_succeeds_on_nine_of_ten_layouts(task):
+    # state-only rollouts (nothing rendered) of episodes 0-9: one scene and one expert per task
+    env, expert = make_aloha_env(task), make_aloha_expert(task)
+    rewards = []
+    for episode in range(10):
+        env.reset(episode)
+        expert.reset(env, np.random.default_rng(episode))
+        while not env.done():
+            env.step(expert.act(env))
+        rewards.append(env.reward if env.success() else 0)
+    assert sum(r == 4 for r in rewards) >= 9, rewards
 
 
 def test_every_task_names_gym_alohas_pieces_and_a_planner():
