@@ -14,6 +14,7 @@ from typing import Callable
 from .base import Expert, SimEnv
 from ..robots.aloha import ROBOT as ALOHA
 from ..robots.libero import ROBOT as PANDA
+from .aloha_suites import SUITES as ALOHA_SUITES
 from .libero import SUITES as LIBERO_SUITES
 
 
@@ -78,15 +79,17 @@ def _libero_expert(env: SimEnv) -> Expert:
 # --- ALOHA (driver and expert: sim_clients/aloha.py, aloha_expert.py) --------------------------------------------
 def _aloha_tasks(suite: str) -> list[str]:
     from .aloha import TASKS
+    from .aloha_suites import list_configs
 
-    return list(TASKS)
+    return list(TASKS) if suite == "aloha" else list_configs(suite)  # gym-aloha's tasks, or a suite's configurations
 
 
 def _aloha_resolve(suite: str, task: str) -> str:
-    from .aloha import TASKS, resolve_task
+    from .aloha import resolve_task
 
-    if str(task).isdigit() and int(task) < len(TASKS):
-        return list(TASKS)[int(task)]
+    tasks = _aloha_tasks(suite)
+    if str(task).isdigit() and int(task) < len(tasks):
+        return tasks[int(task)]
     return resolve_task(task)
 
 
@@ -107,7 +110,8 @@ SIMS: dict[str, SimSpec] = {
                       suites=LIBERO_SUITES,
                       default_suite="libero_object", list_tasks=_libero_tasks, resolve_task=_libero_resolve,
                       make_env=_libero_env, make_expert=_libero_expert),
-    "aloha": SimSpec("aloha", fps=50, control_hz=int(ALOHA.control_hz), robot_type=ALOHA.dataset_name, layout="lerobot", suites=("aloha",),
+    "aloha": SimSpec("aloha", fps=50, control_hz=int(ALOHA.control_hz), robot_type=ALOHA.dataset_name, layout="lerobot",
+                     suites=("aloha", *ALOHA_SUITES),
                      default_suite="aloha",
                      list_tasks=_aloha_tasks, resolve_task=_aloha_resolve, make_env=_aloha_env,
                      make_expert=_aloha_expert),
