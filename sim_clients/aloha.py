@@ -1,4 +1,5 @@
-"""ALOHA driver: gym-aloha's bimanual ViperX MuJoCo scenes (the tasks of `TASKS`) as a `SimEnv`.
+"""ALOHA driver: gym-aloha's bimanual ViperX MuJoCo scenes (the tasks of `TASKS`, and the configurations of the
+paper's three suites on the same scene, aloha_suites.py) as a `SimEnv`.
 
 gym-aloha's own env renders three 640x480 views (shadow map 4096, 4x multisampling) on every step, which dominates
 its step time on a CPU. This driver keeps gym-aloha's scenes, tasks, layouts and reward, but drives the dm_control physics and task
@@ -11,7 +12,7 @@ Units (gym-aloha's convention), 14 values for both state and action:
      right ... (same 7)]
 The state is gym-aloha's `agent_pos` (joint positions, normalized finger position); the action is absolute joint
 position targets and a normalized gripper target. 50 Hz. Success: gym-aloha's reward reaches 4 (its episodes end
-there too).
+there too); a suite's reward is its progress, 4 its success predicate.
 """
 
 from __future__ import annotations
