@@ -21,6 +21,51 @@ from contextflow.protocol import Episode
 
 START_TIMEOUT_S = 120.0
 
+# .ci/run sets CONTEXTFLOW_CI=1: a missing tool is then a failure, not a skip (`unavailable`), and the run fails when
+# a test of MUST_RUN_IN_CI skipped for any reason (pytest_sessionfinish below). Every run ends with the skip count
+# and reasons (pytest_terminal_summary).
+IN_CI = os.environ.get("CONTEXTFLOW_CI") == "1"
+MUST_RUN_IN_CI = ("test_deploy_haproxy.py", "test_deploy_k8s.py", "test_grpc.py", "test_grpc_node.py",
+                  "test_recipe.py", "test_quickstart.py", "test_sim_libero.py", "test_model_localize.py")
+
+
+def unavailable(reason: str):
+    """A tool or package a test needs is missing: outside CI the test skips saying why; in CI (CONTEXTFLOW_CI=1,
+    where .ci/run installs them) it fails."""
+    if IN_CI:
+        pytest.fail(f"CONTEXTFLOW_CI=1 and {reason}", pytrace=False)
+    pytest.skip(reason)
+
+
+def _skip_reason(report) -> str:
+    longrepr = report.longrepr
+    return str(longrepr[2] if isinstance(longrepr, tuple) else longrepr).removeprefix("Skipped: ")
+
+
+def pytest_terminal_summary(terminalreporter):
+    from collections import Counter
+
+    skipped = terminalreporter.stats.get("skipped", [])
+    reasons = Counter(_skip_reason(r) for r in skipped)
+    terminalreporter.write_sep("-", f"{len(skipped)} skipped" + ("" if IN_CI else " (outside CI: CONTEXTFLOW_CI unset)"))
+    for reason, n in reasons.most_common():
+        terminalreporter.write_line(f"{n:4d} x {reason[:300]}")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if not IN_CI:
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    stats = reporter.stats if reporter is not None else {}
+    must = [r for r in stats.get("skipped", []) if Path(str(r.nodeid).split("::")[0]).name in MUST_RUN_IN_CI]
+    if must:
+        if reporter is not None:
+            reporter.ensure_newline()
+            reporter.write_sep("=", f"CONTEXTFLOW_CI=1: {len(must)} tests skipped that CI must run", red=True)
+            for r in must:
+                reporter.write_line(f"{r.nodeid}: {_skip_reason(r)[:300]}")
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
 
 def load_script(path: Path):
     """A script outside the package (bench/, recipes/) imported as a module named for its file: tests call its

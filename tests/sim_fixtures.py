@@ -18,8 +18,11 @@ from contextflow.sim_clients.base import Expert, SimEnv
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from conftest import IN_CI  # noqa: E402
+
+# In CI (CONTEXTFLOW_CI=1: make install puts LIBERO in) these tests never skip: without LIBERO they fail.
 needs_libero = pytest.mark.skipif(
-    importlib.util.find_spec("libero") is None or importlib.util.find_spec("robosuite") is None,
+    not IN_CI and (importlib.util.find_spec("libero") is None or importlib.util.find_spec("robosuite") is None),
     reason="needs the [sim] extra and LIBERO: pip install -e '.[sim]' && pip install --no-deps libero==0.1.1",
 )
 

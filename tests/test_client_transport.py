@@ -128,8 +128,10 @@ def test_wss_through_tls(tmp_path, monkeypatch):
     import ssl
     import subprocess
 
+    from conftest import unavailable
+
     if shutil.which("openssl") is None:
-        pytest.skip("needs the openssl command to make a certificate")
+        unavailable("needs the openssl command to make a certificate (apt-get install openssl)")
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
     subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out",
                     str(cert), "-days", "1", "-subj", "/CN=localhost", "-addext",

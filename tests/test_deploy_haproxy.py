@@ -14,17 +14,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ServerProcess, make_episode, make_obs, wait_until
+from conftest import ServerProcess, make_episode, make_obs, unavailable, wait_until
 
 from contextflow.client import ContextFlowClient
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "deploy"))
 from local_haproxy import CONFIG, Balancer, find_haproxy, free_port  # noqa: E402
 
-pytestmark = pytest.mark.skipif(
-    find_haproxy() is None,
-    reason="haproxy is not installed (apt-get install -y haproxy; .ci/run does it): these tests need the real one",
-)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _haproxy():
+    """The real HAProxy: outside CI these tests skip without it, in CI (.ci/run installs it) they fail."""
+    if find_haproxy() is None:
+        unavailable("haproxy is not installed (apt-get install -y haproxy; .ci/run does it): these tests need the "
+                    "real one")
 
 TOKEN = "deploy-test-token"  # replicas run with auth, as deployed: probes pass without it, robots send it
 REPLICAS = 3

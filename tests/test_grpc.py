@@ -13,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ServerProcess, expected_actions, infer_together, make_episode, make_obs, wait_until
+from conftest import (
+    ServerProcess, expected_actions, infer_together, make_episode, make_obs, unavailable, wait_until,
+)
 
 grpc = pytest.importorskip("grpc")
 
@@ -299,7 +301,7 @@ def test_tls_serves_wss_and_grpcs_with_one_certificate(tiny_ckpt, tmp_path):
                            "/CN=localhost", "-addext", "subjectAltName=DNS:localhost", "-keyout", str(key),
                            "-out", str(cert)], capture_output=True, timeout=60)
     if made.returncode != 0:
-        pytest.skip(f"openssl could not make a certificate: {made.stderr.decode()[-500:]}")
+        unavailable(f"openssl could not make a certificate: {made.stderr.decode()[-500:]}")
     proc = subprocess.Popen([sys.executable, "-m", "contextflow.server.cli", "--ckpt", str(tiny_ckpt), "--port", "0",
                              "--grpc-port", "0", "--torch-threads", "1", "--tls-cert", str(cert), "--tls-key",
                              str(key)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import wait_until
+from conftest import unavailable, wait_until
 
 pytest.importorskip("grpc")
 
@@ -30,7 +30,7 @@ def node_client(tmp_path_factory) -> Path:
     """client.js with its locked dependencies installed by `npm ci` in a temporary folder."""
     node, npm = shutil.which("node"), shutil.which("npm")
     if not node or not npm:
-        pytest.skip("node and npm are needed for the Node gRPC client (tests/node_grpc/)")
+        unavailable("node and npm are needed for the Node gRPC client (tests/node_grpc/; apt-get install nodejs npm)")
     work = tmp_path_factory.mktemp("node_grpc")
     for name in ("package.json", "package-lock.json", "client.js"):
         shutil.copy(NODE_DIR / name, work / name)
@@ -38,9 +38,9 @@ def node_client(tmp_path_factory) -> Path:
         result = subprocess.run([npm, "ci", "--no-audit", "--no-fund", "--ignore-scripts"], cwd=work,
                                 capture_output=True, text=True, timeout=300)
     except subprocess.TimeoutExpired:
-        pytest.skip("npm ci took over 300 s (no registry?)")
+        unavailable("npm ci took over 300 s (no registry?)")
     if result.returncode != 0:
-        pytest.skip(f"npm ci failed (no registry?):\n{result.stdout[-2000:]}\n{result.stderr[-2000:]}")
+        unavailable(f"npm ci failed (no registry?):\n{result.stdout[-2000:]}\n{result.stderr[-2000:]}")
     return work / "client.js"
 
 
