@@ -4,6 +4,8 @@ camera's geometry, the match of the demo's patch in the current frame, and a loo
 from __future__ import annotations
 
 import numpy as np
+import pytest
+from sim_fixtures import needs_libero
 
 from contextflow.model.localize import OBJECT_RADIUS_M, Camera, demo_points, displacement, find
 from contextflow.protocol.images import pad_pixels
@@ -118,9 +120,10 @@ def test_a_point_outside_the_picture_is_left_where_it_was():
     np.testing.assert_array_equal(find(img, img, cam, far, 0.035), far)
 
 
-def test_a_match_at_the_edge_of_the_search_is_still_a_finite_point():
+def test_a_match_at_the_edge_of_the_search_is_still_found_where_it_is():
     """The best match next to the search radius's border has a neighbour outside it (-inf): no sub-pixel
-    parabola through it (before: NaN, and the prior then aligned to row -1)."""
+    parabola through it (before: NaN, and the prior then aligned to row -1); the estimate is the object's place
+    (0.3 cm off today, a pixel is ~1.5 cm there)."""
     from contextflow.model import localize
 
     cam = camera()
@@ -129,4 +132,46 @@ def test_a_match_at_the_edge_of_the_search_is_still_a_finite_point():
     far = obj + [0.0, localize.SEARCH_RADIUS_M - 0.005, 0.0]
     demo = scene(cam, [(obj, red)])
     found = find(demo, scene(cam, [(far, red)]), cam, obj, 0.035)
-    assert np.all(np.isfinite(found))
+    assert np.linalg.norm(found[:2] - far[:2]) < 0.01, found
+
+
+@needs_libero
+@pytest.mark.timeout(600)
+def test_in_real_libero_scenes_the_moved_object_and_its_destination_are_found_within_2_cm():
+    """LIBERO-Object's milk task (held out from training), the expert's demo (the first init state from 45 it
+    solves, as contextflow-eval picks it) and its calibration; the first frames of init states 20-29 with the milk
+    moved 10 cm (move seed 11): the object's and the destination's estimates within 2 cm of the sim's true shift
+    since the demo in >= 8 of 10 (today 10 of 10, all within 1 cm). Resets and renders only, no rollout."""
+    from contextflow.model.localize import DemoView
+    from contextflow.robots.libero import LAYOUT
+    from contextflow.server.retargeting import _refuse_unseen
+    from contextflow.sim_clients.displace import Move, Unplaceable
+    from contextflow.sim_clients.evaluate import expert_demo
+    from contextflow.sim_clients.sims import get_sim
+
+    spec = get_sim("libero")
+    task = spec.resolve_task("libero_object", "milk")
+    env = spec.make_env("libero_object", task, (64, 64), render=True, render_size=128, fast_render=True)
+    try:
+        demo, index = expert_demo(spec, env, 45, 7, task)
+        view = DemoView.of(demo.to_wire(), tuple(env.cameras), LAYOUT)
+        _refuse_unseen(view)  # the server takes this calibration (its grasp point in front of the camera)
+        env.reset(index)
+        target, destination = env.target_and_destination()
+        start = {body: env.body_pose(body)[0] for body in (target, destination)}
+        env.move = Move(target_cm=(10.0, 10.0), seed=11)
+        errors = []
+        for init in range(20, 30):
+            try:
+                env.reset(init)
+            except Unplaceable:
+                continue
+            d_obj, d_dest = view.locate(env.observation()["images"])
+            errors.append([np.linalg.norm(d[:2] - (env.body_pose(body)[0] - start[body])[:2])
+                           for d, body in ((d_obj, target), (d_dest, destination))])
+    finally:
+        env.close()
+    errors = np.array(errors)  # [trials, (object, destination)] metres
+    assert len(errors) == 10, "every init state 20-29 takes the 10 cm move"
+    within = (errors < 0.02).sum(0)
+    assert within[0] >= 8 and within[1] >= 8, np.round(100 * errors, 1)
