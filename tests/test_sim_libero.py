@@ -51,6 +51,37 @@ def test_init_states_load_without_unpickling_arbitrary_objects():
     assert states.dtype == np.float64 and states.ndim == 2 and states.shape[0] == 50
 
 
+class _Payload:
+    """What a hostile init-states file holds: unpickling it runs `touch MARKER`."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_an_init_states_file_with_a_pickled_payload_is_refused_and_never_runs(tmp_path):
+    """load_init_states's promise, against a file that would run a command if unpickled (a `__reduce__` payload
+    beside a real array, saved by torch as LIBERO's files are): refused, and the command never ran."""
+    import pickle
+
+    import torch
+
+    from contextflow.sim_clients.libero import load_init_states
+
+    marker = tmp_path / "ran"
+    path = tmp_path / "hostile.pruned_init"
+    torch.save([np.zeros((2, 3)), _Payload(str(marker))], path)
+    with pytest.raises(pickle.UnpicklingError, match="system"):
+        load_init_states(path)
+    assert not marker.exists()
+    torch.load(path, weights_only=False)  # the same file, unpickled without the guard, does run it
+    assert marker.exists()
+
+
 def test_quat2axisangle_matches_a_known_rotation():
     from contextflow.sim_clients.libero import quat2axisangle
 
