@@ -6,12 +6,17 @@
     split into the server's side (total_ms - infer_ms) and the rest (client + network: round trip - total_ms).
     Goal (issues 25, 36): the difference within 0.5 ms. Then the gRPC client's stages, timed one by one on the same
     request, so a gap can be read: the validated map -> protobuf Request, its serialization (and the server's
-    parse), the stream round trip on the caller's thread (client/grpc_transport.py), the Reply -> map decode.
+    parse), the stream round trip (client/grpc_transport.py: the caller's thread queues the Request, grpc's thread
+    sends it, the caller's thread reads the Reply), the Reply -> map decode.
+    --compare-client FILE adds a third side to (1): a gRPC ContextFlowClient on another grpc_transport.py (e.g. an
+    earlier commit's, `git show REV:client/grpc_transport.py > /tmp/old_grpc_transport.py`), alternating with the
+    other two on the same server, so a change of the client is measured before and after in one run.
 (2) throughput: 8 concurrent sessions (threads, each its own sync client and demo): 8 websocket, 8 gRPC, and 4 + 4
     mixed; rounds of the three alternate (order flipped each round), requests/s per configuration and the ratio
     gRPC / websocket.
 
     python bench/grpc_bench.py [--preset tiny | --ckpt DIR] [--requests 300] [--duration 4] [--rounds 3]
+                               [--compare-client FILE]
 Random weights of --preset (or a saved checkpoint), one torch thread in the server. Other load on the machine shows
 up in every figure; the pairing and the alternation cancel its drift, not its level.
 """
@@ -36,11 +41,31 @@ from serve_bench import episode, libero_obs, pct, pin, start_server_urls  # noqa
 from contextflow.client import ContextFlowClient, wire  # noqa: E402
 
 SIDES = ("ws", "grpc")
+OTHER = "grpc (--compare-client)"
+
+
+def client_on(path: str) -> type[ContextFlowClient]:
+    """A ContextFlowClient whose grpc:// connection is the GrpcConnection of the grpc_transport.py at `path` (loaded as
+    a sibling module of contextflow.client, so its relative imports are this checkout's)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("contextflow.client._compared_grpc_transport", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+
+    class Compared(ContextFlowClient):
+        def _io_connect(self):
+            return module.GrpcConnection.connect(self.url, self.api_key, timeout=self.connect_timeout)
+
+    return Compared
 
 
 def overhead(urls: dict[str, str], obs: dict, requests: int, cpu: set[int], server_pid: int,
-             profile: bool) -> dict:
+             profile: bool, compare: str | None = None) -> dict:
     clients = {side: ContextFlowClient(urls[side]) for side in SIDES}
+    if compare:
+        clients[OTHER] = client_on(compare)(urls["grpc"])
     for c in clients.values():
         c.set_demo(episode(c.meta, seed=0, steps=40))
     everywhere = os.sched_getaffinity(0)
@@ -54,7 +79,7 @@ def overhead(urls: dict[str, str], obs: dict, requests: int, cpu: set[int], serv
         for c in clients.values():
             c.close()
     out: dict = {"stages": stages}
-    for side in SIDES:
+    for side in clients:
         out[side] = {
             "rest": [ms - st["infer_ms"] for ms, st in runs[side]],
             "server_side": [st["total_ms"] - st["infer_ms"] for _, st in runs[side]],
@@ -64,6 +89,9 @@ def overhead(urls: dict[str, str], obs: dict, requests: int, cpu: set[int], serv
         }
     for key in ("rest", "server_side", "outside"):
         out[f"diff_{key}"] = [g - w for w, g in zip(out["ws"][key], out["grpc"][key])]
+    if compare:
+        out["other_vs_ws"] = [g - w for w, g in zip(out["ws"]["rest"], out[OTHER]["rest"])]
+        out["grpc_vs_other"] = [g - o for o, g in zip(out[OTHER]["rest"], out["grpc"]["rest"])]
     return out
 
 
@@ -155,6 +183,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="(2): rounds of the three configurations")
     ap.add_argument("--sessions", type=int, default=8, help="(2): concurrent sessions")
     ap.add_argument("--cpu", type=int, help="(1): the CPU everything runs on (default: the last one)")
+    ap.add_argument("--compare-client", metavar="FILE",
+                    help="(1): also a gRPC client on this grpc_transport.py (another commit's), alternating")
     ap.add_argument("--profile", choices=("auto", "yes", "no"), default="auto",
                     help="(1): cProfile the gRPC client's threads (auto: printed when the gap is over 0.5 ms)")
     args = ap.parse_args()
@@ -168,7 +198,7 @@ def main() -> None:
               f"load average {os.getloadavg()[0]:.2f}; {urls['ws']} + {urls['grpc']}")
         obs = libero_obs(np.random.default_rng(0))
         cpu = {args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))}
-        o = overhead(urls, obs, args.requests, cpu, proc.pid, args.profile != "no")
+        o = overhead(urls, obs, args.requests, cpu, proc.pid, args.profile != "no", args.compare_client)
         print(f"\n(1) LIBERO-size request, round trip - server model time, {args.requests} per transport, alternating, "
               f"all on CPU {min(cpu)}")
         print("                                   websocket            gRPC       gRPC - ws (paired)")
@@ -178,6 +208,13 @@ def main() -> None:
             w, g, d = o["ws"][key], o["grpc"][key], o[f"diff_{key}"]
             print(f"    {name:30s} {statistics.median(w):6.3f} {pct(w, 90):6.3f}    {statistics.median(g):6.3f} "
                   f"{pct(g, 90):6.3f}    {statistics.median(d):+6.3f} {pct(d, 90):+6.3f}")
+        if args.compare_client:
+            c, d1, d2 = o[OTHER]["rest"], o["other_vs_ws"], o["grpc_vs_other"]
+            print(f"    compared client ({args.compare_client}):\n"
+                  f"    {'  round trip - model':30s} {'':13s}    {statistics.median(c):6.3f} {pct(c, 90):6.3f}    "
+                  f"{statistics.median(d1):+6.3f} {pct(d1, 90):+6.3f}\n"
+                  f"    this client - compared client, paired median {statistics.median(d2):+.3f} ms, p90 "
+                  f"{pct(d2, 90):+.3f}")
         print(f"    (server parse_ms: ws {statistics.median(o['ws']['parse']):.3f}, gRPC "
               f"{statistics.median(o['grpc']['parse']):.3f}; model: ws {statistics.median(o['ws']['model']):.3f}, "
               f"gRPC {statistics.median(o['grpc']['model']):.3f} ms)")
