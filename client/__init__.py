@@ -12,6 +12,7 @@ from .errors import (
     NoDemoError,
     OverloadedError,
     ReceiveTimeoutError,
+    RetargetUnsureError,
     ServerError,
     ServerTimeoutError,
     UnauthorizedError,
@@ -23,6 +24,6 @@ from .wire import Backoff
 __all__ = [
     "AsyncContextFlowClient", "Backoff", "BadFrameError", "ChunkExecutor", "ConnectionLostError", "ContextFlowClient",
     "DemoEvictedError", "FrameTooLargeError", "IncompatibleProtocolError", "InternalServerError",
-    "InvalidRequestError", "NoDemoError", "OverloadedError", "ReceiveTimeoutError", "ServerError",
+    "InvalidRequestError", "NoDemoError", "OverloadedError", "ReceiveTimeoutError", "RetargetUnsureError", "ServerError",
     "ServerTimeoutError", "UnauthorizedError",
 ]

@@ -46,6 +46,12 @@ class IncompatibleProtocolError(ServerError):
     """The server speaks another major protocol version."""
 
 
+class RetargetUnsureError(ServerError):
+    """The server's localizer is not sure where the demo's object is and the checkpoint's sampling.json refuses
+    such episodes (on_uncertain / on_not_found "refuse"): the robot should not move; check the scene, then start the
+    episode again (`episode_start`)."""
+
+
 class InternalServerError(ServerError):
     """A server bug; the server log has the details."""
 
@@ -76,6 +82,7 @@ _BY_CODE: dict[str, type[ServerError]] = {
     "rate_limited": OverloadedError,  # over the server's request budget: slow down, then retry
     "unauthorized": UnauthorizedError,
     "incompatible_protocol": IncompatibleProtocolError,
+    "retarget_unsure": RetargetUnsureError,
     "internal": InternalServerError,
 }
 

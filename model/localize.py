@@ -29,6 +29,8 @@ DESTINATION_RADIUS_M = 0.07  # around the release point's foot: a basket's or a 
 SEARCH_RADIUS_M = 0.30  # how far from the demo's position the object is looked for
 NEAR_WEIGHT = 0.5  # correlation given up per metre from the demo's position (identical objects: the nearer)
 STILL_M = 0.025  # LIBERO's layouts move every object this much: within it, a patch "stood still" since the demo
+REFINE_RADIUS_M = 0.0  # >0: how far from the grasp point's projection the demo's object is looked for by what the
+#   demo took away (its first against its last frame): what a calibration off by a few degrees misplaces
 STATIC_NCC = 0.5  # a window more like the demo's around the same place than this may have stood still ...
 STATIC_WEIGHT = 0.5  # ... and gives up this much correlation per unit of likeness above it, away from the demo's
 # object (a hard rule, 0.5 off above 0.85, missed LIBERO's second black bowl, whose window also shows its moved
@@ -58,6 +60,21 @@ class Camera:
         b = -(t[:2] - uv * t[2]) - a[..., 2] * z
         xy = np.linalg.solve(a[..., :2], b[..., None])[..., 0]
         return np.concatenate([xy, np.full(xy.shape[:-1] + (1,), float(z))], axis=-1)
+
+    def perturbed(self, degrees: float, cm: float, rng: np.random.Generator) -> "Camera":
+        """This camera declared wrong: turned `degrees` about a random axis through its centre and moved `cm` in a
+        random direction (one consistent error, what a lab's calibration is off by; `--calib-noise`)."""
+        m, p4 = self.projection[:, :3], self.projection[:, 3]
+        centre = -np.linalg.solve(m, p4)
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        axis, shift = axis / np.linalg.norm(axis), shift / np.linalg.norm(shift) * cm / 100.0
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        t = np.radians(degrees)
+        turn = np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * (k @ k)
+        # the declared camera sees a point X where the true one sees centre + turn (X - centre) + shift
+        world = np.eye(4)
+        world[:3, :3], world[:3, 3] = turn, centre - turn @ centre + shift
+        return Camera(self.projection @ world, self.size)
 
     def pixels_per_m(self, point: np.ndarray) -> float:
         """How many pixels a metre sideways spans at `point` (for patch sizes)."""
@@ -141,9 +158,49 @@ def _subpixel(score: np.ndarray, i: int, j: int) -> tuple[float, float]:
     return i + di, j + dj
 
 
-def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.ndarray, radius_m: float) -> np.ndarray:
+@dataclass(frozen=True)
+class Match:
+    """Where the demo's patch was found, and how sure that is:
+    score: the normalized cross-correlation of the demo's patch with the image there (1: the same pixels up to
+      brightness and contrast; an object that left the scene leaves only chance likeness);
+    margin: how far that match (after the search's distance and still-standing penalties) stands above the best one
+      elsewhere, at least a patch away (0: a look-alike or nothing in particular competes);
+    moved_m: how far the estimate lies from the demo's position, on the table."""
+
+    point: np.ndarray
+    score: float
+    margin: float
+    moved_m: float
+
+    def to_dict(self) -> dict[str, float]:
+        return {"score": round(self.score, 4), "margin": round(self.margin, 4), "moved_m": round(self.moved_m, 4)}
+
+
+def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.ndarray, radius_m: float,
+         demo_end: np.ndarray | None = None) -> np.ndarray:
     """Where the thing at `point` (robot frame) in demo_image is in image: the robot-frame point [3] on the
     horizontal plane through `point` (the demo's position itself if the patch leaves the image)."""
+    return match(demo_image, image, camera, point, radius_m, demo_end).point
+
+
+def _taken_from(first: np.ndarray, end: np.ndarray, cu: int, cv: int, r: int, reach: int) -> tuple[int, int]:
+    """The whole pixel within `reach` of (cu, cv) whose (2r + 1)-window changed most between the demo's first and
+    last frames: where the thing the hand took away stood, whatever the calibration says."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    diff = np.abs(first - end).sum(-1)  # [H, W]
+    changed = (sliding_window_view(diff, (2 * r + 1, 2 * r + 1)) * _weights(2 * r + 1, 2 * r + 1)).sum((-2, -1))
+    ii, jj = np.mgrid[:changed.shape[0], :changed.shape[1]]  # window (i, j) is centred at pixel (i + r, j + r)
+    near = (ii + r - cv) ** 2 + (jj + r - cu) ** 2 <= reach * reach
+    i, j = np.unravel_index(int(np.argmax(np.where(near, changed, -np.inf))), changed.shape)
+    return int(j) + r, int(i) + r
+
+
+def match(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.ndarray, radius_m: float,
+          demo_end: np.ndarray | None = None) -> Match:
+    """`find`'s answer with its confidence (a patch outside the image: the demo's position, score and margin 0).
+    With the demo's last frame `demo_end` (and REFINE_RADIUS_M > 0) the patch is cut where the thing stood in the
+    demo's first frame by what the demo took away, not only by where the calibration projects `point`."""
     demo, now = np.asarray(demo_image, np.float64), np.asarray(image, np.float64)
     ppm = camera.pixels_per_m(point)
     r = max(2, int(round(radius_m * ppm)))
@@ -154,14 +211,22 @@ def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.nd
     cu, cv = int(round(u)), int(round(v))
     H, W = demo.shape[:2]
     if not (r <= cv < H - r and r <= cu < W - r):
-        return np.asarray(point, np.float64).copy()
+        return Match(np.asarray(point, np.float64).copy(), 0.0, 0.0, 0.0)
+    point = origin = np.asarray(point, np.float64)
+    if demo_end is not None and REFINE_RADIUS_M > 0:
+        ru, rv = _taken_from(demo, np.asarray(demo_end, np.float64), cu, cv, r, int(round(REFINE_RADIUS_M * ppm)))
+        if (ru, rv) != (cu, cv) and r <= rv < H - r and r <= ru < W - r:
+            # where it stood, through the declared calibration: the displacement is measured from there, so a
+            # consistent calibration error cancels
+            u, v, cu, cv = u + ru - cu, v + rv - cv, ru, rv
+            origin = camera.on_plane(np.array([u, v]), float(point[2]))
     template = demo[cv - r:cv + r + 1, cu - r:cu + r + 1]
-    score = _ncc_map(template, now)  # score[i, j]: the patch centred at (v, u) = (i + r, j + r)
+    ncc = score = _ncc_map(template, now)  # score[i, j]: the patch centred at (v, u) = (i + r, j + r)
     ii, jj = np.mgrid[:score.shape[0], :score.shape[1]]
     # each window's estimate on the table, and how far it is from the demo's position there: in metres on the
     # plane, not pixels over the point's scale, which near the horizon let a match 0.9 m away pass for one 0.3 m away
     seen = camera.on_plane(np.stack([u + jj + r - cu, v + ii + r - cv], -1), float(point[2]))
-    dist_m = np.linalg.norm(seen[..., :2] - np.asarray(point, np.float64)[:2], axis=-1)
+    dist_m = np.linalg.norm(seen[..., :2] - origin[:2], axis=-1)
     # a look-alike that stood still since the demo (the second bowl) is not the one that moved; where the demo's
     # own object stood (within STILL_M) standing still is the answer
     alike = _static(demo, now, 2 * r + 1, 2 * r + 1, max(1, int(round(STILL_M * ppm))))
@@ -169,20 +234,72 @@ def find(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.nd
     score = np.where(dist_m <= SEARCH_RADIUS_M, score - NEAR_WEIGHT * dist_m - still, -np.inf)
     i, j = np.unravel_index(int(np.argmax(score)), score.shape)
     fi, fj = _subpixel(score, int(i), int(j))
+    # the second peak: the best window at least a patch (2r + 1 px) from the first
+    apart = np.maximum(np.abs(ii - i), np.abs(jj - j)) > 2 * r
+    rest = score[apart & np.isfinite(score)]
+    margin = float(score[i, j] - rest.max()) if rest.size else 0.0
     # the patch's shift applied to the point's own projection: the estimate keeps the projection's sub-pixel part
     # (cutting the patch at whole pixels once moved every estimate up to half a pixel, ~1 cm on the table)
-    return camera.on_plane(np.array([u + fj + r - cu, v + fi + r - cv]), float(point[2]))
+    found = camera.on_plane(np.array([u + fj + r - cu, v + fi + r - cv]), float(point[2]))
+    if origin is not point:  # refined: the thing's move, from where it stood, applied to the demo's point
+        found = found - origin + point
+    return Match(found, float(ncc[i, j]), margin, float(np.linalg.norm(found[:2] - np.asarray(point)[:2])))
+
+
+STATUSES = ("found", "uncertain", "not_found")
+
+
+@dataclass(frozen=True)
+class Trust:
+    """When an estimate is trusted (sampling.json's localize_* settings): a match whose score is below min_score
+    shows nothing of the demo's object (`not_found`); one at least sure_score with a margin of at least sure_margin
+    over the next best place is `found`; anything between is `uncertain`."""
+
+    min_score: float
+    sure_score: float
+    sure_margin: float
+
+    def status(self, m: Match) -> str:
+        if m.score < self.min_score:
+            return "not_found"
+        return "found" if m.score >= self.sure_score and m.margin >= self.sure_margin else "uncertain"
+
+
+@dataclass(frozen=True)
+class Localization:
+    """How far the demo's object and destination moved (d_obj, d_dest [3], metres, horizontal), with each match."""
+
+    d_obj: np.ndarray
+    d_dest: np.ndarray
+    object: Match
+    destination: Match
+
+    def status(self, trust: Trust) -> str:
+        """The less sure of the two estimates' statuses: the path moves with both."""
+        return max((trust.status(self.object), trust.status(self.destination)), key=STATUSES.index)
+
+    def confidence(self) -> dict[str, dict[str, float]]:
+        return {"object": self.object.to_dict(), "destination": self.destination.to_dict()}
+
+
+def localization(demo_image: np.ndarray, image: np.ndarray, camera: Camera, grasp: np.ndarray,
+                 release: np.ndarray, demo_end: np.ndarray | None = None) -> Localization:
+    """How far the demo's object and destination moved between the demo's first frame and `image` (the current
+    frame of the same camera), horizontally, and how sure each estimate is. `demo_end`: the demo's last frame, where
+    the object is gone from its place (`match`)."""
+    obj = match(demo_image, image, camera, grasp, OBJECT_RADIUS_M, demo_end)
+    foot = np.array([release[0], release[1], grasp[2]])  # the destination under the release, at the object's height
+    dest = match(demo_image, image, camera, foot, DESTINATION_RADIUS_M)
+    d_obj, d_dest = obj.point - grasp, dest.point - foot
+    d_obj[2] = d_dest[2] = 0.0
+    return Localization(d_obj, d_dest, obj, dest)
 
 
 def displacement(demo_image: np.ndarray, image: np.ndarray, camera: Camera, grasp: np.ndarray,
                  release: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(d_obj, d_dest) [3] each, metres: how far the demo's object and destination moved between the demo's first
-    frame and `image` (the current frame of the same camera), horizontally."""
-    d_obj = find(demo_image, image, camera, grasp, OBJECT_RADIUS_M) - grasp
-    foot = np.array([release[0], release[1], grasp[2]])  # the destination under the release, at the object's height
-    d_dest = find(demo_image, image, camera, foot, DESTINATION_RADIUS_M) - foot
-    d_obj[2] = d_dest[2] = 0.0
-    return d_obj, d_dest
+    """(d_obj, d_dest) [3] each, metres: `localization`'s displacements alone."""
+    found = localization(demo_image, image, camera, grasp, release)
+    return found.d_obj, found.d_dest
 
 
 @dataclass(frozen=True)
@@ -195,6 +312,7 @@ class DemoView:
     first_frame: np.ndarray
     grasp: np.ndarray
     release: np.ndarray
+    last_frame: np.ndarray | None = None
 
     @classmethod
     def of(cls, demo: dict, cameras: tuple[str, ...] | list[str],
@@ -206,10 +324,18 @@ class DemoView:
         if not calibrated or points is None:
             return None
         cam = calibrated[0]
-        first = np.asarray(demo["images"][cam][0])
-        return cls(cam, Camera(np.asarray(demo["calibration"][cam], np.float64), first.shape[:2]), first, *points)
+        frames = demo["images"][cam]
+        first = np.asarray(frames[0])
+        return cls(cam, Camera(np.asarray(demo["calibration"][cam], np.float64), first.shape[:2]), first, *points,
+                   last_frame=np.asarray(frames[-1]))
+
+    def localize(self, images: dict[str, np.ndarray]) -> Localization:
+        """How far the demo's object and destination moved, seen in `images` (an observation's, the same camera at
+        the same size as the demo's frames), and how sure that is."""
+        return localization(self.first_frame, images[self.camera], self.calibration, self.grasp, self.release,
+                            self.last_frame)
 
     def locate(self, images: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """(d_obj, d_dest) [3] each, metres: how far the demo's object and destination moved, seen in `images` (an
-        observation's, the same camera at the same size as the demo's frames)."""
-        return displacement(self.first_frame, images[self.camera], self.calibration, self.grasp, self.release)
+        """(d_obj, d_dest) [3] each, metres: `localize`'s displacements alone."""
+        found = self.localize(images)
+        return found.d_obj, found.d_dest

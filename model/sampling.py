@@ -17,6 +17,14 @@ defaults of model/rtc.py and no retargeting, exactly as before the file existed.
   trained (no dwell, the robot layout's action_m); localize, RETARGET_DWELL_M and the controller's real pace (the
   layout's step_m, robots/layout.py), since a path moved up to 15 cm is a long way back onto, and the demo's waits
   must not be replayed (docs/RESULTS.md "Objects moved").
+- localize_min_score, localize_sure_score, localize_sure_margin: when an estimate is `found`, `uncertain` or
+  `not_found` (model/localize.py `Trust`: the match's score and its margin over the next best place). Chosen on the
+  confidence proxy's tuning split (bench/incontext/confidence_proxy.py, init states 0-19, move seed 7; docs/ROBOT.md
+  "When the localizer is unsure").
+- on_uncertain: "use" the estimate, "replay" the demo unmoved, or "refuse" the episode's chunks (error code
+  `retarget_unsure`); on_not_found: "replay" or "refuse". The reply's `retarget` says which happened.
+- retarget_required: a demo sent without a calibration to a retargeting checkpoint is refused (`missing_field`
+  `demo.calibration`) instead of served unmoved with a warning.
 """
 
 from __future__ import annotations
@@ -33,6 +41,8 @@ from .rtc import RTCConfig
 SAMPLING = "sampling.json"  # beside config.json in a checkpoint folder
 RETARGETS = ("off", "localize")
 RETARGET_DWELL_M = 0.005  # the oracle's setting (bench/incontext/displacement.py --dwell-cm 0.5)
+ON_UNCERTAIN = ("use", "replay", "refuse")
+ON_NOT_FOUND = ("replay", "refuse")
 
 
 @dataclass(frozen=True)
@@ -44,6 +54,12 @@ class SamplingConfig:
     retarget: str = "off"
     prior_dwell_m: float | None = None
     prior_track_m: float | None = None
+    localize_min_score: float = 0.5
+    localize_sure_score: float = 0.8
+    localize_sure_margin: float = 0.05
+    on_uncertain: str = "use"
+    on_not_found: str = "replay"
+    retarget_required: bool = False
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, what: str) -> None:
@@ -53,7 +69,8 @@ class SamplingConfig:
         need(isinstance(self.flow_steps, int) and not isinstance(self.flow_steps, bool) and 1 <= self.flow_steps
              <= 1000, "flow_steps", "an integer in [1, 1000]")
         for name, low, high in (("correction_scale", 0.0, 1.0), ("rtc_beta", 1e-6, 1e6), ("prior_dwell_m", 0.0, 0.1),
-                                ("prior_track_m", 1e-4, 1.0)):
+                                ("prior_track_m", 1e-4, 1.0), ("localize_min_score", -1.0, 1.0),
+                                ("localize_sure_score", -1.0, 1.0), ("localize_sure_margin", 0.0, 2.0)):
             value = getattr(self, name)
             if name.startswith("prior_") and value is None:
                 continue
@@ -61,6 +78,11 @@ class SamplingConfig:
                  f"a number in [{low:g}, {high:g}]")
         need(isinstance(self.rtc_jacobian, bool), "rtc_jacobian", "true or false")
         need(self.retarget in RETARGETS, "retarget", f"one of {', '.join(RETARGETS)}")
+        need(self.localize_sure_score >= self.localize_min_score, "localize_sure_score",
+             f"at least localize_min_score ({self.localize_min_score})")
+        need(self.on_uncertain in ON_UNCERTAIN, "on_uncertain", f"one of {', '.join(ON_UNCERTAIN)}")
+        need(self.on_not_found in ON_NOT_FOUND, "on_not_found", f"one of {', '.join(ON_NOT_FOUND)}")
+        need(isinstance(self.retarget_required, bool), "retarget_required", "true or false")
 
     @classmethod
     def of_model(cls, config: Any) -> "SamplingConfig":
@@ -79,6 +101,15 @@ class SamplingConfig:
         if self.prior_dwell_m is not None:
             return self.prior_dwell_m
         return RETARGET_DWELL_M if self.retarget != "off" else 0.0
+
+    def trust(self):  # noqa: ANN201 - model/localize.py Trust
+        from .localize import Trust
+
+        return Trust(self.localize_min_score, self.localize_sure_score, self.localize_sure_margin)
+
+    def on(self, status: str) -> str:
+        """What to do with an estimate of `status`: use it, replay the demo unmoved, or refuse."""
+        return {"found": "use", "uncertain": self.on_uncertain, "not_found": self.on_not_found}[status]
 
     def track_m(self, layout: RobotLayout) -> float:
         """The hand's metres per unit action when the prior tracks back, for a robot of `layout` (RobotLayout)."""

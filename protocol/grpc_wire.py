@@ -197,6 +197,8 @@ def reply_message(reply: pb.Reply) -> Union[Dict[str, Any], ContextFlowError]:
     if kind is None:
         return ContextFlowError(f"expected a reply, got an empty Reply (kind {kind!r})", code="internal")
     out = _infer_map(reply.infer) if kind == PLAIN_OP else _to_map(getattr(reply, kind))
+    if not out.get("warnings", True):  # proto3 has no absent list: none is empty, and the websocket reply has no key
+        del out["warnings"]
     if reply.HasField(REQUEST_ID_KEY):
         out[REQUEST_ID_KEY] = reply.request_id
     return out

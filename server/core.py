@@ -47,7 +47,7 @@ from .guard import check_demo, check_observation, encoding_is_finite
 from .limits import protocol_limits, published_limits
 from .loading import LoadedPolicy
 from .metrics import Metrics
-from .retargeting import demo_view, session_cache
+from .retargeting import demo_view, session_cache, uncalibrated
 from .sessions import Demo, Session, SessionRegistry
 
 log = logging.getLogger("contextflow.server")
@@ -278,9 +278,15 @@ class Core:
 
     async def _set_demo(self, session: Session, request: SetDemo, message: dict, received: float) -> dict[str, Any]:
         check_demo(request.episode, self.policy.norm_stats, self.config.max_normalized_abs)
+        unmoved = uncalibrated(self.policy, request.episode)  # raises where sampling.json says retarget_required
         demo, cached, encode_ms = await self._store_demo(request.episode)
         session.use(demo)
-        return {"ok": True, "demo_id": demo.key, "cached": cached, "encode_ms": encode_ms}
+        reply = {"ok": True, "demo_id": demo.key, "cached": cached, "encode_ms": encode_ms}
+        if unmoved is not None:  # a retargeting checkpoint that will replay this demo where it was: said, not silent
+            reply["warnings"] = [unmoved]
+            self.metrics.uncalibrated_demos.inc()
+            log.warning("set_demo: %s", unmoved)
+        return reply
 
     async def _reset(self, session: Session, request: Reset, message: dict, received: float) -> dict[str, Any]:
         session.reset()
@@ -337,7 +343,7 @@ class Core:
                 "(or start the server with --default-demo)", "demo", code="no_demo",
             )
         rtc = obs.rtc.to_model() if obs.rtc is not None else None
-        cache, moved = await session_cache(self.policy, session, stored.cache, stored.view, obs)
+        cache, moved = await session_cache(self.policy, session, stored.cache, stored.view, obs, self.metrics, log)
         actions, timing = await self.batcher.infer(obs.to_model(stored.prompt), cache, obs.seed, rtc)
         reply = {"actions": actions, "server_timing": timing}
         if moved is not None:

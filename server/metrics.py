@@ -108,6 +108,11 @@ class Metrics:
         self.cache_entries = Gauge("contextflow_demo_cache_entries", "Cached demo encodings.")
         self.cache_hits = Counter("contextflow_demo_cache_hits_total", "set_demo answered from the cache.")
         self.evictions = Counter("contextflow_demo_cache_evictions_total", "Demo encodings evicted by the budget.")
+        # retargeting (server/retargeting.py): each episode's estimate by status, and demos it cannot retarget
+        self.retarget = Counter("contextflow_retarget_total", "Episodes localized, by the estimate's status (found, "
+                                "uncertain, not_found).", ("status",))
+        self.uncalibrated_demos = Counter("contextflow_retarget_uncalibrated_demos_total", "Demos set without a "
+                                          "calibration on a retargeting checkpoint (replayed where they were).")
         # The same counts by transport ("websocket", "grpc"). Separate series, so the unlabelled ones above keep
         # their samples (dashboards and the tests read contextflow_errors_total{code="..."} as it always was).
         self.transport_requests = Counter("contextflow_transport_requests_total", "Requests received, by transport "

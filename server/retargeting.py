@@ -19,8 +19,8 @@ import numpy as np
 @dataclass(frozen=True)
 class Localized:
     key: str  # the demo (content hash) this was computed for
-    cache: Any  # model DemoCache: the demo's encoding with the path moved
-    estimate: dict[str, list[float]]  # {"object_m": [3], "destination_m": [3]}
+    cache: Any  # model DemoCache: the demo's encoding with the path moved (the demo's own: replayed; None: refused)
+    estimate: dict[str, Any]  # {"object_m": [3], "destination_m": [3], "status", "confidence", "action"}
 
 
 def demo_view(policy: Any, episode: Any) -> Any:
@@ -33,6 +33,22 @@ def demo_view(policy: Any, episode: Any) -> Any:
     if view is not None:
         _refuse_unseen(view)
     return view
+
+
+def uncalibrated(policy: Any, episode: Any) -> str | None:
+    """For a retargeting checkpoint: the warning a demo without a calibration of any model camera gets (it will be
+    replayed where it was), or None. With sampling.json retarget_required, such a demo is refused instead
+    (missing_field `demo.calibration`)."""
+    if policy.sampling.retarget == "off" or any(c in episode.calibration for c in policy.config.cameras):
+        return None
+    from ..protocol import ValidationError
+
+    what = (f"a calibration of one of the cameras {list(policy.config.cameras)}: this checkpoint retargets the demo "
+            "to where its object is (docs/PROTOCOL.md §5.2)")
+    if policy.sampling.retarget_required:
+        raise ValidationError(f"expected {what}; this demo has none and the server requires one (sampling.json "
+                              "retarget_required)", "demo.calibration", code="missing_field")
+    return f"demo.calibration: expected {what}; without one the demo is replayed where it was, not retargeted"
 
 
 def _refuse_unseen(view: Any) -> None:
@@ -59,22 +75,53 @@ def _refuse_unseen(view: Any) -> None:
 
 
 def localize(policy: Any, key: str, cache: Any, view: Any, images: dict[str, np.ndarray]) -> Localized:
-    """On a worker thread (numpy and a few small torch ops): the moved path for the scene in `images`."""
+    """On a worker thread (numpy and a few small torch ops): the moved path for the scene in `images`, or the demo's
+    own path (or none: refused) where sampling.json says so for an estimate of that status."""
     from ..model.retarget import retargeted
 
-    d_obj, d_dest = view.locate(images)
-    return Localized(key, retargeted(cache, d_obj, d_dest, policy.norm_stats, policy.config.robot),
-                     {"object_m": [float(x) for x in d_obj], "destination_m": [float(x) for x in d_dest]})
+    found = view.localize(images)
+    status = found.status(policy.sampling.trust())
+    action = policy.sampling.on(status)
+    if action == "use":
+        moved = retargeted(cache, found.d_obj, found.d_dest, policy.norm_stats, policy.config.robot)
+    else:
+        moved = cache if action == "replay" else None
+    return Localized(key, moved, {
+        "object_m": [float(x) for x in found.d_obj], "destination_m": [float(x) for x in found.d_dest],
+        "status": status, "confidence": found.confidence(),
+        "action": {"use": "retargeted", "replay": "replayed", "refuse": "refused"}[action]})
+
+
+def refusal(estimate: dict[str, Any]) -> Any:
+    """The error an episode whose estimate was refused answers every infer with (sampling.json on_uncertain /
+    on_not_found "refuse"): the robot must not move on a guess."""
+    from ..protocol import ValidationError
+
+    c = estimate["confidence"]["object"]
+    return ValidationError(
+        f"the localizer is {estimate['status'].replace('_', ' ')} of where the demo's object is (match score "
+        f"{c['score']:.2f}, margin {c['margin']:.2f}) and this server refuses such episodes (sampling.json "
+        f"on_{estimate['status']}); check that the object is in the calibrated camera's view, then start the episode "
+        "again (episode_start)", "retarget", code="retarget_unsure")
 
 
 async def session_cache(policy: Any, session: Any, cache: Any, view: Any,
-                        obs: Any) -> tuple[Any, dict[str, list[float]] | None]:
+                        obs: Any, metrics: Any = None, log: Any = None) -> tuple[Any, dict[str, Any] | None]:
     """The cache this session's observation `obs` samples with, and the estimate when it localized on it (the
-    episode's first observation: `episode_start`, or the first with this demo); the demo's own cache without a view."""
+    episode's first observation: `episode_start`, or the first with this demo); the demo's own cache without a view.
+    An episode whose estimate was refused raises `refusal` on every observation until the next episode starts."""
     if view is None:
         return cache, None
     key, done = session.demo.key, session.localized
-    if obs.episode_start or done is None or done.key != key:
-        session.localized = await asyncio.to_thread(localize, policy, key, cache, view, obs.images)
-        return session.localized.cache, session.localized.estimate
-    return done.cache, None
+    fresh = obs.episode_start or done is None or done.key != key
+    if fresh:
+        done = session.localized = await asyncio.to_thread(localize, policy, key, cache, view, obs.images)
+        if metrics is not None:
+            metrics.retarget.inc(done.estimate["status"])
+        if log is not None:
+            log.info("retarget: %s (%s), object %s m, destination %s m, confidence %s", done.estimate["status"],
+                     done.estimate["action"], np.round(done.estimate["object_m"][:2], 3).tolist(),
+                     np.round(done.estimate["destination_m"][:2], 3).tolist(), done.estimate["confidence"])
+    if done.cache is None:
+        raise refusal(done.estimate)
+    return done.cache, done.estimate if fresh else None

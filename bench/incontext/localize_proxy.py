@@ -8,13 +8,19 @@ localizer is measured in minutes before the served benchmark (displacement.py) s
 Each trial moves the task's object (`--move target`) or destination by the distance in a seeded direction, as
 displacement.py does, and matches the demo's first frame (displacement.py's demos, OUT/demos) against the trial's
 first frame through the camera's calibration. `--variant "NAME: KEY=VALUE ..."` sets model/localize.py's constants for
-one more column (the current code is always the first); every variant sees the same frames.
+one more column (the current code is always the first); every variant sees the same frames. `--calib-noise DEG CM`
+(repeatable: one row each) declares the camera's calibration off by one consistent error per task, seeded by
+`--calib-seed` (model/localize.py `Camera.perturbed`), while the images come from the true camera:
+
+    python bench/incontext/localize_proxy.py --distances 10 --calib-noise 0 0 --calib-noise 1 1 --calib-noise 2 2 \
+        --calib-noise 4 4 --variant "refine: REFINE_RADIUS_M=0.06"
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -55,12 +61,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--trials", type=int, default=20, help="per task and distance")
     p.add_argument("--seed", type=int, default=7, help="the moves' seed")
     p.add_argument("--variant", action="append", default=[], help="'NAME: KEY=VALUE ...' (repeatable)")
+    p.add_argument("--calib-noise", type=float, nargs=2, action="append", metavar=("DEG", "CM"),
+                   help="the declared calibration off by DEG degrees and CM cm (repeatable; unset: 0 0)")
+    p.add_argument("--calib-seed", type=int, default=0, help="seeds each task's calibration error")
     args = p.parse_args(argv)
+    noises = [tuple(n) for n in args.calib_noise or [(0.0, 0.0)]]
     variants = [("current", {}), *map(parse_variant, args.variant)]
     current = {k: getattr(localize, k) for _, v in variants for k in v}
     # displacement.py's demos, recorded (expert seed 7, its default) only where missing
     demos, spec = record_demos(args.demos, HELD_OUT, seed=7), get_sim("libero")
-    errors = {(d, name, task): [] for d in args.distances for name, _ in variants for _, task in HELD_OUT}
+    rows = [(d, n) for d in args.distances for n in noises]
+    errors = {(row, name, task): [] for row in rows for name, _ in variants for _, task in HELD_OUT}
     bar = tqdm(total=len(args.distances) * len(HELD_OUT) * args.trials, desc="localize", unit="frame",
                dynamic_ncols=True)
     for suite, task in HELD_OUT:
@@ -70,6 +81,9 @@ def main(argv: list[str] | None = None) -> None:
         point = grasp if args.move == "target" else np.array([release[0], release[1], grasp[2]])
         # the camera stays put, so the demo's calibration is the env's (contextflow-eval sends it with the demo)
         camera = localize.Camera(env.calibration()["image"], demo.images["image"].shape[1:3])
+        declared = {n: camera.perturbed(*n, np.random.default_rng([args.calib_seed, zlib.crc32(task_key(env.prompt)
+                                                                                               .encode())]))
+                    if any(n) else camera for n in noises}
         for dist in args.distances:
             env.move = Move(**{f"{args.move}_cm": (dist, dist)}, seed=args.seed)
             for trial in range(args.first_init, args.first_init + args.trials):
@@ -85,22 +99,24 @@ def main(argv: list[str] | None = None) -> None:
                     for key, value in {**current, **values}.items():
                         setattr(localize, key, value)
                     radius = localize.OBJECT_RADIUS_M if args.move == "target" else localize.DESTINATION_RADIUS_M
-                    found = localize.find(demo.images["image"][0], image, camera, point, radius) - point
-                    errors[dist, name, task].append(float(np.linalg.norm(found[:2] - truth[:2])))
+                    for noise in noises:
+                        found = localize.find(demo.images["image"][0], image, declared[noise], point, radius,
+                                              demo.images["image"][-1]) - point
+                        errors[(dist, noise), name, task].append(float(np.linalg.norm(found[:2] - truth[:2])))
         env.close()
     bar.close()
     print(f"{args.move} found within {WITHIN_M * 100:.0f} cm (median error, cm), init {args.first_init}-"
           f"{args.first_init + args.trials - 1}, move seed {args.seed}; per task: {', '.join(t for _, t in HELD_OUT)}")
-    print("| distance | " + " | ".join(name for name, _ in variants) + " |")
-    print("|---|" + "---|" * len(variants))
-    for dist in args.distances:
+    print("| distance | calibration off | " + " | ".join(name for name, _ in variants) + " |")
+    print("|---|---|" + "---|" * len(variants))
+    for dist, noise in rows:
         cells = []
         for name, _ in variants:
-            per = [np.array(errors[dist, name, t]) for _, t in HELD_OUT]
+            per = [np.array(errors[(dist, noise), name, t]) for _, t in HELD_OUT]
             both = np.concatenate(per)
             cells.append(f"{(both < WITHIN_M).sum()}/{len(both)} ({np.median(both) * 100:.1f}): "
                          + " ".join(f"{(e < WITHIN_M).sum()} ({np.median(e) * 100:.1f})" for e in per))
-        print(f"| {dist:g} cm | " + " | ".join(cells) + " |")
+        print(f"| {dist:g} cm | {noise[0]:g} deg, {noise[1]:g} cm | " + " | ".join(cells) + " |")
 
 if __name__ == "__main__":
     main()
