@@ -38,6 +38,9 @@ class ClientCore:
         self._ws: Any = None  # the open connection: a websocket, or a gRPC stream for grpc:// URLs
         self._episode: Episode | dict | None = None  # kept to re-prepare the demo if a new server differs
         self._demo: bytes | None = None  # the prepared set_demo frame, re-sent after reconnects
+        # this episode's retargeting estimate (a reply's `retarget`), sent back with its later observations so a new
+        # session (a reconnect, another replica) continues the episode with it (docs/PROTOCOL.md §5.1.2)
+        self._estimate: dict[str, Any] | None = None
         self.metadata: dict[str, Any] = {}
         self.meta: Metadata | None = None
         self.last_reply: dict[str, Any] = {}
@@ -61,11 +64,15 @@ class ClientCore:
         frame = yield partial(self._io_compute, wire.demo_frame, episode, self.meta)  # resizing: off the loop
         wire.check_size(frame, self.meta)
         reply = yield from self._request(frame)
-        self._episode, self._demo = episode, frame
+        self._episode, self._demo, self._estimate = episode, frame, None
         return reply
 
     def _infer(self, obs: dict[str, Any], seed: int | None, rtc: dict[str, Any] | None) -> Steps:
         yield from self._ensure_connected()
+        if obs.get("episode_start"):
+            self._estimate = None  # a new episode: the server localizes anew
+        elif self._estimate is not None and "retarget" not in obs:
+            obs = {**obs, "retarget": self._estimate}
         message = wire.infer_message(obs, self.meta, seed, rtc)
         frame = wire.encode(message, self.url)
         wire.check_size(frame, self.meta)
@@ -77,10 +84,13 @@ class ClientCore:
             yield from self._request(self._demo)
             reply = yield from self._request(frame)
         self.last_reply = reply
+        found = reply.get("retarget")
+        if isinstance(found, dict) and not found.get("carried"):
+            self._estimate = {k: found[k] for k in ("object_m", "destination_m", "status", "action") if k in found}
         return wire.actions_of(reply)
 
     def _reset(self) -> Steps:
-        self._episode = self._demo = None
+        self._episode = self._demo = self._estimate = None
         yield from self._ensure_connected()
         yield from self._request(wire.RESET_FRAME)
 
@@ -139,6 +149,7 @@ class ClientCore:
             raw, meta = wire.parse_metadata((yield partial(self._io_recv, ws, self.connect_timeout)))
             if self.meta is not None and self._episode is not None and meta != self.meta:
                 self._demo = wire.demo_frame(self._episode, meta)  # another model behind the URL now
+                self._estimate = None  # whose retargeting may differ
             if self._demo is not None:  # a new session knows nothing: restore the demo first
                 yield partial(self._io_send, ws, self._demo)
                 wire.decode_reply((yield partial(self._io_recv, ws, self.timeout)))

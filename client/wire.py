@@ -60,6 +60,8 @@ def infer_message(obs: dict[str, Any], meta: Metadata, seed: int | None = None,
         out["rtc"] = parsed.rtc.to_wire()
     if parsed.episode_start:
         out["episode_start"] = True
+    if parsed.carried is not None:
+        out["retarget"] = parsed.carried.to_wire()
     return out
 
 

@@ -147,10 +147,50 @@ class Observation:
     demo_id: str | None = None  # content hash of a demo the server already holds
     rtc: RealTimeChunking | None = None  # absent: plain sampling
     episode_start: bool = False  # a new episode starts here: a retargeting server localizes the demo's objects anew
+    carried: "Carried | None" = None  # this episode's estimate from an earlier reply (a reconnect or failover)
 
     def to_model(self, prompt: str) -> dict[str, Any]:
         """The plain dict model.sample_actions takes (INTERFACES.md)."""
         return {"images": self.images, "state": self.state, "prompt": self.prompt or prompt}
+
+
+RETARGET_STATUSES = ("found", "uncertain", "not_found")
+RETARGET_ACTIONS = ("retargeted", "replayed", "refused")
+CARRIED_MAX_M = 1.0  # a carried displacement beyond this is no table-top move
+
+
+@dataclass(frozen=True)
+class Carried:
+    """An episode's retargeting estimate as a server's reply gave it (§5.1.2), sent back with the observations of
+    the same episode: a server that has not localized this episode (a new session after a reconnect, another
+    replica after a failover) continues with it instead of localizing mid-episode."""
+
+    object_m: np.ndarray  # float64 [3]
+    destination_m: np.ndarray  # float64 [3]
+    status: str
+    action: str
+
+    def to_wire(self) -> dict[str, Any]:
+        return {"object_m": [float(x) for x in self.object_m], "destination_m": [float(x) for x in self.destination_m],
+                "status": self.status, "action": self.action}
+
+
+def parse_carried(d: Any, field: str) -> Carried:
+    """An observation's `retarget` map: two displacements [3] (metres, each within CARRIED_MAX_M), a status and an
+    action of those a reply gives."""
+    if not isinstance(d, dict):
+        raise expected(field, "a map: a reply's retarget (object_m, destination_m, status, action)", d)
+    moves = {}
+    for key in ("object_m", "destination_m"):
+        arr = _numeric(_require(d, key, f"{field}.{key}"), f"{field}.{key}", 1, "a vector of 3 numbers (metres)")
+        if arr.shape != (3,) or np.abs(arr).max() > CARRIED_MAX_M:
+            raise expected(f"{field}.{key}", f"a vector of 3 numbers, metres, each within {CARRIED_MAX_M:g}", arr)
+        moves[key] = np.asarray(_require(d, key, f"{field}.{key}"), np.float64)
+    for key, choices in (("status", RETARGET_STATUSES), ("action", RETARGET_ACTIONS)):
+        value = _require(d, key, f"{field}.{key}")
+        if value not in choices:
+            raise expected(f"{field}.{key}", f"one of {', '.join(choices)}", value)
+    return Carried(moves["object_m"], moves["destination_m"], d["status"], d["action"])
 
 
 # ---------------------------------------------------------------- the ops: one request class each, from_frame validates
@@ -345,9 +385,11 @@ def parse_observation(d: Any, meta: Metadata, field: str = "") -> Observation:
     start = d.get("episode_start", False)
     if not isinstance(start, (bool, np.bool_)):
         raise expected(prefix + "episode_start", "true or false", start)
+    carried = d.get("retarget")
     return Observation(images=images, state=state, prompt=_prompt(d.get("prompt"), prefix + "prompt", meta.limits),
                        seed=None if seed is None else int(seed), demo_id=demo_id,
-                       rtc=None if rtc is None else parse_rtc(rtc, meta, prefix + "rtc"), episode_start=bool(start))
+                       rtc=None if rtc is None else parse_rtc(rtc, meta, prefix + "rtc"), episode_start=bool(start),
+                       carried=None if carried is None else parse_carried(carried, prefix + "retarget"))
 
 
 def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:

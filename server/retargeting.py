@@ -92,17 +92,28 @@ def localize(policy: Any, key: str, cache: Any, view: Any, images: dict[str, np.
         "action": {"use": "retargeted", "replay": "replayed", "refuse": "refused"}[action]})
 
 
+def carried(policy: Any, key: str, cache: Any, estimate: Any) -> Localized:
+    """The session's path for an episode localized before (protocol Carried: an earlier reply's estimate): moved,
+    replayed or refused as that reply said."""
+    from ..model.retarget import retargeted
+
+    moved = {"retargeted": lambda: retargeted(cache, estimate.object_m, estimate.destination_m, policy.norm_stats,
+                                              policy.config.robot),
+             "replayed": lambda: cache, "refused": lambda: None}[estimate.action]()
+    return Localized(key, moved, {**estimate.to_wire(), "carried": True})
+
+
 def refusal(estimate: dict[str, Any]) -> Any:
     """The error an episode whose estimate was refused answers every infer with (sampling.json on_uncertain /
     on_not_found "refuse"): the robot must not move on a guess."""
     from ..protocol import ValidationError
 
-    c = estimate["confidence"]["object"]
+    c = estimate.get("confidence", {}).get("object")
+    how = f"match score {c['score']:.2f}, margin {c['margin']:.2f}" if c else "as localized at the episode's start"
     return ValidationError(
-        f"the localizer is {estimate['status'].replace('_', ' ')} of where the demo's object is (match score "
-        f"{c['score']:.2f}, margin {c['margin']:.2f}) and this server refuses such episodes (sampling.json "
-        f"on_{estimate['status']}); check that the object is in the calibrated camera's view, then start the episode "
-        "again (episode_start)", "retarget", code="retarget_unsure")
+        f"the localizer is {estimate['status'].replace('_', ' ')} of where the demo's object is ({how}) and this "
+        f"server refuses such episodes (sampling.json on_{estimate['status']}); check that the object is in the "
+        "calibrated camera's view, then start the episode again (episode_start)", "retarget", code="retarget_unsure")
 
 
 async def session_cache(policy: Any, session: Any, cache: Any, view: Any,
@@ -114,7 +125,14 @@ async def session_cache(policy: Any, session: Any, cache: Any, view: Any,
         return cache, None
     key, done = session.demo.key, session.localized
     fresh = obs.episode_start or done is None or done.key != key
-    if fresh:
+    if fresh and not obs.episode_start and obs.carried is not None:
+        # this episode was localized before (the client reconnected, or failed over to this replica): continue
+        # with that estimate; localizing now, mid-episode, could find the object already in the hand
+        done = session.localized = await asyncio.to_thread(carried, policy, key, cache, obs.carried)
+        if log is not None:
+            log.info("retarget: continuing an episode with its estimate (%s, %s), object %s m",
+                     done.estimate["status"], done.estimate["action"], np.round(obs.carried.object_m[:2], 3).tolist())
+    elif fresh:
         done = session.localized = await asyncio.to_thread(localize, policy, key, cache, view, obs.images)
         if metrics is not None:
             metrics.retarget.inc(done.estimate["status"])
