@@ -65,7 +65,31 @@ def observation(moved: np.ndarray) -> dict:
             "state": np.array([0.0, -0.1, 1.0, 0, 0, 0, 0.04, -0.04], np.float32)}
 
 
+# How near the truth a correct server is on this scene (today: the object 3.6 mm off MOVE in x, 0.4 mm in y, the
+# destination 0.1 mm off still; the served chunk 0.077 off the known move's, in action units), and what the broken
+# answers measure against the known move's chunk: the demo unmoved 2.0, moved twice 2.4, the wrong way 3.4, the
+# destination moved with the object 0.9, the object 1 cm further off than the estimate 2.0.
+ESTIMATE_M = 0.006  # the tiny model sees 32 px: a pixel is about 6 mm on the table here
+ACTIONS_TOL = 0.15  # the chunk's worst row and dim, robot action units
+
+
+def known_move_actions(policy, meta, obs: dict, d_obj, d_dest) -> np.ndarray:
+    """The chunk of the demo's path moved by a displacement given here (the scene's truth), not by anything the
+    server estimated: correction_scale 0, so the answer is the moved path's alone."""
+    from contextflow.model.retarget import retargeted
+    from contextflow.robots.libero import LAYOUT as LIBERO
+
+    wire = parse_episode(demo().to_wire(), meta)
+    cache = policy.encode_demo(wire.to_wire())
+    if d_obj is not None:
+        cache = retargeted(cache, np.asarray(d_obj, float), np.asarray(d_dest, float), policy.norm_stats, LIBERO)
+    return policy.sample_actions([parse_observation(obs, meta).to_model(wire.prompt)], [cache])[0]
+
+
 def test_the_first_observation_of_an_episode_is_localized_and_answered_with_the_moved_path(server, prior_ckpt):
+    """The scene's truth is built by hand: the red object moved by MOVE since the demo, the blue destination did
+    not. The reply's estimate is within ESTIMATE_M of that, and the served chunk is the chunk of the demo's path
+    moved by MOVE itself (within ACTIONS_TOL: what the estimate's few mm move it), far from the unmoved demo's."""
     _, policy = prior_ckpt
     with ContextFlowClient(server.url) as client:
         assert FEATURE_RETARGET in client.metadata["features"]
@@ -74,34 +98,25 @@ def test_the_first_observation_of_an_episode_is_localized_and_answered_with_the_
         obs = observation(MOVE)
         actions = client.infer({**obs, "episode_start": True})
         found = client.last_reply["retarget"]
-        assert np.linalg.norm(np.array(found["object_m"])[:2] - MOVE[:2]) < 0.02  # the tiny model's 32 px
-        assert np.linalg.norm(found["destination_m"]) < 0.02
-        # what the in-process model answers with that displacement, on the demo and image the server saw
+        assert np.abs(np.array(found["object_m"]) - MOVE).max() < ESTIMATE_M, found
+        assert np.abs(np.array(found["destination_m"])).max() < ESTIMATE_M, found
         meta = client.meta
-        wire = parse_episode(demo().to_wire(), meta)
-        from contextflow.model.localize import DemoView
-        from contextflow.robots.libero import LAYOUT as LIBERO
-
-        d_obj, d_dest = DemoView.of(wire.to_wire(), meta.cameras, LIBERO).locate(parse_observation(obs, meta).images)
-        np.testing.assert_allclose(found["object_m"], d_obj, atol=1e-9)
-        from contextflow.model.retarget import retargeted
-
-        cache = retargeted(policy.encode_demo(wire.to_wire()), d_obj, d_dest, policy.norm_stats, LIBERO)
-        want = policy.sample_actions([parse_observation(obs, meta).to_model(wire.prompt)], [cache])[0]
-        np.testing.assert_allclose(actions, want, atol=1e-5)
-        unmoved = policy.sample_actions([parse_observation(obs, meta).to_model(wire.prompt)],
-                                        [policy.encode_demo(wire.to_wire())])[0]
-        assert np.abs(actions - unmoved).max() > 1e-3  # the move changed the answer
+        truth = known_move_actions(policy, meta, obs, MOVE, np.zeros(3))
+        unmoved = known_move_actions(policy, meta, obs, None, None)
+        assert np.abs(actions - truth).max() < ACTIONS_TOL, (actions[:3], truth[:3])
+        assert np.abs(truth - unmoved).max() > 10 * ACTIONS_TOL  # the known move changes the answer that much
 
         # later observations of the episode keep that path, with no new estimate, even if the scene changes
         again = client.infer(observation(np.zeros(3)))
         assert "retarget" not in client.last_reply
-        np.testing.assert_allclose(again, want, atol=1e-5)
-        # the next episode (the executor marks its first observation) is localized anew
+        np.testing.assert_allclose(again, actions, atol=1e-5)
+        # the next episode (the executor marks its first observation) is localized anew: nothing moved now
         executor = ChunkExecutor(client, replan_every=5)
         executor.reset()
         executor.step(observation(np.zeros(3)))
-        assert np.linalg.norm(client.last_reply["retarget"]["object_m"]) < 0.02
+        assert np.abs(np.array(client.last_reply["retarget"]["object_m"])).max() < ESTIMATE_M
+        served = client.infer(observation(np.zeros(3)))
+        assert np.abs(served - unmoved).max() < ACTIONS_TOL, (served[:3], unmoved[:3])
 
 
 def test_a_demo_without_calibration_is_served_as_shown(server):
