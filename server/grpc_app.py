@@ -302,10 +302,11 @@ class _Deliver:
 
 class _BudgetedHealth(health.aio.HealthServicer):
     """grpc.health.v1.Health within --probe-rate, as GET /healthz and our Health RPC are, with List, which grpcio's
-    servicer leaves to the generated base (UNIMPLEMENTED "Unexpected <class 'NotImplementedError'>"): every service's
-    status, as Check gives it, as grpc's C++ and Go servers answer (RESOURCE_EXHAUSTED over 100 services)."""
+    servicer (1.86) leaves to the generated base (UNIMPLEMENTED "Unexpected <class 'NotImplementedError'>"): as gRFC
+    A90 specifies it, a snapshot of every registered service's status ("" included), as Check gives it; more than
+    100 services fail RESOURCE_EXHAUSTED, never a truncated list."""
 
-    MAX_LISTED = 100  # grpc-go's maxAllowedServices: the health.proto's "too many services"
+    MAX_LISTED = 100  # gRFC A90's limit ("" counts toward it); grpc-go's maxAllowedServices
 
     def __init__(self, transport: GrpcTransport) -> None:
         super().__init__()
