@@ -1,6 +1,7 @@
 """The vision stems: the conv stem (preset cpu_conv) makes the same token grid as the patch stem, learns, round-trips
 through a checkpoint; `patch_conv` extends a patch policy exactly; and the bundled checkpoint (patch stem, written
-before the field existed) still loads and answers as it did."""
+before the field existed) still loads and answers as it did: bit for bit on the golden's machine, within a stated
+tolerance on any (the skip summary says when the bit-for-bit test did not run, and why)."""
 
 from __future__ import annotations
 
@@ -109,21 +110,43 @@ def _machine() -> dict:
             "torch": torch.__version__}
 
 
-def test_bundled_checkpoint_loads_with_the_patch_stem_and_answers_as_before():
-    """The golden actions were computed when the stem field was added (its patch path computes what it did: the
-    one change there is where the input dtype is read), on one thread. On the CPU and torch build that wrote them
-    (GOLDEN_MACHINE) the answer is bit-identical: refactors (issue 26) must not move a bit. Elsewhere another
-    CPU's vector units may round the last bits differently, so there it is a float tolerance. Regenerate only for
-    a deliberate change of the bundle, and then rewrite GOLDEN_MACHINE too."""
+# Off the golden's machine the answer is held to this: another CPU's vector units round the last bits differently
+# (AVX2 vs AVX-512 kernels: 0 to a few 1e-7 here), while any real change of the model's numerics moves it by far more.
+OTHER_MACHINE_ATOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def bundle_answer() -> tuple[np.ndarray, np.ndarray, dict, dict]:
+    """(actions, golden, the golden's machine, this machine) for the bundled checkpoint at the golden's settings."""
     policy = load_checkpoint(BUNDLE)
     # at the sampling settings the golden was made with: the bundle now retargets (its sampling.json), which also
     # aligns and tracks the prior at the retargeting pace (model/sampling.py)
     policy.set_sampling(policy.sampling.replace(retarget="off"))
     assert policy.config.vision.stem == "patch" and hasattr(policy.vision, "patch_embed")
-    actions, golden = bundle_actions(policy), np.load(GOLDEN)
-    machine = json.loads(GOLDEN_MACHINE.read_text())
-    if machine == _machine():
-        np.testing.assert_array_equal(actions, golden)
-    else:
-        np.testing.assert_allclose(actions, golden, atol=1e-5, rtol=0,
-                                   err_msg=f"not the golden's machine {machine}: compared to 1e-5")
+    return bundle_actions(policy), np.load(GOLDEN), json.loads(GOLDEN_MACHINE.read_text()), _machine()
+
+
+def test_bundled_checkpoint_answers_bit_identically_on_the_golden_machine(bundle_answer):
+    """The golden actions were computed when the stem field was added (its patch path computes what it did: the
+    one change there is where the input dtype is read), on one thread. On the CPU and torch build that wrote them
+    (GOLDEN_MACHINE: CPU model/family/stepping, torch's vector kernels, torch version) the answer must be
+    bit-identical: refactors (issue 26) must not move a bit.
+
+    Which comparison ran is never silent: on any other machine this test SKIPS, and the skip reason (printed in
+    every run's skip summary, tests/conftest.py) names both machines and the measured difference; the float
+    comparison is the next test's, under its own name. Regenerate only for a deliberate change of the bundle, and
+    then rewrite GOLDEN_MACHINE with _machine() of the machine that wrote it."""
+    actions, golden, machine, here = bundle_answer
+    if machine != here:
+        pytest.skip(f"bit-identity unchecked: not the golden's machine ({machine}; here {here}); max |diff| "
+                    f"{np.abs(actions - golden).max():.2e}, held to {OTHER_MACHINE_ATOL:g} by the tolerance test")
+    np.testing.assert_array_equal(actions, golden, err_msg=f"on the golden's own machine {machine}")
+
+
+def test_bundled_checkpoint_answers_within_a_float_tolerance_on_any_machine(bundle_answer):
+    """On every machine, the golden's included, the answer is within OTHER_MACHINE_ATOL of the golden (absolute,
+    per element): a tolerance for another CPU's rounding, not for a change of the model."""
+    actions, golden, machine, here = bundle_answer
+    assert actions.shape == golden.shape
+    np.testing.assert_allclose(actions, golden, atol=OTHER_MACHINE_ATOL, rtol=0,
+                               err_msg=f"golden from {machine}; here {here}")
