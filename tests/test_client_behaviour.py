@@ -6,7 +6,7 @@ import asyncio
 
 import numpy as np
 import pytest
-from conftest import ServerProcess, make_episode, make_obs
+from conftest import ServerProcess, expected_actions, make_episode, make_obs
 
 from contextflow.client import (
     AsyncContextFlowClient,
@@ -19,7 +19,7 @@ from contextflow.client import (
     ServerError,
 )
 from contextflow.client.errors import error_for, server_error
-from contextflow.protocol import ValidationError, error_text
+from contextflow.protocol import Episode, ValidationError, error_text
 
 @pytest.fixture(scope="module")
 def server(tiny_ckpt, episode_file):
@@ -67,13 +67,23 @@ def test_set_demo_subsamples_locally(server, meta):
     assert reply["ok"]
 
 
-def test_reset_returns_to_the_default_demo(server, meta):
+def test_reset_returns_to_the_default_demo(server, meta, tiny_policy, episode_file):
+    """After reset the session answers as the default demo (--default-demo) does, at the same seed: what the
+    in-process model answers for that demo, and what a fresh session that never set a demo answers."""
+    obs = make_obs(meta, 0)
+    default_demo = expected_actions(tiny_policy, meta, Episode.load(episode_file), obs, 1)
     with ContextFlowClient(server.url) as client:
         client.set_demo(make_episode(meta, seed=2))
-        own = client.infer(make_obs(meta, 0), seed=1)
+        own = client.infer(obs, seed=1)
         client.reset()
-        default = client.infer(make_obs(meta, 0), seed=1)
-    assert np.abs(own - default).max() > 1e-4
+        after = client.infer(obs, seed=1)
+    with ContextFlowClient(server.url) as fresh:
+        never_set = fresh.infer(obs, seed=1)
+    np.testing.assert_allclose(own, expected_actions(tiny_policy, meta, make_episode(meta, seed=2), obs, 1),
+                               atol=1e-5)
+    assert np.abs(own - default_demo).max() > 1e-2  # the two demos answer apart, so the next lines can fail
+    np.testing.assert_allclose(after, default_demo, atol=1e-5)
+    np.testing.assert_allclose(after, never_set, atol=1e-5)
 
 
 def test_async_client_errors_and_reconnect(server, meta):

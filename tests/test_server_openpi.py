@@ -109,12 +109,25 @@ def test_aloha_layout_channels_first(server, openpi_policy, meta, tiny_policy, e
     np.testing.assert_allclose(got, want, atol=TOL)
 
 
-def test_default_demo_survives_reset(server, openpi_policy):
+def test_default_demo_survives_reset(server, openpi_policy, meta, tiny_policy, episode_file):
+    """A session that set its own demo and then resets answers as the default demo does, at the same seed."""
+    from conftest import make_episode
+
+    from contextflow.protocol import parse_episode
+
     policy = openpi_policy()
     ws = policy._ws  # openpi's reset() sends nothing; ours does: the default demo must come back
+    own = make_episode(meta, seed=7)
+    ws.send(msgpack_numpy.packb({"op": "set_demo", "demo": parse_episode(own.to_wire(), meta).to_wire()}))
+    assert msgpack_numpy.unpackb(ws.recv())["ok"]
+    obs = libero_obs(2)
+    with_own = policy.infer({**obs, "seed": 4})["actions"]
+    np.testing.assert_allclose(with_own, expected_actions(tiny_policy, meta, own, as_ours(obs, meta), 4), atol=TOL)
     ws.send(msgpack_numpy.packb({"op": "reset"}))
     assert msgpack_numpy.unpackb(ws.recv())["ok"]
-    assert policy.infer(libero_obs(2))["actions"].shape == (50, 7)
+    default = expected_actions(tiny_policy, meta, Episode.load(episode_file), as_ours(obs, meta), 4)
+    assert np.abs(with_own - default).max() > 1e-2  # the two demos answer apart, so the next line can fail
+    np.testing.assert_allclose(policy.infer({**obs, "seed": 4})["actions"], default, atol=TOL)
 
 
 def test_our_layout_from_the_openpi_client(server, openpi_policy, meta):
