@@ -10,7 +10,7 @@ defaults of model/rtc.py and no retargeting, exactly as before the file existed.
 - correction_scale: with an action prior, the learned correction's weight (0: the prior alone, 1: as trained).
 - rtc_beta, rtc_jacobian: real-time chunking's defaults when a request leaves them unset (model/rtc.py).
 - retarget: "off", or "localize": the demo's path is moved by how far its object and its destination moved since the
-  demo, read off the first observation of each episode through the camera's calibration (model/localize.py,
+  demo, read off the first observation of each episode through the camera's calibration (retarget/localize.py,
   model/retarget.py; needs a demo sent with `calibration`, docs/PROTOCOL.md §5.2).
 - prior_dwell_m, prior_track_m: the action prior's alignment dwell and the hand's metres per unit action when it
   tracks the path back (model/prior.py `prior_chunk`). Unset (null), they follow `retarget`: off, as the prior was
@@ -18,7 +18,7 @@ defaults of model/rtc.py and no retargeting, exactly as before the file existed.
   layout's step_m, robots/layout.py), since a path moved up to 15 cm is a long way back onto, and the demo's waits
   must not be replayed (docs/RESULTS.md "Objects moved").
 - localize_min_score, localize_sure_score, localize_sure_margin: when an estimate is `found`, `uncertain` or
-  `not_found` (model/localize.py `Trust`: the match's score and its margin over the next best place). Chosen on the
+  `not_found` (retarget/localize.py `Trust`: the match's score and its margin over the next best place). Chosen on the
   confidence proxy's tuning split (bench/incontext/confidence_proxy.py, init states 0-19, move seed 7; docs/ROBOT.md
   "When the localizer is unsure").
 - on_uncertain: "use" the estimate, "replay" the demo unmoved, or "refuse" the episode's chunks (error code
@@ -102,8 +102,8 @@ class SamplingConfig:
             return self.prior_dwell_m
         return RETARGET_DWELL_M if self.retarget != "off" else 0.0
 
-    def trust(self):  # noqa: ANN201 - model/localize.py Trust
-        from .localize import Trust
+    def trust(self):  # noqa: ANN201 - retarget/localize.py Trust
+        from ..retarget.localize import Trust
 
         return Trust(self.localize_min_score, self.localize_sure_score, self.localize_sure_margin)
 

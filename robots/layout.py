@@ -3,7 +3,7 @@
 
 `RobotLayout` (kind "hand"): a robot driven by deltas of its hand's pose (LIBERO's Panda under robosuite's OSC). The
 action prior (model/prior.py), the retargeting of the demo's path (model/retarget.py) and the demo's grasp and
-release points (model/localize.py) read it:
+release points (retarget/localize.py) read it:
 
 - hand_pos: the state dims of the hand's position (x, y, z in metres, robot frame, z up);
 - hand_rot: the state dims of its rotation as an axis-angle (radians);

@@ -1,7 +1,7 @@
 """Per-session retargeting (`--retarget localize`, model/sampling.py): the demo's path moved to where its object and
 destination are in this episode's scene.
 
-A demo sent with a camera calibration keeps a `DemoView` beside its encoding (model/localize.py): that camera's first
+A demo sent with a camera calibration keeps a `DemoView` beside its encoding (retarget/localize.py): that camera's first
 frame and where the demo's hand closed and opened. On a session's first observation with that demo, and on every
 observation marked `episode_start`, the displacement is read off the observation's image and the session keeps its
 own copy of the demo's path, moved (model/retarget.py); the encoded demo stays shared. The reply to that
@@ -27,7 +27,7 @@ def demo_view(policy: Any, episode: Any) -> Any:
     """The DemoView to keep for a demo (protocol Episode), or None: retargeting off, no calibration, no grasp."""
     if policy.sampling.retarget == "off":
         return None
-    from ..model.localize import DemoView
+    from ..retarget.localize import DemoView
 
     view = DemoView.of(episode.to_wire(), policy.config.cameras, policy.config.robot)
     if view is not None:

@@ -19,7 +19,7 @@ from contextflow.model.checkpoint import CheckpointError
 from contextflow.model.config import ModelConfig
 from contextflow.robots import RobotLayout
 from contextflow.robots.libero import LAYOUT as LIBERO
-from contextflow.model.localize import demo_points
+from contextflow.retarget.localize import demo_points
 from contextflow.model.normalize import NormStats
 from contextflow.model.prior import demo_path, prior_chunk
 from contextflow.model.retarget import retarget

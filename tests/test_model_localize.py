@@ -1,4 +1,4 @@
-"""Where the demo's object and destination are now, from a calibrated camera's images (model/localize.py): the
+"""Where the demo's object and destination are now, from a calibrated camera's images (retarget/localize.py): the
 camera's geometry, the match of the demo's patch in the current frame, and a look-alike that stood still."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from sim_fixtures import needs_libero
 
-from contextflow.model.localize import OBJECT_RADIUS_M, Camera, demo_points, displacement, find
+from contextflow.retarget.localize import OBJECT_RADIUS_M, Camera, demo_points, displacement, find
 from contextflow.protocol.images import pad_pixels
 from contextflow.robots.libero import LAYOUT as LIBERO
 
@@ -102,7 +102,7 @@ def test_the_search_radius_is_metres_on_the_table_not_pixels_over_the_points_sca
     """Moved 0.45 m away along the view, the object is 0.27 m off in pixels over the pixels per metre at the demo's
     position (perspective shrinks the far table): beyond SEARCH_RADIUS_M, so it is not taken (once it was: a match
     near the horizon sent the hand 0.9 m away)."""
-    from contextflow.model.localize import SEARCH_RADIUS_M
+    from contextflow.retarget.localize import SEARCH_RADIUS_M
 
     cam = camera()
     red = (200, 40, 40)
@@ -124,7 +124,7 @@ def test_a_match_at_the_edge_of_the_search_is_still_found_where_it_is():
     """The best match next to the search radius's border has a neighbour outside it (-inf): no sub-pixel
     parabola through it (before: NaN, and the prior then aligned to row -1); the estimate is the object's place
     (0.3 cm off today, a pixel is ~1.5 cm there)."""
-    from contextflow.model import localize
+    from contextflow.retarget import localize
 
     cam = camera()
     red = (200, 40, 40)
@@ -142,7 +142,7 @@ def test_in_real_libero_scenes_the_moved_object_and_its_destination_are_found_wi
     solves, as contextflow-eval picks it) and its calibration; the first frames of init states 20-29 with the milk
     moved 10 cm (move seed 11): the object's and the destination's estimates within 2 cm of the sim's true shift
     since the demo in >= 8 of 10 (today 10 of 10, all within 1 cm). Resets and renders only, no rollout."""
-    from contextflow.model.localize import DemoView
+    from contextflow.retarget.localize import DemoView
     from contextflow.robots.libero import LAYOUT
     from contextflow.server.retargeting import _refuse_unseen
     from contextflow.sim_clients.displace import Move, Unplaceable

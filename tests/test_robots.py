@@ -14,8 +14,9 @@ from contextflow.robots import ROBOTS, Arm, JointLayout, get_robot, layout_from_
 from contextflow.robots import aloha, libero
 
 
-def test_the_package_imports_without_torch_or_mujoco():
+def test_robots_and_the_localizer_import_without_torch_or_mujoco():
     code = ("import sys; sys.modules['torch'] = sys.modules['mujoco'] = sys.modules['mink'] = None\n"
+            "import contextflow.retarget.localize\n"
             "import contextflow.robots as r; print(sorted(r.ROBOTS))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr

@@ -1,4 +1,4 @@
-"""The localizer's confidence on the held-out tasks' first frames: what `model/localize.py` `match` reports (the
+"""The localizer's confidence on the held-out tasks' first frames: what `retarget/localize.py` `match` reports (the
 patch's score and its margin over the second peak) when the object is there, moved or not, and when it is gone.
 No rollouts: a reset and a render per trial.
 
@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from contextflow.datasets import task_key
-from contextflow.model import localize
+from contextflow.retarget import localize
 from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients.displace import Move, Unplaceable, _free_joint
 

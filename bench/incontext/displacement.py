@@ -14,7 +14,7 @@ object (`--move target`), the destination or both moved by each distance (contex
 - `oracle`: the same prior on the demo's path retargeted by the sim's true displacement of the object and of the
   destination since the demo (model/retarget.py), aligned with a dwell (--dwell-cm) and tracked at the OSC's pace
   (robots/libero.py LAYOUT.step_m): the ceiling of retargeting with a perfect localizer;
-- `localized`: the same retargeting with the displacement model/localize.py reads off the first observation's
+- `localized`: the same retargeting with the displacement retarget/localize.py reads off the first observation's
   first camera (the demo's first frame matched against it through the camera's calibration): no sim state;
 - `model`: the checkpoint through contextflow-serve and contextflow-eval (--ckpt), served with --serve-flags
   (`--retarget localize`: the server retargets the demo by what it localizes, the `localized` method served).
@@ -39,7 +39,7 @@ from tqdm import tqdm
 from contextflow.datasets import task_key
 from contextflow.protocol import Episode
 from contextflow.sim_clients.collect import episode_rng
-from contextflow.model.localize import DemoView
+from contextflow.retarget.localize import DemoView
 from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.evaluate import EvalConfig, evaluate, expert_demo
@@ -110,7 +110,7 @@ class OracleAgent(AlignAgent):
 
 
 class LocalizedAgent(OracleAgent):
-    """The retargeting with the displacement the localizer (model/localize.py) reads off the first observation's
+    """The retargeting with the displacement the localizer (retarget/localize.py) reads off the first observation's
     first camera against the demo's first frame, through the camera's calibration: what a robot has."""
 
     def reset(self, env) -> None:

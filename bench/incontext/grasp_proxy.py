@@ -11,7 +11,7 @@ the demo, and the chunk runs open loop until its first close command (or its end
 whose chunk closes at all), the distance (cm) between the hand at the predicted close and at the expert's close
 (median and mean over closing probes), and a combined median that counts a chunk that never closes by the hand's
 distance at its end (so never closing cannot game it). For reference, how far the demo's own grasp point (the hand at
-its first close) is from the expert's close: what copying the demo would score (model/localize.py demo_points).
+its first close) is from the expert's close: what copying the demo would score (retarget/localize.py demo_points).
 
 Three conditions: held-out tasks with their own demo, held-out tasks with the other held-out task of the suite's
 demo and prompt (diagnose.py --swap), seen tasks with their own demo. Demos are bench/incontext/run.sh's `demos`.
@@ -168,9 +168,9 @@ class InProcessPolicy:
 
 def demo_grasp_point(episode: Episode) -> np.ndarray:
     """Where the demo (as the model sees it: subsampled) has the hand when it first closes the gripper, world xyz
-    (model/localize.py demo_points, LIBERO's layout; the demo's last position if it never closes): the reference
+    (retarget/localize.py demo_points, LIBERO's layout; the demo's last position if it never closes): the reference
     "copy the demo's grasp point" is measured by."""
-    from contextflow.model.localize import demo_points
+    from contextflow.retarget.localize import demo_points
 
     from contextflow.robots.libero import LAYOUT
 

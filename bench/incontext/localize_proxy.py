@@ -1,4 +1,4 @@
-"""The localizer's proxy: how often model/localize.py finds the moved object (or destination) within 2 cm of where
+"""The localizer's proxy: how often retarget/localize.py finds the moved object (or destination) within 2 cm of where
 the simulator put it, on the held-out tasks' first frames. No rollouts: a reset per trial, so a lever of the
 localizer is measured in minutes before the served benchmark (displacement.py) spends an hour on it.
 
@@ -7,10 +7,10 @@ localizer is measured in minutes before the served benchmark (displacement.py) s
 
 Each trial moves the task's object (`--move target`) or destination by the distance in a seeded direction, as
 displacement.py does, and matches the demo's first frame (displacement.py's demos, OUT/demos) against the trial's
-first frame through the camera's calibration. `--variant "NAME: KEY=VALUE ..."` sets model/localize.py's constants for
+first frame through the camera's calibration. `--variant "NAME: KEY=VALUE ..."` sets retarget/localize.py's constants for
 one more column (the current code is always the first); every variant sees the same frames. `--calib-noise DEG CM`
 (repeatable: one row each) declares the camera's calibration off by one consistent error per task, seeded by
-`--calib-seed` (model/localize.py `Camera.perturbed`), while the images come from the true camera:
+`--calib-seed` (retarget/localize.py `Camera.perturbed`), while the images come from the true camera:
 
     python bench/incontext/localize_proxy.py --distances 10 --calib-noise 0 0 --calib-noise 1 1 --calib-noise 2 2 \
         --calib-noise 4 4 --variant "refine: REFINE_RADIUS_M=0.06"
@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from contextflow.datasets import task_key
-from contextflow.model import localize
+from contextflow.retarget import localize
 from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.sims import get_sim
@@ -40,13 +40,13 @@ WITHIN_M = 0.02
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, float]]:
-    """'NAME: KEY=VALUE ...' -> (NAME, {KEY: VALUE}); each KEY must be one of model/localize.py's constants."""
+    """'NAME: KEY=VALUE ...' -> (NAME, {KEY: VALUE}); each KEY must be one of retarget/localize.py's constants."""
     name, _, sets = text.partition(":")
     values = {}
     for item in sets.split():
         key, _, value = item.partition("=")
         if not key.isupper() or not hasattr(localize, key):
-            raise SystemExit(f"--variant {name!r}: {key!r} is not a constant of model/localize.py")
+            raise SystemExit(f"--variant {name!r}: {key!r} is not a constant of retarget/localize.py")
         values[key] = float(value)
     return name.strip(), values
 
