@@ -235,6 +235,9 @@ def scene_xml(suite: str, mocap: bool) -> str:
     for key in root.findall("keyframe"):  # its qpos lists the cube
         root.remove(key)
     world.extend(suite_bodies(suite))
+    if suite == "put_in_box":  # the lid rests on its hinge's limit, not on the walls (whose contacts made the
+        # solver diverge when a finger pressed the lid against them)
+        ET.SubElement(root, "contact").append(ET.Element("exclude", body1="box", body2="box_lid"))
     return ET.tostring(root, encoding="unicode")
 
 

@@ -296,8 +296,12 @@ def make_sim_task(config: SuiteConfig):
 
 
 # ---- the experts' check -----------------------------------------------------------------------------------------
-def check_experts(names: list[str], layouts: int, seed: int = 0, progress: bool = True) -> list[dict]:
-    """Run each configuration's scripted expert on `layouts` seeded layouts (state only, no rendering)."""
+def check_experts(names: list[str], layouts: int, seed: int = 0, progress: bool = True,
+                  json_path: str | Path | None = None) -> list[dict]:
+    """Run each configuration's scripted expert on `layouts` seeded layouts (state only, no rendering). An episode
+    whose physics diverges (MuJoCo's bad-acceleration warning) counts as a failure and is counted apart. Rows are
+    written to `json_path` after each configuration."""
+    from dm_control.rl.control import PhysicsError
     from tqdm import tqdm
 
     from contextflow.sim_clients.aloha import make_aloha_env
@@ -307,30 +311,37 @@ def check_experts(names: list[str], layouts: int, seed: int = 0, progress: bool 
     bar = tqdm(total=len(names) * layouts, desc="experts", unit="ep", disable=not progress, dynamic_ncols=True)
     for name in names:
         env, expert = make_aloha_env(name, seed=seed), make_aloha_expert(name)
-        wins, steps = 0, []
+        wins, steps, diverged = 0, [], 0
         for episode in range(layouts):
-            env.reset(episode)
-            expert.reset(env, np.random.default_rng([seed, episode]))
-            while not env.done():
-                env.step(expert.act(env))
-            wins += env.success()
-            if env.success():
-                steps.append(env.steps)
+            try:
+                env.reset(episode)
+                expert.reset(env, np.random.default_rng([seed, episode]))
+                while not env.done():
+                    env.step(expert.act(env))
+            except PhysicsError:
+                diverged += 1
+            else:
+                wins += env.success()
+                if env.success():
+                    steps.append(env.steps)
             bar.update(1)
             bar.set_postfix_str(f"{name} {wins}/{episode + 1}")
-        rows.append({"config": name, "success": wins, "layouts": layouts,
-                     "mean_steps": float(np.mean(steps)) if steps else None})
+        rows.append({"config": name, "success": wins, "layouts": layouts, "physics_errors": diverged,
+                     "mean_steps": float(np.mean(steps)) if steps else None, "seed": seed})
+        bar.write(table(rows[-1:]).splitlines()[2])
+        if json_path:
+            Path(json_path).write_text(json.dumps(rows, indent=1))
         env.close()
     bar.close()
     return rows
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| configuration | success | rate | mean steps |", "|---|---|---|---|"]
+    lines = ["| configuration | success | rate | mean steps | physics errors |", "|---|---|---|---|---|"]
     for r in rows:
         steps = f"{r['mean_steps']:.0f}" if r["mean_steps"] is not None else "-"
         lines.append(f"| {r['config']} | {r['success']}/{r['layouts']} | {100 * r['success'] / r['layouts']:.0f}% "
-                     f"| {steps} |")
+                     f"| {steps} | {r.get('physics_errors', 0)} |")
     total, n = sum(r["success"] for r in rows), sum(r["layouts"] for r in rows)
     lines.append(f"\nall: {total}/{n} ({100 * total / max(n, 1):.1f}%)")
     return "\n".join(lines)
@@ -342,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--layouts", type=int, default=100, help="seeded layouts per configuration (episodes 0..N-1)")
     p.add_argument("--configs", nargs="*", help="configuration names or suite names (default: all)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", help="also write the rows here")
+    p.add_argument("--json", help="also write the rows here (after each configuration)")
     args = p.parse_args(argv)
     names = []
     for item in args.configs or list(SUITES):
@@ -353,10 +364,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.check_experts:
         print("\n".join(f"{n}\t{CONFIGS[n].prompt}" for n in names))
         return 0
-    rows = check_experts(names, args.layouts, seed=args.seed)
+    rows = check_experts(names, args.layouts, seed=args.seed, json_path=args.json)
     print(table(rows))
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
 
 
