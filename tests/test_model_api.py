@@ -158,5 +158,38 @@ def test_short_demo_is_padded_and_masked(tiny):
     demo = make_demo(c, rng)
     short = dict(demo, state=demo["state"][:20], actions=demo["actions"][:20],
                  images={k: v[:3] for k, v in demo["images"].items()})
-    a = tiny.sample_actions([make_obs(c, rng)], [tiny.encode_demo(short)])
+    obs = make_obs(c, rng)
+    a = tiny.sample_actions([obs], [tiny.encode_demo(short)])
     assert np.all(np.isfinite(a))
+
+
+@pytest.mark.parametrize("prior", ["none", "demo_track"])
+def test_a_short_demos_padded_rows_do_not_change_the_answer(prior):
+    """The rows a short demo is padded with (frames, states, actions past its end) are masked out everywhere: the
+    demo tokens, the compressors, and the action prior's path. Filled with garbage (random pixels, states and actions
+    of size 1e3) the answer at the same noise is the same, bit for bit."""
+    from contextflow.robots.libero import LAYOUT
+
+    policy = build_policy(get_config("tiny", action_prior=prior, robot=LAYOUT), seed=2)
+    c = policy.config
+    rng = np.random.default_rng(7)
+    demo = make_demo(c, rng)
+    short = dict(demo, state=demo["state"][:20], actions=demo["actions"][:20],
+                 images={k: v[:3] for k, v in demo["images"].items()})
+    obs, noise = make_obs(c, rng), policy.make_noise([3])
+    padded = policy.collator.demos([short])  # what encode_demo encodes: zero rows past the demo's end, masked
+    assert (~padded.frame_mask).any() and (~padded.state_mask).any() and (~padded.action_mask).any()
+    junk = policy.collator.demos([short])
+    g = np.random.default_rng(1)
+    fill = lambda x, m, f: x.__setitem__(~m, torch.from_numpy(f(x[~m].shape)))  # noqa: E731
+    fill(junk.images, junk.frame_mask, lambda shape: g.integers(0, 256, shape, dtype=np.uint8))
+    fill(junk.state, junk.state_mask, lambda shape: g.normal(0, 1e3, shape).astype(np.float32))
+    fill(junk.actions, junk.action_mask, lambda shape: g.normal(0, 1e3, shape).astype(np.float32))
+    clean = policy.sample_actions([obs], [policy._encode(padded)], noise=noise)
+    np.testing.assert_array_equal(clean, policy.sample_actions([obs], [policy.encode_demo(short)], noise=noise))
+    np.testing.assert_array_equal(policy.sample_actions([obs], [policy._encode(junk)], noise=noise), clean)
+    # the same garbage in real rows does move the answer: the comparison above can fail
+    real = policy.collator.demos([short])
+    real.state[0, :5] = 1e3
+    real.actions[0, :5] = 1e3
+    assert np.abs(policy.sample_actions([obs], [policy._encode(real)], noise=noise) - clean).max() > 1e-3

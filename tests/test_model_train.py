@@ -118,11 +118,21 @@ def test_padded_action_dims_stay_zero_in_training_and_sampling():
     for x in seen + [out]:
         assert torch.count_nonzero(x[..., pad]) == 0
     assert torch.count_nonzero(out[..., : cfg.action_dim]) > 0
-    # noise handed in from outside (the server's seeded noise) is masked the same way
+    # noise handed in from outside (the server's seeded noise) is masked the same way: garbage on its padded dims
+    # (past action_dim) leaves the answer as it is, bit for bit
     cache = p.encode_demo(demo)
-    a = p.sample_actions([obs], [cache], noise=torch.randn(1, cfg.action_horizon, cfg.pad_dim))
-    b = p.sample_actions([obs], [cache], noise=p.make_noise([5]))
-    assert a.shape == b.shape == (1, cfg.action_horizon, cfg.action_dim)
+    noise = torch.randn(1, cfg.action_horizon, cfg.pad_dim, generator=torch.Generator().manual_seed(5))
+    clean = noise.clone()
+    clean[..., pad] = 0
+    junk = noise.clone()
+    junk[..., pad] = 1e3 * torch.randn_like(junk[..., pad])
+    a = p.sample_actions([obs], [cache], noise=clean)
+    assert a.shape == (1, cfg.action_horizon, cfg.action_dim)
+    np.testing.assert_array_equal(p.sample_actions([obs], [cache], noise=noise), a)
+    np.testing.assert_array_equal(p.sample_actions([obs], [cache], noise=junk), a)
+    moved = clean.clone()  # the same garbage on a real dim does move it: the comparisons above can fail
+    moved[..., 0] = 1e3
+    assert np.abs(p.sample_actions([obs], [cache], noise=moved) - a).max() > 1e-3
 
 
 def test_per_dim_loss_averages_to_the_loss():
