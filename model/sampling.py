@@ -17,10 +17,11 @@ defaults of model/rtc.py and no retargeting, exactly as before the file existed.
   trained (no dwell, the robot layout's action_m); localize, RETARGET_DWELL_M and the controller's real pace (the
   layout's step_m, robots/layout.py), since a path moved up to 15 cm is a long way back onto, and the demo's waits
   must not be replayed (docs/RESULTS.md "Objects moved").
-- localize_min_score, localize_sure_score, localize_sure_margin: when an estimate is `found`, `uncertain` or
-  `not_found` (retarget/localize.py `Trust`: the match's score and its margin over the next best place). Chosen on the
-  confidence proxy's tuning split (bench/incontext/confidence_proxy.py, init states 0-19, move seed 7; docs/ROBOT.md
-  "When the localizer is unsure").
+- localize_min_score, localize_sure_score, localize_sure_margin, localize_sure_within_m: when an estimate is
+  `found`, `uncertain` or `not_found` (retarget/localize.py `Trust`: the match's score, its margin over the next best
+  place, its distance from the demo's position). Chosen on the confidence proxy's tuning split
+  (bench/incontext/confidence_proxy.py, init states 0-19, move seed 7: no object present fell below 0.43; every
+  removed object and emptied table was flagged, with 10% of present ones uncertain); docs/ROBOT.md §7.
 - on_uncertain: "use" the estimate, "replay" the demo unmoved, or "refuse" the episode's chunks (error code
   `retarget_unsure`); on_not_found: "replay" or "refuse". The reply's `retarget` says which happened.
 - retarget_required: a demo sent without a calibration to a retargeting checkpoint is refused (`missing_field`
@@ -54,9 +55,10 @@ class SamplingConfig:
     retarget: str = "off"
     prior_dwell_m: float | None = None
     prior_track_m: float | None = None
-    localize_min_score: float = 0.5
-    localize_sure_score: float = 0.8
+    localize_min_score: float = 0.43
+    localize_sure_score: float = 0.575
     localize_sure_margin: float = 0.05
+    localize_sure_within_m: float = 0.17
     on_uncertain: str = "use"
     on_not_found: str = "replay"
     retarget_required: bool = False
@@ -70,7 +72,8 @@ class SamplingConfig:
              <= 1000, "flow_steps", "an integer in [1, 1000]")
         for name, low, high in (("correction_scale", 0.0, 1.0), ("rtc_beta", 1e-6, 1e6), ("prior_dwell_m", 0.0, 0.1),
                                 ("prior_track_m", 1e-4, 1.0), ("localize_min_score", -1.0, 1.0),
-                                ("localize_sure_score", -1.0, 1.0), ("localize_sure_margin", 0.0, 2.0)):
+                                ("localize_sure_score", -1.0, 1.0), ("localize_sure_margin", 0.0, 2.0),
+                                ("localize_sure_within_m", 0.0, 1.0)):
             value = getattr(self, name)
             if name.startswith("prior_") and value is None:
                 continue
@@ -105,7 +108,8 @@ class SamplingConfig:
     def trust(self):  # noqa: ANN201 - retarget/localize.py Trust
         from ..retarget.localize import Trust
 
-        return Trust(self.localize_min_score, self.localize_sure_score, self.localize_sure_margin)
+        return Trust(self.localize_min_score, self.localize_sure_score, self.localize_sure_margin,
+                     self.localize_sure_within_m)
 
     def on(self, status: str) -> str:
         """What to do with an estimate of `status`: use it, replay the demo unmoved, or refuse."""

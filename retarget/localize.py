@@ -31,6 +31,7 @@ NEAR_WEIGHT = 0.5  # correlation given up per metre from the demo's position (id
 STILL_M = 0.025  # LIBERO's layouts move every object this much: within it, a patch "stood still" since the demo
 REFINE_RADIUS_M = 0.0  # >0: how far from the grasp point's projection the demo's object is looked for by what the
 #   demo took away (its first against its last frame): what a calibration off by a few degrees misplaces
+REFINE_KEEP = 0.0  # ... unless the projection's own window changed at least this fraction of the most
 STATIC_NCC = 0.5  # a window more like the demo's around the same place than this may have stood still ...
 STATIC_WEIGHT = 0.5  # ... and gives up this much correlation per unit of likeness above it, away from the demo's
 # object (a hard rule, 0.5 off above 0.85, missed LIBERO's second black bowl, whose window also shows its moved
@@ -193,6 +194,9 @@ def _taken_from(first: np.ndarray, end: np.ndarray, cu: int, cv: int, r: int, re
     ii, jj = np.mgrid[:changed.shape[0], :changed.shape[1]]  # window (i, j) is centred at pixel (i + r, j + r)
     near = (ii + r - cv) ** 2 + (jj + r - cu) ** 2 <= reach * reach
     i, j = np.unravel_index(int(np.argmax(np.where(near, changed, -np.inf))), changed.shape)
+    # where the calibration puts it changed nearly as much: it stood there (a bowl's rim changes more than its middle)
+    if changed[cv - r, cu - r] >= REFINE_KEEP * changed[i, j]:
+        return cu, cv
     return int(j) + r, int(i) + r
 
 
@@ -252,17 +256,20 @@ STATUSES = ("found", "uncertain", "not_found")
 @dataclass(frozen=True)
 class Trust:
     """When an estimate is trusted (sampling.json's localize_* settings): a match whose score is below min_score
-    shows nothing of the demo's object (`not_found`); one at least sure_score with a margin of at least sure_margin
-    over the next best place is `found`; anything between is `uncertain`."""
+    shows nothing of the demo's object (`not_found`); one at least sure_score, with a margin of at least sure_margin
+    over the next best place and at most sure_within_m from the demo's position, is `found`; anything between is
+    `uncertain` (a look-alike far away is the usual case: LIBERO's second black bowl, 19-21 cm off)."""
 
     min_score: float
     sure_score: float
     sure_margin: float
+    sure_within_m: float
 
     def status(self, m: Match) -> str:
         if m.score < self.min_score:
             return "not_found"
-        return "found" if m.score >= self.sure_score and m.margin >= self.sure_margin else "uncertain"
+        sure = m.score >= self.sure_score and m.margin >= self.sure_margin and m.moved_m <= self.sure_within_m
+        return "found" if sure else "uncertain"
 
 
 @dataclass(frozen=True)

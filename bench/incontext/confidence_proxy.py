@@ -88,6 +88,24 @@ def measure(args) -> list[dict]:
     return rows
 
 
+def statuses(rows: list[dict]) -> None:
+    """Each condition's statuses under the served thresholds (model/sampling.py's SamplingConfig defaults)."""
+    from contextflow.model.sampling import SamplingConfig
+    from contextflow.retarget.localize import Localization, Match
+
+    trust = SamplingConfig().trust()
+    print(f"statuses with the served thresholds {trust}")
+    print("| condition | trials | found | uncertain | not_found | found and within 2 cm |")
+    print("|---|---|---|---|---|---|")
+    for c in CONDITIONS:
+        sel = [r for r in rows if r["condition"] == c]
+        status = [Localization(None, None, *(Match(None, **r[k]) for k in ("object", "destination"))).status(trust)
+                  for r in sel]
+        near = sum(s == "found" and r.get("object_error_m", 1.0) < 0.02 for s, r in zip(status, sel))
+        print(f"| {c} | {len(sel)} | " + " | ".join(str(status.count(s)) for s in localize.STATUSES)
+              + (f" | {near} |" if c in ("moved", "unmoved") else " | - |"))
+
+
 def summary(rows: list[dict]) -> None:
     print("| condition | trials | object score: median (min-max) | object margin: median (min-max) |")
     print("|---|---|---|---|")
@@ -110,13 +128,20 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--trials", type=int, default=20, help="init states per task")
     p.add_argument("--seed", type=int, default=7, help="the moves' seed")
     p.add_argument("--out", type=Path, required=True, help="results file (json)")
+    p.add_argument("--report", action="store_true", help="print the tables of an existing --out file, measure nothing")
     args = p.parse_args(argv)
+    if args.report:
+        rows = json.loads(args.out.read_text())["rows"]
+        summary(rows)
+        statuses(rows)
+        return
     rows = measure(args)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"command": " ".join(["python bench/incontext/confidence_proxy.py", *sys.argv[1:]]),
                                     "first_init": args.first_init, "trials": args.trials, "seed": args.seed,
                                     "distance_cm": args.distance, "rows": rows}, indent=1) + "\n")
     summary(rows)
+    statuses(rows)
 
 
 if __name__ == "__main__":
