@@ -62,21 +62,6 @@ class Camera:
         xy = np.linalg.solve(a[..., :2], b[..., None])[..., 0]
         return np.concatenate([xy, np.full(xy.shape[:-1] + (1,), float(z))], axis=-1)
 
-    def perturbed(self, degrees: float, cm: float, rng: np.random.Generator) -> "Camera":
-        """This camera declared wrong: turned `degrees` about a random axis through its centre and moved `cm` in a
-        random direction (one consistent error, what a lab's calibration is off by; `--calib-noise`)."""
-        m, p4 = self.projection[:, :3], self.projection[:, 3]
-        centre = -np.linalg.solve(m, p4)
-        axis, shift = rng.normal(size=3), rng.normal(size=3)
-        axis, shift = axis / np.linalg.norm(axis), shift / np.linalg.norm(shift) * cm / 100.0
-        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-        t = np.radians(degrees)
-        turn = np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * (k @ k)
-        # the declared camera sees a point X where the true one sees centre + turn (X - centre) + shift
-        world = np.eye(4)
-        world[:3, :3], world[:3, 3] = turn, centre - turn @ centre + shift
-        return Camera(self.projection @ world, self.size)
-
     def pixels_per_m(self, point: np.ndarray) -> float:
         """How many pixels a metre sideways spans at `point` (for patch sizes)."""
         p = np.asarray(point, np.float64)

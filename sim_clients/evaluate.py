@@ -46,6 +46,7 @@ from ..client.executor import MODES as EXECUTORS
 from ..datasets import read_episodes, task_key
 from ..protocol import Episode
 from ..protocol.cli_help import HelpFormatter
+from .calibration import declared
 from .collect import episode_rng, slug
 from .displace import Move, Unplaceable, add_move_args, describe_move, move_from_args, use_move
 from .rollout import ExpertAgent, PolicyAgent, run_episode
@@ -183,6 +184,7 @@ class EvalConfig:
     control_hz: float | None = None  # unset: the sim's rate when execution is async or delayed
     rtc_jacobian: bool | None = None
     move: Move | None = None
+    calib_noise: tuple[float, float] | None = None  # the demo's calibration declared off by (DEG, CM), seeded
 
     def __post_init__(self) -> None:
         if self.executor not in EXECUTORS:
@@ -212,6 +214,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                "trials": c.trials, "prompt_override": c.prompt, "executor": c.executor, "latency_ms": c.latency_ms,
                "control_hz": control_hz,
                "rtc_jacobian": c.rtc_jacobian, "move": describe_move(c.move),
+               "calib_noise": list(c.calib_noise) if c.calib_noise else None,
                "rtc": "rtc" in (client.metadata.get("features") or []),
                "metadata": {k: v for k, v in client.metadata.items() if k in ("preset", "cameras", "image_size",
                                                                             "state_dim", "action_dim",
@@ -238,6 +241,8 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
             if c.prompt is not None:
                 demo = replace(demo, prompt=c.prompt, _hash=None)
             demo = calibrated(demo, env)
+            if c.calib_noise:  # the images stay the true camera's: only what the robot declares is off
+                demo = replace(demo, calibration=declared(demo.calibration, c.calib_noise, c.seed, task), _hash=None)
             client.set_demo(demo)
             use_move(env, c.move, c.sim)  # the trials' layouts only: the demo above came from an unmoved one
             if c.max_steps:  # caps the trials only: a demo the expert collects above ran to the suite's limit
@@ -335,6 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prompt", help="task string sent with the demo and every observation instead of the task's own "
                    "('' = none: the demo alone tells the task); default: the task's")
     add_move_args(p, "the trials' layouts (the demo's stays unmoved)")
+    p.add_argument("--calib-noise", type=float, nargs=2, metavar=("DEG", "CM"), help="declare the demo's camera "
+                   "calibration off by DEG degrees and CM cm (one consistent error per task, seeded by --seed; the "
+                   "images stay the true camera's): what a lab's calibration error costs the retargeting")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -351,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
                             fast_render=args.fast_render, api_key=args.api_key, max_steps=args.max_steps,
                             first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress,
                             executor=args.executor, latency_ms=args.latency_ms, control_hz=args.control_hz,
-                            rtc_jacobian=args.rtc_jacobian, move=move_from_args(args, args.seed)))
+                            rtc_jacobian=args.rtc_jacobian, move=move_from_args(args, args.seed),
+                            calib_noise=tuple(args.calib_noise) if args.calib_noise else None))
     except (ValueError, FileNotFoundError) as exc:
         print(f"contextflow-eval: {exc}", file=sys.stderr)
         return 2

@@ -10,7 +10,8 @@ displacement.py does, and matches the demo's first frame (displacement.py's demo
 first frame through the camera's calibration. `--variant "NAME: KEY=VALUE ..."` sets retarget/localize.py's constants for
 one more column (the current code is always the first); every variant sees the same frames. `--calib-noise DEG CM`
 (repeatable: one row each) declares the camera's calibration off by one consistent error per task, seeded by
-`--calib-seed` (retarget/localize.py `Camera.perturbed`), while the images come from the true camera:
+`--calib-seed` (sim_clients/calibration.py, as contextflow-eval --calib-noise), while the images come from the true
+camera:
 
     python bench/incontext/localize_proxy.py --distances 10 --calib-noise 0 0 --calib-noise 1 1 --calib-noise 2 2 \
         --calib-noise 4 4 --variant "refine: REFINE_RADIUS_M=0.06"
@@ -20,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +29,7 @@ from tqdm import tqdm
 from contextflow.datasets import task_key
 from contextflow.retarget import localize
 from contextflow.robots.libero import LAYOUT as LIBERO
+from contextflow.sim_clients import calibration
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.sims import get_sim
 
@@ -81,9 +82,8 @@ def main(argv: list[str] | None = None) -> None:
         point = grasp if args.move == "target" else np.array([release[0], release[1], grasp[2]])
         # the camera stays put, so the demo's calibration is the env's (contextflow-eval sends it with the demo)
         camera = localize.Camera(env.calibration()["image"], demo.images["image"].shape[1:3])
-        declared = {n: camera.perturbed(*n, np.random.default_rng([args.calib_seed, zlib.crc32(task_key(env.prompt)
-                                                                                               .encode())]))
-                    if any(n) else camera for n in noises}
+        declared = {n: localize.Camera(calibration.declared(env.calibration(), n, args.calib_seed, task_key(
+            env.prompt))["image"], camera.size) for n in noises}
         for dist in args.distances:
             env.move = Move(**{f"{args.move}_cm": (dist, dist)}, seed=args.seed)
             for trial in range(args.first_init, args.first_init + args.trials):
