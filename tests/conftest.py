@@ -80,13 +80,15 @@ def load_script(path: Path):
 
 
 class ServerProcess:
-    """`python -m contextflow.server.cli ARGS --port 0`; `.url` once it printed 'listening on ws://HOST:PORT'."""
+    """`python -m contextflow.server.cli ARGS --port 0`; `.url` once it printed 'listening on ws://HOST:PORT'.
+    `launcher` replaces `-m contextflow.server.cli` with a script that runs the same server's main (e.g.
+    tests/count_model_entries.py RECORD, which counts who is inside the model)."""
 
-    def __init__(self, args: list[str], port: int = 0) -> None:
+    def __init__(self, args: list[str], port: int = 0, launcher: list[str] | None = None) -> None:
         # One intra-op thread: the test process shares the 2 cores, and 2 spinning torch threads collapse there.
         self.args = [*args, "--port", str(port), "--torch-threads", "1"]
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "contextflow.server.cli", *self.args],
+            [sys.executable, *(launcher or ["-m", "contextflow.server.cli"]), *self.args],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
