@@ -1,8 +1,8 @@
 """`python tests/count_model_entries.py RECORD ARGS...`: contextflow-serve ARGS, with the model's entry points
 counted (tests/test_server_inline.py). Every call into ContextFlowPolicy.encode_demo / sample_actions, on whichever
 thread, adds one to a counter of callers inside the model for its duration; after each call RECORD (json) holds the
-calls so far, the most that were ever inside at once, and the calls per thread (by name). The served code is not changed:
-the real methods run, wrapped."""
+calls so far, the most that were ever inside at once, and the calls per thread (by name). The served code is not
+changed: the real methods run, wrapped."""
 
 from __future__ import annotations
 
