@@ -48,7 +48,7 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
             image_size: tuple[int, int] = (224, 224), render_size: int = 256, seed: int = 0,
             npz_dir: str | Path | None = None, start_index: int = 0, fill: bool = False, overwrite: bool = False,
             fast_render: bool = False, video: bool = False, labels: bool = False, move: Move | None = None,
-            progress: bool = True, log=print) -> dict:
+            cameras: tuple[str, ...] | None = None, progress: bool = True, log=print) -> dict:
     """Collect; returns a summary dict (also written as `meta/collect.json` beside the dataset)."""
     from tqdm import tqdm
 
@@ -63,14 +63,15 @@ def collect(sim: str, suite: str | None, tasks: list[str] | None, episodes: int,
         npz_path.mkdir(parents=True, exist_ok=True)
     summary: dict = {"sim": sim, "suite": suite, "seed": seed, "image_size": list(image_size),
                      "render_size": render_size, "fast_render": fast_render, "labels": labels,
+                     "cameras": list(cameras) if cameras else None,
                      "move": describe_move(move), "tasks": []}
     total_steps, t0 = 0, time.perf_counter()
     bar = tqdm(total=episodes * len(task_ids), desc=f"collect {suite}", unit="ep", disable=not progress,
                dynamic_ncols=True)
     try:
         for number, task in enumerate(task_ids):
-            env = spec.make_env(suite, task, image_size, render=True, seed=seed, render_size=render_size,
-                                fast_render=fast_render)
+            env = spec.make_env(suite, task, image_size, render=True, cameras=cameras, seed=seed,
+                                render_size=render_size, fast_render=fast_render)
             # datasets key tasks by their prompt: two tasks with one prompt (LIBERO-90 has such pairs, in
             # different scenes) would train as one, each scene's demos conditioning the other's frames
             clash = next((t["id"] for t in summary["tasks"] if t["task"] == env.prompt), None)
@@ -157,6 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--npz", help="also write each episode as a protocol Episode .npz here (eval demos)")
     p.add_argument("--image-size", type=_size, default=(224, 224), help="N or HxW: the model's image size")
     p.add_argument("--render-size", type=int, default=256, help="square render size before resizing")
+    p.add_argument("--cameras", nargs="+", help="the cameras to record, in order (unset: the sim's default: LIBERO "
+                   "both, ALOHA top; ALOHA has top, left_wrist, right_wrist, angle)")
     p.add_argument("--fast-render", action="store_true", help="LIBERO: no table reflection (faster; docs/EXPERTS.md)")
     p.add_argument("--seed", type=int, default=0, help="seeds the expert's noise per (task, episode)")
     p.add_argument("--start-index", type=int, default=0, help="first episode (init state) index per task")
@@ -179,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
                           render_size=args.render_size, seed=args.seed, npz_dir=args.npz,
                           start_index=args.start_index, fill=args.fill, overwrite=args.overwrite,
                           fast_render=args.fast_render, video=args.video, labels=args.labels,
-                          move=move_from_args(args, args.seed), progress=not args.no_progress)
+                          move=move_from_args(args, args.seed), cameras=tuple(args.cameras) if args.cameras else None,
+                          progress=not args.no_progress)
     except (ValueError, FileExistsError, NotImplementedError) as exc:
         print(f"contextflow-collect: {exc}", file=sys.stderr)
         return 2

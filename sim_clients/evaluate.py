@@ -18,7 +18,8 @@ with --prompt-dropout); demos are still matched by the task's own string.
 layout puts it, in a direction seeded per (--move-seed, task, trial), collision-free and settled (LIBERO;
 sim_clients/displace.py); the demo still comes from an unmoved layout, so a policy that replays the demo's path
 fails and one that looks at where things are does not. results.json reports each trial's move; a trial whose layout
-takes no such move is reported as unplaceable and not run (nor counted).
+takes no such move is reported as unplaceable and not run (nor counted). A trial whose physics diverges under the
+policy's actions (ALOHA: MuJoCo's bad-acceleration error) is a failed trial, reported as such (`physics_error`).
 
 --executor picks how chunks are executed (contextflow.client.ChunkExecutor): `sync` (default: replan every
 --replan actions and wait for the answer), `async` (the next chunk is requested in the background every --replan
@@ -76,7 +77,10 @@ def expert_demo(spec: SimSpec, env, after: int, seed: int, task: str) -> tuple[E
     n_init = getattr(env, "num_init_states", 0) or 0
     candidates = list(range(after, n_init)) + [DEMO_LAYOUT_OFFSET + k for k in range(DEMO_ATTEMPTS)]
     for index in candidates[:DEMO_ATTEMPTS]:
-        rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)), render_every=1)
+        try:
+            rec = run_episode(env, index, ExpertAgent(expert, episode_rng(seed, task, index)), render_every=1)
+        except spec.physics_errors():  # the sim diverged: a failed attempt
+            continue
         if rec.success:
             return rec.to_episode(), index
     raise RuntimeError(f"the expert failed {DEMO_ATTEMPTS} demo attempts for {env.prompt!r}")
@@ -146,6 +150,7 @@ def markdown_table(results: dict) -> str:
     lines += [head, rule]
     for r in results["tasks"]:
         skipped = f" ({len(r['unplaceable'])} unplaceable)" if r.get("unplaceable") else ""
+        skipped += f" ({r['physics_errors']} diverged)" if r.get("physics_errors") else ""
         line = (f"| {r['id']} | {r['task']} | {r['successes']}/{r['trials']}{skipped} | {r['success_rate']:.0%} | "
                 f"{r['mean_steps']:.0f} | {r['demo']} |")
         if pacing:
@@ -259,11 +264,18 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
             trial_rows, unplaced = [], []
             for trial in range(c.first_trial, c.first_trial + c.trials):
                 current["trial"] = trial
+                started = time.perf_counter()
                 try:
                     rec = run_episode(env, trial, agent, render_every=c.replan, keep_images=False,
                                       film=c.video_size if c.video_dir is not None else 0)
                 except Unplaceable as exc:  # --move-*: this layout takes no such move; reported, not run
                     unplaced.append({"episode": trial, "unplaceable": str(exc)})
+                    bar.update(1)
+                    continue
+                except spec.physics_errors() as exc:  # the sim diverged under the policy's actions: a failed trial
+                    trial_rows.append({"episode": trial, "success": False, "steps": env.steps,
+                                       "seconds": round(time.perf_counter() - started, 2), **agent.episode_stats(),
+                                       "physics_error": str(exc)})
                     bar.update(1)
                     continue
                 trial_rows.append({"episode": trial, "success": rec.success, "steps": rec.steps,
@@ -281,7 +293,9 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                 wins = sum(r["success"] for r in trial_rows)
                 bar.set_postfix(task=number, success=f"{wins}/{len(trial_rows)}")
             wins, run = sum(r["success"] for r in trial_rows), len(trial_rows)
+            diverged = sum("physics_error" in r for r in trial_rows)
             results["tasks"].append({"id": task, "task": env.prompt, "trials": run, "successes": wins,
+                                     "physics_errors": diverged,
                                      "success_rate": wins / max(run, 1),
                                      "mean_steps": float(np.mean([r["steps"] for r in trial_rows])) if run else 0.0,
                                      "demo": demo_source, "execution": execution_summary(trial_rows),

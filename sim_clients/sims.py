@@ -34,6 +34,9 @@ class SimSpec:
     # (suite, task id, image_size, render, cameras or None, seed, options) -> driver
     make_env: Callable[..., SimEnv]
     make_expert: Callable[[SimEnv], Expert]
+    # -> the exceptions by which the sim says its physics diverged under the actions given (an episode that raises one
+    # failed; evaluation reports it and goes on with the next trial)
+    physics_errors: Callable[[], tuple[type[BaseException], ...]] = lambda: ()
 
     def check_suite(self, suite: str | None) -> str:
         suite = suite or self.default_suite
@@ -105,6 +108,12 @@ def _aloha_expert(env: SimEnv) -> Expert:
     return make_aloha_expert(env.task)
 
 
+def _aloha_physics_errors() -> tuple[type[BaseException], ...]:
+    from dm_control.rl.control import PhysicsError  # MuJoCo's bad-acceleration warning, raised by dm_control
+
+    return (PhysicsError,)
+
+
 SIMS: dict[str, SimSpec] = {
     "libero": SimSpec("libero", fps=10, control_hz=int(PANDA.control_hz), robot_type=PANDA.dataset_name, layout="libero",
                       suites=LIBERO_SUITES,
@@ -114,7 +123,7 @@ SIMS: dict[str, SimSpec] = {
                      suites=("aloha", *ALOHA_SUITES),
                      default_suite="aloha",
                      list_tasks=_aloha_tasks, resolve_task=_aloha_resolve, make_env=_aloha_env,
-                     make_expert=_aloha_expert),
+                     make_expert=_aloha_expert, physics_errors=_aloha_physics_errors),
 }
 
 

@@ -1,0 +1,106 @@
+"""ALOHA end to end, on real gym-aloha scenes and the real commands: `contextflow-collect --sim aloha` writes a
+LeRobot dataset of a suite configuration (three cameras as video, 14-d joints, the robot named in info.json),
+`contextflow-train` trains on it (tiny, 2 steps) and stores ALOHA's joint layout in the checkpoint,
+`contextflow-serve` serves it, and `contextflow-eval --sim aloha` runs a trial of the configuration against it to
+the end. The ALOHA recipe's smoke run (`make checkpoint RECIPE=aloha SMOKE=1`) trains on the committed data.
+No mocks: every step is the command a user runs, in its own process."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import ServerProcess
+
+pytest.importorskip("gym_aloha")
+pytest.importorskip("dm_control")
+pytest.importorskip("pyarrow")
+pytest.importorskip("av")
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = "pick_place/red_cube/left"  # a seen configuration (sim_clients/aloha_splits.json)
+CAMERAS = ("top", "left_wrist", "right_wrist")
+SIDE = 32  # the tiny preset's image size: what the dataset stores and the server asks for
+MAX_STEPS = 20
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+
+
+def command(module: str, *args: str, timeout: float = 240) -> str:
+    """`python -m MODULE ARGS` (what the console script runs); its output, or the test fails with it."""
+    run = subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=timeout,
+                         env=ENV, cwd=ROOT)
+    assert run.returncode == 0, f"{module} {' '.join(args)}:\n{run.stdout[-3000:]}\n{run.stderr[-3000:]}"
+    return run.stdout + run.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_collect_train_serve_and_evaluate_aloha(tmp_path):
+    from contextflow.robots.aloha import LAYOUT, ROBOT
+
+    data, ckpt, out = tmp_path / "data", tmp_path / "ckpt", tmp_path / "eval"
+    command("contextflow.sim_clients.collect", "--sim", "aloha", "--tasks", CONFIG, "--episodes", "2",
+            "--out", str(data), "--image-size", str(SIDE), "--cameras", *CAMERAS, "--video", "--labels",
+            "--no-progress")
+    info = json.loads((data / "meta" / "info.json").read_text())
+    assert info["robot_type"] == "aloha" and info["fps"] == 50 and info["total_episodes"] == 2
+    features = info["features"]
+    for key in ("observation.state", "action"):
+        assert features[key]["shape"] == [14] and features[key]["names"] == list(ROBOT.state_names)
+    for cam in CAMERAS:
+        assert features[f"observation.images.{cam}"]["dtype"] == "video"
+        assert features[f"observation.images.{cam}"]["shape"] == [SIDE, SIDE, 3]
+    assert {"label.target_pos", "label.destination_pos"} <= set(features)  # what the localizer trains on
+
+    command("contextflow.train", "--data", str(data), "--recipe", "tiny", "--out", str(ckpt), "--steps", "2",
+            "--batch-size", "2", "--threads", "1", "--no-progress")
+    config = json.loads((ckpt / "config.json").read_text())
+    assert config["robot"] == json.loads(json.dumps(LAYOUT.to_dict()))  # the robot the dataset named
+    assert config["robot"]["kind"] == "joints" and config["robot"]["name"] == "aloha"
+    assert (config["state_dim"], config["action_dim"]) == (14, 14)
+
+    server = ServerProcess(["--ckpt", str(ckpt)])
+    try:
+        command("contextflow.sim_clients.evaluate", "--server", server.url, "--sim", "aloha", "--tasks", CONFIG,
+                "--trials", "1", "--max-steps", str(MAX_STEPS), "--replan", "5", "--demo-from", str(data),
+                "--out", str(out), "--no-progress")
+    finally:
+        assert server.stop() == 0, server.log()[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    assert results["sim"] == "aloha" and results["total_trials"] == 1
+    assert results["metadata"]["state_dim"] == results["metadata"]["action_dim"] == 14
+    assert sorted(results["metadata"]["cameras"]) == sorted(CAMERAS)
+    (task,) = results["tasks"]
+    assert task["id"] == CONFIG and task["demo"] == f"from {data.name}"  # the demo came from the collected data
+    (trial,) = task["episodes"]
+    assert trial["requests"] >= 1 and 1 <= trial["steps"] <= MAX_STEPS
+    # a 2-step model's actions may throw gym-aloha's physics off (a failed trial, reported); else it ran to the cap
+    assert trial["steps"] == MAX_STEPS or trial["success"] or "physics_error" in trial
+    assert task["physics_errors"] == int("physics_error" in trial)
+
+
+@pytest.mark.timeout(300)
+def test_aloha_recipe_smoke_run_trains_on_the_committed_data(tmp_path):
+    """`make checkpoint RECIPE=aloha SMOKE=1`: the recipe's chain, 2 steps, on data/aloha; config.json names ALOHA's
+    joints and split.json lists the held-out configurations (as contextflow-eval --tasks takes them)."""
+    from contextflow.robots.aloha import LAYOUT
+    from contextflow.sim_clients.aloha_suites import load_splits
+
+    run = subprocess.run([sys.executable, str(ROOT / "recipes" / "run.py"), "aloha", "--smoke", "--out",
+                          str(tmp_path)], capture_output=True, text=True, timeout=280, cwd=ROOT, env=ENV)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    final = tmp_path / "aloha"
+    config = json.loads((final / "config.json").read_text())
+    assert config["robot"] == json.loads(json.dumps(LAYOUT.to_dict())) and config["preset"] == "cpu"
+    assert len(config["cameras"]) == 3
+    split = json.loads((final / "split.json").read_text())
+    splits = load_splits()
+    assert split["unseen_rule"] == sorted(n for s in splits.values() for n in s["unseen"])
+    assert split["seen_rule"] == sorted(n for s in splits.values() for n in s["seen"])
+    trained = json.loads((tmp_path / "aloha_scratch" / "split.json").read_text())
+    assert trained["unseen_tasks"] == [] and len(trained["seen_tasks"]) == len(split["seen_rule"])
