@@ -204,10 +204,10 @@ def test_both_clients_take_the_same_steps_against_the_real_server(tiny_ckpt, met
         async_steps, async_answers = asyncio.run(run_async())
     finally:
         servers.stop()
-    assert steps == async_steps, (steps, async_steps)
-    assert steps[:8] == ["demo: set_demo -> dict", "evicted: infer -> ndarray", "silent: infer raised ReceiveTimeoutError",
-                         "after silence: infer -> ndarray", "dropped: infer -> ndarray", "reset: reset -> NoneType",
-                         "no demo: infer raised NoDemoError", "close: close -> NoneType"]
+    assert steps[:8] == ["demo: set_demo -> dict", "evicted: infer -> ndarray",
+                         "silent: infer raised ReceiveTimeoutError", "after silence: infer -> ndarray",
+                         "dropped: infer -> ndarray", "reset: reset -> NoneType", "no demo: infer raised NoDemoError",
+                         "close: close -> NoneType"]
     assert steps[8:] == [
         "connect",
         "-- demo", "send set_demo",
@@ -217,6 +217,7 @@ def test_both_clients_take_the_same_steps_against_the_real_server(tiny_ckpt, met
         "-- dropped", "send infer", "close", "sleep", "connect", "send set_demo", "send infer",  # killed: reconnect
         "-- reset", "send reset", "-- no demo", "send infer", "-- close", "close",
     ]
+    assert async_steps == steps
     assert evictions == 0  # the restarted server never evicted: its one demo is the restored one
     # every answer is the in-process model's for the demo at that seed: the restored demo is the one that was set
     policy = load_checkpoint(tiny_ckpt)
