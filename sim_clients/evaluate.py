@@ -27,6 +27,11 @@ steps and spliced in when it arrives) or `rtc` (async with real-time chunking: t
 continue the old one). --latency-ms adds a delay to every request (a slow network). With async/rtc or a latency the
 loop runs in wall-clock real time at --control-hz (default: the sim's control rate), and the table adds the action
 jump at chunk switches over the jump elsewhere ("switch ratio") and the control steps lost waiting for a chunk.
+
+--policy picks what acts, on the same trials, demos and moves: `server` (default: the served policy), or a reference
+that needs no server: `expert` (the scripted expert, reading the sim's state) or `replay` (the demo's actions
+replayed open loop from the trial's start, its last action held after its end). A suite the replay passes is too
+easy to tell a policy that looks from one that copies.
 """
 
 from __future__ import annotations
@@ -55,6 +60,8 @@ from .sims import SIMS, SimSpec, get_sim, select_tasks, suite_help
 
 DEMO_LAYOUT_OFFSET = 100_000  # first episode index of the fresh layouts demos come from when none is left
 DEMO_ATTEMPTS = 8
+POLICIES = ("server", "expert", "replay")  # --policy: what acts in the trials
+BASELINE_VIEW = ((64, 64), ("top",))  # expert and replay: the image size and cameras the demo is recorded with
 VIDEO_SIZE = 256  # videos are for people: each camera rendered at this size, every control step
 
 
@@ -92,6 +99,20 @@ def calibrated(demo: Episode, env) -> Episode:
     missing = {cam: p for cam, p in env.calibration().items()
                if cam not in demo.calibration and demo.images[cam].shape[1:3] == tuple(env.image_size)}
     return replace(demo, calibration={**demo.calibration, **missing}, _hash=None) if missing else demo
+
+
+class ReplayAgent:
+    """The demo's actions in order, open loop from the trial's start (the last one held after the demo's end)."""
+
+    def __init__(self, demo: Episode) -> None:
+        self.actions, self.t = np.asarray(demo.actions, np.float32), 0
+
+    def reset(self, env) -> None:
+        self.t = 0
+
+    def act(self, obs: dict) -> np.ndarray:
+        self.t += 1
+        return self.actions[min(self.t - 1, len(self.actions) - 1)]
 
 
 class EvalPolicy:
@@ -134,7 +155,10 @@ def execution_summary(rows: list[dict]) -> dict:
 
 def markdown_table(results: dict) -> str:
     pacing = results.get("control_hz")
-    lines = [f"# {results['sim']} {results['suite']}: {results['server']} ({results['metadata'].get('preset')})", "",
+    policy = results.get("policy", "server")
+    acts = f"{results['server']} ({results['metadata'].get('preset')})" if policy == "server" else (
+        "the scripted expert" if policy == "expert" else "the demo's actions replayed open loop")
+    lines = [f"# {results['sim']} {results['suite']}: {acts}", "",
              f"seed {results['seed']}, replan every {results['replan']}, {results['trials']} trials per task"
              + ("" if results.get("prompt_override") is None else f", prompt sent: {results['prompt_override']!r}")
              + f", executor {results.get('executor', 'sync')}"
@@ -166,7 +190,7 @@ def markdown_table(results: dict) -> str:
 @dataclass
 class EvalConfig:
     """One evaluation: contextflow-eval's flags, a field each (`video_dir` is --video; the defaults are the CLI's)."""
-    server: str  # ws:// or grpc:// address of a contextflow-serve
+    server: str | None  # ws:// or grpc:// address of a contextflow-serve (None: a --policy that needs none)
     sim: str = "libero"
     suite: str | None = None  # unset: the sim's default suite
     tasks: list[str] | None = None  # indices, ids or language; unset: every task of the suite
@@ -190,8 +214,16 @@ class EvalConfig:
     rtc_jacobian: bool | None = None
     move: Move | None = None
     calib_noise: tuple[float, float] | None = None  # the demo's calibration declared off by (DEG, CM), seeded
+    policy: str = "server"  # what acts: the served policy, or the expert / the demo replayed open loop (POLICIES)
 
     def __post_init__(self) -> None:
+        if self.policy not in POLICIES:
+            raise ValueError(f"--policy: expected one of {', '.join(POLICIES)}, got {self.policy!r}")
+        if (self.policy == "server") != (self.server is not None):
+            raise ValueError("--server: the served policy needs one" if self.policy == "server" else
+                             f"--policy {self.policy}: acts without a server; --server is not used")
+        if self.policy != "server" and (self.executor != "sync" or self.latency_ms or self.calib_noise):
+            raise ValueError(f"--policy {self.policy}: --executor, --latency-ms and --calib-noise are the server's")
         if self.executor not in EXECUTORS:
             raise ValueError(f"--executor: expected one of {', '.join(EXECUTORS)}, got {self.executor!r}")
         if self.latency_ms < 0 or (self.control_hz is not None and self.control_hz <= 0):
@@ -212,16 +244,18 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
         control_hz = float(spec.control_hz)  # async execution only means something in real time
     task_ids = select_tasks(spec, suite, c.tasks)
     demos = load_demos(c.demo_from) if c.demo_from else {}
-    client = ContextFlowClient(c.server, api_key=c.api_key)
-    meta = client.meta
-    image_size, cameras = tuple(meta.image_size), tuple(meta.cameras)
-    results = {"server": c.server, "sim": c.sim, "suite": suite, "seed": c.seed, "replan": c.replan,
+    client = ContextFlowClient(c.server, api_key=c.api_key) if c.policy == "server" else None
+    meta = client.meta if client else None
+    image_size, cameras = (tuple(meta.image_size), tuple(meta.cameras)) if meta else BASELINE_VIEW
+    served = client.metadata if client else {"preset": c.policy}
+    results = {"server": c.server, "policy": c.policy, "sim": c.sim, "suite": suite, "seed": c.seed,
+               "replan": c.replan,
                "trials": c.trials, "prompt_override": c.prompt, "executor": c.executor, "latency_ms": c.latency_ms,
                "control_hz": control_hz,
                "rtc_jacobian": c.rtc_jacobian, "move": describe_move(c.move),
                "calib_noise": list(c.calib_noise) if c.calib_noise else None,
-               "rtc": "rtc" in (client.metadata.get("features") or []),
-               "metadata": {k: v for k, v in client.metadata.items() if k in ("preset", "cameras", "image_size",
+               "rtc": "rtc" in (served.get("features") or []),
+               "metadata": {k: v for k, v in served.items() if k in ("preset", "cameras", "image_size",
                                                                             "state_dim", "action_dim",
                                                                             "action_horizon")},
                "tasks": []}
@@ -232,7 +266,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
         for number, task in enumerate(task_ids):
             env = spec.make_env(suite, task, image_size, render=True, cameras=cameras, seed=c.seed,
                                 render_size=c.render_size, fast_render=c.fast_render)
-            if (env.state_dim, env.action_dim) != (meta.state_dim, meta.action_dim):
+            if meta and (env.state_dim, env.action_dim) != (meta.state_dim, meta.action_dim):
                 raise ValueError(f"the served model has state/action dims {meta.state_dim}/{meta.action_dim}; "
                                  f"{c.sim} has {env.state_dim}/{env.action_dim}")
             matches = demos.get(task_key(env.prompt), [])
@@ -248,7 +282,8 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
             demo = calibrated(demo, env)
             if c.calib_noise:  # the images stay the true camera's: only what the robot declares is off
                 demo = replace(demo, calibration=declared(demo.calibration, c.calib_noise, c.seed, task), _hash=None)
-            client.set_demo(demo)
+            if client:
+                client.set_demo(demo)
             use_move(env, c.move, c.sim)  # the trials' layouts only: the demo above came from an unmoved one
             if c.max_steps:  # caps the trials only: a demo the expert collects above ran to the suite's limit
                 env.max_steps = int(c.max_steps)
@@ -258,13 +293,17 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                 key = np.random.SeedSequence([c.seed, _task, current["trial"], t])
                 return int(key.generate_state(1)[0] % 2**31)
 
-            policy = EvalPolicy(client, c.prompt, c.latency_ms)
-            agent = PolicyAgent(policy, replan_every=c.replan, mode=c.executor,
-                                realtime_hz=control_hz, seed_for=seed_for, rtc_jacobian=c.rtc_jacobian)
+            policy = EvalPolicy(client, c.prompt, c.latency_ms) if client else None
+            agent = PolicyAgent(policy, replan_every=c.replan, mode=c.executor, realtime_hz=control_hz,
+                                seed_for=seed_for, rtc_jacobian=c.rtc_jacobian) if client else ReplayAgent(demo)
+            expert = spec.make_expert(env) if c.policy == "expert" else None
             trial_rows, unplaced = [], []
             for trial in range(c.first_trial, c.first_trial + c.trials):
                 current["trial"] = trial
                 started = time.perf_counter()
+                if expert is not None:  # its noise seeded per (seed, task, trial), as a collected episode's
+                    agent = ExpertAgent(expert, episode_rng(c.seed, task, trial))
+                stats = agent.episode_stats if client else dict
                 try:
                     rec = run_episode(env, trial, agent, render_every=c.replan, keep_images=False,
                                       film=c.video_size if c.video_dir is not None else 0)
@@ -274,14 +313,14 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                     continue
                 except spec.physics_errors() as exc:  # the sim diverged under the policy's actions: a failed trial
                     trial_rows.append({"episode": trial, "success": False, "steps": env.steps,
-                                       "seconds": round(time.perf_counter() - started, 2), **agent.episode_stats(),
+                                       "seconds": round(time.perf_counter() - started, 2), **stats(),
                                        "physics_error": str(exc)})
                     bar.update(1)
                     continue
                 trial_rows.append({"episode": trial, "success": rec.success, "steps": rec.steps,
-                                   "seconds": round(rec.seconds, 2), **agent.episode_stats(),
+                                   "seconds": round(rec.seconds, 2), **stats(),
                                    **({"moved": env.moved.as_dict()} if getattr(env, "moved", None) else {}),
-                                   **({"retarget": policy.retarget} if policy.retarget else {})})
+                                   **({"retarget": policy.retarget} if policy and policy.retarget else {})})
                 if c.video_dir is not None:
                     from .video import side_by_side, write_mp4
 
@@ -298,13 +337,16 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                                      "physics_errors": diverged,
                                      "success_rate": wins / max(run, 1),
                                      "mean_steps": float(np.mean([r["steps"] for r in trial_rows])) if run else 0.0,
-                                     "demo": demo_source, "execution": execution_summary(trial_rows),
+                                     "demo": demo_source,
+                                     "execution": execution_summary(trial_rows) if client else None,
                                      "episodes": trial_rows, "unplaceable": unplaced})
-            agent.close()
+            if client:
+                agent.close()
             env.close()
     finally:
         bar.close()
-        client.close()
+        if client:
+            client.close()
     total = sum(r["trials"] for r in results["tasks"])
     wins = sum(r["successes"] for r in results["tasks"])
     results.update(total_trials=total, successes=wins, success_rate=wins / max(total, 1),
@@ -323,7 +365,9 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="contextflow-eval", description=__doc__.splitlines()[0],
                                 formatter_class=HelpFormatter, epilog=__doc__)
-    p.add_argument("--server", required=True, help="ws://host:port of a contextflow-serve")
+    p.add_argument("--server", help="ws://host:port of a contextflow-serve (--policy server)")
+    p.add_argument("--policy", choices=POLICIES, default="server", help="what acts: the served policy, the scripted "
+                   "expert or the demo's actions replayed open loop (expert and replay need no server)")
     p.add_argument("--api-key", help="token for a server started with --auth-token")
     p.add_argument("--sim", choices=sorted(SIMS), default="libero", help="simulator")
     p.add_argument("--suite", help=suite_help())
@@ -374,7 +418,7 @@ def main(argv: list[str] | None = None) -> int:
                             first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress,
                             executor=args.executor, latency_ms=args.latency_ms, control_hz=args.control_hz,
                             rtc_jacobian=args.rtc_jacobian, move=move_from_args(args, args.seed),
-                            calib_noise=tuple(args.calib_noise) if args.calib_noise else None))
+                            calib_noise=tuple(args.calib_noise) if args.calib_noise else None, policy=args.policy))
     except (ValueError, FileNotFoundError) as exc:
         print(f"contextflow-eval: {exc}", file=sys.stderr)
         return 2

@@ -104,3 +104,25 @@ def test_aloha_recipe_smoke_run_trains_on_the_committed_data(tmp_path):
     assert split["seen_rule"] == sorted(n for s in splits.values() for n in s["seen"])
     trained = json.loads((tmp_path / "aloha_scratch" / "split.json").read_text())
     assert trained["unseen_tasks"] == [] and len(trained["seen_tasks"]) == len(split["seen_rule"])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_expert_and_open_loop_replay_need_no_server(tmp_path):
+    """`contextflow-eval --policy expert|replay`: the references a policy is judged against, on the same trials and
+    demo; the expert succeeds, the replay runs the demo's actions to the step cap."""
+    for policy, steps in (("expert", None), ("replay", 60)):
+        command("contextflow.sim_clients.evaluate", "--policy", policy, "--sim", "aloha", "--tasks", CONFIG,
+                "--trials", "1", "--out", str(tmp_path / policy), "--no-progress",
+                *(["--max-steps", str(steps)] if steps else []))
+        results = json.loads((tmp_path / policy / "results.json").read_text())
+        (task,) = results["tasks"]
+        assert results["policy"] == policy and results["server"] is None and task["id"] == CONFIG
+        assert task["demo"].startswith("expert, episode")
+        if policy == "expert":
+            assert task["successes"] == 1
+        else:
+            assert task["episodes"][0]["steps"] == steps and not task["episodes"][0]["success"]
+    with pytest.raises(subprocess.CalledProcessError):  # the served policy needs a server
+        subprocess.run([sys.executable, "-m", "contextflow.sim_clients.evaluate", "--sim", "aloha", "--tasks", CONFIG],
+                       check=True, capture_output=True, env=ENV, cwd=ROOT, timeout=120)
