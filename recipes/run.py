@@ -6,7 +6,8 @@ Runs each checkpoint's chain of contextflow-train runs, oldest first, each into 
 the same command is kept), writes the checkpoint's serving settings into a copy of the last run, OUT/NAME, says
 whether its config.json is checkpoints/NAME's, and with --eval evaluates that copy as docs/RESULTS.md did
 (bench/incontext/run.sh STAGES="demos ckpt"). --smoke trains 2 optimizer steps per run on small fp32 batches (CI:
-the chain's flags, extensions and config, not its quality).
+the chain's flags, extensions and config, not its quality). A name of `[unbundled]` (its recipe committed, its
+checkpoint not yet: `aloha`) rebuilds the same way; its `split` file becomes split.json's held-out configurations.
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ def load(path: Path = RECIPES) -> dict:
 
 
 def target(recipes: dict, name: str) -> dict:
-    """A checkpoint's recipe (checkpoints/NAME), or an ablation's (measured in docs/RESULTS.md, not kept)."""
-    targets = {**recipes["ablations"], **recipes["checkpoints"]}
+    """A checkpoint's recipe (checkpoints/NAME), an ablation's (measured in docs/RESULTS.md, not kept), or an
+    unbundled checkpoint's (its recipe committed, checkpoints/NAME not yet)."""
+    targets = {**recipes["ablations"], **recipes.get("unbundled", {}), **recipes["checkpoints"]}
     if name not in targets:
         raise SystemExit(f"recipes/run.py: no recipe {name!r}; known: {sorted(targets)}")
     return targets[name]
@@ -118,7 +120,27 @@ def run_chain(recipes: dict, name: str, out: Path, smoke: bool, extra: list[str]
     (final / "config.json").write_text(json.dumps(config, indent=2))
     if "sampling" in ckpt:  # how it is served (model/sampling.py), beside the weights as in checkpoints/NAME
         (final / "sampling.json").write_text(json.dumps(ckpt["sampling"], indent=2) + "\n")
+    if "split" in ckpt:
+        (final / "split.json").write_text(json.dumps(configuration_split(ckpt["split"], final), indent=1))
     return final
+
+
+def configuration_split(path: str, final: Path) -> dict:
+    """split.json of a checkpoint whose data holds only the seen configurations of a committed split file (the
+    ALOHA suites': {"suites": {suite: {"seen": [names], "unseen": [names]}}}): the held-out configurations as
+    `unseen_rule`, by the names contextflow-eval --tasks takes, beside what training recorded. Refuses (SystemExit)
+    a run whose training data held a held-out configuration's episodes."""
+    from contextflow.datasets import task_key
+    from contextflow.sim_clients.aloha_suites import CONFIGS
+
+    suites = json.loads((ROOT / path).read_text())["suites"]
+    unseen = sorted(n for s in suites.values() for n in s["unseen"])
+    trained = json.loads((final / "split.json").read_text())
+    leaked = [n for n in unseen if task_key(CONFIGS[n].prompt) in map(task_key, trained["seen_tasks"])]
+    if leaked:
+        raise SystemExit(f"recipes/run.py: the training data holds held-out configurations {leaked} ({path})")
+    return {"split": path, "unseen_rule": unseen, "seen_rule": sorted(n for s in suites.values() for n in s["seen"]),
+            "seen_tasks": trained["seen_tasks"], "unseen_tasks": [], "trained_split": trained["split"]}
 
 
 def config_differences(final: Path, name: str) -> dict:
@@ -141,7 +163,8 @@ def eval_env(recipes: dict, name: str, ckpt: Path, out: Path) -> dict[str, str]:
 def print_commands(recipes: dict, name: str, out: Path, smoke: bool, extra: list[str]) -> None:
     for run in chain(recipes, name):
         spec = recipes["runs"][run]
-        print(f"# {run} ({spec['date']}): {spec['what']}; {spec['wall_s']} s when it ran")
+        when = f"{spec['wall_s']} s when it ran" if "wall_s" in spec else "not run to the end yet"
+        print(f"# {run} ({spec['date']}): {spec['what']}; {when}")
         if "resume" in spec:
             print(f"cp -r {out / spec['resume']} {out / run}")
         if "numerics" in spec:
@@ -152,9 +175,10 @@ def print_commands(recipes: dict, name: str, out: Path, smoke: bool, extra: list
     ckpt = target(recipes, name)
     print(f"# {out / name}: {out / ckpt['run']}'s servable files, config.json += {ckpt.get('config', {})}"
           + (f", sampling.json = {ckpt['sampling']}" if "sampling" in ckpt else ""))
-    env = eval_env(recipes, name, out / name, out)
-    print(" ".join(f"{k}={shlex.quote(v)}" for k, v in env.items()) + " bench/incontext/run.sh"
-          f"   # {ckpt['figures']}")
+    if "eval" in ckpt:
+        env = eval_env(recipes, name, out / name, out)
+        print(" ".join(f"{k}={shlex.quote(v)}" for k, v in env.items()) + " bench/incontext/run.sh"
+              f"   # {ckpt['figures']}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.names:
             print_commands(recipes, name, out, args.smoke, extra)
         return 0
+    no_eval = [n for n in args.names if args.eval and "eval" not in target(recipes, n)]
+    if no_eval:
+        raise SystemExit(f"recipes/run.py: --eval: no evaluation recorded for {no_eval}")
     os.chdir(ROOT)  # the recipes name data folders from the repository root
     trained: set[str] = set()
     for name in args.names:
