@@ -1,4 +1,11 @@
-"""Helpers for the LIBERO / collect / eval tests: skip markers, a real `contextflow-serve` process, fake sims."""
+"""Helpers for the LIBERO / collect / eval tests: skip markers, a real `contextflow-serve` process, a real LIBERO
+scene whose renders are counted, and a fake sim.
+
+The fake (FakeEnv / FakeExpert) is for pure-logic cases only, where the outcome must be scripted and a real scene
+cannot be made to give it cheaply: an expert that fails on a chosen init state (which one the demo comes from),
+two tasks that share a prompt, a CLI error path, the real-time executor's slot accounting (a real scene's render
+time would enter the timing under test). Where the claim is about what a simulator does (what is rendered, what a
+failed episode is), the tests run a real LIBERO scene with short episodes (`counted_libero`)."""
 
 from __future__ import annotations
 
@@ -61,6 +68,21 @@ class ServeProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
+
+
+def counted_libero(suite: str = "libero_object", task: str = "alphabet soup", **kwargs):
+    """A real LiberoEnv (small images, fast render) that counts its camera renders: `.renders` is the number of
+    camera images rendered (each camera of each rendered observation, or any other render_raw call)."""
+    from contextflow.sim_clients.libero import LiberoEnv
+
+    class Counted(LiberoEnv):
+        renders = 0
+
+        def render_raw(self, camera: str, size: int | None = None) -> np.ndarray:
+            self.renders += 1
+            return super().render_raw(camera, size)
+
+    return Counted(suite, task, **{"image_size": 32, "render_size": 64, "fast_render": True, **kwargs})
 
 
 class FakeEnv(SimEnv):

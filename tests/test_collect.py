@@ -113,6 +113,30 @@ def test_failed_episodes_are_dropped_and_counted(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "ds2/meta/info.json").read_text())["total_episodes"] == 3
 
 
+@needs_libero
+def test_a_real_scenes_unfinished_episodes_are_dropped_and_counted(tmp_path, monkeypatch):
+    """The real LIBERO scene and expert, episodes cut at 6 steps (the expert needs ~100): the scene's own success
+    predicate says failed, so nothing is written and both are counted, with their steps."""
+    import dataclasses
+
+    real = SIMS["libero"]
+    seen = []
+
+    def short_env(*args, **kwargs):
+        env = real.make_env(*args, **kwargs)
+        env.max_steps = 6
+        seen.append(env)
+        return env
+
+    monkeypatch.setitem(SIMS, "libero", dataclasses.replace(real, make_env=short_env))
+    summary = collect_mod.collect("libero", "libero_object", ["alphabet soup"], 2, tmp_path / "ds",
+                                  npz_dir=tmp_path / "npz", image_size=(32, 32), render_size=64, fast_render=True,
+                                  progress=False, log=lambda *_: None)
+    assert (summary["kept"], summary["failed"], summary["steps"]) == (0, 2, 12), summary
+    assert type(seen[0]).__name__ == "LiberoEnv" and not seen[0].success()
+    assert list((tmp_path / "npz").glob("*.npz")) == [] and not (tmp_path / "ds/meta/info.json").exists()
+
+
 def test_two_tasks_with_one_prompt_are_refused(tmp_path, monkeypatch):
     """A dataset keys tasks by prompt: two tasks that share one would train as one task."""
     prompts = {"0": "put the bowl away", "1": "stack the cups", "2": "put the bowl away"}

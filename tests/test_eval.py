@@ -11,20 +11,26 @@ from contextflow.protocol import Episode
 from contextflow.sim_clients import evaluate as eval_mod
 from contextflow.sim_clients.rollout import PolicyAgent, run_episode
 from contextflow.sim_clients.sims import SIMS, SimSpec
-from sim_fixtures import FakeEnv, FakeExpert, ServeProcess, needs_libero
+from sim_fixtures import FakeEnv, FakeExpert, ServeProcess, counted_libero, needs_libero
 
 
+@needs_libero
 def test_images_are_rendered_only_at_replans():
-    env = FakeEnv(max_steps=12)
+    """A real LIBERO scene (12 steps): the cameras are rendered for the 3 replans the policy sees, nothing else."""
+    env = counted_libero(max_steps=12)
     calls = []
 
     def infer(obs):
         calls.append(sorted(obs.get("images", {})))
+        assert all(img.shape == (32, 32, 3) and img.std() > 0 for img in obs["images"].values())  # the scene's
         return np.zeros((6, 7), np.float32)
 
-    rec = run_episode(env, 0, PolicyAgent(infer, replan_every=4), render_every=4)
+    try:
+        rec = run_episode(env, 0, PolicyAgent(infer, replan_every=4), render_every=4)
+    finally:
+        env.close()
     assert rec.steps == 12 and not rec.success
-    assert env.renders == 3 and rec.image_steps == [0, 4, 8]
+    assert env.renders == 3 * len(env.cameras) and rec.image_steps == [0, 4, 8]
     assert calls == [["image", "wrist_image"]] * 3
 
 
@@ -116,7 +122,8 @@ def test_eval_moves_the_trials_objects_not_the_demos_and_reports_each_move(tiny_
 
 
 class Endless(FakeEnv):
-    """FakeEnv that runs to max_steps whatever the actions."""
+    """FakeEnv that runs to max_steps whatever the actions: the executor's real-time slot accounting against the
+    real server, with no render time of a sim in the timing (sim_fixtures: pure-logic cases)."""
 
     def success(self) -> bool:
         return False
