@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TABLE_X = (-0.61, 0.61)  # gym-aloha's tabletop mesh, world frame (m); its top is z = 0
-TABLE_Y = (0.219, 0.981)
+# gym-aloha's tabletop mesh spans x -0.61..0.61, y 0.22..0.98 (world frame, m); its top is z = 0; the arms' bases
+# stand at x = -+0.469, y = 0.5.
 PARK_Z = -0.25  # where unused objects float, under the table (no camera sees there)
 
 
@@ -41,11 +41,6 @@ class ObjectKind:
         if self.geom == "sphere" or self.lying:
             return self.size[0]
         return self.size[1]  # an upright cylinder or capsule (capsules add their radius)
-
-    @property
-    def half_width(self) -> float:
-        """Half the extent the fingers close across (world y)."""
-        return self.size[1] if self.geom in ("box", "ellipsoid") else self.size[0]
 
 
 # Pick-and-place objects: shapes, sizes and colours that differ (the paper's Supp. table has 10-cm-scale objects).

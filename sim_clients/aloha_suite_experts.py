@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from contextflow.sim_clients import aloha_scenes as scenes
-from contextflow.sim_clients.aloha_expert import ExpertNoise, Waypoint, axis_angle_quat, draw_noise, quat_mul, waypoints
+from contextflow.sim_clients.aloha_expert import ExpertNoise, Waypoint, axis_angle_quat, draw_noise, waypoints
 from contextflow.sim_clients.aloha_suites import Layout, SuiteConfig
 
 TILT_DEG = 60  # the grasping arm's downward tilt (ACT's)
@@ -20,21 +20,20 @@ GRASP_ABOVE_CENTRE = 0.015  # m, the fingertip point above an object's centre wh
 CARRY_Z = 0.16  # m, the height objects travel at (clear of the basket's and the box's walls)
 
 
-def down_quat(hand: str, yaw: float = 0.0) -> np.ndarray:
-    """The hand's grasping orientation: tilted down, turned by `yaw` about world z."""
-    tilt = axis_angle_quat([0, 1, 0], TILT_DEG if hand == "left" else -TILT_DEG)
-    return quat_mul(axis_angle_quat([0, 0, 1], np.rad2deg(yaw)), tilt) if yaw else tilt
+def down_quat(hand: str) -> np.ndarray:
+    """The hand's grasping orientation: pointing at the other arm, tilted down."""
+    return axis_angle_quat([0, 1, 0], TILT_DEG if hand == "left" else -TILT_DEG)
 
 
 def _hold(start: np.ndarray, until: int) -> list[tuple]:
     return [(0, start[:3], start[3:], 0), (until, start[:3], start[3:], 0)]
 
 
-def _arms(config_hand: str, start_left, start_right, moving: list[tuple], rng, noise, other: list[tuple] | None = None):
-    """(left, right) waypoints: the moving hand's plan with noise, the other hand's plan (default: stays put)."""
-    start_other = start_right if config_hand == "left" else start_left
-    other = other or _hold(start_other, moving[-1][0])
-    plans = (waypoints(moving, *draw_noise(rng, noise, len(moving))), waypoints(other, *draw_noise(rng, noise, len(other))))
+def _arms(config_hand: str, start_left, start_right, moving: list[tuple], rng, noise):
+    """(left, right) waypoints: the moving hand's plan, the other hand staying at its start; both with noise."""
+    other = _hold(start_right if config_hand == "left" else start_left, moving[-1][0])
+    plans = (waypoints(moving, *draw_noise(rng, noise, len(moving))),
+             waypoints(other, *draw_noise(rng, noise, len(other))))
     return plans if config_hand == "left" else plans[::-1]
 
 
