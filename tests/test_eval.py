@@ -123,7 +123,10 @@ def test_eval_moves_the_trials_objects_not_the_demos_and_reports_each_move(tiny_
 
 class Endless(FakeEnv):
     """FakeEnv that runs to max_steps whatever the actions: the executor's real-time slot accounting against the
-    real server, with no render time of a sim in the timing (sim_fixtures: pure-logic cases)."""
+    real server, with no render time of a sim in the timing (sim_fixtures: pure-logic cases). A real LIBERO scene
+    cannot stand in here: one observation's render took 186 ms (32 px from 64, fast render, software EGL on a
+    loaded 2-core box; 2026-12-25), several 20 ms slots, so the slots lost would be the renderer's, not the
+    executor's."""
 
     def success(self) -> bool:
         return False
