@@ -8,9 +8,8 @@ object-centric segments (rigidly, translation only: LIBERO's moves keep the obje
     rows:   start ... descent | grasp, close, lift | carry ... | place descent, release ... end
     shift:  0 -> d_obj (ramp) |       d_obj        | d_obj -> d_dest (ramp) |      d_dest
 
-The phases come from the demo itself: the first gripper close and the next open (the gripper command), and the
-hand's height around them (a descent starts where the hand leaves its hover height, a lift ends where it is back
-up: DESCENT_FRACTION of the way). Shifting the path's states moves what the prior aligns to and tracks; the ramps'
+The phases and the shift of each row are retarget/segments.py's (one schedule for a hand's path here and an arm's
+gripper path, retarget/joints.py). Shifting the path's states moves what the prior aligns to and tracks; the ramps'
 per-row steps are added to the hand's actions too, so the open-loop rows between replans already head there.
 """
 
@@ -21,45 +20,8 @@ import dataclasses
 import numpy as np
 import torch
 
+from ..retarget.segments import phase_rows, shift_schedule
 from ..robots import RobotLayout
-
-DESCENT_FRACTION = 0.6  # of the height between hover and grasp (or carry and place): where a descent starts
-
-
-def _phase_rows(z: torch.Tensor, shut: torch.Tensor, valid: torch.Tensor) -> tuple[int, int, int, int]:
-    """One demo's (descent start, first close, lift end, place-descent start) rows: z [N] the hand's height, shut [N]
-    where the gripper command closes the gripper, valid [N] rows inside the demo. A demo that never closes is all
-    approach: the shift ramps in over the whole demo."""
-    n = int(valid.sum())
-    closed = shut[:n].nonzero()
-    if len(closed) == 0:
-        return n - 1, n, n, n
-    close = int(closed[0])
-    opened = (~shut[close:n]).nonzero()
-    release = close + int(opened[0]) if len(opened) else n
-    hover = float(z[:close + 1].max())
-    zc = float(z[close])
-    above = (z[:close + 1] >= zc + DESCENT_FRACTION * (hover - zc)).nonzero()
-    descent = int(above[-1]) if len(above) else 0
-    carry = z[close:release]
-    top = float(carry.max()) if len(carry) else zc
-    up = (carry >= zc + DESCENT_FRACTION * (top - zc)).nonzero()
-    lift = close + int(up[0]) if len(up) else release
-    zr = float(z[min(release, n - 1)])
-    high = (z[lift:release + 1] >= zr + DESCENT_FRACTION * (top - zr)).nonzero()
-    place = lift + int(high[-1]) if len(high) else release
-    return descent, close, lift, max(place, lift)
-
-
-def shift_schedule(n_rows: int, phases: tuple[int, int, int, int], d_obj: torch.Tensor,
-                   d_dest: torch.Tensor) -> torch.Tensor:
-    """[n_rows, 3] the shift of every path row (see the module docstring)."""
-    descent, _, lift, place = phases
-    k = torch.arange(n_rows, dtype=torch.float32, device=d_obj.device)[:, None]
-    ramp_in = (k / max(descent, 1)).clamp(0, 1)
-    blend = ((k - lift) / max(place - lift, 1)).clamp(0, 1)
-    return torch.where(k <= lift, ramp_in * d_obj, d_obj + blend * (d_dest - d_obj))
-
 
 def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats,
              layout: RobotLayout) -> torch.Tensor:
@@ -74,9 +36,10 @@ def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stat
     scale = stats.scale_dims("actions", list(layout.hand_action), path.device)
     for b in range(path.shape[0]):
         valid = torch.isfinite(path[b, :, 0])
-        phases = _phase_rows(path[b, :, 2], shut[b], valid)  # path column 2: the hand's height
-        shift = shift_schedule(path.shape[1], phases, d_obj[b].float(), d_dest[b].float())
         n = int(valid.sum())
+        phases = phase_rows(path[b, :, 2].cpu().numpy(), shut[b].cpu().numpy(), n)  # path column 2: the height
+        shift = torch.from_numpy(shift_schedule(path.shape[1], phases, d_obj[b].float().cpu().numpy(),
+                                                d_dest[b].float().cpu().numpy())).to(path.device)
         out[b, :n, :3] += shift[:n]
         step = torch.diff(shift[:n], dim=0, append=shift[n - 1:n])  # what each row's action must add
         out[b, :n, hand_dims] += step / layout.step_m / scale

@@ -108,7 +108,9 @@ class Kinematics:
         the way there instead of flipping to the other of their two solutions; the last stage iterates until every
         frame is within tol_m and tol_deg, or max_iters in all. `damping` (Levenberg-Marquardt) carries the solution
         through the wrist's singularity (wrist angle near 0, where its two roll joints align) without a flip: on 200
-        expert poses from the arms' rest pose, 1e-2 flipped none and missed none (1e-6 flipped 101 of them)."""
+        expert poses from the arms' rest pose, 1e-2 flipped none and missed none (1e-6 flipped 101 of them). Where the
+        damped steps have not converged in max_iters, up to max_iters more with a thousandth of the damping finish
+        the job on the branch reached."""
         import mink
 
         if self._ik is None:
@@ -144,6 +146,14 @@ class Kinematics:
             if it >= max_iters:
                 break
         pos_err, rot_err = self._errors(config.q, targets, moving)
+        # on the right branch now, near the wrist's singularity the damped steps crawl: finish with light damping
+        for _ in range(max_iters):
+            if (pos_err <= tol_m).all() and (rot_err <= tol_deg).all():
+                break
+            vel = mink.solve_ik(config, tasks, 1.0, solver="daqp", damping=damping * 1e-3, limits=limits)
+            config.integrate_inplace(vel, 1.0)
+            it += 1
+            pos_err, rot_err = self._errors(config.q, targets, moving)
         state = seed.copy()
         for a in moving:
             state[list(LAYOUT.arms[a].joints)] = config.q[self.qpos_adr[a]]

@@ -9,7 +9,8 @@ import torch
 from contextflow.model.normalize import NormStats
 from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.model.prior import align, demo_path
-from contextflow.model.retarget import _phase_rows, retarget
+from contextflow.model.retarget import retarget
+from contextflow.retarget.segments import phase_rows
 
 
 def pick_place_demo(n: int = 100) -> tuple[np.ndarray, np.ndarray]:
@@ -37,7 +38,7 @@ def path_of(state: np.ndarray, actions: np.ndarray) -> tuple[torch.Tensor, NormS
 def test_phases_come_from_the_gripper_and_the_hands_height():
     state, actions = pick_place_demo()
     path, _ = path_of(state, actions)
-    descent, close, lift, place = _phase_rows(path[0, :, 2], path[0, :, 8 + 6] > 0, torch.ones(100, dtype=torch.bool))
+    descent, close, lift, place = phase_rows(path[0, :, 2].numpy(), (path[0, :, 8 + 6] > 0).numpy(), 100)
     assert close == 40
     assert 20 <= descent < 30  # where the hand leaves its hover height
     assert 50 < lift < 60  # back up (most of the way) after the grasp

@@ -173,3 +173,42 @@ def test_a_demo_of_another_robot_is_refused_naming_the_field_the_robot_and_its_d
         assert client.infer(make_obs(client.meta, 0)).shape == (client.meta.action_horizon, 14)
     finally:
         client.close()
+
+
+# ---- a joint-space demo retargeted through the kinematics (retarget/joints.py) ----
+
+def test_the_grasping_arms_gripper_path_moves_with_the_object_and_the_rest_stays(expert_states):
+    """The transfer-cube expert's first episode: its right arm grasps first. Moved by (3, -2) cm for the object and
+    (-2, 3) cm for the destination, the right gripper's commanded frames follow the segment schedule within IK's
+    tolerance, keep their orientation, and the left arm and both gripper commands are the demo's to the bit."""
+    from contextflow.retarget.joints import grasping_arm, retarget_joints
+    from contextflow.sim_clients.aloha import make_aloha_env
+    from contextflow.sim_clients.aloha_expert import make_aloha_expert
+
+    env = make_aloha_env("transfer_cube", seed=0)
+    env.reset(0)
+    expert = make_aloha_expert(env.task)
+    expert.reset(env, np.random.default_rng(0))
+    actions = []
+    while not env.done():
+        actions.append(expert.act(env.observation(render=False)))
+        env.step(actions[-1])
+    env.close()
+    actions = np.array(actions, np.float64)
+    kin = aloha.Kinematics()
+    assert grasping_arm(actions, aloha.LAYOUT) == "right"
+    moved = retarget_joints(actions, aloha.LAYOUT, kin, np.array([0.03, -0.02, 0]), np.array([-0.02, 0.03, 0]))
+    assert moved.arm == "right" and moved.ik_error_m <= 0.002 and moved.ik_error_deg <= 1.0
+    before, after = kin.fk(actions)[:, 1], kin.fk(moved.actions)[:, 1]
+    np.testing.assert_allclose(after[:, :3, 3] - before[:, :3, 3], moved.shift, atol=0.002)
+    np.testing.assert_allclose(after[:, :3, :3], before[:, :3, :3], atol=0.02)
+    right = list(aloha.LAYOUT.arm("right").joints)
+    keep = [d for d in range(14) if d not in right]
+    np.testing.assert_array_equal(moved.actions[:, keep], actions[:, keep])
+    # the schedule: the object's shift from the grasp on, the destination's by the end
+    opened = int(np.flatnonzero(actions[:, 13] >= aloha.LAYOUT.gripper_threshold)[0])
+    close = opened + int(np.flatnonzero(actions[opened:, 13] < aloha.LAYOUT.gripper_threshold)[0])
+    np.testing.assert_allclose(moved.shift[close], [0.03, -0.02, 0], atol=1e-6)
+    np.testing.assert_allclose(moved.shift[-1], [-0.02, 0.03, 0], atol=1e-6)
+    unmoved = retarget_joints(actions, aloha.LAYOUT, kin, np.zeros(3), np.zeros(3))
+    np.testing.assert_array_equal(unmoved.actions, actions)

@@ -1,0 +1,69 @@
+"""A joint-space demo moved to where its objects are now (ALOHA): the arm that grasps is found from the demo's
+gripper commands, its gripper path (forward kinematics of each action's joint targets) is shifted row by row by
+retarget/segments.py's schedule (approach and grasp with the object, carry and place with the destination), and
+turned back into joint targets by inverse kinematics, each row seeded with the demo's own joints there. The other arm and both
+grippers keep the demo's commands.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..robots import JointLayout
+from .segments import phase_rows, shift_schedule
+
+
+@dataclass(frozen=True)
+class MovedJoints:
+    actions: np.ndarray  # [T, action_dim] the demo's joint targets, the moving arm's moved
+    arm: str | None  # the arm that grasps (None: the demo never closes a gripper; nothing moved)
+    shift: np.ndarray  # [T, 3] how far each row's gripper target moved (metres)
+    ik_error_m: float  # the largest distance of a moved gripper frame from its target
+    ik_error_deg: float
+
+
+def gripping(actions: np.ndarray, layout: JointLayout, arm) -> np.ndarray:  # noqa: ANN001 - an Arm
+    """[T] bool: where the demo commands `arm`'s gripper closed on something: closed after it was first opened
+    (ALOHA's grippers rest closed until the arm sets out)."""
+    shut = np.asarray(layout.closed(np.asarray(actions)[:, arm.gripper]), bool)
+    opened = np.cumsum(~shut) > 0
+    return shut & opened
+
+
+def grasping_arm(actions: np.ndarray, layout: JointLayout) -> str | None:
+    """The arm whose gripper the demo closes on something first; None when it never does."""
+    first = {}
+    for arm in layout.arms:
+        shut = np.flatnonzero(gripping(actions, layout, arm))
+        if len(shut):
+            first[arm.name] = int(shut[0])
+    return min(first, key=first.get) if first else None
+
+
+def retarget_joints(actions: np.ndarray, layout: JointLayout, kinematics, d_obj: np.ndarray,
+                    d_dest: np.ndarray) -> MovedJoints:
+    """`actions` [T, D] (absolute joint targets of a robot of `layout`) moved by how far the demo's object (d_obj) and
+    destination (d_dest, metres [3], world frame) moved; `kinematics`: the robot's (robots/aloha.py Kinematics)."""
+    actions = np.asarray(actions, np.float64)
+    name = grasping_arm(actions, layout)
+    if name is None:
+        return MovedJoints(actions.copy(), None, np.zeros((len(actions), 3)), 0.0, 0.0)
+    arm = layout.arm(name)
+    a = [x.name for x in layout.arms].index(name)
+    targets = kinematics.fk(actions)[:, a]  # [T, 4, 4] where each row commands the gripper frame
+    shut = gripping(actions, layout, arm)
+    shift = shift_schedule(len(actions), phase_rows(targets[:, 2, 3], shut, len(actions)), d_obj, d_dest)
+    out = actions.copy()
+    pos_err, rot_err = 0.0, 0.0
+    for t in range(len(actions)):
+        if not np.any(shift[t]):
+            continue  # unmoved rows keep the demo's joints exactly
+        goal = targets[t].copy()
+        goal[:3, 3] += shift[t]
+        found = kinematics.ik(goal[None], actions[t], arms=(name,))  # seeded with the demo's own row: its branch
+        out[t, list(arm.joints)] = found.state[list(arm.joints)]
+        pos_err, rot_err = max(pos_err, float(found.position_error_m.max())), max(rot_err,
+                                                                                 float(found.rotation_error_deg.max()))
+    return MovedJoints(out, name, shift.astype(np.float64), pos_err, rot_err)
