@@ -67,3 +67,21 @@ def retarget_joints(actions: np.ndarray, layout: JointLayout, kinematics, d_obj:
         pos_err, rot_err = max(pos_err, float(found.position_error_m.max())), max(rot_err,
                                                                                  float(found.rotation_error_deg.max()))
     return MovedJoints(out, name, shift.astype(np.float64), pos_err, rot_err)
+
+
+def grasp_points(actions: np.ndarray, layout: JointLayout, kinematics) -> tuple[np.ndarray, np.ndarray] | None:
+    """(grasp point, release point) [3] each, world frame: the grasping arm's commanded gripper frame where the demo
+    closes it on something and where it next opens (the demo's end if never); None when no gripper closes. What the
+    localizer looks for in the demo's first frame (retarget/localize.py DemoView)."""
+    actions = np.asarray(actions, np.float64)
+    name = grasping_arm(actions, layout)
+    if name is None:
+        return None
+    arm = layout.arm(name)
+    shut = gripping(actions, layout, arm)
+    close = int(np.flatnonzero(shut)[0])
+    opened = np.flatnonzero(~shut[close:])
+    release = close + int(opened[0]) if len(opened) else len(actions) - 1
+    a = [x.name for x in layout.arms].index(name)
+    frames = kinematics.fk(actions[[close, release]])[:, a]
+    return frames[0, :3, 3], frames[1, :3, 3]

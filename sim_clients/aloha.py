@@ -66,6 +66,7 @@ SUCCESS_REWARD = 4
 # What the 14 state and action dims mean, the cameras, the rate and the kinematics: robots/aloha.py
 STATE_DIM, ACTION_DIM = ALOHA.state_dim, ALOHA.action_dim
 JOINT_NAMES = ALOHA.state_names  # per arm: 6 joints and the gripper (LeRobot's ALOHA motor names)
+FIXED_CAMERAS = ("top", "angle")  # cameras that stay put: they can be calibrated (the wrist cameras move)
 
 
 def get_task(task: "str | AlohaTask | SuiteConfig") -> "AlohaTask | SuiteConfig":
@@ -236,6 +237,19 @@ class AlohaEnv(SimEnv):
             self._renderer = mujoco.Renderer(self._physics.model.ptr, *self.image_size)
         self._renderer.update_scene(self._physics.data.ptr, camera=camera)
         return self._renderer.render().copy()
+
+    def calibration(self) -> dict[str, np.ndarray]:
+        """The fixed cameras among `cameras` (the top and angle views; the wrist cameras move with the hands), each as
+        its [3, 4] projection to the upright image at image_size (sim_clients/cameras.py)."""
+        from contextflow.sim_clients.cameras import pinhole
+
+        model, data = self._physics.model, self._physics.data
+        out = {}
+        for cam in self.cameras:
+            if cam in FIXED_CAMERAS:
+                cid = model.name2id(cam, "camera")
+                out[cam] = pinhole(model.cam_fovy[cid], data.cam_xpos[cid], data.cam_xmat[cid], self.image_size)
+        return out
 
     def object_poses(self) -> dict[str, np.ndarray]:
         """Privileged object state: {free joint name: [7] xyz + wxyz quaternion} (cube, or peg and socket; a suite's

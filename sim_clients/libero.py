@@ -35,6 +35,7 @@ from ..protocol import resize_with_pad, rotate_180
 from ..robots.libero import ROBOT as PANDA
 from ..robots.libero import quat2axisangle
 from .base import SimEnv
+from .cameras import pinhole
 from .displace import Move, Moved, place, settled
 
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
@@ -267,11 +268,7 @@ class LiberoEnv(SimEnv):
         along -z with y up, and the upright image is the render mirrored left-right)."""
         m, d = self.raw.sim.model, self.raw.sim.data
         cid = m.camera_name2id(CAMERAS[camera])
-        h, w = self.image_size
-        f = 0.5 * h / np.tan(np.radians(m.cam_fovy[cid]) / 2)
-        rot = d.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])  # to a camera looking along +z, y down
-        k = np.array([[-f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])  # -f: mirrored
-        return k @ np.hstack([rot.T, -rot.T @ d.cam_xpos[cid][:, None]])
+        return pinhole(m.cam_fovy[cid], d.cam_xpos[cid], d.cam_xmat[cid], self.image_size, mirrored=True)
 
     def view(self, size: int) -> dict[str, np.ndarray]:
         return {cam: np.ascontiguousarray(rotate_180(self.render_raw(cam, size))) for cam in self.cameras}

@@ -1,0 +1,110 @@
+"""The demo's joints replayed on ALOHA layouts it was not recorded in: open loop as recorded, and moved to where the
+object and the basket are now (retarget/joints.py) by the sim's true displacement and by the localizer's
+(retarget/localize.py on the top camera through its calibration). No model: what the demo alone, moved, is worth,
+against which a trained policy is judged.
+
+    python bench/aloha_retarget.py --configs unseen --trials 10 --first-trial 100 --seed 5 --out docs/aloha/retarget.json
+
+Each configuration's demo is the scripted expert's on layout `--demo-layout`; trial i runs on layout i of the
+configuration (sim_clients/aloha_suites.py seeds them; the object and the basket both move between layouts). The
+columns: `replay` (the demo's actions as recorded), `oracle` (moved by the true displacement), `localized` (moved by
+what the localizer reads off the trial's first top image against the demo's, with the scene's calibration).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from contextflow.retarget.joints import grasp_points, retarget_joints
+from contextflow.retarget.localize import Camera, DemoView
+from contextflow.robots.aloha import LAYOUT, Kinematics
+from contextflow.sim_clients.aloha import make_aloha_env
+from contextflow.sim_clients.aloha_expert import make_aloha_expert
+from contextflow.sim_clients.aloha_suites import load_splits
+
+METHODS = ("replay", "oracle", "localized")
+IMAGE = 128  # px: the top camera's image the localizer matches (ALOHA's tables are wide; 64 px is 1.4 cm a pixel)
+
+
+def run(env, actions: np.ndarray, trial: int) -> bool:
+    env.reset(trial)
+    for a in actions:
+        env.step(a)
+        if env.done():
+            break
+    return env.success()
+
+
+def configs_of(which: list[str]) -> list[str]:
+    splits = load_splits()["pick_place"]
+    out = []
+    for w in which:
+        out += splits[w] if w in ("seen", "unseen") else [w]
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__)
+    p.add_argument("--configs", nargs="+", default=["unseen"], help="pick_place configurations, or seen / unseen")
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--first-trial", type=int, default=100, help="trials run on layouts FIRST..FIRST+N-1")
+    p.add_argument("--demo-layout", type=int, default=0)
+    p.add_argument("--seed", type=int, default=5, help="the driver's layout seed and the expert's noise")
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    kin, rows = Kinematics(), []
+    configs = configs_of(args.configs)
+    bar = tqdm(total=len(configs) * args.trials, desc="aloha retarget", unit="trial", dynamic_ncols=True)
+    for name in configs:
+        env = make_aloha_env(name, image_size=(IMAGE, IMAGE), cameras=("top",), seed=args.seed)
+        env.reset(args.demo_layout)
+        expert = make_aloha_expert(env.task)
+        expert.reset(env, np.random.default_rng(args.seed))
+        first, start = env.render("top"), env.labels()
+        actions = []
+        while not env.done():
+            actions.append(expert.act(env))
+            env.step(actions[-1])
+        demo_ok, last = env.success(), env.render("top")
+        actions = np.array(actions, np.float64)
+        grasp, release = grasp_points(actions, LAYOUT, kin)
+        view = DemoView("top", Camera(env.calibration()["top"], (IMAGE, IMAGE)), first, grasp, release, last)
+        for trial in range(args.first_trial, args.first_trial + args.trials):
+            env.reset(trial)
+            now = env.labels()
+            truth = {k: np.asarray(now[k], np.float64) - np.asarray(start[k], np.float64)
+                     for k in ("target_pos", "destination_pos")}
+            found = view.localize({"top": env.render("top")})
+            moves = {"oracle": (truth["target_pos"] * [1, 1, 0], truth["destination_pos"] * [1, 1, 0]),
+                     "localized": (found.d_obj, found.d_dest)}
+            row = {"config": name, "trial": trial, "demo_success": bool(demo_ok),
+                   "true_object_m": truth["target_pos"].round(4).tolist(),
+                   "found_object_m": np.round(found.d_obj, 4).tolist(),
+                   "replay": run(env, actions, trial)}
+            for method, (d_obj, d_dest) in moves.items():
+                row[method] = run(env, retarget_joints(actions, LAYOUT, kin, d_obj, d_dest).actions, trial)
+            rows.append(row)
+            bar.update(1)
+        env.close()
+    bar.close()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"command": " ".join(["python bench/aloha_retarget.py", *sys.argv[1:]]),
+                                    "rows": rows}, indent=1) + "\n")
+    print("| configuration | " + " | ".join(METHODS) + " | localizer error (median cm) |")
+    print("|---|" + "---|" * (len(METHODS) + 1))
+    for name in [*configs, "pooled"]:
+        sel = [r for r in rows if name in ("pooled", r["config"])]
+        err = [np.linalg.norm(np.subtract(r["found_object_m"], r["true_object_m"])[:2]) * 100 for r in sel]
+        print(f"| {name} | " + " | ".join(f"{sum(r[m] for r in sel)}/{len(sel)}" for m in METHODS)
+              + f" | {np.median(err):.1f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""Retargeting on ALOHA through the same code as LIBERO's: the top camera's declared calibration (sim_clients/
+aloha.py) projects the scene's objects where the render shows them, the demo's grasp point comes from the
+grasping arm's kinematics (retarget/joints.py), and the localizer (retarget/localize.py) reads how far the object and
+the basket moved between two seeded layouts of a real gym-aloha pick-and-place scene."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mink imports mujoco: the scene renders headless (as the driver)
+pytest.importorskip("gym_aloha")
+pytest.importorskip("mink")
+
+from contextflow.retarget.joints import grasp_points  # noqa: E402
+from contextflow.retarget.localize import Camera, DemoView  # noqa: E402
+from contextflow.robots.aloha import LAYOUT, Kinematics  # noqa: E402
+
+CONFIG = "pick_place/red_cube/right"
+SIDE = 128
+
+
+@pytest.fixture(scope="module")
+def demo():
+    from contextflow.sim_clients.aloha import make_aloha_env
+    from contextflow.sim_clients.aloha_expert import make_aloha_expert
+
+    env = make_aloha_env(CONFIG, image_size=(SIDE, SIDE), cameras=("top",), seed=5)
+    env.reset(0)
+    expert = make_aloha_expert(env.task)
+    expert.reset(env, np.random.default_rng(5))
+    first, start, calibration = env.render("top"), env.labels(), env.calibration()
+    actions = []
+    while not env.done():
+        actions.append(expert.act(env))
+        env.step(actions[-1])
+    assert env.success()
+    yield env, np.array(actions, np.float64), first, env.render("top"), start, calibration
+    env.close()
+
+
+def test_the_top_cameras_calibration_projects_objects_where_the_render_shows_them(demo):
+    env, _, first, _, start, calibration = demo
+    assert set(calibration) == {"top"}  # the wrist cameras move: never declared
+    cam = Camera(calibration["top"], (SIDE, SIDE))
+    u, v = cam.project(np.asarray(start["target_pos"], np.float64))
+    r, g, b = first[int(v), int(u)].astype(int)
+    assert r > 150 and r > g + 80 and r > b + 80, (u, v, (r, g, b))  # the red cube's pixel is red
+
+
+def test_the_demos_grasp_point_is_where_the_object_was(demo):
+    _, actions, _, _, start, _ = demo
+    grasp, release = grasp_points(actions, LAYOUT, Kinematics())
+    assert np.linalg.norm(grasp[:2] - np.asarray(start["target_pos"])[:2]) < 0.03
+    assert np.linalg.norm(release[:2] - np.asarray(start["destination_pos"])[:2]) < 0.06
+
+
+def test_the_localizer_reads_the_objects_and_the_baskets_moves_between_layouts(demo):
+    env, actions, first, last, start, calibration = demo
+    grasp, release = grasp_points(actions, LAYOUT, Kinematics())
+    view = DemoView("top", Camera(calibration["top"], (SIDE, SIDE)), first, grasp, release, last)
+    errors = []
+    for layout in range(100, 106):
+        env.reset(layout)
+        now = env.labels()
+        found = view.localize({"top": env.render("top")})
+        truth = np.asarray(now["target_pos"]) - np.asarray(start["target_pos"])
+        errors.append(np.linalg.norm(found.d_obj[:2] - truth[:2]))
+        assert found.status(trust()) != "not_found"
+    assert sum(e < 0.02 for e in errors) >= 5, np.round(errors, 3)
+
+
+def trust():
+    from contextflow.model.sampling import SamplingConfig
+
+    return SamplingConfig().trust()
