@@ -37,6 +37,12 @@ STILL_M = 0.025  # LIBERO's layouts move every object this much: within it, a pa
 # against 7/72; 1 deg / 1 cm 54/72 against 57/72 (KEEP 0.7: 58/72 exact, a loss; KEEP 0: never refined)
 REFINE_RADIUS_M = 0.06
 REFINE_KEEP = 0.5
+# The destination's patch likewise, by where the demo put the object (1; 0: only the object's). Destination moved
+# 10 cm, within 2 cm, on init 0-19 / move seed 7 where it was chosen: exact 74/80 against 72/80, 2 deg / 2 cm 43/80
+# against 41/80, 4 deg / 4 cm 36/80 against 30/80; on init 40-49 / seed 13: 36/40 against 35/40, 20/40 against
+# 18/40, 18/40 against 17/40 (docs/calibration/destination_proxy_*.md). The plate tasks' destination is still lost
+# under a calibration error (0/20 at 2 deg / 2 cm, 22-25 cm off): not solved by this.
+REFINE_DESTINATION = 1
 STATIC_NCC = 0.5  # a window more like the demo's around the same place than this may have stood still ...
 STATIC_WEIGHT = 0.5  # ... and gives up this much correlation per unit of likeness above it, away from the demo's
 # object (a hard rule, 0.5 off above 0.85, missed LIBERO's second black bowl, whose window also shows its moved
@@ -286,7 +292,7 @@ def localization(demo_image: np.ndarray, image: np.ndarray, camera: Camera, gras
     the object is gone from its place (`match`)."""
     obj = match(demo_image, image, camera, grasp, OBJECT_RADIUS_M, demo_end)
     foot = np.array([release[0], release[1], grasp[2]])  # the destination under the release, at the object's height
-    dest = match(demo_image, image, camera, foot, DESTINATION_RADIUS_M)
+    dest = match(demo_image, image, camera, foot, DESTINATION_RADIUS_M, demo_end if REFINE_DESTINATION else None)
     d_obj, d_dest = obj.point - grasp, dest.point - foot
     d_obj[2] = d_dest[2] = 0.0
     return Localization(d_obj, d_dest, obj, dest)

@@ -100,8 +100,9 @@ def main(argv: list[str] | None = None) -> None:
                         setattr(localize, key, value)
                     radius = localize.OBJECT_RADIUS_M if args.move == "target" else localize.DESTINATION_RADIUS_M
                     for noise in noises:
+                        end = demo.images["image"][-1] if args.move == "target" or localize.REFINE_DESTINATION else None
                         found = localize.find(demo.images["image"][0], image, declared[noise], point, radius,
-                                              demo.images["image"][-1]) - point
+                                              end) - point
                         errors[(dist, noise), name, task].append(float(np.linalg.norm(found[:2] - truth[:2])))
         env.close()
     bar.close()
