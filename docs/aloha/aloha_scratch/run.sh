@@ -1,6 +1,10 @@
 #!/bin/bash
-cd /work/main
-OMP_NUM_THREADS=1 nice -n 10 .venv/bin/contextflow-serve --ckpt runs/recipes/aloha --port 8778 --torch-threads 1 > runs/aloha_scratch_serve.log 2>&1 &
+# The recipe aloha's checkpoint served and evaluated as README.md says. CKPT: the folder `make checkpoint RECIPE=aloha`
+# writes (recipes/run.py prints it); run from anywhere: bash docs/aloha/aloha_scratch/run.sh CKPT
+set -euo pipefail
+CKPT=$(realpath "${1:?usage: run.sh CKPT (the folder make checkpoint RECIPE=aloha writes)}")
+cd "$(dirname "$0")/../../.."
+OMP_NUM_THREADS=1 nice -n 10 .venv/bin/contextflow-serve --ckpt "$CKPT" --port 8778 --torch-threads 1 > "${TMPDIR:-/tmp}/aloha_scratch_serve.log" 2>&1 &
 SERVER=$!
 sleep 20
 TASKS=$(.venv/bin/python -c "
