@@ -33,11 +33,13 @@ IMAGE = 128  # px: the top camera's image the localizer matches (ALOHA's tables 
 
 
 def run(env, actions: np.ndarray, trial: int) -> bool:
+    """Track `actions`, then hold the last one until the episode's cap (the demo ends where its object came to
+    rest; a moved one may need a few more steps to settle)."""
     env.reset(trial)
-    for a in actions:
-        env.step(a)
-        if env.done():
-            break
+    t = 0
+    while not env.done():
+        env.step(actions[min(t, len(actions) - 1)])
+        t += 1
     return env.success()
 
 

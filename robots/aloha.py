@@ -51,6 +51,9 @@ class IKResult:
     iterations: int
 
 
+LIMIT_SLACK = 0.25  # rad (see Kinematics.ik)
+
+
 class Kinematics:
     """Forward and inverse kinematics of both arms (see the module docstring). Not thread-safe: one per thread."""
 
@@ -103,7 +106,8 @@ class Kinematics:
            stage_m: float = 0.03, stage_deg: float = 15.0, damping: float = 1e-2) -> IKResult:
         """Joints that put the gripper frames of `arms` at targets [len(arms), 4, 4], starting from the state
         `seed` [14] (the other arm and both grippers keep the seed's values). Joint limits hold throughout (mink's
-        ConfigurationLimit). A target far from the seed's pose is approached in stages of at most stage_m and
+        ConfigurationLimit), but for a joint the seed has within LIMIT_SLACK of its limit or past it: there the limit
+        is LIMIT_SLACK past the seed. A target far from the seed's pose is approached in stages of at most stage_m and
         stage_deg (the frames move along the straight line and the shortest turn), so the wrist's roll joints follow
         the way there instead of flipping to the other of their two solutions; the last stage iterates until every
         frame is within tol_m and tol_deg, or max_iters in all. `damping` (Levenberg-Marquardt) carries the solution
@@ -118,13 +122,20 @@ class Kinematics:
             frames = {s: mink.FrameTask(site, "site", position_cost=1.0, orientation_cost=1.0)
                       for s, site in zip(ARMS, self.sites)}
             posture = mink.PostureTask(self.model, cost=posture_cost)
-            self._ik = (config, frames, posture, [mink.ConfigurationLimit(self.model)])
-        config, frames, posture, limits = self._ik
+            limit = mink.ConfigurationLimit(self.model)
+            self._ik = (config, frames, posture, [limit], (limit.lower.copy(), limit.upper.copy()))
+        config, frames, posture, limits, (lower, upper) = self._ik
         seed = np.asarray(seed, np.float64)
+        # MuJoCo's limits are soft: the expert's mocap-driven demos carry the roll joints up to ~0.5 rad past +-pi
+        # and the sim follows such targets. A seed near or beyond a limit moves that limit LIMIT_SLACK past the seed,
+        # for this call only: else the solver's first step is to leave the demo's branch (a 9 cm miss on such rows)
+        q0 = self._qpos(seed)
+        limits[0].lower = np.minimum(lower, q0 - LIMIT_SLACK)
+        limits[0].upper = np.maximum(upper, q0 + LIMIT_SLACK)
         targets = np.asarray(targets, np.float64).reshape(len(arms), 4, 4)
         moving = [ARMS.index(s) for s in arms]
-        config.update(self._qpos(seed))
-        posture.set_target(self._qpos(seed))
+        config.update(q0)
+        posture.set_target(q0)
         start = self.fk(seed)[moving]
         far = max(max(np.linalg.norm(t[:3, 3] - s[:3, 3]) / stage_m, _angle_deg(s[:3, :3], t[:3, :3]) / stage_deg)
                   for s, t in zip(start, targets))

@@ -137,6 +137,20 @@ def test_ik_keeps_the_joints_inside_their_limits_for_targets_out_of_reach(expert
     assert left.position_error_m[0] <= 0.002
 
 
+def test_ik_follows_a_demo_row_whose_roll_joints_are_past_their_limits():
+    """The expert's right-hand demos (mocap-driven; MuJoCo's limits are soft) carry forearm roll and wrist rotate
+    past +-pi, and the sim follows such targets. A 2.4 cm move of such a row is found on the demo's branch (before
+    the seed widened the limit there: 93 mm off, the solver first pulled the joints back inside)."""
+    kin = aloha.Kinematics()
+    seed = np.zeros(14)
+    seed[7:13] = [0.33, 0.04, 0.32, -3.35, -0.73, 3.58]  # pick_place/green_can/right's demo, layout 0, row 240
+    target = kin.fk(seed)[1:].copy()
+    target[0, :3, 3] += [-0.017, -0.017, 0.0]
+    found = kin.ik(target, seed, arms=("right",))
+    assert found.position_error_m[0] <= 0.001 and found.rotation_error_deg[0] <= 0.5, found
+    assert np.abs(found.state[7:13] - seed[7:13]).max() < 0.3  # the demo's branch, not the flipped one
+
+
 # ---- a checkpoint stores its robot; the server names it when a demo does not fit ----
 
 @pytest.fixture(scope="module")
