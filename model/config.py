@@ -152,13 +152,9 @@ class ModelConfig:
         need(self.action_prior == "none" or self.variant != "text_only",
              "action_prior reads the demo's actions; variant='text_only' sees no demo")
         need(self.action_prior == "none" or self.robot is not None,
-             f"action_prior {self.action_prior!r} aligns the demo on the robot's hand and fingers: robot expected, a "
-             f"layout declaring which state dims those are (robots/layout.py), got none (state_dim {self.state_dim}, "
-             f"action_dim {self.action_dim})")
-        need(self.action_prior == "none" or isinstance(self.robot, RobotLayout) or self.robot is None,
-             f"action_prior {self.action_prior!r} aligns the demo on the hand in the robot's state: a hand layout "
-             f"(RobotLayout) expected, got robot {getattr(self.robot, 'name', None)!r} of kind "
-             f"{getattr(self.robot, 'kind', None)!r} (joint angles; its hands come from its kinematics)")
+             f"action_prior {self.action_prior!r} aligns the demo on the robot's hand (or joints) and fingers: robot "
+             f"expected, a layout declaring which state dims those are (robots/layout.py), got none (state_dim "
+             f"{self.state_dim}, action_dim {self.action_dim})")
         if self.robot is not None:
             need(isinstance(self.robot, Layout), f"robot must be a RobotLayout or JointLayout, got "
                                                  f"{type(self.robot).__name__}")

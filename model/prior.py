@@ -19,18 +19,21 @@ the held-out trials at 20 per task (docs/RESULTS.md). Serving can move the path 
 
 Which state dims are the hand, its rotation and the fingers, which action dims move the hand and by how much, and
 over how many rows the prior tracks back, is the robot's layout (robots/layout.py), stored with the checkpoint
-(ModelConfig.robot): a model without one has no action prior.
+(ModelConfig.robot): a model without one has no action prior. A joint-space robot (JointLayout: ALOHA's arms, absolute
+joint targets) aligns on its joints and grippers instead (radians, GRIPPER_WEIGHT per unit of gripper travel) and
+needs no tracking back: a joint target already is where the demo's path is.
 """
 
 from __future__ import annotations
 
 import torch
 
-from ..robots import RobotLayout
+from ..robots import JointLayout, Layout, RobotLayout
 
 ACTION_PRIORS = ("none", "demo_path", "demo_track")  # ModelConfig.action_prior
 FINGER_WEIGHT = 2.0  # a finger's travel (~4 cm) outweighs a few cm of hand position: the phase decides first
 ROT_WEIGHT_M = 0.1  # metres per radian of the hand's rotation: a demo that turns the hand in place is not skipped
+GRIPPER_WEIGHT = 1.0  # joint robots: a gripper's full travel (0..1) counts as a radian of joint motion
 
 
 def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
@@ -45,23 +48,33 @@ def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
     return eye + s * cross + (1 - c) * cross @ cross
 
 
-def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0) -> torch.Tensor:
-    """The demo row nearest the robot now: rows [B, N, K] and now [B, K] in robot units, the layout's align dims in
-    path order (columns 0-2 the hand's position, 3-5 its axis-angle, 6 on the fingers: RobotLayout.align_dims; rows
-    past the demo's end are +inf) -> long [B] (the first of ties). Distance: the hand's position (metres), its
-    rotation (the angle between the two, ROT_WEIGHT_M metres per radian, so the axis-angle's wrap at pi does not
-    matter) and the fingers (FINGER_WEIGHT). With `dwell_m` > 0 the answer moves on from the nearest row through the
-    run of rows that follow it within dwell_m of the same distance: where the demo held still (the fingers closing
-    on an object) every such row fits the robot equally, and the first of them would replay the wait for ever."""
-    rows, now = rows.float(), now.float()
-    past = torch.isinf(rows[..., 0])
-    rows = rows.masked_fill(past[..., None], 0.0)
+def _squared_distance(rows: torch.Tensor, now: torch.Tensor, layout: Layout | None) -> torch.Tensor:
+    """[B, N]: each path row's squared distance from the robot now (see `align`)."""
+    if isinstance(layout, JointLayout):
+        weight = torch.ones(rows.shape[-1], device=rows.device)
+        weight[list(layout.gripper_columns)] = GRIPPER_WEIGHT
+        return (((rows - now[:, None]) * weight) ** 2).sum(-1)
     pos = ((rows[..., :3] - now[:, None, :3]) ** 2).sum(-1)
     fingers = (((rows[..., 6:] - now[:, None, 6:]) * FINGER_WEIGHT) ** 2).sum(-1)
     relative = _rotation(rows[..., 3:6]).transpose(-1, -2) @ _rotation(now[:, 3:6])[:, None]
     cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
     rot = 2 * (1 - cos) * ROT_WEIGHT_M ** 2  # ~ (angle * ROT_WEIGHT_M)^2 for small angles
-    dist = (pos + fingers + rot).masked_fill(past, float("inf"))
+    return pos + fingers + rot
+
+
+def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0, layout: Layout | None = None) -> torch.Tensor:
+    """The demo row nearest the robot now: rows [B, N, K] and now [B, K] in robot units, the layout's align dims in
+    path order (a hand layout's: columns 0-2 the hand's position, 3-5 its axis-angle, 6 on the fingers; rows past
+    the demo's end are +inf) -> long [B] (the first of ties). Distance: the hand's position (metres), its rotation
+    (the angle between the two, ROT_WEIGHT_M metres per radian, so the axis-angle's wrap at pi does not matter) and
+    the fingers (FINGER_WEIGHT); for a JointLayout the joints (radians) and the grippers (GRIPPER_WEIGHT). With
+    `dwell_m` > 0 the answer moves on from the nearest row through the run of rows that follow it within dwell_m of
+    the same distance: where the demo held still (the fingers closing on an object) every such row fits the robot
+    equally, and the first of them would replay the wait for ever."""
+    rows, now = rows.float(), now.float()
+    past = torch.isinf(rows[..., 0])
+    rows = rows.masked_fill(past[..., None], 0.0)
+    dist = _squared_distance(rows, now, layout).masked_fill(past, float("inf"))
     j = dist.argmin(1)
     if dwell_m <= 0:
         return j
@@ -73,7 +86,7 @@ def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0) -> torch.
 
 
 def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tensor, action_mask: torch.Tensor,
-              stats, layout: RobotLayout) -> torch.Tensor:
+              stats, layout: Layout) -> torch.Tensor:
     """A demo batch's rows (normalized, [B, N, P], with masks) -> its path f32 [B, N3, K + P]: per action row the
     state at the same moment in robot units (the layout's K align dims, in path order: hand position, rotation,
     fingers; +inf past the demo's end, so `align` never picks it), then the normalized action (past the end: the
@@ -95,19 +108,19 @@ def demo_path(state: torch.Tensor, state_mask: torch.Tensor, actions: torch.Tens
 
 
 def prior_chunk(path: torch.Tensor, now: torch.Tensor, stats, horizon: int, track: bool = False,
-                dwell_m: float = 0.0, hand_m: float | None = None, *, layout: RobotLayout) -> torch.Tensor:
+                dwell_m: float = 0.0, hand_m: float | None = None, *, layout: Layout) -> torch.Tensor:
     """The prior [B, H, P] (normalized, the head's units): the demo's actions from the path row aligned to the
     normalized state `now` [B, P] on. path: `demo_path`'s (of the same layout), one row per observation. With
     `track` ("demo_track") the first `layout.track_rows` rows also carry the hand back by its offset from the
     aligned row (on `layout.hand_action`, `hand_m` metres per unit: unset, `layout.action_m`), so the prior follows
-    the demo's path instead of drifting beside it."""
+    the demo's path instead of drifting beside it; a JointLayout's absolute joint targets need no such carry."""
     k = len(layout.align_dims)
     hand = stats.unnormalize_dims(now, "state", list(layout.align_dims))
-    j = align(path[..., :k], hand, dwell_m)
+    j = align(path[..., :k], hand, dwell_m, layout)
     steps = torch.arange(horizon, device=path.device)
     idx = (j[:, None] + steps[None]).clamp(max=path.shape[1] - 1)  # the path's padded rows repeat the last action
     prior = torch.gather(path[..., k:], 1, idx[..., None].expand(-1, -1, path.shape[-1] - k))
-    if not track:
+    if not track or not isinstance(layout, RobotLayout):
         return prior
     rows = torch.arange(len(j), device=path.device)
     offset = path[rows, j, :3] - hand[:, :3]  # metres: path columns 0-2 are the hand's position

@@ -20,13 +20,17 @@ import dataclasses
 import numpy as np
 import torch
 
+from ..retarget.joints import kinematics_of, retarget_joints
 from ..retarget.segments import phase_rows, shift_schedule
-from ..robots import RobotLayout
+from ..robots import JointLayout, Layout, RobotLayout
 
 def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats,
-             layout: RobotLayout) -> torch.Tensor:
-    """A `prior.demo_path` path [B, N, K + P] of `layout` (the checkpoint's ModelConfig.robot) moved by what moved: d_obj, d_dest [B, 3] (metres, along the hand's position dims). Rows
-    past the demo's end (+inf states) stay as they are."""
+             layout: Layout) -> torch.Tensor:
+    """A `prior.demo_path` path [B, N, K + P] of `layout` (the checkpoint's ModelConfig.robot) moved by what moved:
+    d_obj, d_dest [B, 3] (metres, along the hand's position dims). Rows past the demo's end (+inf states) stay as
+    they are."""
+    if isinstance(layout, JointLayout):
+        return _retarget_joints(path, d_obj, d_dest, stats, layout)
     k = len(layout.align_dims)
     out = path.clone()
     hand_dims = [k + d for d in layout.hand_action]
@@ -46,8 +50,35 @@ def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stat
     return out
 
 
+def _retarget_joints(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats,
+                     layout: JointLayout) -> torch.Tensor:
+    """`retarget` for a joint-space robot: the grasping arm's gripper path moved and back to joints by the robot's
+    IK (retarget/joints.py), its states by the same joint change; the path's actions change by exactly that change
+    (normalized), so unmoved rows and the other arm stay bit for bit the demo's."""
+    k, dims = len(layout.align_dims), list(layout.align_dims)
+    d = layout.action_dim
+    out = path.clone()
+    scale = stats.scale_dims("actions", list(range(d))).numpy().astype(np.float64)
+    for b in range(path.shape[0]):
+        valid = torch.isfinite(path[b, :, 0])
+        n = int(valid.sum())
+        rows = path[b, :n].double().cpu().numpy()
+        states = np.zeros((n, layout.state_dim))
+        states[:, dims] = rows[:, :k]
+        actions = stats.unnormalize_dims(path[b, :n, k:k + d], "actions", list(range(d))).double().cpu().numpy()
+        moved = retarget_joints(actions, layout, kinematics_of(layout.name), d_obj[b].double().cpu().numpy(),
+                                d_dest[b].double().cpu().numpy(), states=states)
+        if moved.arm is None:
+            continue
+        change = torch.from_numpy((moved.actions - actions) / scale).to(path)
+        out[b, :n, k:k + d] += change
+        out[b, n:, k:k + d] += change[-1]  # past the end a chunk holds the last action: the moved one
+        out[b, :n, :k] = torch.from_numpy(moved.states[:, dims]).to(path)
+    return out
+
+
 def retargeted(cache, d_obj: np.ndarray, d_dest: np.ndarray, stats,  # noqa: ANN001, ANN201 (a DemoCache)
-               layout: RobotLayout):
+               layout: Layout):
     """A session's DemoCache with its demo's path (of `layout`, the checkpoint's) moved by how far the object (d_obj)
     and the destination (d_dest, metres [3]) moved since the demo; the encoded demo itself is shared, not copied."""
     if cache.path is None:

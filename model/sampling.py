@@ -36,7 +36,7 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from ..robots import RobotLayout
+from ..robots import Layout, RobotLayout
 from .rtc import RTCConfig
 
 SAMPLING = "sampling.json"  # beside config.json in a checkpoint folder
@@ -115,8 +115,11 @@ class SamplingConfig:
         """What to do with an estimate of `status`: use it, replay the demo unmoved, or refuse."""
         return {"found": "use", "uncertain": self.on_uncertain, "not_found": self.on_not_found}[status]
 
-    def track_m(self, layout: RobotLayout) -> float:
-        """The hand's metres per unit action when the prior tracks back, for a robot of `layout` (RobotLayout)."""
+    def track_m(self, layout: Layout) -> float | None:
+        """The hand's metres per unit action when the prior tracks back, for a robot of `layout`; None for a joint
+        robot (its prior does not track back: model/prior.py)."""
+        if not isinstance(layout, RobotLayout):
+            return None
         if self.prior_track_m is not None:
             return self.prior_track_m
         return layout.step_m if self.retarget != "off" else layout.action_m

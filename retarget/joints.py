@@ -7,11 +7,12 @@ grippers keep the demo's commands.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..robots import JointLayout
+from ..robots import JointLayout, get_robot
 from .segments import phase_rows, shift_schedule
 
 
@@ -22,6 +23,19 @@ class MovedJoints:
     shift: np.ndarray  # [T, 3] how far each row's gripper target moved (metres)
     ik_error_m: float  # the largest distance of a moved gripper frame from its target
     ik_error_deg: float
+    states: np.ndarray | None = None  # [T, D] the demo's states moved alike, when given
+
+
+_LOCAL = threading.local()
+
+
+def kinematics_of(robot: str):  # noqa: ANN201 - the robot's Kinematics
+    """The kinematics of the robot named `robot` for the calling thread (built once per thread: a MuJoCo model and
+    IK state, not thread-safe)."""
+    cache = _LOCAL.__dict__.setdefault("kinematics", {})
+    if robot not in cache:
+        cache[robot] = get_robot(robot).kinematics()
+    return cache[robot]
 
 
 def gripping(actions: np.ndarray, layout: JointLayout, arm) -> np.ndarray:  # noqa: ANN001 - an Arm
@@ -43,13 +57,16 @@ def grasping_arm(actions: np.ndarray, layout: JointLayout) -> str | None:
 
 
 def retarget_joints(actions: np.ndarray, layout: JointLayout, kinematics, d_obj: np.ndarray,
-                    d_dest: np.ndarray) -> MovedJoints:
+                    d_dest: np.ndarray, states: np.ndarray | None = None) -> MovedJoints:
     """`actions` [T, D] (absolute joint targets of a robot of `layout`) moved by how far the demo's object (d_obj) and
-    destination (d_dest, metres [3], world frame) moved; `kinematics`: the robot's (robots/aloha.py Kinematics)."""
+    destination (d_dest, metres [3], world frame) moved; `kinematics`: the robot's (robots/aloha.py Kinematics).
+    With `states` [T, D] (the demo's joint states at the same rows: a prior's path aligns on them) those move too:
+    by the same joint change as that row's action (the state trails its target by a step or two; one IK a row)."""
     actions = np.asarray(actions, np.float64)
     name = grasping_arm(actions, layout)
     if name is None:
-        return MovedJoints(actions.copy(), None, np.zeros((len(actions), 3)), 0.0, 0.0)
+        return MovedJoints(actions.copy(), None, np.zeros((len(actions), 3)), 0.0, 0.0,
+                           None if states is None else np.asarray(states, np.float64).copy())
     arm = layout.arm(name)
     a = [x.name for x in layout.arms].index(name)
     targets = kinematics.fk(actions)[:, a]  # [T, 4, 4] where each row commands the gripper frame
@@ -57,16 +74,21 @@ def retarget_joints(actions: np.ndarray, layout: JointLayout, kinematics, d_obj:
     shift = shift_schedule(len(actions), phase_rows(targets[:, 2, 3], shut, len(actions)), d_obj, d_dest)
     out = actions.copy()
     pos_err, rot_err = 0.0, 0.0
+    joints = list(arm.joints)
     for t in range(len(actions)):
         if not np.any(shift[t]):
             continue  # unmoved rows keep the demo's joints exactly
         goal = targets[t].copy()
         goal[:3, 3] += shift[t]
         found = kinematics.ik(goal[None], actions[t], arms=(name,))  # seeded with the demo's own row: its branch
-        out[t, list(arm.joints)] = found.state[list(arm.joints)]
+        out[t, joints] = found.state[joints]
         pos_err, rot_err = max(pos_err, float(found.position_error_m.max())), max(rot_err,
                                                                                  float(found.rotation_error_deg.max()))
-    return MovedJoints(out, name, shift.astype(np.float64), pos_err, rot_err)
+    moved_states = None
+    if states is not None:
+        moved_states = np.asarray(states, np.float64).copy()
+        moved_states[:, joints] += out[:, joints] - actions[:, joints]
+    return MovedJoints(out, name, shift.astype(np.float64), pos_err, rot_err, moved_states)
 
 
 def grasp_points(actions: np.ndarray, layout: JointLayout, kinematics) -> tuple[np.ndarray, np.ndarray] | None:

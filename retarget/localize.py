@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..robots import RobotLayout
+from ..robots import JointLayout, Layout
 
 # the patch around the grasp point: 7 px across at LIBERO's 64 px. With the soft still-standing rule and the metric
 # search radius below, objects moved 10 cm are found within 2 cm in 71/77 of held-out first frames against 66/77 at
@@ -80,10 +80,15 @@ class Camera:
 
 
 def demo_points(state: np.ndarray, actions: np.ndarray,
-                layout: RobotLayout) -> tuple[np.ndarray, np.ndarray] | None:
+                layout: Layout) -> tuple[np.ndarray, np.ndarray] | None:
     """(grasp point, release point) [3] each: the hand (the layout's hand_pos dims) where the demo first closed the
     gripper (its gripper_action, gripper_closes) and where it next opened it (the demo's end if never); None for a
-    demo that never closes. `layout`: the checkpoint's (ModelConfig.robot)."""
+    demo that never closes. `layout`: the checkpoint's (ModelConfig.robot). A joint robot's: its grasping arm's
+    gripper frame there, from the robot's kinematics (retarget/joints.py)."""
+    if isinstance(layout, JointLayout):
+        from .joints import grasp_points, kinematics_of
+
+        return grasp_points(actions, layout, kinematics_of(layout.name))
     shut = layout.closed(np.asarray(actions)[:, layout.gripper_action])
     closed = np.flatnonzero(shut)
     if len(closed) == 0:
@@ -319,7 +324,7 @@ class DemoView:
 
     @classmethod
     def of(cls, demo: dict, cameras: tuple[str, ...] | list[str],
-           layout: RobotLayout) -> "DemoView | None":
+           layout: Layout) -> "DemoView | None":
         """From a demo dict (images, state, actions in robot units, calibration {camera: [3, 4]} for its images) of
         a robot of `layout`; None when no camera is calibrated or the demo never closes the gripper."""
         calibrated = [c for c in cameras if c in (demo.get("calibration") or {})]

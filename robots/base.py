@@ -57,6 +57,10 @@ class Robot:
             raise ValueError(f"{field}: robot {self.name!r} has state_dim {self.state_dim} and action_dim "
                              f"{self.action_dim}; got state_dim {state_dim} and action_dim {action_dim}")
 
+    def kinematics(self):  # noqa: ANN201 - the robot module's Kinematics
+        """A new kinematics object (forward and inverse) for the calling thread: joint-space robots have one."""
+        raise NotImplementedError(f"robot {self.name!r} has no kinematics here: its state already holds its hand")
+
     def hand_poses(self, state: np.ndarray) -> np.ndarray:
         """[..., arms, 4, 4] float64: each arm's gripper frame in the robot frame (metres) for states [..., state_dim],
         arms in the layout's order (one for a single-arm robot)."""

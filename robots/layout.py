@@ -17,8 +17,9 @@ release points (retarget/localize.py) read it:
 
 `JointLayout` (kind "joints"): arms commanded by absolute joint targets (ALOHA's two 6-joint ViperX arms and their
 grippers). Each `Arm` names its joint dims (the same dims in state and actions) and its gripper's dim; where the
-hand is comes from the robot's kinematics (robots/aloha.py), not from the state. The hand-delta action prior does
-not apply to it (model/config.py refuses the pair).
+hand is comes from the robot's kinematics (robots/aloha.py), not from the state. The action prior aligns on its
+joints and grippers (`align_dims`) and replays the demo's joint targets from there; the retargeting moves the grasping
+arm's gripper path and goes back to joints by the robot's inverse kinematics (retarget/joints.py).
 
 Each robot's module (robots/libero.py, robots/aloha.py) declares its layout; `legacy_layout` reads the checkpoints
 written before layouts were stored.
@@ -144,6 +145,18 @@ class JointLayout:
              f"arms with distinct joint and gripper dims in 0..{self.state_dim - 1}")
         need(len({a.name for a in self.arms}) == len(self.arms), "arms", "arms with distinct names")
         need(self.gripper_closes in (1, -1), "gripper_closes", "1 or -1")
+
+    @property
+    def align_dims(self) -> tuple[int, ...]:
+        """The state dims the prior aligns on, in the order a demo's path keeps them: every arm's joints, then every
+        arm's gripper (`gripper_columns`)."""
+        return tuple(d for a in self.arms for d in a.joints) + tuple(a.gripper for a in self.arms)
+
+    @property
+    def gripper_columns(self) -> tuple[int, ...]:
+        """Where the grippers are among `align_dims`."""
+        n = sum(len(a.joints) for a in self.arms)
+        return tuple(range(n, n + len(self.arms)))
 
     def arm(self, name: str) -> Arm:
         found = [a for a in self.arms if a.name == name]

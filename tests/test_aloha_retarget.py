@@ -76,3 +76,33 @@ def trust():
     from contextflow.model.sampling import SamplingConfig
 
     return SamplingConfig().trust()
+
+
+def test_the_models_joint_path_moves_the_grasping_arm_by_the_objects_move_and_keeps_the_rest(demo):
+    """model/retarget.py on a joint robot's prior path (model/prior.py's columns: the joints and grippers it aligns
+    on, then the normalized actions): at the grasp the moved arm's gripper frame is the demo's moved by d_obj (IK
+    within a millimetre), the other arm and every unmoved row stay bit for bit, and the states move with the actions."""
+    import torch
+
+    from contextflow.model.normalize import NormStats
+    from contextflow.model.retarget import retarget
+
+    _, actions, *_ = demo
+    kin = Kinematics()
+    n, k = len(actions), len(LAYOUT.align_dims)
+    stats = NormStats(np.zeros(14), np.full(14, 0.5), np.full(14, 0.1), np.full(14, 2.0))
+    norm = (actions - 0.1) / (2.0 + 1e-8)  # model/normalize.py's EPS is below float32's resolution here
+    path = torch.from_numpy(np.concatenate([actions[:, list(LAYOUT.align_dims)], norm], 1)).float()[None]
+    d_obj, d_dest = np.array([0.04, -0.03, 0.0]), np.array([0.0, 0.0, 0.0])
+    moved = retarget(path, torch.tensor(d_obj)[None], torch.tensor(d_dest)[None], stats, LAYOUT)[0].double().numpy()
+    moved_actions = moved[:, k:] * (2.0 + 1e-8) + 0.1
+    from contextflow.retarget.joints import gripping
+
+    grasp = int(np.flatnonzero(gripping(actions, LAYOUT, LAYOUT.arm("right")))[0])  # where the right hand closes
+    before, after = kin.fk(actions[grasp])[1, :3, 3], kin.fk(moved_actions[grasp])[1, :3, 3]
+    np.testing.assert_allclose(after - before, d_obj, atol=1e-3)
+    np.testing.assert_array_equal(moved[:, k:][:, :7], path[0, :, k:].numpy()[:, :7])  # the left arm: as it was
+    np.testing.assert_array_equal(moved[0], path[0, 0].numpy())  # the first row: no shift yet
+    right = [LAYOUT.align_dims.index(d) for d in LAYOUT.arm("right").joints]
+    np.testing.assert_allclose(moved[grasp, right] - actions[grasp, 7:13], moved_actions[grasp, 7:13]
+                               - actions[grasp, 7:13], atol=1e-5)  # the state moved by the action's joint change

@@ -1,5 +1,6 @@
 """The robot's layout (robots/layout.py, `ModelConfig.robot`): stored with the checkpoint, an old checkpoint loads as
-LIBERO, a prior model whose state has no declared hand (ALOHA's joints) is refused naming the field, and the prior,
+LIBERO, a prior model without a layout is refused naming the field, ALOHA's joint prior replays the demo's joint
+targets from the aligned row, and the prior,
 the retargeting and the grasp points read the declared dims (a permuted layout gives the permuted answer)."""
 
 from __future__ import annotations
@@ -133,23 +134,48 @@ def test_a_checkpoint_without_a_layout_loads_as_libero(tmp_path):
         load_checkpoint(tmp_path / "c")
 
 
-def test_a_prior_on_alohas_joint_space_is_refused_and_a_plain_model_serves_it():
+def aloha_like_demo(cfg, n: int = 60) -> dict:
+    """The right arm reaches out and comes back along the same joint path, its gripper open on the way out and
+    closed on the way back (the phases told apart by the gripper alone); the left arm holds still."""
+    from contextflow.robots.aloha import LAYOUT as ALOHA
+
+    out = np.concatenate([np.linspace(0.0, 1.0, n // 2), np.linspace(1.0, 0.0, n - n // 2)])
+    state = np.zeros((n, 14), np.float32)
+    right = ALOHA.arm("right")
+    state[:, list(right.joints)] = out[:, None] * np.linspace(0.2, 0.7, 6)[None]
+    state[:, right.gripper] = np.where(np.arange(n) < n // 2, 1.0, 0.0)
+    demo = make_demo(cfg, np.random.default_rng(0))
+    demo["state"] = state
+    demo["actions"] = np.roll(state, -1, axis=0)  # a target a step ahead of the state, as a position controller
+    demo["actions"][-1] = state[-1]
+    return demo
+
+
+def test_a_prior_on_alohas_joints_replays_the_demos_targets_from_the_aligned_row():
+    """A joint robot's prior aligns on its joints and grippers: a state a milliradian off the demo's row r gets the
+    demo's joint targets from r on (its last held past the end), and the gripper picks the way out from the way back.
+    No tracking back (joint targets already lead to the path). The config still refuses a prior without a layout and
+    a layout whose dims are not the model's."""
+    from contextflow.model.checkpoint import extend_policy
     from contextflow.robots.aloha import LAYOUT as ALOHA
 
     dims = {"state_dim": ALOHA.state_dim, "action_dim": ALOHA.action_dim}
     with pytest.raises(ValueError, match="action_prior 'demo_track' .* robot expected, a layout declaring which "
                                          r"state dims those are .*got none \(state_dim 14"):
         get_config("tiny", action_prior="demo_track", **dims)
-    with pytest.raises(ValueError, match=r"action_prior 'demo_track' aligns the demo on the hand in the robot's state: "
-                                         r"a hand layout \(RobotLayout\) expected, got robot 'aloha' of kind 'joints'"):
-        get_config("tiny", action_prior="demo_track", robot=ALOHA, **dims)
     with pytest.raises(ValueError, match="robot: robot layout 'libero' state_dim: declares 8, but the model's "
                                          "state_dim is 14"):
         get_config("tiny", action_prior="demo_track", robot=LIBERO, **dims)
-    cfg = get_config("tiny", robot=ALOHA, **dims)
-    policy, rng = build_policy(cfg, seed=1), np.random.default_rng(0)
-    chunk = policy.sample_actions([make_obs(cfg, rng)], [policy.encode_demo(make_demo(cfg, rng))])[0]
-    assert chunk.shape == (cfg.action_horizon, 14) and np.isfinite(chunk).all()
+    cfg = get_config("tiny", action_prior="demo_track", robot=ALOHA, demo_states=60, demo_actions=60, **dims)
+    demo = aloha_like_demo(cfg)
+    stats = NormStats.from_data(demo["state"], demo["actions"] + np.random.default_rng(1).normal(0, 0.1, (60, 14)))
+    policy = extend_policy(build_policy(cfg, stats, seed=1), correction_scale=0.0)
+    h = cfg.action_horizon
+    for row in (5, 20, 40, 52):
+        obs = {**make_obs(cfg, np.random.default_rng(row)), "state": demo["state"][row] + np.float32(0.001)}
+        chunk = policy.sample_actions([obs], [policy.encode_demo(demo)])[0]
+        want = demo["actions"][np.minimum(row + np.arange(h), 59)]
+        np.testing.assert_allclose(chunk, want, atol=1e-5, rtol=0, err_msg=f"row {row}")
 
 
 def test_the_server_metadata_reports_the_checkpoints_layout():

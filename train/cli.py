@@ -121,8 +121,12 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--action-prior", choices=ACTION_PRIORS,
                    help="demo_path: the head models the chunk minus the demo's own actions from the demo step nearest "
                         "the robot's state (model/prior.py), so copying the demo is the untrained default; demo_track: "
-                        "plus a correction back onto the demo's path (hand-delta actions); both need data with a robot "
-                        "hand layout (robots/: LIBERO's Panda), not ALOHA's joints")
+                        "plus a correction back onto the demo's path (hand-delta actions; joint targets need none); both "
+                        "need data of a robot described in robots/ (LIBERO's Panda, ALOHA)")
+    m.add_argument("--demo-states", type=int, help="demo state rows the model reads (a longer demo is subsampled to it)")
+    m.add_argument("--demo-actions", type=int,
+                   help="demo action rows the model reads: with an action prior the chunk replays them, so an episode "
+                        "subsampled to fewer rows is replayed faster (ALOHA's 50 Hz demos: 400 keeps every step)")
     m.add_argument("--vision-stem", choices=VISION_STEMS,
                    help="how image tokens are made (model/vision.py); with --init, a 'patch' checkpoint is extended "
                         "to 'patch_conv' (a conv stem beside its patch map, answers unchanged until it trains)")
@@ -138,7 +142,7 @@ def resolve_run(args: argparse.Namespace) -> tuple[TrainConfig, str, str, dict]:
 
     overrides = {field: getattr(args, flag) for flag, field in _OVERRIDES.items() if getattr(args, flag) is not None}
     model_overrides = {k: getattr(args, k) for k in ("attention", "head", "variant", "action_horizon", "tokenizer",
-                                                     "action_prior", "vision_stem")
+                                                     "action_prior", "vision_stem", "demo_states", "demo_actions")
                        if getattr(args, k) is not None}
     out = Path(args.out)
     if args.resume:
