@@ -35,8 +35,8 @@ test: install
 	$(PY) -m pytest -q -rs
 
 bench: install
-	$(PY) bench/model_latency.py
-	$(PY) bench/serve_bench.py
+	$(PY) -m bench.model_latency
+	$(PY) -m bench.serve_bench
 
 # A checkpoint of checkpoints/ rebuilt from its committed recipe (recipes/checkpoints.toml) into runs/recipes/:
 # make checkpoint RECIPE=default [EVAL=1: evaluate it as docs/RESULTS.md did] [SMOKE=1: 2 steps per run, as tests/test_recipe.py does]

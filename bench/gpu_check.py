@@ -23,8 +23,8 @@ import time
 import numpy as np
 import torch
 
+from bench.model_latency import inputs, make, median_ms
 from contextflow.model import build_policy, get_config
-from model_latency import inputs, make, median_ms  # bench/model_latency.py (this folder is on sys.path)
 
 T0 = time.monotonic()
 

@@ -14,4 +14,4 @@ if ! "$PY" -c "import contextflow.model, contextflow.train" 2>/dev/null; then
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader || true
 # 480 s hard stop; the script itself stops starting sections after --budget-s
-exec timeout 480 "$PY" bench/gpu_check.py --budget-s 420 "$@"
+exec timeout 480 "$PY" -m bench.gpu_check --budget-s 420 "$@"

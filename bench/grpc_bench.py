@@ -15,7 +15,7 @@
     mixed; rounds of the three alternate (order flipped each round), requests/s per configuration and the ratio
     gRPC / websocket.
 
-    python bench/grpc_bench.py [--preset tiny | --ckpt DIR] [--requests 300] [--duration 4] [--rounds 3]
+    python -m bench.grpc_bench [--preset tiny | --ckpt DIR] [--requests 300] [--duration 4] [--rounds 3]
                                [--compare-client FILE]
 Random weights of --preset (or a saved checkpoint), one torch thread in the server. Other load on the machine shows
 up in every figure; the pairing and the alternation cancel its drift, not its level.
@@ -25,20 +25,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import statistics
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from serve_ab import alternate  # noqa: E402
-from serve_bench import episode, libero_obs, pct, pin, start_server_urls  # noqa: E402
-
-from contextflow.client import ContextFlowClient, wire  # noqa: E402
+from bench.serve_ab import alternate
+from bench.serve_bench import QUIET, episode, libero_obs, pct, pin
+from contextflow.client import ContextFlowClient, wire
+from contextflow.server.launch import start_server_urls, stop_server
 
 SIDES = ("ws", "grpc")
 OTHER = "grpc (--compare-client)"
@@ -192,7 +189,7 @@ def main() -> None:
     n = args.sessions
     weights = ["--ckpt", args.ckpt] if args.ckpt else ["--preset", args.preset]
     proc, urls = start_server_urls([*weights, "--torch-threads", "1", "--grpc-port", "0",
-                                    "--max-sessions", str(2 * n + 4)])
+                                    "--max-sessions", str(2 * n + 4)], **QUIET)
     try:
         print(f"{args.ckpt or 'preset ' + args.preset}, server torch threads 1; {os.cpu_count()} CPUs; "
               f"load average {os.getloadavg()[0]:.2f}; {urls['ws']} + {urls['grpc']}")
@@ -270,8 +267,7 @@ def main() -> None:
         print(f"\ngRPC - websocket, round trip minus model time, paired median: {gap:+.3f} ms "
               f"(goal within 0.5 ms: {'met' if abs(gap) <= 0.5 else 'NOT met'})")
     finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(30)
+        stop_server(proc)
 
 
 if __name__ == "__main__":

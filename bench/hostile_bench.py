@@ -1,7 +1,7 @@
 """Hostile load against a real `contextflow-serve` (issue 24): what a cached demo really costs against what the
 cache counts, and benign throughput with and without poisoned neighbours. Prints ratios; the last line matters.
 
-    python bench/hostile_bench.py [--preset tiny] [--demos 3000] [--budget-mib 16] [--seconds 3]
+    python -m bench.hostile_bench [--preset tiny] [--demos 3000] [--budget-mib 16] [--seconds 3]
 
 (a) distinct demos (one subsampled demo under N prompts) into a server with a large budget (nothing evicted):
     RSS per demo against the counted bytes per demo; then into a server with --budget-mib: RSS growth against
@@ -15,7 +15,7 @@ cache counts, and benign throughput with and without poisoned neighbours. Prints
     --fair-rounds rounds of alone then beside, --fair-seconds each (drift on a shared machine hits both sides):
     the robot's answers/s beside / alone, with the loops' replies/s and the CPU the loops and the server used.
 
-    python bench/hostile_bench.py --only fair [--fair-seconds 4 --fair-rounds 3] [--loops reset,grpc-reset] [--serve-flags "..."]
+    python -m bench.hostile_bench --only fair [--fair-seconds 4 --fair-rounds 3] [--loops reset,grpc-reset] [--serve-flags "..."]
 """
 
 from __future__ import annotations
@@ -30,11 +30,12 @@ from pathlib import Path
 import numpy as np
 from websockets.sync.client import connect
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from serve_bench import start_server  # noqa: E402
+from bench.serve_bench import QUIET
+from contextflow.client import ContextFlowClient
+from contextflow.protocol import Episode, Metadata, make_set_demo, packb, parse_episode, unpackb
+from contextflow.server.launch import start_server, start_server_urls, stop_server
 
-from contextflow.client import ContextFlowClient  # noqa: E402
-from contextflow.protocol import Episode, Metadata, make_set_demo, packb, parse_episode, unpackb  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def cpu_s(pid: int) -> float:
@@ -90,7 +91,7 @@ def fill(url: str, pid: int, meta: Metadata, n: int) -> tuple[int, float]:
 def cache_section(args: argparse.Namespace, meta: Metadata) -> None:
     # no request budget: one session sends its demos as fast as the server takes them (memory, not rate)
     proc, url = start_server(["--preset", args.preset, "--torch-threads", "1", "--cache-bytes", str(2**40),
-                              "--session-rate", "0"])
+                              "--session-rate", "0"], **QUIET)
     try:
         n = args.demos // 3
         grown, counted = fill(url, proc.pid, meta, n)
@@ -98,11 +99,10 @@ def cache_section(args: argparse.Namespace, meta: Metadata) -> None:
         print(f"(a) no eviction, {n} demos: RSS {grown / n / 1024:.1f} KiB per demo, counted "
               f"{counted_per / 1024:.1f} KiB: real / counted = {grown / n / counted_per:.2f}")
     finally:
-        proc.terminate()
-        proc.wait()
+        stop_server(proc)
     budget = args.budget_mib * 2**20
     proc, url = start_server(["--preset", args.preset, "--torch-threads", "1", "--cache-bytes", str(budget),
-                              "--session-rate", "0"])
+                              "--session-rate", "0"], **QUIET)
     try:
         grown, counted = fill(url, proc.pid, meta, args.demos)
         print(f"(a) budget {args.budget_mib} MiB, {args.demos} demos ({metric(url, 'contextflow_demo_cache_evictions_total'):.0f}"
@@ -110,12 +110,11 @@ def cache_section(args: argparse.Namespace, meta: Metadata) -> None:
               f"{metric(url, 'contextflow_demo_cache_pool_bytes') / 2**20:.1f} MiB: RSS growth / budget = "
               f"{grown / budget:.2f}")
     finally:
-        proc.terminate()
-        proc.wait()
+        stop_server(proc)
 
 
 def throughput_section(args: argparse.Namespace, meta: Metadata) -> float:
-    proc, url = start_server(["--preset", args.preset, "--torch-threads", "1"])
+    proc, url = start_server(["--preset", args.preset, "--torch-threads", "1"], **QUIET)
     stop, active = threading.Event(), threading.Event()
     counts = [0] * 4
 
@@ -162,8 +161,7 @@ def throughput_section(args: argparse.Namespace, meta: Metadata) -> float:
         active.set()
         for t in threads:
             t.join(timeout=60)
-        proc.terminate()
-        proc.wait()
+        stop_server(proc)
 
 
 # ------------------------------------------------------------------ (c) fair share (issue 37)
@@ -332,10 +330,8 @@ def fair_section(args: argparse.Namespace, meta: Metadata) -> float:
     import shlex
     import subprocess
 
-    from serve_bench import start_server_urls
-
     proc, urls = start_server_urls(["--preset", args.preset, "--torch-threads", "1", "--grpc-port", "0",
-                                    *shlex.split(args.serve_flags)])
+                                    *shlex.split(args.serve_flags)], **QUIET)
     robots: dict[str, Robot] = {}
     errors: dict[str, int] = {}
     worst, seconds, rounds = float("inf"), args.fair_seconds, args.fair_rounds
@@ -353,9 +349,9 @@ def fair_section(args: argparse.Namespace, meta: Metadata) -> float:
                 robots[transport] = Robot(urls[transport], meta)
                 robots[transport].phase(1.0)  # warm
             robot = robots[transport]
-            child = subprocess.Popen([sys.executable, __file__, "--preset", args.preset, "--loop", kind, "--ws",
-                                      urls["ws"], "--grpc", urls["grpc"].removeprefix("grpc://")],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            child = subprocess.Popen([sys.executable, "-m", "bench.hostile_bench", "--preset", args.preset, "--loop",
+                                      kind, "--ws", urls["ws"], "--grpc", urls["grpc"].removeprefix("grpc://")],
+                                     cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
             assert child.stdout.readline().strip() == "ready"
 
             def say(command: str) -> None:
@@ -391,8 +387,7 @@ def fair_section(args: argparse.Namespace, meta: Metadata) -> float:
     finally:
         for r in robots.values():
             r.close()
-        proc.terminate()
-        proc.wait()
+        stop_server(proc)
 
 
 def main() -> None:

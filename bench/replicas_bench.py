@@ -3,7 +3,7 @@ its addresses changed: deploy/local_haproxy.py), in one run: the same concurrent
 through the balancer to the first 1, 2, 3 replicas in turn; beside them one replica reached directly (what the
 balancer costs). Prints req/s, latency and the ratio to one replica; the last line holds the 2 / 1 and 3 / 1 ratios.
 
-    python bench/replicas_bench.py [--sessions 12] [--duration 5] [--preset tiny] [--rounds 1]
+    python -m bench.replicas_bench [--sessions 12] [--duration 5] [--preset tiny] [--rounds 1]
 
 Every replica is a real process on 127.0.0.1 with one torch thread. On this project's 2-core machine the replicas,
 HAProxy and the benchmark's clients share 2 cores, so the ratios here say how little a box without spare cores
@@ -16,16 +16,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
-import sys
-from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent / "deploy"))
-from local_haproxy import Balancer  # noqa: E402
-from serve_bench import bench_sessions, start_server  # noqa: E402
-
-from contextflow.client import ContextFlowClient  # noqa: E402
+from bench.serve_bench import QUIET, bench_sessions
+from contextflow.client import ContextFlowClient
+from contextflow.server.launch import start_server, stop_server
+from deploy.local_haproxy import Balancer
 
 REPLICAS = (1, 2, 3)
 
@@ -38,8 +33,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1, help="repeat the 1/2/3 sweep (the box drifts: compare rounds)")
     args = ap.parse_args()
 
-    servers = [start_server(["--preset", args.preset, "--torch-threads", "1", "--log-level", "WARNING",
-                             "--max-sessions", str(args.sessions + 4)]) for _ in range(max(REPLICAS))]
+    servers = [start_server(["--preset", args.preset, "--torch-threads", "1", "--max-sessions", str(args.sessions + 4)],
+                            **QUIET) for _ in range(max(REPLICAS))]
     ports = [int(url.rsplit(":", 1)[1]) for _, url in servers]
     try:
         with ContextFlowClient(servers[0][1]) as probe:
@@ -66,9 +61,7 @@ def main() -> None:
         print(f"throughput behind HAProxy, 2 replicas / 1: {fmt(ratios[2])}, 3 replicas / 1: {fmt(ratios[3])}")
     finally:
         for proc, _ in servers:
-            proc.terminate()
-        for proc, _ in servers:
-            proc.wait(30)
+            stop_server(proc)
 
 
 def row(name: str, r: dict[str, float], base: float | None) -> None:

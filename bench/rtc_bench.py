@@ -1,6 +1,6 @@
 """Real-time chunking benchmark: synchronous vs naive asynchronous vs RTC chunk execution, in wall-clock real time.
 
-    MUJOCO_GL=egl python bench/rtc_bench.py --aloha-ckpt CKPT --libero-ckpt checkpoints/default --libero-task 0 \\
+    MUJOCO_GL=egl python -m bench.rtc_bench --aloha-ckpt CKPT --libero-ckpt checkpoints/default --libero-task 0 \\
         --latency 100 200 --trials 2 --control-hz 20 --out bench_results/rtc
 
 For each sim (ALOHA transfer-cube, one LIBERO task) it serves the checkpoint (`contextflow-serve --torch-threads 1`)
@@ -19,7 +19,7 @@ The last line is the ratio that matters: RTC's switch ratio against naive async'
 follow the previous chunk's rest, guided against unguided with the same seeds, at each `--scales` correction scale
 (one server per scale, `--correction-scale`):
 
-    python bench/rtc_bench.py --continuity --scales 0 0.5 1
+    python -m bench.rtc_bench --continuity --scales 0 0.5 1
 
 It replays one recorded episode of --data as the robot (its frames and states) with another episode of the same task
 as the demo: at each start t, chunk k at frame t, then chunk k+1 at frame t + --replan with `rtc` = chunk k's rest
@@ -32,41 +32,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from contextflow.server.launch import start_server, stop_server
+
 ROOT = Path(__file__).resolve().parents[1]
 # name -> (contextflow-eval --executor, rtc jacobian); rtc-nojac: the Jacobian-free variant (correction = error)
 EXECUTORS = {"sync": ("sync", None), "async": ("async", None), "rtc": ("rtc", None), "rtc-nojac": ("rtc", False)}
-
-
-def serve(ckpt: str, *flags: str) -> tuple[subprocess.Popen, str]:
-    """contextflow-serve on a free port with one torch thread (and `flags`); -> (process, ws url)."""
-    proc = subprocess.Popen([sys.executable, "-m", "contextflow.server.cli", "--ckpt", str(ckpt), "--port", "0",
-                             "--torch-threads", "1", *flags], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    found: dict[str, str] = {}
-    ready = threading.Event()
-
-    def read() -> None:
-        for line in proc.stdout:
-            m = re.search(r"listening on (ws://\S+)", line)
-            if m:
-                found["url"] = m.group(1)
-                ready.set()
-        ready.set()
-
-    threading.Thread(target=read, daemon=True).start()
-    if not ready.wait(300) or "url" not in found:
-        proc.kill()
-        raise RuntimeError(f"contextflow-serve --ckpt {ckpt} did not start")
-    return proc, found["url"]
 
 
 def record_demo(url: str, sim: str, suite: str | None, task: str, args: argparse.Namespace, folder: Path) -> Path:
@@ -105,7 +81,7 @@ def run(args: argparse.Namespace) -> list[dict]:
     rows = []
     scratch = Path(tempfile.mkdtemp(prefix="rtc_bench_"))
     for sim, suite, task, ckpt, demos, max_steps in sims:
-        proc, url = serve(ckpt)
+        proc, url = start_server(["--ckpt", str(ckpt), "--torch-threads", "1"], timeout=300, echo=False)
         try:
             demos = demos or record_demo(url, sim, suite, task, args, scratch / sim)
             for latency in args.latency:
@@ -129,8 +105,7 @@ def run(args: argparse.Namespace) -> list[dict]:
                           f"{x['mean_latency_ms']:5.0f} ms  late splices {x['late_switches']}  "
                           f"({row['seconds']:.0f} s)", flush=True)
         finally:
-            proc.terminate()
-            proc.wait(30)
+            stop_server(proc)
     return rows
 
 
@@ -173,13 +148,13 @@ def run_continuity(args: argparse.Namespace) -> dict[float, dict[str, float]]:
           f"{'Jacobian-free' if args.rtc_no_jacobian else 'the server default (through the Jacobian)'}", flush=True)
     out = {}
     for scale in args.scales:
-        proc, url = serve(args.libero_ckpt, "--correction-scale", str(scale))
+        proc, url = start_server(["--ckpt", str(args.libero_ckpt), "--torch-threads", "1", "--correction-scale",
+                                  str(scale)], timeout=300, echo=False)
         try:
             out[scale] = m = continuity(url, demo, run, starts, args.replan, args.delay, args.seed,
                                         False if args.rtc_no_jacobian else None)
         finally:
-            proc.terminate()
-            proc.wait(30)
+            stop_server(proc)
         print(f"correction scale {scale:g}: first {args.delay} rows vs the previous chunk's rest: guided "
               f"{m['guided']:.4f}, unguided {m['unguided']:.4f}, ratio {m['guided'] / m['unguided']:.2f}; jump at "
               f"the splice: guided {m['guided_jump']:.4f}, unguided {m['unguided_jump']:.4f} (a step without a "

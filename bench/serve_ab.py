@@ -2,8 +2,8 @@
 machine's drift hits both alike. Prints, per server, the median round trip minus the server's own model time (what
 the path around the model costs) and the paired difference B - A.
 
-    python bench/serve_ab.py --b-args "--event-loop uvloop" --a-args "--event-loop asyncio"
-    python bench/serve_ab.py --a-pythonpath /tmp/old   # A: another checkout (a folder holding `contextflow/`)
+    python -m bench.serve_ab --b-args "--event-loop uvloop" --a-args "--event-loop asyncio"
+    python -m bench.serve_ab --a-pythonpath /tmp/old   # A: another checkout (a folder holding `contextflow/`)
 
 Both run random weights of --preset (the same seed), one torch thread, pinned with this process to one CPU (as
 serve_bench's section (a): docs/SERVING.md).
@@ -14,16 +14,13 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from serve_bench import episode, libero_obs, pin, start_server  # noqa: E402
-
-from contextflow.client import ContextFlowClient  # noqa: E402
+from bench.serve_bench import QUIET, episode, libero_obs, pin
+from contextflow.client import ContextFlowClient
+from contextflow.server.launch import start_server, stop_server
 
 
 def alternate(clients: dict[str, ContextFlowClient], obs: dict, requests: int, warmup: int = 20,
@@ -58,7 +55,7 @@ def main() -> None:
     for side in ("a", "b"):
         env = {"PYTHONPATH": getattr(args, f"{side}_pythonpath")} if getattr(args, f"{side}_pythonpath") else {}
         servers[side] = start_server(["--preset", args.preset, "--torch-threads", "1",
-                                      *getattr(args, f"{side}_args").split()], env)
+                                      *getattr(args, f"{side}_args").split()], env=env, **QUIET)
     try:
         obs = libero_obs(np.random.default_rng(0))
         clients = {side: ContextFlowClient(url) for side, (_, url) in servers.items()}
@@ -73,8 +70,7 @@ def main() -> None:
             c.close()
     finally:
         for proc, _ in servers.values():
-            proc.terminate()
-            proc.wait(30)
+            stop_server(proc)
     for side in ("a", "b"):
         print(f"{side.upper()} ({getattr(args, f'{side}_args') or 'defaults'}"
               f"{', PYTHONPATH ' + getattr(args, f'{side}_pythonpath') if getattr(args, f'{side}_pythonpath') else ''}):"

@@ -11,7 +11,7 @@
 (c) latency: p50 / p99 per concurrency level.
 (d) breakdown of one request: client encode, network, server parse / queue / model / reply, client decode.
 
-    python bench/serve_bench.py [--preset tiny] [--duration 5] [--device cpu]
+    python -m bench.serve_bench [--preset tiny] [--duration 5] [--device cpu]
 The server is a real `contextflow-serve` process on 127.0.0.1 (random weights of --preset; the in-process
 reference builds the same weights). Other load on the machine shows up in every figure: read them side by side.
 """
@@ -21,13 +21,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
-import re
-import signal
 import statistics
 import struct
 import subprocess
 import sys
-import threading
 import time
 from collections import defaultdict
 
@@ -35,31 +32,10 @@ import numpy as np
 
 from contextflow.client import AsyncContextFlowClient, ContextFlowClient
 from contextflow.protocol import Episode, Metadata, packb, parse_episode, parse_observation
+from contextflow.server.launch import start_server, stop_server
 
-
-def start_server(args: list[str], env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
-    proc, urls = start_server_urls(args, env)
-    return proc, urls["ws"]
-
-
-def start_server_urls(args: list[str], env: dict[str, str] | None = None) -> tuple[subprocess.Popen, dict[str, str]]:
-    """A `contextflow-serve` process and its URLs once it listens: {"ws": "ws://..."}, and "grpc": "grpc://..." when
-    `args` open the gRPC port (`--grpc-port 0`: a free one)."""
-    proc = subprocess.Popen([sys.executable, "-m", "contextflow.server.cli", "--port", "0", "--log-level", "WARNING",
-                             *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
-    wanted = {"ws", "grpc"} if "--grpc-port" in args else {"ws"}
-    lines, urls = [], {}
-    for line in proc.stdout:
-        lines.append(line)
-        if found := re.search(r"listening on (ws://\S+)", line):
-            urls["ws"] = found.group(1)
-        elif found := re.search(r"^grpc listening on (\S+)", line):
-            urls["grpc"] = f"grpc://{found.group(1)}"
-        if wanted <= urls.keys():
-            threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()  # keep the pipe drained
-            return proc, urls
-    raise SystemExit("server did not start:\n" + "".join(lines))
+# start_server's options for the benchmarks' servers: warnings and up, shown only if one fails to start
+QUIET = {"echo": False, "log_level": "WARNING"}
 
 
 ECHO_SERVER = """
@@ -286,7 +262,7 @@ def main() -> None:
     levels = [int(s) for s in args.sessions.split(",")]
     proc, url = start_server(["--preset", args.preset, "--device", args.device,
                               "--max-sessions", str(max(levels) + 4), "--torch-threads", str(args.torch_threads),
-                              *args.server_args.split()])
+                              *args.server_args.split()], **QUIET)
     try:
         print(f"preset {args.preset} on {args.device}; {os.cpu_count()} CPUs; torch threads per process: "
               f"{torch.get_num_threads()}; load average {os.getloadavg()[0]:.2f}")
@@ -340,8 +316,7 @@ def main() -> None:
             print(f"\nthroughput at 8 sessions / 1 session: {results[8]['rps'] / results[1]['rps']:.2f}x "
                   "(goal >= 1.5x on CPU, >= 3x on a GPU)")
     finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(30)
+        stop_server(proc)
 
 
 if __name__ == "__main__":

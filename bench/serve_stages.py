@@ -2,7 +2,7 @@
 
 On this VM code that runs after ~15 ms of something else costs several times what it costs back to back, and every
 stage of a served request runs after such a wait. This times each stage both ways, alternating, on one CPU:
-    python bench/serve_stages.py [--wait sleep|busy] [--cpu N] [--n 300]
+    python -m bench.serve_stages [--wait sleep|busy] [--cpu N] [--n 300]
 `sleep`: 15 ms asleep (as a process waiting on a socket); `busy`: 15 ms of 256x256 matmuls (as a model call on the
 same CPU). Stages: the client's frame (validate + resize 2 x 224x224 + msgpack), its parse alone, one resize, the
 server's unpackb, unpackb + parse_request, the client's reply decode.
@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from serve_bench import libero_obs, reply_frame
+from bench.serve_bench import libero_obs, reply_frame
 
 
 def main() -> None:

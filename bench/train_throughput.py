@@ -1,6 +1,6 @@
 """Training throughput of the `cpu` recipe on a real dataset: samples/s and loss at equal samples, side by side.
 
-    python bench/train_throughput.py --data DATASET [DATASET ...] [--samples 3200] [--threads 1] [--init CKPT]
+    python -m bench.train_throughput --data DATASET [DATASET ...] [--samples 3200] [--threads 1] [--init CKPT]
 
 Each setting trains a fresh `cpu` model (same seed, same data order) with contextflow-train's Trainer for the same
 number of samples, then every setting's model is scored on the same held-out batches (fixed samples, noise and

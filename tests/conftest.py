@@ -67,18 +67,6 @@ def pytest_sessionfinish(session, exitstatus):
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
-def load_script(path: Path):
-    """A script outside the package (bench/, recipes/) imported as a module named for its file: tests call its
-    functions as its own command line does."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
 class ServerProcess:
     """`python -m contextflow.server.cli ARGS --port 0`; `.url` once it printed 'listening on ws://HOST:PORT'.
     `launcher` replaces `-m contextflow.server.cli` with a script that runs the same server's main (e.g.

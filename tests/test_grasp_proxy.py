@@ -4,22 +4,20 @@ reproduce the expert's run is refused."""
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import load_script
 from sim_fixtures import needs_libero
 
 pytestmark = needs_libero
-PROXY = Path(__file__).resolve().parents[1] / "bench" / "incontext" / "grasp_proxy.py"
 
 
 @pytest.fixture(scope="module")
 def proxy():
-    return load_script(PROXY)
+    return importlib.import_module("bench.incontext.grasp_proxy")
 
 
 @pytest.fixture(scope="module")

@@ -7,14 +7,13 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import load_script
 
-SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "incontext" / "paper_table.py"
+from bench.incontext import paper_table
 
 
 @pytest.fixture(scope="module")
 def table():
-    return load_script(SCRIPT)
+    return paper_table
 
 
 def point(method: str, distance: float, wins: list[bool], moved: str = "target", prompt: str = "task a") -> dict:

@@ -7,6 +7,7 @@ and the bundled checkpoint's action prior followed through the wire at every cor
 from __future__ import annotations
 
 import asyncio
+import importlib
 import time
 import warnings
 from pathlib import Path
@@ -14,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ServerProcess, infer_together, load_script, make_episode, make_obs
+from conftest import ServerProcess, infer_together, make_episode, make_obs
 from websockets.sync.client import connect
 
 from contextflow.client import AsyncContextFlowClient, ChunkExecutor, ContextFlowClient, InvalidRequestError
@@ -424,7 +425,7 @@ def test_demo_obs_joint_attention_is_guided_too(rtc_meta):
 @pytest.fixture(scope="module")
 def bench():
     """bench/rtc_bench.py, whose `continuity` is the measurement (docs/RTC.md cites its command)."""
-    return load_script(ROOT / "bench" / "rtc_bench.py")
+    return importlib.import_module("bench.rtc_bench")
 
 
 @pytest.fixture(scope="module")

@@ -3,21 +3,17 @@ prompt, and contextflow-eval's demo loader matches it to the task it is evaluate
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
-from conftest import load_script
 
+from bench.incontext import swap_demos
 from contextflow.protocol import Episode
 from contextflow.sim_clients.evaluate import load_demos
-
-SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "incontext" / "swap_demos.py"
 
 
 @pytest.fixture(scope="module")
 def swap():
-    return load_script(SCRIPT)
+    return swap_demos
 
 
 def episode(prompt: str, steps: int, value: int) -> Episode:

@@ -3,7 +3,7 @@ labelled expert episodes of seen and held-out tasks, where the object the demo g
 S's features through the trained `pos` head) and which image patches show it (the `role` head on the demo-aware patches). Each frame's demo is
 another episode of its task, as in training.
 
-    python bench/incontext/aux_probe.py --run runs/s16b/ckpt/contextflow \\
+    python -m bench.incontext.aux_probe --run runs/s16b/ckpt/contextflow \\
         --data runs/heldout_labels/libero_object runs/heldout_labels/libero_spatial --samples 64
 
 Prints per task: the median error (cm) of the predicted target position (over all frames, and over the frames

@@ -2,8 +2,8 @@
 patch's score and its margin over the second peak) when the object is there, moved or not, and when it is gone.
 No rollouts: a reset and a render per trial.
 
-    python bench/incontext/confidence_proxy.py --first-init 0 --trials 20 --seed 7 --out docs/confidence/tuning.json
-    python bench/incontext/confidence_proxy.py --first-init 40 --trials 10 --seed 13 --out docs/confidence/standing.json
+    python -m bench.incontext.confidence_proxy --first-init 0 --trials 20 --seed 7 --out docs/confidence/tuning.json
+    python -m bench.incontext.confidence_proxy --first-init 40 --trials 10 --seed 13 --out docs/confidence/standing.json
 
 Conditions per task and init state: `moved` (the task's object moved --distance cm in a seeded direction, as
 displacement.py moves it), `unmoved` (the layout as LIBERO puts it), `removed` (the object taken off the table: its
@@ -22,14 +22,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bench.incontext.displacement import IMAGE_SIZE, RENDER_SIZE, record_demos
+from bench.incontext.replay_baseline import HELD_OUT
 from contextflow.datasets import task_key
 from contextflow.retarget import localize
 from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients.displace import Move, Unplaceable, _free_joint
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from displacement import IMAGE_SIZE, RENDER_SIZE, record_demos  # noqa: E402
-from replay_baseline import HELD_OUT  # noqa: E402
 
 CONDITIONS = ("moved", "unmoved", "removed", "empty")
 
@@ -137,7 +135,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     rows = measure(args)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"command": " ".join(["python bench/incontext/confidence_proxy.py", *sys.argv[1:]]),
+    args.out.write_text(json.dumps({"command": " ".join(["python -m bench.incontext.confidence_proxy", *sys.argv[1:]]),
                                     "first_init": args.first_init, "trials": args.trials, "seed": args.seed,
                                     "distance_cm": args.distance, "rows": rows}, indent=1) + "\n")
     summary(rows)

@@ -3,7 +3,7 @@ nearest the hand when the gripper first closes, the hand's offset from the task'
 lifted highest (> 4 cm). With --swap each held-out scene is shown the other held-out task of its suite's demo (and
 prompt): if the hand then goes where that demo went, the destination comes from the demo, not from the scene.
 
-    python bench/incontext/diagnose.py --server ws://127.0.0.1:8000 --demos runs/s10/demos --out diag.json [--swap]
+    python -m bench.incontext.diagnose --server ws://127.0.0.1:8000 --demos runs/s10/demos --out diag.json [--swap]
 (bench/incontext/run.sh's demos; docs/RESULTS.md "Session 6" has what it found.)
 """
 

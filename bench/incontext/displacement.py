@@ -1,9 +1,9 @@
 """Success against how far the task's object moved from where the demo had it: the benchmark that separates a policy
 that looks from one that replays (LIBERO's own layouts move objects 1-2 cm).
 
-    python bench/incontext/displacement.py --out runs/disp --distances 0 5 10 15 --trials 20 \\
+    python -m bench.incontext.displacement --out runs/disp --distances 0 5 10 15 --trials 20 \\
         --methods expert prior oracle model --ckpt checkpoints/default
-    python bench/incontext/displacement.py --out runs/disp --move destination --distances 10 --methods prior oracle
+    python -m bench.incontext.displacement --out runs/disp --move destination --distances 10 --methods prior oracle
 
 Per task one demo is recorded by the scripted expert from init state 45 or the next it solves (unmoved; kept under
 OUT/demos and reused), then each method runs trials from init states 0..N-1 (`--first-trial F`: F..F+N-1) with the
@@ -14,8 +14,10 @@ object (`--move target`), the destination or both moved by each distance (contex
 - `oracle`: the same prior on the demo's path retargeted by the sim's true displacement of the object and of the
   destination since the demo (model/retarget.py), aligned with a dwell (--dwell-cm) and tracked at the OSC's pace
   (robots/libero.py LAYOUT.step_m): the ceiling of retargeting with a perfect localizer;
-- `localized`: the same retargeting with the displacement retarget/localize.py reads off the first observation's
-  first camera (the demo's first frame matched against it through the camera's calibration): no sim state;
+- `localized`: the same prior, retargeted as a `--retarget localize` server does it (server/retargeting.py): the
+  displacement retarget/localize.py reads off the first observation's first camera (the demo's first frame matched
+  against it through the camera's calibration), used, or the demo replayed, as its status and sampling.json's
+  defaults say: no sim state;
 - `model`: the checkpoint through contextflow-serve and contextflow-eval (--ckpt), served with --serve-flags
   (`--retarget localize`: the server retargets the demo by what it localizes, the `localized` method served).
 
@@ -28,29 +30,26 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 from tqdm import tqdm
 
+from bench.incontext.plot_sessions import wilson
+from bench.incontext.replay_baseline import HELD_OUT, AlignAgent
+from bench.incontext.swap_demos import PAIRS
 from contextflow.datasets import task_key
 from contextflow.protocol import Episode
-from contextflow.sim_clients.collect import episode_rng
-from contextflow.retarget.localize import DemoView
 from contextflow.robots.libero import LAYOUT as LIBERO
+from contextflow.server.launch import start_server, stop_server
+from contextflow.sim_clients.collect import episode_rng
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.evaluate import EvalConfig, evaluate, expert_demo
 from contextflow.sim_clients.rollout import ExpertAgent, run_episode
 from contextflow.sim_clients.sims import get_sim
-
-HERE = Path(__file__).resolve().parent
-sys.path[:0] = [str(HERE), str(HERE.parent)]
-from plot_sessions import wilson  # noqa: E402
-from replay_baseline import HELD_OUT, AlignAgent  # noqa: E402
-from swap_demos import PAIRS  # noqa: E402
 
 METHODS = ("expert", "prior", "oracle", "localized", "model")
 LABELS = {"expert": "scripted expert", "prior": "the demo replayed (the prior alone)",
@@ -89,49 +88,61 @@ def record_demos(folder: Path, tasks, seed: int) -> dict[str, tuple[Episode, dic
 
 class OracleAgent(AlignAgent):
     """The demo_track prior on the demo's path retargeted by the sim's true displacement of the object and the
-    destination since the demo (read at every reset)."""
+    destination since the demo (read at every reset), moved as a server moves a session's path (model/retarget.py)."""
 
     def __init__(self, demo: Episode, demo_positions: dict, replan: int, dwell_m: float) -> None:
+        import torch
+
+        from contextflow.model import DemoCache
+
         # tracked at the OSC's real pace: the way back onto a path 10 cm away is not the 1-2 cm the served prior
         # (HAND_ACTION_M) was tuned on
         super().__init__(demo, replan, track=True, dwell_m=dwell_m, hand_m=LIBERO.step_m)
-        self.demo, self.demo_path, self.demo_positions = demo, self.path, demo_positions
+        self.demo, self.demo_positions = demo, demo_positions
+        # the demo as a session holds it, with no model: its path alone, no encoding
+        self.cache = DemoCache("block_causal", torch.zeros((1, 0), dtype=torch.long),
+                               torch.zeros((1, 0), dtype=torch.bool), path=self.path)
 
     def reset(self, env) -> None:
-        import torch
-
-        from contextflow.model.retarget import retarget
+        from contextflow.model.retarget import retargeted
 
         super().reset(env)
         now = object_positions(env)
-        d = {role: torch.tensor(now[role], dtype=torch.float32)[None]
-             - torch.tensor(self.demo_positions[role], dtype=torch.float32)[None] for role in now}
-        self.path = retarget(self.demo_path, d["target"], d["destination"], self.stats, LIBERO)
+        d = {role: np.subtract(now[role], self.demo_positions[role]) for role in now}
+        self.path = retargeted(self.cache, d["target"], d["destination"], self.stats, LIBERO).path
 
 
 class LocalizedAgent(OracleAgent):
-    """The retargeting with the displacement the localizer (retarget/localize.py) reads off the first observation's
-    first camera against the demo's first frame, through the camera's calibration: what a robot has."""
+    """What a `--retarget localize` server does with the episode (server/retargeting.py, with sampling.json's
+    defaults as checkpoints/default serves them): the demo's view of its calibrated camera, the first observation
+    localized against it, and the path moved, replayed or refused as the estimate's status says. No sim state."""
 
     def reset(self, env) -> None:
+        from contextflow.model.sampling import SamplingConfig
+        from contextflow.server import retargeting
+
         AlignAgent.reset(self, env)
-        # what a retargeting server keeps for a calibrated demo (server/retargeting.py)
-        self.view = DemoView.of({**self.demo.to_wire(), "calibration": env.calibration()}, env.cameras, LIBERO)
+        self.path = self.cache.path  # the demo's own, until the first observation is localized
+        # the server's side of it: a policy of this robot's layout and identity stats (the path is in robot units)
+        self.served = SimpleNamespace(sampling=SamplingConfig(retarget="localize"), norm_stats=self.stats,
+                                      config=SimpleNamespace(cameras=env.cameras, robot=LIBERO))
+        self.view = retargeting.demo_view(self.served, replace(self.demo, calibration=env.calibration(), _hash=None))
         self.estimate: dict | None = None
+        self.localized = False
 
     def needs_images(self) -> bool:
-        return self.estimate is None
+        return not self.localized
 
     def act(self, obs: dict) -> np.ndarray:
-        import torch
+        from contextflow.server import retargeting
 
-        from contextflow.model.retarget import retarget
-
-        if self.estimate is None:
-            d_obj, d_dest = (np.zeros(3), np.zeros(3)) if self.view is None else self.view.locate(obs["images"])
-            self.estimate = {"d_obj": d_obj.tolist(), "d_dest": d_dest.tolist()}
-            move = lambda d: torch.tensor(d, dtype=torch.float32)[None]  # noqa: E731
-            self.path = retarget(self.demo_path, move(d_obj), move(d_dest), self.stats, LIBERO)
+        if not self.localized:  # the episode's first observation (without a view: the demo's own path, as served)
+            self.localized = True
+            if self.view is not None:
+                found = retargeting.localize(self.served, "", self.cache, self.view, obs["images"])
+                if found.cache is None:
+                    raise retargeting.refusal(found.estimate)
+                self.path, self.estimate = found.cache.path, found.estimate
         return super().act(obs)
 
 
@@ -183,9 +194,7 @@ def write_demos(folder: Path, demos: dict[str, tuple[Episode, dict]], tasks) -> 
 
 def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: range, seed: int, replan: int,
               bar, serve_flags: tuple[str, ...] = ()) -> list[dict]:
-    from rtc_bench import serve
-
-    proc, url = serve(ckpt, *serve_flags)
+    proc, url = start_server(["--ckpt", str(ckpt), "--torch-threads", "1", *serve_flags], timeout=300, echo=False)
     rows = []
     try:
         for suite in dict.fromkeys(s for s, _ in tasks):
@@ -200,8 +209,7 @@ def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: rang
                              "unplaceable": r["unplaceable"]})
             bar.update(len(trials) * len(ids))
     finally:
-        proc.terminate()
-        proc.wait(30)
+        stop_server(proc)
     return rows
 
 

@@ -16,9 +16,9 @@ its first close) is from the expert's close: what copying the demo would score (
 Three conditions: held-out tasks with their own demo, held-out tasks with the other held-out task of the suite's
 demo and prompt (diagnose.py --swap), seen tasks with their own demo. Demos are bench/incontext/run.sh's `demos`.
 
-    python bench/incontext/grasp_proxy.py --ckpt checkpoints/default --demos runs/grasp_proxy/demos --out p.json
-    python bench/incontext/grasp_proxy.py --ckpt checkpoints/default --random ...   # untrained weights, same config
-    python bench/incontext/grasp_proxy.py --tables p.json                           # the tables again
+    python -m bench.incontext.grasp_proxy --ckpt checkpoints/default --demos runs/grasp_proxy/demos --out p.json
+    python -m bench.incontext.grasp_proxy --ckpt checkpoints/default --random ...   # untrained weights, same config
+    python -m bench.incontext.grasp_proxy --tables p.json                           # the tables again
 
 The policy runs in-process (one torch thread) behind the server's own preparation: parse_episode /
 parse_observation with the metadata contextflow-serve would publish, then encode_demo / sample_actions, noise from

@@ -2,7 +2,7 @@
 the simulator put it, on the held-out tasks' first frames. No rollouts: a reset per trial, so a lever of the
 localizer is measured in minutes before the served benchmark (displacement.py) spends an hour on it.
 
-    python bench/incontext/localize_proxy.py --distances 5 10 15 --first-init 20 --seed 11 \\
+    python -m bench.incontext.localize_proxy --distances 5 10 15 --first-init 20 --seed 11 \\
         --variant "7 px: OBJECT_RADIUS_M=0.035" --variant "no twin rule: STATIC_WEIGHT=0"
 
 Each trial moves the task's object (`--move target`) or destination by the distance in a seeded direction, as
@@ -13,29 +13,26 @@ one more column (the current code is always the first); every variant sees the s
 `--calib-seed` (sim_clients/calibration.py, as contextflow-eval --calib-noise), while the images come from the true
 camera:
 
-    python bench/incontext/localize_proxy.py --distances 10 --calib-noise 0 0 --calib-noise 1 1 --calib-noise 2 2 \
+    python -m bench.incontext.localize_proxy --distances 10 --calib-noise 0 0 --calib-noise 1 1 --calib-noise 2 2 \
         --calib-noise 4 4 --variant "refine: REFINE_RADIUS_M=0.06"
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from bench.incontext.displacement import IMAGE_SIZE, RENDER_SIZE, record_demos
+from bench.incontext.replay_baseline import HELD_OUT
 from contextflow.datasets import task_key
 from contextflow.retarget import localize
 from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients import calibration
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.sims import get_sim
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from displacement import IMAGE_SIZE, RENDER_SIZE, record_demos  # noqa: E402
-from replay_baseline import HELD_OUT  # noqa: E402
 
 WITHIN_M = 0.02
 

@@ -3,7 +3,7 @@ the task's demo and given the demo of the *other* held-out task of the suite. A 
 closer with the right one; text-only cannot tell them apart. Runs through contextflow-serve and the client, like the
 sim evaluation, so the server's demo preparation is what is measured.
 
-    python bench/incontext/offline.py runs/incontext      # -> OUT/offline.json (report.py adds it as a table)
+    python -m bench.incontext.offline runs/incontext      # -> OUT/offline.json (report.py adds it as a table)
 
 Inputs: OUT/ckpt/<variant>/, OUT/demos/<suite>/*.npz (the eval demos), OUT/heldout/<suite>/*.npz (other expert
 episodes of the held-out tasks). The error is the mean absolute difference over the chunk's first `--horizon` actions

@@ -1,7 +1,7 @@
 """The paper's expanded table (its eight unseen tasks) from displacement.py's results: per task, success of the
 scripted expert, the prior alone and the served model with nothing moved and with the task's object moved 10 cm.
 
-    python bench/incontext/paper_table.py docs/displacement/displacement.json \\
+    python -m bench.incontext.paper_table docs/displacement/displacement.json \\
         docs/displacement/paper_tasks/displacement.json
 
 Each result file is one displacement.py --out folder's displacement.json; a (task, distance, method) found in
@@ -14,12 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path[:0] = [str(HERE)]
-from plot_sessions import wilson  # noqa: E402
+from bench.incontext.plot_sessions import wilson
 
 METHODS = {"expert": "expert", "prior": "prior", "model --retarget localize": "model"}
 DISTANCES = (0.0, 10.0)

@@ -2,7 +2,7 @@
 checkpoint each session): docs/curve_sessions.csv -> docs/curve.png, with 95% Wilson intervals, since 40-80
 trials per point leave a wide band.
 
-    python bench/incontext/plot_sessions.py docs/curve_sessions.csv docs/curve.png \
+    python -m bench.incontext.plot_sessions docs/curve_sessions.csv docs/curve.png \
         --reference "no model: demo tracked, held-out (85%)=85"     # replay_baseline.py's figure, as a line
 
 CSV columns: session, step (within the session's run), samples (cumulative over all sessions), heldout_wins,

@@ -15,7 +15,7 @@ same trials contextflow-eval runs (the suite's init states 0..N-1, the same demo
 
 After the demo's last step both hold the hand still with the demo's last gripper command.
 
-    python bench/incontext/replay_baseline.py --demos runs/evaldemos/demos --trials 20 --out runs/replay.json
+    python -m bench.incontext.replay_baseline --demos runs/evaldemos/demos --trials 20 --out runs/replay.json
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 (unseen) and seen tasks, success against training samples (the `curve` stage), the offline action error
 (offline.py), the wall time of each stage, the final loss.
 
-    python bench/incontext/report.py runs/incontext [--md runs/incontext/report.md] [--png docs/results.png]
+    python -m bench.incontext.report runs/incontext [--md runs/incontext/report.md] [--png docs/results.png]
 """
 
 from __future__ import annotations

@@ -89,14 +89,9 @@ eval_ckpt() {  # eval_ckpt CKPT EVAL_OUT TRIALS SEEN_TRIALS: a server on CKPT (p
   # then the eval client on the held-out tasks (and SEEN_TRIALS per sampled seen task) against it
   local ckpt=$1 dest=$2 trials=$3 seen_trials=$4
   local name=${dest#"$OUT/"}; name=${name//\//_}
-  local log="$OUT/logs/serve_$name.log"
-  "$BIN/contextflow-serve" --ckpt "$ckpt" --port 0 --torch-threads 1 > "$log" 2>&1 &
-  local pid=$!
-  local url=""
-  for _ in $(seq 300); do
-    url=$(grep -o 'listening on ws://[^ ]*' "$log" | head -1 | cut -d' ' -f3 || true); [[ -n $url ]] && break; sleep 1
-  done
-  [[ -n $url ]] || { echo "server for $ckpt did not start: $log" >&2; kill $pid; return 1; }
+  local log="$OUT/logs/serve_$name.log" pid url
+  read -r pid url < <("$BIN/python" -m contextflow.server.launch --log "$log" --timeout 300 -- --ckpt "$ckpt" \
+    --torch-threads 1) || { echo "server for $ckpt did not start: $log" >&2; return 1; }
   for suite in libero_object libero_spatial; do
     timed "${name}_$suite" "$BIN/contextflow-eval" --server "$url" --suite "$suite" --tasks ${UNSEEN[$suite]} \
       --trials "$trials" --seed "$SEED" --demo-from "$DEMOS/$suite" --out "$dest/unseen_$suite" \
@@ -108,7 +103,8 @@ eval_ckpt() {  # eval_ckpt CKPT EVAL_OUT TRIALS SEEN_TRIALS: a server on CKPT (p
         > "$OUT/logs/${name}_seen_$suite.log" 2>&1
     fi
   done
-  kill $pid; wait $pid 2>/dev/null || true
+  kill $pid  # the launcher's child, not this shell's: wait for it to exit (at most 30 s)
+  for _ in $(seq 150); do kill -0 $pid 2>/dev/null || break; sleep 0.2; done
 }
 eval_variant() {
   local seen=0
@@ -135,8 +131,8 @@ for stage in $STAGES; do
     variants) parallel variant $VARIANTS ;;  # train then evaluate each: the first results come early
     ckpt) eval_ckpt "$CKPT" "$OUT/eval_ckpt" "$TRIALS" "$SEEN_TRIALS" ;;
     curve) parallel curve_step ${CURVE_STEPS:-$(cd "$OUT/ckpt/$CURVE_VARIANT/checkpoints" && ls -d step_*)} ;;
-    offline) timed offline "$BIN/python" bench/incontext/offline.py "$OUT" > "$OUT/logs/offline.log" 2>&1 ;;
-    report) "$BIN/python" bench/incontext/report.py "$OUT" ;;
+    offline) timed offline "$BIN/python" -m bench.incontext.offline "$OUT" > "$OUT/logs/offline.log" 2>&1 ;;
+    report) "$BIN/python" -m bench.incontext.report "$OUT" ;;
     bundle) bundle ;;
     *) echo "unknown stage $stage (collect demos train eval variants ckpt curve offline report bundle)" >&2; exit 2 ;;
   esac

@@ -3,7 +3,7 @@ suite's demo (frames, states, actions) under its own prompt, so that `contextflo
 the right task string with the wrong demonstration. Success that stays up says the policy goes by the prompt and the
 scene; success that falls says it goes by the demo.
 
-    python bench/incontext/swap_demos.py --demos runs/s17d/demos --out runs/s18d/demos_swapped
+    python -m bench.incontext.swap_demos --demos runs/s17d/demos --out runs/s18d/demos_swapped
 
 The pairs are the paper's four held-out tasks: milk <-> tomato sauce (LIBERO-Object), the bowl next to the plate
 <-> the bowl on the cookie box (LIBERO-Spatial). Demos are bench/incontext/run.sh's `demos` folders (Episode .npz).
