@@ -44,28 +44,34 @@ def run(env, actions: np.ndarray, trial: int) -> bool:
 
 
 def configs_of(which: list[str]) -> list[str]:
-    splits = load_splits()["pick_place"]
+    """Configuration names from names, `seen` / `unseen` (pick_place's), or SUITE:seen / SUITE:unseen."""
+    splits = load_splits()
     out = []
     for w in which:
-        out += splits[w] if w in ("seen", "unseen") else [w]
+        suite, _, part = w.rpartition(":") if ":" in w else ("pick_place", "", w)
+        out += splits[suite][part] if part in ("seen", "unseen") else [w]
     return out
 
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__)
-    p.add_argument("--configs", nargs="+", default=["unseen"], help="pick_place configurations, or seen / unseen")
+    p.add_argument("--configs", nargs="+", default=["unseen"],
+                   help="configurations, or seen / unseen (pick_place's), or SUITE:seen / SUITE:unseen")
     p.add_argument("--trials", type=int, default=10)
     p.add_argument("--first-trial", type=int, default=100, help="trials run on layouts FIRST..FIRST+N-1")
     p.add_argument("--demo-layout", type=int, default=0)
     p.add_argument("--seed", type=int, default=5, help="the driver's layout seed and the expert's noise")
+    p.add_argument("--methods", nargs="*", choices=METHODS, default=list(METHODS),
+                   help="which rollouts to run (none: the localizer's estimates and confidence alone)")
+    p.add_argument("--image", type=int, default=IMAGE, help="px of the top camera's square image the localizer reads")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     kin, rows = Kinematics(), []
     configs = configs_of(args.configs)
     bar = tqdm(total=len(configs) * args.trials, desc="aloha retarget", unit="trial", dynamic_ncols=True)
     for name in configs:
-        env = make_aloha_env(name, image_size=(IMAGE, IMAGE), cameras=("top",), seed=args.seed)
+        env = make_aloha_env(name, image_size=(args.image, args.image), cameras=("top",), seed=args.seed)
         env.reset(args.demo_layout)
         expert = make_aloha_expert(env.task)
         expert.reset(env, np.random.default_rng(args.seed))
@@ -77,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
         demo_ok, last = env.success(), env.render("top")
         actions = np.array(actions, np.float64)
         grasp, release = grasp_points(actions, LAYOUT, kin)
-        view = DemoView("top", Camera(env.calibration()["top"], (IMAGE, IMAGE)), first, grasp, release, last)
+        view = DemoView("top", Camera(env.calibration()["top"], (args.image, args.image)), first, grasp, release, last)
         for trial in range(args.first_trial, args.first_trial + args.trials):
             env.reset(trial)
             now = env.labels()
@@ -89,9 +95,14 @@ def main(argv: list[str] | None = None) -> None:
             row = {"config": name, "trial": trial, "demo_success": bool(demo_ok),
                    "true_object_m": truth["target_pos"].round(4).tolist(),
                    "found_object_m": np.round(found.d_obj, 4).tolist(),
-                   "replay": run(env, actions, trial)}
+                   "true_destination_m": truth["destination_pos"].round(4).tolist(),
+                   "found_destination_m": np.round(found.d_dest, 4).tolist(),
+                   "confidence": found.confidence()}
+            if "replay" in args.methods:
+                row["replay"] = run(env, actions, trial)
             for method, (d_obj, d_dest) in moves.items():
-                row[method] = run(env, retarget_joints(actions, LAYOUT, kin, d_obj, d_dest).actions, trial)
+                if method in args.methods:
+                    row[method] = run(env, retarget_joints(actions, LAYOUT, kin, d_obj, d_dest).actions, trial)
             rows.append(row)
             bar.update(1)
         env.close()
@@ -99,12 +110,13 @@ def main(argv: list[str] | None = None) -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"command": " ".join(["python bench/aloha_retarget.py", *sys.argv[1:]]),
                                     "rows": rows}, indent=1) + "\n")
-    print("| configuration | " + " | ".join(METHODS) + " | localizer error (median cm) |")
-    print("|---|" + "---|" * (len(METHODS) + 1))
+    methods = [m for m in METHODS if m in args.methods]
+    print("| configuration | " + " | ".join(methods) + " | localizer error (median cm) |")
+    print("|---|" + "---|" * (len(methods) + 1))
     for name in [*configs, "pooled"]:
         sel = [r for r in rows if name in ("pooled", r["config"])]
         err = [np.linalg.norm(np.subtract(r["found_object_m"], r["true_object_m"])[:2]) * 100 for r in sel]
-        print(f"| {name} | " + " | ".join(f"{sum(r[m] for r in sel)}/{len(sel)}" for m in METHODS)
+        print(f"| {name} | " + " | ".join(f"{sum(r[m] for r in sel)}/{len(sel)}" for m in methods)
               + f" | {np.median(err):.1f} |")
 
 

@@ -20,12 +20,14 @@ the held-out trials at 20 per task (docs/RESULTS.md). Serving can move the path 
 Which state dims are the hand, its rotation and the fingers, which action dims move the hand and by how much, and
 over how many rows the prior tracks back, is the robot's layout (robots/layout.py), stored with the checkpoint
 (ModelConfig.robot): a model without one has no action prior. A joint-space robot (JointLayout: ALOHA's arms, absolute
-joint targets) aligns on its joints and grippers instead (radians, GRIPPER_WEIGHT per unit of gripper travel) and
+joint targets) aligns on where its grippers are (each arm's gripper frame from its joints by the robot's kinematics,
+and the grippers' opening, GRIPPER_WEIGHT_M per unit of travel) and
 needs no tracking back: a joint target already is where the demo's path is.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ..robots import JointLayout, Layout, RobotLayout
@@ -33,7 +35,7 @@ from ..robots import JointLayout, Layout, RobotLayout
 ACTION_PRIORS = ("none", "demo_path", "demo_track")  # ModelConfig.action_prior
 FINGER_WEIGHT = 2.0  # a finger's travel (~4 cm) outweighs a few cm of hand position: the phase decides first
 ROT_WEIGHT_M = 0.1  # metres per radian of the hand's rotation: a demo that turns the hand in place is not skipped
-GRIPPER_WEIGHT = 1.0  # joint robots: a gripper's full travel (0..1) counts as a radian of joint motion
+GRIPPER_WEIGHT_M = 0.08  # joint robots: a gripper's full travel (0..1) counts as 8 cm (as FINGER_WEIGHT's ~4 cm x 2)
 
 
 def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
@@ -48,18 +50,38 @@ def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:
     return eye + s * cross + (1 - c) * cross @ cross
 
 
+def _rotation_cost(relative: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] relative rotations -> the squared cost of their angle, ROT_WEIGHT_M metres per radian (by the
+    angle itself: an axis-angle's wrap at pi does not matter)."""
+    cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
+    return 2 * (1 - cos) * ROT_WEIGHT_M ** 2  # ~ (angle * ROT_WEIGHT_M)^2 for small angles
+
+
+def _gripper_frames(rows: torch.Tensor, layout: JointLayout) -> torch.Tensor:
+    """[..., K] joint rows in align_dims order -> [..., arms, 4, 4]: each arm's gripper frame by the robot's forward
+    kinematics. Joint angles say the pose ambiguously (near the wrist's singularity its two roll joints trade off,
+    and MuJoCo's soft limits let a demo's rolls pass +-pi where a rollout's stop at it), so a joint robot is aligned
+    on where its grippers are."""
+    from ..retarget.joints import kinematics_of
+
+    state = np.zeros((*rows.shape[:-1], layout.state_dim))
+    state[..., list(layout.align_dims)] = rows.double().cpu().numpy()
+    return torch.from_numpy(kinematics_of(layout.name).fk(state)).to(rows.device, torch.float32)
+
+
 def _squared_distance(rows: torch.Tensor, now: torch.Tensor, layout: Layout | None) -> torch.Tensor:
     """[B, N]: each path row's squared distance from the robot now (see `align`)."""
     if isinstance(layout, JointLayout):
-        weight = torch.ones(rows.shape[-1], device=rows.device)
-        weight[list(layout.gripper_columns)] = GRIPPER_WEIGHT
-        return (((rows - now[:, None]) * weight) ** 2).sum(-1)
+        frames, here = _gripper_frames(rows, layout), _gripper_frames(now, layout)[:, None]  # [B, N | 1, arms, 4, 4]
+        pos = ((frames[..., :3, 3] - here[..., :3, 3]) ** 2).sum(-1)
+        rot = _rotation_cost(frames[..., :3, :3].transpose(-1, -2) @ here[..., :3, :3])
+        g = list(layout.gripper_columns)
+        grippers = (((rows[..., g] - now[:, None, g]) * GRIPPER_WEIGHT_M) ** 2).sum(-1)
+        return (pos + rot).sum(-1) + grippers
     pos = ((rows[..., :3] - now[:, None, :3]) ** 2).sum(-1)
     fingers = (((rows[..., 6:] - now[:, None, 6:]) * FINGER_WEIGHT) ** 2).sum(-1)
     relative = _rotation(rows[..., 3:6]).transpose(-1, -2) @ _rotation(now[:, 3:6])[:, None]
-    cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
-    rot = 2 * (1 - cos) * ROT_WEIGHT_M ** 2  # ~ (angle * ROT_WEIGHT_M)^2 for small angles
-    return pos + fingers + rot
+    return pos + fingers + _rotation_cost(relative)
 
 
 def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0, layout: Layout | None = None) -> torch.Tensor:
@@ -67,7 +89,8 @@ def align(rows: torch.Tensor, now: torch.Tensor, dwell_m: float = 0.0, layout: L
     path order (a hand layout's: columns 0-2 the hand's position, 3-5 its axis-angle, 6 on the fingers; rows past
     the demo's end are +inf) -> long [B] (the first of ties). Distance: the hand's position (metres), its rotation
     (the angle between the two, ROT_WEIGHT_M metres per radian, so the axis-angle's wrap at pi does not matter) and
-    the fingers (FINGER_WEIGHT); for a JointLayout the joints (radians) and the grippers (GRIPPER_WEIGHT). With
+    the fingers (FINGER_WEIGHT); for a JointLayout each arm's gripper frame so (`_gripper_poses`) and the grippers'
+    opening (GRIPPER_WEIGHT_M). With
     `dwell_m` > 0 the answer moves on from the nearest row through the run of rows that follow it within dwell_m of
     the same distance: where the demo held still (the fingers closing on an object) every such row fits the robot
     equally, and the first of them would replay the wait for ever."""

@@ -75,13 +75,17 @@ def retarget_joints(actions: np.ndarray, layout: JointLayout, kinematics, d_obj:
     out = actions.copy()
     pos_err, rot_err = 0.0, 0.0
     joints = list(arm.joints)
+    change = np.zeros(len(joints))  # the last moved row's joint change: the next row's moves nearly as much
     for t in range(len(actions)):
         if not np.any(shift[t]):
             continue  # unmoved rows keep the demo's joints exactly
         goal = targets[t].copy()
         goal[:3, 3] += shift[t]
-        found = kinematics.ik(goal[None], actions[t], arms=(name,))  # seeded with the demo's own row: its branch
+        seed = actions[t].copy()
+        seed[joints] += change  # the demo's own row (its branch) moved as the last one was: a few IK steps away
+        found = kinematics.ik(goal[None], seed, arms=(name,))
         out[t, joints] = found.state[joints]
+        change = out[t, joints] - actions[t, joints]
         pos_err, rot_err = max(pos_err, float(found.position_error_m.max())), max(rot_err,
                                                                                  float(found.rotation_error_deg.max()))
     moved_states = None
