@@ -95,6 +95,9 @@ def run_chain(recipes: dict, name: str, out: Path, smoke: bool, extra: list[str]
     `trained`; -> the servable checkpoint folder out/name."""
     from contextflow.train.trainer import SERVABLE
 
+    final, ckpt = out / name, target(recipes, name)
+    if ckpt["run"] == name:  # the servable copy would replace the run it copies from
+        raise SystemExit(f"recipes/run.py: checkpoint {name!r} has the name of its run: rename one")
     for run in chain(recipes, name):
         spec, folder = recipes["runs"][run], out / run
         argv = train_argv(recipes, run, out, smoke, extra)
@@ -111,7 +114,6 @@ def run_chain(recipes: dict, name: str, out: Path, smoke: bool, extra: list[str]
             raise SystemExit(f"recipes/run.py: run {run} failed")
         done.write_text(json.dumps({"argv": argv}, indent=1))
         trained.add(run)
-    final, ckpt = out / name, target(recipes, name)
     shutil.rmtree(final, ignore_errors=True)
     final.mkdir(parents=True)
     for f in (*SERVABLE, "loss.csv"):

@@ -1,8 +1,8 @@
 """A joint-space demo moved to where its objects are now (ALOHA): the arm that grasps is found from the demo's
 gripper commands, its gripper path (forward kinematics of each action's joint targets) is shifted row by row by
 retarget/segments.py's schedule (approach and grasp with the object, carry and place with the destination), and
-turned back into joint targets by inverse kinematics, each row seeded with the demo's own joints there. The other arm and both
-grippers keep the demo's commands.
+turned back into joint targets by inverse kinematics, each row seeded with the demo's own joints there. Another arm
+that moves goes with what it works on (`_shifts`); one that holds still, and both grippers, keep the demo's commands.
 """
 
 from __future__ import annotations
@@ -20,10 +20,11 @@ from .segments import phase_rows, shift_schedule
 class MovedJoints:
     actions: np.ndarray  # [T, action_dim] the demo's joint targets, the moving arm's moved
     arm: str | None  # the arm that grasps (None: the demo never closes a gripper; nothing moved)
-    shift: np.ndarray  # [T, 3] how far each row's gripper target moved (metres)
+    shift: np.ndarray  # [T, 3] how far each row of the grasping arm's gripper target moved (metres)
     ik_error_m: float  # the largest distance of a moved gripper frame from its target
     ik_error_deg: float
     states: np.ndarray | None = None  # [T, D] the demo's states moved alike, when given
+    moved_arms: tuple[str, ...] = ()  # every arm that moved: the grasping one first
 
 
 _LOCAL = threading.local()
@@ -56,6 +57,37 @@ def grasping_arm(actions: np.ndarray, layout: JointLayout) -> str | None:
     return min(first, key=first.get) if first else None
 
 
+MOVES_M = 0.02  # an arm whose gripper frame never gets this far from where it starts holds still: it stays
+
+
+def _shifts(actions: np.ndarray, frames: np.ndarray, layout: JointLayout, primary: str, d_obj: np.ndarray,
+            d_dest: np.ndarray) -> dict[str, np.ndarray]:
+    """{arm: [T, 3] shift of its gripper target per row}: the grasping arm's by the pick-and-place schedule; every other
+    arm that moves, whole (ramped in before it gets low), by what it works on: the object or the destination,
+    whichever is nearer where it gets lowest, and the object where the grasping arm never lets go (uncap: the cap
+    hand works on the pen the other holds; put-in-box: the lid hand on the box)."""
+    n, names = len(actions), [a.name for a in layout.arms]
+    p = names.index(primary)
+    shut = gripping(actions, layout, layout.arm(primary))
+    out = {primary: shift_schedule(n, phase_rows(frames[:, p, 2, 3], shut, n), d_obj, d_dest)}
+    close = int(np.flatnonzero(shut)[0])
+    opened = np.flatnonzero(~shut[close:])
+    grasp = frames[close, p, :2, 3]
+    release = frames[close + int(opened[0]), p, :2, 3] if len(opened) else None  # None: it holds on to the end
+    for a, arm in enumerate(layout.arms):
+        pos = frames[:, a, :3, 3]
+        if arm.name == primary or np.linalg.norm(pos - pos[0], axis=1).max() < MOVES_M:
+            continue
+        low = int(np.argmin(pos[:, 2]))
+        near_object = release is None or np.linalg.norm(pos[low, :2] - grasp) <= np.linalg.norm(pos[low, :2] - release)
+        d = d_obj if near_object else d_dest
+        own = gripping(actions, layout, arm)
+        if not own.any():  # it pushes or presses: its lowest point is where it acts
+            own = np.arange(n) >= low
+        out[arm.name] = shift_schedule(n, phase_rows(pos[:, 2], own, n), d, d)
+    return out
+
+
 def retarget_joints(actions: np.ndarray, layout: JointLayout, kinematics, d_obj: np.ndarray,
                     d_dest: np.ndarray, states: np.ndarray | None = None) -> MovedJoints:
     """`actions` [T, D] (absolute joint targets of a robot of `layout`) moved by how far the demo's object (d_obj) and
@@ -64,35 +96,34 @@ def retarget_joints(actions: np.ndarray, layout: JointLayout, kinematics, d_obj:
     by the same joint change as that row's action (the state trails its target by a step or two; one IK a row)."""
     actions = np.asarray(actions, np.float64)
     name = grasping_arm(actions, layout)
+    moved_states = None if states is None else np.asarray(states, np.float64).copy()
     if name is None:
-        return MovedJoints(actions.copy(), None, np.zeros((len(actions), 3)), 0.0, 0.0,
-                           None if states is None else np.asarray(states, np.float64).copy())
-    arm = layout.arm(name)
-    a = [x.name for x in layout.arms].index(name)
-    targets = kinematics.fk(actions)[:, a]  # [T, 4, 4] where each row commands the gripper frame
-    shut = gripping(actions, layout, arm)
-    shift = shift_schedule(len(actions), phase_rows(targets[:, 2, 3], shut, len(actions)), d_obj, d_dest)
+        return MovedJoints(actions.copy(), None, np.zeros((len(actions), 3)), 0.0, 0.0, moved_states)
+    frames = kinematics.fk(actions)  # [T, arms, 4, 4] where each row commands the gripper frames
+    shifts = _shifts(actions, frames, layout, name, d_obj, d_dest)
     out = actions.copy()
     pos_err, rot_err = 0.0, 0.0
-    joints = list(arm.joints)
-    change = np.zeros(len(joints))  # the last moved row's joint change: the next row's moves nearly as much
-    for t in range(len(actions)):
-        if not np.any(shift[t]):
-            continue  # unmoved rows keep the demo's joints exactly
-        goal = targets[t].copy()
-        goal[:3, 3] += shift[t]
-        seed = actions[t].copy()
-        seed[joints] += change  # the demo's own row (its branch) moved as the last one was: a few IK steps away
-        found = kinematics.ik(goal[None], seed, arms=(name,))
-        out[t, joints] = found.state[joints]
-        change = out[t, joints] - actions[t, joints]
-        pos_err, rot_err = max(pos_err, float(found.position_error_m.max())), max(rot_err,
-                                                                                 float(found.rotation_error_deg.max()))
-    moved_states = None
-    if states is not None:
-        moved_states = np.asarray(states, np.float64).copy()
-        moved_states[:, joints] += out[:, joints] - actions[:, joints]
-    return MovedJoints(out, name, shift.astype(np.float64), pos_err, rot_err, moved_states)
+    for a, arm in enumerate(layout.arms):
+        if arm.name not in shifts:
+            continue
+        shift, joints = shifts[arm.name], list(arm.joints)
+        change = np.zeros(len(joints))  # the last moved row's joint change: the next row's moves nearly as much
+        for t in range(len(actions)):
+            if not np.any(shift[t]):
+                continue  # unmoved rows keep the demo's joints exactly
+            goal = frames[t, a].copy()
+            goal[:3, 3] += shift[t]
+            seed = out[t].copy()
+            seed[joints] += change  # the demo's own row (its branch) moved as the last one was: a few IK steps away
+            found = kinematics.ik(goal[None], seed, arms=(arm.name,))
+            out[t, joints] = found.state[joints]
+            change = out[t, joints] - actions[t, joints]
+            pos_err = max(pos_err, float(found.position_error_m.max()))
+            rot_err = max(rot_err, float(found.rotation_error_deg.max()))
+        if moved_states is not None:
+            moved_states[:, joints] += out[:, joints] - actions[:, joints]
+    return MovedJoints(out, name, shifts[name].astype(np.float64), pos_err, rot_err, moved_states,
+                       tuple(shifts))
 
 
 def grasp_points(actions: np.ndarray, layout: JointLayout, kinematics) -> tuple[np.ndarray, np.ndarray] | None:

@@ -215,6 +215,7 @@ class EvalConfig:
     move: Move | None = None
     calib_noise: tuple[float, float] | None = None  # the demo's calibration declared off by (DEG, CM), seeded
     policy: str = "server"  # what acts: the served policy, or the expert / the demo replayed open loop (POLICIES)
+    demo_task: str | None = None  # a control: every task's demo recorded by the expert on this task instead
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -253,7 +254,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                "trials": c.trials, "prompt_override": c.prompt, "executor": c.executor, "latency_ms": c.latency_ms,
                "control_hz": control_hz,
                "rtc_jacobian": c.rtc_jacobian, "move": describe_move(c.move),
-               "calib_noise": list(c.calib_noise) if c.calib_noise else None,
+               "calib_noise": list(c.calib_noise) if c.calib_noise else None, "demo_task": c.demo_task,
                "rtc": "rtc" in (served.get("features") or []),
                "metadata": {k: v for k, v in served.items() if k in ("preset", "cameras", "image_size",
                                                                             "state_dim", "action_dim",
@@ -270,7 +271,13 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                 raise ValueError(f"the served model has state/action dims {meta.state_dim}/{meta.action_dim}; "
                                  f"{c.sim} has {env.state_dim}/{env.action_dim}")
             matches = demos.get(task_key(env.prompt), [])
-            if matches:
+            if c.demo_task is not None:  # a control: another task's demo (another hand, another object)
+                other = spec.make_env(suite, c.demo_task, image_size, render=True, cameras=cameras, seed=c.seed,
+                                      render_size=c.render_size, fast_render=c.fast_render)
+                demo, index = expert_demo(spec, other, c.first_trial + c.trials, c.seed, c.demo_task)
+                demo, demo_source = calibrated(demo, other), f"control: {c.demo_task}'s expert, episode {index}"
+                other.close()
+            elif matches:
                 demo, demo_source = matches[0], f"from {Path(c.demo_from).name}"
             else:
                 if c.demo_from:
@@ -401,6 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calib-noise", type=float, nargs=2, metavar=("DEG", "CM"), help="declare the demo's camera "
                    "calibration off by DEG degrees and CM cm (one consistent error per task, seeded by --seed; the "
                    "images stay the true camera's): what a lab's calibration error costs the retargeting")
+    p.add_argument("--demo-task", help="a control: every trial gets the demo the expert records on this task (id as "
+                   "--tasks takes it) instead of its own: the other hand's, another object's; does the policy follow "
+                   "the demo or the task?")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -418,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
                             first_trial=args.first_trial, prompt=args.prompt, progress=not args.no_progress,
                             executor=args.executor, latency_ms=args.latency_ms, control_hz=args.control_hz,
                             rtc_jacobian=args.rtc_jacobian, move=move_from_args(args, args.seed),
-                            calib_noise=tuple(args.calib_noise) if args.calib_noise else None, policy=args.policy))
+                            calib_noise=tuple(args.calib_noise) if args.calib_noise else None, policy=args.policy,
+                            demo_task=args.demo_task))
     except (ValueError, FileNotFoundError) as exc:
         print(f"contextflow-eval: {exc}", file=sys.stderr)
         return 2

@@ -106,3 +106,33 @@ def test_the_models_joint_path_moves_the_grasping_arm_by_the_objects_move_and_ke
     right = [LAYOUT.align_dims.index(d) for d in LAYOUT.arm("right").joints]
     np.testing.assert_allclose(moved[grasp, right] - actions[grasp, 7:13], moved_actions[grasp, 7:13]
                                - actions[grasp, 7:13], atol=1e-5)  # the state moved by the action's joint change
+
+
+@pytest.mark.parametrize("config, other, works_on", [("uncap/blue_pen/left", "right", "object"),
+                                                      ("put_in_box/white_egg/right", "left", "destination")])
+def test_the_other_arm_moves_with_what_it_works_on(config, other, works_on):
+    """Two-handed demos: the arm that grasps first moves as in pick-and-place; the other arm, which moves too, goes
+    whole with what it works on (uncap: the cap hand with the pen; put-in-box: the lid hand with the box), each of
+    its rows at the demo's own row's pose moved (IK within a millimetre where it acts: its lowest row)."""
+    from contextflow.retarget.joints import retarget_joints
+    from contextflow.sim_clients.aloha import make_aloha_env
+    from contextflow.sim_clients.aloha_expert import make_aloha_expert
+
+    env = make_aloha_env(config, image_size=(64, 64), cameras=("top",), seed=5)
+    env.reset(0)
+    expert = make_aloha_expert(env.task)
+    expert.reset(env, np.random.default_rng(5))
+    actions = []
+    while not env.done():
+        actions.append(expert.act(env))
+        env.step(actions[-1])
+    env.close()
+    actions, kin = np.array(actions, np.float64), Kinematics()
+    d_obj, d_dest = np.array([0.03, -0.02, 0.0]), np.array([-0.02, 0.04, 0.0])
+    moved = retarget_joints(actions, LAYOUT, kin, d_obj, d_dest)
+    a = [x.name for x in LAYOUT.arms].index(other)
+    before, after = kin.fk(actions)[:, a, :3, 3], kin.fk(moved.actions)[:, a, :3, 3]
+    low = int(np.argmin(before[:, 2]))
+    np.testing.assert_allclose(after[low] - before[low], d_obj if works_on == "object" else d_dest, atol=1e-3)
+    assert set(moved.moved_arms) == {"left", "right"} and moved.ik_error_m < 2e-3
+    np.testing.assert_array_equal(moved.actions[:, LAYOUT.arm(other).gripper], actions[:, LAYOUT.arm(other).gripper])
