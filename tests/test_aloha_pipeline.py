@@ -98,11 +98,13 @@ def test_aloha_recipe_smoke_run_trains_on_the_committed_data(tmp_path):
     config = json.loads((final / "config.json").read_text())
     assert config["robot"] == json.loads(json.dumps(LAYOUT.to_dict())) and config["preset"] == "cpu"
     assert len(config["cameras"]) == 3
+    assert config["action_prior"] == "demo_track" and config["demo_actions"] == 400  # every 50 Hz step replayed
+    assert config["correction_scale"] == 0.0  # chosen on the tuning split: the prior alone
     split = json.loads((final / "split.json").read_text())
     splits = load_splits()
     assert split["unseen_rule"] == sorted(n for s in splits.values() for n in s["unseen"])
     assert split["seen_rule"] == sorted(n for s in splits.values() for n in s["seen"])
-    trained = json.loads((tmp_path / "aloha_scratch" / "split.json").read_text())
+    trained = json.loads((tmp_path / "aloha_prior" / "split.json").read_text())
     assert trained["unseen_tasks"] == [] and len(trained["seen_tasks"]) == len(split["seen_rule"])
 
 
