@@ -170,6 +170,7 @@ class AlohaEnv(SimEnv):
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.image_size[0])
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.image_size[1])
         self._renderer = None  # created on the first render, so state-only rollouts never open a GL context
+        self._film_renderer = None  # videos' (view): at their own size
 
         self.episode_index: int | None = None
         self.steps = 0
@@ -220,9 +221,10 @@ class AlohaEnv(SimEnv):
         return (self.end_on_success and self._success) or self.steps >= self.max_steps
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        for renderer in (self._renderer, self._film_renderer):
+            if renderer is not None:
+                renderer.close()
+        self._renderer = self._film_renderer = None
 
     # ---- beyond the interface: what experts and videos read ----
     def state(self) -> np.ndarray:
@@ -237,6 +239,21 @@ class AlohaEnv(SimEnv):
             self._renderer = mujoco.Renderer(self._physics.model.ptr, *self.image_size)
         self._renderer.update_scene(self._physics.data.ptr, camera=camera)
         return self._renderer.render().copy()
+
+    def view(self, size: int) -> dict[str, np.ndarray]:
+        """{camera: uint8 [size, size, 3]} for people (videos): each camera rendered at that size, not scaled up."""
+        import mujoco
+
+        model = self._physics.model
+        model.vis.global_.offheight = max(int(model.vis.global_.offheight), size)
+        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), size)
+        if self._film_renderer is None or self._film_renderer.height != size:
+            self._film_renderer = mujoco.Renderer(model.ptr, size, size)
+        out = {}
+        for cam in self.cameras:
+            self._film_renderer.update_scene(self._physics.data.ptr, camera=cam)
+            out[cam] = self._film_renderer.render().copy()
+        return out
 
     def calibration(self) -> dict[str, np.ndarray]:
         """The fixed cameras among `cameras` (the top and angle views; the wrist cameras move with the hands), each as

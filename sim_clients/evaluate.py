@@ -231,6 +231,13 @@ class EvalConfig:
             raise ValueError("--latency-ms must be >= 0 and --control-hz > 0")
 
 
+def _sheet_camera(env) -> str:
+    """The camera a contact sheet shows: the fixed one that sees the whole scene (ALOHA's top, LIBERO's agent
+    view), else the first."""
+    cams = tuple(env.cameras)
+    return next((c for c in ("top", "image", "agentview") if c in cams), cams[0])
+
+
 def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
     """Run `config`'s trials; -> the results (as results.json holds them), also written under config.out."""
     from tqdm import tqdm
@@ -304,7 +311,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
             agent = PolicyAgent(policy, replan_every=c.replan, mode=c.executor, realtime_hz=control_hz,
                                 seed_for=seed_for, rtc_jacobian=c.rtc_jacobian) if client else ReplayAgent(demo)
             expert = spec.make_expert(env) if c.policy == "expert" else None
-            trial_rows, unplaced = [], []
+            trial_rows, unplaced, sheet_rows = [], [], []
             for trial in range(c.first_trial, c.first_trial + c.trials):
                 current["trial"] = trial
                 started = time.perf_counter()
@@ -329,15 +336,20 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                                    **({"moved": env.moved.as_dict()} if getattr(env, "moved", None) else {}),
                                    **({"retarget": policy.retarget} if policy and policy.retarget else {})})
                 if c.video_dir is not None:
-                    from .video import side_by_side, write_mp4
+                    from .video import moments, side_by_side, write_mp4
 
                     frames = side_by_side(demo, rec.film, list(range(rec.steps)), tuple(env.cameras),
                                           (c.video_size, c.video_size), rec.success)
                     name = f"{suite}_{slug(task, 20)}_{slug(env.prompt, 60)}_trial{trial:03d}.mp4"
                     write_mp4(Path(c.video_dir) / name, frames, fps=spec.control_hz)
+                    sheet_rows.append((f"trial {trial}", moments(rec.film, _sheet_camera(env)), rec.success))
                 bar.update(1)
                 wins = sum(r["success"] for r in trial_rows)
                 bar.set_postfix(task=number, success=f"{wins}/{len(trial_rows)}")
+            if sheet_rows:
+                from .video import contact_sheet
+
+                contact_sheet(sheet_rows, Path(c.video_dir) / f"{suite}_{slug(task, 20)}_contact_sheet.png")
             wins, run = sum(r["success"] for r in trial_rows), len(trial_rows)
             diverged = sum("physics_error" in r for r in trial_rows)
             results["tasks"].append({"id": task, "task": env.prompt, "trials": run, "successes": wins,

@@ -1,4 +1,5 @@
-"""mp4 rollouts: the demo and the rollout side by side (cameras stacked), written with imageio-ffmpeg (H.264)."""
+"""mp4 rollouts: the demo and the rollout side by side (cameras stacked), written with imageio-ffmpeg (H.264); and a
+contact sheet per task (one row per trial, a few moments of it, framed by its outcome) as PNG."""
 
 from __future__ import annotations
 
@@ -61,4 +62,39 @@ def write_mp4(path: str | Path, frames: np.ndarray, fps: float) -> Path:
                             ffmpeg_log_level="error") as writer:
         for frame in frames:
             writer.append_data(frame)
+    return path
+
+
+SHEET_MOMENTS = 6  # frames per trial on a contact sheet, evenly spaced from the first step to the last
+
+
+def moments(film: dict[str, list[np.ndarray]], camera: str, n: int = SHEET_MOMENTS) -> list[np.ndarray]:
+    """n frames of one camera's film, evenly spaced over the trial (first and last included)."""
+    frames = film[camera]
+    return [frames[i] for i in np.linspace(0, len(frames) - 1, min(n, len(frames))).astype(int)]
+
+
+def contact_sheet(rows: list[tuple[str, list[np.ndarray], bool]], path: str | Path) -> Path:
+    """A PNG: one row per trial (its label, its moments left to right), each frame framed green for a success and
+    red for a failure; frames of one size (the film's)."""
+    import imageio.v2 as imageio
+    from PIL import Image, ImageDraw
+
+    h, w = rows[0][1][0].shape[:2]
+    n, pad, label_w = max(len(r[1]) for r in rows), 4, 150
+    sheet = np.full((len(rows) * (h + 2 * pad), label_w + n * (w + 2 * pad), 3), 255, np.uint8)
+    for i, (_, frames, success) in enumerate(rows):
+        y = i * (h + 2 * pad)
+        colour = (40, 180, 60) if success else (200, 40, 40)
+        for j, frame in enumerate(frames):
+            x = label_w + j * (w + 2 * pad)
+            sheet[y:y + h + 2 * pad, x:x + w + 2 * pad] = colour
+            sheet[y + pad:y + pad + h, x + pad:x + pad + w] = frame
+    image = Image.fromarray(sheet)
+    draw = ImageDraw.Draw(image)
+    for i, (label, _, success) in enumerate(rows):
+        draw.text((6, i * (h + 2 * pad) + h // 2), f"{label}\n{'success' if success else 'failure'}", fill=(0, 0, 0))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.imwrite(path, np.asarray(image))
     return path
