@@ -65,7 +65,9 @@ def test_every_checkpoint_has_a_recipe():
     assert folders == set(RECIPES["checkpoints"])
     for name in RECIPES["checkpoints"]:
         runs = recipe_run.chain(RECIPES, name)
-        assert runs[0] == "scratch" and RECIPES["runs"][runs[-1]]["record"] == f"checkpoints/{name}"
+        first = RECIPES["runs"][runs[0]]  # every chain starts from scratch: no parent, no --init
+        assert "parent" not in first and "--init" not in first["flags"], (name, runs[0])
+        assert RECIPES["runs"][runs[-1]]["record"] == f"checkpoints/{name}"
 
 
 def test_a_checkpoints_sampling_json_is_its_recipes():
