@@ -231,6 +231,18 @@ class EvalConfig:
             raise ValueError("--latency-ms must be >= 0 and --control-hz > 0")
 
 
+def _grasping_arm(spec: SimSpec, actions, key: str = "arm") -> dict:
+    """{key: the arm that closed its gripper on something first, by these commands (None: none did)} for a robot of
+    several arms (ALOHA): did the policy use the hand its demo used? {} for a one-armed robot."""
+    from ..retarget.joints import grasping_arm
+    from ..robots import JointLayout, get_robot
+
+    layout = get_robot(spec.robot_type).layout
+    if not isinstance(layout, JointLayout) or len(layout.arms) < 2 or not len(actions):
+        return {}
+    return {key: grasping_arm(np.asarray(actions), layout)}
+
+
 def _sheet_camera(env) -> str:
     """The camera a contact sheet shows: the fixed one that sees the whole scene (ALOHA's top, LIBERO's agent
     view), else the first."""
@@ -332,7 +344,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                     bar.update(1)
                     continue
                 trial_rows.append({"episode": trial, "success": rec.success, "steps": rec.steps,
-                                   "seconds": round(rec.seconds, 2), **stats(),
+                                   "seconds": round(rec.seconds, 2), **stats(), **_grasping_arm(spec, rec.actions),
                                    **({"moved": env.moved.as_dict()} if getattr(env, "moved", None) else {}),
                                    **({"retarget": policy.retarget} if policy and policy.retarget else {})})
                 if c.video_dir is not None:
@@ -356,7 +368,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
                                      "physics_errors": diverged,
                                      "success_rate": wins / max(run, 1),
                                      "mean_steps": float(np.mean([r["steps"] for r in trial_rows])) if run else 0.0,
-                                     "demo": demo_source,
+                                     "demo": demo_source, **_grasping_arm(spec, demo.actions, "demo_arm"),
                                      "execution": execution_summary(trial_rows) if client else None,
                                      "episodes": trial_rows, "unplaceable": unplaced})
             if client:
