@@ -128,3 +128,35 @@ def test_expert_and_open_loop_replay_need_no_server(tmp_path):
     with pytest.raises(subprocess.CalledProcessError):  # the served policy needs a server
         subprocess.run([sys.executable, "-m", "contextflow.sim_clients.evaluate", "--sim", "aloha", "--tasks", CONFIG],
                        check=True, capture_output=True, env=ENV, cwd=ROOT, timeout=120)
+
+
+def test_the_bundled_aloha_checkpoint_caches_a_three_camera_demo_in_160_tokens():
+    """The paper's demo block on ALOHA: three cameras x 32 image tokens, 32 state and 32 action tokens = 160, encoded
+    once per demo; what the served cache holds per demo (its KV and the prior's 400-row path, 238 KB in fp32; 251 KB
+    served) is what /metrics reports after one set_demo."""
+    import numpy as np
+
+    from contextflow.client import ContextFlowClient
+    from contextflow.model import load_checkpoint
+    from contextflow.protocol import Episode
+
+    ckpt = ROOT / "checkpoints" / "aloha"
+    policy = load_checkpoint(ckpt)
+    rng = np.random.default_rng(0)
+    images = {c: rng.integers(0, 256, (300, 64, 64, 3), dtype=np.uint8) for c in policy.config.cameras}
+    state = rng.normal(size=(300, 14)).astype(np.float32)  # a frame per step, as a robot records a demo
+    demo = Episode(images=images, state=state, actions=state.copy(), prompt="pick up the banana")
+    from contextflow.protocol import DemoSpec, subsample_episode
+
+    c = policy.config
+    cache = policy.encode_demo(subsample_episode(demo, DemoSpec(c.demo_frames, c.demo_states, c.demo_actions)).to_wire())
+    assert len(policy.config.cameras) == 3 and cache.kv.keys[0].shape[-2] == 160
+    server = ServerProcess(["--ckpt", str(ckpt), "--torch-threads", "1"])
+    try:
+        client = ContextFlowClient(server.url)
+        client.set_demo(demo)
+        served = server.metric("contextflow_demo_cache_bytes")  # beside the encoding: the localizer's demo frames
+        assert cache.nbytes <= served <= cache.nbytes + 32_000, (served, cache.nbytes)
+        client.close()
+    finally:
+        assert server.stop() == 0, server.log()[-3000:]
