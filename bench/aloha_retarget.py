@@ -3,7 +3,7 @@ object and the basket are now (retarget/joints.py) by the sim's true displacemen
 (retarget/localize.py on the top camera through its calibration). No model: what the demo alone, moved, is worth,
 against which a trained policy is judged.
 
-    python bench/aloha_retarget.py --configs unseen --trials 10 --first-trial 100 --seed 5 --out docs/aloha/retarget.json
+    python -m bench.aloha_retarget --configs unseen --trials 10 --first-trial 200 --seed 11 --out docs/aloha/retarget.json
 
 Each configuration's demo is the scripted expert's on layout `--demo-layout`; trial i runs on layout i of the
 configuration (sim_clients/aloha_suites.py seeds them; the object and the basket both move between layouts). The
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> None:
         env.close()
     bar.close()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"command": " ".join(["python bench/aloha_retarget.py", *sys.argv[1:]]),
+    args.out.write_text(json.dumps({"command": " ".join(["python -m bench.aloha_retarget", *sys.argv[1:]]),
                                     "rows": rows}, indent=1) + "\n")
     methods = [m for m in METHODS if m in args.methods]
     print("| configuration | " + " | ".join(methods) + " | localizer error (median cm) |")
