@@ -43,6 +43,20 @@ def run(env, actions: np.ndarray, trial: int) -> bool:
     return env.success()
 
 
+def park(env) -> None:
+    """Take the layout's target object off the table: where the layouts keep unused objects (under it, weightless)."""
+    from contextflow.sim_clients import aloha_scenes as scenes
+    from contextflow.sim_clients.aloha_suites import suite_items
+
+    physics, target = env.physics, env.layout.target
+    items = [scenes.joint_name(k) for k in suite_items(env.task.suite)]
+    kind = target.removesuffix("_joint")
+    named = physics.named
+    with physics.reset_context():
+        named.data.qpos[target][:3] = scenes.parked_position(items.index(target), 0.05)
+        named.model.body_gravcomp[kind] = 1.0
+
+
 def configs_of(which: list[str]) -> list[str]:
     """Configuration names from names, `seen` / `unseen` (pick_place's), or SUITE:seen / SUITE:unseen."""
     splits = load_splits()
@@ -64,9 +78,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=5, help="the driver's layout seed and the expert's noise")
     p.add_argument("--methods", nargs="*", choices=METHODS, default=list(METHODS),
                    help="which rollouts to run (none: the localizer's estimates and confidence alone)")
+    p.add_argument("--absent", action="store_true",
+                   help="the trial's target object taken off the table (parked under it) before the localizer looks: "
+                        "what the confidence says when the demo's object is not there (implies --methods none)")
     p.add_argument("--image", type=int, default=IMAGE, help="px of the top camera's square image the localizer reads")
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
+    if args.absent:
+        args.methods = []
     kin, rows = Kinematics(), []
     configs = configs_of(args.configs)
     bar = tqdm(total=len(configs) * args.trials, desc="aloha retarget", unit="trial", dynamic_ncols=True)
@@ -86,6 +105,8 @@ def main(argv: list[str] | None = None) -> None:
         view = DemoView("top", Camera(env.calibration()["top"], (args.image, args.image)), first, grasp, release, last)
         for trial in range(args.first_trial, args.first_trial + args.trials):
             env.reset(trial)
+            if args.absent:
+                park(env)
             now = env.labels()
             truth = {k: np.asarray(now[k], np.float64) - np.asarray(start[k], np.float64)
                      for k in ("target_pos", "destination_pos")}

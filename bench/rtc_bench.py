@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> list[dict]:
 
     sims = []
     if args.aloha_ckpt:
-        sims.append(("aloha", None, "transfer_cube", args.aloha_ckpt, args.aloha_demos, args.aloha_max_steps))
+        sims.append(("aloha", None, args.aloha_task, args.aloha_ckpt, args.aloha_demos, args.aloha_max_steps))
     if args.libero_ckpt:
         sims.append(("libero", args.libero_suite, str(args.libero_task), args.libero_ckpt, args.libero_demos,
                      args.libero_max_steps))
@@ -182,7 +182,9 @@ def markdown(rows: list[dict], args: argparse.Namespace) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--aloha-ckpt", help="checkpoint for ALOHA transfer-cube (state/actions 14, camera 'top')")
+    p.add_argument("--aloha-ckpt", help="checkpoint for ALOHA (state/actions 14; checkpoints/aloha: a suite configuration)")
+    p.add_argument("--aloha-task", default="transfer_cube", help="the ALOHA task or suite configuration, e.g. "
+                   "pick_place/banana/left (held out of checkpoints/aloha's training)")
     p.add_argument("--aloha-demos", help="demo folder for ALOHA (unset: the scripted expert records one)")
     p.add_argument("--libero-ckpt", default=str(ROOT / "checkpoints" / "default"), help="checkpoint for LIBERO "
                    "('' to skip)")

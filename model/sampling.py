@@ -22,6 +22,8 @@ defaults of model/rtc.py and no retargeting, exactly as before the file existed.
   place, its distance from the demo's position). Chosen on the confidence proxy's tuning split
   (bench/incontext/confidence_proxy.py, init states 0-19, move seed 7: no object present fell below 0.43; every
   removed object and emptied table was flagged, with 10% of present ones uncertain); docs/ROBOT.md §7.
+  localize_min_destination_score: the destination's floor where it differs (unset: localize_min_score): ALOHA's
+  basket, a large low tray seen from above, matches less well than a present object does (docs/aloha/README.md).
 - on_uncertain: "use" the estimate, "replay" the demo unmoved, or "refuse" the episode's chunks (error code
   `retarget_unsure`); on_not_found: "replay" or "refuse". The reply's `retarget` says which happened.
 - retarget_required: a demo sent without a calibration to a retargeting checkpoint is refused (`missing_field`
@@ -59,6 +61,7 @@ class SamplingConfig:
     localize_sure_score: float = 0.575
     localize_sure_margin: float = 0.05
     localize_sure_within_m: float = 0.17
+    localize_min_destination_score: float | None = None  # unset: localize_min_score
     on_uncertain: str = "use"
     on_not_found: str = "replay"
     retarget_required: bool = False
@@ -73,9 +76,9 @@ class SamplingConfig:
         for name, low, high in (("correction_scale", 0.0, 1.0), ("rtc_beta", 1e-6, 1e6), ("prior_dwell_m", 0.0, 0.1),
                                 ("prior_track_m", 1e-4, 1.0), ("localize_min_score", -1.0, 1.0),
                                 ("localize_sure_score", -1.0, 1.0), ("localize_sure_margin", 0.0, 2.0),
-                                ("localize_sure_within_m", 0.0, 1.0)):
+                                ("localize_sure_within_m", 0.0, 1.0), ("localize_min_destination_score", -1.0, 1.0)):
             value = getattr(self, name)
-            if name.startswith("prior_") and value is None:
+            if (name.startswith("prior_") or name == "localize_min_destination_score") and value is None:
                 continue
             need(isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high, name,
                  f"a number in [{low:g}, {high:g}]")
@@ -109,7 +112,7 @@ class SamplingConfig:
         from ..retarget.localize import Trust
 
         return Trust(self.localize_min_score, self.localize_sure_score, self.localize_sure_margin,
-                     self.localize_sure_within_m)
+                     self.localize_sure_within_m, self.localize_min_destination_score)
 
     def on(self, status: str) -> str:
         """What to do with an estimate of `status`: use it, replay the demo unmoved, or refuse."""

@@ -265,9 +265,12 @@ class Trust:
     sure_score: float
     sure_margin: float
     sure_within_m: float
+    min_destination_score: float | None = None  # the destination's floor (None: min_score)
 
-    def status(self, m: Match) -> str:
-        if m.score < self.min_score:
+    def status(self, m: Match, destination: bool = False) -> str:
+        floor = self.min_destination_score if destination and self.min_destination_score is not None else \
+            self.min_score
+        if m.score < floor:
             return "not_found"
         sure = m.score >= self.sure_score and m.margin >= self.sure_margin and m.moved_m <= self.sure_within_m
         return "found" if sure else "uncertain"
@@ -284,7 +287,7 @@ class Localization:
 
     def status(self, trust: Trust) -> str:
         """The less sure of the two estimates' statuses: the path moves with both."""
-        return max((trust.status(self.object), trust.status(self.destination)), key=STATUSES.index)
+        return max((trust.status(self.object), trust.status(self.destination, destination=True)), key=STATUSES.index)
 
     def confidence(self) -> dict[str, dict[str, float]]:
         return {"object": self.object.to_dict(), "destination": self.destination.to_dict()}

@@ -17,7 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from contextflow.protocol import Episode
+# MuJoCo picks its GL backend when it is first imported (mink and gym-aloha import it at a test module's
+# collection): headless EGL, as the sim drivers set it, before any test module is imported
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from contextflow.protocol import Episode  # noqa: E402
 
 START_TIMEOUT_S = 120.0
 

@@ -136,3 +136,26 @@ def test_the_other_arm_moves_with_what_it_works_on(config, other, works_on):
     np.testing.assert_allclose(after[low] - before[low], d_obj if works_on == "object" else d_dest, atol=1e-3)
     assert set(moved.moved_arms) == {"left", "right"} and moved.ik_error_m < 2e-3
     np.testing.assert_array_equal(moved.actions[:, LAYOUT.arm(other).gripper], actions[:, LAYOUT.arm(other).gripper])
+
+
+def test_the_basket_has_its_own_floor_and_a_missing_object_is_not_found():
+    """checkpoints/aloha's sampling.json: a large low basket matches less well than a present object, so the
+    destination's floor (localize_min_destination_score 0.3) sits under the object's (0.55); unset, it is the
+    object's. A demo's object taken off the table scores under the object's floor."""
+    import json
+    from pathlib import Path
+
+    from contextflow.model.sampling import SamplingConfig
+    from contextflow.retarget.localize import Localization, Match
+
+    def match(score: float) -> Match:
+        return Match(point=np.zeros(3), score=score, margin=0.3, moved_m=0.05)
+
+    served = json.loads((Path(__file__).resolve().parents[1] / "checkpoints" / "aloha" / "sampling.json").read_text())
+    trust = SamplingConfig(**served).trust()
+    basket_low = Localization(np.zeros(3), np.zeros(3), match(0.9), match(0.37))
+    assert basket_low.status(trust) == "uncertain"  # 0.37 >= the basket's 0.3, under sure_score
+    assert basket_low.status(SamplingConfig().trust()) == "not_found"  # LIBERO's one floor, 0.43
+    assert Localization(np.zeros(3), np.zeros(3), match(0.5), match(0.9)).status(trust) == "not_found"
+    with pytest.raises(ValueError, match="localize_min_destination_score"):
+        SamplingConfig(localize_min_destination_score=2.0)
