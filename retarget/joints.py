@@ -63,9 +63,11 @@ MOVES_M = 0.02  # an arm whose gripper frame never gets this far from where it s
 def _shifts(actions: np.ndarray, frames: np.ndarray, layout: JointLayout, primary: str, d_obj: np.ndarray,
             d_dest: np.ndarray) -> dict[str, np.ndarray]:
     """{arm: [T, 3] shift of its gripper target per row}: the grasping arm's by the pick-and-place schedule; every other
-    arm that moves, whole (ramped in before it gets low), by what it works on: the object or the destination,
-    whichever is nearer where it gets lowest, and the object where the grasping arm never lets go (uncap: the cap
-    hand works on the pen the other holds; put-in-box: the lid hand on the box)."""
+    arm that moves, whole (ramped in before it acts), by what it works on: where it takes hold of something the
+    grasping arm holds, as the grasping arm moved there (uncap: the cap hand, with the pen; transfer-cube: the left
+    hand takes the cube where the right one carries it); else the object or the destination, whichever is nearer
+    where it acts (closes its gripper; one that never does: where it gets lowest; put-in-box: the lid hand presses
+    the lid of the box)."""
     n, names = len(actions), [a.name for a in layout.arms]
     p = names.index(primary)
     shut = gripping(actions, layout, layout.arm(primary))
@@ -78,12 +80,15 @@ def _shifts(actions: np.ndarray, frames: np.ndarray, layout: JointLayout, primar
         pos = frames[:, a, :3, 3]
         if arm.name == primary or np.linalg.norm(pos - pos[0], axis=1).max() < MOVES_M:
             continue
-        low = int(np.argmin(pos[:, 2]))
-        near_object = release is None or np.linalg.norm(pos[low, :2] - grasp) <= np.linalg.norm(pos[low, :2] - release)
-        d = d_obj if near_object else d_dest
         own = gripping(actions, layout, arm)
-        if not own.any():  # it pushes or presses: its lowest point is where it acts
-            own = np.arange(n) >= low
+        if own.any() and shut[int(np.flatnonzero(own)[0])]:
+            d = out[primary][int(np.flatnonzero(own)[0])]  # it takes hold of what the grasping arm holds: goes with it
+        else:
+            if not own.any():  # it pushes or presses: its lowest point is where it acts
+                own = np.arange(n) >= int(np.argmin(pos[:, 2]))
+            acts = pos[int(np.flatnonzero(own)[0]), :2]
+            near_object = release is None or np.linalg.norm(acts - grasp) <= np.linalg.norm(acts - release)
+            d = d_obj if near_object else d_dest
         out[arm.name] = shift_schedule(n, phase_rows(pos[:, 2], own, n), d, d)
     return out
 

@@ -140,7 +140,7 @@ def test_the_other_arm_moves_with_what_it_works_on(config, other, works_on):
 
 def test_the_basket_has_its_own_floor_and_a_missing_object_is_not_found():
     """checkpoints/aloha's sampling.json: a large low basket matches less well than a present object, so the
-    destination's floor (localize_min_destination_score 0.3) sits under the object's (0.55); unset, it is the
+    destination's floor (localize_min_destination_score 0.3) sits under the object's (0.47); unset, it is the
     object's. A demo's object taken off the table scores under the object's floor."""
     import json
     from pathlib import Path
@@ -156,6 +156,6 @@ def test_the_basket_has_its_own_floor_and_a_missing_object_is_not_found():
     basket_low = Localization(np.zeros(3), np.zeros(3), match(0.9), match(0.37))
     assert basket_low.status(trust) == "uncertain"  # 0.37 >= the basket's 0.3, under sure_score
     assert basket_low.status(SamplingConfig().trust()) == "not_found"  # LIBERO's one floor, 0.43
-    assert Localization(np.zeros(3), np.zeros(3), match(0.5), match(0.9)).status(trust) == "not_found"
+    assert Localization(np.zeros(3), np.zeros(3), match(0.45), match(0.9)).status(trust) == "not_found"
     with pytest.raises(ValueError, match="localize_min_destination_score"):
         SamplingConfig(localize_min_destination_score=2.0)
