@@ -80,14 +80,15 @@ def _shifts(actions: np.ndarray, frames: np.ndarray, layout: JointLayout, primar
         pos = frames[:, a, :3, 3]
         if arm.name == primary or np.linalg.norm(pos - pos[0], axis=1).max() < MOVES_M:
             continue
-        own = gripping(actions, layout, arm)
-        if own.any() and shut[int(np.flatnonzero(own)[0])]:
-            d = out[primary][int(np.flatnonzero(own)[0])]  # it takes hold of what the grasping arm holds: goes with it
+        grips = gripping(actions, layout, arm)
+        # where it acts: where it closes on something, or (it pushes or presses) where it gets lowest
+        own = grips if grips.any() else np.arange(n) >= int(np.argmin(pos[:, 2]))
+        acts = int(np.flatnonzero(own)[0])
+        if grips.any() and shut[acts]:
+            d = out[primary][acts]  # it takes hold of what the grasping arm holds: it goes with it
         else:
-            if not own.any():  # it pushes or presses: its lowest point is where it acts
-                own = np.arange(n) >= int(np.argmin(pos[:, 2]))
-            acts = pos[int(np.flatnonzero(own)[0]), :2]
-            near_object = release is None or np.linalg.norm(acts - grasp) <= np.linalg.norm(acts - release)
+            near_object = release is None or (np.linalg.norm(pos[acts, :2] - grasp)
+                                               <= np.linalg.norm(pos[acts, :2] - release))
             d = d_obj if near_object else d_dest
         out[arm.name] = shift_schedule(n, phase_rows(pos[:, 2], own, n), d, d)
     return out
