@@ -7,11 +7,17 @@
 #
 #   bash bench/aloha_controls.sh CKPT TEXT_CKPT OUT SPLIT
 #
-# SPLIT as bench/aloha_served.sh's (TRIALS per configuration, env: default 4); TEXT_CKPT `none` skips text_only.
+# SPLIT as bench/aloha_served.sh's (TRIALS per configuration, env: default 4). TEXT_CKPT: a checkpoint folder,
+# `recipe:NAME` (built first by `recipes/run.py NAME`, e.g. recipe:aloha_text; a run already done is not redone), or
+# `none` (no text_only row).
 # Results: OUT/<control>/<config>/.
 set -eu
 cd "$(dirname "$0")/.."
 CKPT=$1; TEXT=$2; OUT=$3; SPLIT=$4
+if [ "${TEXT#recipe:}" != "$TEXT" ]; then
+  .venv/bin/python recipes/run.py "${TEXT#recipe:}"
+  TEXT=runs/recipes/${TEXT#recipe:}
+fi
 export TRIALS=${TRIALS:-4}
 UNSEEN="import json; print(' '.join(json.load(open('sim_clients/aloha_splits.json'))['suites']['pick_place']['unseen']))"
 for config in $(.venv/bin/python -c "$UNSEEN"); do

@@ -27,6 +27,10 @@ needs no tracking back: a joint target already is where the demo's path is.
 
 from __future__ import annotations
 
+import hashlib
+import threading
+from collections import OrderedDict
+
 import numpy as np
 import torch
 
@@ -69,10 +73,35 @@ def _gripper_frames(rows: torch.Tensor, layout: JointLayout) -> torch.Tensor:
     return torch.from_numpy(kinematics_of(layout.name).fk(state)).to(rows.device, torch.float32)
 
 
+_PATH_FRAMES: "OrderedDict[bytes, torch.Tensor]" = OrderedDict()  # a demo path's gripper frames, by its rows' bytes
+_PATH_FRAMES_KEPT = 64  # paths (~50 KB each at 400 rows): the sessions a server serves at once, and then some
+_PATH_FRAMES_LOCK = threading.Lock()
+
+
+def _path_frames(rows: torch.Tensor, layout: JointLayout) -> torch.Tensor:
+    """`_gripper_frames` of a batch of paths' rows [B, N, K], each path's computed once (a served path is aligned on
+    at every request: ~8 ms of forward kinematics for 400 rows, against microseconds to hash them)."""
+    out = []
+    for b in range(rows.shape[0]):
+        key = hashlib.blake2b(rows[b].detach().float().cpu().numpy().tobytes(), digest_size=16).digest()
+        with _PATH_FRAMES_LOCK:
+            frames = _PATH_FRAMES.get(key)
+            if frames is not None:
+                _PATH_FRAMES.move_to_end(key)
+        if frames is None:
+            frames = _gripper_frames(rows[b], layout)
+            with _PATH_FRAMES_LOCK:
+                _PATH_FRAMES[key] = frames
+                while len(_PATH_FRAMES) > _PATH_FRAMES_KEPT:
+                    _PATH_FRAMES.popitem(last=False)
+        out.append(frames.to(rows.device))
+    return torch.stack(out)
+
+
 def _squared_distance(rows: torch.Tensor, now: torch.Tensor, layout: Layout | None) -> torch.Tensor:
     """[B, N]: each path row's squared distance from the robot now (see `align`)."""
     if isinstance(layout, JointLayout):
-        frames, here = _gripper_frames(rows, layout), _gripper_frames(now, layout)[:, None]  # [B, N | 1, arms, 4, 4]
+        frames, here = _path_frames(rows, layout), _gripper_frames(now, layout)[:, None]  # [B, N | 1, arms, 4, 4]
         pos = ((frames[..., :3, 3] - here[..., :3, 3]) ** 2).sum(-1)
         rot = _rotation_cost(frames[..., :3, :3].transpose(-1, -2) @ here[..., :3, :3])
         g = list(layout.gripper_columns)
