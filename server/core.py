@@ -240,8 +240,10 @@ class Core:
 
     async def _outcome(self, session: Session, decode: Callable[[], Awaitable[Any]], started: float) -> Outcome:
         outcome = Outcome("unknown")
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.config.request_timeout_s
         try:
-            async with asyncio.timeout(self.config.request_timeout_s):  # decoding included; no extra task
+            async with asyncio.timeout_at(deadline):  # decoding included; no extra task
                 message = await decode()
                 outcome.op = _op_name(message)
                 self.metrics.count_request(outcome.op, session.transport)
@@ -250,6 +252,8 @@ class Core:
                     return outcome
                 outcome.request_id = request_id_of(message)
                 reply = await self._answer(session, message, outcome.op, started)
+            if loop.time() > deadline:  # an inline model call (server/batcher.py) held the loop past the deadline:
+                raise TimeoutError      # no await was left for the timer to fire at
             if "server_timing" in reply:  # frame received -> reply ready, as openpi's servers report it (the
                 # stages: parse_ms decode + validation, queue_ms -> model call, infer_ms the call; docs/SERVING.md)
                 reply["server_timing"]["total_ms"] = (time.perf_counter() - started) * 1e3

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from conftest import ServerProcess, expected_actions, make_episode, make_obs, wait_until
@@ -188,18 +190,27 @@ def test_client_waits_for_a_free_slot_with_backoff(small_server, meta):
 # ------------------------------------------------------------------ request timeout
 
 
-@pytest.fixture(scope="module")
-def impatient_server(tiny_ckpt, episode_file):
-    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--default-demo", str(episode_file), "--request-timeout", "0.001"])
+@pytest.fixture(scope="module", params=["5000", "0"], ids=["inline", "worker"])
+def impatient_server(tiny_ckpt, episode_file, request):
+    # Both paths a model call takes: on the loop thread (no await for the timer to fire at) and on the worker.
+    srv = ServerProcess(["--ckpt", str(tiny_ckpt), "--default-demo", str(episode_file), "--request-timeout", "0.001",
+                         "--inline-max-ms", request.param])
     yield srv
     srv.stop()
 
 
 def test_request_timeout_is_an_error_not_a_hang(impatient_server, meta):
     with ContextFlowClient(impatient_server.url) as c:
-        for _ in range(2):  # the session survives its timeouts
+        sent, after_a_call = 0, 0
+        while sent < 2 or (after_a_call < 2 and sent < 20):  # the session survives its timeouts
+            # A request that reached the model before its deadline still runs. Once one has, the batcher is idle
+            # and (inline) runs the next on the loop thread, where no await is left for the timer to fire at.
+            # (On a machine where decoding alone takes 1 ms, no request reaches the model.)
+            time.sleep(0.2)
+            after_a_call += impatient_server.metric("contextflow_model_calls_total") > 0
             with pytest.raises(ServerTimeoutError) as info:
                 c.infer(make_obs(meta, 0))
             assert info.value.code == "timeout"
-    assert impatient_server.metric('contextflow_errors_total{code="timeout"}') == 2
+            sent += 1
+    assert impatient_server.metric('contextflow_errors_total{code="timeout"}') == sent
     assert impatient_server.get("/healthz")[0] == 200
