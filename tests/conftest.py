@@ -31,7 +31,7 @@ START_TIMEOUT_S = 120.0
 IN_CI = os.environ.get("CONTEXTFLOW_CI") == "1"
 MUST_RUN_IN_CI = ("test_deploy_haproxy.py", "test_deploy_k8s.py", "test_grpc.py", "test_grpc_node.py",
                   "test_recipe.py", "test_quickstart.py", "test_sim_libero.py", "test_model_localize.py",
-                  "test_aloha_quickstart.py", "test_aloha_pipeline.py")
+                  "test_aloha_quickstart.py", "test_aloha_pipeline.py", "test_report.py")
 
 
 def unavailable(reason: str):

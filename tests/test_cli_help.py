@@ -11,11 +11,12 @@ from contextflow.protocol.cli_help import HelpFormatter
 from contextflow.server.cli import build_parser as serve_parser
 from contextflow.sim_clients.collect import build_parser as collect_parser
 from contextflow.sim_clients.evaluate import build_parser as eval_parser
+from contextflow.sim_clients.report import build_parser as report_parser
 from contextflow.train.cli import build_parser as train_parser
 
 PARSERS = {"contextflow-serve": serve_parser, "contextflow-train": train_parser,
            "contextflow-collect": collect_parser, "contextflow-eval": eval_parser,
-           "contextflow-model-info": model_info_parser}
+           "contextflow-model-info": model_info_parser, "contextflow-report": report_parser}
 
 
 @pytest.mark.parametrize("name", sorted(PARSERS))
@@ -25,7 +26,7 @@ def test_every_flag_has_help_and_its_default(name):
     for action in parser._actions:
         if isinstance(action, argparse._HelpAction):
             continue
-        flag = action.option_strings[0]
+        flag = (action.option_strings or [action.dest])[0]  # a positional: its name
         assert action.help and len(action.help) > 3, f"{name} {flag}: no help"
         meaningful = action.default is not None and not isinstance(action.default, bool) \
             and action.default is not argparse.SUPPRESS and not action.required
