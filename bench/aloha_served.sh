@@ -7,7 +7,8 @@
 # SPLIT picks the layouts and the seed: `tuning` (layouts 100-103, seed 5: where levers are chosen) or `standing`
 # (layouts 200-209, seed 11: nothing is chosen on them). CONFIGS (env) overrides the configurations (default: every
 # held-out one of sim_clients/aloha_splits.json); POLICIES (env) which rows run (default: "model replay"); CONTROL
-# (env) a --demo-task for every trial (a control: another configuration's demo). Results: OUT/<policy>/results.json.
+# (env) a --demo-task for every trial (a control: another configuration's demo); REPLAN (env) the client's replan
+# interval (default 25 steps). Results: OUT/<policy>/results.json.
 set -eu
 cd "$(dirname "$0")/.."
 CKPT=$1; OUT=$2; SPLIT=$3; shift 3
@@ -20,7 +21,7 @@ UNSEEN="import json; s = json.load(open('sim_clients/aloha_splits.json'))['suite
 print(' '.join(c for v in s.values() for c in v['unseen']))"
 CONFIGS=${CONFIGS:-$(.venv/bin/python -c "$UNSEEN")}
 POLICIES=${POLICIES:-model replay}
-COMMON=(--sim aloha --tasks $CONFIGS --trials "$TRIALS" --first-trial "$FIRST" --seed "$SEED" --replan 25 --no-progress)
+COMMON=(--sim aloha --tasks $CONFIGS --trials "$TRIALS" --first-trial "$FIRST" --seed "$SEED" --replan "${REPLAN:-25}" --no-progress)
 [ -n "${CONTROL:-}" ] && COMMON+=(--demo-task "$CONTROL")
 export MUJOCO_GL=egl OMP_NUM_THREADS=1
 mkdir -p "$OUT"

@@ -41,6 +41,7 @@ class ClientCore:
         # this episode's retargeting estimate (a reply's `retarget`), sent back with its later observations so a new
         # session (a reconnect, another replica) continues the episode with it (docs/PROTOCOL.md §5.1.2)
         self._estimate: dict[str, Any] | None = None
+        self._localizes = True  # the server localizes on the next observation (the first with this demo)
         self.metadata: dict[str, Any] = {}
         self.meta: Metadata | None = None
         self.last_reply: dict[str, Any] = {}
@@ -64,7 +65,7 @@ class ClientCore:
         frame = yield partial(self._io_compute, wire.demo_frame, episode, self.meta)  # resizing: off the loop
         wire.check_size(frame, self.meta)
         reply = yield from self._request(frame)
-        self._episode, self._demo, self._estimate = episode, frame, None
+        self._episode, self._demo, self._estimate, self._localizes = episode, frame, None, True
         return reply
 
     def _infer(self, obs: dict[str, Any], seed: int | None, rtc: dict[str, Any] | None) -> Steps:
@@ -73,7 +74,8 @@ class ClientCore:
             self._estimate = None  # a new episode: the server localizes anew
         elif self._estimate is not None and "retarget" not in obs:
             obs = {**obs, "retarget": self._estimate}
-        message = wire.infer_message(obs, self.meta, seed, rtc)
+        localizes = self._localizes or bool(obs.get("episode_start"))
+        message = wire.infer_message(obs, self.meta, seed, rtc, localize=localizes)
         frame = wire.encode(message, self.url)
         wire.check_size(frame, self.meta)
         try:
@@ -83,7 +85,7 @@ class ClientCore:
                 raise
             yield from self._request(self._demo)
             reply = yield from self._request(frame)
-        self.last_reply = reply
+        self.last_reply, self._localizes = reply, False
         found = reply.get("retarget")
         if isinstance(found, dict) and not found.get("carried"):
             self._estimate = {k: found[k] for k in ("object_m", "destination_m", "status", "action") if k in found}
@@ -91,6 +93,7 @@ class ClientCore:
 
     def _reset(self) -> Steps:
         self._episode = self._demo = self._estimate = None
+        self._localizes = True
         yield from self._ensure_connected()
         yield from self._request(wire.RESET_FRAME)
 

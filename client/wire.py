@@ -46,13 +46,17 @@ def infer_frame(obs: dict[str, Any], meta: Metadata, seed: int | None = None,
 
 
 def infer_message(obs: dict[str, Any], meta: Metadata, seed: int | None = None,
-                  rtc: dict[str, Any] | None = None) -> dict[str, Any]:
-    """infer_frame's map before msgpack: what a gRPC connection turns into its Request directly."""
+                  rtc: dict[str, Any] | None = None, localize: bool = False) -> dict[str, Any]:
+    """infer_frame's map before msgpack: what a gRPC connection turns into its Request directly. `localize`: the
+    server localizes the demo's objects on this observation (an episode's first), so where it localizes on larger
+    images than the model reads (Metadata.localize_size) the images go at that size."""
     if OP_KEY in obs:
         raise ValueError(f"an observation may not carry the reserved key {OP_KEY!r}")
     extra = {k: v for k, v in (("seed", seed), ("rtc", rtc)) if v is not None}
     parsed = _checked(parse_observation, {**obs, **extra} if extra else obs, meta)
-    out: dict[str, Any] = {"images": parsed.images, "state": parsed.state}
+    size = meta.localize_size if localize else None
+    images = parsed.images if size is None else {cam: parsed.view(cam, size) for cam in parsed.images}
+    out: dict[str, Any] = {"images": images, "state": parsed.state}
     for key in ("prompt", "seed", "demo_id"):
         if getattr(parsed, key) is not None:
             out[key] = getattr(parsed, key)

@@ -24,6 +24,10 @@ defaults of model/rtc.py and no retargeting, exactly as before the file existed.
   removed object and emptied table was flagged, with 10% of present ones uncertain); docs/ROBOT.md §7.
   localize_min_destination_score: the destination's floor where it differs (unset: localize_min_score): ALOHA's
   basket, a large low tray seen from above, matches less well than a present object does (docs/aloha/README.md).
+- localize_image_size: [H, W] the localizer's images (the demo's calibrated camera and an episode's first
+  observation), when larger than the model's: a client sends that camera at this size where the server localizes
+  (docs/PROTOCOL.md §5.2). Unset (null): the model's own image size. ALOHA's 64 px top camera is 1.4 cm a pixel on
+  the table, and small objects seen from above are two pixels across (docs/aloha/README.md).
 - on_uncertain: "use" the estimate, "replay" the demo unmoved, or "refuse" the episode's chunks (error code
   `retarget_unsure`); on_not_found: "replay" or "refuse". The reply's `retarget` says which happened.
 - retarget_required: a demo sent without a calibration to a retargeting checkpoint is refused (`missing_field`
@@ -46,6 +50,7 @@ RETARGETS = ("off", "localize")
 RETARGET_DWELL_M = 0.005  # the oracle's setting (bench/incontext/displacement.py --dwell-cm 0.5)
 ON_UNCERTAIN = ("use", "replay", "refuse")
 ON_NOT_FOUND = ("replay", "refuse")
+MAX_LOCALIZE_SIDE = 1024  # px: the localizer's images (its cross-correlation is O(pixels x patch pixels))
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,7 @@ class SamplingConfig:
     localize_sure_margin: float = 0.05
     localize_sure_within_m: float = 0.17
     localize_min_destination_score: float | None = None  # unset: localize_min_score
+    localize_image_size: tuple[int, int] | None = None  # unset: the model's image size
     on_uncertain: str = "use"
     on_not_found: str = "replay"
     retarget_required: bool = False
@@ -83,6 +89,12 @@ class SamplingConfig:
             need(isinstance(value, (int, float)) and not isinstance(value, bool) and low <= value <= high, name,
                  f"a number in [{low:g}, {high:g}]")
         need(isinstance(self.rtc_jacobian, bool), "rtc_jacobian", "true or false")
+        size = self.localize_image_size
+        if size is not None:  # a JSON list: kept as a tuple (the settings are frozen and hashable)
+            need(isinstance(size, (list, tuple)) and len(size) == 2 and all(
+                isinstance(x, int) and not isinstance(x, bool) and 1 <= x <= MAX_LOCALIZE_SIDE for x in size),
+                "localize_image_size", f"[height, width] in pixels, each in [1, {MAX_LOCALIZE_SIDE}], or null")
+            object.__setattr__(self, "localize_image_size", (int(size[0]), int(size[1])))
         need(self.retarget in RETARGETS, "retarget", f"one of {', '.join(RETARGETS)}")
         need(self.localize_sure_score >= self.localize_min_score, "localize_sure_score",
              f"at least localize_min_score ({self.localize_min_score})")

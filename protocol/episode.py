@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-_PREFIX, _CALIBRATION = "images/", "calibration/"
+_PREFIX, _CALIBRATION, _VIEWS = "images/", "calibration/", "views/"
 
 
 @dataclass
@@ -21,6 +21,10 @@ class Episode:
     [i, i + 1)) of that camera's images as they are here.
 
     A subsampled demo keeps this shape with fewer rows; its frame count may then differ from its state count.
+
+    views, view_calibration: where the server localizes on larger images than the model reads (metadata sampling
+    `localize_image_size`, §5.2), the calibrated cameras' frames at that size and their calibration for them
+    (protocol.parse_episode keeps them). On the wire (`to_wire(views=True)`) such a camera travels as its view.
     """
 
     images: dict[str, np.ndarray]
@@ -28,6 +32,8 @@ class Episode:
     actions: np.ndarray
     prompt: str = ""
     calibration: dict[str, np.ndarray] = field(default_factory=dict)
+    views: dict[str, np.ndarray] = field(default_factory=dict)
+    view_calibration: dict[str, np.ndarray] = field(default_factory=dict)
     _hash: str | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -46,10 +52,14 @@ class Episode:
     def num_steps(self) -> int:
         return len(self.state)
 
-    def to_wire(self) -> dict:
-        out = {"images": dict(self.images), "state": self.state, "actions": self.actions, "prompt": self.prompt}
+    def to_wire(self, views: bool = False) -> dict:
+        """The demo as a map (what the model encodes). With `views` (a set_demo frame's, a file's): a camera with a
+        view goes at its view's size with the view's calibration (the server resizes it for the model again and
+        keeps the view for its localizer)."""
+        images = {**self.images, **self.views} if views else dict(self.images)
+        out = {"images": images, "state": self.state, "actions": self.actions, "prompt": self.prompt}
         if self.calibration:  # absent, not empty: a demo without it is the frame it always was
-            out["calibration"] = dict(self.calibration)
+            out["calibration"] = {**self.calibration, **self.view_calibration} if views else dict(self.calibration)
         return out
 
     def content_hash(self) -> str:
@@ -69,13 +79,20 @@ class Episode:
                 arr = np.ascontiguousarray(self.calibration[cam])
                 h.update(f"{_CALIBRATION}{cam}|{arr.dtype.str}|{arr.shape}|".encode())
                 h.update(memoryview(arr).cast("B"))
+            for cam in sorted(self.views):  # none: the hash a demo had before views existed
+                for arr in (self.views[cam], self.view_calibration[cam]):
+                    arr = np.ascontiguousarray(arr)
+                    h.update(f"{_VIEWS}{cam}|{arr.dtype.str}|{arr.shape}|".encode())
+                    h.update(memoryview(arr).cast("B"))
             self._hash = h.hexdigest()
         return self._hash
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write a .npz holding only plain arrays (no pickled objects), readable with allow_pickle=False."""
-        arrays = {_PREFIX + cam: frames for cam, frames in self.images.items()}
-        arrays.update({_CALIBRATION + cam: p for cam, p in self.calibration.items()})
+        """Write a .npz holding only plain arrays (no pickled objects), readable with allow_pickle=False; a camera
+        with a view as its view (as `to_wire`)."""
+        wire = self.to_wire(views=True)
+        arrays = {_PREFIX + cam: frames for cam, frames in wire["images"].items()}
+        arrays.update({_CALIBRATION + cam: p for cam, p in wire.get("calibration", {}).items()})
         np.savez(path, state=self.state, actions=self.actions, prompt=np.array(self.prompt), **arrays)
 
     @classmethod

@@ -74,6 +74,18 @@ class Metadata:
             "demo_spec": self.demo_spec.to_dict(), "limits": self.limits.to_dict(), **self.extra,
         }
 
+    @property
+    def localize_size(self) -> tuple[int, int] | None:
+        """[H, W] of the images a retargeting server localizes on where larger than the model's (sampling
+        `localize_image_size`, §5.2): the demo's calibrated cameras and an episode's first observation are sent at
+        that size. None: the model's own images."""
+        sampling = self.extra.get("sampling") or {}
+        size = sampling.get("localize_image_size") if sampling.get("retarget", "off") != "off" else None
+        if not size:
+            return None
+        size = (int(size[0]), int(size[1]))
+        return None if size == tuple(self.image_size) else size
+
     @classmethod
     def from_dict(cls, d: Any) -> "Metadata":
         if not isinstance(d, dict):
@@ -148,6 +160,13 @@ class Observation:
     rtc: RealTimeChunking | None = None  # absent: plain sampling
     episode_start: bool = False  # a new episode starts here: a retargeting server localizes the demo's objects anew
     carried: "Carried | None" = None  # this episode's estimate from an earlier reply (a reconnect or failover)
+    # the images as sent (channels last), kept where the server localizes on larger ones (Metadata.localize_size)
+    sent: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def view(self, camera: str, size: tuple[int, int]) -> np.ndarray:
+        """`camera`'s image at `size` (the localizer's), from the image as sent where it was kept."""
+        img = self.sent.get(camera, self.images[camera])
+        return img if img.shape[:2] == tuple(size) else resize_with_pad(img, *size)
 
     def to_model(self, prompt: str) -> dict[str, Any]:
         """The plain dict model.sample_actions takes (INTERFACES.md)."""
@@ -292,10 +311,14 @@ def _prompt(value: Any, field: str, limits: Limits) -> str | None:
 
 
 def _image(value: Any, field: str, meta: Metadata) -> np.ndarray:
+    return resize_with_pad(_sent_image(value, field, meta), *meta.image_size)
+
+
+def _sent_image(value: Any, field: str, meta: Metadata) -> np.ndarray:
     img = to_channels_last(value, field)
     if max(img.shape[:2]) > meta.limits.max_image_side or min(img.shape[:2]) < 1:
         raise expected(field, f"image sides between 1 and {meta.limits.max_image_side}", img)
-    return resize_with_pad(img, *meta.image_size)
+    return img
 
 
 def _cameras(images: Any, field: str, meta: Metadata) -> dict[str, Any]:
@@ -366,10 +389,14 @@ def parse_observation(d: Any, meta: Metadata, field: str = "") -> Observation:
         images = {cam: d[key] for cam, key in zip(meta.cameras, OPENPI_LIBERO_IMAGES) if key in d}
         images = {cam: _image(img, prefix + key, meta) for (cam, img), key in zip(images.items(), OPENPI_LIBERO_IMAGES)}
         _cameras(images, prefix + "images", meta)
+        sent = {}
         state_key = OPENPI_LIBERO_STATE
     else:
         raw = _cameras(_require(d, "images", prefix + "images"), prefix + "images", meta)
-        images = {cam: _image(raw[cam], f"{prefix}images.{cam}", meta) for cam in meta.cameras}
+        sent = {cam: _sent_image(raw[cam], f"{prefix}images.{cam}", meta) for cam in meta.cameras}
+        images = {cam: resize_with_pad(img, *meta.image_size) for cam, img in sent.items()}
+        if meta.localize_size is None:
+            sent = {}
         state_key = "state"
     state = _numeric(_require(d, state_key, prefix + state_key), prefix + state_key, 1, f"a vector [{meta.state_dim}]")
     if state.shape != (meta.state_dim,):
@@ -389,7 +416,7 @@ def parse_observation(d: Any, meta: Metadata, field: str = "") -> Observation:
     return Observation(images=images, state=state, prompt=_prompt(d.get("prompt"), prefix + "prompt", meta.limits),
                        seed=None if seed is None else int(seed), demo_id=demo_id,
                        rtc=None if rtc is None else parse_rtc(rtc, meta, prefix + "rtc"), episode_start=bool(start),
-                       carried=None if carried is None else parse_carried(carried, prefix + "retarget"))
+                       carried=None if carried is None else parse_carried(carried, prefix + "retarget"), sent=sent)
 
 
 def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
@@ -435,7 +462,7 @@ def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
     calibration = _calibration(d.get("calibration"), f"{field}.calibration", meta)
     # Subsample first, so only the kept frames are converted and resized.
     demo = subsample_episode(Episode(images=dict(raw_images), state=arrays["state"], actions=arrays["actions"], prompt=prompt), meta.demo_spec)
-    images = {}
+    images, views, view_calibration = {}, {}, {}
     for cam in meta.cameras:
         f = f"{field}.images.{cam}"
         frames = demo.images[cam]
@@ -445,10 +472,16 @@ def parse_episode(d: Any, meta: Metadata, field: str = "demo") -> Episode:
             raise expected(f, "3 color channels, first or last", frames)
         if max(frames.shape[1:3]) > meta.limits.max_image_side or min(frames.shape[1:3]) < 1:
             raise expected(f, f"image sides between 1 and {meta.limits.max_image_side}", frames)
+        if cam in calibration and meta.localize_size is not None:  # the localizer's view: from the frames as sent
+            views[cam] = np.ascontiguousarray(resize_with_pad(frames, *meta.localize_size))
+            view_calibration[cam] = pad_pixels(*frames.shape[1:3], *meta.localize_size) @ calibration[cam]
+            # the model's images from the view: one demo whether it came full size or as a client's view
+            frames, calibration[cam] = views[cam], view_calibration[cam]
         if cam in calibration:  # for the images as sent: now for them resized
             calibration[cam] = pad_pixels(*frames.shape[1:3], *meta.image_size) @ calibration[cam]
         images[cam] = np.ascontiguousarray(resize_with_pad(frames, *meta.image_size))
-    return Episode(images=images, state=demo.state, actions=demo.actions, prompt=prompt, calibration=calibration)
+    return Episode(images=images, state=demo.state, actions=demo.actions, prompt=prompt, calibration=calibration,
+                   views=views, view_calibration=view_calibration)
 
 
 def _calibration(d: Any, field: str, meta: Metadata) -> dict[str, np.ndarray]:
@@ -503,7 +536,7 @@ def request_id_of(d: Any) -> str | None:
 
 
 def make_set_demo(episode: Episode) -> dict[str, Any]:
-    return {OP_KEY: "set_demo", "demo": episode.to_wire()}
+    return {OP_KEY: "set_demo", "demo": episode.to_wire(views=True)}
 
 
 def error_text(err: ContextFlowError, request_id: str | None = None) -> str:

@@ -2,7 +2,8 @@
 destination are in this episode's scene.
 
 A demo sent with a camera calibration keeps a `DemoView` beside its encoding (retarget/localize.py): that camera's first
-frame and where the demo's hand closed and opened. On a session's first observation with that demo, and on every
+frame and where the demo's hand closed and opened, at sampling.json's `localize_image_size` where it is set (the
+demo's frames and the observation's image as sent, brought to that size), else at the model's. On a session's first observation with that demo, and on every
 observation marked `episode_start`, the displacement is read off the observation's image and the session keeps its
 own copy of the demo's path, moved (model/retarget.py); the encoded demo stays shared. The reply to that
 observation says what was found (`retarget`, docs/PROTOCOL.md §5.1.2)."""
@@ -29,7 +30,7 @@ def demo_view(policy: Any, episode: Any) -> Any:
         return None
     from ..retarget.localize import DemoView
 
-    view = DemoView.of(episode.to_wire(), policy.config.cameras, policy.config.robot)
+    view = DemoView.of(episode.to_wire(views=True), policy.config.cameras, policy.config.robot)
     if view is not None:
         _refuse_unseen(view)
     return view
@@ -133,7 +134,8 @@ async def session_cache(policy: Any, session: Any, cache: Any, view: Any,
             log.info("retarget: continuing an episode with its estimate (%s, %s), object %s m",
                      done.estimate["status"], done.estimate["action"], np.round(obs.carried.object_m[:2], 3).tolist())
     elif fresh:
-        done = session.localized = await asyncio.to_thread(localize, policy, key, cache, view, obs.images)
+        images = {view.camera: obs.view(view.camera, view.first_frame.shape[:2])}  # at the demo view's size
+        done = session.localized = await asyncio.to_thread(localize, policy, key, cache, view, images)
         if metrics is not None:
             metrics.retarget.inc(done.estimate["status"])
         if log is not None:

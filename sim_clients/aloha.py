@@ -114,6 +114,8 @@ class AlohaEnv(SimEnv):
     end_on_success: `done()` once the reward first reaches 4, as gym-aloha's episodes terminate (default). False
     runs every episode to max_steps (full-length demonstrations: the hand-over completes and the arms retreat);
     `success()` stays latched either way.
+    fixed_size: (H, W) the fixed cameras (top, angle) render at instead of image_size: the larger images a server's
+    localizer reads (metadata sampling `localize_image_size`); the client resizes them for the model.
     """
 
     state_dim = STATE_DIM
@@ -129,6 +131,7 @@ class AlohaEnv(SimEnv):
         max_steps: int = MAX_STEPS,
         multisample: int = 0,
         end_on_success: bool = True,
+        fixed_size: tuple[int, int] | None = None,
     ):
         from dm_control import mujoco as dm_mujoco
         from dm_control.rl import control
@@ -141,6 +144,7 @@ class AlohaEnv(SimEnv):
         self.max_steps = int(max_steps)
         self.end_on_success = bool(end_on_success)
         self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.fixed_size = None if fixed_size is None else (int(fixed_size[0]), int(fixed_size[1]))
         self.cameras = tuple(cameras)
         if not self.cameras:
             raise ValueError("cameras: expected at least one camera name, got none")
@@ -167,9 +171,10 @@ class AlohaEnv(SimEnv):
         # Rendering settings live in the model; they change only how images look, not the physics.
         model.light_castshadow[:] = 0
         model.vis.quality.offsamples = int(multisample)
-        model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.image_size[0])
-        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), self.image_size[1])
-        self._renderer = None  # created on the first render, so state-only rollouts never open a GL context
+        for h, w in (self.image_size, self.fixed_size or self.image_size):
+            model.vis.global_.offheight = max(int(model.vis.global_.offheight), h)
+            model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), w)
+        self._renderers: dict[tuple[int, int], Any] = {}  # by size, made on the first render (state-only: no GL)
         self._film_renderer = None  # videos' (view): at their own size
 
         self.episode_index: int | None = None
@@ -221,24 +226,31 @@ class AlohaEnv(SimEnv):
         return (self.end_on_success and self._success) or self.steps >= self.max_steps
 
     def close(self) -> None:
-        for renderer in (self._renderer, self._film_renderer):
+        for renderer in (*self._renderers.values(), self._film_renderer):
             if renderer is not None:
                 renderer.close()
-        self._renderer = self._film_renderer = None
+        self._renderers, self._film_renderer = {}, None
 
     # ---- beyond the interface: what experts and videos read ----
     def state(self) -> np.ndarray:
         """gym-aloha's agent_pos: float32 [14]."""
         return self._sim_task.get_qpos(self._physics).astype(np.float32)
 
+    def size_of(self, camera: str) -> tuple[int, int]:
+        """(H, W) the camera renders at: fixed_size for a fixed camera where set, else image_size."""
+        return self.fixed_size if self.fixed_size is not None and camera in FIXED_CAMERAS else self.image_size
+
     def render(self, camera: str) -> np.ndarray:
-        """uint8 [H, W, 3] from the named camera at image_size (any camera of the scene, not only `cameras`)."""
+        """uint8 [H, W, 3] from the named camera at its size (`size_of`; any camera of the scene, not only
+        `cameras`)."""
         import mujoco
 
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self._physics.model.ptr, *self.image_size)
-        self._renderer.update_scene(self._physics.data.ptr, camera=camera)
-        return self._renderer.render().copy()
+        size = self.size_of(camera)
+        if size not in self._renderers:
+            self._renderers[size] = mujoco.Renderer(self._physics.model.ptr, *size)
+        renderer = self._renderers[size]
+        renderer.update_scene(self._physics.data.ptr, camera=camera)
+        return renderer.render().copy()
 
     def view(self, size: int) -> dict[str, np.ndarray]:
         """{camera: uint8 [size, size, 3]} for people (videos): each camera rendered at that size, not scaled up."""
@@ -257,7 +269,7 @@ class AlohaEnv(SimEnv):
 
     def calibration(self) -> dict[str, np.ndarray]:
         """The fixed cameras among `cameras` (the top and angle views; the wrist cameras move with the hands), each as
-        its [3, 4] projection to the upright image at image_size (sim_clients/cameras.py)."""
+        its [3, 4] projection to the upright image at its size (`size_of`; sim_clients/cameras.py)."""
         from contextflow.sim_clients.cameras import pinhole
 
         model, data = self._physics.model, self._physics.data
@@ -265,7 +277,7 @@ class AlohaEnv(SimEnv):
         for cam in self.cameras:
             if cam in FIXED_CAMERAS:
                 cid = model.name2id(cam, "camera")
-                out[cam] = pinhole(model.cam_fovy[cid], data.cam_xpos[cid], data.cam_xmat[cid], self.image_size)
+                out[cam] = pinhole(model.cam_fovy[cid], data.cam_xpos[cid], data.cam_xmat[cid], self.size_of(cam))
         return out
 
     def object_poses(self) -> dict[str, np.ndarray]:
@@ -306,7 +318,9 @@ def make_aloha_env(
     cameras: tuple[str, ...] = ("top",),
     seed: int = 0,
     end_on_success: bool = True,
+    fixed_size: tuple[int, int] | None = None,
 ) -> AlohaEnv:
     """An ALOHA scene for a task of `TASKS` (or its gym-aloha id, or a suite configuration); episode i's layout is
     fixed by (seed, i)."""
-    return AlohaEnv(task, image_size=image_size, cameras=cameras, seed=seed, end_on_success=end_on_success)
+    return AlohaEnv(task, image_size=image_size, cameras=cameras, seed=seed, end_on_success=end_on_success,
+                    fixed_size=fixed_size)

@@ -96,8 +96,9 @@ def expert_demo(spec: SimSpec, env, after: int, seed: int, task: str) -> tuple[E
 def calibrated(demo: Episode, env) -> Episode:
     """The demo with the scene's fixed-camera calibration when it has none (a demo file recorded before episodes
     carried it, in the same scene and at the same image size); unchanged otherwise."""
+    size_of = getattr(env, "size_of", lambda cam: tuple(env.image_size))
     missing = {cam: p for cam, p in env.calibration().items()
-               if cam not in demo.calibration and demo.images[cam].shape[1:3] == tuple(env.image_size)}
+               if cam not in demo.calibration and demo.images[cam].shape[1:3] == tuple(size_of(cam))}
     return replace(demo, calibration={**demo.calibration, **missing}, _hash=None) if missing else demo
 
 
@@ -267,6 +268,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
     client = ContextFlowClient(c.server, api_key=c.api_key) if c.policy == "server" else None
     meta = client.meta if client else None
     image_size, cameras = (tuple(meta.image_size), tuple(meta.cameras)) if meta else BASELINE_VIEW
+    fixed_size = meta.localize_size if meta else None  # the server localizes on larger images of fixed cameras
     served = client.metadata if client else {"preset": c.policy}
     results = {"server": c.server, "policy": c.policy, "sim": c.sim, "suite": suite, "seed": c.seed,
                "replan": c.replan,
@@ -285,14 +287,14 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
     try:
         for number, task in enumerate(task_ids):
             env = spec.make_env(suite, task, image_size, render=True, cameras=cameras, seed=c.seed,
-                                render_size=c.render_size, fast_render=c.fast_render)
+                                render_size=c.render_size, fast_render=c.fast_render, fixed_size=fixed_size)
             if meta and (env.state_dim, env.action_dim) != (meta.state_dim, meta.action_dim):
                 raise ValueError(f"the served model has state/action dims {meta.state_dim}/{meta.action_dim}; "
                                  f"{c.sim} has {env.state_dim}/{env.action_dim}")
             matches = demos.get(task_key(env.prompt), [])
             if c.demo_task is not None:  # a control: another task's demo (another hand, another object)
                 other = spec.make_env(suite, c.demo_task, image_size, render=True, cameras=cameras, seed=c.seed,
-                                      render_size=c.render_size, fast_render=c.fast_render)
+                                      render_size=c.render_size, fast_render=c.fast_render, fixed_size=fixed_size)
                 demo, index = expert_demo(spec, other, c.first_trial + c.trials, c.seed, c.demo_task)
                 demo, demo_source = calibrated(demo, other), f"control: {c.demo_task}'s expert, episode {index}"
                 other.close()

@@ -96,10 +96,12 @@ def _aloha_resolve(suite: str, task: str) -> str:
     return resolve_task(task)
 
 
-def _aloha_env(suite: str, task: str, image_size, render: bool = True, cameras=None, seed: int = 0, **_) -> SimEnv:
+def _aloha_env(suite: str, task: str, image_size, render: bool = True, cameras=None, seed: int = 0,
+               fixed_size=None, **_) -> SimEnv:
     from .aloha import make_aloha_env
 
-    return make_aloha_env(task, image_size=tuple(image_size), cameras=tuple(cameras or ("top",)), seed=seed)
+    return make_aloha_env(task, image_size=tuple(image_size), cameras=tuple(cameras or ("top",)), seed=seed,
+                          fixed_size=fixed_size)
 
 
 def _aloha_expert(env: SimEnv) -> Expert:

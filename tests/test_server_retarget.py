@@ -16,6 +16,7 @@ RED, BLUE = (200, 40, 40), (40, 60, 200)
 OBJ, DEST = np.array([0.0, -0.1, 0.92]), np.array([0.05, 0.15, 0.92])
 MOVE = np.array([0.06, -0.08, 0.0])
 SIDE = 64  # the client's images; the tiny model sees 32 px, so the calibration is resized with them
+FINE = 128  # a server that localizes on larger images than its model reads (sampling localize_image_size)
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def server(prior_ckpt):
     srv.stop()
 
 
-def demo(calibrated: bool = True) -> Episode:
+def demo(calibrated: bool = True, side: int = SIDE) -> Episode:
     """Reach the object, close, carry to the destination, open: 40 steps in front of a fixed camera."""
     n, k = 40, np.arange(40)
     hand = np.where((k < 15)[:, None], OBJ + [0, 0, 0.1] * (1 - k[:, None] / 15),
@@ -51,17 +52,17 @@ def demo(calibrated: bool = True) -> Episode:
     state[:, 6] = np.where((k >= 15) & (k < 30), 0.01, 0.04)
     actions = np.zeros((n, 7), np.float32)
     actions[:, -1] = np.where((k >= 15) & (k < 30), 1.0, -1.0)
-    cam = camera(SIDE)
+    cam = camera(side)
     frame = scene(cam, [(OBJ, RED), (DEST, BLUE)])
-    images = {"image": np.repeat(frame[None], n, 0), "wrist_image": np.zeros((n, SIDE, SIDE, 3), np.uint8)}
+    images = {"image": np.repeat(frame[None], n, 0), "wrist_image": np.zeros((n, side, side, 3), np.uint8)}
     return Episode(images, state, actions, "put the red thing on the blue one",
                    calibration={"image": cam.projection} if calibrated else {})
 
 
-def observation(moved: np.ndarray) -> dict:
-    cam = camera(SIDE)
+def observation(moved: np.ndarray, side: int = SIDE) -> dict:
+    cam = camera(side)
     return {"images": {"image": scene(cam, [(OBJ + moved, RED), (DEST, BLUE)]),
-                       "wrist_image": np.zeros((SIDE, SIDE, 3), np.uint8)},
+                       "wrist_image": np.zeros((side, side, 3), np.uint8)},
             "state": np.array([0.0, -0.1, 1.0, 0, 0, 0, 0.04, -0.04], np.float32)}
 
 
@@ -215,3 +216,35 @@ def test_a_calibration_at_another_positive_scale_is_the_same_camera(server):
         client.set_demo(episode)
         client.infer({**observation(MOVE), "episode_start": True})
         assert np.linalg.norm(np.array(client.last_reply["retarget"]["object_m"])[:2] - MOVE[:2]) < 0.02
+
+
+@pytest.fixture(scope="module")
+def fine_server(prior_ckpt, tmp_path_factory):
+    """The same checkpoint localizing on FINE px images (sampling.json localize_image_size) while the model reads
+    32 px."""
+    import shutil
+
+    from contextflow.model.sampling import save_sampling
+
+    path = tmp_path_factory.mktemp("ckpt") / "fine"
+    shutil.copytree(prior_ckpt[0], path)
+    save_sampling(prior_ckpt[1].sampling.replace(localize_image_size=(FINE, FINE)), path)
+    srv = ServerProcess(["--ckpt", str(path)])
+    yield srv
+    srv.stop()
+
+
+def test_a_server_localizing_on_larger_images_is_sent_them_and_finds_the_object_finer(server, fine_server):
+    """With localize_image_size 128 the client sends the demo's calibrated camera and each episode's first
+    observation at 128 px (the model still reads 32): on the same 128 px scene the estimate is finer than the
+    server's that localizes on the model's 32 px (here 1.4 mm off against 5.1; 3.0 when the client sends the
+    observation at the model's size)."""
+    errors = {}
+    for name, srv in (("model size", server), ("localize size", fine_server)):
+        with ContextFlowClient(srv.url) as client:
+            client.set_demo(demo(side=FINE))
+            client.infer({**observation(MOVE, side=FINE), "episode_start": True})
+            found = np.array(client.last_reply["retarget"]["object_m"])
+            errors[name] = float(np.abs(found - MOVE).max())
+    assert fine_server.metric("contextflow_retarget_total") == 1
+    assert errors["localize size"] < 0.5 * errors["model size"], errors
