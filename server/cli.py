@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import ipaddress
+import json
 import logging
 import os
 import signal
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from ..protocol.cli_help import HelpFormatter
 from .config import DTYPES, EVENT_LOOPS, RETARGETS, ServerConfig
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "destination are now, read off each episode's first image "
                                                          "through the demo's camera calibration (docs/SERVING.md); "
                                                          "unset: the checkpoint's")
+    p.add_argument("--sampling", action="append", default=[], metavar="KEY=JSON",
+                   help="one sampling.json setting for this server, over the checkpoint's (repeatable), e.g. "
+                        "prior_dwell_m=0 or localize_image_size=[128,128] or localize_image_size=null (docs/ROBOT.md)")
     p.add_argument("--default-demo", type=Path, help="Episode .npz every session starts with (openpi clients)")
     p.add_argument("--torch-threads", type=int, help="torch intra-op threads for CPU serving (unset: torch's)")
     knob("--max-sessions", int, "connections served at once")
@@ -133,6 +137,7 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         p.error("--tls-cert and --tls-key go together")
     if args["grpc_port"] is not None and not 0 <= args["grpc_port"] <= 65535:
         p.error("--grpc-port must be 0 to 65535")
+    args["sampling"] = tuple(_setting(p, item) for item in args["sampling"])
     if args["auth_token"] is None:  # resolved here, not as the flag's default: --help must not print the token
         args["auth_token"] = os.environ.get("CONTEXTFLOW_AUTH_TOKEN") or None
     config = ServerConfig(**args)
@@ -140,6 +145,17 @@ def parse_args(argv: list[str] | None = None) -> ServerConfig:
         log.warning("listening on %s (beyond this machine) without --auth-token: anyone who can reach port %d can "
                     "drive this policy; set --auth-token or $CONTEXTFLOW_AUTH_TOKEN", config.host, config.port)
     return config
+
+
+def _setting(p: argparse.ArgumentParser, item: str) -> tuple[str, Any]:
+    """--sampling KEY=JSON as (key, value); the key and the value are checked when the checkpoint's settings load."""
+    key, eq, raw = item.partition("=")
+    try:
+        if not (eq and key):
+            raise ValueError("no '='")
+        return key, json.loads(raw)
+    except ValueError:
+        p.error(f"--sampling: expected KEY=JSON (e.g. prior_dwell_m=0 or localize_image_size=[128,128]), got {item!r}")
 
 
 def _flag(name: str) -> str:

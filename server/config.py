@@ -26,6 +26,7 @@ class ServerConfig:
     flow_steps: int | None = None  # Euler steps per chunk
     correction_scale: float | None = None  # with an action prior: the learned correction's weight (0: the prior)
     retarget: str | None = None  # off | localize: the demo's path moved to where its objects are now
+    sampling: tuple[tuple[str, Any], ...] = ()  # --sampling KEY=JSON: any other sampling.json setting, by name
 
     # network
     host: str = "127.0.0.1"  # loopback only; 0.0.0.0 serves other machines (robots): then set auth_token
@@ -91,4 +92,5 @@ class ServerConfig:
 
     def sampling_overrides(self) -> dict[str, Any]:
         """The sampling settings the flags set (model/sampling.py names), for load_policy."""
-        return {k: v for k in ("flow_steps", "correction_scale", "retarget") if (v := getattr(self, k)) is not None}
+        flags = {k: v for k in ("flow_steps", "correction_scale", "retarget") if (v := getattr(self, k)) is not None}
+        return {**dict(self.sampling), **flags}

@@ -93,7 +93,7 @@ def load_policy(ckpt: Path | None, preset: str | None, device: str, torch_thread
     if sampling:
         policy = loaded.policy
         try:
-            policy.set_sampling(policy.sampling.replace(**sampling))
+            policy.set_sampling(policy.sampling.updated(sampling, "contextflow-serve --sampling"))
         except ValueError as exc:
             raise NoModelError(f"{loaded.source}: {exc}") from exc
     return loaded

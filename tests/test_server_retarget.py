@@ -166,6 +166,20 @@ def test_serve_flags_override_the_checkpoints_sampling_and_the_metadata_says_so(
         srv.stop()
 
 
+def test_serve_sampling_sets_any_setting_and_names_a_bad_one(prior_ckpt, fine_server):
+    import subprocess
+    import sys
+
+    with ContextFlowClient(fine_server.url) as client:
+        assert client.metadata["sampling"]["localize_image_size"] == [FINE, FINE]
+        assert client.meta.localize_size == (FINE, FINE)
+    for item, says in (("localize_image_size=[0,128]", "localize_image_size: expected [height, width]"),
+                       ("dwell=0", "unknown key 'dwell'"), ("prior_dwell_m", "expected KEY=JSON")):
+        out = subprocess.run([sys.executable, "-m", "contextflow.server.cli", "--ckpt", str(prior_ckpt[0]), "--port",
+                              "0", "--sampling", item], capture_output=True, text=True, timeout=120)
+        assert out.returncode != 0 and says in out.stderr, (item, out.stderr[-500:])
+
+
 def test_retargeting_a_model_without_a_prior_is_refused_at_start(tiny_ckpt):
     import subprocess
     import sys
@@ -219,17 +233,10 @@ def test_a_calibration_at_another_positive_scale_is_the_same_camera(server):
 
 
 @pytest.fixture(scope="module")
-def fine_server(prior_ckpt, tmp_path_factory):
-    """The same checkpoint localizing on FINE px images (sampling.json localize_image_size) while the model reads
-    32 px."""
-    import shutil
-
-    from contextflow.model.sampling import save_sampling
-
-    path = tmp_path_factory.mktemp("ckpt") / "fine"
-    shutil.copytree(prior_ckpt[0], path)
-    save_sampling(prior_ckpt[1].sampling.replace(localize_image_size=(FINE, FINE)), path)
-    srv = ServerProcess(["--ckpt", str(path)])
+def fine_server(prior_ckpt):
+    """The same checkpoint localizing on FINE px images while the model reads 32 px (a sampling.json setting, set
+    here by the serve flag)."""
+    srv = ServerProcess(["--ckpt", str(prior_ckpt[0]), "--sampling", f"localize_image_size=[{FINE},{FINE}]"])
     yield srv
     srv.stop()
 
