@@ -120,7 +120,15 @@ PICK_TARGET_REGION = ((-0.04, 0.10), (0.54, 0.66))
 PICK_DISTRACTOR_REGION = ((-0.12, 0.20), (0.50, 0.74))
 BASKET_REGION = {"left": ((-0.24, -0.18), (0.44, 0.56)),  # in front of the left arm
                  "right": ((-0.03, 0.05), (0.36, 0.41))}  # in front of the middle
-PEN_REGION = ((-0.03, 0.03), (0.48, 0.58))
+# The pen's region (issue 44): the demo's joints replayed open loop uncap a pen only within ~4 cm of where the
+# demo's lay (a 4 cm grid, x -0.16..0.16 by y 0.34..0.74, green_highlighter/left and black_pen/right, demo pen at
+# (0.00, 0.505)), so the old 6 x 10 cm region ((-0.03, 0.03), (0.48, 0.58)) let that replay pass 13/20 held-out
+# trials. On every point of that grid the scripted expert and the demo moved by the pen's true displacement
+# (bench/aloha_retarget.py's oracle) both succeeded; 20 x 24 cm keeps a margin inside it. Measured with it: experts
+# 100/100 on each of the 8 uncap configurations; held-out uncap (layouts 200-209, seed 11, demo on layout 100000)
+# replay 5/20 (was 13/20), oracle 20/20 (was 20/20). The yaw stays +-0.1 rad: retargeting moves a demo by a
+# translation only, so a pen turned further would put the moved cap hand off the cap (reasoned, not measured).
+PEN_REGION = ((-0.10, 0.10), (0.42, 0.66))
 BOX_REGION = ((-0.10, -0.05), (0.46, 0.56))
 EGG_REGION = ((0.08, 0.16), (0.44, 0.60))
 YAW_NOISE = 0.2  # rad, objects' yaw about their resting pose
