@@ -135,15 +135,26 @@ def _windows(image: np.ndarray, h: int, w: int) -> np.ndarray:
     return win / (np.linalg.norm(win, axis=-1, keepdims=True) + 1e-9)
 
 
-def _static(demo: np.ndarray, now: np.ndarray, h: int, w: int, reach: int) -> np.ndarray:
+def _static(demo: np.ndarray, now: np.ndarray, h: int, w: int, reach: int,
+            inside: np.ndarray | None = None) -> np.ndarray:
     """[H', W'] how well each window of `now` matches the demo's image within `reach` pixels of the same place: high
-    where something stood still (an identical object that did not move is not the one that did)."""
+    where something stood still (an identical object that did not move is not the one that did). Only the windows
+    in the bounding box of `inside` ([H', W'] bool: where the search looks) are computed, the rest are -1: at 128 px
+    the full image cost 1.9 s of a 2.1 s localization. The demo's windows wrap at the image's edges (as np.roll)."""
     a, b = _windows(now, h, w), _windows(demo, h, w)
     best = np.full(a.shape[:2], -1.0)
+    rows, cols = (np.arange(n) for n in b.shape[:2])
+    if inside is not None:
+        if not inside.any():
+            return best
+        rows, cols = rows[inside.any(1)], cols[inside.any(0)]
+        rows, cols = np.arange(rows[0], rows[-1] + 1), np.arange(cols[0], cols[-1] + 1)
+    box = np.ix_(rows, cols)
+    a = a[box]
     for di in range(-reach, reach + 1):
         for dj in range(-reach, reach + 1):
-            shifted = np.roll(b, (di, dj), axis=(0, 1))
-            best = np.maximum(best, (a * shifted).sum(-1))
+            shifted = b[np.ix_((rows - di) % b.shape[0], (cols - dj) % b.shape[1])]  # np.roll(b, (di, dj))[box]
+            best[box] = np.maximum(best[box], (a * shifted).sum(-1))
     return best
 
 
@@ -234,7 +245,7 @@ def match(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.n
     dist_m = np.linalg.norm(seen[..., :2] - origin[:2], axis=-1)
     # a look-alike that stood still since the demo (the second bowl) is not the one that moved; where the demo's
     # own object stood (within STILL_M) standing still is the answer
-    alike = _static(demo, now, 2 * r + 1, 2 * r + 1, max(1, int(round(STILL_M * ppm))))
+    alike = _static(demo, now, 2 * r + 1, 2 * r + 1, max(1, int(round(STILL_M * ppm))), dist_m <= SEARCH_RADIUS_M)
     still = STATIC_WEIGHT * np.clip(alike - STATIC_NCC, 0.0, None) * (dist_m > STILL_M)
     score = np.where(dist_m <= SEARCH_RADIUS_M, score - NEAR_WEIGHT * dist_m - still, -np.inf)
     i, j = np.unravel_index(int(np.argmax(score)), score.shape)

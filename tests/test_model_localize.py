@@ -175,3 +175,19 @@ def test_in_real_libero_scenes_the_moved_object_and_its_destination_are_found_wi
     assert len(errors) == 10, "every init state 20-29 takes the 10 cm move"
     within = (errors < 0.02).sum(0)
     assert within[0] >= 8 and within[1] >= 8, np.round(100 * errors, 1)
+
+
+def test_the_still_standing_score_is_computed_where_the_search_looks_and_nowhere_else():
+    """retarget/localize.py `_static` over the search's bounding box only (2x faster at 128 px) gives, there, the
+    very numbers of the whole image's computation (the demo's windows wrapping at the edges as np.roll's)."""
+    from contextflow.retarget.localize import _static
+
+    rng = np.random.default_rng(0)
+    demo, now = rng.random((40, 48, 3)), rng.random((40, 48, 3))
+    whole = _static(demo, now, 7, 7, 2)
+    inside = np.zeros(whole.shape, bool)
+    inside[3:20, 30:] = True  # touching the right edge, where the wrap matters
+    part = _static(demo, now, 7, 7, 2, inside)
+    np.testing.assert_array_equal(part[3:20, 30:], whole[3:20, 30:])
+    assert (part[:3] == -1).all() and (part[20:] == -1).all() and (part[:, :30] == -1).all()
+    assert (_static(demo, now, 7, 7, 2, np.zeros_like(inside)) == -1).all()
