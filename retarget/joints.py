@@ -27,6 +27,13 @@ class MovedJoints:
     moved_arms: tuple[str, ...] = ()  # every arm that moved: the grasping one first
 
 
+# A path moved out of the arm's reach (another hand's demo moved to the far side of the table) made every row's IK run
+# its full 2 x 200 iterations: 30 s and more at an episode's start, where a reachable path takes 0.5 s. After the
+# first row that misses by more than REACH_M the others get OUT_OF_REACH_ITERS: as near as a few steps get (such a
+# path is wrong either way; MovedJoints.ik_error_m says how far), and a path every row of which is reached is unchanged.
+REACH_M = 0.01
+OUT_OF_REACH_ITERS = 10
+
 _LOCAL = threading.local()
 
 
@@ -114,6 +121,7 @@ def retarget_joints(actions: np.ndarray, layout: JointLayout, kinematics, d_obj:
             continue
         shift, joints = shifts[arm.name], list(arm.joints)
         change = np.zeros(len(joints))  # the last moved row's joint change: the next row's moves nearly as much
+        reached = True  # once a row is out of the arm's reach, the rest get OUT_OF_REACH_ITERS steps each
         for t in range(len(actions)):
             if not np.any(shift[t]):
                 continue  # unmoved rows keep the demo's joints exactly
@@ -121,7 +129,9 @@ def retarget_joints(actions: np.ndarray, layout: JointLayout, kinematics, d_obj:
             goal[:3, 3] += shift[t]
             seed = out[t].copy()
             seed[joints] += change  # the demo's own row (its branch) moved as the last one was: a few IK steps away
-            found = kinematics.ik(goal[None], seed, arms=(arm.name,))
+            found = kinematics.ik(goal[None], seed, arms=(arm.name,),
+                                  **({} if reached else {"max_iters": OUT_OF_REACH_ITERS}))
+            reached = reached and float(found.position_error_m.max()) <= REACH_M
             out[t, joints] = found.state[joints]
             change = out[t, joints] - actions[t, joints]
             pos_err = max(pos_err, float(found.position_error_m.max()))

@@ -159,3 +159,35 @@ def test_the_basket_has_its_own_floor_and_a_missing_object_is_not_found():
     assert Localization(np.zeros(3), np.zeros(3), match(0.45), match(0.9)).status(trust) == "not_found"
     with pytest.raises(ValueError, match="localize_min_destination_score"):
         SamplingConfig(localize_min_destination_score=2.0)
+
+
+def test_a_path_moved_out_of_reach_costs_a_few_ik_steps_a_row_and_a_reachable_one_is_unchanged(demo):
+    """The right arm's demo moved 60 cm to the left (the basket past the far arm): every row's IK used to run its
+    full 2 x 200 iterations, over 30 s of an episode's start on this CPU; once a row is out of reach the rest take
+    OUT_OF_REACH_ITERS. A path moved within reach is the one the full iterations give."""
+    from contextflow.retarget import joints
+    from contextflow.robots.aloha import IKResult
+
+    class Counted(Kinematics):  # the real IK, its iterations counted
+        iterations = 0
+
+        def ik(self, *args, **kwargs) -> IKResult:
+            found = super().ik(*args, **kwargs)
+            Counted.iterations += found.iterations
+            return found
+
+    _, actions, *_ = demo
+    far = joints.retarget_joints(actions, LAYOUT, Counted(), np.array([0.0, 0.6, 0.0]), np.array([0.0, 0.6, 0.0]))
+    moved_rows = int(np.any(far.shift != 0, axis=1).sum())
+    assert far.ik_error_m > joints.REACH_M  # it is out of reach
+    assert Counted.iterations <= moved_rows * 2 * joints.OUT_OF_REACH_ITERS + 400, (Counted.iterations, moved_rows)
+    near = (np.array([0.03, -0.02, 0.0]), np.array([-0.02, 0.04, 0.0]))
+    bounded = joints.retarget_joints(actions, LAYOUT, Kinematics(), *near)
+    assert bounded.ik_error_m < joints.REACH_M
+    kin, unbounded = Kinematics(), None
+    try:  # the same path with no bound at all
+        joints.REACH_M, reach = float("inf"), joints.REACH_M
+        unbounded = joints.retarget_joints(actions, LAYOUT, kin, *near)
+    finally:
+        joints.REACH_M = reach
+    np.testing.assert_array_equal(bounded.actions, unbounded.actions)
