@@ -61,7 +61,7 @@ from .sims import SIMS, SimSpec, get_sim, select_tasks, suite_help
 DEMO_LAYOUT_OFFSET = 100_000  # first episode index of the fresh layouts demos come from when none is left
 DEMO_ATTEMPTS = 8
 POLICIES = ("server", "expert", "replay")  # --policy: what acts in the trials
-BASELINE_VIEW = ((64, 64), ("top",))  # expert and replay: the image size and cameras the demo is recorded with
+BASELINE_VIEW = ((64, 64), None)  # expert and replay: the image size the demo is recorded at, the sim's own cameras
 VIDEO_SIZE = 256  # videos are for people: each camera rendered at this size, every control step
 
 

@@ -92,6 +92,18 @@ def test_eval_runs_a_trial_against_a_real_server(tiny_server, tmp_path):
 
 
 @needs_libero
+def test_the_open_loop_replay_runs_on_libero_with_libero_s_cameras(tmp_path):
+    """--policy replay (and expert) record the demo with the sim's own cameras: LIBERO's, not ALOHA's top camera
+    ("the model wants cameras ['top']; LIBERO has ['image', 'wrist_image']" before)."""
+    rc = eval_mod.main(["--policy", "replay", "--sim", "libero", "--suite", "libero_object", "--tasks", "0",
+                        "--trials", "1", "--max-steps", "10", "--out", str(tmp_path / "results"), "--render-size",
+                        "64", "--fast-render", "--no-progress"])
+    assert rc == 0
+    (task,) = json.loads((tmp_path / "results/results.json").read_text())["tasks"]
+    assert task["episodes"][0]["steps"] == 10
+
+
+@needs_libero
 @pytest.mark.slow
 def test_max_steps_caps_trials_not_the_experts_demo_and_prompt_override(tiny_server, tmp_path):
     rc = eval_mod.main(["--server", tiny_server.url, "--sim", "libero", "--suite", "libero_object",
