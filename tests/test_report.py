@@ -23,7 +23,6 @@ from contextflow.sim_clients import report
 from sim_fixtures import ServeProcess, needs_libero
 
 ROOT = Path(__file__).resolve().parents[1]
-DEMOS = ROOT / "docs/displacement/demos/libero_object"  # real expert demos, matched by prompt
 
 
 def chromium() -> str:
@@ -132,7 +131,7 @@ def test_report_of_a_real_eval_loads_plays_and_counts_in_a_browser(tmp_path):
     server = ServeProcess(["--ckpt", str(ROOT / "checkpoints/default")])
     try:  # the served checkpoint, 2 short trials with the tomato sauce moved 0-15 cm (a distance drawn per trial)
         moved = run_eval(tmp_path / "moved", "--server", server.url, "--sim", "libero", "--suite", "libero_object",
-                         "--tasks", "tomato sauce", "--demo-from", str(DEMOS), "--trials", "2", "--max-steps", "20",
+                         "--tasks", "tomato sauce", "--trials", "2", "--max-steps", "20",
                          "--move-target", "0:15", "--render-size", "128", "--fast-render")
     finally:
         server.close()
