@@ -3,10 +3,10 @@ destination are in this episode's scene.
 
 A demo sent with a camera calibration keeps a `DemoView` beside its encoding (retarget/localize.py): that camera's first
 frame and where the demo's hand closed and opened, at sampling.json's `localize_image_size` where it is set (the
-demo's frames and the observation's image as sent, brought to that size), else at the model's. On a session's first observation with that demo, and on every
-observation marked `episode_start`, the displacement is read off the observation's image and the session keeps its
-own copy of the demo's path, moved (model/retarget.py); the encoded demo stays shared. The reply to that
-observation says what was found (`retarget`, docs/PROTOCOL.md §5.1.2)."""
+demo's frames and the observation's image as sent, brought to that size), else at the model's. On a session's first
+observation with that demo, and on every observation marked `episode_start`, the displacement is read off the
+observation's image and the session keeps its own copy of the demo's path, moved (model/retarget.py); the encoded demo
+stays shared. The reply to that observation says what was found (`retarget`, docs/PROTOCOL.md §5.1.2)."""
 
 from __future__ import annotations
 

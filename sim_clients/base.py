@@ -54,6 +54,10 @@ class SimEnv(ABC):
     def close(self) -> None:
         """Free the renderer and the sim."""
 
+    def size_of(self, camera: str) -> tuple[int, int]:
+        """(H, W) the camera's images come out at (a driver may render a fixed camera larger for a localizer)."""
+        return tuple(self.image_size)
+
     def view(self, size: int) -> dict[str, np.ndarray]:
         """{camera: uint8 [size, size, 3]} for people (videos), upright, rendered at `size` rather than scaled up from
         the model's images where the simulator can; this default scales the model's images."""

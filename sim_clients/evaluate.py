@@ -65,6 +65,16 @@ BASELINE_VIEW = ((64, 64), None)  # expert and replay: the image size the demo i
 VIDEO_SIZE = 256  # videos are for people: each camera rendered at this size, every control step
 
 
+def video_name(suite: str, task: str, prompt: str, trial: int) -> str:
+    """A trial's mp4 under --video (contextflow-report finds it by this name)."""
+    return f"{suite}_{slug(task, 20)}_{slug(prompt, 60)}_trial{trial:03d}.mp4"
+
+
+def sheet_name(suite: str, task: str) -> str:
+    """A task's contact sheet under --video."""
+    return f"{suite}_{slug(task, 20)}_contact_sheet.png"
+
+
 def load_demos(source: str | Path) -> dict[str, Sequence[Episode]]:
     """task key (`contextflow.datasets.task_key`) -> that task's episodes, from whatever
     `contextflow.datasets.read_episodes` reads: a folder of .npz Episodes (or one file), a LeRobot dataset (v2.x or
@@ -96,9 +106,8 @@ def expert_demo(spec: SimSpec, env, after: int, seed: int, task: str) -> tuple[E
 def calibrated(demo: Episode, env) -> Episode:
     """The demo with the scene's fixed-camera calibration when it has none (a demo file recorded before episodes
     carried it, in the same scene and at the same image size); unchanged otherwise."""
-    size_of = getattr(env, "size_of", lambda cam: tuple(env.image_size))
     missing = {cam: p for cam, p in env.calibration().items()
-               if cam not in demo.calibration and demo.images[cam].shape[1:3] == tuple(size_of(cam))}
+               if cam not in demo.calibration and demo.images[cam].shape[1:3] == tuple(env.size_of(cam))}
     return replace(demo, calibration={**demo.calibration, **missing}, _hash=None) if missing else demo
 
 
@@ -354,8 +363,8 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
 
                     frames = side_by_side(demo, rec.film, list(range(rec.steps)), tuple(env.cameras),
                                           (c.video_size, c.video_size), rec.success)
-                    name = f"{suite}_{slug(task, 20)}_{slug(env.prompt, 60)}_trial{trial:03d}.mp4"
-                    write_mp4(Path(c.video_dir) / name, frames, fps=spec.control_hz)
+                    write_mp4(Path(c.video_dir) / video_name(suite, task, env.prompt, trial), frames,
+                              fps=spec.control_hz)
                     sheet_rows.append((f"trial {trial}", moments(rec.film, _sheet_camera(env)), rec.success))
                 bar.update(1)
                 wins = sum(r["success"] for r in trial_rows)
@@ -363,7 +372,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
             if sheet_rows:
                 from .video import contact_sheet
 
-                contact_sheet(sheet_rows, Path(c.video_dir) / f"{suite}_{slug(task, 20)}_contact_sheet.png")
+                contact_sheet(sheet_rows, Path(c.video_dir) / sheet_name(suite, task))
             wins, run = sum(r["success"] for r in trial_rows), len(trial_rows)
             diverged = sum("physics_error" in r for r in trial_rows)
             results["tasks"].append({"id": task, "task": env.prompt, "trials": run, "successes": wins,

@@ -27,8 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..protocol.cli_help import HelpFormatter
-from .collect import slug
-from .evaluate import markdown_table
+from .evaluate import markdown_table, sheet_name, video_name
 
 RESULTS = "results.json"
 MAX_BARS = 8  # up to this many distinct displacements get a bar each; more are binned by BIN_CM
@@ -82,17 +81,12 @@ def find_file(run: Run, video_dirs: list[Path], name: str) -> Path | None:
     return None
 
 
-def task_prefix(run: Run, task: dict) -> str:
-    """contextflow-eval's file names for a task's videos and contact sheet begin with this."""
-    return f"{run.results['suite']}_{slug(task['id'], 20)}"
-
-
 def trials_of(run: Run, video_dirs: list[Path]) -> list[Trial]:
     out = []
     for task in run.results["tasks"]:
-        prefix = f"{task_prefix(run, task)}_{slug(task['task'], 60)}"
         for e in task["episodes"]:
-            video = find_file(run, video_dirs, f"{prefix}_trial{e['episode']:03d}.mp4")
+            video = find_file(run, video_dirs, video_name(run.results["suite"], task["id"], task["task"],
+                                                          e["episode"]))
             out.append(Trial(run.name, task["id"], e["episode"], bool(e["success"]), e["steps"], moved_cm(e),
                              e.get("physics_error", ""), video))
     return out
@@ -187,7 +181,7 @@ def contact_sheets(runs: list[Run], video_dirs: list[Path]) -> str:
     out = []
     for run in runs:
         for task in run.results["tasks"]:
-            sheet = find_file(run, video_dirs, f"{task_prefix(run, task)}_contact_sheet.png")
+            sheet = find_file(run, video_dirs, sheet_name(run.results["suite"], task["id"]))
             if sheet:
                 out.append(f'<figure><img alt="contact sheet" src="{data_uri(sheet, "image/png")}"><figcaption>'
                            f'{html.escape(run.name)} | {html.escape(task["id"])}</figcaption></figure>')
