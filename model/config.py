@@ -35,6 +35,9 @@ RETIRED_MODEL_FIELDS = {
     "blind_actions": False,  # sampling with the current scene hidden from the action tokens
     "cue_source": "estimate",  # "demo": the cues from the demo's own grasp and release points (demo anchors)
 }
+# Sampling knobs an older config.json holds: training never read them, so they moved to sampling.json
+# (model/sampling.py). load_checkpoint reads their value as the sampling default; ModelConfig drops them.
+MOVED_TO_SAMPLING = ("correction_scale",)
 
 
 def drop_retired(d: dict[str, Any], retired: dict[str, Any], what: str) -> dict[str, Any]:
@@ -123,8 +126,6 @@ class ModelConfig:
     plain_tokens_per_frame: int = 4  # `plain`: patch tokens of a demo frame average-pooled to this many
     action_prior: str = "none"  # "demo_path": the head models the chunk minus the demo's actions from here (prior.py);
     #   "demo_track": the same prior, plus a correction back onto the demo's path (`robot`'s hand-delta actions)
-    correction_scale: float = 1.0  # with an action prior: the learned correction's weight when sampling (1: as
-    #   trained, 0: the prior alone); training ignores it
     robot: Layout | None = None  # the robot's layout (robots/layout.py): which state dims are the hand, its
     #   rotation and fingers, how actions move it (a hand's), or which are each arm's joints (ALOHA's); the action
     #   prior needs a hand's. None: undeclared
@@ -162,8 +163,6 @@ class ModelConfig:
                 self.robot.check(self.state_dim, self.action_dim)
             except ValueError as e:
                 need(False, f"robot: {e}")
-        need(0.0 <= self.correction_scale <= 1.0 and (self.action_prior != "none" or self.correction_scale == 1.0),
-             f"correction_scale must be in [0, 1], and 1 without an action_prior; got {self.correction_scale!r}")
         need(self.numerics in NUMERICS, f"numerics must be one of {NUMERICS}, got {self.numerics!r}")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras), "cameras must be unique, >= 1")
         need(0 < self.state_dim <= self.pad_dim, f"state_dim must be in 1..{self.pad_dim}")
@@ -209,7 +208,8 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
-        d = drop_retired(d, RETIRED_MODEL_FIELDS, "ModelConfig")
+        d = {k: v for k, v in drop_retired(d, RETIRED_MODEL_FIELDS, "ModelConfig").items()
+             if k not in MOVED_TO_SAMPLING}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:

@@ -3,8 +3,9 @@ override it; the server's metadata reports it as "sampling").
 
 Training never reads these, so they are not the model's config: a checkpoint trained once serves with fewer flow
 steps, another correction weight or the demo retargeted to where the objects are now without new weights. A
-checkpoint without sampling.json samples as its config.json says (flow_steps, correction_scale), with the RTC
-defaults of model/rtc.py and no retargeting, exactly as before the file existed.
+checkpoint without sampling.json samples with its config.json's flow_steps (the head's trained default), the RTC
+defaults of model/rtc.py and no retargeting. An older config.json's correction_scale (a sampling knob kept there
+before) is read as the default sampling.json overrides, with a deprecation line.
 
 - flow_steps: Euler (or DDIM) steps per chunk.
 - correction_scale: with an action prior, the learned correction's weight (0: the prior alone, 1: as trained).
@@ -38,11 +39,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 from dataclasses import dataclass
 from typing import Any
 
 from ..robots import Layout, RobotLayout
+from .config import MOVED_TO_SAMPLING
 from .rtc import RTCConfig
 
 SAMPLING = "sampling.json"  # beside config.json in a checkpoint folder
@@ -50,6 +53,7 @@ RETARGETS = ("off", "localize")
 RETARGET_DWELL_M = 0.005  # the oracle's setting (bench/incontext/displacement.py --dwell-cm 0.5)
 ON_UNCERTAIN = ("use", "replay", "refuse")
 ON_NOT_FOUND = ("replay", "refuse")
+log = logging.getLogger("contextflow.model")
 MAX_LOCALIZE_SIDE = 1024  # px: the localizer's images (its cross-correlation is O(pixels x patch pixels))
 
 
@@ -104,8 +108,8 @@ class SamplingConfig:
 
     @classmethod
     def of_model(cls, config: Any) -> "SamplingConfig":
-        """A checkpoint's settings before sampling.json existed: its ModelConfig's flow_steps and correction_scale."""
-        return cls(flow_steps=config.flow_steps, correction_scale=config.correction_scale)
+        """A model's settings with no sampling.json: its ModelConfig's flow_steps (the head's trained default)."""
+        return cls(flow_steps=config.flow_steps)
 
     def check(self, config: Any) -> "SamplingConfig":
         """These settings, if a model of `config` (ModelConfig) can sample with them."""
@@ -161,8 +165,16 @@ class SamplingConfig:
 
 
 def load_sampling(folder: str | os.PathLike, config: Any) -> SamplingConfig:
-    """A checkpoint folder's sampling settings: sampling.json over the ModelConfig's (SamplingConfig.of_model)."""
+    """A checkpoint folder's sampling settings: sampling.json over the ModelConfig's (SamplingConfig.of_model) and
+    over the sampling knobs an older config.json still holds (MOVED_TO_SAMPLING)."""
     base = SamplingConfig.of_model(config)
+    config_path = os.path.join(os.fspath(folder), "config.json")
+    with open(config_path) as f:
+        moved = {k: v for k, v in json.load(f).items() if k in MOVED_TO_SAMPLING}
+    if moved:
+        log.warning("%s: %s are sampling settings now, read as sampling.json's defaults; move them to %s (deprecated "
+                    "in config.json)", config_path, ", ".join(f"{k}={v!r}" for k, v in moved.items()), SAMPLING)
+        base = base.updated(moved, config_path)
     path = os.path.join(os.fspath(folder), SAMPLING)
     if not os.path.isfile(path):
         return base

@@ -118,8 +118,6 @@ def run_chain(recipes: dict, name: str, out: Path, smoke: bool, extra: list[str]
     final.mkdir(parents=True)
     for f in (*SERVABLE, "loss.csv"):
         shutil.copy2(out / ckpt["run"] / f, final / f)
-    config = {**json.loads((final / "config.json").read_text()), **ckpt.get("config", {})}
-    (final / "config.json").write_text(json.dumps(config, indent=2))
     if "sampling" in ckpt:  # how it is served (model/sampling.py), beside the weights as in checkpoints/NAME
         (final / "sampling.json").write_text(json.dumps(ckpt["sampling"], indent=2) + "\n")
     if "split" in ckpt:
@@ -175,7 +173,7 @@ def print_commands(recipes: dict, name: str, out: Path, smoke: bool, extra: list
             print(f"# differs from the original: {spec['deviation']}")
         print("contextflow-train " + shlex.join(train_argv(recipes, run, out, smoke, extra)))
     ckpt = target(recipes, name)
-    print(f"# {out / name}: {out / ckpt['run']}'s servable files, config.json += {ckpt.get('config', {})}"
+    print(f"# {out / name}: {out / ckpt['run']}'s servable files"
           + (f", sampling.json = {ckpt['sampling']}" if "sampling" in ckpt else ""))
     if "eval" in ckpt:
         env = eval_env(recipes, name, out / name, out)

@@ -99,7 +99,8 @@ def test_aloha_recipe_smoke_run_trains_on_the_committed_data(tmp_path):
     assert config["robot"] == json.loads(json.dumps(LAYOUT.to_dict())) and config["preset"] == "cpu"
     assert len(config["cameras"]) == 3
     assert config["action_prior"] == "demo_track" and config["demo_actions"] == 400  # every 50 Hz step replayed
-    assert config["correction_scale"] == 0.0  # chosen on the tuning split: the prior alone
+    assert "correction_scale" not in config  # a sampling setting, chosen on the tuning split: the prior alone
+    assert json.loads((final / "sampling.json").read_text())["correction_scale"] == 0.0
     split = json.loads((final / "split.json").read_text())
     splits = load_splits()
     assert split["unseen_rule"] == sorted(n for s in splits.values() for n in s["unseen"])

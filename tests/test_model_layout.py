@@ -156,7 +156,6 @@ def test_a_prior_on_alohas_joints_replays_the_demos_targets_from_the_aligned_row
     demo's joint targets from r on (its last held past the end), and the gripper picks the way out from the way back.
     No tracking back (joint targets already lead to the path). The config still refuses a prior without a layout and
     a layout whose dims are not the model's."""
-    from contextflow.model.checkpoint import extend_policy
     from contextflow.robots.aloha import LAYOUT as ALOHA
 
     dims = {"state_dim": ALOHA.state_dim, "action_dim": ALOHA.action_dim}
@@ -169,7 +168,8 @@ def test_a_prior_on_alohas_joints_replays_the_demos_targets_from_the_aligned_row
     cfg = get_config("tiny", action_prior="demo_track", robot=ALOHA, demo_states=60, demo_actions=60, **dims)
     demo = aloha_like_demo(cfg)
     stats = NormStats.from_data(demo["state"], demo["actions"] + np.random.default_rng(1).normal(0, 0.1, (60, 14)))
-    policy = extend_policy(build_policy(cfg, stats, seed=1), correction_scale=0.0)
+    policy = build_policy(cfg, stats, seed=1)
+    policy.set_sampling(policy.sampling.replace(correction_scale=0.0))
     h = cfg.action_horizon
     for row in (5, 20, 40, 52):
         obs = {**make_obs(cfg, np.random.default_rng(row)), "state": demo["state"][row] + np.float32(0.001)}

@@ -104,6 +104,12 @@ def test_state_rows_map_to_action_rows_in_proportion():
     np.testing.assert_allclose(prior_of(policy, demo, demo["state"][5])[0], acts[start], atol=1e-6)
 
 
+def scaled(policy, scale: float):
+    """`policy`, sampling with the learned correction weighted by `scale` (a sampling.json setting)."""
+    policy.set_sampling(policy.sampling.replace(correction_scale=scale))
+    return policy
+
+
 def pair(seed: int = 4):
     """The same weights without and with the prior (it adds no layer)."""
     plain = build_policy(get_config("tiny", robot=LIBERO), stats_for(get_config("tiny")), seed=seed)
@@ -161,7 +167,7 @@ def test_rtc_follows_the_previous_chunk_at_every_correction_scale(scale):
     guided toward what is left: the frozen rows follow the previous chunk at every scale (at 0 exactly, and the rows
     past the overlap are the plain prior's), and zero prefix weights are plain sampling bit for bit."""
     plain, _ = pair()
-    p = extend_policy(plain, action_prior="demo_track", correction_scale=scale)
+    p = scaled(extend_policy(plain, action_prior="demo_track"), scale)
     cfg, rng = p.config, np.random.default_rng(12)
     demo = libero_like_demo(cfg, rng)
     cache = p.encode_demo(demo)
@@ -243,20 +249,20 @@ def test_correction_scale_weights_the_heads_sample_and_rtc_still_follows_the_pre
     obs = {**make_obs(cfg, rng), "state": demo["state"][3]}
     served = {}
     for s in (1.0, 0.5, 0.0):
-        p = extend_policy(prior, correction_scale=s)
+        p = scaled(extend_policy(prior), s)
         served[s] = p.sample_actions([obs], [p.encode_demo(demo)], noise=p.make_noise([3]))[0]
     stats = prior.norm_stats
     np.testing.assert_allclose(served[0.0], stats.unnormalize_actions(prior_of(prior, demo, obs["state"])),
                                atol=1e-5, rtol=0)
     np.testing.assert_allclose(served[0.5], (served[0.0] + served[1.0]) / 2, atol=1e-5, rtol=0)
-    half = extend_policy(prior, correction_scale=0.5)
+    half = scaled(extend_policy(prior), 0.5)
     cache = half.encode_demo(demo)
     sample = lambda seed, rtc=None: half.sample_actions([obs], [cache], noise=half.make_noise([seed]),  # noqa: E731
                                                         rtc=rtc)[0]
     prev, plain = served[1.0], sample(12)
     guided = sample(12, [{"prev_actions": prev, "delay": 25, "horizon": 25}])
     assert np.abs(guided[:25] - prev[:25]).mean() < 0.25 * np.abs(plain[:25] - prev[:25]).mean()
-    with pytest.raises(ValueError, match="correction_scale must be in"):
-        get_config("tiny", correction_scale=0.5)  # no prior: nothing to weigh
-    with pytest.raises(ValueError, match="correction_scale must be in"):
-        get_config("tiny", action_prior="demo_path", robot=LIBERO, correction_scale=1.5)
+    with pytest.raises(ValueError, match="need a model with an action_prior"):
+        scaled(build_policy("tiny", seed=1), 0.5)  # no prior: nothing to weigh
+    with pytest.raises(ValueError, match=r"correction_scale: expected a number in \[0, 1\]"):
+        scaled(half, 1.5)

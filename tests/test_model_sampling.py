@@ -27,13 +27,38 @@ def sample(policy, demo_seed: int = 1) -> np.ndarray:
 
 
 def test_a_checkpoint_without_sampling_json_samples_as_its_config_says(tmp_path):
-    policy = build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO, correction_scale=0.5), seed=2)
+    policy = build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO), seed=2)
     save_checkpoint(policy, tmp_path / "ckpt")
     assert not (tmp_path / "ckpt" / SAMPLING).exists()
     loaded = load_checkpoint(tmp_path / "ckpt")
-    assert loaded.sampling == SamplingConfig(flow_steps=10, correction_scale=0.5)
+    assert loaded.sampling == SamplingConfig(flow_steps=10)
     assert (loaded.sampling.dwell_m, loaded.sampling.track_m(LIBERO)) == (0.0, LIBERO.action_m)  # the prior as trained
     np.testing.assert_array_equal(sample(loaded), sample(policy))
+
+
+def test_an_older_config_json_correction_scale_is_the_sampling_default(tmp_path, caplog):
+    """correction_scale moved from config.json to sampling.json: a checkpoint written before still loads, its
+    config.json value read as the default (once, said), sampling.json over it; a new save writes it to sampling.json."""
+    policy = build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO), seed=2)
+    policy.set_sampling(policy.sampling.replace(correction_scale=0.5))
+    save_checkpoint(policy, tmp_path / "new")
+    assert json.loads((tmp_path / "new" / SAMPLING).read_text())["correction_scale"] == 0.5
+    assert "correction_scale" not in json.loads((tmp_path / "new" / "config.json").read_text())
+    old = tmp_path / "old"
+    save_checkpoint(build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO), seed=2), old)
+    config = json.loads((old / "config.json").read_text())
+    (old / "config.json").write_text(json.dumps({**config, "correction_scale": 0.5}))
+    with caplog.at_level("WARNING", logger="contextflow.model"):
+        loaded = load_checkpoint(old)
+    assert loaded.sampling == SamplingConfig(flow_steps=10, correction_scale=0.5)
+    assert [r.getMessage() for r in caplog.records if "correction_scale=0.5" in r.getMessage()
+            and "deprecated" in r.getMessage()], caplog.text
+    np.testing.assert_array_equal(sample(loaded), sample(policy))
+    (old / SAMPLING).write_text(json.dumps({"correction_scale": 0.0}))
+    assert load_checkpoint(old).sampling.correction_scale == 0.0  # sampling.json over config.json
+    (old / "config.json").write_text(json.dumps({**config, "correction_scale": 3}))
+    with pytest.raises(CheckpointError, match=r"config.json: sampling correction_scale: expected a number in \[0, 1\]"):
+        load_checkpoint(old)
 
 
 def test_sampling_json_round_trips_and_steers_the_steps_and_the_correction(tmp_path):
