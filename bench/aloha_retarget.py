@@ -3,7 +3,7 @@ object and the basket are now (retarget/joints.py) by the sim's true displacemen
 (retarget/localize.py on the top camera through its calibration). No model: what the demo alone, moved, is worth,
 against which a trained policy is judged.
 
-    python -m bench.aloha_retarget --configs unseen --trials 10 --first-trial 200 --seed 11 --out docs/aloha/retarget.json
+    python -m bench.aloha_retarget --configs unseen --trials 10 --first-trial 200 --seed 11 --sealed --out docs/aloha/retarget.json
 
 Each configuration's demo is the scripted expert's on layout `--demo-layout`; trial i runs on layout i of the
 configuration (sim_clients/aloha_suites.py seeds them; the object and the basket both move between layouts). The
@@ -27,6 +27,7 @@ from contextflow.robots.aloha import LAYOUT, Kinematics
 from contextflow.sim_clients.aloha import make_aloha_env
 from contextflow.sim_clients.aloha_expert import make_aloha_expert
 from contextflow.sim_clients.aloha_suites import load_splits
+from contextflow.sim_clients.sealed import add_sealed_arg, sealed_or_exit, split_record
 
 METHODS = ("replay", "oracle", "localized")
 IMAGE = 128  # px: the top camera's image the localizer matches (ALOHA's tables are wide; 64 px is 1.4 cm a pixel)
@@ -83,7 +84,9 @@ def main(argv: list[str] | None = None) -> None:
                         "what the confidence says when the demo's object is not there (implies --methods none)")
     p.add_argument("--image", type=int, default=IMAGE, help="px of the top camera's square image the localizer reads")
     p.add_argument("--out", type=Path, required=True)
+    add_sealed_arg(p)
     args = p.parse_args(argv)
+    split = sealed_or_exit("bench.aloha_retarget", args.first_trial, args.trials, args.seed, args.sealed, sim="aloha")
     if args.absent:
         args.methods = []
     kin, rows = Kinematics(), []
@@ -130,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
     bar.close()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"command": " ".join(["python -m bench.aloha_retarget", *sys.argv[1:]]),
-                                    "rows": rows}, indent=1) + "\n")
+                                    "split": split_record(split), "rows": rows}, indent=1) + "\n")
     methods = [m for m in METHODS if m in args.methods]
     print("| configuration | " + " | ".join(methods) + " | localizer error (median cm) |")
     print("|---|" + "---|" * (len(methods) + 1))

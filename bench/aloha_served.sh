@@ -14,14 +14,14 @@ cd "$(dirname "$0")/.."
 CKPT=$1; OUT=$2; SPLIT=$3; shift 3
 case $SPLIT in
   tuning) FIRST=100; TRIALS=${TRIALS:-4}; SEED=5 ;;
-  standing) FIRST=200; TRIALS=${TRIALS:-10}; SEED=11 ;;
+  standing) FIRST=200; TRIALS=${TRIALS:-10}; SEED=11; SEALED=--sealed ;;  # sim_clients/sealed_split.json
   *) echo "SPLIT: expected tuning or standing, got $SPLIT" >&2; exit 2 ;;
 esac
 UNSEEN="import json; s = json.load(open('sim_clients/aloha_splits.json'))['suites']
 print(' '.join(c for v in s.values() for c in v['unseen']))"
 CONFIGS=${CONFIGS:-$(.venv/bin/python -c "$UNSEEN")}
 POLICIES=${POLICIES:-model replay}
-COMMON=(--sim aloha --tasks $CONFIGS --trials "$TRIALS" --first-trial "$FIRST" --seed "$SEED" --replan "${REPLAN:-25}" --no-progress)
+COMMON=(--sim aloha --tasks $CONFIGS --trials "$TRIALS" --first-trial "$FIRST" --seed "$SEED" --replan "${REPLAN:-25}" --no-progress ${SEALED:-})
 [ -n "${CONTROL:-}" ] && COMMON+=(--demo-task "$CONTROL")
 export MUJOCO_GL=egl OMP_NUM_THREADS=1
 mkdir -p "$OUT"

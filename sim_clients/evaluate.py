@@ -56,6 +56,7 @@ from .calibration import declared
 from .collect import episode_rng, slug
 from .displace import Move, Unplaceable, add_move_args, describe_move, move_from_args, use_move
 from .rollout import ExpertAgent, PolicyAgent, run_episode
+from .sealed import add_sealed_arg, check as check_sealed, split_record
 from .sims import SIMS, SimSpec, get_sim, select_tasks, suite_help
 
 DEMO_LAYOUT_OFFSET = 100_000  # first episode index of the fresh layouts demos come from when none is left
@@ -226,6 +227,7 @@ class EvalConfig:
     calib_noise: tuple[float, float] | None = None  # the demo's calibration declared off by (DEG, CM), seeded
     policy: str = "server"  # what acts: the served policy, or the expert / the demo replayed open loop (POLICIES)
     demo_task: str | None = None  # a control: every task's demo recorded by the expert on this task instead
+    sealed: bool = False  # a standing measurement, declared: its trials may touch the sealed split (sealed.py)
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -272,6 +274,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
     control_hz = c.control_hz
     if control_hz is None and (c.executor != "sync" or c.latency_ms > 0):
         control_hz = float(spec.control_hz)  # async execution only means something in real time
+    split = check_sealed("contextflow-eval", c.sim, c.first_trial, c.trials, c.seed, c.sealed)
     task_ids = select_tasks(spec, suite, c.tasks)
     demos = load_demos(c.demo_from) if c.demo_from else {}
     client = ContextFlowClient(c.server, api_key=c.api_key) if c.policy == "server" else None
@@ -280,7 +283,7 @@ def evaluate(config: EvalConfig, log: Callable[[str], None] = print) -> dict:
     fixed_size = meta.localize_size if meta else None  # the server localizes on larger images of fixed cameras
     served = client.metadata if client else {"preset": c.policy}
     results = {"server": c.server, "policy": c.policy, "sim": c.sim, "suite": suite, "seed": c.seed,
-               "replan": c.replan,
+               "replan": c.replan, "first_trial": c.first_trial, "split": split_record(split),
                "trials": c.trials, "prompt_override": c.prompt, "executor": c.executor, "latency_ms": c.latency_ms,
                "control_hz": control_hz,
                "rtc_jacobian": c.rtc_jacobian, "move": describe_move(c.move),
@@ -446,6 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demo-task", help="a control: every trial gets the demo the expert records on this task (id as "
                    "--tasks takes it) instead of its own: the other hand's, another object's; does the policy follow "
                    "the demo or the task?")
+    add_sealed_arg(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -464,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
                             executor=args.executor, latency_ms=args.latency_ms, control_hz=args.control_hz,
                             rtc_jacobian=args.rtc_jacobian, move=move_from_args(args, args.seed),
                             calib_noise=tuple(args.calib_noise) if args.calib_noise else None, policy=args.policy,
-                            demo_task=args.demo_task))
+                            demo_task=args.demo_task, sealed=args.sealed))
     except (ValueError, FileNotFoundError) as exc:
         print(f"contextflow-eval: {exc}", file=sys.stderr)
         return 2

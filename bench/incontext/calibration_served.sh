@@ -10,7 +10,7 @@ for noise in "0 0" "2 2"; do
   for st in "libero_object 5 7" "libero_spatial 3 8"; do
     set -- $st
     extra=""; [ "$noise" != "0 0" ] && extra="--calib-noise $noise"
-    OMP_NUM_THREADS=1 .venv/bin/contextflow-eval --server $URL --suite $1 --tasks $2 $3 --trials 5 --first-trial 40 --seed 13 --move-target 10 --fast-render $extra --out docs/calibration/served_${tag}_$1 --no-progress
+    OMP_NUM_THREADS=1 .venv/bin/contextflow-eval --server $URL --suite $1 --tasks $2 $3 --trials 5 --first-trial 40 --seed 13 --sealed --move-target 10 --fast-render $extra --out docs/calibration/served_${tag}_$1 --no-progress
   done
 done
 kill $SRV

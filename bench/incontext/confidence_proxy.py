@@ -3,7 +3,7 @@ patch's score and its margin over the second peak) when the object is there, mov
 No rollouts: a reset and a render per trial.
 
     python -m bench.incontext.confidence_proxy --first-init 0 --trials 20 --seed 7 --out docs/confidence/tuning.json
-    python -m bench.incontext.confidence_proxy --first-init 40 --trials 10 --seed 13 --out docs/confidence/standing.json
+    python -m bench.incontext.confidence_proxy --first-init 40 --trials 10 --seed 13 --sealed --out docs/confidence/standing.json
 
 Conditions per task and init state: `moved` (the task's object moved --distance cm in a seeded direction, as
 displacement.py moves it), `unmoved` (the layout as LIBERO puts it), `removed` (the object taken off the table: its
@@ -28,6 +28,7 @@ from contextflow.datasets import task_key
 from contextflow.retarget import localize
 from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients.displace import Move, Unplaceable, _free_joint
+from contextflow.sim_clients.sealed import add_sealed_arg, sealed_or_exit, split_record
 
 CONDITIONS = ("moved", "unmoved", "removed", "empty")
 
@@ -127,16 +128,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=7, help="the moves' seed")
     p.add_argument("--out", type=Path, required=True, help="results file (json)")
     p.add_argument("--report", action="store_true", help="print the tables of an existing --out file, measure nothing")
+    add_sealed_arg(p)
     args = p.parse_args(argv)
     if args.report:
         rows = json.loads(args.out.read_text())["rows"]
         summary(rows)
         statuses(rows)
         return
+    split = sealed_or_exit("bench.incontext.confidence_proxy", args.first_init, args.trials, args.seed, args.sealed)
     rows = measure(args)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"command": " ".join(["python -m bench.incontext.confidence_proxy", *sys.argv[1:]]),
                                     "first_init": args.first_init, "trials": args.trials, "seed": args.seed,
+                                    "split": split_record(split),
                                     "distance_cm": args.distance, "rows": rows}, indent=1) + "\n")
     summary(rows)
     statuses(rows)

@@ -49,6 +49,7 @@ from contextflow.sim_clients.collect import episode_rng
 from contextflow.sim_clients.displace import Move, Unplaceable
 from contextflow.sim_clients.evaluate import EvalConfig, evaluate, expert_demo
 from contextflow.sim_clients.rollout import ExpertAgent, run_episode
+from contextflow.sim_clients.sealed import add_sealed_arg, sealed_or_exit, split_record
 from contextflow.sim_clients.sims import get_sim
 
 METHODS = ("expert", "prior", "oracle", "localized", "model")
@@ -193,7 +194,7 @@ def write_demos(folder: Path, demos: dict[str, tuple[Episode, dict]], tasks) -> 
 
 
 def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: range, seed: int, replan: int,
-              bar, serve_flags: tuple[str, ...] = ()) -> list[dict]:
+              bar, serve_flags: tuple[str, ...] = (), sealed: bool = False) -> list[dict]:
     proc, url = start_server(["--ckpt", str(ckpt), "--torch-threads", "1", *serve_flags], timeout=300, echo=False)
     rows = []
     try:
@@ -202,7 +203,7 @@ def run_model(ckpt: str, demos_dir: Path, tasks, move: Move | None, trials: rang
             config = EvalConfig(url, "libero", suite, ids, len(trials), seed=seed, replan=replan,
                                 first_trial=trials.start,
                                 demo_from=demos_dir / suite, out=None, render_size=RENDER_SIZE, fast_render=True,
-                                progress=False, move=move)
+                                progress=False, move=move, sealed=sealed)
             res = evaluate(config, log=lambda *_: None)
             for r in res["tasks"]:
                 rows.append({"suite": suite, "task": r["id"], "prompt": r["task"], "episodes": r["episodes"],
@@ -276,7 +277,10 @@ def main(argv: list[str] | None = None) -> None:
                    "--correction-scale 0' (the point is named 'model' plus them)")
     p.add_argument("--report", action="store_true", help="run nothing: the table (and --plot) from OUT's results")
     p.add_argument("--plot", type=Path, help="also draw the curve here")
+    add_sealed_arg(p)
     args = p.parse_args(argv)
+    split = "open" if args.report else sealed_or_exit("bench.incontext.displacement", args.first_trial, args.trials,
+                                                       args.seed, args.sealed)
     tasks = [tuple(t.split(":")) for t in args.tasks] if args.tasks else list(HELD_OUT)
     demos = {} if args.report else record_demos(args.out / "demos", tasks, args.seed)
     if args.swap_demos:  # each held-out task gets its suite's other held-out task's demo (its own prompt kept)
@@ -298,7 +302,7 @@ def main(argv: list[str] | None = None) -> None:
         if method == "model":
             folder = write_demos(args.out / "demos_swapped", demos, tasks) if args.swap_demos else args.out / "demos"
             rows = run_model(args.ckpt, folder, tasks, move, trials, args.seed, args.replan, bar,
-                             tuple(args.serve_flags.split()))
+                             tuple(args.serve_flags.split()), split == "sealed")
             method = " ".join(["model", *args.serve_flags.split()])
         else:
             rows = run_local(method, demos, tasks, move, trials, args.replan, args.dwell_cm / 100, bar)
@@ -307,7 +311,8 @@ def main(argv: list[str] | None = None) -> None:
         points = [q for q in load_points(result_path) if (q["moved"], q["distance_cm"], q["method"]) != key]
         points.append({"moved": args.move, "distance_cm": dist, "method": method, "trials": args.trials,
                        **({"first_trial": args.first_trial} if args.first_trial else {}),
-                       "seed": args.seed, **({"ckpt": args.ckpt} if method.startswith("model") else {}),
+                       "seed": args.seed, "split": split_record(split),
+                       **({"ckpt": args.ckpt} if method.startswith("model") else {}),
                        "rows": rows})
         result_path.write_text(json.dumps({"points": points}, indent=1))  # re-read first: runs may share OUT
     bar.close()

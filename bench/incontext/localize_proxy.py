@@ -2,7 +2,7 @@
 the simulator put it, on the held-out tasks' first frames. No rollouts: a reset per trial, so a lever of the
 localizer is measured in minutes before the served benchmark (displacement.py) spends an hour on it.
 
-    python -m bench.incontext.localize_proxy --distances 5 10 15 --first-init 20 --seed 11 \\
+    python -m bench.incontext.localize_proxy --distances 5 10 15 --first-init 20 --seed 11 --sealed \\
         --variant "7 px: OBJECT_RADIUS_M=0.035" --variant "no twin rule: STATIC_WEIGHT=0"
 
 Each trial moves the task's object (`--move target`) or destination by the distance in a seeded direction, as
@@ -32,6 +32,7 @@ from contextflow.retarget import localize
 from contextflow.robots.libero import LAYOUT as LIBERO
 from contextflow.sim_clients import calibration
 from contextflow.sim_clients.displace import Move, Unplaceable
+from contextflow.sim_clients.sealed import add_sealed_arg, sealed_or_exit
 from contextflow.sim_clients.sims import get_sim
 
 WITHIN_M = 0.02
@@ -62,7 +63,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--calib-noise", type=float, nargs=2, action="append", metavar=("DEG", "CM"),
                    help="the declared calibration off by DEG degrees and CM cm (repeatable; unset: 0 0)")
     p.add_argument("--calib-seed", type=int, default=0, help="seeds each task's calibration error")
+    add_sealed_arg(p)
     args = p.parse_args(argv)
+    sealed_or_exit("bench.incontext.localize_proxy", args.first_init, args.trials, args.seed, args.sealed)
     noises = [tuple(n) for n in args.calib_noise or [(0.0, 0.0)]]
     variants = [("current", {}), *map(parse_variant, args.variant)]
     current = {k: getattr(localize, k) for _, v in variants for k in v}

@@ -8,7 +8,7 @@
 #   STAGES=bundle [BUNDLE=contextflow_long] bench/incontext/run.sh   # OUT's checkpoint -> the bundled default
 #   STAGES=curve [CURVE_STEPS="step_001000 step_002000"] bench/incontext/run.sh   # success vs training samples
 #   STAGES=ckpt CKPT=checkpoints/default OUT=runs/x TRIALS=10 SEEN_TRIALS=0 [DEMOS=folder] \
-#       [EVAL_FLAGS="--first-trial 20"] bench/incontext/run.sh   # one checkpoint: held-out (+ seen) into OUT/eval_ckpt
+#       [EVAL_FLAGS="--first-trial 20 --sealed"] bench/incontext/run.sh   # one checkpoint: held-out (+ seen) into OUT/eval_ckpt
 #   make checkpoint RECIPE=default [EVAL=1]   # a checkpoint of checkpoints/ rebuilt by its runs (recipes/checkpoints.toml)
 #
 # Knobs (environment): OUT, PRESET, IMAGE, RENDER, EPISODES (per seen task), STEPS (per variant), TRIALS (per held-out
