@@ -455,7 +455,7 @@ def add_frame_columns(src: str | Path, dst: str | Path, columns: dict[int, dict[
 def write_episode_row_groups(table, path: str | Path) -> None:
     """Write a frames table (rows grouped by episode, as every v3.0 file is) with one parquet row group per
     episode, as LeRobotWriter does: a reader's episode filter then decodes that episode's rows alone instead of the
-    whole file's, label masks included (docs/RESULTS.md, session 8, has what that cost)."""
+    whole file's, label masks included (docs/history/2026-12-17-head-weights-cues-variety.md has what that cost)."""
     import pyarrow.parquet as pq
 
     eps = table.column("episode_index").to_numpy()

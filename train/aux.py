@@ -1,7 +1,7 @@
 """Training-only heads on what the simulator knows and the cameras do not (DESIGN.md "Training-only supervision").
 
 A pretrained vision encoder brings the knowledge of where objects are; a from-scratch one on a few scenes does not
-(docs/RESULTS.md: on objects it never grasped, the policy closes 4-7 cm off). The collector's labels
+(docs/history/2026-12-16-clean-labels.md: on objects it never grasped, the policy closes 4-7 cm off). The collector's labels
 (`contextflow-collect --labels`) supervise that directly, through features the model exposes
 (`ContextFlowPolicy.compute_loss(batch, features=True)`):
 
