@@ -44,6 +44,12 @@ def run(env, actions: np.ndarray, trial: int) -> bool:
     return env.success()
 
 
+def yaw_of(env) -> float:
+    """The trial's target object's turn about the vertical (radians), from its free joint's quaternion."""
+    q = env.physics.named.data.qpos[env.layout.target]
+    return float(2 * np.arctan2(q[6], q[3]))
+
+
 def park(env) -> None:
     """Take the layout's target object off the table: where the layouts keep unused objects (under it, weightless)."""
     from contextflow.sim_clients import aloha_scenes as scenes
@@ -83,6 +89,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="the trial's target object taken off the table (parked under it) before the localizer looks: "
                         "what the confidence says when the demo's object is not there (implies --methods none)")
     p.add_argument("--image", type=int, default=IMAGE, help="px of the top camera's square image the localizer reads")
+    p.add_argument("--turn", action="store_true", help="also turn what goes with the object by how far it turned: "
+                   "oracle by the sim's own, localized by the localizer's estimate (retarget/localize.py turn)")
     p.add_argument("--out", type=Path, required=True)
     add_sealed_arg(p)
     args = p.parse_args(argv)
@@ -97,7 +105,7 @@ def main(argv: list[str] | None = None) -> None:
         env.reset(args.demo_layout)
         expert = make_aloha_expert(env.task)
         expert.reset(env, np.random.default_rng(args.seed))
-        first, start = env.render("top"), env.labels()
+        first, start, start_yaw = env.render("top"), env.labels(), yaw_of(env)
         actions = []
         while not env.done():
             actions.append(expert.act(env))
@@ -113,20 +121,24 @@ def main(argv: list[str] | None = None) -> None:
             now = env.labels()
             truth = {k: np.asarray(now[k], np.float64) - np.asarray(start[k], np.float64)
                      for k in ("target_pos", "destination_pos")}
-            found = view.localize({"top": env.render("top")})
-            moves = {"oracle": (truth["target_pos"] * [1, 1, 0], truth["destination_pos"] * [1, 1, 0]),
-                     "localized": (found.d_obj, found.d_dest)}
+            image = env.render("top")
+            found = view.localize({"top": image}, turned=args.turn)
+            true_yaw, found_yaw = yaw_of(env) - start_yaw, found.yaw
+            moves = {"oracle": (truth["target_pos"] * [1, 1, 0], truth["destination_pos"] * [1, 1, 0],
+                                true_yaw if args.turn else 0.0),
+                     "localized": (found.d_obj, found.d_dest, found_yaw)}
             row = {"config": name, "trial": trial, "demo_success": bool(demo_ok),
                    "true_object_m": truth["target_pos"].round(4).tolist(),
                    "found_object_m": np.round(found.d_obj, 4).tolist(),
                    "true_destination_m": truth["destination_pos"].round(4).tolist(),
                    "found_destination_m": np.round(found.d_dest, 4).tolist(),
+                   "true_yaw_rad": round(true_yaw, 4), "found_yaw_rad": round(found_yaw, 4),
                    "confidence": found.confidence()}
             if "replay" in args.methods:
                 row["replay"] = run(env, actions, trial)
-            for method, (d_obj, d_dest) in moves.items():
+            for method, (d_obj, d_dest, yaw) in moves.items():
                 if method in args.methods:
-                    row[method] = run(env, retarget_joints(actions, LAYOUT, kin, d_obj, d_dest).actions, trial)
+                    row[method] = run(env, retarget_joints(actions, LAYOUT, kin, d_obj, d_dest, yaw=yaw).actions, trial)
             rows.append(row)
             bar.update(1)
         env.close()

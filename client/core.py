@@ -88,7 +88,8 @@ class ClientCore:
         self.last_reply, self._localizes = reply, False
         found = reply.get("retarget")
         if isinstance(found, dict) and not found.get("carried"):
-            self._estimate = {k: found[k] for k in ("object_m", "destination_m", "status", "action") if k in found}
+            self._estimate = {k: found[k] for k in ("object_m", "destination_m", "object_yaw_rad", "status", "action")
+                              if k in found}
         return wire.actions_of(reply)
 
     def _reset(self) -> Steps:

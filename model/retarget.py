@@ -25,12 +25,15 @@ from ..retarget.segments import phase_rows, shift_schedule
 from ..robots import JointLayout, Layout, RobotLayout
 
 def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats,
-             layout: Layout) -> torch.Tensor:
+             layout: Layout, yaw: float = 0.0) -> torch.Tensor:
     """A `prior.demo_path` path [B, N, K + P] of `layout` (the checkpoint's ModelConfig.robot) moved by what moved:
-    d_obj, d_dest [B, 3] (metres, along the hand's position dims). Rows past the demo's end (+inf states) stay as
-    they are."""
+    d_obj, d_dest [B, 3] (metres, along the hand's position dims), and for a joint robot turned by how far the object
+    turned (`yaw`, radians about +z; retarget/joints.py). Rows past the demo's end (+inf states) stay as they are."""
     if isinstance(layout, JointLayout):
-        return _retarget_joints(path, d_obj, d_dest, stats, layout)
+        return _retarget_joints(path, d_obj, d_dest, stats, layout, yaw)
+    if yaw:
+        raise ValueError("retarget: turning the demo with its object is for joint robots (a hand robot's delta "
+                         "actions are moved, not turned)")
     k = len(layout.align_dims)
     out = path.clone()
     hand_dims = [k + d for d in layout.hand_action]
@@ -51,7 +54,7 @@ def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stat
 
 
 def _retarget_joints(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats,
-                     layout: JointLayout) -> torch.Tensor:
+                     layout: JointLayout, yaw: float = 0.0) -> torch.Tensor:
     """`retarget` for a joint-space robot: the grasping arm's gripper path moved and back to joints by the robot's
     IK (retarget/joints.py), its states by the same joint change; the path's actions change by exactly that change
     (normalized), so unmoved rows and the other arm stay bit for bit the demo's."""
@@ -67,7 +70,7 @@ def _retarget_joints(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tens
         states[:, dims] = rows[:, :k]
         actions = stats.unnormalize_dims(path[b, :n, k:k + d], "actions", list(range(d))).double().cpu().numpy()
         moved = retarget_joints(actions, layout, kinematics_of(layout.name), d_obj[b].double().cpu().numpy(),
-                                d_dest[b].double().cpu().numpy(), states=states)
+                                d_dest[b].double().cpu().numpy(), states=states, yaw=yaw)
         if moved.arm is None:
             continue
         change = torch.from_numpy((moved.actions - actions) / scale).to(path)
@@ -78,10 +81,11 @@ def _retarget_joints(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tens
 
 
 def retargeted(cache, d_obj: np.ndarray, d_dest: np.ndarray, stats,  # noqa: ANN001, ANN201 (a DemoCache)
-               layout: Layout):
+               layout: Layout, yaw: float = 0.0):
     """A session's DemoCache with its demo's path (of `layout`, the checkpoint's) moved by how far the object (d_obj)
-    and the destination (d_dest, metres [3]) moved since the demo; the encoded demo itself is shared, not copied."""
+    and the destination (d_dest, metres [3]) moved since the demo, and turned by how far the object turned (`yaw`,
+    joint robots); the encoded demo itself is shared, not copied."""
     if cache.path is None:
         raise ValueError("retargeted: this model has no action prior, so no demo path to move")
     move = lambda d: torch.as_tensor(np.asarray(d, np.float32), device=cache.path.device)[None]  # noqa: E731
-    return dataclasses.replace(cache, path=retarget(cache.path, move(d_obj), move(d_dest), stats, layout))
+    return dataclasses.replace(cache, path=retarget(cache.path, move(d_obj), move(d_dest), stats, layout, yaw))

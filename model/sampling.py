@@ -29,6 +29,10 @@ before) is read as the default sampling.json overrides, with a deprecation line.
   observation), when larger than the model's: a client sends that camera at this size where the server localizes
   (docs/PROTOCOL.md §5.2). Unset (null): the model's own image size. ALOHA's 64 px top camera is 1.4 cm a pixel on
   the table, and small objects seen from above are two pixels across (docs/aloha/README.md).
+- localize_turn: also read how far the object turned about the vertical (retarget/localize.py `turn`) and turn
+  what goes with it (its approach and grasp, and what is done to it in the hand) about the demo's grasp point; joint
+  robots only (retarget/joints.py). ALOHA's pens lie up to 0.19 rad turned from the demo's, and a cap pulled across
+  its pen's axis stays on (docs/aloha/README.md).
 - on_uncertain: "use" the estimate, "replay" the demo unmoved, or "refuse" the episode's chunks (error code
   `retarget_unsure`); on_not_found: "replay" or "refuse". The reply's `retarget` says which happened.
 - retarget_required: a demo sent without a calibration to a retargeting checkpoint is refused (`missing_field`
@@ -44,7 +48,7 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from ..robots import Layout, RobotLayout
+from ..robots import JointLayout, Layout, RobotLayout
 from .config import MOVED_TO_SAMPLING
 from .rtc import RTCConfig
 
@@ -72,6 +76,7 @@ class SamplingConfig:
     localize_sure_within_m: float = 0.17
     localize_min_destination_score: float | None = None  # unset: localize_min_score
     localize_image_size: tuple[int, int] | None = None  # unset: the model's image size
+    localize_turn: bool = False
     on_uncertain: str = "use"
     on_not_found: str = "replay"
     retarget_required: bool = False
@@ -105,6 +110,7 @@ class SamplingConfig:
         need(self.on_uncertain in ON_UNCERTAIN, "on_uncertain", f"one of {', '.join(ON_UNCERTAIN)}")
         need(self.on_not_found in ON_NOT_FOUND, "on_not_found", f"one of {', '.join(ON_NOT_FOUND)}")
         need(isinstance(self.retarget_required, bool), "retarget_required", "true or false")
+        need(isinstance(self.localize_turn, bool), "localize_turn", "true or false")
 
     @classmethod
     def of_model(cls, config: Any) -> "SamplingConfig":
@@ -116,6 +122,9 @@ class SamplingConfig:
         if config.action_prior == "none" and (self.correction_scale != 1.0 or self.retarget != "off"):
             raise ValueError(f"sampling: correction_scale {self.correction_scale} and retarget {self.retarget!r} "
                              "need a model with an action_prior; this one has none")
+        if self.localize_turn and not isinstance(config.robot, JointLayout):
+            raise ValueError("sampling localize_turn: turning the demo with its object is for a joint robot "
+                             f"(retarget/joints.py); this model's robot is {getattr(config.robot, 'name', None)!r}")
         return self
 
     @property

@@ -188,9 +188,11 @@ class Carried:
     destination_m: np.ndarray  # float64 [3]
     status: str
     action: str
+    object_yaw_rad: float = 0.0  # how far the object turned (a server with sampling.json localize_turn says)
 
     def to_wire(self) -> dict[str, Any]:
         return {"object_m": [float(x) for x in self.object_m], "destination_m": [float(x) for x in self.destination_m],
+                **({"object_yaw_rad": self.object_yaw_rad} if self.object_yaw_rad else {}),
                 "status": self.status, "action": self.action}
 
 
@@ -209,7 +211,10 @@ def parse_carried(d: Any, field: str) -> Carried:
         value = _require(d, key, f"{field}.{key}")
         if value not in choices:
             raise expected(f"{field}.{key}", f"one of {', '.join(choices)}", value)
-    return Carried(moves["object_m"], moves["destination_m"], d["status"], d["action"])
+    yaw = d.get("object_yaw_rad", 0.0)
+    if isinstance(yaw, bool) or not isinstance(yaw, (int, float)) or not abs(yaw) <= np.pi:
+        raise expected(f"{field}.object_yaw_rad", "a number of radians within pi (the reply's turn estimate)", yaw)
+    return Carried(moves["object_m"], moves["destination_m"], d["status"], d["action"], float(yaw))
 
 
 # ---------------------------------------------------------------- the ops: one request class each, from_frame validates

@@ -262,6 +262,74 @@ def match(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.n
     return Match(found, float(ncc[i, j]), margin, float(np.linalg.norm(found[:2] - np.asarray(point)[:2])))
 
 
+def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """image [H, W, C] sampled at pixel coordinates uv [..., 2] (u right, v down; pixel i spans [i, i + 1)),
+    bilinear, edges clamped -> [..., C]."""
+    H, W = image.shape[:2]
+    x = np.clip(uv[..., 0] - 0.5, 0, W - 1)
+    y = np.clip(uv[..., 1] - 0.5, 0, H - 1)
+    x0, y0 = np.minimum(x.astype(int), W - 2), np.minimum(y.astype(int), H - 2)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    top = image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx
+    bottom = image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+# The object's turn about the vertical since the demo: the demo's patch around the grasp point (YAW_RADIUS_M: the
+# object's extent, not only the grasp's neighbourhood, so a turn moves its edges by pixels) compared with the
+# current image sampled on that patch's table points turned by each angle about the found point, YAW_STEP_RAD apart
+# within YAW_RANGE_RAD, the best refined by a parabola. A turn beyond the range reads as the range's edge.
+YAW_RADIUS_M = 0.08
+YAW_RANGE_RAD = 0.4
+YAW_STEP_RAD = 0.02
+YAW_JITTER_PX = 6  # pixels either way around the found point
+
+
+def turn(demo_image: np.ndarray, image: np.ndarray, camera: Camera, point: np.ndarray, found: np.ndarray,
+         radius_m: float = YAW_RADIUS_M) -> tuple[float, np.ndarray]:
+    """(how far the thing at `point` in demo_image turned, radians counter-clockwise seen from above (about +z);
+    where it stands now [3]), given that `match` found it at `found` in image (robot-frame points on the table
+    plane through `point`). The larger turned patch also places it along its length, where a long uniform object
+    (a pen) matched by the grasp's patch alone slides toward the demo's position. (0.0, found) where the patch
+    leaves the demo's image."""
+    demo, now = np.asarray(demo_image, np.float64), np.asarray(image, np.float64)
+    point, found = np.asarray(point, np.float64), np.asarray(found, np.float64)
+    r = max(2, int(round(radius_m * camera.pixels_per_m(point))))
+    cu, cv = (int(round(x)) for x in camera.project(point))
+    H, W = demo.shape[:2]
+    if not (r <= cv < H - r and r <= cu < W - r):
+        return 0.0, found.copy()
+    template = demo[cv - r:cv + r + 1, cu - r:cu + r + 1]
+    v, u = np.mgrid[cv - r:cv + r + 1, cu - r:cu + r + 1] + 0.5  # the patch's pixel centres
+    rel = camera.on_plane(np.stack([u, v], -1), float(point[2]))[..., :2] - point[:2]  # [2r+1, 2r+1, 2] table offsets
+    wt = _weights(2 * r + 1, 2 * r + 1)[..., None]
+    t = (template - (template * wt).sum((0, 1))) * np.sqrt(wt)
+    angles = np.arange(-YAW_RANGE_RAD, YAW_RANGE_RAD + 1e-9, YAW_STEP_RAD)
+    # the turned patch may fit best a little beside the found point (a thin object's estimate slides along it)
+    step = 1.0 / camera.pixels_per_m(point)
+    jitter = np.stack(np.meshgrid(*[np.arange(-YAW_JITTER_PX, YAW_JITTER_PX + 1) * step] * 2), -1).reshape(-1, 2)
+    scores, best = np.empty(len(angles)), np.zeros(len(angles), int)
+    for k, a in enumerate(angles):
+        c, s = np.cos(a), np.sin(a)
+        turned = found[:2] + rel @ np.array([[c, s], [-s, c]])  # each offset turned by a about the found point
+        pts = turned[None] + jitter[:, None, None]  # [J, 2r+1, 2r+1, 2]
+        pts = np.concatenate([pts, np.full(pts.shape[:-1] + (1,), float(point[2]))], -1)
+        w = _bilinear(now, camera.project(pts))
+        w = (w - (w * wt).sum((1, 2), keepdims=True)) * np.sqrt(wt)
+        ncc = (w * t).sum((1, 2, 3)) / (np.sqrt((w ** 2).sum((1, 2, 3)) * (t ** 2).sum()) + 1e-9)
+        best[k] = int(np.argmax(ncc))
+        scores[k] = ncc[best[k]]
+    k = int(np.argmax(scores))
+    at = found.copy()
+    at[:2] += jitter[best[k]]
+    if 0 < k < len(angles) - 1:
+        a, b, c = scores[k - 1], scores[k], scores[k + 1]
+        d = a - 2 * b + c
+        if d < 0:
+            return float(angles[k] + YAW_STEP_RAD * np.clip(0.5 * (a - c) / d, -0.5, 0.5)), at
+    return float(angles[k]), at
+
+
 STATUSES = ("found", "uncertain", "not_found")
 
 
@@ -289,12 +357,14 @@ class Trust:
 
 @dataclass(frozen=True)
 class Localization:
-    """How far the demo's object and destination moved (d_obj, d_dest [3], metres, horizontal), with each match."""
+    """How far the demo's object and destination moved (d_obj, d_dest [3], metres, horizontal), with each match, and
+    how far the object turned about the vertical (yaw, radians; 0 unless asked for: `turn`)."""
 
     d_obj: np.ndarray
     d_dest: np.ndarray
     object: Match
     destination: Match
+    yaw: float = 0.0
 
     def status(self, trust: Trust) -> str:
         """The less sure of the two estimates' statuses: the path moves with both."""
@@ -305,16 +375,20 @@ class Localization:
 
 
 def localization(demo_image: np.ndarray, image: np.ndarray, camera: Camera, grasp: np.ndarray,
-                 release: np.ndarray, demo_end: np.ndarray | None = None) -> Localization:
+                 release: np.ndarray, demo_end: np.ndarray | None = None, turned: bool = False) -> Localization:
     """How far the demo's object and destination moved between the demo's first frame and `image` (the current
     frame of the same camera), horizontally, and how sure each estimate is. `demo_end`: the demo's last frame, where
-    the object is gone from its place (`match`)."""
+    the object is gone from its place (`match`). `turned`: also how far the object turned (`turn`)."""
     obj = match(demo_image, image, camera, grasp, OBJECT_RADIUS_M, demo_end)
     foot = np.array([release[0], release[1], grasp[2]])  # the destination under the release, at the object's height
     dest = match(demo_image, image, camera, foot, DESTINATION_RADIUS_M, demo_end if REFINE_DESTINATION else None)
     d_obj, d_dest = obj.point - grasp, dest.point - foot
+    yaw = 0.0
+    if turned:
+        yaw, at = turn(demo_image, image, camera, grasp, obj.point)
+        d_obj = at - grasp
     d_obj[2] = d_dest[2] = 0.0
-    return Localization(d_obj, d_dest, obj, dest)
+    return Localization(d_obj, d_dest, obj, dest, yaw)
 
 
 def displacement(demo_image: np.ndarray, image: np.ndarray, camera: Camera, grasp: np.ndarray,
@@ -351,11 +425,11 @@ class DemoView:
         return cls(cam, Camera(np.asarray(demo["calibration"][cam], np.float64), first.shape[:2]), first, *points,
                    last_frame=np.asarray(frames[-1]))
 
-    def localize(self, images: dict[str, np.ndarray]) -> Localization:
+    def localize(self, images: dict[str, np.ndarray], turned: bool = False) -> Localization:
         """How far the demo's object and destination moved, seen in `images` (an observation's, the same camera at
-        the same size as the demo's frames), and how sure that is."""
+        the same size as the demo's frames), and how sure that is; `turned`: also how far the object turned."""
         return localization(self.first_frame, images[self.camera], self.calibration, self.grasp, self.release,
-                            self.last_frame)
+                            self.last_frame, turned)
 
     def locate(self, images: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """(d_obj, d_dest) [3] each, metres: `localize`'s displacements alone."""

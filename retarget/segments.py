@@ -51,3 +51,15 @@ def shift_schedule(n_rows: int, phases: tuple[int, int, int, int], d_obj: np.nda
     ramp_in = np.clip(k / np.float32(max(descent, 1)), 0, 1)
     blend = np.clip((k - np.float32(lift)) / np.float32(max(place - lift, 1)), 0, 1)
     return np.where(k <= lift, ramp_in * d_obj, d_obj + blend * (d_dest - d_obj)).astype(np.float32)
+
+
+def object_weight(n_rows: int, phases: tuple[int, int, int, int], carried: bool = False) -> np.ndarray:
+    """float64 [n_rows]: how much of the object's move each row takes (shift_schedule's weight of d_obj): ramped in
+    over the approach, whole from the grasp through the lift, then handed over to the destination; `carried` (the
+    object stays in the hand to the end): whole to the end. What turns with the object turns by this much."""
+    descent, _, lift, place = phases
+    k = np.arange(n_rows, dtype=np.float64)
+    ramp_in = np.clip(k / max(descent, 1), 0, 1)
+    if carried:
+        return ramp_in
+    return np.where(k <= lift, ramp_in, 1 - np.clip((k - lift) / max(place - lift, 1), 0, 1))

@@ -80,15 +80,16 @@ def localize(policy: Any, key: str, cache: Any, view: Any, images: dict[str, np.
     own path (or none: refused) where sampling.json says so for an estimate of that status."""
     from ..model.retarget import retargeted
 
-    found = view.localize(images)
+    found = view.localize(images, turned=policy.sampling.localize_turn)
     status = found.status(policy.sampling.trust())
     action = policy.sampling.on(status)
     if action == "use":
-        moved = retargeted(cache, found.d_obj, found.d_dest, policy.norm_stats, policy.config.robot)
+        moved = retargeted(cache, found.d_obj, found.d_dest, policy.norm_stats, policy.config.robot, found.yaw)
     else:
         moved = cache if action == "replay" else None
     return Localized(key, moved, {
         "object_m": [float(x) for x in found.d_obj], "destination_m": [float(x) for x in found.d_dest],
+        **({"object_yaw_rad": found.yaw} if policy.sampling.localize_turn else {}),
         "status": status, "confidence": found.confidence(),
         "action": {"use": "retargeted", "replay": "replayed", "refuse": "refused"}[action]})
 
@@ -99,7 +100,7 @@ def carried(policy: Any, key: str, cache: Any, estimate: Any) -> Localized:
     from ..model.retarget import retargeted
 
     moved = {"retargeted": lambda: retargeted(cache, estimate.object_m, estimate.destination_m, policy.norm_stats,
-                                              policy.config.robot),
+                                              policy.config.robot, estimate.object_yaw_rad),
              "replayed": lambda: cache, "refused": lambda: None}[estimate.action]()
     return Localized(key, moved, {**estimate.to_wire(), "carried": True})
 
@@ -139,8 +140,9 @@ async def session_cache(policy: Any, session: Any, cache: Any, view: Any,
         if metrics is not None:
             metrics.retarget.inc(done.estimate["status"])
         if log is not None:
-            log.info("retarget: %s (%s), object %s m, destination %s m, confidence %s", done.estimate["status"],
-                     done.estimate["action"], np.round(done.estimate["object_m"][:2], 3).tolist(),
+            turned = f", turned {done.estimate['object_yaw_rad']:.3f} rad" if "object_yaw_rad" in done.estimate else ""
+            log.info("retarget: %s (%s), object %s m%s, destination %s m, confidence %s", done.estimate["status"],
+                     done.estimate["action"], np.round(done.estimate["object_m"][:2], 3).tolist(), turned,
                      np.round(done.estimate["destination_m"][:2], 3).tolist(), done.estimate["confidence"])
     if done.cache is None:
         raise refusal(done.estimate)

@@ -108,13 +108,8 @@ def test_the_models_joint_path_moves_the_grasping_arm_by_the_objects_move_and_ke
                                - actions[grasp, 7:13], atol=1e-5)  # the state moved by the action's joint change
 
 
-@pytest.mark.parametrize("config, other, works_on", [("uncap/blue_pen/left", "right", "object"),
-                                                      ("put_in_box/white_egg/right", "left", "destination")])
-def test_the_other_arm_moves_with_what_it_works_on(config, other, works_on):
-    """Two-handed demos: the arm that grasps first moves as in pick-and-place; the other arm, which moves too, goes
-    whole with what it works on (uncap: the cap hand with the pen; put-in-box: the lid hand with the box), each of
-    its rows at the demo's own row's pose moved (IK within a millimetre where it acts: its lowest row)."""
-    from contextflow.retarget.joints import retarget_joints
+def expert_actions(config: str) -> np.ndarray:
+    """[T, 14] the scripted expert's joint targets on layout 0 of `config` (seed 5)."""
     from contextflow.sim_clients.aloha import make_aloha_env
     from contextflow.sim_clients.aloha_expert import make_aloha_expert
 
@@ -127,7 +122,17 @@ def test_the_other_arm_moves_with_what_it_works_on(config, other, works_on):
         actions.append(expert.act(env))
         env.step(actions[-1])
     env.close()
-    actions, kin = np.array(actions, np.float64), Kinematics()
+    return np.array(actions, np.float64)
+
+
+@pytest.mark.parametrize("config, other, works_on", [("uncap/blue_pen/left", "right", "object"),
+                                                      ("put_in_box/white_egg/right", "left", "destination")])
+def test_the_other_arm_moves_with_what_it_works_on(config, other, works_on):
+    """Two-handed demos: the arm that grasps first moves as in pick-and-place; the other arm, which moves too, goes
+    whole with what it works on (uncap: the cap hand with the pen; put-in-box: the lid hand with the box), each of
+    its rows at the demo's own row's pose moved (IK within a millimetre where it acts: its lowest row)."""
+    from contextflow.retarget.joints import retarget_joints
+    actions, kin = expert_actions(config), Kinematics()
     d_obj, d_dest = np.array([0.03, -0.02, 0.0]), np.array([-0.02, 0.04, 0.0])
     moved = retarget_joints(actions, LAYOUT, kin, d_obj, d_dest)
     a = [x.name for x in LAYOUT.arms].index(other)
@@ -136,6 +141,35 @@ def test_the_other_arm_moves_with_what_it_works_on(config, other, works_on):
     np.testing.assert_allclose(after[low] - before[low], d_obj if works_on == "object" else d_dest, atol=1e-3)
     assert set(moved.moved_arms) == {"left", "right"} and moved.ik_error_m < 2e-3
     np.testing.assert_array_equal(moved.actions[:, LAYOUT.arm(other).gripper], actions[:, LAYOUT.arm(other).gripper])
+    # the grasping arm: uncap's never lets go of the pen, so it goes with the pen to the end (the cap hand pulls
+    # against a hand where the demo's was); put-in-box's puts the egg down where the box is
+    g = 1 - a
+    end = kin.fk(moved.actions[-1:])[0, g, :3, 3] - kin.fk(actions[-1:])[0, g, :3, 3]
+    np.testing.assert_allclose(end, d_obj if works_on == "object" else d_dest, atol=1e-3)
+    np.testing.assert_allclose(moved.shift[-1], d_obj if works_on == "object" else d_dest, atol=1e-6)
+
+
+def test_what_goes_with_a_turned_object_turns_with_it_about_the_grasp_point():
+    """retarget_joints(yaw=): uncap's pen hand takes the pen turned as the pen turned (its gripper frame turned by
+    yaw about the vertical, at the grasp point moved by d_obj), and the cap hand, which works on the pen in that
+    hand, takes the cap where the turned pen puts it; yaw 0 moves nothing that d_obj alone does not."""
+    from contextflow.retarget.joints import gripping, retarget_joints
+    actions, kin = expert_actions("uncap/red_marker/left"), Kinematics()
+    d, yaw = np.array([0.02, -0.03, 0.0]), 0.15
+    turned = retarget_joints(actions, LAYOUT, kin, d, d, yaw=yaw)
+    np.testing.assert_array_equal(retarget_joints(actions, LAYOUT, kin, d, d, yaw=0.0).actions,
+                                  retarget_joints(actions, LAYOUT, kin, d, d).actions)
+    assert turned.arm == "left" and turned.ik_error_m < 3e-3 and turned.ik_error_deg < 1.5
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    before, after = kin.fk(actions), kin.fk(turned.actions)
+    close = int(np.flatnonzero(gripping(actions, LAYOUT, LAYOUT.arm("left")))[0])
+    pivot = before[close, 0, :3, 3]
+    np.testing.assert_allclose(after[close, 0, :3, 3], pivot + d, atol=3e-3)  # the grasp point, moved
+    np.testing.assert_allclose(after[close, 0, :3, :3], rz @ before[close, 0, :3, :3], atol=0.03)  # turned
+    cap = int(np.flatnonzero(gripping(actions, LAYOUT, LAYOUT.arm("right")))[0])  # where the cap hand closes
+    want = pivot + d + rz @ (before[cap, 1, :3, 3] - pivot)
+    np.testing.assert_allclose(after[cap, 1, :3, 3], want, atol=3e-3)
 
 
 def test_the_basket_has_its_own_floor_and_a_missing_object_is_not_found():

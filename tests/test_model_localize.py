@@ -191,3 +191,40 @@ def test_the_still_standing_score_is_computed_where_the_search_looks_and_nowhere
     np.testing.assert_array_equal(part[3:20, 30:], whole[3:20, 30:])
     assert (part[:3] == -1).all() and (part[20:] == -1).all() and (part[:, :30] == -1).all()
     assert (_static(demo, now, 7, 7, 2, np.zeros_like(inside)) == -1).all()
+
+
+def pen_scene(cam: Camera, centre: np.ndarray, yaw: float, seed: int = 0) -> np.ndarray:
+    """A table with a 16 cm x 2 cm bar whose last quarter is red (a pen and its cap), turned by `yaw` about +z."""
+    rng = np.random.default_rng(seed)
+    size = cam.size[0]
+    img = rng.uniform(150, 190, (size // 8 + 1, size // 8 + 1, 3)).repeat(8, 0).repeat(8, 1)[:size, :size]
+    v, u = np.mgrid[:size, :size] + 0.5
+    xy = cam.on_plane(np.stack([u, v], -1), float(centre[2]))[..., :2] - centre[:2]
+    c, s = np.cos(yaw), np.sin(yaw)
+    along, across = xy[..., 0] * c + xy[..., 1] * s, -xy[..., 0] * s + xy[..., 1] * c
+    bar = (np.abs(along) <= 0.08) & (np.abs(across) <= 0.01)
+    img[bar] = (235, 235, 235)
+    img[bar & (along > 0.04)] = (210, 30, 30)
+    return img.astype(np.uint8)
+
+
+@pytest.mark.parametrize("yaw", [-0.2, 0.15])
+def test_a_turned_object_is_read_turned_and_placed_along_its_length(yaw):
+    """retarget/localize.py `turn`: the demo's larger patch turned about the vertical finds the object's turn, and
+    where along its length it now lies, though the grasp's own patch (on a uniform part) slid along it."""
+    from contextflow.retarget.localize import localization, turn
+
+    cam = camera(128)
+    grasp = np.array([0.0, -0.02, 0.92])  # on the white part, 2 cm from the bar's centre
+    demo = pen_scene(cam, np.array([0.0, 0.0, 0.92]), 0.0)
+    moved = np.array([0.05, 0.07, 0.92])
+    now = pen_scene(cam, moved, yaw)
+    truth = moved[:2] + np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]) @ (grasp[:2] - 0.0)
+    slid = truth + 0.03 * np.array([np.cos(yaw), np.sin(yaw)])  # 3 cm along the bar
+    got, at = turn(demo, now, cam, grasp, np.array([*slid, 0.92]))
+    assert abs(got - yaw) < 0.05  # this camera sees the table obliquely: x (depth) is foreshortened
+    assert np.linalg.norm(at[:2] - truth) < 0.012
+    plain = localization(demo, now, cam, grasp, grasp + [0, 0, 0.1])
+    turned = localization(demo, now, cam, grasp, grasp + [0, 0, 0.1], turned=True)
+    assert plain.yaw == 0.0 and abs(turned.yaw - yaw) < 0.05
+    assert np.linalg.norm(turned.d_obj[:2] - (truth - grasp[:2])) < 0.012

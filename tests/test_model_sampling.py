@@ -94,6 +94,15 @@ def test_a_bad_sampling_json_is_refused_naming_the_file_and_the_key(tmp_path, co
     assert SAMPLING in str(err.value)
 
 
+def test_turning_the_demo_with_its_object_is_for_a_joint_robot():
+    """sampling localize_turn: a hand robot's (LIBERO's) delta actions are moved, not turned: refused naming it."""
+    policy = build_policy(get_config("tiny", action_prior="demo_track", robot=LIBERO), seed=2)
+    with pytest.raises(ValueError, match="localize_turn: turning the demo with its object is for a joint robot"):
+        policy.set_sampling(policy.sampling.replace(retarget="localize", localize_turn=True))
+    with pytest.raises(ValueError, match="localize_turn: expected true or false"):
+        SamplingConfig(localize_turn=1)
+
+
 def test_retargeting_or_a_correction_scale_needs_an_action_prior():
     policy = build_policy("tiny", seed=2)
     with pytest.raises(ValueError, match="need a model with an action_prior"):

@@ -93,3 +93,6 @@ def test_a_carried_estimate_is_validated_naming_the_field(fleet):
         with pytest.raises(InvalidRequestError) as refused:
             client.infer({**observation(MOVE), "retarget": {**bad, "object_m": [0, 0, 0], "status": "sure"}})
         assert refused.value.field == "retarget.status"
+        with pytest.raises(InvalidRequestError) as refused:  # a turn estimate is radians within pi
+            client.infer({**observation(MOVE), "retarget": {**bad, "object_m": [0, 0, 0], "object_yaw_rad": 4.0}})
+        assert refused.value.field == "retarget.object_yaw_rad" and "within pi" in refused.value.message

@@ -194,8 +194,9 @@ def test_a_demo_of_another_robot_is_refused_naming_the_field_the_robot_and_its_d
 def test_the_grasping_arms_gripper_path_moves_with_the_object_and_the_rest_stays(expert_states):
     """The transfer-cube expert's first episode: its right arm grasps first. Moved by (3, -2) cm for the object and
     (-2, 3) cm for the destination, the right gripper's commanded frames follow the segment schedule within IK's
-    tolerance and keep their orientation; the left arm, which takes the cube where the right lets go, goes with the
-    destination; both gripper commands are the demo's to the bit."""
+    tolerance and keep their orientation; the right arm holds the cube to the demo's end (the episode ends at the
+    handover), so it carries it with the object's move throughout, and the left arm, which takes the cube from it,
+    goes with it; both gripper commands are the demo's to the bit."""
     from contextflow.retarget.joints import grasping_arm, gripping, retarget_joints
     from contextflow.sim_clients.aloha import make_aloha_env
     from contextflow.sim_clients.aloha_expert import make_aloha_expert
@@ -219,16 +220,15 @@ def test_the_grasping_arms_gripper_path_moves_with_the_object_and_the_rest_stays
     np.testing.assert_allclose(after[:, :3, :3], before[:, :3, :3], atol=0.02)
     grippers = [arm.gripper for arm in aloha.LAYOUT.arms]
     np.testing.assert_array_equal(moved.actions[:, grippers], actions[:, grippers])
-    # the left arm takes the cube where the right one lets go: it goes with the destination (where it closes on the
-    # cube, moved by d_dest)
+    # the left arm takes the cube where the right one holds it: where it closes on the cube, moved by d_obj
     left_before, left_after = kin.fk(actions)[:, 0, :3, 3], kin.fk(moved.actions)[:, 0, :3, 3]
     takes = int(np.flatnonzero(gripping(actions, aloha.LAYOUT, aloha.LAYOUT.arm("left")))[0])
-    np.testing.assert_allclose(left_after[takes] - left_before[takes], [-0.02, 0.03, 0], atol=0.002)
+    np.testing.assert_allclose(left_after[takes] - left_before[takes], [0.03, -0.02, 0], atol=0.002)
     assert moved.moved_arms == ("right", "left")
-    # the schedule: the object's shift from the grasp on, the destination's by the end
+    # the schedule: the object's shift from the grasp on, to the end (the right hand never opens again)
     opened = int(np.flatnonzero(actions[:, 13] >= aloha.LAYOUT.gripper_threshold)[0])
     close = opened + int(np.flatnonzero(actions[opened:, 13] < aloha.LAYOUT.gripper_threshold)[0])
-    np.testing.assert_allclose(moved.shift[close], [0.03, -0.02, 0], atol=1e-6)
-    np.testing.assert_allclose(moved.shift[-1], [-0.02, 0.03, 0], atol=1e-6)
+    assert not np.any(actions[close:, 13] >= aloha.LAYOUT.gripper_threshold)
+    np.testing.assert_allclose(moved.shift[close:], np.tile([0.03, -0.02, 0], (len(actions) - close, 1)), atol=1e-6)
     unmoved = retarget_joints(actions, aloha.LAYOUT, kin, np.zeros(3), np.zeros(3))
     np.testing.assert_array_equal(unmoved.actions, actions)
