@@ -72,7 +72,7 @@ def test_every_readme_figure_stands_in_the_table(results, data):
     assert results.check_text(readme, standing) == []
 
 
-@pytest.mark.parametrize("old, new", [("75.3%", "76.3%"), ("(13/20;", "(14/20;"), ("97.5%", "95.0%")])
+@pytest.mark.parametrize("old, new", [("75.3%", "76.3%"), ("(17/20;", "(16/20;"), ("97.5%", "95.0%")])
 def test_a_changed_readme_figure_is_caught(results, data, old, new):
     readme = (ROOT / "README.md").read_text()
     assert old in readme
