@@ -4,7 +4,7 @@ lifted highest (> 4 cm). With --swap each held-out scene is shown the other held
 prompt): if the hand then goes where that demo went, the destination comes from the demo, not from the scene.
 
     python -m bench.incontext.diagnose --server ws://127.0.0.1:8000 --demos runs/s10/demos --out diag.json [--swap]
-(bench/incontext/run.sh's demos; docs/RESULTS.md "Session 6" has what it found.)
+(bench/incontext/run.sh's demos; docs/history/2026-12-16-where-the-policy-goes-image-shift-more-tasks.md has what it found.)
 """
 
 from __future__ import annotations

@@ -235,7 +235,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=5, help="expert episodes per task")
     ap.add_argument("--first-episode", type=int, default=0, help="init state of the first expert episode")
     ap.add_argument("--offsets", type=int, nargs="+", default=[40, 35, 30],
-                    help="probe at t_c - offset (nearer probes add little: docs/RESULTS.md, session 7)")
+                    help="probe at t_c - offset (nearer probes add little: docs/history/2026-12-17-grasp-proxy.md)")
     ap.add_argument("--seed", type=int, default=0, help="the expert's episode_rng seed (collection's --seed 0)")
     ap.add_argument("--noise-seed", type=int, default=0, help="seeds the flow noise per (task, episode, frame)")
     ap.add_argument("--conditions", nargs="+", choices=CONDITIONS, default=list(CONDITIONS))
