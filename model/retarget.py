@@ -25,12 +25,13 @@ from ..retarget.segments import phase_rows, shift_schedule
 from ..robots import JointLayout, Layout, RobotLayout
 
 def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats,
-             layout: Layout, yaw: float = 0.0) -> torch.Tensor:
+             layout: Layout, yaw: float = 0.0, reach: list[float] | None = None) -> torch.Tensor:
     """A `prior.demo_path` path [B, N, K + P] of `layout` (the checkpoint's ModelConfig.robot) moved by what moved:
     d_obj, d_dest [B, 3] (metres, along the hand's position dims), and for a joint robot turned by how far the object
-    turned (`yaw`, radians about +z; retarget/joints.py). Rows past the demo's end (+inf states) stay as they are."""
+    turned (`yaw`, radians about +z; retarget/joints.py). Rows past the demo's end (+inf states) stay as they are.
+    `reach`, for a joint robot: appended with each path's farthest miss of a moved gripper frame (metres: IK's)."""
     if isinstance(layout, JointLayout):
-        return _retarget_joints(path, d_obj, d_dest, stats, layout, yaw)
+        return _retarget_joints(path, d_obj, d_dest, stats, layout, yaw, reach)
     if yaw:
         raise ValueError("retarget: turning the demo with its object is for joint robots (a hand robot's delta "
                          "actions are moved, not turned)")
@@ -54,7 +55,7 @@ def retarget(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stat
 
 
 def _retarget_joints(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tensor, stats,
-                     layout: JointLayout, yaw: float = 0.0) -> torch.Tensor:
+                     layout: JointLayout, yaw: float = 0.0, reach: list[float] | None = None) -> torch.Tensor:
     """`retarget` for a joint-space robot: the grasping arm's gripper path moved and back to joints by the robot's
     IK (retarget/joints.py), its states by the same joint change; the path's actions change by exactly that change
     (normalized), so unmoved rows and the other arm stay bit for bit the demo's."""
@@ -71,6 +72,8 @@ def _retarget_joints(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tens
         actions = stats.unnormalize_dims(path[b, :n, k:k + d], "actions", list(range(d))).double().cpu().numpy()
         moved = retarget_joints(actions, layout, kinematics_of(layout.name), d_obj[b].double().cpu().numpy(),
                                 d_dest[b].double().cpu().numpy(), states=states, yaw=yaw)
+        if reach is not None:
+            reach.append(moved.ik_error_m)
         if moved.arm is None:
             continue
         change = torch.from_numpy((moved.actions - actions) / scale).to(path)
@@ -81,11 +84,12 @@ def _retarget_joints(path: torch.Tensor, d_obj: torch.Tensor, d_dest: torch.Tens
 
 
 def retargeted(cache, d_obj: np.ndarray, d_dest: np.ndarray, stats,  # noqa: ANN001, ANN201 (a DemoCache)
-               layout: Layout, yaw: float = 0.0):
+               layout: Layout, yaw: float = 0.0, reach: list[float] | None = None):
     """A session's DemoCache with its demo's path (of `layout`, the checkpoint's) moved by how far the object (d_obj)
     and the destination (d_dest, metres [3]) moved since the demo, and turned by how far the object turned (`yaw`,
-    joint robots); the encoded demo itself is shared, not copied."""
+    joint robots); the encoded demo itself is shared, not copied. `reach`: as `retarget`'s."""
     if cache.path is None:
         raise ValueError("retargeted: this model has no action prior, so no demo path to move")
     move = lambda d: torch.as_tensor(np.asarray(d, np.float32), device=cache.path.device)[None]  # noqa: E731
-    return dataclasses.replace(cache, path=retarget(cache.path, move(d_obj), move(d_dest), stats, layout, yaw))
+    return dataclasses.replace(cache, path=retarget(cache.path, move(d_obj), move(d_dest), stats, layout, yaw,
+                                                    reach))

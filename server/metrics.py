@@ -113,6 +113,8 @@ class Metrics:
                                 "uncertain, not_found).", ("status",))
         self.uncalibrated_demos = Counter("contextflow_retarget_uncalibrated_demos_total", "Demos set without a "
                                           "calibration on a retargeting checkpoint (replayed where they were).")
+        self.out_of_reach = Counter("contextflow_retarget_out_of_reach_total", "Episodes whose moved path a joint "
+                                    "robot's arm cannot reach (IK misses a gripper target by more than REACH_M).")
         # The same counts by transport ("websocket", "grpc"). Separate series, so the unlabelled ones above keep
         # their samples (dashboards and the tests read contextflow_errors_total{code="..."} as it always was).
         self.transport_requests = Counter("contextflow_transport_requests_total", "Requests received, by transport "

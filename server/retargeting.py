@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from ..retarget.joints import REACH_M
+
 
 @dataclass(frozen=True)
 class Localized:
@@ -83,13 +85,16 @@ def localize(policy: Any, key: str, cache: Any, view: Any, images: dict[str, np.
     found = view.localize(images, turned=policy.sampling.localize_turn)
     status = found.status(policy.sampling.trust())
     action = policy.sampling.on(status)
+    reach: list[float] = []
     if action == "use":
-        moved = retargeted(cache, found.d_obj, found.d_dest, policy.norm_stats, policy.config.robot, found.yaw)
+        moved = retargeted(cache, found.d_obj, found.d_dest, policy.norm_stats, policy.config.robot, found.yaw,
+                           reach)
     else:
         moved = cache if action == "replay" else None
     return Localized(key, moved, {
         "object_m": [float(x) for x in found.d_obj], "destination_m": [float(x) for x in found.d_dest],
         **({"object_yaw_rad": found.yaw} if policy.sampling.localize_turn else {}),
+        **({"reach_error_m": float(max(reach))} if reach else {}),
         "status": status, "confidence": found.confidence(),
         "action": {"use": "retargeted", "replay": "replayed", "refuse": "refused"}[action]})
 
@@ -137,8 +142,14 @@ async def session_cache(policy: Any, session: Any, cache: Any, view: Any,
     elif fresh:
         images = {view.camera: obs.view(view.camera, view.first_frame.shape[:2])}  # at the demo view's size
         done = session.localized = await asyncio.to_thread(localize, policy, key, cache, view, images)
+        far = done.estimate.get("reach_error_m", 0.0) > REACH_M
         if metrics is not None:
             metrics.retarget.inc(done.estimate["status"])
+            if far:
+                metrics.out_of_reach.inc()
+        if log is not None and far:
+            log.warning("retarget: the moved path is out of the arm's reach: a gripper target missed by %.3f m (the "
+                        "arm stops short there)", done.estimate["reach_error_m"])
         if log is not None:
             turned = f", turned {done.estimate['object_yaw_rad']:.3f} rad" if "object_yaw_rad" in done.estimate else ""
             log.info("retarget: %s (%s), object %s m%s, destination %s m, confidence %s", done.estimate["status"],

@@ -49,6 +49,7 @@ def test_aloha_quickstart_does_a_held_out_configuration_on_the_bundled_checkpoin
         sim.close()
     found = np.asarray(trial["retarget"]["object_m"][:2])
     assert np.linalg.norm(found - truth[:2]) < 0.02, (found, truth)
+    assert 0 <= trial["retarget"]["reach_error_m"] < 0.01  # the moved path is within the arm's reach (IK's miss)
     (video,) = (out / "videos").glob("*.mp4")
     import imageio.v2 as imageio
 

@@ -94,7 +94,13 @@ def test_the_models_joint_path_moves_the_grasping_arm_by_the_objects_move_and_ke
     norm = (actions - 0.1) / (2.0 + 1e-8)  # model/normalize.py's EPS is below float32's resolution here
     path = torch.from_numpy(np.concatenate([actions[:, list(LAYOUT.align_dims)], norm], 1)).float()[None]
     d_obj, d_dest = np.array([0.04, -0.03, 0.0]), np.array([0.0, 0.0, 0.0])
-    moved = retarget(path, torch.tensor(d_obj)[None], torch.tensor(d_dest)[None], stats, LAYOUT)[0].double().numpy()
+    reach: list[float] = []
+    moved = retarget(path, torch.tensor(d_obj)[None], torch.tensor(d_dest)[None], stats, LAYOUT,
+                     reach=reach)[0].double().numpy()
+    assert len(reach) == 1 and 0 <= reach[0] < 2e-3  # what the reply's reach_error_m says: IK's farthest miss
+    far: list[float] = []
+    retarget(path, torch.tensor([[0.0, 0.6, 0.0]]), torch.tensor([[0.0, 0.6, 0.0]]), stats, LAYOUT, reach=far)
+    assert far[0] > 0.01  # 60 cm to the left: out of the right arm's reach, said
     moved_actions = moved[:, k:] * (2.0 + 1e-8) + 0.1
     from contextflow.retarget.joints import gripping
 
