@@ -72,12 +72,24 @@ def test_every_readme_figure_stands_in_the_table(results, data):
     assert results.check_text(readme, standing) == []
 
 
-@pytest.mark.parametrize("old, new", [("75.3%", "76.3%"), ("(17/20;", "(16/20;"), ("97.5%", "95.0%")])
-def test_a_changed_readme_figure_is_caught(results, data, old, new):
+def test_every_changed_readme_figure_is_caught(results, data):
+    """Each figure README quotes, one at a time made one off (a count's successes, a percentage's tenth), is
+    flagged: README's figures stay checked as its text changes."""
     readme = (ROOT / "README.md").read_text()
-    assert old in readme
-    bad = results.check_text(readme.replace(old, new, 1), data["entries"])
-    assert bad and new.strip("(;%") in bad[0]
+    figures = [(kind, value) for kind, value, _ in results.quoted(readme) if kind in ("count", "percent")]
+    assert len(figures) >= 4
+    for kind, value in figures:
+        if kind == "count":
+            s, n = value.split("/")
+            changes = [f"{int(s) + d}/{n}" for d in (-1, -2, -3, 1) if 0 <= int(s) + d <= int(n)]
+            old = value
+        else:
+            changes = [f"{float(value) + d:.1f}%" for d in (-1.3, -2.1, -3.7, 0.7)]
+            old = f"{value}%"
+        # a changed figure that happens to be another entry's is not wrong as a figure: take one that is none
+        new = next(c for c in changes if results.check_text(f"x {c}", data["entries"]))
+        bad = results.check_text(readme.replace(old, new), data["entries"])
+        assert any(new.rstrip("%") in line for line in bad), (old, new, bad)
 
 
 def test_a_changed_robot_or_recipe_figure_is_caught(results, data):
