@@ -68,7 +68,8 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
     if missing:
         raise MissingCheckpointFile(f"checkpoint {path}: missing {', '.join(missing)} "
                                     f"(a checkpoint folder holds {WEIGHTS}, {CONFIG} and {NORM_STATS})")
-    config = _read(path, CONFIG, lambda f: ModelConfig.from_dict(json.load(f)))
+    # the stored map too: an older config.json also holds sampling knobs (model/sampling.py MOVED_TO_SAMPLING)
+    stored, config = _read(path, CONFIG, lambda f: (d := json.load(f), ModelConfig.from_dict(d)))
     if config.tokenizer != "byte":
         tok = os.path.join(path, config.tokenizer)  # relative to the folder (an absolute path stays as it is)
         if not os.path.isfile(tok):
@@ -76,7 +77,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu",
         config = config.replace(tokenizer=os.path.abspath(tok))
     stats = _read(path, NORM_STATS, lambda f: NormStats.from_dict(json.load(f)))
     try:
-        sampling = load_sampling(path, config)
+        sampling = load_sampling(path, config, stored)
     except ValueError as e:
         raise CheckpointError(f"checkpoint: {e}") from e
     weights_path = os.path.join(path, WEIGHTS)

@@ -173,13 +173,12 @@ class SamplingConfig:
             raise ValueError(f"{source}: {exc}") from exc
 
 
-def load_sampling(folder: str | os.PathLike, config: Any) -> SamplingConfig:
+def load_sampling(folder: str | os.PathLike, config: Any, stored: dict[str, Any]) -> SamplingConfig:
     """A checkpoint folder's sampling settings: sampling.json over the ModelConfig's (SamplingConfig.of_model) and
-    over the sampling knobs an older config.json still holds (MOVED_TO_SAMPLING)."""
+    over the sampling knobs an older config.json (`stored`, as read) still holds (MOVED_TO_SAMPLING)."""
     base = SamplingConfig.of_model(config)
     config_path = os.path.join(os.fspath(folder), "config.json")
-    with open(config_path) as f:
-        moved = {k: v for k, v in json.load(f).items() if k in MOVED_TO_SAMPLING}
+    moved = {k: v for k, v in stored.items() if k in MOVED_TO_SAMPLING}
     if moved:
         log.warning("%s: %s are sampling settings now, read as sampling.json's defaults; move them to %s (deprecated "
                     "in config.json)", config_path, ", ".join(f"{k}={v!r}" for k, v in moved.items()), SAMPLING)
